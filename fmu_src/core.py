@@ -1,0 +1,312 @@
+r"""The physics core: one NumPy implementation of the plant's equations, batch-first.
+
+State arrays are shaped ``(batch, modes)`` (``q``, ``p``) and ``(batch,)`` (cavity amplitude
+``alpha``, drive). Noise is an argument: every step takes its standard normals from the caller,
+shaped ``(batch, modes, 2)``, so the same normals give the same trajectory bit for bit wherever the
+core runs (in-process, inside the FMU, in the tests).
+
+Model (dimensionless; time in 1/omega_1, energy in quanta), for mode j::
+
+    dq_j = w_j p_j dt
+    dp_j = (-(w_j + D_j) q_j - gamma_j p_j + F_j) dt + sigma_j dW_j,   sigma_j^2 = (2 nbar_j + 1) gamma_j
+    linear:    F_j = -g_j I,  D_j = 0          quadratic:  D_j = 2 g2_j I,  F_j = 0
+    I = drive (free space / bad-cavity limit)  or  I = alpha^2 with alpha' = -kappa alpha + drive
+
+Solvers (small classes that declare their order):
+
+``ExactSolver`` (default)
+    Over a step of length h with the drive held, x = (q, p) obeys dx = (A x + b) dt + sigma e_p dW with
+    A = [[0, w], [-(w + D), -gamma]]. Its exact solution is x(h) = Phi x(0) + u F + L xi with
+    Phi = exp(A h) = e^{-gamma h/2} [cos(W h) 1 + sin(W h)/W (A + gamma/2)],  W = sqrt(w(w+D) - gamma^2/4),
+    u = int_0^h Phi(s) e_p ds (closed form via G = int_0^h e^{z s} ds, z = -gamma/2 + i W), and
+    L the Cholesky factor of Sigma = sigma^2 int_0^h Phi(s) e_p e_p^T Phi(s)^T ds (closed form).
+    With a finite cavity and linear coupling the intensity alpha(s)^2 is a sum of three exponentials
+    and the forced response is integrated exactly as well.
+``RK4Solver``
+    The paper's scheme: classical RK4 on the drift (``substeps`` sub-steps per communication step)
+    followed by the additive Wiener increment p += sigma sqrt(h) xi_1. Drift order 4, strong order 1.
+
+Cholesky ordering is (p, q): p takes xi_1 (as RK4 does) and q the correlated rest, so the exact and
+RK4 paths agree pathwise at small steps.
+"""
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+from .params import PlantConfig
+
+
+# ---------------------------------------------------------------------------- observables
+def energy(q: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Per-mode energy E_j = (q_j^2 + p_j^2)/2 in quanta, shape like q."""
+    return 0.5 * (q * q + p * p)
+
+
+def observe(q: np.ndarray, p: np.ndarray, omega) -> tuple[np.ndarray, np.ndarray]:
+    """Collective observation: Q = sum_j q_j and Qdot = sum_j w_j p_j, each shaped (batch,)."""
+    return q.sum(axis=-1), p @ np.asarray(omega, dtype=float)
+
+
+def stationary_energy(cfg: PlantConfig) -> np.ndarray:
+    """Mean energy per mode of the undriven plant in steady state: nbar_j + 1/2 [quanta]."""
+    return np.asarray(cfg.nbar) + 0.5
+
+
+def thermal_state(normals: np.ndarray, mean_energy) -> tuple[np.ndarray, np.ndarray]:
+    """Thermal (Boltzmann) initial state from standard normals shaped (batch, modes, 2).
+
+    The paper (Methods A) draws E_j = -Ebar_j ln(1 - b) with b uniform and a uniform phase phi, then
+    q = sqrt(2E) cos(2 pi phi), p = sqrt(2E) sin(2 pi phi). That is exactly the distribution of
+    q, p independent Gaussians of variance Ebar_j (Box-Muller), which is what this computes:
+    q = sqrt(Ebar) xi_1, p = sqrt(Ebar) xi_2, so E_j is exponential with mean Ebar_j.
+    """
+    s = np.sqrt(np.asarray(mean_energy, dtype=float))
+    return s * normals[..., 0], s * normals[..., 1]
+
+
+# ---------------------------------------------------------------------------- exact coefficients
+def exact_coefficients(w, gamma, D, nbar, h: float, decay_rates=(0.0,)) -> dict[str, np.ndarray]:
+    """Closed-form one-step coefficients of the linear SDE for held D (all arrays broadcast).
+
+    Returns a dict with the transition matrix entries ``phi11 phi12 phi21 phi22``, the response
+    ``uq[k], up[k]`` to a unit force e^{-k s} (one entry per decay rate k in ``decay_rates``; k = 0 is
+    a held force) and the Cholesky factor ``lpp lqp lqq`` of the step's noise covariance.
+    """
+    w = np.asarray(w, dtype=float)
+    gm = np.asarray(gamma, dtype=float)
+    D = np.asarray(D, dtype=float)
+    k2 = w * (w + D)
+    Om = np.sqrt(k2 - 0.25 * gm * gm)
+    e = np.exp(-0.5 * gm * h)
+    c = np.cos(Om * h)
+    s = np.sin(Om * h) / Om
+    out = {
+        "phi11": e * (c + 0.5 * gm * s),
+        "phi12": e * w * s,
+        "phi21": -e * (w + D) * s,
+        "phi22": e * (c - 0.5 * gm * s),
+    }
+    z = -0.5 * gm + 1j * Om
+    ezh = np.exp(z * h)
+    uq, up = [], []
+    for k in decay_rates:
+        G = (ezh - np.exp(-k * h)) / (z + k)  # int_0^h e^{z u} e^{-k (h-u)} du
+        gi = G.imag / Om
+        uq.append(w * gi)
+        up.append(G.real - 0.5 * gm * gi)
+    out["uq"], out["up"] = uq, up
+    # noise covariance: int_0^h e^{-gamma u} {S^2, SC, C^2} du with S = sin(W u)/W, C = cos(W u)
+    gh = gm * h
+    K0 = np.where(gm > 0, -np.expm1(-gh) / np.where(gm > 0, gm, 1.0), h)
+    z2 = -gm + 2j * Om
+    K = np.expm1(z2 * h) / z2
+    Iss = (K0 - K.real) / (2 * Om * Om)
+    Icc = 0.5 * (K0 + K.real)
+    Isc = K.imag / (2 * Om)
+    sig2 = (2 * np.asarray(nbar, dtype=float) + 1) * gm
+    Sqq = sig2 * w * w * Iss
+    Sqp = sig2 * w * (Isc - 0.5 * gm * Iss)
+    Spp = sig2 * (Icc - gm * Isc + 0.25 * gm * gm * Iss)
+    lpp = np.sqrt(Spp)
+    safe = np.where(lpp > 0, lpp, 1.0)
+    lqp = np.where(lpp > 0, Sqp / safe, 0.0)
+    lqq = np.sqrt(np.maximum(Sqq - lqp * lqp, 0.0))
+    out.update(lpp=lpp, lqp=lqp, lqq=lqq, Sqq=Sqq, Sqp=Sqp, Spp=Spp)
+    return out
+
+
+# ---------------------------------------------------------------------------- solvers
+class Solver:
+    """Base: advance (q, p, alpha) by one communication step h with the drive held."""
+
+    name = "base"
+    #: deterministic order of accuracy in h (None = exact)
+    drift_order: int | None = None
+    #: strong order of the stochastic scheme (None = exact in distribution and pathwise)
+    strong_order: float | None = None
+
+    def __init__(self, cfg: PlantConfig):
+        self.cfg = cfg
+        self.omega = np.asarray(cfg.omega, dtype=float)
+        self.gamma = np.asarray(cfg.gamma, dtype=float)
+        self.nbar = np.asarray(cfg.nbar, dtype=float)
+        self.g = np.asarray(cfg.g, dtype=float)
+        self.g2 = np.asarray(cfg.g2, dtype=float)
+        self.sigma = np.sqrt((2 * self.nbar + 1) * self.gamma)
+        self.linear = cfg.coupling == "linear"
+
+    def intensity_free(self, drive: np.ndarray) -> np.ndarray:
+        return drive
+
+    def step(self, q, p, alpha, drive, normals, h: float):
+        """Return (q, p, alpha) after a step h. ``normals`` (batch, modes, 2) or None (no noise)."""
+        raise NotImplementedError
+
+
+_QUAD_KEYS = ("phi11", "phi12", "phi21", "phi22", "lpp", "lqp", "lqq")
+
+
+class ExactSolver(Solver):
+    """Exact discretisation of the linear SDE over the step (any h, drive held)."""
+
+    name = "exact"
+    drift_order = None
+    strong_order = None
+
+    def __init__(self, cfg: PlantConfig):
+        super().__init__(cfg)
+        self._cache: dict = {}
+
+    def _coeffs(self, h: float, D=None):
+        if D is None:  # linear coupling: one set per step size
+            key = ("lin", h)
+            c = self._cache.get(key)
+            if c is None:
+                rates = (0.0, self.cfg.kappa, 2 * self.cfg.kappa) if self.cfg.cavity else (0.0,)
+                c = exact_coefficients(self.omega, self.gamma, 0.0, self.nbar, h, rates)
+                if len(self._cache) > 256:
+                    self._cache.clear()
+                self._cache[key] = c
+            return c
+        return exact_coefficients(self.omega, self.gamma, D, self.nbar, h)
+
+    def _quad_row(self, h: float, level: float) -> np.ndarray:
+        key = ("quad", h, level)
+        row = self._cache.get(key)
+        if row is None:
+            c = self._coeffs(h, 2 * self.g2 * level)
+            row = np.stack([c[k] for k in _QUAD_KEYS])
+            if len(self._cache) > 4096:
+                self._cache.clear()
+            self._cache[key] = row
+        return row
+
+    def step(self, q, p, alpha, drive, normals, h: float):
+        cfg = self.cfg
+        drive = np.asarray(drive, dtype=float)
+        if self.linear:
+            c = self._coeffs(h)
+            qn = c["phi11"] * q + c["phi12"] * p
+            pn = c["phi21"] * q + c["phi22"] * p
+            if cfg.cavity:
+                k = cfg.kappa
+                a_inf = drive / k
+                delta = alpha - a_inf
+                amp = (a_inf * a_inf, 2 * a_inf * delta, delta * delta)  # I(s) = sum amp_i e^{-k_i s}
+                for i in range(3):
+                    f = -self.g * amp[i][:, None]
+                    qn += c["uq"][i] * f
+                    pn += c["up"][i] * f
+                alpha = a_inf + delta * np.exp(-k * h)
+            else:
+                f = -self.g * drive[:, None]
+                qn += c["uq"][0] * f
+                pn += c["up"][0] * f
+        else:
+            # quadratic coupling: coefficients depend on the drive; one cached row per level
+            levels, inv = np.unique(drive, return_inverse=True)
+            tab = np.stack([self._quad_row(h, float(v)) for v in levels])[inv]  # (B, 7, N)
+            c = dict(zip(_QUAD_KEYS, np.moveaxis(tab, 1, 0)))
+            qn = c["phi11"] * q + c["phi12"] * p
+            pn = c["phi21"] * q + c["phi22"] * p
+        if normals is not None:
+            x1 = normals[..., 0]
+            pn += c["lpp"] * x1
+            qn += c["lqp"] * x1 + c["lqq"] * normals[..., 1]
+        return qn, pn, alpha
+
+
+class RK4Solver(Solver):
+    """The paper's RK4 on the drift plus an additive Wiener increment on p (operator splitting)."""
+
+    name = "rk4"
+    drift_order = 4
+    strong_order = 1.0
+
+    def _drift(self, q, p, a, drive):
+        if self.cfg.cavity:
+            inten = a * a
+            da = -self.cfg.kappa * a + drive
+        else:
+            inten = drive
+            da = np.zeros_like(a)
+        if self.linear:
+            dp = -self.omega * q - self.gamma * p - self.g * inten[:, None]
+        else:
+            dp = -(self.omega + 2 * self.g2 * inten[:, None]) * q - self.gamma * p
+        return self.omega * p, dp, da
+
+    def step(self, q, p, alpha, drive, normals, h: float):
+        drive = np.asarray(drive, dtype=float)
+        n = self.cfg.rk4_substeps
+        hs = h / n
+        a = alpha
+        for _ in range(n):
+            k1 = self._drift(q, p, a, drive)
+            k2 = self._drift(q + 0.5 * hs * k1[0], p + 0.5 * hs * k1[1], a + 0.5 * hs * k1[2], drive)
+            k3 = self._drift(q + 0.5 * hs * k2[0], p + 0.5 * hs * k2[1], a + 0.5 * hs * k2[2], drive)
+            k4 = self._drift(q + hs * k3[0], p + hs * k3[1], a + hs * k3[2], drive)
+            q = q + hs / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+            p = p + hs / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+            a = a + hs / 6 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
+        if normals is not None:
+            p = p + self.sigma * np.sqrt(h) * normals[..., 0]
+        return q, p, a
+
+
+SOLVERS = {cls.name: cls for cls in (ExactSolver, RK4Solver)}
+
+
+def make_solver(cfg: PlantConfig) -> Solver:
+    return SOLVERS[cfg.integrator](cfg)
+
+
+# ---------------------------------------------------------------------------- batched plant
+class Plant:
+    """A batch of B independent plants (state (B, N)), stepped by the configured solver.
+
+    ``step(drive, normals)`` advances by ``cfg.dt`` (or ``h``); ``normals`` (B, N, 2) standard
+    normals, or None for a noise-free step. Everything else that needs the dynamics calls this.
+    """
+
+    def __init__(self, cfg: PlantConfig, batch: int):
+        self.cfg = cfg
+        self.batch = int(batch)
+        self.solver = make_solver(cfg)
+        n = cfg.n_modes
+        self.q = np.zeros((self.batch, n))
+        self.p = np.zeros((self.batch, n))
+        self.alpha = np.zeros(self.batch)
+        self.time = 0.0
+
+    def set_state(self, q, p, alpha=None):
+        self.q = np.array(q, dtype=float).reshape(self.batch, self.cfg.n_modes)
+        self.p = np.array(p, dtype=float).reshape(self.batch, self.cfg.n_modes)
+        self.alpha = np.zeros(self.batch) if alpha is None else np.array(alpha, dtype=float)
+
+    def step(self, drive, normals=None, h: float | None = None):
+        h = self.cfg.dt if h is None else h
+        drive = np.broadcast_to(np.asarray(drive, dtype=float), (self.batch,))
+        self.q, self.p, self.alpha = self.solver.step(self.q, self.p, self.alpha, drive, normals, h)
+        self.time += h
+
+    def observe(self):
+        return observe(self.q, self.p, self.cfg.omega)
+
+    def energy(self):
+        return energy(self.q, self.p)
+
+
+def core_source_hash() -> str:
+    """SHA-256 (first 16 hex digits) of the physics sources; recorded in every built FMU."""
+    here = Path(__file__).parent
+    h = hashlib.sha256()
+    for name in ("params.py", "core.py", "slave.py"):
+        f = here / name
+        if f.exists():
+            h.update(name.encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
