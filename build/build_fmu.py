@@ -30,6 +30,11 @@ class MembraneCavity(Fmi2Slave):
     N_MODES = {n}
     BATCH_SIZE = {b}
     PRESET = "{preset}"
+
+    def __init__(self, **kwargs):
+        # An explicit __init__ is needed: without it a second instance of this FMU in one
+        # process fails to instantiate or crashes (seen with pythonfmu 0.7.0).
+        super().__init__(**kwargs)
 '''
 
 

@@ -1,0 +1,325 @@
+"""The one module of optocool that makes raw FMI calls (through fmpy's ``FMU2Slave``).
+
+Two layers, like FMPy's own:
+
+* :class:`FMUInstance` — thin and fast: value references read from the model description by
+  variable name, batched ``fmi2SetReal``/``fmi2GetReal`` straight from/into preallocated NumPy
+  buffers (no Python lists), ``fmi2DoStep``, ``fmi2Reset``, FMU state get/set/serialise.
+* :class:`FMUPlant` — the small pythonic API everything else uses: ``reset(q0, p0)``,
+  ``step(drive, normals) -> (Q, Qdot)``, ``energy()``, ``state()``; B trajectories in one instance.
+
+Errors are :class:`FMUError` with one-line messages (a missing FMU, a stale FMU built from another
+core than the installed one, an FMI call that returned a non-OK status with the FMU's own log line).
+"""
+from __future__ import annotations
+
+import ctypes
+import re
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from optocool_plant.core import core_source_hash
+from optocool_plant.params import PlantConfig
+
+
+class FMUError(RuntimeError):
+    """A problem with the FMU itself or with an FMI call (message is one line, with the fix)."""
+
+
+_STATUS = ["OK", "Warning", "Discard", "Error", "Fatal", "Pending"]
+
+
+def _group(names: list[str]) -> dict[str, list[tuple[tuple[int, ...], int]]]:
+    """{'q': [((b, j), vr), ...], 'kappa': [((), vr)], ...} from structured names."""
+    pat = re.compile(r"^([A-Za-z_]\w*)(?:\[([\d,]+)\])?$")
+    out: dict[str, list] = {}
+    for nm, vr in names:
+        m = pat.match(nm)
+        if not m:
+            continue
+        idx = tuple(int(i) - 1 for i in m.group(2).split(",")) if m.group(2) else ()
+        out.setdefault(m.group(1), []).append((idx, vr))
+    return out
+
+
+class FMUInstance:
+    """One instance of the optocool plant FMU, with vectorised access by variable name."""
+
+    def __init__(self, fmu_path: str | Path, instance_name: str = "plant", check_hash: bool = True,
+                 log_fmi: bool = False):
+        from fmpy import extract, read_model_description
+        from fmpy.fmi2 import FMU2Slave
+
+        self.path = Path(fmu_path)
+        if not self.path.is_file():
+            raise FMUError(f"FMU not found: {self.path} (build it with `optocool build-fmu`)")
+        md = read_model_description(str(self.path))
+        self.model_description = md
+        self._vars = {v.name: v for v in md.modelVariables}
+        if "core_hash" not in self._vars or "batch_size" not in self._vars:
+            raise FMUError(f"{self.path} is not an optocool plant FMU (no core_hash/batch_size)")
+        fmu_hash = self._vars["core_hash"].start
+        if check_hash and fmu_hash != core_source_hash():
+            raise FMUError(f"stale FMU {self.path}: built from core {fmu_hash}, installed core is "
+                           f"{core_source_hash()} (rebuild with `optocool build-fmu`)")
+        self.n_modes = int(self._vars["n_modes"].start)
+        self.batch = int(self._vars["batch_size"].start)
+        self._groups = _group([(v.name, v.valueReference) for v in md.modelVariables])
+        self._tmp = tempfile.mkdtemp(prefix="optocool_fmu_")
+        unzip = extract(str(self.path), unzipdir=self._tmp)
+        self._fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzip,
+                              modelIdentifier=md.coSimulation.modelIdentifier,
+                              instanceName=instance_name)
+        self._messages: list[str] = []
+
+        from fmpy.fmi2 import fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, \
+            fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
+        from fmpy import calloc, free
+
+        def logger(env, inst, status, category, message):
+            msg = message.decode(errors="replace") if message else ""
+            self._messages.append(f"[{_STATUS[status] if 0 <= status < 6 else status}] {msg}")
+            if len(self._messages) > 200:
+                del self._messages[:100]
+
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(logger)
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        self._callbacks = cb
+        self._fmu.instantiate(callbacks=cb, loggingOn=log_fmi)
+        self._c = self._fmu.component
+        f = self._fmu._functions
+        self._setReal = f["fmi2SetReal"]
+        self._getReal = f["fmi2GetReal"]
+        self._doStep = f["fmi2DoStep"]
+        self._initialised = False
+        self._closed = False
+
+    # ------------------------------------------------------------------ names -> value refs
+    def vrs(self, name: str) -> np.ndarray:
+        """Value references of a (structured) variable in C order of its indices."""
+        if name not in self._groups:
+            raise FMUError(f"the FMU has no variable {name!r}")
+        items = sorted(self._groups[name])
+        return np.array([vr for _, vr in items], dtype=np.uint32)
+
+    def _check(self, fname: str, status: int):
+        if status > 1:
+            last = self._messages[-1] if self._messages else "no log message"
+            raise FMUError(f"{fname} returned {_STATUS[status] if status < 6 else status}: {last}")
+
+    def _call(self, fname: str, *args):
+        try:
+            return getattr(self._fmu, fname)(*args)
+        except Exception as e:  # fmpy raises FMICallException on status > warning
+            last = self._messages[-1] if self._messages else str(e)
+            raise FMUError(f"{fname} failed: {last}") from None
+
+    # ------------------------------------------------------------------ fast numeric access
+    def set_real(self, vr: np.ndarray, values: np.ndarray):
+        """fmi2SetReal for uint32 ``vr`` and float64 ``values`` (contiguous arrays, no copies)."""
+        st = self._setReal(self._c, vr.ctypes.data_as(ctypes.POINTER(ctypes.c_uint32)), vr.size,
+                           values.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+        if st > 1:
+            self._check("fmi2SetReal", st)
+
+    def get_real(self, vr: np.ndarray, out: np.ndarray) -> np.ndarray:
+        st = self._getReal(self._c, vr.ctypes.data_as(ctypes.POINTER(ctypes.c_uint32)), vr.size,
+                           out.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+        if st > 1:
+            self._check("fmi2GetReal", st)
+        return out
+
+    def do_step(self, t: float, h: float):
+        st = self._doStep(self._c, t, h, 1)
+        if st > 1:
+            self._check("fmi2DoStep", st)
+
+    # ------------------------------------------------------------------ parameters
+    def set_parameters(self, cfg: PlantConfig, **options):
+        """Set every plant parameter from ``cfg`` plus string/int options (noise_source, seed...)."""
+        if cfg.n_modes != self.n_modes:
+            raise FMUError(f"the FMU has {self.n_modes} mode(s), the config {cfg.n_modes} "
+                           f"(build one with `optocool build-fmu --preset ...`)")
+        reals, vals = [], []
+        for name in ("omega", "gamma", "nbar", "g", "g2"):
+            reals.append(self.vrs(name))
+            vals.append(np.asarray(getattr(cfg, name), float))
+        for name in ("kappa", "drive_max", "dt"):
+            reals.append(self.vrs(name))
+            vals.append(np.array([getattr(cfg, name)], float))
+        self.set_real(np.concatenate(reals), np.concatenate(vals))
+        strings = {"coupling": cfg.coupling, "integrator": cfg.integrator}
+        bools = {"cavity": cfg.cavity, "two_sided": cfg.two_sided}
+        ints = {"rk4_substeps": cfg.rk4_substeps}
+        for k, v in options.items():
+            (strings if isinstance(v, str) else bools if isinstance(v, bool) else ints)[k] = v
+        for k, v in strings.items():
+            self._call("setString", [int(self.vrs(k)[0])], [v])
+        for k, v in bools.items():
+            self._call("setBoolean", [int(self.vrs(k)[0])], [bool(v)])
+        for k, v in ints.items():
+            self._call("setInteger", [int(self.vrs(k)[0])], [int(v)])
+
+    # ------------------------------------------------------------------ life cycle
+    def initialise(self, start_time: float = 0.0):
+        self._call("setupExperiment", None, start_time)
+        self._call("enterInitializationMode")
+
+    def exit_initialisation(self):
+        self._call("exitInitializationMode")
+        self._initialised = True
+
+    def reset(self):
+        """fmi2Reset: back to the instantiated state with start values (no re-extraction)."""
+        self._call("reset")
+        self._initialised = False
+
+    def get_state(self):
+        return self._call("getFMUstate")
+
+    def set_state(self, state):
+        self._call("setFMUstate", state)
+
+    def free_state(self, state):
+        self._call("freeFMUstate", state)
+
+    def serialize_state(self, state) -> bytes:
+        return bytes(self._call("serializeFMUstate", state))
+
+    def deserialize_state(self, data: bytes):
+        return self._call("deserializeFMUstate", data)
+
+    def close(self):
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self._initialised:
+                self._fmu.terminate()
+        except Exception:
+            pass
+        try:
+            # fmi2FreeInstance only: unloading pythonfmu's library (dlclose) while the interpreter
+            # runs tears down its Python state and crashes the process, so the library stays loaded.
+            self._fmu.fmi2FreeInstance(self._c)
+        finally:
+            shutil.rmtree(self._tmp, ignore_errors=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    @property
+    def messages(self) -> list[str]:
+        return list(self._messages)
+
+
+class FMUPlant:
+    """B plant trajectories in one FMU instance, stepped with the drive and noise as inputs.
+
+    >>> plant = FMUPlant("build/fmus/MembraneCavity_four_mode_linear_b80.fmu", cfg)
+    >>> Q, Qdot = plant.reset(q0, p0)            # (B,), (B,)
+    >>> Q, Qdot = plant.step(drive, normals)      # drive (B,), normals (B, N, 2) standard normals
+    >>> E = plant.energy()                        # (B, N) quanta
+
+    ``noise_source='input'`` (default) feeds the caller's normals, so runs are reproducible from the
+    caller's seed; ``'internal'`` uses the FMU's PCG64(seed); ``'off'`` runs noise-free.
+    """
+
+    def __init__(self, fmu_path, cfg: PlantConfig, noise_source: str = "input", seed: int = 0,
+                 instance_name: str = "plant", check_hash: bool = True):
+        self.cfg = cfg
+        self.fmu = FMUInstance(fmu_path, instance_name=instance_name, check_hash=check_hash)
+        self.batch, self.n_modes = self.fmu.batch, self.fmu.n_modes
+        self.noise_source = noise_source
+        self.seed = seed
+        B, N = self.batch, self.n_modes
+        v = self.fmu.vrs
+        # inputs: drive then noise, one setReal per step
+        self._in_vr = np.ascontiguousarray(np.concatenate([v("drive"), v("xi")]) if noise_source == "input"
+                                           else v("drive"))
+        self._in = np.zeros(self._in_vr.size)
+        self._obs_vr = np.ascontiguousarray(np.concatenate([v("Q"), v("Qdot")]))
+        self._obs = np.zeros(2 * B)
+        self._etot_vr = v("energy_total")
+        self._state_vr = np.ascontiguousarray(np.concatenate([v("q"), v("p")]))
+        self._state = np.zeros(2 * B * N)
+        self._energy_vr = v("energy")
+        self._energy = np.zeros(B * N)
+        self._obs_e_vr = np.ascontiguousarray(np.concatenate([self._obs_vr, self._etot_vr]))
+        self._obs_e = np.zeros(3 * B)
+        self.time = 0.0
+        self._fresh = True
+
+    def reset(self, q0=None, p0=None, alpha0=None):
+        """Start a new episode at t = 0 from (q0, p0) (B, N) (default: the FMU's start values)."""
+        f = self.fmu
+        if not self._fresh:
+            f.reset()
+        self._fresh = False
+        f.set_parameters(self.cfg, noise_source=self.noise_source, seed=int(self.seed))
+        f.initialise(0.0)
+        if q0 is not None or p0 is not None:
+            B, N = self.batch, self.n_modes
+            x = np.concatenate([np.broadcast_to(np.asarray(q0 if q0 is not None else 0.0, float), (B, N)).ravel(),
+                                np.broadcast_to(np.asarray(p0 if p0 is not None else 0.0, float), (B, N)).ravel()])
+            f.set_real(self._state_vr, np.ascontiguousarray(x))
+        if alpha0 is not None:
+            f.set_real(f.vrs("alpha"), np.ascontiguousarray(np.broadcast_to(alpha0, (self.batch,)), float))
+        f.exit_initialisation()
+        self.time = 0.0
+        return self.observe()
+
+    def step(self, drive, normals=None, h: float | None = None, with_energy: bool = False):
+        """Advance all trajectories by h (default cfg.dt). Returns (Q, Qdot) [and E_total]."""
+        h = self.cfg.dt if h is None else h
+        B = self.batch
+        buf = self._in
+        buf[:B] = drive
+        if self.noise_source == "input":
+            if normals is None:
+                raise ValueError("normals: required with noise_source='input' (shape (B, N, 2))")
+            buf[B:] = normals.reshape(-1)
+        self.fmu.set_real(self._in_vr, buf)
+        self.fmu.do_step(self.time, h)
+        self.time += h
+        if with_energy:
+            o = self.fmu.get_real(self._obs_e_vr, self._obs_e)
+            return o[:B], o[B:2 * B], o[2 * B:]
+        o = self.fmu.get_real(self._obs_vr, self._obs)
+        return o[:B], o[B:]
+
+    def observe(self):
+        o = self.fmu.get_real(self._obs_vr, self._obs)
+        return o[:self.batch], o[self.batch:]
+
+    def energy(self) -> np.ndarray:
+        """Per-mode energies (B, N) in quanta (a copy)."""
+        return self.fmu.get_real(self._energy_vr, self._energy).reshape(self.batch, self.n_modes).copy()
+
+    def energy_total(self) -> np.ndarray:
+        return self.fmu.get_real(self._etot_vr, np.zeros(self.batch))
+
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(q, p), each (B, N) (copies)."""
+        x = self.fmu.get_real(self._state_vr, self._state)
+        n = self.batch * self.n_modes
+        return (x[:n].reshape(self.batch, self.n_modes).copy(),
+                x[n:].reshape(self.batch, self.n_modes).copy())
+
+    def close(self):
+        self.fmu.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
