@@ -1,0 +1,154 @@
+"""The ``optocool`` command line.
+
+    optocool build-fmu [--preset P] [--batch B]      build the plant FMU into build/fmus/
+    optocool run [CONFIG]                             main job: build FMUs, train, evaluate, report
+    optocool train CONFIG [--run-dir D] [--resume]    REINFORCE through the FMU
+    optocool evaluate RUN                             greedy test on fresh thermal trajectories
+    optocool compare CONFIG [--policy RUN]            baselines vs learned policy
+    optocool thermalization [--out D]                 paper Fig. A1 (a)-(d): no feedback
+
+Every expected failure (bad config, missing or stale FMU, mismatched checkpoint) prints one line
+``error: ...`` naming the problem and the fix, and exits with status 2 — no traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import sys
+from pathlib import Path
+
+from .config import ROOT, ConfigError, load_config
+
+RUNS = ROOT / "runs"
+
+
+def _build_module():
+    spec = importlib.util.spec_from_file_location("optocool_build_fmu", ROOT / "build" / "build_fmu.py")
+    if spec is None or not (ROOT / "build" / "build_fmu.py").exists():
+        raise ConfigError("build/build_fmu.py not found: run optocool from a source checkout "
+                          "(pip install -e .)")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def build_fmu(preset: str = "four_mode_linear", batch: int = 1, out=None, quiet: bool = False) -> Path:
+    try:
+        return _build_module().build_fmu(preset, batch, out, quiet=quiet)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+def ensure_fmu(cfg, batch: int) -> Path:
+    """Build the FMU a config needs unless an up-to-date one exists (used by ``run`` only)."""
+    from .fmi import FMUError, FMUInstance
+    path = cfg.fmu_path(batch)
+    if path.is_file():
+        try:
+            FMUInstance(path).close()
+            return path
+        except FMUError:
+            pass  # stale: rebuild
+    return build_fmu(cfg.preset, batch)
+
+
+def _cmd_build(a):
+    build_fmu(a.preset, a.batch, a.out)
+
+
+def _cmd_train(a):
+    from .train import train
+    cfg = load_config(a.config)
+    run_dir = Path(a.run_dir) if a.run_dir else RUNS / cfg.name
+    train(cfg, run_dir, resume=a.resume)
+    print(f"run written to {run_dir}")
+
+
+def _cmd_evaluate(a):
+    from .evaluate import evaluate
+    evaluate(Path(a.run), trajectories=a.trajectories, steps=a.steps,
+             greedy=not a.sampled, batch=a.batch)
+
+
+def _cmd_compare(a):
+    from .compare import compare
+    cfg = load_config(a.config)
+    compare(cfg, policy_run=Path(a.policy) if a.policy else None,
+            out_dir=Path(a.out) if a.out else None, trajectories=a.trajectories, steps=a.steps)
+
+
+def _cmd_thermalization(a):
+    from .thermalization import thermalization
+    thermalization(load_config("thermalization"), Path(a.out) if a.out else RUNS / "thermalization")
+
+
+def _cmd_run(a):
+    from .evaluate import evaluate
+    from .train import train
+    cfg = load_config(a.config)
+    ensure_fmu(cfg, cfg.train.batch // cfg.train.workers)
+    ensure_fmu(cfg, cfg.eval.batch)
+    run_dir = Path(a.run_dir) if a.run_dir else RUNS / cfg.name
+    train(cfg, run_dir, resume=(run_dir / "checkpoint.pt").exists())
+    evaluate(run_dir)
+    print(f"results: {run_dir}/report.md (metrics.json, figures/*.png)")
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="optocool", description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    b = sub.add_parser("build-fmu", help="build the plant FMU")
+    b.add_argument("--preset", default="four_mode_linear",
+                   help="plant preset: four_mode_linear, single_mode_parametric, thermalization")
+    b.add_argument("--batch", type=int, default=1, help="trajectories per FMU instance")
+    b.add_argument("--out", default=None, help="output folder (default build/fmus)")
+    b.set_defaults(fn=_cmd_build)
+    r = sub.add_parser("run", help="main job: build, train, evaluate, report")
+    r.add_argument("config", nargs="?", default="four_mode_linear")
+    r.add_argument("--run-dir", default=None)
+    r.set_defaults(fn=_cmd_run)
+    t = sub.add_parser("train", help="train a policy (REINFORCE through the FMU)")
+    t.add_argument("config", help="TOML file or a name in configs/")
+    t.add_argument("--run-dir", default=None, help="output folder (default runs/<name>)")
+    t.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
+    t.set_defaults(fn=_cmd_train)
+    e = sub.add_parser("evaluate", help="evaluate a trained run")
+    e.add_argument("run", help="run folder written by `optocool train`")
+    e.add_argument("--trajectories", type=int, default=None)
+    e.add_argument("--steps", type=int, default=None)
+    e.add_argument("--batch", type=int, default=None)
+    e.add_argument("--sampled", action="store_true", help="sample actions instead of argmax")
+    e.set_defaults(fn=_cmd_evaluate)
+    c = sub.add_parser("compare", help="baselines and learned policy side by side")
+    c.add_argument("config")
+    c.add_argument("--policy", default=None, help="run folder of a trained policy")
+    c.add_argument("--out", default=None)
+    c.add_argument("--trajectories", type=int, default=None)
+    c.add_argument("--steps", type=int, default=None)
+    c.set_defaults(fn=_cmd_compare)
+    th = sub.add_parser("thermalization", help="paper Fig. A1 (a)-(d)")
+    th.add_argument("--out", default=None)
+    th.set_defaults(fn=_cmd_thermalization)
+    return ap
+
+
+def main(argv=None) -> int:
+    from .fmi import FMUError
+    a = parser().parse_args(argv)
+    try:
+        from .checkpoint import CheckpointError
+    except ImportError:  # pragma: no cover - during development
+        CheckpointError = ConfigError
+    try:
+        a.fn(a)
+    except (ConfigError, FMUError, CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted (checkpoints written so far are kept; resume with --resume)", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

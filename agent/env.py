@@ -1,0 +1,110 @@
+"""Batched cooling episodes over the plant FMU: what training, evaluation and baselines step.
+
+``CoolingEnv`` runs B trajectories in one batched FMU instance (through :mod:`optocool.fmi`, the
+only module with raw FMI calls). It owns a seeded NumPy generator (PCG64) that draws the thermal
+initial states and every step's noise normals and feeds them to the FMU as inputs, so a run is
+reproducible from its seed, bit for bit.
+
+Spaces
+    observation: float32 array (B, 2) = (Q, Qdot) / scale with Q = sum_j q_j, Qdot = sum_j w_j p_j
+    (paper, ``policy.observation = 'collective'``; for one mode this is (q, qdot)), or (B, 2N) =
+    (q_1..q_N, w_1 p_1..w_N p_N) / scale with ``'full'``. ``scale`` is fixed (``obs_scale()``:
+    the thermal rms sqrt(sum_j (nbar_j + 1/2)) unless configured).
+    action: integers in [0, n_actions), mapped to drive levels by ``ExperimentConfig.drive_levels``.
+Start state
+    Thermal: q_j, p_j independent Gaussians with variance nbar_j + 1/2 (the stationary state of the
+    undriven plant), i.e. E_j exponential with mean nbar_j + 1/2 and uniform phase (paper Methods A).
+Energies
+    ``step`` returns the total energy E_t = sum_j (q_j^2 + p_j^2)/2 after the step [quanta]; the
+    reward is computed from these by :mod:`optocool.returns`.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from optocool_plant.core import stationary_energy, thermal_state
+
+from .config import ExperimentConfig
+from .fmi import FMUError, FMUPlant
+
+
+def fmu_for(cfg: ExperimentConfig, batch: int, fmu_path: str | Path | None = None) -> Path:
+    """The FMU file for this config and batch size, with a one-line error naming the fix."""
+    path = Path(fmu_path) if fmu_path else cfg.fmu_path(batch)
+    if not path.is_file():
+        raise FMUError(f"FMU not found: {path} (build it with `optocool build-fmu --preset "
+                       f"{cfg.preset} --batch {batch}`)")
+    return path
+
+
+class CoolingEnv:
+    """B thermal trajectories of the configured plant, stepped through one FMU instance."""
+
+    def __init__(self, cfg: ExperimentConfig, batch: int, seed: int = 0,
+                 fmu_path: str | Path | None = None, instance_name: str = "plant"):
+        self.cfg = cfg
+        self.batch = int(batch)
+        self.n_modes = cfg.plant.n_modes
+        self.plant = FMUPlant(fmu_for(cfg, batch, fmu_path), cfg.plant, noise_source="input",
+                              instance_name=instance_name)
+        if self.plant.batch != self.batch:
+            raise FMUError(f"{fmu_path}: built for batch {self.plant.batch}, asked for {self.batch}")
+        self.levels = cfg.drive_levels()
+        self.scale = cfg.obs_scale()
+        self.full = cfg.policy.observation == "full"
+        self.obs_dim = 2 * self.n_modes if self.full else 2
+        self.omega = np.asarray(cfg.plant.omega)
+        self.rng = np.random.Generator(np.random.PCG64(seed))
+        self._ebar = stationary_energy(cfg.plant)
+        self.t = 0
+
+    def seed(self, seed: int):
+        self.rng = np.random.Generator(np.random.PCG64(seed))
+
+    def _obs(self, Q, Qd) -> np.ndarray:
+        if self.full:
+            q, p = self.plant.state()
+            return (np.concatenate([q, p * self.omega], axis=1) / self.scale).astype(np.float32)
+        return (np.stack([Q, Qd], axis=1) / self.scale).astype(np.float32)
+
+    def reset(self, q0=None, p0=None) -> tuple[np.ndarray, np.ndarray]:
+        """New thermal batch (or the given state). Returns (obs, E_0 total energy (B,))."""
+        if q0 is None:
+            q0, p0 = thermal_state(self.rng.standard_normal((self.batch, self.n_modes, 2)), self._ebar)
+        Q, Qd = self.plant.reset(q0, p0)
+        self.t = 0
+        e0 = 0.5 * (np.square(q0) + np.square(p0)).sum(axis=1)
+        return self._obs(Q, Qd), e0
+
+    def step(self, actions) -> tuple[np.ndarray, np.ndarray]:
+        """Apply actions (B,) ints for one dt. Returns (obs, E_total after the step (B,))."""
+        drive = self.levels[np.asarray(actions)]
+        normals = self.rng.standard_normal((self.batch, self.n_modes, 2))
+        Q, Qd, e = self.plant.step(drive, normals, with_energy=True)
+        self.t += 1
+        return self._obs(Q, Qd), e.copy()
+
+    def step_drive(self, drive) -> tuple[np.ndarray, np.ndarray]:
+        """Like ``step`` but with real drive values (B,) (baselines that are not quantised)."""
+        normals = self.rng.standard_normal((self.batch, self.n_modes, 2))
+        Q, Qd, e = self.plant.step(np.asarray(drive, float), normals, with_energy=True)
+        self.t += 1
+        return self._obs(Q, Qd), e.copy()
+
+    def energies(self) -> np.ndarray:
+        """Per-mode energies (B, N) [quanta]."""
+        return self.plant.energy()
+
+    def state(self):
+        return self.plant.state()
+
+    def close(self):
+        self.plant.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

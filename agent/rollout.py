@@ -1,0 +1,157 @@
+"""One evaluation engine for every controller: the learned policy and all baselines.
+
+A controller maps observations to actions; :func:`rollout` runs it on fresh thermal trajectories
+through the FMU (``CoolingEnv``) and records what the figures and tables need. The test set is a
+function of the seed only: chunk k of ``batch`` trajectories uses the k-th child of
+``SeedSequence(seed)`` for its initial states and noise, so every controller evaluated with the
+same seed and batch sees the same initial states and the same noise (common random numbers).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from .config import ExperimentConfig
+from .env import CoolingEnv
+
+
+class Controller:
+    """Base class: ``reset(env, obs)`` at the start of a batch, ``act(obs, env) -> actions (B,)``.
+
+    ``act`` may instead return real drive values when ``quantised`` is False.
+    """
+
+    name = "controller"
+    quantised = True
+
+    def reset(self, env: CoolingEnv, obs: np.ndarray) -> None:
+        pass
+
+    def act(self, obs: np.ndarray, env: CoolingEnv) -> np.ndarray:
+        raise NotImplementedError
+
+    def observe(self, obs: np.ndarray, actions: np.ndarray, env: CoolingEnv) -> None:
+        """Called after each step with the new observation (for filters)."""
+
+
+class PolicyController(Controller):
+    """A trained policy network: greedy (argmax, the paper's test) or sampled."""
+
+    def __init__(self, policy, greedy: bool = True, seed: int = 0, name: str = "learned policy"):
+        self.policy = policy.eval()
+        self.greedy = greedy
+        self.gen = torch.Generator().manual_seed(seed)
+        self.name = name
+
+    def act(self, obs, env):
+        with torch.no_grad():
+            return self.policy.act(torch.from_numpy(obs), greedy=self.greedy, generator=self.gen).numpy()
+
+
+@dataclass
+class RolloutResult:
+    name: str
+    times: np.ndarray                 # (R,) [1/omega_1], R recording times incl. t = 0
+    mean_energy: np.ndarray           # (R, N) mean per-mode energy [quanta]
+    se_energy: np.ndarray             # (R, N) standard error of the mean
+    mean_total: np.ndarray            # (R,)
+    se_total: np.ndarray              # (R,)
+    initial: np.ndarray               # (M, N, 2) initial (q, p) of every trajectory
+    final: np.ndarray                 # (M, N, 2) final (q, p)
+    example_q: np.ndarray             # (S+1, K, N) q of the first K trajectories, every step
+    example_p: np.ndarray             # (S+1, K, N)
+    example_actions: np.ndarray       # (S, K) actions (or drive values) of those trajectories
+    meta: dict = field(default_factory=dict)
+
+    def energy_at(self, t: float) -> tuple[float, float, np.ndarray, np.ndarray]:
+        """(mean total, its SE, per-mode mean, per-mode SE) at the recording time nearest t."""
+        i = int(np.argmin(np.abs(self.times - t)))
+        return float(self.mean_total[i]), float(self.se_total[i]), self.mean_energy[i], self.se_energy[i]
+
+    def time_to_cool(self, factor: float) -> float | None:
+        """First recorded time at which the mean total energy is below initial/factor (None if never)."""
+        below = np.flatnonzero(self.mean_total <= self.mean_total[0] / factor)
+        return float(self.times[below[0]]) if below.size else None
+
+    def to_npz(self, path):
+        np.savez_compressed(path, **{k: v for k, v in self.__dict__.items() if isinstance(v, np.ndarray)})
+
+
+def rollout(cfg: ExperimentConfig, controller: Controller, trajectories: int, steps: int,
+            batch: int, seed: int, record_every: int = 20, examples: int = 2,
+            fmu_path=None, env: CoolingEnv | None = None, progress: bool = True) -> RolloutResult:
+    """Run ``controller`` on ``trajectories`` thermal trajectories for ``steps`` steps of dt."""
+    if trajectories % batch:
+        raise ValueError(f"trajectories = {trajectories}: must be a multiple of batch = {batch}")
+    own = env is None
+    env = env or CoolingEnv(cfg, batch, seed=0, fmu_path=fmu_path, instance_name=f"eval-{controller.name}")
+    N = cfg.plant.n_modes
+    chunks = trajectories // batch
+    rec = np.arange(0, steps + 1, record_every)
+    if rec[-1] != steps:
+        rec = np.append(rec, steps)
+    s1 = np.zeros((len(rec), N))
+    s2 = np.zeros((len(rec), N))
+    st = np.zeros(len(rec))
+    st2 = np.zeros(len(rec))
+    initial = np.zeros((trajectories, N, 2))
+    final = np.zeros((trajectories, N, 2))
+    K = min(examples, batch)
+    ex_q = np.zeros((steps + 1, K, N))
+    ex_p = np.zeros((steps + 1, K, N))
+    ex_a = np.zeros((steps, K))
+    children = np.random.SeedSequence(seed).spawn(chunks)
+    bar = tqdm(total=chunks * steps, desc=f"evaluate {controller.name}", unit="step",
+               unit_scale=batch, disable=not progress, leave=False)
+    try:
+        for c in range(chunks):
+            env.rng = np.random.Generator(np.random.PCG64(children[c]))
+            obs, _ = env.reset()
+            controller.reset(env, obs)
+            q, p = env.state()
+            initial[c * batch:(c + 1) * batch, :, 0] = q
+            initial[c * batch:(c + 1) * batch, :, 1] = p
+            if c == 0:
+                ex_q[0], ex_p[0] = q[:K], p[:K]
+            r = 0
+            e = env.energies()
+            s1[r] += e.sum(0); s2[r] += (e * e).sum(0)
+            et = e.sum(1); st[r] += et.sum(); st2[r] += (et * et).sum()
+            r += 1
+            for k in range(1, steps + 1):
+                a = controller.act(obs, env)
+                obs, _ = (env.step(a) if controller.quantised else env.step_drive(a))
+                controller.observe(obs, a, env)
+                if c == 0:
+                    ex_a[k - 1] = np.asarray(a)[:K]
+                    q, p = env.state()
+                    ex_q[k], ex_p[k] = q[:K], p[:K]
+                if r < len(rec) and k == rec[r]:
+                    e = env.energies()
+                    s1[r] += e.sum(0); s2[r] += (e * e).sum(0)
+                    et = e.sum(1); st[r] += et.sum(); st2[r] += (et * et).sum()
+                    r += 1
+                if k % 200 == 0:
+                    bar.update(200)
+            bar.update(steps % 200)
+            q, p = env.state()
+            final[c * batch:(c + 1) * batch, :, 0] = q
+            final[c * batch:(c + 1) * batch, :, 1] = p
+    finally:
+        bar.close()
+        if own:
+            env.close()
+    M = trajectories
+    mean = s1 / M
+    var = np.maximum(s2 / M - mean ** 2, 0.0) * M / max(M - 1, 1)
+    mt = st / M
+    vt = np.maximum(st2 / M - mt ** 2, 0.0) * M / max(M - 1, 1)
+    return RolloutResult(
+        name=controller.name, times=rec * cfg.plant.dt, mean_energy=mean, se_energy=np.sqrt(var / M),
+        mean_total=mt, se_total=np.sqrt(vt / M), initial=initial, final=final,
+        example_q=ex_q, example_p=ex_p, example_actions=ex_a,
+        meta=dict(trajectories=M, steps=steps, batch=batch, seed=seed, record_every=record_every),
+    )
