@@ -49,7 +49,7 @@ class FMUInstance:
     """One instance of the optocool plant FMU, with vectorised access by variable name."""
 
     def __init__(self, fmu_path: str | Path, instance_name: str = "plant", check_hash: bool = True,
-                 log_fmi: bool = False):
+                 log_fmi: bool = True):
         from fmpy import extract, read_model_description
         from fmpy.fmi2 import FMU2Slave
 
@@ -74,6 +74,7 @@ class FMUInstance:
                               modelIdentifier=md.coSimulation.modelIdentifier,
                               instanceName=instance_name)
         self._messages: list[str] = []
+        self._n_log = 0  # messages received in total (the list above is bounded)
 
         from fmpy.fmi2 import fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, \
             fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
@@ -82,6 +83,7 @@ class FMUInstance:
         def logger(env, inst, status, category, message):
             msg = message.decode(errors="replace") if message else ""
             self._messages.append(f"[{_STATUS[status] if 0 <= status < 6 else status}] {msg}")
+            self._n_log += 1
             if len(self._messages) > 200:
                 del self._messages[:100]
 
@@ -90,6 +92,8 @@ class FMUInstance:
         cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
         self._callbacks = cb
+        # loggingOn must be true for the FMU to report why a call failed (FMI 2.0: with
+        # loggingOn = false the logger is never called, so FMUError would carry no message).
         self._fmu.instantiate(callbacks=cb, loggingOn=log_fmi)
         self._c = self._fmu.component
         f = self._fmu._functions
@@ -98,6 +102,12 @@ class FMUInstance:
         self._doStep = f["fmi2DoStep"]
         self._initialised = False
         self._closed = False
+        # After fmi2Fatal no FMI call is allowed (FMI 2.0, 2.1.3), and with pythonfmu 0.7.0 any
+        # would be unsafe: its handle_py_exception has already released the slave's Python
+        # objects, so fmi2Terminate/fmi2Reset/fmi2FreeInstance would use or release them again
+        # (memory corruption, a segfault at a later garbage collection). Such an instance is
+        # abandoned, not freed.
+        self._fatal = False
 
     # ------------------------------------------------------------------ names -> value refs
     def vrs(self, name: str) -> np.ndarray:
@@ -107,37 +117,63 @@ class FMUInstance:
         items = sorted(self._groups[name])
         return np.array([vr for _, vr in items], dtype=np.uint32)
 
-    def _check(self, fname: str, status: int):
+    def _log_since(self, n0: int, default: str = "no log message") -> str:
+        """The FMU's messages logged since message count n0, without pythonfmu's generic
+        'Fatal py exception encountered' line when the slave logged the actual reason."""
+        k = min(self._n_log - n0, len(self._messages))
+        new = self._messages[len(self._messages) - k:] if k > 0 else []
+        useful = [m for m in new if "Fatal py exception encountered" not in m] or new
+        return " | ".join(m.replace("\n", " ") for m in useful) or default
+
+    def _check(self, fname: str, status: int, n0: int):
         if status > 1:
-            last = self._messages[-1] if self._messages else "no log message"
-            raise FMUError(f"{fname} returned {_STATUS[status] if status < 6 else status}: {last}")
+            if status == 4:
+                self._fatal = True
+            raise FMUError(f"{fname} returned {_STATUS[status] if status < 6 else status}: "
+                           f"{self._log_since(n0)}")
 
     def _call(self, fname: str, *args):
+        if self._fatal:
+            raise FMUError(f"{fname}: this FMU instance returned fmi2Fatal earlier and cannot be "
+                           "used any more (create a new instance)")
+        n0 = self._n_log
         try:
             return getattr(self._fmu, fname)(*args)
         except Exception as e:  # fmpy raises FMICallException on status > warning
-            last = self._messages[-1] if self._messages else str(e)
-            raise FMUError(f"{fname} failed: {last}") from None
+            st = getattr(e, "status", None)
+            if st == 4:
+                self._fatal = True
+            how = f"returned {_STATUS[st]}" if isinstance(st, int) and 0 <= st < 6 else "failed"
+            raise FMUError(f"{fname} {how}: {self._log_since(n0, str(e))}") from None
 
     # ------------------------------------------------------------------ fast numeric access
     def set_real(self, vr: np.ndarray, values: np.ndarray):
         """fmi2SetReal for uint32 ``vr`` and float64 ``values`` (contiguous arrays, no copies)."""
+        if self._fatal:
+            self._call("setReal")
+        n0 = self._n_log
         st = self._setReal(self._c, vr.ctypes.data_as(ctypes.POINTER(ctypes.c_uint32)), vr.size,
                            values.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
         if st > 1:
-            self._check("fmi2SetReal", st)
+            self._check("fmi2SetReal", st, n0)
 
     def get_real(self, vr: np.ndarray, out: np.ndarray) -> np.ndarray:
+        if self._fatal:
+            self._call("getReal")
+        n0 = self._n_log
         st = self._getReal(self._c, vr.ctypes.data_as(ctypes.POINTER(ctypes.c_uint32)), vr.size,
                            out.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
         if st > 1:
-            self._check("fmi2GetReal", st)
+            self._check("fmi2GetReal", st, n0)
         return out
 
     def do_step(self, t: float, h: float):
+        if self._fatal:
+            self._call("doStep")
+        n0 = self._n_log
         st = self._doStep(self._c, t, h, 1)
         if st > 1:
-            self._check("fmi2DoStep", st)
+            self._check("fmi2DoStep", st, n0)
 
     # ------------------------------------------------------------------ parameters
     def set_parameters(self, cfg: PlantConfig, **options):
@@ -192,12 +228,15 @@ class FMUInstance:
         return bytes(self._call("serializeFMUstate", state))
 
     def deserialize_state(self, data: bytes):
-        return self._call("deserializeFMUstate", data)
+        return self._call("deSerializeFMUstate", data)
 
     def close(self):
         if self._closed:
             return
         self._closed = True
+        if self._fatal:  # abandoned, see __init__
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            return
         try:
             if self._initialised:
                 self._fmu.terminate()
