@@ -23,7 +23,8 @@ Solvers (small classes that declare their order):
     With a finite cavity and linear coupling the intensity alpha(s)^2 is a sum of three exponentials
     and the forced response is integrated exactly as well.
 ``RK4Solver``
-    The paper's scheme: classical RK4 on the drift (``substeps`` sub-steps per communication step)
+    The paper's scheme: classical RK4 on the drift (``rk4_substeps`` sub-steps per ``dt``; a longer
+    communication step h takes ceil(h/dt) times as many, so no drift sub-step exceeds dt)
     followed by the additive Wiener increment p += sigma sqrt(h) xi_1. Drift order 4, strong order 1.
 
 Cholesky ordering is (p, q): p takes xi_1 (as RK4 does) and q the correlated rest, so the exact and
@@ -32,6 +33,7 @@ RK4 paths agree pathwise at small steps.
 from __future__ import annotations
 
 import hashlib
+import math
 from pathlib import Path
 
 import numpy as np
@@ -241,7 +243,9 @@ class RK4Solver(Solver):
 
     def step(self, q, p, alpha, drive, normals, h: float):
         drive = np.asarray(drive, dtype=float)
-        n = self.cfg.rk4_substeps
+        # rk4_substeps per dt: a step longer than dt is cut so that no drift sub-step exceeds
+        # dt / rk4_substeps (the FMU's dt is documented as the largest RK4 drift step)
+        n = self.cfg.rk4_substeps * max(1, math.ceil(h / self.cfg.dt * (1 - 1e-12)))
         hs = h / n
         a = alpha
         for _ in range(n):

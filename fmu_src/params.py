@@ -65,7 +65,7 @@ class PlantConfig:
     integrator: str = "exact"
     """'exact' (closed-form discretisation, default) or 'rk4' (the paper's RK4 + Wiener increment)."""
     rk4_substeps: int = 1
-    """Number of RK4 drift sub-steps per communication step; 1 to 10000."""
+    """RK4 drift sub-steps per dt, 1 to 10000 (a step h > dt takes ceil(h/dt) times as many)."""
 
     def __post_init__(self):
         for name in ("omega", "gamma", "nbar", "g", "g2"):

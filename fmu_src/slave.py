@@ -211,17 +211,21 @@ class MembraneCavityBase(Fmi2Slave):
                 out.append(f"{k} = {getattr(self, k)!r}: must be one of {opts}")
         if out:
             return out
-        vals = dict(omega=tuple(r[s["omega"]]), gamma=tuple(r[s["gamma"]]), nbar=tuple(r[s["nbar"]]),
-                    g=tuple(r[s["g"]]), g2=tuple(r[s["g2"]]), coupling=self.coupling,
+        # .tolist(): Python floats, so messages read "gamma[1] = -1.0", not "np.float64(-1.0)"
+        vals = dict(omega=tuple(r[s["omega"]].tolist()), gamma=tuple(r[s["gamma"]].tolist()),
+                    nbar=tuple(r[s["nbar"]].tolist()), g=tuple(r[s["g"]].tolist()),
+                    g2=tuple(r[s["g2"]].tolist()), coupling=self.coupling,
                     integrator=self.integrator, two_sided=bool(self.two_sided), cavity=bool(self.cavity),
                     kappa=float(r[s["kappa"]][0]), drive_max=float(r[s["drive_max"]][0]),
                     dt=float(r[s["dt"]][0]), rk4_substeps=int(self.rk4_substeps))
         out = check_plant_values(**vals)
+        if not (isinstance(self.seed, int) and self.seed >= 0):
+            out.append(f"seed = {self.seed!r}: must be an integer >= 0")
         for k in ("q", "p", "alpha"):
             bad = ~np.isfinite(r[s[k]])
             if bad.any():
                 out.append(f"{self.vars[s[k].start + int(np.flatnonzero(bad)[0])].name} = "
-                           f"{r[s[k]][bad][0]!r}: start state must be finite")
+                           f"{float(r[s[k]][bad][0])!r}: start state must be finite")
         if not out:
             self._plant_cfg = PlantConfig(**vals)
         return out
@@ -266,14 +270,14 @@ class MembraneCavityBase(Fmi2Slave):
         ok = np.isfinite(d) & (d >= cfg.drive_min) & (d <= cfg.drive_max)
         if not ok.all():
             i = int(np.flatnonzero(~ok)[0])
-            return (f"{self.vars[s['drive'].start + i].name} = {d[i]!r}: must be finite and in "
+            return (f"{self.vars[s['drive'].start + i].name} = {float(d[i])!r}: must be finite and in "
                     f"[{cfg.drive_min!r}, {cfg.drive_max!r}]")
         if self.noise_source == "input":
             x = r[s["xi"]]
             fin = np.isfinite(x)
             if not fin.all():
                 i = int(np.flatnonzero(~fin)[0])
-                return f"{self.vars[s['xi'].start + i].name} = {x[i]!r}: noise input must be finite"
+                return f"{self.vars[s['xi'].start + i].name} = {float(x[i])!r}: noise input must be finite"
         return None
 
     # ------------------------------------------------------------------ vectorised get/set
@@ -317,7 +321,7 @@ class MembraneCavityBase(Fmi2Slave):
         fin = np.isfinite(vals)
         if not fin.all():
             i = int(np.flatnonzero(~fin)[0])
-            self.log(f"{self.vars[int(idx[i])].name} = {vals[i]!r}: must be finite "
+            self.log(f"{self.vars[int(idx[i])].name} = {float(vals[i])!r}: must be finite "
                      "(the next doStep will refuse)", Fmi2Status.error)
         self._r[idx] = vals
         self._dirty = True
