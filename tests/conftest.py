@@ -1,0 +1,107 @@
+"""Shared fixtures: the FMUs the tests need, built once per session into a pytest tmp dir.
+
+The CI runs on a clean clone with no prebuilt FMUs, so every FMU is built here with
+``build/build_fmu.py`` from the installed ``optocool_plant`` sources (building is quick: well under
+a second for small batches, a few seconds for B in the thousands).
+"""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from optocool.fmi import FMUInstance, FMUPlant
+from optocool_plant.params import PRESETS, PlantConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: batch sizes of the shared builds
+B_BATCH = 64      # four_mode_linear, batched
+B_PARAM = 500     # single_mode_parametric (one mode): the ensemble tests
+
+
+def _load_build_module():
+    spec = importlib.util.spec_from_file_location("optocool_build_fmu", ROOT / "build" / "build_fmu.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+class FMUBuilder:
+    """build(preset, batch) -> path, each (preset, batch) built at most once per session."""
+
+    def __init__(self, out: Path):
+        self.out = out
+        self._build = _load_build_module().build_fmu
+        self._built: dict[tuple[str, int], Path] = {}
+
+    def __call__(self, preset: str, batch: int) -> Path:
+        key = (preset, batch)
+        if key not in self._built:
+            self._built[key] = self._build(preset, batch, out=self.out, quiet=True)
+        return self._built[key]
+
+
+@pytest.fixture(scope="session")
+def build_fmu(tmp_path_factory) -> FMUBuilder:
+    return FMUBuilder(tmp_path_factory.mktemp("fmus"))
+
+
+@pytest.fixture(scope="session")
+def fmu_b1(build_fmu) -> Path:
+    """four_mode_linear, B = 1."""
+    return build_fmu("four_mode_linear", 1)
+
+
+@pytest.fixture(scope="session")
+def fmu_b64(build_fmu) -> Path:
+    """four_mode_linear, B = 64."""
+    return build_fmu("four_mode_linear", B_BATCH)
+
+
+@pytest.fixture(scope="session")
+def fmu_param(build_fmu) -> Path:
+    """single_mode_parametric (one mode; every parameter settable), B = 500."""
+    return build_fmu("single_mode_parametric", B_PARAM)
+
+
+@pytest.fixture
+def open_fmu():
+    """open_fmu(path, cfg=None, **kw): an FMUPlant (cfg given) or FMUInstance, closed at teardown."""
+    opened = []
+
+    def _open(path, cfg: PlantConfig | None = None, **kw):
+        obj = FMUPlant(path, cfg, **kw) if cfg is not None else FMUInstance(path, **kw)
+        opened.append(obj)
+        return obj
+
+    yield _open
+    for obj in reversed(opened):
+        obj.close()
+
+
+def four_mode(**changes) -> PlantConfig:
+    """The paper's four-mode linear preset with some fields replaced."""
+    from dataclasses import replace
+    return replace(PRESETS["four_mode_linear"], **changes)
+
+
+def one_mode(**changes) -> PlantConfig:
+    """A single linear mode (the thermalisation preset) with some fields replaced."""
+    from dataclasses import replace
+    return replace(PRESETS["thermalization"], **changes)
+
+
+def run_plant(plant: FMUPlant, drives, normals=None, h=None, q0=None, p0=None, alpha0=None):
+    """Reset, then step through ``drives`` (steps, B); returns q, p of shape (steps + 1, B, N)."""
+    plant.reset(q0, p0, alpha0)
+    qs, ps = [], []
+    q, p = plant.state()
+    qs.append(q), ps.append(p)
+    for k, d in enumerate(drives):
+        plant.step(d, None if normals is None else normals[k], h=h)
+        q, p = plant.state()
+        qs.append(q), ps.append(p)
+    return np.array(qs), np.array(ps)
