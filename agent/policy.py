@@ -34,8 +34,11 @@ class Policy(nn.Module):
         logits = self.net(obs)
         if greedy:
             return logits.argmax(dim=-1)
-        p = torch.softmax(logits, dim=-1)
-        return torch.multinomial(p, 1, generator=generator).squeeze(-1)
+        # inverse-CDF sampling: one uniform per row (same distribution as torch.multinomial,
+        # several times faster for small action sets)
+        cdf = torch.softmax(logits, dim=-1).cumsum(dim=-1)
+        u = torch.rand(cdf.shape[:-1] + (1,), generator=generator, dtype=cdf.dtype)
+        return (cdf < u).sum(dim=-1).clamp_(max=self.n_actions - 1)
 
 
 def make_policy(cfg, obs_dim: int) -> Policy:

@@ -1,0 +1,27 @@
+# Two commands do all set-up on a fresh machine:
+#   make run    - create .venv, install optocool, run the main job (four-mode paper experiment)
+#   make test   - create .venv, install optocool + test extras, run the test suite
+PY ?= python3
+VENV := .venv
+STAMP := $(VENV)/.installed
+
+.PHONY: run test bench clean-venv
+
+$(STAMP): pyproject.toml
+	test -x $(VENV)/bin/python || $(PY) -m venv $(VENV)
+	$(VENV)/bin/pip install --quiet --upgrade pip
+	$(VENV)/bin/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+run: $(STAMP)
+	$(VENV)/bin/optocool run four_mode_linear
+
+test: $(STAMP)
+	bash .ci/install_system_deps.sh
+	$(VENV)/bin/python -m pytest -n 2 -q
+
+bench: $(STAMP)
+	$(VENV)/bin/python benchmarks/throughput.py
+
+clean-venv:
+	rm -rf $(VENV)

@@ -1,0 +1,182 @@
+"""Split one batch over several FMU worker processes (same API as :class:`optocool.fmi.FMUPlant`).
+
+Each worker process owns one FMU instance of batch B/W and steps its slice of the batch; inputs
+(drive, noise normals, initial state) and outputs (Q, Qdot, energies, state) travel through shared
+memory, and a pipe per worker carries the one-word commands. The caller draws all normals from one
+generator for the whole batch, and every trajectory's arithmetic is independent of the others, so
+the results are bit-identical whatever the worker count (tested).
+
+Workers are started with the 'spawn' method (no fork of a process that holds torch threads or a
+loaded FMU). Start-up costs about a second per worker; use it for long runs.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+from multiprocessing import shared_memory
+from pathlib import Path
+
+import numpy as np
+
+from optocool_plant.params import PlantConfig
+
+from .fmi import FMUError, FMUPlant
+
+
+def _arrays(buf, B: int, N: int):
+    """Views into one shared buffer: (drive, normals, q, p, Q, Qd, E_total, energy)."""
+    sizes = [("drive", (B,)), ("normals", (B, N, 2)), ("q", (B, N)), ("p", (B, N)), ("Q", (B,)),
+             ("Qd", (B,)), ("etot", (B,)), ("energy", (B, N))]
+    out, off = {}, 0
+    for name, shape in sizes:
+        n = int(np.prod(shape))
+        out[name] = np.ndarray(shape, dtype=np.float64, buffer=buf, offset=off * 8)
+        off += n
+    return out, off
+
+
+def _worker(conn, shm_name: str, B: int, N: int, lo: int, hi: int, fmu_path: str, cfg: PlantConfig,
+            noise_source: str, seed: int):
+    shm = shared_memory.SharedMemory(name=shm_name)
+    try:
+        a, _ = _arrays(shm.buf, B, N)
+        plant = FMUPlant(fmu_path, cfg, noise_source=noise_source, seed=seed,
+                         instance_name=f"worker-{lo}")
+        conn.send(("ready", plant.batch))
+        sl = slice(lo, hi)
+        while True:
+            cmd, arg = conn.recv()
+            try:
+                if cmd == "step":
+                    h, with_energy = arg
+                    r = plant.step(a["drive"][sl], a["normals"][sl] if noise_source == "input" else None,
+                                   h=h, with_energy=with_energy)
+                    a["Q"][sl], a["Qd"][sl] = r[0], r[1]
+                    if with_energy:
+                        a["etot"][sl] = r[2]
+                elif cmd == "reset":
+                    Q, Qd = plant.reset(a["q"][sl], a["p"][sl])
+                    a["Q"][sl], a["Qd"][sl] = Q, Qd
+                elif cmd == "energy":
+                    a["energy"][sl] = plant.energy()
+                elif cmd == "state":
+                    a["q"][sl], a["p"][sl] = plant.state()
+                elif cmd == "close":
+                    plant.close()
+                    conn.send(("ok", None))
+                    return
+                conn.send(("ok", None))
+            except Exception as e:  # report, keep serving
+                conn.send(("error", f"{type(e).__name__}: {e}"))
+    finally:
+        del a
+        shm.close()
+
+
+class ParallelFMUPlant:
+    """B trajectories over W worker processes, each with an FMU instance of batch B/W.
+
+    ``fmu_path`` is the FMU built for batch B/W. API as FMUPlant: reset(q0, p0), step(drive,
+    normals, h, with_energy), energy(), state(), close().
+    """
+
+    def __init__(self, fmu_path, cfg: PlantConfig, batch: int, workers: int = 2,
+                 noise_source: str = "input", seed: int = 0):
+        if batch % workers:
+            raise ValueError(f"workers = {workers}: must divide batch = {batch}")
+        self.cfg, self.batch, self.workers = cfg, batch, workers
+        self.n_modes = N = cfg.n_modes
+        self.noise_source = noise_source
+        n = self._size(batch, N)
+        self._shm = shared_memory.SharedMemory(create=True, size=8 * n)
+        self._a, _ = _arrays(self._shm.buf, batch, N)
+        ctx = mp.get_context("spawn")
+        self._conns, self._procs = [], []
+        per = batch // workers
+        for w in range(workers):
+            parent, child = ctx.Pipe()
+            p = ctx.Process(target=_worker, daemon=True,
+                            args=(child, self._shm.name, batch, N, w * per, (w + 1) * per,
+                                  str(Path(fmu_path)), cfg, noise_source, seed + w))
+            p.start()
+            self._conns.append(parent)
+            self._procs.append(p)
+        for c in self._conns:
+            msg, arg = c.recv()
+            if msg != "ready":
+                self.close()
+                raise FMUError(f"FMU worker failed to start: {arg}")
+            if arg != per:
+                self.close()
+                raise FMUError(f"{fmu_path}: built for batch {arg}, workers need batch {per} "
+                               f"(build it with `optocool build-fmu --batch {per}`)")
+        self.time = 0.0
+
+    @staticmethod
+    def _size(B, N):
+        return B + 2 * B * N + 2 * B * N + 3 * B + B * N
+
+    def _all(self, cmd, arg=None):
+        for c in self._conns:
+            c.send((cmd, arg))
+        errs = [m for m in (c.recv() for c in self._conns) if m[0] != "ok"]
+        if errs:
+            raise FMUError(errs[0][1])
+
+    def reset(self, q0=None, p0=None, alpha0=None):
+        if alpha0 is not None:
+            raise ValueError("alpha0: not supported with workers")
+        B, N = self.batch, self.n_modes
+        self._a["q"][...] = np.broadcast_to(0.0 if q0 is None else q0, (B, N))
+        self._a["p"][...] = np.broadcast_to(0.0 if p0 is None else p0, (B, N))
+        self._all("reset")
+        self.time = 0.0
+        return self._a["Q"].copy(), self._a["Qd"].copy()
+
+    def step(self, drive, normals=None, h: float | None = None, with_energy: bool = False):
+        h = self.cfg.dt if h is None else h
+        self._a["drive"][...] = drive
+        if self.noise_source == "input":
+            self._a["normals"][...] = normals
+        self._all("step", (h, with_energy))
+        self.time += h
+        if with_energy:
+            return self._a["Q"], self._a["Qd"], self._a["etot"]
+        return self._a["Q"], self._a["Qd"]
+
+    def energy(self):
+        self._all("energy")
+        return self._a["energy"].copy()
+
+    def state(self):
+        self._all("state")
+        return self._a["q"].copy(), self._a["p"].copy()
+
+    def close(self):
+        for c, p in zip(self._conns, self._procs):
+            try:
+                if p.is_alive():
+                    c.send(("close", None))
+                    c.recv()
+            except (EOFError, OSError, BrokenPipeError):
+                pass
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+        self._conns, self._procs = [], []
+        if getattr(self, "_shm", None) is not None:
+            del self._a
+            self._shm.close()
+            self._shm.unlink()
+            self._shm = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
