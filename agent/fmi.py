@@ -167,6 +167,42 @@ class FMUInstance:
             self._check("fmi2GetReal", st, n0)
         return out
 
+    def bind_set_real(self, vr: np.ndarray, values: np.ndarray):
+        """A zero-argument fmi2SetReal(vr, values) with the ctypes pointers made once.
+
+        ``vr`` and ``values`` must stay alive and keep their memory (fill ``values`` in place).
+        """
+        pv = vr.ctypes.data_as(ctypes.POINTER(ctypes.c_uint32))
+        px = values.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+        n, f, c = vr.size, self._setReal, self._c
+
+        def call():
+            if self._fatal:
+                self._call("setReal")
+            n0 = self._n_log
+            st = f(c, pv, n, px)
+            if st > 1:
+                self._check("fmi2SetReal", st, n0)
+        call._keep = (vr, values)  # keep the buffers alive as long as the closure
+        return call
+
+    def bind_get_real(self, vr: np.ndarray, out: np.ndarray):
+        """A zero-argument fmi2GetReal(vr) -> ``out`` (filled in place) with pointers made once."""
+        pv = vr.ctypes.data_as(ctypes.POINTER(ctypes.c_uint32))
+        px = out.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+        n, f, c = vr.size, self._getReal, self._c
+
+        def call():
+            if self._fatal:
+                self._call("getReal")
+            n0 = self._n_log
+            st = f(c, pv, n, px)
+            if st > 1:
+                self._check("fmi2GetReal", st, n0)
+            return out
+        call._keep = (vr, out)
+        return call
+
     def do_step(self, t: float, h: float):
         if self._fatal:
             self._call("doStep")
@@ -294,6 +330,9 @@ class FMUPlant:
         self._energy = np.zeros(B * N)
         self._obs_e_vr = np.ascontiguousarray(np.concatenate([self._obs_vr, self._etot_vr]))
         self._obs_e = np.zeros(3 * B)
+        self._set_inputs = self.fmu.bind_set_real(self._in_vr, self._in)
+        self._get_obs = self.fmu.bind_get_real(self._obs_vr, self._obs)
+        self._get_obs_e = self.fmu.bind_get_real(self._obs_e_vr, self._obs_e)
         self.time = 0.0
         self._fresh = True
 
@@ -326,13 +365,13 @@ class FMUPlant:
             if normals is None:
                 raise ValueError("normals: required with noise_source='input' (shape (B, N, 2))")
             buf[B:] = normals.reshape(-1)
-        self.fmu.set_real(self._in_vr, buf)
+        self._set_inputs()
         self.fmu.do_step(self.time, h)
         self.time += h
         if with_energy:
-            o = self.fmu.get_real(self._obs_e_vr, self._obs_e)
+            o = self._get_obs_e()
             return o[:B], o[B:2 * B], o[2 * B:]
-        o = self.fmu.get_real(self._obs_vr, self._obs)
+        o = self._get_obs()
         return o[:B], o[B:]
 
     def observe(self):
