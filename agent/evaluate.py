@@ -1,0 +1,209 @@
+"""Evaluate a trained run the way the paper does: the greedy policy on fresh thermal trajectories.
+
+``evaluate(run_dir)`` loads ``run_dir/checkpoint.pt``, runs the policy (argmax, ``eval.greedy``; or
+sampled) on ``eval.trajectories`` (4000) thermal trajectories for ``eval.steps`` (20000) steps of dt
+through the FMU with :func:`optocool.rollout.rollout` (test set fixed by ``eval.seed``), and writes
+
+``run_dir/metrics.json``
+    initial and final mean energy per mode and in total with standard errors, cooling factors
+    (total and per mode) with propagated uncertainties, mean energies at t = 200 and t = 1000, the
+    mean-energy-vs-time curve and the settings used (see :func:`compute_metrics`);
+``run_dir/eval_trajectories.npz``
+    the raw arrays of the :class:`~optocool.rollout.RolloutResult` (initial and final (q, p) of every
+    trajectory, recorded mean energies, example trajectories and actions), so every number in
+    metrics.json can be recomputed independently (:func:`load_result` reads it back);
+``run_dir/figures/*.png`` and ``run_dir/report.md``
+    paper Fig. 2 or 3 (:mod:`optocool.plots`) and a short report (:mod:`optocool.report`).
+
+Statistics (M trajectories, per-trajectory energies E_i [quanta], E_j = (q_j^2 + p_j^2)/2)::
+
+    mean  m = sum_i E_i / M,   SE = s / sqrt(M),   s^2 = sum_i (E_i - m)^2 / (M - 1)
+    cooling factor C = m_0 / m_f  (initial over final mean), first-order error propagation with the
+    paired samples' covariance (initial and final energies come from the same trajectories):
+    (SE_C / C)^2 = (SE_0/m_0)^2 + (SE_f/m_f)^2 - 2 cov(E_0, E_f) / (M m_0 m_f)
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from optocool_plant.core import energy as mode_energy
+
+from .checkpoint import CheckpointError, load_policy
+from .config import ConfigError, ExperimentConfig
+from .env import fmu_for
+from .rollout import PolicyController, RolloutResult, rollout
+
+#: Times [1/omega_1] at which metrics.json reports the mean energies (paper: t = 200 and 1000).
+REPORT_TIMES = (200.0, 1000.0)
+
+METRICS = "metrics.json"
+TRAJECTORIES = "eval_trajectories.npz"
+
+
+# ----------------------------------------------------------------------------- statistics
+def mean_se(x: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Sample mean and its standard error s/sqrt(M) (s with M - 1) along ``axis``."""
+    x = np.asarray(x, float)
+    m = x.shape[axis]
+    return x.mean(axis), x.std(axis, ddof=1 if m > 1 else 0) / math.sqrt(m)
+
+
+def ratio_with_error(x0: np.ndarray, xf: np.ndarray) -> tuple[float, float]:
+    """C = mean(x0)/mean(xf) and its standard error by first-order propagation (paired samples)."""
+    x0, xf = np.asarray(x0, float), np.asarray(xf, float)
+    m = x0.size
+    m0, mf = x0.mean(), xf.mean()
+    if mf <= 0:
+        return math.inf, math.nan
+    c = m0 / mf
+    if m < 2:
+        return float(c), math.nan
+    cov = np.cov(x0, xf, ddof=1)
+    rel2 = cov[0, 0] / (m * m0 * m0) + cov[1, 1] / (m * mf * mf) - 2 * cov[0, 1] / (m * m0 * mf)
+    return float(c), float(c * math.sqrt(max(rel2, 0.0)))
+
+
+def energy_summary(qp: np.ndarray) -> dict:
+    """Mean energy per mode and total [quanta], with SEs, from (q, p) arrays shaped (M, N, 2)."""
+    e = mode_energy(qp[..., 0], qp[..., 1])             # (M, N)
+    m, se = mean_se(e)
+    mt, set_ = mean_se(e.sum(1))
+    return {"per_mode": m.tolist(), "per_mode_se": se.tolist(), "total": float(mt), "total_se": float(set_)}
+
+
+def compute_metrics(result: RolloutResult, cfg: ExperimentConfig, settings: dict) -> dict:
+    """Every number of metrics.json from a rollout (see the module docstring for the formulas)."""
+    e0 = mode_energy(result.initial[..., 0], result.initial[..., 1])    # (M, N)
+    ef = mode_energy(result.final[..., 0], result.final[..., 1])
+    c, c_se = ratio_with_error(e0.sum(1), ef.sum(1))
+    per_mode = [ratio_with_error(e0[:, j], ef[:, j]) for j in range(e0.shape[1])]
+    at = {}
+    for t in REPORT_TIMES:
+        if t > result.times[-1] + 1e-9:
+            at[f"{t:g}"] = None
+            continue
+        tot, tot_se, mode, mode_se = result.energy_at(t)
+        at[f"{t:g}"] = {"time": float(result.times[np.argmin(np.abs(result.times - t))]),
+                        "total": tot, "total_se": tot_se,
+                        "per_mode": mode.tolist(), "per_mode_se": mode_se.tolist()}
+    ttc = {f"{k}x": result.time_to_cool(k) for k in (2, 10, 100)}
+    return {
+        "config": cfg.name,
+        "preset": cfg.preset,
+        "n_modes": cfg.plant.n_modes,
+        "controller": result.name,
+        "initial": energy_summary(result.initial),
+        "final": energy_summary(result.final),
+        "final_time": float(result.times[-1]),
+        "thermal_energy": (np.asarray(cfg.plant.nbar) + 0.5).tolist(),
+        "cooling_factor": c,
+        "cooling_factor_se": c_se,
+        "cooling_factor_per_mode": [v for v, _ in per_mode],
+        "cooling_factor_per_mode_se": [s for _, s in per_mode],
+        "energy_at": at,
+        "time_to_cool": ttc,
+        "curve": {
+            "times": result.times.tolist(),
+            "mean_total": result.mean_total.tolist(),
+            "se_total": result.se_total.tolist(),
+            "mean_per_mode": result.mean_energy.T.tolist(),
+            "se_per_mode": result.se_energy.T.tolist(),
+        },
+        "settings": settings,
+    }
+
+
+# ----------------------------------------------------------------------------- I/O
+def load_result(run_dir: str | Path, name: str = "learned policy") -> RolloutResult:
+    """The RolloutResult saved by :func:`evaluate` (eval_trajectories.npz + settings in metrics.json)."""
+    run_dir = Path(run_dir)
+    path = run_dir / TRAJECTORIES
+    if not path.is_file():
+        raise CheckpointError(f"{path} not found (run `optocool evaluate {run_dir}` first)")
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = {}
+    if (run_dir / METRICS).is_file():
+        meta = json.loads((run_dir / METRICS).read_text()).get("settings", {})
+    return RolloutResult(name=name, meta=meta, **arrays)
+
+
+def _resolve(cfg: ExperimentConfig, trajectories, steps, greedy, batch) -> tuple[int, int, bool, int]:
+    e = cfg.eval
+    trajectories = e.trajectories if trajectories is None else int(trajectories)
+    steps = e.steps if steps is None else int(steps)
+    greedy = e.greedy if greedy is None else bool(greedy)
+    if trajectories < 1:
+        raise ConfigError(f"trajectories = {trajectories}: must be >= 1")
+    if steps < 1:
+        raise ConfigError(f"steps = {steps}: must be >= 1")
+    if batch is None:
+        # the configured FMU batch, or one instance holding all trajectories when there are fewer
+        batch = e.batch if trajectories % e.batch == 0 else trajectories if trajectories < e.batch else None
+        if batch is None:
+            raise ConfigError(f"trajectories = {trajectories}: must be a multiple of eval.batch = "
+                              f"{e.batch} (or pass batch)")
+    batch = int(batch)
+    if batch < 1 or trajectories % batch:
+        raise ConfigError(f"batch = {batch}: must be >= 1 and divide trajectories = {trajectories}")
+    return trajectories, steps, greedy, batch
+
+
+def evaluate(run_dir: str | Path, trajectories: int | None = None, steps: int | None = None,
+             greedy: bool | None = None, batch: int | None = None, progress: bool = True,
+             fmu_path: str | Path | None = None, figures: bool = True) -> dict:
+    """Evaluate ``run_dir/checkpoint.pt``; write metrics.json, eval_trajectories.npz, figures, report.
+
+    Arguments left ``None`` come from the run's ``[eval]`` section. ``fmu_path`` overrides the FMU
+    (default ``build/fmus/MembraneCavity_<preset>_b<batch>.fmu``). Returns the metrics dict.
+    Raises :class:`CheckpointError` (missing or mismatched checkpoint), :class:`FMUError` (missing or
+    stale FMU) or :class:`ConfigError` (bad counts), each with a one-line message.
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise CheckpointError(f"run folder not found: {run_dir} (train first with `optocool train CONFIG "
+                              f"--run-dir {run_dir}`)")
+    cfg, policy, ck = load_policy(run_dir)
+    trajectories, steps, greedy, batch = _resolve(cfg, trajectories, steps, greedy, batch)
+    fmu = fmu_for(cfg, batch, fmu_path)
+    controller = PolicyController(policy, greedy=greedy, seed=cfg.eval.seed,
+                                  name="learned policy" if greedy else "learned policy (sampled)")
+    # The policy's matmuls are tiny (B x 100): torch's intra-op threads only add spin-waiting,
+    # which costs ~40x on a loaded 2-core machine. One thread for the rollout, restored after.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    try:
+        result = rollout(cfg, controller, trajectories, steps, batch, seed=cfg.eval.seed,
+                         record_every=cfg.eval.record_every, fmu_path=fmu, progress=progress)
+    finally:
+        torch.set_num_threads(threads)
+    wall = time.perf_counter() - t0
+    settings = {
+        "trajectories": trajectories, "steps": steps, "dt": cfg.plant.dt, "greedy": greedy,
+        "seed": cfg.eval.seed, "batch": batch, "record_every": cfg.eval.record_every,
+        "wall_time_s": round(wall, 3), "fmu": str(fmu), "checkpoint_epoch": int(ck.get("epoch", -1)),
+        "integrator": cfg.plant.integrator,
+    }
+    metrics = compute_metrics(result, cfg, settings)
+    result.to_npz(run_dir / TRAJECTORIES)
+    tmp = run_dir / (METRICS + ".tmp")
+    tmp.write_text(json.dumps(metrics, indent=1))
+    tmp.replace(run_dir / METRICS)
+    if figures:
+        from .plots import plot_run
+        from .report import write_report
+        plot_run(cfg, result, run_dir)
+        write_report(run_dir)
+    if progress:
+        c, s = metrics["cooling_factor"], metrics["cooling_factor_se"]
+        print(f"{cfg.name}: mean energy {metrics['initial']['total']:.4g} -> {metrics['final']['total']:.4g}"
+              f" quanta, cooling factor {c:.4g} +- {s:.2g} ({trajectories} x {steps} steps, {wall:.0f} s);"
+              f" written to {run_dir}")
+    return metrics
