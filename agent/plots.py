@@ -90,7 +90,7 @@ def panel_trajectories(fig, spec, cfg, r, letter="a"):
     """q_j(t) of the example trajectories (one axis per trajectory when there are several modes)."""
     t = _times(r, cfg.plant.dt)
     K, N = r.example_q.shape[1], r.example_q.shape[2]
-    lw = 0.5 if t.size < 5000 else 0.25
+    lw = 0.5 if t.size < 5000 else 0.35
     if N == 1:
         ax = fig.add_subplot(spec)
         for k in range(K):

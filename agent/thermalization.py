@@ -136,6 +136,8 @@ def thermalization(cfg: ExperimentConfig, out_dir: str | Path, trajectories: int
             else:
                 plant.step(zero, rng.standard_normal((B, 1, 2)), h=h)
             record(k)
+        if abs(plant.time - t_end) > 1e-9 * t_end:  # the recorded times must be the plant's
+            raise RuntimeError(f"thermalization: the plant is at t = {plant.time}, expected {t_end}")
         q, pp = plant.state()
         final = np.stack([q[:, 0], pp[:, 0]], -1)
     finally:

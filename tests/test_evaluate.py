@@ -234,7 +234,7 @@ def test_missing_or_mismatched_checkpoint(tmp_path, build_fmu):
 
 def test_thermalization_follows_the_analytic_law(build_fmu, tmp_path):
     cfg = load_config("thermalization")
-    n_traj, gamma = 400, cfg.plant.gamma[0]
+    n_traj, gamma = 1000, cfg.plant.gamma[0]
     fmu = build_fmu("thermalization", n_traj)
     s = thermalization(cfg, tmp_path, trajectories=n_traj, t_end=2.0 / gamma, h=50.0, initial_energy=0.0,
                        progress=False, fmu_path=fmu)
@@ -245,8 +245,8 @@ def test_thermalization_follows_the_analytic_law(build_fmu, tmp_path):
     paper = (100 + 0.5) * (1 - np.exp(-gamma * t[1:]))      # the paper's law for E_0 = 0
     np.testing.assert_allclose(np.array(c["analytic"])[1:], paper, rtol=1e-12)
     assert np.all(np.abs(mean[1:] - paper) < 5 * se[1:]), np.max(np.abs(mean[1:] - paper) / se[1:])
-    # not a trivially wide tolerance: the SE is ~5% of the mean (1/sqrt(400) for an exponential law)
-    assert np.all(se[100:] / mean[100:] < 0.07)
+    # not a trivially wide tolerance: the SE is ~3% of the mean (1/sqrt(1000) for an exponential law)
+    assert np.all(se[100:] / mean[100:] < 0.04)
     # the ensemble does heat up: at gamma t = 2 it is far from 0 and from nbar + 1/2
     assert mean[-1] > 70
     assert s["ks_pvalue"] > 1e-3
