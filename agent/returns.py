@@ -1,0 +1,125 @@
+"""Rewards, returns, baselines and advantages for REINFORCE (paper: Reinforcement learning, Methods C).
+
+All functions are pure NumPy on the rollout's energy sequence ``E`` of shape (T+1, B): ``E[0]`` is the
+total energy E_0 of each of the B trajectories at the start, ``E[t]`` the total energy after t control
+steps of dt [quanta]. Step index t = 0..T-1 stands for the interval (t dt, (t+1) dt].
+
+Rewards (per step, shape (T, B))
+    'paper'        R_t = (E_0 - E_{t+dt}) * theta(E_t - E_{t+dt}),  theta(x) = 1 if x > 0 else 0
+                   (paper Eq. 6 / Methods C: rewarded only when the step lowered the energy, by how far
+                   the energy is below its initial value).
+    'energy_drop'  R_t = E_t - E_{t+dt}   (sums to the total drop E_0 - E_T: a dense, unbiased signal).
+
+Returns
+    whole trajectory   R = sum_{t=0}^{T-1} R_t                              (B,)
+    reward-to-go       G_t = sum_{t'=t}^{T-1} R_t'                          (T, B), G_0 = R
+
+Baselines
+    'paper'  b_n = (1/(n-1)) sum_{i=1}^{n-1} Rbar^(i), the mean of the batch-average returns of the
+             earlier epochs, b_1 = 0 (paper, after Eq. 4).  :class:`PaperBaseline`.
+    'batch'  b = mean over the batch of this epoch's returns (per step t for reward-to-go).
+    'none'   b = 0.
+
+Advantages
+    A = R - b (or G_t - b_t), optionally divided by std(A) over the batch (and steps):
+    A <- A / (std(A) + eps).  The REINFORCE loss is then  L = -(1/B) sum_b sum_t A_{b,t} log pi(a_t|s_t)
+    (paper Eq. 4 with the expectation replaced by the batch mean).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+REWARDS = ("paper", "energy_drop")
+BASELINES = ("paper", "batch", "none")
+
+
+def _energies(E) -> np.ndarray:
+    E = np.asarray(E, dtype=np.float64)
+    if E.ndim != 2 or E.shape[0] < 2:
+        raise ValueError(f"energies: shape {E.shape}, expected (T+1, B) with T >= 1 (E[0] = E_0)")
+    return E
+
+
+def step_rewards(E, kind: str = "paper", scale: float = 1.0) -> np.ndarray:
+    """Per-step rewards (T, B) from energies E (T+1, B), multiplied by ``scale``.
+
+    'paper':       R_t = (E_0 - E_{t+1}) * theta(E_t - E_{t+1}), theta(0) = 0.
+    'energy_drop': R_t = E_t - E_{t+1}.
+    """
+    E = _energies(E)
+    drop = E[:-1] - E[1:]                       # E_t - E_{t+dt}
+    if kind == "paper":
+        r = (E[0] - E[1:]) * (drop > 0)
+    elif kind == "energy_drop":
+        r = drop
+    else:
+        raise ValueError(f"reward = {kind!r}: must be one of {REWARDS}")
+    return r * scale if scale != 1.0 else r
+
+
+def total_return(rewards) -> np.ndarray:
+    """R = sum_t R_t for each trajectory: rewards (T, B) -> (B,)."""
+    return np.asarray(rewards, dtype=np.float64).sum(axis=0)
+
+
+def reward_to_go(rewards) -> np.ndarray:
+    """G_t = sum_{t' >= t} R_t' for each trajectory: rewards (T, B) -> (T, B), G_0 = R."""
+    r = np.asarray(rewards, dtype=np.float64)
+    return np.flip(np.cumsum(np.flip(r, axis=0), axis=0), axis=0).copy()
+
+
+class PaperBaseline:
+    """The paper's baseline b_n = (1/(n-1)) sum_{i=1}^{n-1} Rbar^(i), b_1 = 0.
+
+    ``value()`` is the baseline for the current epoch n (the mean of the ``update``s so far);
+    ``update(rbar)`` records epoch n's batch-average return Rbar^(n) after the update. ``rbar`` may
+    be a scalar (whole-trajectory returns) or an array (T,) of per-step batch-mean reward-to-go, in
+    which case b_n is a per-step vector. ``state_dict``/``load_state_dict`` round-trip it exactly
+    through a checkpoint: {"sum": float or list of floats, "count": int}.
+    """
+
+    def __init__(self):
+        self.sum: float | np.ndarray = 0.0
+        self.count = 0
+
+    def value(self):
+        if self.count == 0:
+            return 0.0
+        return self.sum / self.count
+
+    def update(self, rbar) -> None:
+        rbar = np.asarray(rbar, dtype=np.float64)
+        self.sum = (self.sum + rbar) if rbar.ndim else float(self.sum + float(rbar))
+        self.count += 1
+
+    def state_dict(self) -> dict:
+        s = self.sum.tolist() if isinstance(self.sum, np.ndarray) else float(self.sum)
+        return {"sum": s, "count": int(self.count)}
+
+    def load_state_dict(self, d: dict) -> None:
+        s = d["sum"]
+        self.sum = np.asarray(s, dtype=np.float64) if isinstance(s, (list, tuple)) else float(s)
+        self.count = int(d["count"])
+
+
+def batch_baseline(returns) -> np.ndarray | float:
+    """This batch's mean return: R (B,) -> scalar, or G (T, B) -> per-step means (T, 1)."""
+    g = np.asarray(returns, dtype=np.float64)
+    if g.ndim == 1:
+        return float(g.mean())
+    return g.mean(axis=1, keepdims=True)
+
+
+def advantages(returns, baseline=0.0, normalize: bool = False, eps: float = 1e-8) -> np.ndarray:
+    """A = returns - baseline, and with ``normalize`` A / (std(A) + eps) (std over every entry).
+
+    ``returns``: R (B,) or G (T, B); ``baseline``: scalar, (T,) or (T, 1) for G.
+    """
+    g = np.asarray(returns, dtype=np.float64)
+    b = np.asarray(baseline, dtype=np.float64)
+    if g.ndim == 2 and b.ndim == 1:
+        b = b[:, None]
+    a = g - b
+    if normalize:
+        a = a / (a.std() + eps)
+    return a
