@@ -389,7 +389,7 @@ def plot_learning_curve(csv_path: str | Path, out_path: str | Path, label: str =
         ax.fill_between(ep, m - c["std_return"], m + c["std_return"], color="C0", alpha=0.2, lw=0,
                         label=r"$\pm$1 std over the batch")
     ax.plot(ep, m, color="C0", lw=1.2, label=f"mean return {label}".strip())
-    ax.set_ylabel(f"return $R$ [{E_LABEL}]")
+    ax.set_ylabel("return $R$ [quanta]")
     ax.legend(loc="lower right", fontsize=8)
     ax.grid(alpha=0.3)
     _letter(ax, "e")
