@@ -79,7 +79,11 @@ def _cmd_compare(a):
 
 def _cmd_thermalization(a):
     from .thermalization import thermalization
-    thermalization(load_config("thermalization"), Path(a.out) if a.out else RUNS / "thermalization")
+    cfg = load_config("thermalization")
+    ensure_fmu(cfg, a.trajectories)
+    out = Path(a.out) if a.out else RUNS / "thermalization"
+    thermalization(cfg, out, trajectories=a.trajectories)
+    print(f"results: {out}/report.md (fig_a1.png, thermalization.json)")
 
 
 def _cmd_run(a):
@@ -128,6 +132,7 @@ def parser() -> argparse.ArgumentParser:
     c.set_defaults(fn=_cmd_compare)
     th = sub.add_parser("thermalization", help="paper Fig. A1 (a)-(d)")
     th.add_argument("--out", default=None)
+    th.add_argument("--trajectories", type=int, default=2000, help="ensemble size (= FMU batch)")
     th.set_defaults(fn=_cmd_thermalization)
     return ap
 
