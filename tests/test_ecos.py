@@ -41,18 +41,13 @@ H = 0.05
 
 
 def libpython_path() -> Path:
-    """The shared libpython of this interpreter, to LD_PRELOAD into a non-Python FMU host.
-
-    LIBDIR/INSTSONAME (pyenv, python.org builds); Debian puts it under LIBDIR/MULTIARCH.
-    """
-    libdir, so = sysconfig.get_config_var("LIBDIR"), sysconfig.get_config_var("INSTSONAME")
-    for d in (libdir, os.path.join(libdir, sysconfig.get_config_var("MULTIARCH") or "")):
-        p = Path(d) / so
-        if p.is_file():
-            return p
-    raise FileNotFoundError(f"no shared libpython ({so}) in {libdir}: this Python is built without "
-                            "--enable-shared and no libpython package is installed "
-                            "(Debian: apt-get install libpython3.x)")
+    """The shared libpython of this interpreter, to LD_PRELOAD into a non-Python FMU host:
+    LIBDIR/INSTSONAME, the command docs/using_the_fmu.md gives."""
+    p = Path(sysconfig.get_config_var("LIBDIR")) / sysconfig.get_config_var("INSTSONAME")
+    if not p.is_file():
+        raise FileNotFoundError(f"no shared libpython at {p}: this Python is built without "
+                                "--enable-shared (Debian's own Python: apt-get install libpython3.x)")
+    return p
 
 
 def host_env(preload: bool = True) -> dict[str, str]:

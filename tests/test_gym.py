@@ -201,8 +201,9 @@ def test_thermal_start_statistics(fmu_nb, closing):
     mean, se = e.mean(axis=0), e.std(axis=0, ddof=1) / np.sqrt(len(e))
     ebar = np.array(PRESETS["four_mode_linear"].nbar) + 0.5
     assert np.all(np.abs(mean - ebar) < 4 * se), (mean, se)
-    # exponential: std = mean (the Gaussian q, p with variance Ebar), within 15 %
-    np.testing.assert_allclose(e.std(axis=0), ebar, rtol=0.15)
+    # exponential: std = mean; the sample std's relative standard error is sqrt((kurtosis - 1)/(4 n))
+    # = sqrt(2/n) for the exponential (kurtosis 9): within 4 of those
+    np.testing.assert_allclose(e.std(axis=0), ebar, rtol=4 * np.sqrt(2 / len(e)))
 
 
 # -------------------------------------------------------------------------------- vector env
