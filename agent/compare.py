@@ -1,0 +1,258 @@
+"""Side-by-side comparison: every baseline (and a trained policy) on the same test set.
+
+``compare(cfg)`` runs, for the task of ``cfg`` and (linear coupling) each kick scale s in ``scales``
+(F_j = -g_j s a, ``action.scale = s``, ``plant.drive_max = 10 s``),
+
+    no feedback, bang-bang, cold damping (gain tuned), Kalman + lookahead (rho tuned),
+    oracle (same rule on the true state), learned policy (only for cfg's own scale, if given)
+
+through the FMU with :func:`optocool.rollout.rollout`. Common random numbers: every controller of
+every scale uses ``cfg.eval.seed`` and the same batch, hence the same thermal initial states and the
+same noise. The tuning sweeps (:func:`optocool.baselines.tune_cold_damping`,
+:func:`~optocool.baselines.tune_model_based`) run first, on the training seed
+:data:`~optocool.baselines.TUNE_SEED`, never on the test set.
+
+Outputs in ``out_dir`` (default ``runs/compare_<cfg.name>``):
+
+``comparison.json``   settings, tuning tables, and per controller the metrics of
+                      :func:`optocool.evaluate.compute_metrics` (energies at t = 200 and 1000 with
+                      standard errors, total and per mode; cooling factor E(0)/E(T) with its paired
+                      standard error; times to cool 2x, 10x, 100x; the mean-energy curves);
+``comparison.md``     the Markdown tables;
+``energy_vs_time_<tag>.png``, ``final_modes_<tag>.png``   per scale: mean total energy vs time for all
+                      controllers (log y, band +-1 SE) and final per-mode occupancies (bars +- SE).
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from .baselines import (TUNE_SEED, BangBang, ColdDamping, ModelBased, NoFeedback, Oracle,
+                        learned_controller, model_based_rule, scaled_config, tune_cold_damping,
+                        tune_model_based)
+from .config import ROOT, ExperimentConfig
+from .env import CoolingEnv, fmu_for
+from .evaluate import REPORT_TIMES, _resolve, compute_metrics
+from .report import _pm
+from .rollout import rollout
+
+JSON = "comparison.json"
+MARKDOWN = "comparison.md"
+
+
+def _tasks(cfg: ExperimentConfig, scales) -> list[tuple[str, ExperimentConfig]]:
+    """(tag, config) per task: cfg itself plus, for linear coupling, each other kick scale."""
+    if cfg.plant.coupling != "linear" or not scales:
+        return [("task", cfg)]
+    out = {cfg.action.scale: cfg}
+    for s in scales:
+        if not any(math.isclose(s, k, rel_tol=1e-12) for k in out):
+            out[float(s)] = scaled_config(cfg, s)
+    return [(f"s{s:g}", out[s]) for s in sorted(out)]
+
+
+def _choose(values, tuner, task, **kw):
+    """A given single value is used as is; a sequence (or None = default grid) is swept."""
+    if values is not None and np.ndim(values) == 0:
+        values = [float(values)]
+    return tuner(task, values, **kw)
+
+
+def compare(cfg: ExperimentConfig, policy_run=None, out_dir=None, trajectories: int | None = None,
+            steps: int | None = None, scales=(0.1, 1.0), progress: bool = True, fmu_path=None, *,
+            batch: int | None = None, gains=None, rhos=None, tune_trajectories: int | None = None,
+            tune_steps: int | None = None, figures: bool = True) -> dict:
+    """Run every controller on the same test set; write comparison.json/.md and figures.
+
+    ``trajectories``, ``steps``, ``batch`` default to ``cfg.eval`` (4000 x 20000, batch 1000).
+    ``gains`` / ``rhos``: a single value fixes the cold-damping gain / the Kalman controller's rho
+    (no sweep); a sequence or None (default grids) is swept on the training seed with
+    ``tune_trajectories`` (default one batch) x ``tune_steps`` (default ``steps``). ``fmu_path``: the
+    FMU for ``batch`` (default build/fmus/MembraneCavity_<preset>_b<batch>.fmu). Returns the
+    comparison dict (also written to ``out_dir/comparison.json``). Raises CheckpointError if
+    ``policy_run`` was trained on another task, FMUError if the FMU is missing or stale.
+    """
+    trajectories, steps, _, batch = _resolve(cfg, trajectories, steps, True, batch)
+    fmu = fmu_for(cfg, batch, fmu_path)
+    out_dir = Path(out_dir) if out_dir else ROOT / "runs" / f"compare_{cfg.name}"
+    learned = learned_controller(policy_run, cfg) if policy_run is not None else None  # fail early
+    tasks = _tasks(cfg, scales)
+    tune_kw = dict(trajectories=tune_trajectories, steps=tune_steps if tune_steps else steps,
+                   batch=batch, seed=TUNE_SEED, fmu_path=fmu, progress=progress)
+    out = {"config": cfg.name, "preset": cfg.preset, "coupling": cfg.plant.coupling,
+           "settings": {"trajectories": trajectories, "steps": steps, "dt": cfg.plant.dt,
+                        "batch": batch, "test_seed": cfg.eval.seed, "tune_seed": TUNE_SEED,
+                        "record_every": cfg.eval.record_every, "fmu": str(fmu),
+                        "policy_run": str(policy_run) if policy_run is not None else None,
+                        "report_times": list(REPORT_TIMES)},
+           "tasks": []}
+    t_start = time.perf_counter()
+    for tag, task in tasks:
+        t0 = time.perf_counter()
+        gain, gain_table = _choose(gains, tune_cold_damping, task, **tune_kw)
+        rule = model_based_rule(task)
+        rho, rho_table = _choose(rhos, lambda c, v, **kw: tune_model_based(c, v, rule=rule, **kw),
+                                 task, **tune_kw)
+        controllers = [NoFeedback(task), BangBang(task), ColdDamping(task, gain),
+                       ModelBased(task, rho=rho, rule=rule), Oracle(task, rho=rho, rule=rule)]
+        use_learned = learned is not None and task is cfg
+        jobs = controllers + ([learned[0]] if use_learned else [])
+        entry = {"tag": tag, "scale": task.action.scale, "drive_max": task.plant.drive_max,
+                 "tuning": {"cold_damping": {"best": gain, "table": gain_table},
+                            "model_based": {"rule": rule, "best": rho, "table": rho_table}},
+                 "tuning_wall_time_s": round(time.perf_counter() - t0, 1), "controllers": {}}
+        results = {}
+        env = CoolingEnv(task, batch, seed=0, fmu_path=fmu, instance_name=f"compare-{tag}")
+        try:
+            bar = tqdm(jobs, desc=f"compare {cfg.name} {tag}", unit="controller", disable=not progress)
+            for c in bar:
+                t1 = time.perf_counter()
+                is_learned = use_learned and c is learned[0]
+                r = rollout(learned[1] if is_learned else task, c, trajectories, steps, batch,
+                            seed=cfg.eval.seed, record_every=cfg.eval.record_every,
+                            env=None if is_learned else env, fmu_path=fmu, progress=progress)
+                wall = time.perf_counter() - t1
+                results[c.name] = r
+                m = compute_metrics(r, task, {"wall_time_s": round(wall, 1), "seed": cfg.eval.seed})
+                entry["controllers"][c.name] = m
+                if progress:
+                    tqdm.write(f"  {tag} {c.name}: E(0) = {m['initial']['total']:.4g}, "
+                               f"E(T) = {_pm(m['final']['total'], m['final']['total_se'])} quanta "
+                               f"({wall:.0f} s)")
+        finally:
+            env.close()
+        if figures:
+            entry["figures"] = [p.name for p in _figures(task, tag, results, out_dir)]
+        out["tasks"].append(entry)
+    out["settings"]["wall_time_s"] = round(time.perf_counter() - t_start, 1)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir / (JSON + ".tmp")
+    tmp.write_text(json.dumps(out, indent=1))
+    tmp.replace(out_dir / JSON)
+    (out_dir / MARKDOWN).write_text(markdown(out))
+    if progress:
+        print(f"comparison written to {out_dir}/{MARKDOWN}")
+    return out
+
+
+# ----------------------------------------------------------------------------- Markdown
+def _at(m: dict, t: float):
+    d = m["energy_at"].get(f"{t:g}")
+    return (d["total"], d["total_se"], d["per_mode"], d["per_mode_se"]) if d else None
+
+
+def _time(x) -> str:
+    return "never" if x is None else f"{x:g}"
+
+
+def markdown(out: dict) -> str:
+    """The comparison tables (Markdown) from the dict :func:`compare` returns."""
+    s = out["settings"]
+    lines = [f"# Controller comparison: {out['config']}", "",
+             f"{s['trajectories']} thermal trajectories x {s['steps']} steps of dt = {s['dt']:g} "
+             f"(t_final = {s['steps'] * s['dt']:g} / omega_1), test seed {s['test_seed']} (the same "
+             f"initial states and noise for every controller), tuning on seed {s['tune_seed']}. "
+             "Energies in quanta, mean ± standard error; cooling factor = E(0)/E(t_final) with its "
+             "paired standard error; times in 1/omega_1 (first recorded time with mean total energy "
+             "below E(0)/10 or E(0)/100).", ""]
+    T = list(s["report_times"])
+    for task in out["tasks"]:
+        tu = task["tuning"]
+        head = (f"## kick scale s = {task['scale']:g} (F_j = -g_j s a, drive_max = {task['drive_max']:g})"
+                if out["coupling"] == "linear" else
+                f"## parametric task (D = 2 g2 I, levels I = {task['scale']:g} a)")
+        lines += [head, "",
+                  f"Tuned on the training seed: cold-damping gain G = {tu['cold_damping']['best']:.4g}; "
+                  f"model-based rule '{tu['model_based']['rule']}', rho = {tu['model_based']['best']:.4g}.",
+                  ""]
+        tf = s["steps"] * s["dt"]
+        cols = ["controller"] + [f"E(t={t:g})" for t in T] + [f"E(t_final={tf:g})", "cooling factor",
+                                                               "t 10x", "t 100x"]
+        lines += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+        for name, m in task["controllers"].items():
+            cells = [name]
+            for t in T:
+                a = _at(m, t)
+                cells.append(_pm(a[0], a[1]) if a else "beyond T")
+            cells += [_pm(m["final"]["total"], m["final"]["total_se"]),
+                      _pm(m["cooling_factor"], m["cooling_factor_se"]),
+                      _time(m["time_to_cool"]["10x"]), _time(m["time_to_cool"]["100x"])]
+            lines.append("| " + " | ".join(cells) + " |")
+        n = len(next(iter(task["controllers"].values()))["initial"]["per_mode"])
+        if n > 1:
+            lines += ["", "Per-mode mean energies:", ""]
+            cols = ["controller", "t"] + [f"mode {j + 1}" for j in range(n)]
+            lines += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+            for name, m in task["controllers"].items():
+                rows = [(f"{t:g}", _at(m, t)) for t in T if t < tf - 1e-9]
+                rows.append((f"{tf:g}", (None, None, m["final"]["per_mode"], m["final"]["per_mode_se"])))
+                for t, a in rows:
+                    if a:
+                        lines.append("| " + " | ".join([name, t] + [_pm(v, e, 3) for v, e in zip(a[2], a[3])]) + " |")
+        for key, title in (("cold_damping", "cold-damping gain sweep"), ("model_based", "model-based rho sweep")):
+            tab = tu[key]["table"]
+            if tab:
+                label = "gain" if key == "cold_damping" else "rho"
+                lines += ["", f"Tuning, {title} ({tab[0]['time_final']:g} / omega_1, lowest final energy wins):", "",
+                          f"| {label} | E(t_final/2) | E(t_final) |", "|---|---|---|"]
+                lines += [f"| {r[label]:.4g} | {_pm(r['mid'], r['mid_se'])} | {_pm(r['final'], r['final_se'])} |"
+                          for r in tab]
+        if task.get("figures"):
+            lines += [""] + [f"![{f}]({f})" for f in task["figures"]]
+        lines.append("")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- figures
+def _figures(cfg: ExperimentConfig, tag: str, results: dict, out_dir: Path) -> list[Path]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .plots import DPI, E_LABEL, T_LABEL
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    title = f"{cfg.name}" + (f", kick scale s = {cfg.action.scale:g}" if cfg.plant.coupling == "linear" else "")
+    paths = []
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    for name, r in results.items():
+        lo = np.maximum(r.mean_total - r.se_total, r.mean_total * 1e-3)
+        line, = ax.plot(r.times, r.mean_total, lw=1.3, label=name)
+        ax.fill_between(r.times, lo, r.mean_total + r.se_total, color=line.get_color(), alpha=0.2, lw=0)
+    ax.set_yscale("log")
+    ax.set_xlabel(T_LABEL)
+    ax.set_ylabel("mean total " + E_LABEL)
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out_dir / f"energy_vs_time_{tag}.png")
+    fig.savefig(paths[-1], dpi=DPI)
+    plt.close(fig)
+
+    N = cfg.plant.n_modes
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    names = list(results)
+    width = 0.8 / len(names)
+    x = np.arange(N)
+    for k, name in enumerate(names):
+        r = results[name]
+        e = 0.5 * (r.final[..., 0] ** 2 + r.final[..., 1] ** 2)
+        m, se = e.mean(0), e.std(0, ddof=1) / math.sqrt(e.shape[0])
+        ax.bar(x + (k - (len(names) - 1) / 2) * width, m, width, yerr=se, capsize=2, label=name)
+    ax.set_yscale("log")
+    ax.set_xticks(x, [rf"mode {j + 1} ($\omega$ = {cfg.plant.omega[j]:g})" for j in range(N)])
+    ax.set_ylabel(f"mean energy at t = {results[names[0]].times[-1]:g} [quanta]")
+    ax.set_title(title + " (final occupancies, ± SE)", fontsize=10)
+    ax.grid(alpha=0.3, axis="y", which="both")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    paths.append(out_dir / f"final_modes_{tag}.png")
+    fig.savefig(paths[-1], dpi=DPI)
+    plt.close(fig)
+    return paths
