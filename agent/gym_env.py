@@ -126,12 +126,16 @@ class _Episodes:
         given (q0, p0) (N,) or (B, N); the other rows continue from their current state.
 
         A partial restart re-initialises the FMU with every row's state (the others' carried over,
-        cavity field included): the plant is time-invariant, so restarting the FMU clock is exact.
+        cavity field included; restarted rows get an empty cavity, as after a full reset): the
+        plant is time-invariant, so restarting the FMU clock is exact.
         """
         env, B, N = self.env, self.batch, self.n_modes
         if q0 is not None or p0 is not None:
-            q0 = np.broadcast_to(np.asarray(0.0 if q0 is None else q0, float), (B, N))
-            p0 = np.broadcast_to(np.asarray(0.0 if p0 is None else p0, float), (B, N))
+            try:
+                q0 = np.broadcast_to(np.asarray(0.0 if q0 is None else q0, float), (B, N))
+                p0 = np.broadcast_to(np.asarray(0.0 if p0 is None else p0, float), (B, N))
+            except ValueError:
+                raise ValueError(f"q0, p0: must be arrays of {N} values (one per mode) or ({B}, {N})") from None
         if mask is None or mask.all():
             obs, e0 = env.reset(q0, p0) if q0 is not None else env.reset()
             self.e0[:], self.e[:], self.t[:] = e0, e0, 0
@@ -146,6 +150,7 @@ class _Episodes:
         if self.cfg.plant.cavity:
             fmu = env.plant.fmu
             alpha = fmu.get_real(fmu.vrs("alpha"), np.zeros(B)).copy()
+            alpha[rows] = 0.0                      # a new episode starts with an empty cavity
         Q, Qd = env.plant.reset(q, p, alpha)
         env.t = 0
         e = 0.5 * (np.square(q) + np.square(p)).sum(axis=1)

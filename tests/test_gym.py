@@ -12,7 +12,7 @@ from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
 
 from optocool import gym_env
-from optocool.config import ConfigError
+from optocool.config import ConfigError, config_from_dict
 from optocool.gym_env import CoolingGymEnv, CoolingVectorEnv
 from optocool_plant.params import PRESETS
 
@@ -114,6 +114,8 @@ def test_bad_inputs_have_clear_errors(fmu1, fmu_nb, closing):
         env.step(11)
     with pytest.raises(ValueError, match="unknown"):
         env.reset(options={"q_start": 1})
+    with pytest.raises(ValueError, match="q0, p0: must be arrays of 4 values"):
+        env.reset(options={"q0": [1.0, 2.0]})
     with pytest.raises(ConfigError, match="observation = 'partial'"):
         gymnasium.make(FOUR, fmu_path=fmu1, observation="partial")
     with pytest.raises(ConfigError, match="action_scale"):
@@ -249,17 +251,28 @@ def test_vector_same_step_and_disabled_autoreset(fmu_nb, closing):
     off.step(np.zeros(NB, int))
 
 
-def test_partial_reset_carries_the_other_trajectories(fmu_nb, closing):
-    """reset_mask restarts only the masked rows; the others keep their exact state and clock."""
-    envs = closing(CoolingVectorEnv(num_envs=NB, fmu_path=fmu_nb, autoreset_mode="Disabled"))
+@pytest.mark.parametrize("cavity", [False, True])
+def test_partial_reset_carries_the_other_trajectories(cavity, fmu_nb, closing):
+    """reset_mask restarts only the masked rows; the others keep their exact state (cavity field
+    included) and their episode clock."""
+    cfg = config_from_dict({"plant": {"preset": "four_mode_linear", "cavity": cavity}})
+    envs = closing(CoolingVectorEnv(num_envs=NB, config=cfg, fmu_path=fmu_nb, autoreset_mode="Disabled"))
     envs.reset(seed=8)
     for _ in range(10):
         _, _, _, _, info = envs.step(np.full(NB, 3))
+    fmu = envs._ep.env.plant.fmu
+
+    def alpha():
+        return fmu.get_real(fmu.vrs("alpha"), np.zeros(NB)).copy()
+
     mask = np.zeros(NB, bool)
     mask[[1, 4]] = True
-    before = info["energies"].copy()
+    before, alpha_before = info["energies"].copy(), alpha()
+    assert (alpha_before != 0).all() == cavity
     obs, info = envs.reset(options={"reset_mask": mask})
     np.testing.assert_array_equal(info["energies"][~mask], before[~mask])
+    np.testing.assert_array_equal(alpha()[~mask], alpha_before[~mask])
+    assert (alpha()[mask] == 0).all()                       # restarted: empty cavity
     assert not np.allclose(info["energies"][mask], before[mask])
     np.testing.assert_allclose(info["time"], np.where(mask, 0.0, 0.5))
     np.testing.assert_array_equal(info["E0"][mask], info["energy_total"][mask])
@@ -283,7 +296,7 @@ def test_ppo_learns_to_cool(fmu1, fmu_eval, closing):
     exceed 5 standard errors of the paired differences, and the no-feedback mean must agree with the
     stationary value sum_j (nbar_j + 1/2) = 402 quanta within 4 standard errors.
     """
-    torch = pytest.importorskip("torch")
+    import torch
     from stable_baselines3 import PPO
 
     T, scale, kw = 500, 2.0, dict(action_scale=2.0, reward="energy_drop", reward_scale=1 / THERMAL4)
