@@ -40,12 +40,14 @@ carries its own covariance.
 Decision (one-step lookahead). With posterior mean m and covariance P, choose the level minimising
     J(I) = E[x'^T S x' | m, P] + rho I^2
         = (Phi m + b I)^T S (Phi m + b I) + tr(S Phi P Phi^T) + tr(S Sigma) + rho I^2.
-``rho = 0``: S = 1/2 (the expected total energy after the step: greedy energy descent).
-``rho > 0`` (linear only): S is the cost-to-go of the discrete LQR with stage cost x^T x / 2 + rho I^2
-(scipy's DARE), so the one-step choice under the actuator constraint (one-sided, quantised) looks
-beyond the next step; rho [quanta per (intensity unit)^2 per step]. In the linear case J is quadratic
-in I, so the best level is the one nearest to the clipped unconstrained minimiser. In the quadratic
-case every level has its own Phi and Sigma and J is evaluated for each.
+``rule = 'energy'``: S = 1/2, the expected total energy after the step (rho = 0: greedy energy
+descent, a dead-beat gain that is myopic on several modes; rho > 0 a tunable passive feedback).
+``rule = 'lqr'`` (linear only, rho > 0): S is the cost-to-go of the discrete LQR with stage cost
+x^T x / 2 + rho I^2 (scipy's DARE), so the one-step choice under the actuator constraint (one-sided,
+saturating, quantised) looks beyond the next step; rho [quanta per (intensity unit)^2 per step]. In
+the linear case J is quadratic in I and the best level is the one nearest to the clipped
+unconstrained minimiser. In the quadratic case each level has its own Phi and Sigma and J is
+evaluated for each. The comparison uses 'lqr' (linear) and 'energy' with rho = 0 (quadratic).
 
 Theory (checked in ``tests/test_baselines.py``, derived in ``docs/theory.md``)
     :func:`cold_damping_energy`           (nbar + 1/2) gamma / (gamma + G), F = -G p continuous;

@@ -21,6 +21,9 @@ Outputs in ``out_dir`` (default ``runs/compare_<cfg.name>``):
 ``comparison.md``     the Markdown tables;
 ``energy_vs_time_<tag>.png``, ``final_modes_<tag>.png``   per scale: mean total energy vs time for all
                       controllers (log y, band +-1 SE) and final per-mode occupancies (bars +- SE).
+
+``python -m optocool.compare OUT_DIR`` (:func:`replot`) redraws the figures and the Markdown from
+``comparison.json`` alone.
 """
 from __future__ import annotations
 
@@ -85,6 +88,7 @@ def compare(cfg: ExperimentConfig, policy_run=None, out_dir=None, trajectories: 
     tune_kw = dict(trajectories=tune_trajectories, steps=tune_steps if tune_steps else steps,
                    batch=batch, seed=TUNE_SEED, fmu_path=fmu, progress=progress)
     out = {"config": cfg.name, "preset": cfg.preset, "coupling": cfg.plant.coupling,
+           "omega": list(cfg.plant.omega),
            "settings": {"trajectories": trajectories, "steps": steps, "dt": cfg.plant.dt,
                         "batch": batch, "test_seed": cfg.eval.seed, "tune_seed": TUNE_SEED,
                         "record_every": cfg.eval.record_every, "fmu": str(fmu),
@@ -106,7 +110,6 @@ def compare(cfg: ExperimentConfig, policy_run=None, out_dir=None, trajectories: 
                  "tuning": {"cold_damping": {"best": gain, "table": gain_table},
                             "model_based": {"rule": rule, "best": rho, "table": rho_table}},
                  "tuning_wall_time_s": round(time.perf_counter() - t0, 1), "controllers": {}}
-        results = {}
         env = CoolingEnv(task, batch, seed=0, fmu_path=fmu, instance_name=f"compare-{tag}")
         try:
             bar = tqdm(jobs, desc=f"compare {cfg.name} {tag}", unit="controller", disable=not progress)
@@ -117,7 +120,6 @@ def compare(cfg: ExperimentConfig, policy_run=None, out_dir=None, trajectories: 
                             seed=cfg.eval.seed, record_every=cfg.eval.record_every,
                             env=None if is_learned else env, fmu_path=fmu, progress=progress)
                 wall = time.perf_counter() - t1
-                results[c.name] = r
                 m = compute_metrics(r, task, {"wall_time_s": round(wall, 1), "seed": cfg.eval.seed})
                 entry["controllers"][c.name] = m
                 if progress:
@@ -127,7 +129,8 @@ def compare(cfg: ExperimentConfig, policy_run=None, out_dir=None, trajectories: 
         finally:
             env.close()
         if figures:
-            entry["figures"] = [p.name for p in _figures(task, tag, results, out_dir)]
+            entry["figures"] = [p.name for p in _figures(entry, task.plant.n_modes, task.plant.omega,
+                                                         _title(out, entry), out_dir)]
         out["tasks"].append(entry)
     out["settings"]["wall_time_s"] = round(time.perf_counter() - t_start, 1)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -209,7 +212,8 @@ def markdown(out: dict) -> str:
 
 
 # ----------------------------------------------------------------------------- figures
-def _figures(cfg: ExperimentConfig, tag: str, results: dict, out_dir: Path) -> list[Path]:
+def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path) -> list[Path]:
+    """The two PNGs of one task from its metrics dicts (so they can be redrawn from the JSON)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -217,13 +221,18 @@ def _figures(cfg: ExperimentConfig, tag: str, results: dict, out_dir: Path) -> l
     from .plots import DPI, E_LABEL, T_LABEL
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    title = f"{cfg.name}" + (f", kick scale s = {cfg.action.scale:g}" if cfg.plant.coupling == "linear" else "")
+    tag, ctrls = task["tag"], task["controllers"]
     paths = []
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
-    for name, r in results.items():
-        lo = np.maximum(r.mean_total - r.se_total, r.mean_total * 1e-3)
-        line, = ax.plot(r.times, r.mean_total, lw=1.3, label=name)
-        ax.fill_between(r.times, lo, r.mean_total + r.se_total, color=line.get_color(), alpha=0.2, lw=0)
+    thermal = None
+    for name, m in ctrls.items():
+        t = np.asarray(m["curve"]["times"])
+        e, se = np.asarray(m["curve"]["mean_total"]), np.asarray(m["curve"]["se_total"])
+        line, = ax.plot(t, e, lw=1.3, label=name)
+        ax.fill_between(t, np.maximum(e - se, e * 1e-3), e + se, color=line.get_color(), alpha=0.2, lw=0)
+        thermal = sum(m["thermal_energy"])
+    if thermal is not None:
+        ax.axhline(thermal, color="0.4", ls=":", lw=1, label=r"thermal $\sum_j (\bar n_j + 1/2)$")
     ax.set_yscale("log")
     ax.set_xlabel(T_LABEL)
     ax.set_ylabel("mean total " + E_LABEL)
@@ -235,24 +244,52 @@ def _figures(cfg: ExperimentConfig, tag: str, results: dict, out_dir: Path) -> l
     fig.savefig(paths[-1], dpi=DPI)
     plt.close(fig)
 
-    N = cfg.plant.n_modes
-    fig, ax = plt.subplots(figsize=(7.5, 4.5))
-    names = list(results)
+    names = list(ctrls)
+    fig, ax = plt.subplots(figsize=(7.5, 5.2))
     width = 0.8 / len(names)
-    x = np.arange(N)
+    x = np.arange(n_modes)
     for k, name in enumerate(names):
-        r = results[name]
-        e = 0.5 * (r.final[..., 0] ** 2 + r.final[..., 1] ** 2)
-        m, se = e.mean(0), e.std(0, ddof=1) / math.sqrt(e.shape[0])
-        ax.bar(x + (k - (len(names) - 1) / 2) * width, m, width, yerr=se, capsize=2, label=name)
+        f = ctrls[name]["final"]
+        ax.bar(x + (k - (len(names) - 1) / 2) * width, f["per_mode"], width, yerr=f["per_mode_se"],
+               capsize=2, label=name)
     ax.set_yscale("log")
-    ax.set_xticks(x, [rf"mode {j + 1} ($\omega$ = {cfg.plant.omega[j]:g})" for j in range(N)])
-    ax.set_ylabel(f"mean energy at t = {results[names[0]].times[-1]:g} [quanta]")
+    ax.set_xticks(x, [rf"mode {j + 1} ($\omega$ = {omega[j]:g})" for j in range(n_modes)])
+    tf = ctrls[names[0]]["final_time"]
+    ax.set_ylabel(f"mean energy at t = {tf:g} [quanta]")
     ax.set_title(title + " (final occupancies, ± SE)", fontsize=10)
     ax.grid(alpha=0.3, axis="y", which="both")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3, frameon=False)
     fig.tight_layout()
     paths.append(out_dir / f"final_modes_{tag}.png")
     fig.savefig(paths[-1], dpi=DPI)
     plt.close(fig)
     return paths
+
+
+def _title(out: dict, task: dict) -> str:
+    if out["coupling"] == "linear":
+        return f"{out['config']}, kick scale s = {task['scale']:g}"
+    return str(out["config"])
+
+
+def replot(out_dir) -> list[Path]:
+    """Redraw the figures and comparison.md from ``out_dir/comparison.json``."""
+    out_dir = Path(out_dir)
+    out = json.loads((out_dir / JSON).read_text())
+    paths = []
+    for task in out["tasks"]:
+        first = next(iter(task["controllers"].values()))
+        n = first["n_modes"]
+        task["figures"] = [p.name for p in _figures(task, n, out.get("omega", [1.0] * n), _title(out, task), out_dir)]
+        paths += [out_dir / f for f in task["figures"]]
+    (out_dir / MARKDOWN).write_text(markdown(out))
+    return paths
+
+
+if __name__ == "__main__":
+    import sys
+
+    if len(sys.argv) != 2:
+        sys.exit("usage: python -m optocool.compare OUT_DIR   (redraw figures and comparison.md)")
+    for path in replot(sys.argv[1]):
+        print(path)
