@@ -87,6 +87,9 @@ class TrainConfig:
     """Write a checkpoint every this many epochs (and at the end)."""
     workers: int = 1
     """FMU worker processes stepping the batch (results do not depend on it)."""
+    threads: int = 0
+    """Torch threads for the batched policy update (0: min(cpu count, 4)). The per-step rollout
+    always runs on one thread: its ops are tiny and thread synchronisation would cost more."""
 
 
 @dataclass(frozen=True)
@@ -183,6 +186,7 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         (t.reward in ("paper", "energy_drop"), f"train.reward = {t.reward!r}: must be 'paper' or 'energy_drop'"),
         (t.baseline in ("paper", "batch", "none"), f"train.baseline = {t.baseline!r}: must be 'paper', 'batch' or 'none'"),
         (t.checkpoint_every >= 1, "train.checkpoint_every must be >= 1"),
+        (t.threads >= 0, "train.threads must be >= 0 (0 = min(cpu count, 4))"),
         (t.workers >= 1 and t.batch % t.workers == 0, f"train.workers = {t.workers}: must be >= 1 and divide train.batch"),
         (e.trajectories >= 1 and e.batch >= 1 and e.trajectories % e.batch == 0,
          f"eval.trajectories = {e.trajectories} must be a positive multiple of eval.batch = {e.batch}"),

@@ -1,0 +1,161 @@
+"""REINFORCE through the FMU: learning, checkpoints, bit-identical resume, run-folder errors."""
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+import optocool.train as train_mod
+from optocool.checkpoint import CheckpointError, load_policy
+from optocool.config import default_config
+from optocool.fmi import FMUError
+from optocool.train import CURVE_COLUMNS, train
+
+B = 16
+
+
+def small_cfg(**train_kw):
+    cfg = default_config("four_mode_linear")
+    return replace(cfg, train=replace(cfg.train, batch=B, **train_kw))
+
+
+@pytest.fixture(scope="module")
+def fmu16(build_fmu):
+    return build_fmu("four_mode_linear", B)
+
+
+RESUME_KW = dict(steps=100, epochs=6, checkpoint_every=3, seed=7)
+
+
+@pytest.fixture(scope="module")
+def straight_run(fmu16, tmp_path_factory):
+    """6 uninterrupted epochs (checkpoints at 3 and 6)."""
+    d = tmp_path_factory.mktemp("straight")
+    out = train(small_cfg(**RESUME_KW), d, progress=False, fmu_path=fmu16)
+    return d, out
+
+
+def read_curve(path):
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    return [{k: float(v) for k, v in r.items()} for r in rows]
+
+
+def test_training_raises_the_mean_return(fmu16, tmp_path):
+    # energy-drop reward R = E_0 - E_T, batch baseline, normalised advantages, lr 1e-2: the random
+    # initial policy heats (R < 0); after 30 updates it cools. Seeds 0-3 give z = 7.6-10.6.
+    cfg = small_cfg(steps=300, epochs=30, lr=1e-2, reward="energy_drop", baseline="batch",
+                    normalize_advantages=True, seed=0)
+    h = train(cfg, tmp_path / "run", progress=False, fmu_path=fmu16)["history"]
+    R = np.array([x["mean_return"] for x in h])
+    S = np.array([x["std_return"] for x in h])
+    k = 5
+    rise = R[-k:].mean() - R[:k].mean()
+    # standard error of the difference of two means of k independent epoch means (B trajectories each)
+    se = np.sqrt((S[:k] ** 2).sum() / B + (S[-k:] ** 2).sum() / B) / k
+    assert R[:k].mean() < 0, "the untrained random policy should heat the modes"
+    assert rise > 4 * se, f"mean return rose by {rise:.3g}, standard error {se:.3g}"
+    # the energy the returns are computed from went down too
+    ET = np.array([x["mean_final_energy"] for x in h])
+    assert ET[-k:].mean() < ET[:k].mean()
+
+
+def test_resume_after_a_kill_is_bit_identical(straight_run, fmu16, tmp_path, monkeypatch):
+    d_straight, out_straight = straight_run
+    d = tmp_path / "killed"
+    cfg = small_cfg(**RESUME_KW)
+    # kill the run in epoch 5: the checkpoint holds epoch 3, the curve already has epoch 4
+    real = train_mod.step_rewards
+    calls = {"n": 0}
+
+    def dying(*a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise KeyboardInterrupt
+        return real(*a, **kw)
+
+    monkeypatch.setattr(train_mod, "step_rewards", dying)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, d, progress=False, fmu_path=fmu16)
+    monkeypatch.setattr(train_mod, "step_rewards", real)
+    assert [r["epoch"] for r in read_curve(d / "learning_curve.csv")] == [1, 2, 3, 4]
+    assert torch.load(d / "checkpoint.pt", weights_only=True)["epoch"] == 3
+
+    out = train(cfg, d, resume=True, progress=False, fmu_path=fmu16)
+    _, pol_a, ck_a = load_policy(d_straight)
+    _, pol_b, ck_b = load_policy(d)
+    sa, sb = pol_a.state_dict(), pol_b.state_dict()
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k
+    for ga, gb in zip(ck_a["optimizer"]["state"].values(), ck_b["optimizer"]["state"].values()):
+        assert torch.equal(ga["exp_avg"], gb["exp_avg"]) and torch.equal(ga["exp_avg_sq"], gb["exp_avg_sq"])
+    assert torch.equal(ck_a["rng"]["torch"], ck_b["rng"]["torch"])
+    assert ck_a["rng"]["numpy"] == ck_b["rng"]["numpy"]
+    # identical learning curves (every column but the wall-clock time)
+    ca, cb = read_curve(d_straight / "learning_curve.csv"), read_curve(d / "learning_curve.csv")
+    assert len(ca) == len(cb) == 6
+    for ra, rb in zip(ca, cb):
+        for c in CURVE_COLUMNS:
+            if c != "wall_time":
+                assert ra[c] == rb[c], (c, ra["epoch"])
+    assert [x["mean_return"] for x in out["history"]] == [x["mean_return"] for x in out_straight["history"]]
+
+
+def test_checkpoint_loads_with_weights_only(straight_run):
+    d, out = straight_run
+    ck = torch.load(d / "checkpoint.pt", weights_only=True)
+    assert ck["epoch"] == 6 and len(ck["history"]) == 6
+    assert set(ck) >= {"format", "config", "epoch", "policy", "optimizer", "baseline", "rng", "history"}
+    # paper baseline state: the sum of the 6 epochs' mean returns
+    assert ck["baseline"]["count"] == 6
+    assert ck["baseline"]["sum"] == pytest.approx(sum(h["mean_return"] for h in out["history"]), rel=1e-12)
+    # epoch n's baseline is the mean of epochs 1..n-1 (0 at the first)
+    R = [h["mean_return"] for h in out["history"]]
+    assert [h["baseline"] for h in out["history"]] == pytest.approx([0.0] + [np.mean(R[:n]) for n in range(1, 6)])
+    assert json.loads((d / "config.json").read_text()) == small_cfg(**RESUME_KW).to_dict()
+    assert any((d / "tb").iterdir())
+
+
+def test_resume_with_a_different_config_names_the_keys(straight_run, fmu16):
+    d, _ = straight_run
+    cfg = small_cfg(**{**RESUME_KW, "lr": 1e-3})
+    with pytest.raises(CheckpointError, match=r"train\.lr .*another --run-dir") as e:
+        train(cfg, d, resume=True, progress=False, fmu_path=fmu16)
+    assert "\n" not in str(e.value)
+
+
+def test_fresh_run_never_overwrites_a_checkpoint(straight_run, fmu16):
+    d, _ = straight_run
+    before = (d / "checkpoint.pt").read_bytes()
+    with pytest.raises(CheckpointError, match="--resume or train into another --run-dir"):
+        train(small_cfg(**RESUME_KW), d, progress=False, fmu_path=fmu16)
+    assert (d / "checkpoint.pt").read_bytes() == before
+
+
+def test_resume_without_checkpoint_and_missing_fmu(tmp_path, fmu16):
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        train(small_cfg(**RESUME_KW), tmp_path / "empty", resume=True, progress=False, fmu_path=fmu16)
+    with pytest.raises(FMUError, match="build-fmu --preset four_mode_linear --batch 16"):
+        train(small_cfg(**RESUME_KW), tmp_path / "nofmu", progress=False, fmu_path=tmp_path / "missing.fmu")
+    assert not (tmp_path / "nofmu").exists()
+
+
+def test_rollout_forward_matches_the_policy_bit_for_bit():
+    from optocool.policy import Policy
+    from optocool.train import RolloutForward
+    torch.manual_seed(0)
+    pol = Policy(2, (100, 100), 11)
+    fwd = RolloutForward(pol, 80, torch.device("cpu"))
+    x = torch.randn(80, 2)
+    x0 = x.clone()
+    with torch.no_grad():
+        assert torch.equal(fwd(x), pol(x))
+        assert torch.equal(x, x0)                     # the input is not modified
+        for p in pol.parameters():                    # in-place updates (Adam) are followed
+            p.mul_(1.5)
+        assert torch.equal(fwd(x), pol(x))
