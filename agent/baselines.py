@@ -87,7 +87,7 @@ COLD_GAINS_QUADRATIC = (1.0, 10.0, 100.0, 1e3, 1e4)
 
 #: Default LQR control costs of the linear model-based sweep, in units of 1/s^2 (s = action.scale)
 #: [quanta per (intensity unit)^2 per step]. The quadratic task has rho = 0 only (energy descent).
-LQR_RHOS = (0.003, 0.01, 0.03, 0.1, 0.3, 1.0)
+LQR_RHOS = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0)
 
 
 # ============================================================================ helpers
