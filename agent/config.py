@@ -88,8 +88,10 @@ class TrainConfig:
     workers: int = 1
     """FMU worker processes stepping the batch (results do not depend on it)."""
     threads: int = 0
-    """Torch threads for the batched policy update (0: min(cpu count, 4)). The per-step rollout
-    always runs on one thread: its ops are tiny and thread synchronisation would cost more."""
+    """Torch threads for the batched policy update (0: min(cpu count, 4) when steps*batch >= 65536,
+    else 1). The per-step rollout always runs on one thread: its ops are tiny and thread
+    synchronisation would cost more. On a busy shared machine 1 can be faster. Results agree to
+    float rounding across thread counts, bit for bit only at the same count."""
 
 
 @dataclass(frozen=True)

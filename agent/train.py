@@ -183,7 +183,8 @@ def train(cfg: ExperimentConfig, run_dir: Path, resume: bool = False, progress: 
     T, B, A = tc.steps, tc.batch, cfg.action.n_actions
     D = obs_dim(cfg)
     threads_before = torch.get_num_threads()
-    update_threads = tc.threads or max(1, min(4, os.cpu_count() or 1))
+    # threads for the update: small updates are faster on one (thread start-up and sync dominate)
+    update_threads = tc.threads or (max(1, min(4, os.cpu_count() or 1)) if T * B >= CHUNK else 1)
     env = CoolingEnv(cfg, B, seed=tc.seed, fmu_path=fmu, instance_name="train")
     writer = None
     try:
@@ -233,11 +234,11 @@ def train(cfg: ExperimentConfig, run_dir: Path, resume: bool = False, progress: 
             for epoch in range(start + 1, tc.epochs + 1):
                 # ---------------------------------------------------------- rollout
                 t0 = time.perf_counter()
+                torch.set_num_threads(1)
                 obs, E[0] = env.reset()
                 torch.rand((T, B, A), generator=gen, out=gumbel)
                 gumbel.log_().neg_().log_().neg_()          # G = -log(-log U) ~ Gumbel(0, 1)
                 g_dev = gumbel.to(device)
-                torch.set_num_threads(1)
                 with torch.no_grad():
                     for t in range(T):
                         obs_buf[t] = obs
