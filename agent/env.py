@@ -43,12 +43,23 @@ class CoolingEnv:
     """B thermal trajectories of the configured plant, stepped through one FMU instance."""
 
     def __init__(self, cfg: ExperimentConfig, batch: int, seed: int = 0,
-                 fmu_path: str | Path | None = None, instance_name: str = "plant"):
+                 fmu_path: str | Path | None = None, instance_name: str = "plant", workers: int = 1):
+        """``workers > 1`` splits the batch over that many FMU worker processes
+        (:class:`optocool.parallel.ParallelFMUPlant`, FMU of batch ``batch // workers``); the
+        results are bit-identical to ``workers = 1``."""
         self.cfg = cfg
         self.batch = int(batch)
         self.n_modes = cfg.plant.n_modes
-        self.plant = FMUPlant(fmu_for(cfg, batch, fmu_path), cfg.plant, noise_source="input",
-                              instance_name=instance_name)
+        self.workers = int(workers)
+        if self.workers > 1:
+            from .parallel import ParallelFMUPlant
+            if self.batch % self.workers:
+                raise FMUError(f"workers = {workers}: must divide the batch {batch}")
+            self.plant = ParallelFMUPlant(fmu_for(cfg, self.batch // self.workers, fmu_path),
+                                          cfg.plant, self.batch, self.workers)
+        else:
+            self.plant = FMUPlant(fmu_for(cfg, batch, fmu_path), cfg.plant, noise_source="input",
+                                  instance_name=instance_name)
         if self.plant.batch != self.batch:
             raise FMUError(f"{fmu_path}: built for batch {self.plant.batch}, asked for {self.batch}")
         self.levels = cfg.drive_levels()
