@@ -174,16 +174,18 @@ def markdown(out: dict) -> str:
                   f"model-based rule '{tu['model_based']['rule']}', rho = {tu['model_based']['best']:.4g}.",
                   ""]
         tf = s["steps"] * s["dt"]
-        cols = ["controller"] + [f"E(t={t:g})" for t in T] + [f"E(t_final={tf:g})", "cooling factor",
-                                                               "t 10x", "t 100x"]
+        extra = not any(math.isclose(t, tf) for t in T)  # final time not among the report times
+        cols = (["controller"] + [f"E(t={t:g})" for t in T] + ([f"E(t_final={tf:g})"] if extra else [])
+                + ["cooling factor", "t 10x", "t 100x"])
         lines += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
         for name, m in task["controllers"].items():
             cells = [name]
             for t in T:
                 a = _at(m, t)
                 cells.append(_pm(a[0], a[1]) if a else "beyond T")
-            cells += [_pm(m["final"]["total"], m["final"]["total_se"]),
-                      _pm(m["cooling_factor"], m["cooling_factor_se"]),
+            if extra:
+                cells.append(_pm(m["final"]["total"], m["final"]["total_se"]))
+            cells += [_pm(m["cooling_factor"], m["cooling_factor_se"]),
                       _time(m["time_to_cool"]["10x"]), _time(m["time_to_cool"]["100x"])]
             lines.append("| " + " | ".join(cells) + " |")
         n = len(next(iter(task["controllers"].values()))["initial"]["per_mode"])
@@ -192,8 +194,9 @@ def markdown(out: dict) -> str:
             cols = ["controller", "t"] + [f"mode {j + 1}" for j in range(n)]
             lines += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
             for name, m in task["controllers"].items():
-                rows = [(f"{t:g}", _at(m, t)) for t in T if t < tf - 1e-9]
-                rows.append((f"{tf:g}", (None, None, m["final"]["per_mode"], m["final"]["per_mode_se"])))
+                rows = [(f"{t:g}", _at(m, t)) for t in T if t < tf - 1e-9 or not extra]
+                if extra:
+                    rows.append((f"{tf:g}", (None, None, m["final"]["per_mode"], m["final"]["per_mode_se"])))
                 for t, a in rows:
                     if a:
                         lines.append("| " + " | ".join([name, t] + [_pm(v, e, 3) for v, e in zip(a[2], a[3])]) + " |")
