@@ -50,8 +50,9 @@ from .returns import PaperBaseline, advantages, batch_baseline, reward_to_go, st
 
 CURVE_COLUMNS = ("epoch", "mean_return", "std_return", "mean_final_energy", "mean_initial_energy",
                  "baseline", "wall_time", "entropy")
-#: Config keys that may differ between a checkpoint and the config it is resumed with.
-RESUMABLE_CHANGES = ("train.epochs", "train.checkpoint_every", "train.threads")
+#: Config keys that may differ between a checkpoint and the config it is resumed with (workers do
+#: not change the results; another thread count changes them in the last bits).
+RESUMABLE_CHANGES = ("train.epochs", "train.checkpoint_every", "train.threads", "train.workers")
 #: Rows per chunk of the batched log-prob recomputation (bounds memory to ~100 MB).
 CHUNK = 65536
 
@@ -131,15 +132,14 @@ def train(cfg: ExperimentConfig, run_dir: Path, resume: bool = False, progress: 
 
     ``epochs`` overrides ``cfg.train.epochs`` (the run's total). ``resume`` continues the run in
     ``run_dir`` from its checkpoint (same config except the keys in ``RESUMABLE_CHANGES``); without
-    it ``run_dir`` must not hold a checkpoint. ``fmu_path`` defaults to ``cfg.fmu_path(train.batch)``.
+    it ``run_dir`` must not hold a checkpoint. ``fmu_path`` defaults to
+    ``cfg.fmu_path(train.batch // train.workers)`` (the FMU each worker process steps).
     """
     if epochs is not None:
         cfg = replace(cfg, train=replace(cfg.train, epochs=int(epochs)))
     tc = cfg.train
     if tc.epochs < 1:
         raise ConfigError(f"epochs = {tc.epochs}: must be >= 1")
-    if tc.workers != 1:
-        raise ConfigError(f"train.workers = {tc.workers}: training steps one FMU instance; use 1")
     device = _device(tc.device)
     run_dir = Path(run_dir)
     ck_path = run_dir / "checkpoint.pt"
@@ -165,7 +165,8 @@ def train(cfg: ExperimentConfig, run_dir: Path, resume: bool = False, progress: 
     elif ck_path.exists():
         raise CheckpointError(f"{run_dir} already holds a run ({ck_path.name}): continue it with "
                               "--resume or train into another --run-dir")
-    fmu = fmu_for(cfg, tc.batch, fmu_path)   # FMUError with the build command if missing
+    # FMUError with the build command if missing; with W workers each steps batch/W trajectories
+    fmu = fmu_for(cfg, tc.batch // tc.workers, fmu_path)
 
     # ------------------------------------------------------------------ seeding
     # env rng (NumPy PCG64): initial states + noise; torch generator: action sampling;
@@ -185,7 +186,7 @@ def train(cfg: ExperimentConfig, run_dir: Path, resume: bool = False, progress: 
     threads_before = torch.get_num_threads()
     # threads for the update: small updates are faster on one (thread start-up and sync dominate)
     update_threads = tc.threads or (max(1, min(4, os.cpu_count() or 1)) if T * B >= CHUNK else 1)
-    env = CoolingEnv(cfg, B, seed=tc.seed, fmu_path=fmu, instance_name="train")
+    env = CoolingEnv(cfg, B, seed=tc.seed, fmu_path=fmu, instance_name="train", workers=tc.workers)
     writer = None
     try:
         if ck is not None:

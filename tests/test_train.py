@@ -159,3 +159,12 @@ def test_rollout_forward_matches_the_policy_bit_for_bit():
         for p in pol.parameters():                    # in-place updates (Adam) are followed
             p.mul_(1.5)
         assert torch.equal(fwd(x), pol(x))
+
+
+def test_worker_processes_give_the_same_weights(fmu16, build_fmu, tmp_path):
+    # train.workers = 2 steps the batch in two FMU processes of B/2 each: the same run bit for bit
+    states = []
+    for w, fmu in ((1, fmu16), (2, build_fmu("four_mode_linear", B // 2))):
+        train(small_cfg(steps=50, epochs=2, workers=w), tmp_path / f"w{w}", progress=False, fmu_path=fmu)
+        states.append(load_policy(tmp_path / f"w{w}")[1].state_dict())
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
