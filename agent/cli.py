@@ -71,10 +71,18 @@ def _cmd_evaluate(a):
 
 
 def _cmd_compare(a):
-    from .compare import compare
+    from .compare import add_learned, compare
     cfg = load_config(a.config)
+    if a.add_policy:
+        if not a.policy:
+            raise ConfigError("--add-policy needs --policy RUN")
+        ensure_fmu(cfg, cfg.eval.batch)
+        add_learned(cfg, Path(a.policy), out_dir=Path(a.out) if a.out else None)
+        return
+    ensure_fmu(cfg, a.batch or cfg.eval.batch)
     compare(cfg, policy_run=Path(a.policy) if a.policy else None,
-            out_dir=Path(a.out) if a.out else None, trajectories=a.trajectories, steps=a.steps)
+            out_dir=Path(a.out) if a.out else None, trajectories=a.trajectories, steps=a.steps,
+            batch=a.batch)
 
 
 def _cmd_thermalization(a):
@@ -129,6 +137,9 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument("--out", default=None)
     c.add_argument("--trajectories", type=int, default=None)
     c.add_argument("--steps", type=int, default=None)
+    c.add_argument("--batch", type=int, default=None, help="trajectories per FMU instance")
+    c.add_argument("--add-policy", action="store_true",
+                   help="add --policy to the existing comparison in --out (no baseline rerun)")
     c.set_defaults(fn=_cmd_compare)
     th = sub.add_parser("thermalization", help="paper Fig. A1 (a)-(d)")
     th.add_argument("--out", default=None)

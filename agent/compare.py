@@ -38,6 +38,7 @@ from tqdm.auto import tqdm
 from .baselines import (TUNE_SEED, BangBang, ColdDamping, ModelBased, NoFeedback, Oracle,
                         learned_controller, model_based_rule, scaled_config, tune_cold_damping,
                         tune_model_based)
+from .checkpoint import CheckpointError
 from .config import ROOT, ExperimentConfig
 from .env import CoolingEnv, fmu_for
 from .evaluate import REPORT_TIMES, _resolve, compute_metrics
@@ -273,6 +274,44 @@ def _title(out: dict, task: dict) -> str:
     if out["coupling"] == "linear":
         return f"{out['config']}, kick scale s = {task['scale']:g}"
     return str(out["config"])
+
+
+def add_learned(cfg: ExperimentConfig, policy_run, out_dir=None, progress: bool = True,
+                fmu_path=None) -> dict:
+    """Add the learned-policy column to an existing comparison without rerunning the baselines.
+
+    Runs the policy of ``policy_run`` on the comparison's own test set (same trajectories, steps,
+    batch and test seed as stored in ``out_dir/comparison.json``, hence the same initial states and
+    noise as every baseline there) for the task entry with the policy's kick scale, then rewrites
+    comparison.json/.md and the figures.
+    """
+    out_dir = Path(out_dir) if out_dir else ROOT / "runs" / f"compare_{cfg.name}"
+    path = out_dir / JSON
+    if not path.is_file():
+        raise CheckpointError(f"no comparison in {out_dir} (run `optocool compare {cfg.name}` first)")
+    out = json.loads(path.read_text())
+    if out.get("config") != cfg.name:
+        raise CheckpointError(f"{path} compares {out.get('config')!r}, not {cfg.name!r}")
+    st = out["settings"]
+    learned, pcfg = learned_controller(policy_run, cfg)
+    entry = next((t for t in out["tasks"] if math.isclose(t["scale"], pcfg.action.scale)), None)
+    if entry is None:
+        raise CheckpointError(f"{path} has no task with kick scale {pcfg.action.scale} (the policy's)")
+    fmu = fmu_for(cfg, st["batch"], fmu_path)
+    t1 = time.perf_counter()
+    r = rollout(pcfg, learned, st["trajectories"], st["steps"], st["batch"], seed=st["test_seed"],
+                record_every=st["record_every"], fmu_path=fmu, progress=progress)
+    wall = time.perf_counter() - t1
+    entry["controllers"][learned.name] = compute_metrics(r, pcfg, {"wall_time_s": round(wall, 1),
+                                                                  "seed": st["test_seed"]})
+    st["policy_run"] = str(policy_run)
+    tmp = out_dir / (JSON + ".tmp")
+    tmp.write_text(json.dumps(out, indent=1))
+    tmp.replace(path)
+    replot(out_dir)
+    if progress:
+        print(f"learned policy added to {out_dir}/{MARKDOWN}")
+    return out
 
 
 def replot(out_dir) -> list[Path]:

@@ -106,6 +106,10 @@ def rollout(cfg: ExperimentConfig, controller: Controller, trajectories: int, st
     children = np.random.SeedSequence(seed).spawn(chunks)
     bar = tqdm(total=chunks * steps, desc=f"evaluate {controller.name}", unit="step",
                unit_scale=batch, disable=not progress, leave=False)
+    # the per-step policy forward is tiny: torch's intra-op threads only add synchronisation
+    # (up to 40x slower on a loaded 2-core machine), so the rollout runs on one thread
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(1)
     try:
         for c in range(chunks):
             env.rng = np.random.Generator(np.random.PCG64(children[c]))
@@ -141,6 +145,7 @@ def rollout(cfg: ExperimentConfig, controller: Controller, trajectories: int, st
             final[c * batch:(c + 1) * batch, :, 0] = q
             final[c * batch:(c + 1) * batch, :, 1] = p
     finally:
+        torch.set_num_threads(threads_before)
         bar.close()
         if own:
             env.close()
