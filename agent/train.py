@@ -14,7 +14,10 @@ unbiased gradient of E[R] for actions drawn from pi_theta, and a deterministic a
 exploration; the greedy argmax is what the paper (and ``optocool evaluate``) uses at test time.
 Sampling uses the Gumbel-max trick: a_t = argmax_a (logit_a + G_a) with G iid Gumbel(0, 1), which is
 distributed exactly as softmax(logits); the Gumbel noise for a whole epoch, (T, B, n_actions), is
-drawn in one call from the run's torch generator, so the per-step cost is one small forward pass.
+drawn in one call from the run's torch generator, so the per-step cost is one small forward pass
+(:class:`RolloutForward`: preallocated buffers, no autograd) on one torch thread. The gradient then
+comes from one batched recomputation of log pi for all T*B (obs, action) pairs, in chunks of
+``CHUNK`` rows, on ``train.threads`` threads.
 
 Reproducibility: ``train.seed`` seeds the env's NumPy PCG64 (initial states and the noise normals fed
 to the FMU), the torch generator for action sampling, and (through a forked global torch RNG) the
