@@ -294,6 +294,7 @@ def add_learned(cfg: ExperimentConfig, policy_run, out_dir=None, progress: bool 
         raise CheckpointError(f"{path} compares {out.get('config')!r}, not {cfg.name!r}")
     st = out["settings"]
     learned, pcfg = learned_controller(policy_run, cfg)
+    learned.name = f"learned policy ({Path(policy_run).name})"  # several runs can stand side by side
     entry = next((t for t in out["tasks"] if math.isclose(t["scale"], pcfg.action.scale)), None)
     if entry is None:
         raise CheckpointError(f"{path} has no task with kick scale {pcfg.action.scale} (the policy's)")
