@@ -1,0 +1,76 @@
+"""The CLI's one-line errors for bad configs, missing FMUs and checkpoints (no tracebacks)."""
+from __future__ import annotations
+
+import pytest
+
+from optocool import cli
+from optocool.config import ConfigError, config_from_dict, load_config
+
+
+def run(capsys, *argv):
+    rc = cli.main(list(argv))
+    err = capsys.readouterr().err
+    return rc, err
+
+
+@pytest.mark.parametrize("text, expect", [
+    ("[train\nepochs = 3", "malformed TOML"),
+    ("[train]\nlrr = 0.1", "unknown key 'lrr'"),
+    ("[trian]\nlr = 0.1", "unknown section or key 'trian'"),
+    ("[train]\nepochs = 'many'", "train].epochs = 'many': must be an integer"),
+    ("[plant]\ngamma = [-1.0, 1e-5, 1e-5, 1e-5]", "gamma[1] = -1.0: must be finite and >= 0"),
+    ("[plant]\npreset = 'five_mode'", "plant.preset = 'five_mode'"),
+    ("[policy]\nobservation = 'partial'", "policy.observation = 'partial'"),
+    ("[plant]\nintegrator = 'euler'", "integrator = 'euler': must be one of"),
+])
+def test_bad_config_gives_one_line_error(tmp_path, capsys, text, expect):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    rc, err = run(capsys, "train", str(f), "--run-dir", str(tmp_path / "run"))
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    assert expect in lines[0], err
+    assert "Traceback" not in err
+    assert not (tmp_path / "run").exists()  # nothing written
+
+
+def test_missing_config_file_lists_the_available_ones(capsys, tmp_path):
+    rc, err = run(capsys, "train", "no_such_config", "--run-dir", str(tmp_path / "r"))
+    assert rc == 2 and "config file not found: no_such_config" in err
+    assert "four_mode_linear" in err and "single_mode_parametric" in err
+
+
+def test_missing_checkpoint_for_evaluate(capsys, tmp_path):
+    rc, err = run(capsys, "evaluate", str(tmp_path / "nowhere"))
+    assert rc == 2 and err.startswith("error: ") and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_missing_fmu_names_the_build_command(capsys, tmp_path, monkeypatch):
+    from optocool import config as config_mod
+    monkeypatch.setattr(config_mod, "FMU_DIR", tmp_path / "no_fmus")
+    f = tmp_path / "small.toml"
+    f.write_text("[train]\nepochs = 1\nbatch = 4\nsteps = 5\n")
+    rc, err = run(capsys, "train", str(f), "--run-dir", str(tmp_path / "run"))
+    assert rc == 2
+    assert "FMU not found" in err and "optocool build-fmu --preset four_mode_linear --batch 4" in err
+
+
+def test_shipped_configs_load_and_match_the_paper():
+    c4 = load_config("four_mode_linear")
+    assert c4.plant.omega == (1.0, 0.8, 1.2, 0.6) and c4.plant.g == (0.3, 0.2, 0.4, 0.3)
+    assert c4.policy.hidden == (100, 100) and c4.train.lr == 6e-4
+    assert (c4.train.epochs, c4.train.batch, c4.train.steps) == (400, 80, 4000)
+    assert list(c4.drive_levels()) == [float(a) for a in range(11)]
+    c1 = load_config("single_mode_parametric")
+    assert c1.plant.coupling == "quadratic" and c1.policy.hidden == (60, 60) and c1.train.lr == 8e-5
+    assert 2 * c1.plant.g2[0] * c1.drive_levels()[-1] == pytest.approx(0.1)
+    assert load_config("four_mode_linear_obs2").obs_scale() == 2.0
+    assert c4.obs_scale() == pytest.approx((4 * 100.5) ** 0.5)
+
+
+def test_drive_max_follows_the_kick_scale_unless_given():
+    assert config_from_dict({"action": {"scale": 0.1}}).plant.drive_max == pytest.approx(1.0)
+    with pytest.raises(ConfigError, match="exceeds plant.drive_max"):
+        config_from_dict({"action": {"scale": 2.0}, "plant": {"drive_max": 10.0}})
