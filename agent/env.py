@@ -91,11 +91,7 @@ class CoolingEnv:
 
     def step(self, actions) -> tuple[np.ndarray, np.ndarray]:
         """Apply actions (B,) ints for one dt. Returns (obs, E_total after the step (B,))."""
-        drive = self.levels[np.asarray(actions)]
-        normals = self.rng.standard_normal((self.batch, self.n_modes, 2))
-        Q, Qd, e = self.plant.step(drive, normals, with_energy=True)
-        self.t += 1
-        return self._obs(Q, Qd), e.copy()
+        return self.step_drive(self.levels[np.asarray(actions)])
 
     def step_drive(self, drive) -> tuple[np.ndarray, np.ndarray]:
         """Like ``step`` but with real drive values (B,) (baselines that are not quantised)."""

@@ -371,11 +371,10 @@ class FMUPlant:
         if with_energy:
             o = self._get_obs_e()
             return o[:B], o[B:2 * B], o[2 * B:]
-        o = self._get_obs()
-        return o[:B], o[B:]
+        return self.observe()
 
     def observe(self):
-        o = self.fmu.get_real(self._obs_vr, self._obs)
+        o = self._get_obs()
         return o[:self.batch], o[self.batch:]
 
     def energy(self) -> np.ndarray:
