@@ -2,4 +2,4 @@
 __version__ = "0.1.0"
 
 # registers optocool/FourModeCooling-v0, optocool/ParametricCooling-v0, ... with Gymnasium
-from . import gym_env as _gym_env  # noqa: E402,F401
+from optocool.envs import gym_env as _gym_env  # noqa: E402,F401

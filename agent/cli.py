@@ -17,7 +17,7 @@ import importlib.util
 import sys
 from pathlib import Path
 
-from .config import ROOT, ConfigError, load_config
+from optocool.config import ROOT, ConfigError, load_config
 
 RUNS = ROOT / "runs"
 
@@ -41,7 +41,7 @@ def build_fmu(preset: str = "four_mode_linear", batch: int = 1, out=None, quiet:
 
 def ensure_fmu(cfg, batch: int) -> Path:
     """Build the FMU a config needs unless an up-to-date one exists (used by ``run`` only)."""
-    from .fmi import FMUError, FMUInstance
+    from optocool.fmi import FMUError, FMUInstance
     path = cfg.fmu_path(batch)
     if path.is_file():
         try:
@@ -57,7 +57,7 @@ def _cmd_build(a):
 
 
 def _cmd_train(a):
-    from .train import train
+    from optocool.training.engine import train
     cfg = load_config(a.config)
     run_dir = Path(a.run_dir) if a.run_dir else RUNS / cfg.name
     train(cfg, run_dir, resume=a.resume)
@@ -65,13 +65,13 @@ def _cmd_train(a):
 
 
 def _cmd_evaluate(a):
-    from .evaluate import evaluate
+    from optocool.studies.evaluate import evaluate
     evaluate(Path(a.run), trajectories=a.trajectories, steps=a.steps,
              greedy=not a.sampled, batch=a.batch)
 
 
 def _cmd_compare(a):
-    from .compare import add_learned, compare
+    from optocool.studies.compare import add_learned, compare
     cfg = load_config(a.config)
     if a.add_policy:
         if not a.policy:
@@ -86,7 +86,7 @@ def _cmd_compare(a):
 
 
 def _cmd_thermalization(a):
-    from .thermalization import thermalization
+    from optocool.studies.thermalization import thermalization
     cfg = load_config("thermalization")
     ensure_fmu(cfg, a.trajectories)
     out = Path(a.out) if a.out else RUNS / "thermalization"
@@ -95,8 +95,8 @@ def _cmd_thermalization(a):
 
 
 def _cmd_run(a):
-    from .evaluate import evaluate
-    from .train import train
+    from optocool.studies.evaluate import evaluate
+    from optocool.training.engine import train
     cfg = load_config(a.config)
     ensure_fmu(cfg, cfg.train.batch // cfg.train.workers)
     ensure_fmu(cfg, cfg.eval.batch)
@@ -149,10 +149,10 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from .fmi import FMUError
+    from optocool.fmi import FMUError
     a = parser().parse_args(argv)
     try:
-        from .checkpoint import CheckpointError
+        from optocool.training.checkpoint import CheckpointError
     except ImportError:  # pragma: no cover - during development
         CheckpointError = ConfigError
     try:

@@ -16,7 +16,7 @@ Start state
     undriven plant), i.e. E_j exponential with mean nbar_j + 1/2 and uniform phase (paper Methods A).
 Energies
     ``step`` returns the total energy E_t = sum_j (q_j^2 + p_j^2)/2 after the step [quanta]; the
-    reward is computed from these by :mod:`optocool.returns`.
+    reward is computed from these by :mod:`optocool.training.returns`.
 """
 from __future__ import annotations
 
@@ -26,8 +26,8 @@ import numpy as np
 
 from optocool_plant.core import stationary_energy, thermal_state
 
-from .config import ExperimentConfig
-from .fmi import FMUError, FMUPlant
+from optocool.config import ExperimentConfig
+from optocool.fmi import FMUError, FMUPlant
 
 
 def fmu_for(cfg: ExperimentConfig, batch: int, fmu_path: str | Path | None = None) -> Path:
@@ -52,7 +52,7 @@ class CoolingEnv:
         self.n_modes = cfg.plant.n_modes
         self.workers = int(workers)
         if self.workers > 1:
-            from .parallel import ParallelFMUPlant
+            from optocool.parallel import ParallelFMUPlant
             if self.batch % self.workers:
                 raise FMUError(f"workers = {workers}: must divide the batch {batch}")
             self.plant = ParallelFMUPlant(fmu_for(cfg, self.batch // self.workers, fmu_path),

@@ -19,7 +19,7 @@ import numpy as np
 
 from optocool_plant.params import PlantConfig
 
-from .fmi import FMUError, FMUPlant
+from optocool.fmi import FMUError, FMUPlant
 
 
 def _arrays(buf, B: int, N: int):

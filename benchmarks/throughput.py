@@ -15,8 +15,8 @@ choosing actions (sampled by Gumbel-max, as in training), measured side by side 
 
 Medians of ``--repeats`` repeats (modes interleaved within each repeat), the ratios 2/1 and 2/3, and
 the targets. ``--epoch`` also times one paper training epoch (80 x 4000, rollout + update) with
-``optocool.train.train``; ``--eval`` times the full evaluation (4000 x 20000, greedy, batch 1000)
-through ``optocool.rollout`` (``--eval-steps`` to shorten it, printed as such). Peak memory is the
+``optocool.training.engine.train``; ``--eval`` times the full evaluation (4000 x 20000, greedy, batch 1000)
+through ``optocool.controllers.rollout`` (``--eval-steps`` to shorten it, printed as such). Peak memory is the
 process's maximum resident set size (plus worker processes', if any).
 """
 from __future__ import annotations
@@ -40,7 +40,7 @@ from build_fmu import build_fmu, fmu_path  # noqa: E402
 from optocool.config import load_config  # noqa: E402
 from optocool.env import CoolingEnv  # noqa: E402
 from optocool.policy import make_policy  # noqa: E402
-from optocool.train import RolloutForward  # noqa: E402
+from optocool.training.engine import RolloutForward  # noqa: E402
 from optocool_plant.core import Plant, stationary_energy, thermal_state  # noqa: E402
 
 PRESET = "four_mode_linear"
@@ -224,7 +224,7 @@ def main(argv=None):
             print(f"  {k} / in-process = {med[k] / med['in-process']:6.2f}")
         print()
     if a.epoch:
-        from optocool.train import train
+        from optocool.training.engine import train
         ensure(cfg.train.batch)
         with tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()
@@ -235,8 +235,8 @@ def main(argv=None):
               f"(rollout {h['rollout_s']:.2f} s, update {h['update_s']:.2f} s; {wall:.1f} s with set-up)"
               f" -> 400 epochs ~ {400 * (h['rollout_s'] + h['update_s']) / 60:.1f} min (target <= 10 min)")
     if a.eval:
-        from optocool.checkpoint import obs_dim
-        from optocool.rollout import PolicyController, rollout
+        from optocool.training.checkpoint import obs_dim
+        from optocool.controllers.rollout import PolicyController, rollout
         ensure(cfg.eval.batch)
         torch.manual_seed(0)
         pol = make_policy(cfg, obs_dim(cfg))

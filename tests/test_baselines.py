@@ -1,7 +1,7 @@
 """Baselines against closed-form theory, the Kalman filter's consistency, and the comparison tool.
 
 Theory checks run through the FMU with the rollout engine (dt = 0.05 control steps) and compare with
-the closed forms of optocool.baselines (derived in docs/theory.md). Tolerances are k standard
+the closed forms of optocool.controllers.baselines (derived in docs/theory.md). Tolerances are k standard
 errors from independent trajectories (fixed seeds) plus a stated bound on the neglected theory terms.
 """
 from __future__ import annotations
@@ -12,17 +12,17 @@ import math
 import numpy as np
 import pytest
 
-from optocool.baselines import (BangBang, ColdDamping, ModelBased, NoFeedback, Oracle,
+from optocool.controllers.baselines import (BangBang, ColdDamping, ModelBased, NoFeedback, Oracle,
                                 cold_damping_energy, cold_damping_energy_discrete, learned_controller,
                                 parametric_floor, parametric_rate, parametric_rate_sampled,
                                 parametric_rate_switching, scaled_config, tune_cold_damping)
-from optocool.checkpoint import CheckpointError, save_checkpoint
-from optocool.compare import compare
+from optocool.training.checkpoint import CheckpointError, save_checkpoint
+from optocool.studies.compare import compare
 from optocool.config import ConfigError, config_from_dict, load_config
 from optocool.env import CoolingEnv
-from optocool.evaluate import mean_se, ratio_with_error
+from optocool.studies.evaluate import mean_se, ratio_with_error
 from optocool.policy import make_policy
-from optocool.rollout import Controller, rollout
+from optocool.controllers.rollout import Controller, rollout
 
 G2 = 1e-8          # single_mode_parametric preset: D = 2 g2 I
 DT = 0.05

@@ -1,4 +1,4 @@
-"""Evaluation, figures, report and the thermalisation demo (optocool.evaluate/plots/report/thermalization).
+"""Evaluation, figures, report and the thermalisation demo (optocool.studies.evaluate/plots/report/thermalization).
 
 Policies are hand-made checkpoints (training is not needed): a bang-bang cold-damping network for
 the four-mode task (kick a = 10 when Qdot > 0, else 0; F_j = -g_j a pushes every p_j down) and a
@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 import torch
 
-from optocool.checkpoint import CheckpointError, obs_dim, save_checkpoint
+from optocool.training.checkpoint import CheckpointError, obs_dim, save_checkpoint
 from optocool.config import load_config
-from optocool.evaluate import evaluate
+from optocool.studies.evaluate import evaluate
 from optocool.fmi import FMUError
 from optocool.policy import make_policy
-from optocool.thermalization import analytic_mean_energy, thermalization
+from optocool.studies.thermalization import analytic_mean_energy, thermalization
 
 B = 20            # FMU batch of the evaluation tests
 M = 40            # trajectories (two chunks)

@@ -1,4 +1,4 @@
-"""Gymnasium environments over the FMU (optocool.gym_env): registration, API checks, the reward and
+"""Gymnasium environments over the FMU (optocool.envs.gym_env): registration, API checks, the reward and
 observation against closed forms, seeding, vector autoreset semantics, and a short PPO run that must
 cool the modes by far more than its statistical noise."""
 from __future__ import annotations
@@ -11,9 +11,9 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
 
-from optocool import gym_env
+from optocool.envs import gym_env
 from optocool.config import ConfigError, config_from_dict
-from optocool.gym_env import CoolingGymEnv, CoolingVectorEnv
+from optocool.envs.gym_env import CoolingGymEnv, CoolingVectorEnv
 from optocool_plant.params import PRESETS
 
 FOUR = "optocool/FourModeCooling-v0"

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from optocool.returns import (PaperBaseline, advantages, batch_baseline, reward_to_go, step_rewards,
+from optocool.training.returns import (PaperBaseline, advantages, batch_baseline, reward_to_go, step_rewards,
                               total_return)
 
 # Energies E (T+1 = 4, B = 3); column b is one trajectory, row 0 is E_0.

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-import optocool.train as train_mod
-from optocool.checkpoint import CheckpointError, load_policy
+import optocool.training.engine as train_mod
+from optocool.training.checkpoint import CheckpointError, load_policy
 from optocool.config import default_config
 from optocool.fmi import FMUError
-from optocool.train import CURVE_COLUMNS, train
+from optocool.training.engine import CURVE_COLUMNS, train
 
 B = 16
 
@@ -147,7 +147,7 @@ def test_resume_without_checkpoint_and_missing_fmu(tmp_path, fmu16):
 
 def test_rollout_forward_matches_the_policy_bit_for_bit():
     from optocool.policy import Policy
-    from optocool.train import RolloutForward
+    from optocool.training.engine import RolloutForward
     torch.manual_seed(0)
     pol = Policy(2, (100, 100), 11)
     fwd = RolloutForward(pol, 80, torch.device("cpu"))

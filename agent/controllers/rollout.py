@@ -14,8 +14,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .config import ExperimentConfig
-from .env import CoolingEnv
+from optocool.config import ExperimentConfig
+from optocool.env import CoolingEnv
 
 
 class Controller:

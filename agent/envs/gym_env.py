@@ -1,7 +1,7 @@
 """Gymnasium environments over the plant FMU: one trajectory (``gymnasium.Env``) or a whole batch in
 one batched FMU instance (``gymnasium.vector.VectorEnv``).
 
-Registered ids (on ``import optocool.gym_env``; see :func:`register_envs`)::
+Registered ids (on ``import optocool.envs.gym_env``; see :func:`register_envs`)::
 
     optocool/FourModeCooling-v0            four modes, linear one-sided kicks, observes (Q, Qdot)
     optocool/FourModeCoolingFullState-v0   the same plant, observes every (q_j, w_j p_j)
@@ -17,7 +17,7 @@ in one FMU instance), so both of these work::
 (With one mode, (q, qdot) is already the full state, so ParametricCooling has no FullState twin.)
 
 Both classes step the FMU through :class:`optocool.env.CoolingEnv` (no raw FMI calls here) and take
-the reward from :func:`optocool.returns.step_rewards`, the one definition of the paper's reward.
+the reward from :func:`optocool.training.returns.step_rewards`, the one definition of the paper's reward.
 Unless ``fmu_path`` is given, the FMU is ``cfg.fmu_path(B)`` under build/fmus/, built there on first
 use (and rebuilt if it is stale) so that ``gymnasium.make`` just works.
 """
@@ -35,8 +35,8 @@ from gymnasium.vector.utils import batch_space
 
 from optocool_plant.core import stationary_energy, thermal_state
 
-from .config import ConfigError, ExperimentConfig, config_from_full_dict, load_config
-from .returns import REWARDS, step_rewards
+from optocool.config import ConfigError, ExperimentConfig, config_from_full_dict, load_config
+from optocool.training.returns import REWARDS, step_rewards
 
 #: the paper's episode length (training: 80 trajectories x 4000 steps of dt = 0.05)
 PAPER_EPISODE_STEPS = 4000
@@ -78,11 +78,11 @@ def resolve_config(config: str | Path | ExperimentConfig = "four_mode_linear",
 def _open_cooling_env(cfg: ExperimentConfig, batch: int, fmu_path: str | Path | None):
     """A CoolingEnv on ``fmu_path``, or on build/fmus' FMU for (preset, batch), built if missing or
     unusable (stale core, truncated file). An explicit ``fmu_path`` is never rebuilt."""
-    from .env import CoolingEnv
+    from optocool.env import CoolingEnv
 
     if fmu_path is not None:
         return CoolingEnv(cfg, batch, fmu_path=fmu_path)
-    from .cli import build_fmu
+    from optocool.cli import build_fmu
 
     path = cfg.fmu_path(batch)
     if not path.is_file():
@@ -445,8 +445,8 @@ def register_envs() -> None:
     for env_id, kwargs in ENV_IDS.items():
         if env_id in registry:
             continue
-        gymnasium.register(id=env_id, entry_point="optocool.gym_env:CoolingGymEnv",
-                           vector_entry_point="optocool.gym_env:CoolingVectorEnv",
+        gymnasium.register(id=env_id, entry_point="optocool.envs.gym_env:CoolingGymEnv",
+                           vector_entry_point="optocool.envs.gym_env:CoolingVectorEnv",
                            max_episode_steps=PAPER_EPISODE_STEPS, kwargs=dict(kwargs))
 
 

@@ -4,7 +4,7 @@ One epoch = one policy update::
 
     draw B thermal initial states                                  (env rng, PCG64(seed))
     for t = 0..T-1:  a_t ~ pi_theta(.|s_t),  s_{t+1}, E_{t+1} = FMU step(a_t)   (whole batch at once)
-    R_t from the energies (optocool.returns), R = sum_t R_t  (or reward-to-go G_t)
+    R_t from the energies (optocool.training.returns), R = sum_t R_t  (or reward-to-go G_t)
     A = R - b  (baseline: paper running mean / batch mean / none; optionally / std(A))
     loss = -(1/B) sum_b sum_t A_{b,t} log pi_theta(a_{b,t}|s_{b,t});  one Adam step
 
@@ -26,7 +26,7 @@ weight initialisation. Checkpoints store both generator states, the Adam state a
 
 Run folder ``run_dir``::
 
-    checkpoint.pt        every train.checkpoint_every epochs and at the end (optocool.checkpoint)
+    checkpoint.pt        every train.checkpoint_every epochs and at the end (optocool.training.checkpoint)
     config.json          the run's full ExperimentConfig (ExperimentConfig.to_dict())
     learning_curve.csv   epoch, mean_return, std_return, mean_final_energy, mean_initial_energy,
                          baseline, wall_time [s since the start of training], entropy [nats]
@@ -45,11 +45,11 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .checkpoint import CheckpointError, checkpoint_config, load_checkpoint, obs_dim, save_checkpoint
-from .config import ConfigError, ExperimentConfig
-from .env import CoolingEnv, fmu_for
-from .policy import make_policy
-from .returns import PaperBaseline, advantages, batch_baseline, reward_to_go, step_rewards
+from optocool.training.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, obs_dim, save_checkpoint
+from optocool.config import ConfigError, ExperimentConfig
+from optocool.env import CoolingEnv, fmu_for
+from optocool.policy import make_policy
+from optocool.training.returns import PaperBaseline, advantages, batch_baseline, reward_to_go, step_rewards
 
 CURVE_COLUMNS = ("epoch", "mean_return", "std_return", "mean_final_energy", "mean_initial_energy",
                  "baseline", "wall_time", "entropy")

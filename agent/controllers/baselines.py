@@ -1,7 +1,7 @@
 r"""Baseline controllers, their tuning sweeps, and the closed-form theory they are checked against.
 
-Every controller here is a :class:`optocool.rollout.Controller`: it is stepped through the same FMU
-by the same :func:`optocool.rollout.rollout` engine as the learned policy, and (unless stated) acts
+Every controller here is a :class:`optocool.controllers.rollout.Controller`: it is stepped through the same FMU
+by the same :func:`optocool.controllers.rollout.rollout` engine as the learned policy, and (unless stated) acts
 with the same ``action.n_actions`` drive levels ``I_a = s a`` (one-sided; ``s (a - (n-1)/2)`` with
 ``plant.two_sided``). Observations arrive as the policy sees them, ``(Q, Qdot) / scale`` (float32);
 the controllers multiply by ``env.scale`` to get the measurement in physical units. Units: time
@@ -68,10 +68,10 @@ from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 
 from optocool_plant.core import exact_coefficients
 
-from .checkpoint import CheckpointError, load_policy
-from .config import ConfigError, ExperimentConfig
-from .env import CoolingEnv
-from .rollout import Controller, PolicyController, rollout
+from optocool.training.checkpoint import CheckpointError, load_policy
+from optocool.config import ConfigError, ExperimentConfig
+from optocool.env import CoolingEnv
+from optocool.controllers.rollout import Controller, PolicyController, rollout
 
 #: Seed of the tuning sweeps' trajectories ("training seeds"). The comparison's test set uses
 #: ``cfg.eval.seed`` (12345 by default); tuning refuses to run on that seed.

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import torch
 
-from .config import ConfigError, ExperimentConfig, config_from_full_dict
-from .policy import Policy, make_policy
+from optocool.config import ConfigError, ExperimentConfig, config_from_full_dict
+from optocool.policy import Policy, make_policy
 
 FORMAT = "optocool-checkpoint-1"
 

@@ -6,23 +6,23 @@
     no feedback, bang-bang, cold damping (gain tuned), Kalman + lookahead (rho tuned),
     oracle (same rule on the true state), learned policy (only for cfg's own scale, if given)
 
-through the FMU with :func:`optocool.rollout.rollout`. Common random numbers: every controller of
+through the FMU with :func:`optocool.controllers.rollout.rollout`. Common random numbers: every controller of
 every scale uses ``cfg.eval.seed`` and the same batch, hence the same thermal initial states and the
-same noise. The tuning sweeps (:func:`optocool.baselines.tune_cold_damping`,
-:func:`~optocool.baselines.tune_model_based`) run first, on the training seed
-:data:`~optocool.baselines.TUNE_SEED`, never on the test set.
+same noise. The tuning sweeps (:func:`optocool.controllers.baselines.tune_cold_damping`,
+:func:`~optocool.controllers.baselines.tune_model_based`) run first, on the training seed
+:data:`~optocool.controllers.baselines.TUNE_SEED`, never on the test set.
 
 Outputs in ``out_dir`` (default ``runs/compare_<cfg.name>``):
 
 ``comparison.json``   settings, tuning tables, and per controller the metrics of
-                      :func:`optocool.evaluate.compute_metrics` (energies at t = 200 and 1000 with
+                      :func:`optocool.studies.evaluate.compute_metrics` (energies at t = 200 and 1000 with
                       standard errors, total and per mode; cooling factor E(0)/E(T) with its paired
                       standard error; times to cool 2x, 10x, 100x; the mean-energy curves);
 ``comparison.md``     the Markdown tables;
 ``energy_vs_time_<tag>.png``, ``final_modes_<tag>.png``   per scale: mean total energy vs time for all
                       controllers (log y, band +-1 SE) and final per-mode occupancies (bars +- SE).
 
-``python -m optocool.compare OUT_DIR`` (:func:`replot`) redraws the figures and the Markdown from
+``python -m optocool.studies.compare OUT_DIR`` (:func:`replot`) redraws the figures and the Markdown from
 ``comparison.json`` alone.
 """
 from __future__ import annotations
@@ -35,15 +35,15 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from .baselines import (TUNE_SEED, BangBang, ColdDamping, ModelBased, NoFeedback, Oracle,
+from optocool.controllers.baselines import (TUNE_SEED, BangBang, ColdDamping, ModelBased, NoFeedback, Oracle,
                         learned_controller, model_based_rule, scaled_config, tune_cold_damping,
                         tune_model_based)
-from .checkpoint import CheckpointError
-from .config import ROOT, ExperimentConfig
-from .env import CoolingEnv, fmu_for
-from .evaluate import REPORT_TIMES, _resolve, compute_metrics
-from .report import _pm
-from .rollout import rollout
+from optocool.training.checkpoint import CheckpointError
+from optocool.config import ROOT, ExperimentConfig
+from optocool.env import CoolingEnv, fmu_for
+from optocool.studies.evaluate import REPORT_TIMES, _resolve, compute_metrics
+from optocool.studies.report import _pm
+from optocool.controllers.rollout import rollout
 
 JSON = "comparison.json"
 MARKDOWN = "comparison.md"
@@ -222,7 +222,7 @@ def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path) -> list
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .plots import DPI, E_LABEL, T_LABEL
+    from optocool.studies.plots import DPI, E_LABEL, T_LABEL
 
     out_dir.mkdir(parents=True, exist_ok=True)
     tag, ctrls = task["tag"], task["controllers"]
@@ -333,6 +333,6 @@ if __name__ == "__main__":
     import sys
 
     if len(sys.argv) != 2:
-        sys.exit("usage: python -m optocool.compare OUT_DIR   (redraw figures and comparison.md)")
+        sys.exit("usage: python -m optocool.studies.compare OUT_DIR   (redraw figures and comparison.md)")
     for path in replot(sys.argv[1]):
         print(path)

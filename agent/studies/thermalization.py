@@ -32,9 +32,9 @@ from tqdm.auto import tqdm
 
 from optocool_plant.core import energy, exact_coefficients, thermal_state
 
-from .config import ConfigError, ExperimentConfig
-from .env import fmu_for
-from .fmi import FMUError, FMUPlant
+from optocool.config import ConfigError, ExperimentConfig
+from optocool.env import fmu_for
+from optocool.fmi import FMUError, FMUPlant
 
 
 def analytic_mean_energy(t, gamma: float, nbar: float, e0: float = 0.0) -> np.ndarray:
@@ -168,8 +168,8 @@ def thermalization(cfg: ExperimentConfig, out_dir: str | Path, trajectories: int
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "thermalization.json").write_text(json.dumps(summary, indent=1))
     if figure:
-        from .plots import plot_fig_a1
-        from .report import write_thermalization_report
+        from optocool.studies.plots import plot_fig_a1
+        from optocool.studies.report import write_thermalization_report
         e0_ex = energy(q0[ex, 0], p0[ex, 0])
         plot_fig_a1(dict(boltzmann=boltz, initial=np.stack([q0[:, 0], p0[:, 0]], -1), final=final,
                          ebar=ebar, gamma=gamma, e_initial_mean=float(energy(q0, p0).mean()),

@@ -1,9 +1,9 @@
 """Short human-readable reports (Markdown) that put the numbers and the figures together.
 
 ``write_report(run_dir)`` writes ``run_dir/report.md`` from ``run_dir/metrics.json`` and the PNGs in
-``run_dir/figures`` (both written by :func:`optocool.evaluate.evaluate`); it can be rerun on its own:
-``python -m optocool.report RUN_DIR``. ``write_thermalization_report(out_dir, summary)`` does the same
-for :mod:`optocool.thermalization`.
+``run_dir/figures`` (both written by :func:`optocool.studies.evaluate.evaluate`); it can be rerun on its own:
+``python -m optocool.studies.report RUN_DIR``. ``write_thermalization_report(out_dir, summary)`` does the same
+for :mod:`optocool.studies.thermalization`.
 """
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import math
 import sys
 from pathlib import Path
 
-from .evaluate import METRICS, TRAJECTORIES
+from optocool.studies.evaluate import METRICS, TRAJECTORIES
 
 LEARNING_CURVE = "learning_curve.csv"
 
@@ -150,6 +150,6 @@ def write_thermalization_report(out_dir: str | Path, summary: dict) -> Path:
 
 if __name__ == "__main__":  # pragma: no cover
     if len(sys.argv) != 2:
-        print("usage: python -m optocool.report RUN_DIR", file=sys.stderr)
+        print("usage: python -m optocool.studies.report RUN_DIR", file=sys.stderr)
         sys.exit(2)
     print(write_report(sys.argv[1]))

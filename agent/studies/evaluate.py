@@ -2,18 +2,18 @@
 
 ``evaluate(run_dir)`` loads ``run_dir/checkpoint.pt``, runs the policy (argmax, ``eval.greedy``; or
 sampled) on ``eval.trajectories`` (4000) thermal trajectories for ``eval.steps`` (20000) steps of dt
-through the FMU with :func:`optocool.rollout.rollout` (test set fixed by ``eval.seed``), and writes
+through the FMU with :func:`optocool.controllers.rollout.rollout` (test set fixed by ``eval.seed``), and writes
 
 ``run_dir/metrics.json``
     initial and final mean energy per mode and in total with standard errors, cooling factors
     (total and per mode) with propagated uncertainties, mean energies at t = 200 and t = 1000, the
     mean-energy-vs-time curve and the settings used (see :func:`compute_metrics`);
 ``run_dir/eval_trajectories.npz``
-    the raw arrays of the :class:`~optocool.rollout.RolloutResult` (initial and final (q, p) of every
+    the raw arrays of the :class:`~optocool.controllers.rollout.RolloutResult` (initial and final (q, p) of every
     trajectory, recorded mean energies, example trajectories and actions), so every number in
     metrics.json can be recomputed independently (:func:`load_result` reads it back);
 ``run_dir/figures/*.png`` and ``run_dir/report.md``
-    paper Fig. 2 or 3 (:mod:`optocool.plots`) and a short report (:mod:`optocool.report`).
+    paper Fig. 2 or 3 (:mod:`optocool.studies.plots`) and a short report (:mod:`optocool.studies.report`).
 
 Statistics (M trajectories, per-trajectory energies E_i [quanta], E_j = (q_j^2 + p_j^2)/2)::
 
@@ -34,10 +34,10 @@ import torch
 
 from optocool_plant.core import energy as mode_energy
 
-from .checkpoint import CheckpointError, load_policy
-from .config import ConfigError, ExperimentConfig
-from .env import fmu_for
-from .rollout import PolicyController, RolloutResult, rollout
+from optocool.training.checkpoint import CheckpointError, load_policy
+from optocool.config import ConfigError, ExperimentConfig
+from optocool.env import fmu_for
+from optocool.controllers.rollout import PolicyController, RolloutResult, rollout
 
 #: Times [1/omega_1] at which metrics.json reports the mean energies (paper: t = 200 and 1000).
 REPORT_TIMES = (200.0, 1000.0)
@@ -197,8 +197,8 @@ def evaluate(run_dir: str | Path, trajectories: int | None = None, steps: int | 
     tmp.write_text(json.dumps(metrics, indent=1))
     tmp.replace(run_dir / METRICS)
     if figures:
-        from .plots import plot_run
-        from .report import write_report
+        from optocool.studies.plots import plot_run
+        from optocool.studies.report import write_report
         plot_run(cfg, result, run_dir)
         write_report(run_dir)
     if progress:

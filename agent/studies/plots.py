@@ -1,4 +1,4 @@
-"""The paper's figures from a :class:`~optocool.rollout.RolloutResult` (matplotlib, Agg, PNG).
+"""The paper's figures from a :class:`~optocool.controllers.rollout.RolloutResult` (matplotlib, Agg, PNG).
 
 ``plot_run(cfg, result, run_dir)`` writes ``run_dir/figures/``:
 
@@ -18,7 +18,7 @@ the zoom in (d), the phase-space clouds in (e) and the mean energy in (f)):
 * initial (orange) vs final (blue) phase-space clouds per mode;
 * histograms of initial vs final total energy (log-spaced bins).
 
-:func:`plot_fig_a1` draws paper Fig. A1 (a)-(d) for :mod:`optocool.thermalization`.
+:func:`plot_fig_a1` draws paper Fig. A1 (a)-(d) for :mod:`optocool.studies.thermalization`.
 Units: time in 1/omega_1, energies in quanta, q and p dimensionless (E = (q^2 + p^2)/2).
 """
 from __future__ import annotations
@@ -33,8 +33,8 @@ import matplotlib.ticker  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .config import ExperimentConfig  # noqa: E402
-from .rollout import RolloutResult  # noqa: E402
+from optocool.config import ExperimentConfig  # noqa: E402
+from optocool.controllers.rollout import RolloutResult  # noqa: E402
 
 INITIAL = "#ff7f0e"    # orange, as in the paper
 FINAL = "#1f77b4"      # blue
@@ -422,7 +422,7 @@ def plot_run(cfg: ExperimentConfig, r: RolloutResult, run_dir: str | Path, indiv
 # ----------------------------------------------------------------------------- Fig. A1 (a)-(d)
 def plot_fig_a1(d: dict, path: str | Path) -> Path:
     """Paper Fig. A1 (a)-(d), thermalisation without feedback, from the arrays of
-    :func:`optocool.thermalization.thermalization` (keys documented there)."""
+    :func:`optocool.studies.thermalization.thermalization` (keys documented there)."""
     fig = plt.figure(figsize=(13, 10.5), layout="constrained")
     gs = fig.add_gridspec(2, 2)
     ebar = d["ebar"]

@@ -1,0 +1,1 @@
+"""Environments for RL libraries: Gymnasium (single and vector) over the batched FMU."""

@@ -1,0 +1,1 @@
+"""Studies: evaluation, comparisons with the baseline controllers, reports, plots, thermalisation."""
