@@ -55,12 +55,24 @@ class PolicyConfig:
     """'collective': (Q, Qdot) (paper); 'full': every (q_j, w_j p_j), for comparison."""
     obs_scale: float = 0.0
     """Divide observations by this fixed scale; 0 means the thermal rms sqrt(sum_j (nbar_j+1/2))."""
+    kind: str = "mlp"
+    """'mlp': the current observation only (paper); 'history': a window of past observations and
+    actions (memory for the partial observation; optocool.policy)."""
+    history: int = 16
+    """kind = 'history': number k of (observation, previous action) rows in the window."""
+    stride: int = 4
+    """kind = 'history': steps between the window's rows (the window spans (k-1)*stride+1 steps)."""
+    normalize: str = "window"
+    """kind = 'history': 'window' divides the window's observations by their rms and appends its
+    log (scale-free input); 'fixed' feeds them as they are."""
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """REINFORCE training (paper: Methods C, Table A1)."""
+    """Training through the FMU: the shared part (REINFORCE: paper Methods C, Table A1)."""
 
+    algorithm: str = "reinforce"
+    """'reinforce': the paper's policy gradient; 'ppo': PPO with GAE and a critic ([ppo])."""
     epochs: int = 400
     """Number of policy updates (one per batch)."""
     batch: int = 80
@@ -74,7 +86,10 @@ class TrainConfig:
     device: str = "cpu"
     """Torch device for the policy ('cpu' or e.g. 'cuda')."""
     reward: str = "paper"
-    """'paper': R_t = (E_0 - E_{t+dt}) theta(E_t - E_{t+dt}); 'energy_drop': R_t = E_t - E_{t+dt}."""
+    """'paper': R_t = (E_0 - E_{t+dt}) theta(E_t - E_{t+dt}); 'energy_drop': R_t = E_t - E_{t+dt};
+    'log_energy': R_t = ln E_t - ln E_{t+dt} (scale-free: sums to ln of the cooling factor)."""
+    gamma: float = 1.0
+    """Discount per step (REINFORCE: paper 1; PPO: horizon 1/(1-gamma) steps)."""
     reward_to_go: bool = False
     """Weight log pi(a_t|s_t) by the return from t on instead of the whole trajectory's return."""
     baseline: str = "paper"
@@ -92,6 +107,35 @@ class TrainConfig:
     else 1). The per-step rollout always runs on one thread: its ops are tiny and thread
     synchronisation would cost more. On a busy shared machine 1 can be faster. Results agree to
     float rounding across thread counts, bit for bit only at the same count."""
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO with GAE (train.algorithm = 'ppo'): clipped surrogate, value loss, entropy bonus.
+
+    The critic sees the full plant state (q_j, p_j) during training (asymmetric actor-critic); the
+    actor sees only the task's observation (policy.observation, policy.kind).
+    """
+
+    gae_lambda: float = 0.95
+    """GAE lambda (0: one-step TD advantages, 1: Monte-Carlo returns)."""
+    clip: float = 0.2
+    """Clip range epsilon of the probability ratio."""
+    update_epochs: int = 4
+    """Passes over the sampled transitions per rollout."""
+    minibatch: int = 4096
+    """Transitions per gradient step."""
+    sample_fraction: float = 0.25
+    """Share of the rollout's T*B transitions used for the update (drawn afresh each rollout;
+    consecutive steps are strongly correlated, so a subsample loses little)."""
+    value_coef: float = 0.5
+    """Weight of the value loss."""
+    entropy_coef: float = 0.001
+    """Weight of the entropy bonus."""
+    max_grad_norm: float = 0.5
+    """Clip the global gradient norm to this."""
+    critic_hidden: tuple[int, ...] = (128, 128)
+    """Hidden widths of the critic."""
 
 
 @dataclass(frozen=True)
@@ -119,6 +163,7 @@ class ExperimentConfig:
     action: ActionConfig = field(default_factory=ActionConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
 
     # ----------------------------------------------------------------- derived
@@ -149,7 +194,8 @@ class ExperimentConfig:
         return conv(self)
 
 
-_SECTIONS = {"action": ActionConfig, "policy": PolicyConfig, "train": TrainConfig, "eval": EvalConfig}
+_SECTIONS = {"action": ActionConfig, "policy": PolicyConfig, "train": TrainConfig, "ppo": PPOConfig,
+             "eval": EvalConfig}
 
 
 def _coerce(where: str, cls, key: str, value, current):
@@ -181,11 +227,28 @@ def _coerce(where: str, cls, key: str, value, current):
 
 
 def _check(cfg: ExperimentConfig) -> ExperimentConfig:
-    t, e, a, p = cfg.train, cfg.eval, cfg.action, cfg.policy
+    t, e, a, p, o = cfg.train, cfg.eval, cfg.action, cfg.policy, cfg.ppo
     rules = [
         (t.epochs >= 1, "train.epochs must be >= 1"), (t.batch >= 1, "train.batch must be >= 1"),
         (t.steps >= 1, "train.steps must be >= 1"), (t.lr > 0, "train.lr must be > 0"),
-        (t.reward in ("paper", "energy_drop"), f"train.reward = {t.reward!r}: must be 'paper' or 'energy_drop'"),
+        (t.algorithm in ("reinforce", "ppo"), f"train.algorithm = {t.algorithm!r}: must be 'reinforce' or 'ppo'"),
+        (t.reward in ("paper", "energy_drop", "log_energy"),
+         f"train.reward = {t.reward!r}: must be 'paper', 'energy_drop' or 'log_energy'"),
+        (0 < t.gamma <= 1, f"train.gamma = {t.gamma}: must be in (0, 1]"),
+        (p.kind in ("mlp", "history"), f"policy.kind = {p.kind!r}: must be 'mlp' or 'history'"),
+        (1 <= p.history <= 1024, f"policy.history = {p.history}: must be in [1, 1024]"),
+        (1 <= p.stride <= 1000, f"policy.stride = {p.stride}: must be in [1, 1000]"),
+        (p.normalize in ("fixed", "window"), f"policy.normalize = {p.normalize!r}: must be 'fixed' or 'window'"),
+        (0 <= o.gae_lambda <= 1, f"ppo.gae_lambda = {o.gae_lambda}: must be in [0, 1]"),
+        (0 < o.clip < 1, f"ppo.clip = {o.clip}: must be in (0, 1)"),
+        (1 <= o.update_epochs <= 100, f"ppo.update_epochs = {o.update_epochs}: must be in [1, 100]"),
+        (o.minibatch >= 1, f"ppo.minibatch = {o.minibatch}: must be >= 1"),
+        (0 < o.sample_fraction <= 1, f"ppo.sample_fraction = {o.sample_fraction}: must be in (0, 1]"),
+        (0 <= o.value_coef < 1e6, f"ppo.value_coef = {o.value_coef}: must be in [0, 1e6)"),
+        (0 <= o.entropy_coef < 1e3, f"ppo.entropy_coef = {o.entropy_coef}: must be in [0, 1e3)"),
+        (0 < o.max_grad_norm < 1e6, f"ppo.max_grad_norm = {o.max_grad_norm}: must be in (0, 1e6)"),
+        (len(o.critic_hidden) >= 1 and all(h >= 1 for h in o.critic_hidden),
+         "ppo.critic_hidden must be a list of positive widths"),
         (t.baseline in ("paper", "batch", "none"), f"train.baseline = {t.baseline!r}: must be 'paper', 'batch' or 'none'"),
         (t.checkpoint_every >= 1, "train.checkpoint_every must be >= 1"),
         (t.threads >= 0, "train.threads must be >= 0 (0 = min(cpu count, 4))"),
@@ -276,7 +339,8 @@ def config_from_full_dict(d: dict) -> ExperimentConfig:
     """Inverse of ``ExperimentConfig.to_dict`` (used for checkpoints and run folders)."""
     try:
         plant = PlantConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["plant"].items()})
-        parts = {sec: cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d[sec].items()})
+        # sections and keys added since a run was written take their defaults
+        parts = {sec: cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.get(sec, {}).items()})
                  for sec, cls in _SECTIONS.items()}
         return _check(ExperimentConfig(name=d["name"], preset=d["preset"], plant=plant, **parts))
     except (KeyError, TypeError, ValueError) as e:

@@ -1,46 +1,222 @@
-"""The policy network (paper Table A1): dense, ReLU hidden layers, softmax over the actions."""
+"""Policy networks: what the agent sees, how it remembers, and its softmax over the actions.
+
+Two kinds (``policy.kind``), one interface:
+
+``mlp`` (:class:`Policy`, paper Table A1)
+    pi_theta(a | o_t): the current observation o_t (B, obs_dim) -> dense ReLU layers -> logits.
+    Memoryless: with the collective observation (Q, Qdot) it cannot tell the four modes apart.
+
+``history`` (:class:`HistoryPolicy`)
+    pi_theta(a | z_t, z_{t-s}, ..., z_{t-(k-1)s}) with rows z_tau = (o_tau, a_{tau-1} / (A-1)):
+    a window of the last k observations, ``stride`` s steps apart, each with the action taken just
+    before it (rows before the episode start are zeros: no signal, no kick). With
+    ``policy.normalize = 'window'`` the observation part is divided by its rms over the window,
+    r = sqrt(mean |o|^2 + 1e-12), and ln r is appended, so the network sees an O(1) shape whatever
+    the energy (cooling spans three decades) and the scale as one number; ``'fixed'`` feeds the
+    window as it is. Features: 3k (+1) numbers.
+
+Every kind offers
+    ``features_sequence(obs (T, B, D), actions (T, B)) -> X (T, B, F)``  batched recomputation;
+    ``net(X) -> logits``                                                   the dense layers;
+    ``stepper(B, device) -> Stepper``   step-by-step rollout with the memory carried in
+                                         preallocated buffers (training rollout, greedy evaluation,
+                                         ``optocool compare --policy``).
+The two paths give the same logits (to float rounding; tested). The memory is a rollout state, not
+a parameter, so checkpoints hold weights only and load with ``torch.load(weights_only=True)``.
+"""
 from __future__ import annotations
 
 import torch
 from torch import nn
 
+KINDS = ("mlp", "history")
+NORMALIZE = ("fixed", "window")
+
+
+def mlp(width_in: int, hidden, width_out: int) -> nn.Sequential:
+    """Dense ReLU network (width_in, *hidden, width_out)."""
+    layers: list[nn.Module] = []
+    width = width_in
+    for h in hidden:
+        layers += [nn.Linear(width, h), nn.ReLU()]
+        width = h
+    layers.append(nn.Linear(width, width_out))
+    return nn.Sequential(*layers)
+
+
+class DenseForward:
+    """``net(x)`` for one (B, F) batch into preallocated buffers, without autograd.
+
+    The same ``addmm(bias, x, W^T)`` / in-place ReLU ops as ``net(x)`` (so the logits are
+    bit-identical), with no allocation per step. Falls back to ``net(x)`` for other layer types.
+    """
+
+    def __init__(self, net: nn.Module, batch: int, device: torch.device):
+        self.net = net
+        self.ops: list | None = []
+        for m in net:
+            if isinstance(m, nn.Linear):
+                out = torch.empty((batch, m.out_features), device=device)
+                self.ops.append((m.weight.detach().t(), m.bias.detach(), out))  # views: follow updates
+            elif isinstance(m, nn.ReLU):
+                self.ops.append(None)
+            else:
+                self.ops = None
+                break
+        if self.ops and self.ops[0] is None:   # an in-place ReLU would write into the caller's input
+            self.ops = None
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.ops:
+            return self.net(x)
+        for op in self.ops:
+            if op is None:
+                x.relu_()
+            else:
+                x = torch.addmm(op[1], x, op[0], out=op[2])
+        return x
+
+
+class Stepper:
+    """Step-by-step logits for a batch of B trajectories, carrying the policy's memory.
+
+    ``reset()`` at an episode start; ``logits(obs (B, D))`` for the current step; ``push(actions)``
+    once the actions of this step are chosen. The returned logits live in a reused buffer.
+    """
+
+    def __init__(self, policy: "Policy", batch: int, device: torch.device):
+        self.forward = DenseForward(policy.net, batch, device)
+
+    def reset(self) -> None:
+        pass
+
+    def logits(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.forward(obs)
+
+    def push(self, actions: torch.Tensor) -> None:
+        pass
+
 
 class Policy(nn.Module):
-    """pi_theta(a|s): obs (B, obs_dim) float32 -> logits (B, n_actions).
+    """pi_theta(a|o): obs (B, obs_dim) float32 -> logits (B, n_actions) (the paper's network).
 
     Layers (obs_dim, *hidden, n_actions); e.g. (2, 100, 100, 11) for four modes. ``probs`` applies
     the softmax; ``act`` samples (training) or takes the argmax (greedy evaluation, as the paper).
     """
 
+    kind = "mlp"
+
     def __init__(self, obs_dim: int = 2, hidden=(100, 100), n_actions: int = 11):
         super().__init__()
-        layers: list[nn.Module] = []
-        width = obs_dim
-        for h in hidden:
-            layers += [nn.Linear(width, h), nn.ReLU()]
-            width = h
-        layers.append(nn.Linear(width, n_actions))
-        self.net = nn.Sequential(*layers)
+        self.net = mlp(obs_dim, hidden, n_actions)
         self.obs_dim, self.hidden, self.n_actions = obs_dim, tuple(hidden), n_actions
+        self.feature_dim = obs_dim
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.net(obs)
+
+    def features_sequence(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Network inputs for every step of a rollout: here the observations themselves."""
+        return obs
+
+    def stepper(self, batch: int, device: torch.device | str = "cpu") -> Stepper:
+        return Stepper(self, batch, torch.device(device))
 
     def probs(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.softmax(self.net(obs), dim=-1)
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, greedy: bool = False, generator: torch.Generator | None = None):
-        logits = self.net(obs)
-        if greedy:
-            return logits.argmax(dim=-1)
-        # inverse-CDF sampling: one uniform per row (same distribution as torch.multinomial,
-        # several times faster for small action sets)
-        cdf = torch.softmax(logits, dim=-1).cumsum(dim=-1)
-        u = torch.rand(cdf.shape[:-1] + (1,), generator=generator, dtype=cdf.dtype)
-        return (cdf < u).sum(dim=-1).clamp_(max=self.n_actions - 1)
+        return sample_actions(self.net(obs), greedy, generator)
 
 
-def make_policy(cfg, obs_dim: int) -> Policy:
-    """Policy for an ExperimentConfig (hidden widths and action count from the config)."""
-    return Policy(obs_dim, cfg.policy.hidden, cfg.action.n_actions)
+def sample_actions(logits: torch.Tensor, greedy: bool = False,
+                   generator: torch.Generator | None = None) -> torch.Tensor:
+    """Argmax (greedy) or a draw from softmax(logits) by inverse CDF (one uniform per row)."""
+    if greedy:
+        return logits.argmax(dim=-1)
+    cdf = torch.softmax(logits, dim=-1).cumsum(dim=-1)
+    u = torch.rand(cdf.shape[:-1] + (1,), generator=generator, dtype=cdf.dtype)
+    return (cdf < u).sum(dim=-1).clamp_(max=logits.shape[-1] - 1)
+
+
+class HistoryPolicy(nn.Module):
+    """pi_theta(a | last k (o, previous action) rows, ``stride`` steps apart); see the module doc."""
+
+    kind = "history"
+
+    def __init__(self, obs_dim: int = 2, hidden=(100, 100), n_actions: int = 11, history: int = 16,
+                 stride: int = 4, normalize: str = "window"):
+        super().__init__()
+        if normalize not in NORMALIZE:
+            raise ValueError(f"normalize = {normalize!r}: must be one of {NORMALIZE}")
+        self.obs_dim, self.hidden, self.n_actions = obs_dim, tuple(hidden), n_actions
+        self.history, self.stride, self.normalize = int(history), int(stride), normalize
+        self.span = (self.history - 1) * self.stride + 1          # steps covered by the window
+        self.feature_dim = self.history * (obs_dim + 1) + (1 if normalize == "window" else 0)
+        self.net = mlp(self.feature_dim, hidden, n_actions)
+
+    # -------------------------------------------------------------- features
+    def _features(self, win: torch.Tensor) -> torch.Tensor:
+        """win (..., k, obs_dim + 1) rows oldest first -> features (..., F)."""
+        o, a = win[..., : self.obs_dim], win[..., self.obs_dim]
+        lead = win.shape[:-2]
+        if self.normalize == "window":
+            r = torch.sqrt(o.square().mean(dim=(-2, -1)) + 1e-12)            # (...,)
+            o = o / r[..., None, None]
+            return torch.cat([o.reshape(*lead, -1), a, torch.log(r)[..., None]], dim=-1)
+        return torch.cat([o.reshape(*lead, -1), a], dim=-1)
+
+    def rows_sequence(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Rows z_t = (o_t, a_{t-1}/(A-1)) of a rollout, front-padded with span-1 zero rows."""
+        T, B, D = obs.shape
+        z = torch.zeros((T + self.span - 1, B, D + 1), dtype=obs.dtype, device=obs.device)
+        z[self.span - 1:, :, :D] = obs
+        z[self.span:, :, D] = actions[:-1].to(obs.dtype) / (self.n_actions - 1)
+        return z
+
+    def features_sequence(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """obs (T, B, D), actions (T, B) -> features (T, B, F) of every step's window."""
+        z = self.rows_sequence(obs, actions)
+        win = z.unfold(0, self.span, 1)[..., :: self.stride]            # (T, B, D+1, k)
+        return self._features(win.transpose(-1, -2))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.net(features)
+
+    def stepper(self, batch: int, device: torch.device | str = "cpu") -> "HistoryStepper":
+        return HistoryStepper(self, batch, torch.device(device))
+
+
+class HistoryStepper(Stepper):
+    """Rolling window of the last ``span`` rows per trajectory (preallocated, shifted in place)."""
+
+    def __init__(self, policy: HistoryPolicy, batch: int, device: torch.device):
+        super().__init__(policy, batch, device)
+        self.p = policy
+        self.rows = torch.zeros((batch, policy.span, policy.obs_dim + 1), device=device)
+        self.prev = torch.zeros(batch, device=device)
+
+    def reset(self) -> None:
+        self.rows.zero_()
+        self.prev.zero_()
+
+    def logits(self, obs: torch.Tensor) -> torch.Tensor:
+        D = self.p.obs_dim
+        if self.p.span > 1:
+            self.rows[:, :-1] = self.rows[:, 1:].clone()
+        self.rows[:, -1, :D] = obs
+        self.rows[:, -1, D] = self.prev
+        win = self.rows[:, :: self.p.stride]
+        return self.forward(self.p._features(win))
+
+    def push(self, actions: torch.Tensor) -> None:
+        self.prev.copy_(actions.to(self.prev.dtype) / (self.p.n_actions - 1))
+
+
+def make_policy(cfg, obs_dim: int) -> nn.Module:
+    """The policy network of an ExperimentConfig (kind, widths, memory and action count from it)."""
+    p = cfg.policy
+    if getattr(p, "kind", "mlp") == "history":
+        return HistoryPolicy(obs_dim, p.hidden, cfg.action.n_actions, p.history, p.stride, p.normalize)
+    return Policy(obs_dim, p.hidden, cfg.action.n_actions)

@@ -9,7 +9,7 @@ choosing actions (sampled by Gumbel-max, as in training), measured side by side 
 
 1. per-instance: B separate FMU instances (batch 1 each), each stepped with fmpy's high-level
    ``setReal``/``doStep``/``getReal`` on Python lists (how FMU-RL wrappers usually do it);
-2. optocool: the agent's batched FMU path as training uses it (``CoolingEnv`` + ``RolloutForward``);
+2. optocool: the agent's batched FMU path as training uses it (``CoolingEnv`` + ``DenseForward``);
    with ``--workers W`` also the same path with the batch split over W FMU worker processes;
 3. in-process: the same physics core called directly (no FMI), same policy, same generator use.
 
@@ -40,7 +40,7 @@ from build_fmu import build_fmu, fmu_path  # noqa: E402
 from optocool.config import load_config  # noqa: E402
 from optocool.env import CoolingEnv  # noqa: E402
 from optocool.policy import make_policy  # noqa: E402
-from optocool.training.engine import RolloutForward  # noqa: E402
+from optocool.policy import DenseForward  # noqa: E402
 from optocool_plant.core import Plant, stationary_energy, thermal_state  # noqa: E402
 
 PRESET = "four_mode_linear"
@@ -155,7 +155,7 @@ def rollout_rate(env, cfg, steps: int, seed: int = 0) -> float:
     B, A = env.batch, cfg.action.n_actions
     torch.manual_seed(seed)
     policy = make_policy(cfg, 2)
-    forward = RolloutForward(policy, B, torch.device("cpu"))
+    forward = DenseForward(policy.net, B, torch.device("cpu"))
     gen = torch.Generator().manual_seed(seed)
     gumbel = torch.empty((steps, B, A))
     act = torch.empty((steps, B), dtype=torch.int64)

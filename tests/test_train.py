@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-import optocool.training.engine as train_mod
+import optocool.training.reinforce as reinforce_mod
 from optocool.training.checkpoint import CheckpointError, load_policy
 from optocool.config import default_config
 from optocool.fmi import FMUError
@@ -69,7 +69,7 @@ def test_resume_after_a_kill_is_bit_identical(straight_run, fmu16, tmp_path, mon
     d = tmp_path / "killed"
     cfg = small_cfg(**RESUME_KW)
     # kill the run in epoch 5: the checkpoint holds epoch 3, the curve already has epoch 4
-    real = train_mod.step_rewards
+    real = reinforce_mod.step_rewards
     calls = {"n": 0}
 
     def dying(*a, **kw):
@@ -78,10 +78,10 @@ def test_resume_after_a_kill_is_bit_identical(straight_run, fmu16, tmp_path, mon
             raise KeyboardInterrupt
         return real(*a, **kw)
 
-    monkeypatch.setattr(train_mod, "step_rewards", dying)
+    monkeypatch.setattr(reinforce_mod, "step_rewards", dying)
     with pytest.raises(KeyboardInterrupt):
         train(cfg, d, progress=False, fmu_path=fmu16)
-    monkeypatch.setattr(train_mod, "step_rewards", real)
+    monkeypatch.setattr(reinforce_mod, "step_rewards", real)
     assert [r["epoch"] for r in read_curve(d / "learning_curve.csv")] == [1, 2, 3, 4]
     assert torch.load(d / "checkpoint.pt", weights_only=True)["epoch"] == 3
 
@@ -147,10 +147,10 @@ def test_resume_without_checkpoint_and_missing_fmu(tmp_path, fmu16):
 
 def test_rollout_forward_matches_the_policy_bit_for_bit():
     from optocool.policy import Policy
-    from optocool.training.engine import RolloutForward
+    from optocool.policy import DenseForward
     torch.manual_seed(0)
     pol = Policy(2, (100, 100), 11)
-    fwd = RolloutForward(pol, 80, torch.device("cpu"))
+    fwd = DenseForward(pol.net, 80, torch.device("cpu"))
     x = torch.randn(80, 2)
     x0 = x.clone()
     with torch.no_grad():

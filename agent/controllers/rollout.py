@@ -16,6 +16,7 @@ from tqdm.auto import tqdm
 
 from optocool.config import ExperimentConfig
 from optocool.env import CoolingEnv
+from optocool.policy import sample_actions
 
 
 class Controller:
@@ -38,17 +39,32 @@ class Controller:
 
 
 class PolicyController(Controller):
-    """A trained policy network: greedy (argmax, the paper's test) or sampled."""
+    """A trained policy network: greedy (argmax, the paper's test) or sampled.
+
+    The policy's memory (``policy.kind = 'history'``) is carried step by step in its
+    :class:`~optocool.policy.Stepper`, reset at the start of every batch of trajectories.
+    """
 
     def __init__(self, policy, greedy: bool = True, seed: int = 0, name: str = "learned policy"):
         self.policy = policy.eval()
         self.greedy = greedy
         self.gen = torch.Generator().manual_seed(seed)
         self.name = name
+        self.stepper, self.batch = None, None
+
+    def reset(self, env, obs):
+        if self.batch != len(obs):
+            self.stepper, self.batch = self.policy.stepper(len(obs)), len(obs)
+        self.stepper.reset()
 
     def act(self, obs, env):
+        if self.stepper is None:
+            self.reset(env, obs)
         with torch.no_grad():
-            return self.policy.act(torch.from_numpy(obs), greedy=self.greedy, generator=self.gen).numpy()
+            logits = self.stepper.logits(torch.from_numpy(obs))
+            a = sample_actions(logits, greedy=self.greedy, generator=self.gen)
+            self.stepper.push(a)
+            return a.numpy()
 
 
 @dataclass

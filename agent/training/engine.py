@@ -1,28 +1,31 @@
-"""REINFORCE through the plant FMU (paper: Reinforcement learning, Methods C, Table A1).
+"""The trainer's shared parts: every algorithm trains through these; only the update differs.
 
-One epoch = one policy update::
+One epoch = one rollout + one algorithm update::
 
     draw B thermal initial states                                  (env rng, PCG64(seed))
-    for t = 0..T-1:  a_t ~ pi_theta(.|s_t),  s_{t+1}, E_{t+1} = FMU step(a_t)   (whole batch at once)
-    R_t from the energies (optocool.training.returns), R = sum_t R_t  (or reward-to-go G_t)
-    A = R - b  (baseline: paper running mean / batch mean / none; optionally / std(A))
-    loss = -(1/B) sum_b sum_t A_{b,t} log pi_theta(a_{b,t}|s_{b,t});  one Adam step
+    for t = 0..T-1:  a_t ~ pi_theta(.|memory, o_t),  o_{t+1}, E_{t+1} = FMU step(a_t)  (whole batch)
+    algorithm.update(buffers)          REINFORCE (optocool.training.reinforce) or PPO (.ppo)
 
-Actions are *sampled* from the softmax during training. The paper's pseudo-code writes
-``a_t = argmax pi``, but the policy-gradient estimator (paper Eq. 4, Williams 1992) is only an
-unbiased gradient of E[R] for actions drawn from pi_theta, and a deterministic argmax rollout gives no
-exploration; the greedy argmax is what the paper (and ``optocool evaluate``) uses at test time.
+Shared here: the run folder and its resume rules, seeding, batched rollout collection into
+preallocated buffers (:class:`RolloutBuffers`, :func:`collect`), checkpoints, the learning-curve CSV
+and TensorBoard, the progress bar. An algorithm is a class with ``update(buffers, gen)``,
+``state_dict()`` / ``load_state_dict()`` (merged into the checkpoint) and ``needs_state`` (whether
+the rollout also records the full plant state, for a critic); see :data:`ALGORITHMS`.
+
+Actions are *sampled* from the softmax during training (the policy gradient is a gradient of E[R]
+only for actions drawn from pi_theta; the paper's argmax is the greedy test, ``optocool evaluate``).
 Sampling uses the Gumbel-max trick: a_t = argmax_a (logit_a + G_a) with G iid Gumbel(0, 1), which is
 distributed exactly as softmax(logits); the Gumbel noise for a whole epoch, (T, B, n_actions), is
 drawn in one call from the run's torch generator, so the per-step cost is one small forward pass
-(:class:`RolloutForward`: preallocated buffers, no autograd) on one torch thread. The gradient then
-comes from one batched recomputation of log pi for all T*B (obs, action) pairs, in chunks of
-``CHUNK`` rows, on ``train.threads`` threads.
+(the policy's :class:`~optocool.policy.Stepper`: preallocated buffers, no autograd) on one torch
+thread. The policy's memory (``policy.kind = 'history'``) lives in the stepper and is rebuilt
+exactly by the batched ``features_sequence`` in the update.
 
 Reproducibility: ``train.seed`` seeds the env's NumPy PCG64 (initial states and the noise normals fed
-to the FMU), the torch generator for action sampling, and (through a forked global torch RNG) the
-weight initialisation. Checkpoints store both generator states, the Adam state and the baseline, so
-``resume=True`` continues a killed run to the same weights, bit for bit, as an uninterrupted run.
+to the FMU), the torch generator for action sampling (and PPO's minibatches), and (through a forked
+global torch RNG) the weight initialisation. Checkpoints store both generator states and the
+algorithm's state (optimizer, baseline or critic), so ``resume=True`` continues a killed run to the
+same weights, bit for bit, as an uninterrupted run.
 
 Run folder ``run_dir``::
 
@@ -38,25 +41,25 @@ import csv
 import json
 import os
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from optocool.training.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, obs_dim, save_checkpoint
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.env import CoolingEnv, fmu_for
 from optocool.policy import make_policy
-from optocool.training.returns import PaperBaseline, advantages, batch_baseline, reward_to_go, step_rewards
+from optocool.training.checkpoint import (CheckpointError, checkpoint_config, load_checkpoint, obs_dim,
+                                          save_checkpoint)
 
 CURVE_COLUMNS = ("epoch", "mean_return", "std_return", "mean_final_energy", "mean_initial_energy",
                  "baseline", "wall_time", "entropy")
 #: Config keys that may differ between a checkpoint and the config it is resumed with (workers do
 #: not change the results; another thread count changes them in the last bits).
 RESUMABLE_CHANGES = ("train.epochs", "train.checkpoint_every", "train.threads", "train.workers")
-#: Rows per chunk of the batched log-prob recomputation (bounds memory to ~100 MB).
+#: Rows per chunk of a batched recomputation (bounds memory to ~100 MB).
 CHUNK = 65536
 
 
@@ -77,7 +80,7 @@ def config_differences(a: ExperimentConfig, b: ExperimentConfig, ignore=RESUMABL
     return sorted(k for k in fa.keys() | fb.keys() if k not in ignore and fa.get(k) != fb.get(k))
 
 
-def _device(name: str) -> torch.device:
+def torch_device(name: str) -> torch.device:
     try:
         dev = torch.device(name)
     except RuntimeError:
@@ -87,40 +90,68 @@ def _device(name: str) -> torch.device:
     return dev
 
 
-class RolloutForward:
-    """The policy's logits for one (B, obs_dim) batch, into preallocated buffers.
+# ---------------------------------------------------------------------------------- rollouts
+@dataclass
+class RolloutBuffers:
+    """One epoch's rollout, preallocated once: T steps of B trajectories.
 
-    The per-step forward pass of the rollout: the same ``addmm(bias, x, W^T)`` / in-place ReLU ops
-    as ``policy(x)`` (so the logits are bit-identical), but with no autograd bookkeeping and no
-    allocation per step. Falls back to ``policy(x)`` for a network that is not Linear/ReLU layers.
+    obs (T, B, D) float32   the observation each action was chosen on
+    act (T, B) int64        the actions
+    E (T+1, B) float64      total energy before step 0 and after every step [quanta]
+    state (T+1, B, 2N)      full plant state (q_j, p_j) at the same times, or None (critic input)
+    The torch views ``obs_t``/``act_t`` share memory with the NumPy arrays.
     """
 
-    def __init__(self, policy: torch.nn.Module, batch: int, device: torch.device):
-        self.policy = policy
-        self.ops: list | None = []
-        for m in getattr(policy, "net", []):
-            if isinstance(m, torch.nn.Linear):
-                out = torch.empty((batch, m.out_features), device=device)
-                self.ops.append((m.weight.detach().t(), m.bias.detach(), out))  # views: follow updates
-            elif isinstance(m, torch.nn.ReLU):
-                self.ops.append(None)
+    obs: np.ndarray
+    act: np.ndarray
+    E: np.ndarray
+    state: np.ndarray | None
+
+    @classmethod
+    def allocate(cls, T: int, B: int, D: int, n_modes: int, with_state: bool) -> "RolloutBuffers":
+        return cls(np.empty((T, B, D), np.float32), np.empty((T, B), np.int64),
+                   np.empty((T + 1, B), np.float64),
+                   np.empty((T + 1, B, 2 * n_modes), np.float32) if with_state else None)
+
+    @property
+    def obs_t(self) -> torch.Tensor:
+        return torch.from_numpy(self.obs)
+
+    @property
+    def act_t(self) -> torch.Tensor:
+        return torch.from_numpy(self.act)
+
+
+def collect(env: CoolingEnv, stepper, buf: RolloutBuffers, gen: torch.Generator, n_actions: int,
+            device: torch.device, gumbel: torch.Tensor) -> None:
+    """Fill ``buf`` with one batched rollout of the policy behind ``stepper`` (sampled actions)."""
+    T = buf.act.shape[0]
+    obs, buf.E[0] = env.reset()
+    if buf.state is not None:
+        q, p = env.state()
+        buf.state[0] = np.concatenate([q, p], axis=1)
+    stepper.reset()
+    torch.rand(gumbel.shape, generator=gen, out=gumbel)
+    gumbel.log_().neg_().log_().neg_()          # G = -log(-log U) ~ Gumbel(0, 1)
+    g_dev = gumbel.to(device)
+    obs_t, act_t = buf.obs_t, buf.act_t
+    with torch.no_grad():
+        for t in range(T):
+            buf.obs[t] = obs
+            logits = stepper.logits(obs_t[t].to(device))
+            if device.type == "cpu":
+                torch.argmax(logits.add_(g_dev[t]), dim=1, out=act_t[t])
             else:
-                self.ops = None
-                break
-        if self.ops and self.ops[0] is None:   # an in-place ReLU would write into the caller's input
-            self.ops = None
-
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        if not self.ops:
-            return self.policy(x)
-        for op in self.ops:
-            if op is None:
-                x.relu_()
-            else:
-                x = torch.addmm(op[1], x, op[0], out=op[2])
-        return x
+                act_t[t] = torch.argmax(logits.add_(g_dev[t]), dim=1).cpu()
+            stepper.push(act_t[t].to(device))
+            obs, buf.E[t + 1] = env.step(buf.act[t])
+            if buf.state is not None:
+                q, p = env.state()
+                buf.state[t + 1, :, : q.shape[1]] = q
+                buf.state[t + 1, :, q.shape[1]:] = p
 
 
+# ---------------------------------------------------------------------------------- run folder
 def _write_curve(path: Path, history: list[dict]) -> None:
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
@@ -129,9 +160,41 @@ def _write_curve(path: Path, history: list[dict]) -> None:
             w.writerow([h[c] for c in CURVE_COLUMNS])
 
 
+def _open_checkpoint(ck_path: Path, run_dir: Path, cfg: ExperimentConfig, resume: bool) -> dict | None:
+    """The resume rules: the checkpoint to continue from, or None for a new run."""
+    if not resume:
+        if ck_path.exists():
+            raise CheckpointError(f"{run_dir} already holds a run ({ck_path.name}): continue it with "
+                                  "--resume or train into another --run-dir")
+        return None
+    if not ck_path.is_file():
+        raise CheckpointError(f"--resume: no checkpoint in {run_dir} (start a new run without --resume)")
+    ck = load_checkpoint(ck_path)
+    diff = config_differences(checkpoint_config(ck), cfg)
+    if diff:
+        old, new = _flat(ck["config"]), _flat(cfg.to_dict())
+        parts = ", ".join(f"{k} ({old.get(k)!r} in the checkpoint, {new.get(k)!r} now)" for k in diff)
+        raise CheckpointError(f"cannot resume {ck_path}: the config differs in {parts}; resume "
+                              f"with the run's own config ({run_dir / 'config.json'}) or train "
+                              "into another --run-dir")
+    if ck["epoch"] > cfg.train.epochs:
+        raise CheckpointError(f"cannot resume {ck_path}: it has {ck['epoch']} epochs, more than "
+                              f"train.epochs = {cfg.train.epochs} (raise train.epochs)")
+    return ck
+
+
+def algorithm_class(name: str):
+    from optocool.training.ppo import PPO
+    from optocool.training.reinforce import Reinforce
+    algos = {"reinforce": Reinforce, "ppo": PPO}
+    if name not in algos:
+        raise ConfigError(f"train.algorithm = {name!r}: must be one of {sorted(algos)}")
+    return algos[name]
+
+
 def train(cfg: ExperimentConfig, run_dir: Path, resume: bool = False, progress: bool = True,
           fmu_path=None, epochs: int | None = None) -> dict:
-    """Train a policy by REINFORCE through the FMU; returns a summary dict (see the end).
+    """Train a policy through the FMU with ``cfg.train.algorithm``; returns a summary dict.
 
     ``epochs`` overrides ``cfg.train.epochs`` (the run's total). ``resume`` continues the run in
     ``run_dir`` from its checkpoint (same config except the keys in ``RESUMABLE_CHANGES``); without
@@ -143,60 +206,36 @@ def train(cfg: ExperimentConfig, run_dir: Path, resume: bool = False, progress: 
     tc = cfg.train
     if tc.epochs < 1:
         raise ConfigError(f"epochs = {tc.epochs}: must be >= 1")
-    device = _device(tc.device)
+    device = torch_device(tc.device)
     run_dir = Path(run_dir)
     ck_path = run_dir / "checkpoint.pt"
-
-    # ------------------------------------------------------------------ run folder rules
-    ck = None
-    if resume:
-        if not ck_path.is_file():
-            raise CheckpointError(f"--resume: no checkpoint in {run_dir} (start a new run without "
-                                  "--resume)")
-        ck = load_checkpoint(ck_path)
-        diff = config_differences(checkpoint_config(ck), cfg)
-        if diff:
-            old = _flat(ck["config"])
-            new = _flat(cfg.to_dict())
-            parts = ", ".join(f"{k} ({old.get(k)!r} in the checkpoint, {new.get(k)!r} now)" for k in diff)
-            raise CheckpointError(f"cannot resume {ck_path}: the config differs in {parts}; resume "
-                                  f"with the run's own config ({run_dir / 'config.json'}) or train "
-                                  "into another --run-dir")
-        if ck["epoch"] > tc.epochs:
-            raise CheckpointError(f"cannot resume {ck_path}: it has {ck['epoch']} epochs, more than "
-                                  f"train.epochs = {tc.epochs} (raise train.epochs)")
-    elif ck_path.exists():
-        raise CheckpointError(f"{run_dir} already holds a run ({ck_path.name}): continue it with "
-                              "--resume or train into another --run-dir")
+    ck = _open_checkpoint(ck_path, run_dir, cfg, resume)
+    Algo = algorithm_class(tc.algorithm)
     # FMUError with the build command if missing; with W workers each steps batch/W trajectories
     fmu = fmu_for(cfg, tc.batch // tc.workers, fmu_path)
 
     # ------------------------------------------------------------------ seeding
-    # env rng (NumPy PCG64): initial states + noise; torch generator: action sampling;
-    # forked global torch RNG: weight initialisation (the caller's global RNG is left untouched).
+    # env rng (NumPy PCG64): initial states + noise; torch generator: action sampling (and
+    # minibatches); forked global torch RNG: weight initialisation (caller's global RNG untouched).
+    D = obs_dim(cfg)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(tc.seed)
-        policy = make_policy(cfg, obs_dim(cfg))
-    policy.to(device)
-    optimizer = torch.optim.Adam(policy.parameters(), lr=tc.lr)
+        policy = make_policy(cfg, D)
+        policy.to(device)
+        algo = Algo(cfg, policy, device)
     gen = torch.Generator().manual_seed(tc.seed)
-    paper_b = PaperBaseline()
     history: list[dict] = []
     start = 0
 
     T, B, A = tc.steps, tc.batch, cfg.action.n_actions
-    D = obs_dim(cfg)
     threads_before = torch.get_num_threads()
-    # threads for the update: small updates are faster on one (thread start-up and sync dominate)
-    update_threads = tc.threads or (max(1, min(4, os.cpu_count() or 1)) if T * B >= CHUNK else 1)
     env = CoolingEnv(cfg, B, seed=tc.seed, fmu_path=fmu, instance_name="train", workers=tc.workers)
     writer = None
     try:
         if ck is not None:
             try:
                 policy.load_state_dict(ck["policy"])
-                optimizer.load_state_dict(ck["optimizer"])
-                paper_b.load_state_dict(ck["baseline"])
+                algo.load_state_dict(ck)
                 env.rng.bit_generator.state = ck["rng"]["numpy"]
                 gen.set_state(ck["rng"]["torch"])
             except (KeyError, RuntimeError, ValueError, TypeError) as e:
@@ -211,96 +250,45 @@ def train(cfg: ExperimentConfig, run_dir: Path, resume: bool = False, progress: 
         from torch.utils.tensorboard import SummaryWriter
         writer = SummaryWriter(str(run_dir / "tb"), purge_step=start + 1)
 
-        # ------------------------------------------------------------------ buffers (no per-step allocation)
-        obs_buf = np.empty((T, B, D), dtype=np.float32)
-        act_buf = np.empty((T, B), dtype=np.int64)
-        E = np.empty((T + 1, B), dtype=np.float64)
-        obs_t = torch.from_numpy(obs_buf)       # shares memory with the NumPy buffers
-        act_t = torch.from_numpy(act_buf)
+        buf = RolloutBuffers.allocate(T, B, D, cfg.plant.n_modes, algo.needs_state)
         gumbel = torch.empty((T, B, A), dtype=torch.float32)
-        forward = RolloutForward(policy, B, device)
+        stepper = policy.stepper(B, device)
 
         def save(epoch: int):
             save_checkpoint(ck_path, {
                 "config": cfg.to_dict(), "epoch": epoch,
                 "policy": {k: v.detach().cpu() for k, v in policy.state_dict().items()},
-                "optimizer": optimizer.state_dict(), "baseline": paper_b.state_dict(),
+                **algo.state_dict(),
                 "rng": {"numpy": env.rng.bit_generator.state, "torch": gen.get_state()},
                 "history": history,
             })
 
         wall0 = history[-1]["wall_time"] if history else 0.0
         t_start = time.perf_counter()
-        bar = tqdm(total=tc.epochs, initial=start, desc=f"train {cfg.name}", unit="epoch",
+        bar = tqdm(total=tc.epochs, initial=start, desc=f"train {cfg.name} ({tc.algorithm})", unit="epoch",
                    disable=not progress)
         with open(curve_path, "a", newline="") as curve_f:
             curve = csv.writer(curve_f)
             for epoch in range(start + 1, tc.epochs + 1):
-                # ---------------------------------------------------------- rollout
                 t0 = time.perf_counter()
                 torch.set_num_threads(1)
-                obs, E[0] = env.reset()
-                torch.rand((T, B, A), generator=gen, out=gumbel)
-                gumbel.log_().neg_().log_().neg_()          # G = -log(-log U) ~ Gumbel(0, 1)
-                g_dev = gumbel.to(device)
-                with torch.no_grad():
-                    for t in range(T):
-                        obs_buf[t] = obs
-                        logits = forward(obs_t[t].to(device))
-                        if device.type == "cpu":
-                            torch.argmax(logits.add_(g_dev[t]), dim=1, out=act_t[t])
-                        else:
-                            act_t[t] = torch.argmax(logits.add_(g_dev[t]), dim=1).cpu()
-                        obs, E[t + 1] = env.step(act_buf[t])
+                collect(env, stepper, buf, gen, A, device, gumbel)
                 t1 = time.perf_counter()
-
-                # ---------------------------------------------------------- returns and advantages
-                r = step_rewards(E, tc.reward, tc.reward_scale)      # (T, B)
-                R = r.sum(axis=0)                                     # (B,)
-                g = reward_to_go(r) if tc.reward_to_go else R         # (T, B) or (B,)
-                if tc.baseline == "paper":
-                    b = paper_b.value()
-                elif tc.baseline == "batch":
-                    b = batch_baseline(g)
-                else:
-                    b = 0.0
-                adv = advantages(g, b, tc.normalize_advantages)
-                if tc.baseline == "paper":
-                    paper_b.update(g.mean(axis=1) if tc.reward_to_go else R.mean())
-                w = np.broadcast_to(adv, (T, B)) if adv.ndim == 1 else adv
-                w_t = torch.from_numpy(np.ascontiguousarray(w, dtype=np.float32)).reshape(-1)
-                b_report = float(np.ravel(b)[0]) if np.ndim(b) else float(b)
-
-                # ---------------------------------------------------------- one policy update
-                torch.set_num_threads(update_threads)
-                optimizer.zero_grad(set_to_none=True)
-                x_all, a_all = obs_t.reshape(T * B, D), act_t.reshape(T * B)
-                loss_sum = ent_sum = 0.0
-                for c in range(0, T * B, CHUNK):
-                    sl = slice(c, c + CHUNK)
-                    logp = torch.log_softmax(policy(x_all[sl].to(device)), dim=1)
-                    lp_a = logp.gather(1, a_all[sl].to(device)[:, None]).squeeze(1)
-                    loss = -(w_t[sl].to(device) * lp_a).sum() / B
-                    loss.backward()
-                    loss_sum += float(loss.detach())
-                    with torch.no_grad():
-                        ent_sum += float(-(logp.exp() * logp).sum())
-                optimizer.step()
+                torch.set_num_threads(tc.threads or (max(1, min(4, os.cpu_count() or 1))
+                                                     if T * B >= CHUNK else 1))
+                stats = algo.update(buf, gen)
                 t2 = time.perf_counter()
 
-                # ---------------------------------------------------------- record
-                rec = {"epoch": epoch, "mean_return": float(R.mean()),
-                       "std_return": float(R.std(ddof=1)) if B > 1 else 0.0,
-                       "mean_final_energy": float(E[T].mean()), "mean_initial_energy": float(E[0].mean()),
-                       "baseline": b_report, "wall_time": wall0 + (t2 - t_start),
-                       "entropy": ent_sum / (T * B), "loss": loss_sum,
-                       "rollout_s": t1 - t0, "update_s": t2 - t1}
+                E = buf.E
+                rec = {"epoch": epoch, "mean_final_energy": float(E[T].mean()),
+                       "mean_initial_energy": float(E[0].mean()), "wall_time": wall0 + (t2 - t_start),
+                       **stats, "rollout_s": t1 - t0, "update_s": t2 - t1}
                 history.append(rec)
                 curve.writerow([rec[c] for c in CURVE_COLUMNS])
                 curve_f.flush()
-                for k in ("mean_return", "std_return", "mean_final_energy", "mean_initial_energy",
-                          "baseline", "entropy", "loss", "rollout_s", "update_s"):
-                    writer.add_scalar(f"train/{k}", rec[k], epoch)
+                for k, v in rec.items():
+                    if k not in ("epoch", "wall_time"):
+                        writer.add_scalar(f"train/{k}", v, epoch)
                 bar.update(1)
                 bar.set_postfix(R=f"{rec['mean_return']:.4g}", E_T=f"{rec['mean_final_energy']:.3g}")
                 if epoch % tc.checkpoint_every == 0 or epoch == tc.epochs:
@@ -320,4 +308,7 @@ def train(cfg: ExperimentConfig, run_dir: Path, resume: bool = False, progress: 
         "history": history, "final": history[-1] if history else None,
         "seconds_per_epoch": (float(np.mean([h["rollout_s"] + h["update_s"] for h in done]))
                               if done else None),
+        "rollout_share": (float(sum(h["rollout_s"] for h in done)
+                                / max(1e-12, sum(h["rollout_s"] + h["update_s"] for h in done)))
+                          if done else None),
     }

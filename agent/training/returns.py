@@ -9,6 +9,8 @@ Rewards (per step, shape (T, B))
                    (paper Eq. 6 / Methods C: rewarded only when the step lowered the energy, by how far
                    the energy is below its initial value).
     'energy_drop'  R_t = E_t - E_{t+dt}   (sums to the total drop E_0 - E_T: a dense, unbiased signal).
+    'log_energy'   R_t = ln E_t - ln E_{t+dt}   (sums to ln(E_0 / E_T), the log cooling factor: a
+                   relative signal, as large for 0.4 -> 0.2 quanta as for 400 -> 200).
 
 Returns
     whole trajectory   R = sum_{t=0}^{T-1} R_t                              (B,)
@@ -20,6 +22,11 @@ Baselines
     'batch'  b = mean over the batch of this epoch's returns (per step t for reward-to-go).
     'none'   b = 0.
 
+Generalised advantage estimation (PPO)
+    delta_t = R_t + gamma V_{t+1} - V_t,  A_t = sum_l (gamma lambda)^l delta_{t+l},  target_t = A_t + V_t
+    with V_T the critic's value of the last state (the episode is truncated, not terminated).
+    :func:`gae`.
+
 Advantages
     A = R - b (or G_t - b_t), optionally divided by std(A) over the batch (and steps):
     A <- A / (std(A) + eps).  The REINFORCE loss is then  L = -(1/B) sum_b sum_t A_{b,t} log pi(a_t|s_t)
@@ -29,7 +36,7 @@ from __future__ import annotations
 
 import numpy as np
 
-REWARDS = ("paper", "energy_drop")
+REWARDS = ("paper", "energy_drop", "log_energy")
 BASELINES = ("paper", "batch", "none")
 
 
@@ -45,6 +52,7 @@ def step_rewards(E, kind: str = "paper", scale: float = 1.0) -> np.ndarray:
 
     'paper':       R_t = (E_0 - E_{t+1}) * theta(E_t - E_{t+1}), theta(0) = 0.
     'energy_drop': R_t = E_t - E_{t+1}.
+    'log_energy':  R_t = ln E_t - ln E_{t+1}  (energies floored at 1e-300).
     """
     E = _energies(E)
     drop = E[:-1] - E[1:]                       # E_t - E_{t+dt}
@@ -52,6 +60,9 @@ def step_rewards(E, kind: str = "paper", scale: float = 1.0) -> np.ndarray:
         r = (E[0] - E[1:]) * (drop > 0)
     elif kind == "energy_drop":
         r = drop
+    elif kind == "log_energy":
+        lnE = np.log(np.maximum(E, 1e-300))
+        r = lnE[:-1] - lnE[1:]
     else:
         raise ValueError(f"reward = {kind!r}: must be one of {REWARDS}")
     return r * scale if scale != 1.0 else r
@@ -123,3 +134,22 @@ def advantages(returns, baseline=0.0, normalize: bool = False, eps: float = 1e-8
     if normalize:
         a = a / (a.std() + eps)
     return a
+
+
+def gae(rewards, values, gamma: float, lam: float) -> tuple[np.ndarray, np.ndarray]:
+    """Generalised advantage estimates and value targets.
+
+    ``rewards`` (T, B), ``values`` (T+1, B) with ``values[T]`` the bootstrap value of the last state.
+    Returns (A (T, B), A + V[:T]): A_t = delta_t + gamma lam A_{t+1}, delta_t = R_t + gamma V_{t+1} - V_t.
+    """
+    r = np.asarray(rewards, dtype=np.float64)
+    v = np.asarray(values, dtype=np.float64)
+    if v.shape != (r.shape[0] + 1,) + r.shape[1:]:
+        raise ValueError(f"gae: values shape {v.shape}, expected {(r.shape[0] + 1,) + r.shape[1:]}")
+    delta = r + gamma * v[1:] - v[:-1]
+    adv = np.empty_like(delta)
+    acc = np.zeros(r.shape[1:])
+    for t in range(r.shape[0] - 1, -1, -1):
+        acc = delta[t] + gamma * lam * acc
+        adv[t] = acc
+    return adv, adv + v[:-1]

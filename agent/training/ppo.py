@@ -1,0 +1,130 @@
+"""PPO with generalised advantage estimation and an asymmetric critic (train.algorithm = 'ppo').
+
+Per epoch, from the rollout buffers (optocool.training.engine; the rollout also records the full
+plant state s_t = (q_j, p_j))::
+
+    R_t from the energies (train.reward; e.g. 'log_energy': ln E_t - ln E_{t+1})
+    V_t = critic(phi(s_t)), t = 0..T            phi(s) = (q/sqrt(E), p/sqrt(E), ln E_j, ln E)
+    A_t, target_t = GAE(R, V; gamma, lambda)    (optocool.training.returns.gae; truncated at T)
+    draw ppo.sample_fraction of the T*B transitions; ppo.update_epochs passes in minibatches of
+    ppo.minibatch, each one Adam step on
+        L = -mean(min(rho A, clip(rho, 1-eps, 1+eps) A)) + c_v mean((V - target)^2)/2 - c_e mean(H)
+    with rho = pi_theta(a|x) / pi_old(a|x), A normalised per minibatch, the gradient norm clipped
+    to ppo.max_grad_norm.
+
+The actor sees only the task's observation (through its features: ``policy.kind``); the critic sees
+the true state, which is legitimate in simulation and makes the value of the log-energy reward a
+simple function (roughly ln E minus its floor). Checkpoint state: ``optimizer`` (actor and critic
+parameters in one Adam) and ``critic`` (its weights).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from optocool.config import ExperimentConfig
+from optocool.policy import mlp
+from optocool.training.returns import gae, step_rewards
+
+#: Rows per chunk of the no-grad recomputations (old log-probs, values).
+CHUNK = 65536
+
+
+def ppo_loss(logits: torch.Tensor, actions: torch.Tensor, old_logp: torch.Tensor, adv: torch.Tensor,
+             values: torch.Tensor, targets: torch.Tensor, clip: float, value_coef: float,
+             entropy_coef: float) -> tuple[torch.Tensor, dict]:
+    """The clipped-surrogate PPO loss of one minibatch (advantages used as given) and its parts."""
+    logp_all = torch.log_softmax(logits, dim=-1)
+    logp = logp_all.gather(-1, actions[:, None]).squeeze(-1)
+    ratio = torch.exp(logp - old_logp)
+    pg = -torch.minimum(ratio * adv, torch.clamp(ratio, 1 - clip, 1 + clip) * adv).mean()
+    vloss = 0.5 * (values - targets).square().mean()
+    entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
+    loss = pg + value_coef * vloss - entropy_coef * entropy
+    with torch.no_grad():
+        parts = {"policy_loss": float(pg), "value_loss": float(vloss), "entropy": float(entropy),
+                 "clipfrac": float(((ratio - 1).abs() > clip).float().mean()),
+                 "approx_kl": float(((ratio - 1) - torch.log(ratio)).mean())}
+    return loss, parts
+
+
+def critic_features(state: torch.Tensor, n_modes: int) -> torch.Tensor:
+    """phi(s) for full states (..., 2N) = (q_1..q_N, p_1..p_N): (q/sqrt(E), p/sqrt(E), ln E_j, ln E)."""
+    q, p = state[..., :n_modes], state[..., n_modes:]
+    Ej = 0.5 * (q.square() + p.square())
+    E = Ej.sum(-1, keepdim=True).clamp_min(1e-12)
+    s = torch.sqrt(E)
+    return torch.cat([q / s, p / s, torch.log(Ej.clamp_min(1e-12)), torch.log(E)], dim=-1)
+
+
+class PPO:
+    """Proximal policy optimisation (clipped objective) with GAE; critic on the full plant state."""
+
+    needs_state = True
+
+    def __init__(self, cfg: ExperimentConfig, policy: nn.Module, device: torch.device):
+        self.cfg, self.policy, self.device = cfg, policy, device
+        self.N = cfg.plant.n_modes
+        self.critic = mlp(3 * self.N + 1, cfg.ppo.critic_hidden, 1).to(device)
+        self.params = list(policy.parameters()) + list(self.critic.parameters())
+        self.optimizer = torch.optim.Adam(self.params, lr=cfg.train.lr, eps=1e-5)
+
+    def state_dict(self) -> dict:
+        return {"optimizer": self.optimizer.state_dict(),
+                "critic": {k: v.detach().cpu() for k, v in self.critic.state_dict().items()}}
+
+    def load_state_dict(self, ck: dict) -> None:
+        self.critic.load_state_dict(ck["critic"])
+        self.optimizer.load_state_dict(ck["optimizer"])
+
+    @torch.no_grad()
+    def _chunked(self, fn, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([fn(x[c:c + CHUNK].to(self.device)).cpu() for c in range(0, x.shape[0], CHUNK)])
+
+    def update(self, buf, gen: torch.Generator) -> dict:
+        tc, pc, policy, critic = self.cfg.train, self.cfg.ppo, self.policy, self.critic
+        T, B = buf.act.shape
+        r = step_rewards(buf.E, tc.reward, tc.reward_scale)                 # (T, B) float64
+        act = buf.act_t.reshape(T * B)
+        with torch.no_grad():
+            X = policy.features_sequence(buf.obs_t, buf.act_t)
+            X = X.reshape(T * B, X.shape[-1]).contiguous()
+            old_logp = self._chunked(lambda x: torch.log_softmax(policy(x), dim=-1), X)
+            old_logp = old_logp.gather(1, act[:, None]).squeeze(1)
+            C = critic_features(torch.from_numpy(buf.state), self.N)          # (T+1, B, 3N+1)
+            C = C.reshape((T + 1) * B, C.shape[-1])
+            V = self._chunked(lambda x: critic(x).squeeze(-1), C).reshape(T + 1, B).double().numpy()
+        adv, target = gae(r, V, tc.gamma, pc.gae_lambda)
+        adv_t = torch.from_numpy(adv.astype(np.float32)).reshape(T * B)
+        tgt_t = torch.from_numpy(target.astype(np.float32)).reshape(T * B)
+        C = C[: T * B]                                                        # states s_0..s_{T-1}
+
+        n = max(1, int(round(pc.sample_fraction * T * B)))
+        chosen = torch.randperm(T * B, generator=gen)[:n]
+        sums: dict[str, float] = {}
+        steps = 0
+        for _ in range(pc.update_epochs):
+            order = chosen[torch.randperm(n, generator=gen)]
+            for c in range(0, n, pc.minibatch):
+                mb = order[c:c + pc.minibatch]
+                a = adv_t[mb]
+                a = (a - a.mean()) / (a.std() + 1e-8) if a.numel() > 1 else a
+                d = self.device
+                loss, parts = ppo_loss(policy(X[mb].to(d)), act[mb].to(d), old_logp[mb].to(d), a.to(d),
+                                       critic(C[mb].to(d)).squeeze(-1), tgt_t[mb].to(d),
+                                       pc.clip, pc.value_coef, pc.entropy_coef)
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.params, pc.max_grad_norm)
+                self.optimizer.step()
+                parts["loss"] = float(loss.detach())
+                for k, v in parts.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                steps += 1
+        stats = {k: v / steps for k, v in sums.items()}
+        R = r.sum(axis=0)
+        stats.update({"mean_return": float(R.mean()), "std_return": float(R.std(ddof=1)) if B > 1 else 0.0,
+                      "baseline": float(V[0].mean()), "explained_variance":
+                      float(1 - np.var(target - V[:-1]) / max(np.var(target), 1e-12))})
+        return stats

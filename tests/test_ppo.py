@@ -1,0 +1,207 @@
+"""PPO, GAE, the log-energy reward and policies with memory: hand-computed values, rollout/batch
+agreement, bit-identical resume, checkpoints, and a short training that cools."""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+import optocool.training.ppo as ppo_mod
+from optocool.config import ConfigError, config_from_dict, default_config
+from optocool.controllers.rollout import PolicyController, rollout
+from optocool.policy import HistoryPolicy, Policy, make_policy
+from optocool.training.checkpoint import load_policy
+from optocool.training.engine import train
+from optocool.training.returns import gae, step_rewards
+
+B = 16
+
+
+# ------------------------------------------------------------------ returns
+def test_log_energy_reward_telescopes_to_the_log_cooling_factor():
+    rng = np.random.default_rng(3)
+    E = rng.exponential(100.0, size=(51, 7)) + 1e-3
+    r = step_rewards(E, "log_energy")
+    assert r.shape == (50, 7)
+    np.testing.assert_allclose(r.sum(axis=0), np.log(E[0] / E[-1]), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(r[3], np.log(E[3]) - np.log(E[4]))
+    # scale-free: the same relative steps at 1000x lower energy give the same rewards
+    np.testing.assert_allclose(step_rewards(E * 1e-3, "log_energy"), r, atol=1e-12)
+
+
+def test_gae_against_hand_computed_values():
+    r = np.array([[1.0], [0.0], [2.0]])
+    v = np.array([[0.5], [1.0], [-1.0], [3.0]])
+    g, lam = 0.9, 0.5
+    d0 = 1.0 + g * 1.0 - 0.5          # 1.4
+    d1 = 0.0 + g * (-1.0) - 1.0       # -1.9
+    d2 = 2.0 + g * 3.0 - (-1.0)       # 5.7
+    a2 = d2
+    a1 = d1 + g * lam * a2
+    a0 = d0 + g * lam * a1
+    adv, tgt = gae(r, v, g, lam)
+    np.testing.assert_allclose(adv[:, 0], [a0, a1, a2], rtol=1e-14)
+    np.testing.assert_allclose(tgt[:, 0], [a0 + 0.5, a1 + 1.0, a2 - 1.0], rtol=1e-14)
+    # lambda = 1: discounted Monte-Carlo return bootstrapped with V_T; lambda = 0: one-step TD
+    adv1, _ = gae(r, v, g, 1.0)
+    assert adv1[0, 0] == pytest.approx(1.0 + g * 0.0 + g ** 2 * 2.0 + g ** 3 * 3.0 - 0.5)
+    adv0, _ = gae(r, v, g, 0.0)
+    np.testing.assert_allclose(adv0[:, 0], [d0, d1, d2])
+    with pytest.raises(ValueError, match="values shape"):
+        gae(r, v[:3], g, lam)
+
+
+def test_ppo_loss_against_hand_computed_values():
+    logits = torch.tensor([[0.0, math.log(3.0)], [math.log(2.0), 0.0]])   # pi = (1/4, 3/4), (2/3, 1/3)
+    actions = torch.tensor([1, 0])
+    old_logp = torch.log(torch.tensor([0.5, 0.5]))
+    adv = torch.tensor([1.0, -2.0])
+    values, targets = torch.tensor([1.0, 0.0]), torch.tensor([0.0, 2.0])
+    clip, cv, ce = 0.2, 0.5, 0.01
+    loss, parts = ppo_mod.ppo_loss(logits, actions, old_logp, adv, values, targets, clip, cv, ce)
+    # ratios 1.5 and 4/3: sample 0 (A > 0) clipped at 1.2; sample 1 (A < 0) min(-8/3, -2.4) = -8/3
+    pg = -(1.2 * 1.0 + (4 / 3) * -2.0) / 2
+    vl = 0.5 * (1.0 + 4.0) / 2
+    h = lambda p: -sum(x * math.log(x) for x in p)                                # noqa: E731
+    ent = (h([0.25, 0.75]) + h([2 / 3, 1 / 3])) / 2
+    assert parts["policy_loss"] == pytest.approx(pg, rel=1e-6)
+    assert parts["value_loss"] == pytest.approx(vl, rel=1e-6)
+    assert parts["entropy"] == pytest.approx(ent, rel=1e-6)
+    assert parts["clipfrac"] == pytest.approx(1.0)
+    assert float(loss) == pytest.approx(pg + cv * vl - ce * ent, rel=1e-6)
+
+
+# ------------------------------------------------------------------ policies with memory
+@pytest.mark.parametrize("normalize", ["window", "fixed"])
+def test_history_policy_step_by_step_equals_batched_recomputation(normalize):
+    torch.manual_seed(1)
+    pol = HistoryPolicy(2, (32, 32), 11, history=5, stride=3, normalize=normalize)
+    T, Bn = 40, 6
+    obs = torch.randn(T, Bn, 2) * torch.logspace(1, -1, T)[:, None, None]   # energies spanning decades
+    act = torch.randint(0, 11, (T, Bn))
+    batched = pol(pol.features_sequence(obs, act))
+    st = pol.stepper(Bn)
+    st.reset()
+    with torch.no_grad():
+        for t in range(T):
+            step = st.logits(obs[t].clone()).clone()
+            torch.testing.assert_close(step, batched[t].detach(), rtol=1e-5, atol=1e-6)
+            st.push(act[t])
+    # the window really is memory: changing an observation k*stride-1 steps back changes the logits,
+    # one further back does not
+    obs2 = obs.clone()
+    obs2[T - 1 - 12] += 1.0
+    out2 = pol(pol.features_sequence(obs2, act))
+    assert not torch.allclose(out2[T - 1], batched[T - 1])
+    obs3 = obs.clone()
+    obs3[T - 1 - 13] += 1.0
+    torch.testing.assert_close(pol(pol.features_sequence(obs3, act))[T - 1], batched[T - 1])
+    # and a reset forgets the episode
+    st.reset()
+    with torch.no_grad():
+        torch.testing.assert_close(st.logits(obs[0].clone()), batched[0].detach(), rtol=1e-5, atol=1e-6)
+
+
+def test_window_normalisation_is_scale_free():
+    torch.manual_seed(2)
+    pol = HistoryPolicy(2, (16,), 5, history=4, stride=2, normalize="window")
+    obs, act = torch.randn(10, 3, 2), torch.randint(0, 5, (10, 3))
+    f1 = pol.features_sequence(obs, act)[pol.span:]           # full windows (no zero padding)
+    f2 = pol.features_sequence(obs * 1e-3, act)[pol.span:]
+    torch.testing.assert_close(f1[..., :-1], f2[..., :-1], rtol=1e-5, atol=1e-6)   # shape and actions
+    torch.testing.assert_close(f1[..., -1] - f2[..., -1], torch.full(f1.shape[:2], math.log(1e3)),
+                               rtol=1e-5, atol=1e-5)                                 # ln r moves
+
+
+def test_policy_kinds_from_the_config_and_their_errors():
+    cfg = config_from_dict({"policy": {"kind": "history", "history": 8, "stride": 2}})
+    pol = make_policy(cfg, 2)
+    assert isinstance(pol, HistoryPolicy) and pol.feature_dim == 8 * 3 + 1 and pol.span == 15
+    assert isinstance(make_policy(default_config(), 2), Policy)
+    for bad, msg in [({"policy": {"kind": "gru"}}, "policy.kind"), ({"policy": {"history": 0}}, "policy.history"),
+                     ({"train": {"algorithm": "sac"}}, "train.algorithm"), ({"train": {"gamma": 1.5}}, "train.gamma"),
+                     ({"ppo": {"clip": 0}}, "ppo.clip"), ({"ppo": {"sample_fraction": 2.0}}, "ppo.sample_fraction")]:
+        with pytest.raises(ConfigError, match=msg):
+            config_from_dict(bad)
+
+
+# ------------------------------------------------------------------ training through the FMU
+def ppo_cfg(**train_kw):
+    cfg = config_from_dict({
+        "policy": {"kind": "history", "history": 4, "stride": 2, "hidden": [32, 32]},
+        "train": {"algorithm": "ppo", "reward": "log_energy", "gamma": 0.99, "lr": 1e-3, "batch": B},
+        "ppo": {"minibatch": 256, "sample_fraction": 0.5, "update_epochs": 2, "critic_hidden": [32]},
+    })
+    return replace(cfg, train=replace(cfg.train, **train_kw))
+
+
+@pytest.fixture(scope="module")
+def fmu16(build_fmu):
+    return build_fmu("four_mode_linear", B)
+
+
+def test_ppo_resume_after_a_kill_is_bit_identical(fmu16, tmp_path, monkeypatch):
+    kw = dict(steps=60, epochs=4, checkpoint_every=2, seed=5)
+    straight = train(ppo_cfg(**kw), tmp_path / "straight", progress=False, fmu_path=fmu16)
+    real, calls = ppo_mod.gae, {"n": 0}
+
+    def dying(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(ppo_mod, "gae", dying)
+    with pytest.raises(KeyboardInterrupt):
+        train(ppo_cfg(**kw), tmp_path / "killed", progress=False, fmu_path=fmu16)
+    monkeypatch.setattr(ppo_mod, "gae", real)
+    resumed = train(ppo_cfg(**kw), tmp_path / "killed", resume=True, progress=False, fmu_path=fmu16)
+    a = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=True)
+    b = torch.load(tmp_path / "killed" / "checkpoint.pt", weights_only=True)
+    for part in ("policy", "critic"):
+        assert all(torch.equal(a[part][k], b[part][k]) for k in a[part])
+    assert [h["mean_return"] for h in straight["history"]] == [h["mean_return"] for h in resumed["history"]]
+    assert set(a) >= {"format", "config", "epoch", "policy", "critic", "optimizer", "rng", "history"}
+
+
+@pytest.mark.parametrize("kind", ["mlp", "history"])
+def test_checkpoints_of_every_policy_kind_load_weights_only_and_evaluate(fmu16, tmp_path, kind):
+    cfg = ppo_cfg(steps=20, epochs=1)
+    cfg = replace(cfg, policy=replace(cfg.policy, kind=kind))
+    train(cfg, tmp_path / kind, progress=False, fmu_path=fmu16)
+    torch.load(tmp_path / kind / "checkpoint.pt", weights_only=True)        # no pickle needed
+    cfg2, pol, _ = load_policy(tmp_path / kind)
+    assert pol.kind == kind and cfg2.policy.kind == kind
+    # the greedy controller carries the memory through an evaluation rollout: same actions as the
+    # batched recomputation of the recorded observations
+    res = rollout(cfg2, PolicyController(pol), trajectories=B, steps=30, batch=B, seed=1,
+                  fmu_path=fmu16, progress=False, examples=B)
+    from optocool.env import CoolingEnv
+    with CoolingEnv(cfg2, B, fmu_path=fmu16) as env:     # replay the recorded actions, record obs
+        env.rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(1).spawn(1)[0]))
+        obs, _ = env.reset()
+        O = []
+        for k in range(30):
+            O.append(obs)
+            obs, _ = env.step(res.example_actions[k].astype(int))
+    O_t = torch.from_numpy(np.stack(O))
+    A_t = torch.from_numpy(res.example_actions.astype(np.int64))
+    with torch.no_grad():
+        greedy = pol(pol.features_sequence(O_t, A_t)).argmax(-1)
+    assert torch.equal(greedy, A_t)
+
+
+def test_short_ppo_training_cools_by_a_margin_of_its_standard_error(fmu16, tmp_path):
+    # 12 PPO epochs of 16 trajectories x 300 steps with the log-energy reward: the mean log
+    # cooling factor ln(E_0/E_T) of the trajectories rises from ~0 (random policy) by > 5 SE
+    cfg = ppo_cfg(steps=300, epochs=12, seed=0)
+    h = train(cfg, tmp_path / "run", progress=False, fmu_path=fmu16)["history"]
+    R = np.array([x["mean_return"] for x in h])
+    S = np.array([x["std_return"] for x in h])
+    k = 3
+    rise = R[-k:].mean() - R[:k].mean()
+    se = np.sqrt((S[:k] ** 2).sum() / B + (S[-k:] ** 2).sum() / B) / k
+    assert rise > 5 * se, f"log cooling factor rose by {rise:.3g}, standard error {se:.3g}"
