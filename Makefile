@@ -1,5 +1,5 @@
 # Two commands do all set-up on a fresh machine:
-#   make run    - create .venv, install optocool, run the main job (four-mode paper experiment)
+#   make run    - create .venv, install optocool, run the main job (best four-mode recipe vs baselines)
 #   make test   - create .venv, install optocool + test extras, run the test suite
 PY ?= python3
 VENV := .venv
@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/optocool run four_mode_linear
+	$(VENV)/bin/optocool run
 
 test: $(STAMP)
 	bash .ci/install_system_deps.sh

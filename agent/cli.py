@@ -1,8 +1,8 @@
 """The ``optocool`` command line.
 
     optocool build-fmu [--preset P] [--batch B]      build the plant FMU into build/fmus/
-    optocool run [CONFIG]                             main job: build FMUs, train, evaluate, report
-    optocool train CONFIG [--run-dir D] [--resume]    REINFORCE through the FMU
+    optocool run [CONFIG]                             main job: build FMUs, train, evaluate, compare
+    optocool train CONFIG [--run-dir D] [--resume]    REINFORCE or PPO through the FMU
     optocool evaluate RUN                             greedy test on fresh thermal trajectories
     optocool compare CONFIG [--policy RUN]            baselines vs learned policy
     optocool thermalization [--out D]                 paper Fig. A1 (a)-(d): no feedback
@@ -60,8 +60,18 @@ def _cmd_train(a):
     from optocool.training.engine import train
     cfg = load_config(a.config)
     run_dir = Path(a.run_dir) if a.run_dir else RUNS / cfg.name
-    train(cfg, run_dir, resume=a.resume)
+    out = train(cfg, run_dir, resume=a.resume)
+    _print_training(out)
     print(f"run written to {run_dir}")
+
+
+def _print_training(out: dict) -> None:
+    if out.get("seconds_per_epoch"):
+        done = [h for h in out["history"] if "rollout_s" in h]
+        total = sum(h["rollout_s"] + h["update_s"] for h in done)
+        print(f"training: {out['seconds_per_epoch']:.2f} s/epoch, {total / 60:.1f} min for {len(done)} epochs "
+              f"this session; rollout (FMU stepping + per-step policy) {100 * out['rollout_share']:.0f} %, "
+              f"update {100 * (1 - out['rollout_share']):.0f} %")
 
 
 def _cmd_evaluate(a):
@@ -95,15 +105,21 @@ def _cmd_thermalization(a):
 
 
 def _cmd_run(a):
+    """The main job: train, evaluate greedy at t = 1000, and compare with the baseline controllers
+    (no feedback, bang-bang, tuned cold damping, Kalman + LQR, full-state oracle) on the same test set."""
+    from optocool.studies.compare import compare
     from optocool.studies.evaluate import evaluate
     from optocool.training.engine import train
     cfg = load_config(a.config)
     ensure_fmu(cfg, cfg.train.batch // cfg.train.workers)
     ensure_fmu(cfg, cfg.eval.batch)
     run_dir = Path(a.run_dir) if a.run_dir else RUNS / cfg.name
-    train(cfg, run_dir, resume=(run_dir / "checkpoint.pt").exists())
+    _print_training(train(cfg, run_dir, resume=(run_dir / "checkpoint.pt").exists()))
     evaluate(run_dir)
-    print(f"results: {run_dir}/report.md (metrics.json, figures/*.png)")
+    if not a.no_compare:
+        compare(cfg, policy_run=run_dir, out_dir=run_dir / "compare", scales=None)
+    print(f"results: {run_dir}/report.md (metrics.json, figures/*.png)"
+          + ("" if a.no_compare else f"; learned policy beside the baselines: {run_dir}/compare/comparison.md"))
 
 
 def parser() -> argparse.ArgumentParser:
@@ -116,10 +132,12 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default=None, help="output folder (default build/fmus)")
     b.set_defaults(fn=_cmd_build)
     r = sub.add_parser("run", help="main job: build, train, evaluate, report")
-    r.add_argument("config", nargs="?", default="four_mode_linear")
+    r.add_argument("config", nargs="?", default="four_mode_linear_ppo",
+                   help="TOML file or a name in configs/ (default: the best four-mode recipe)")
     r.add_argument("--run-dir", default=None)
+    r.add_argument("--no-compare", action="store_true", help="skip the baseline comparison")
     r.set_defaults(fn=_cmd_run)
-    t = sub.add_parser("train", help="train a policy (REINFORCE through the FMU)")
+    t = sub.add_parser("train", help="train a policy through the FMU (REINFORCE or PPO: train.algorithm)")
     t.add_argument("config", help="TOML file or a name in configs/")
     t.add_argument("--run-dir", default=None, help="output folder (default runs/<name>)")
     t.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")

@@ -81,6 +81,8 @@ class RolloutResult:
     example_p: np.ndarray             # (S+1, K, N)
     example_actions: np.ndarray       # (S, K) actions (or drive values) of those trajectories
     meta: dict = field(default_factory=dict)
+    action_counts: np.ndarray = field(default_factory=lambda: np.zeros(0))   # (A,) all steps, all trajectories
+    steady_action_counts: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (A,) second half only
 
     def energy_at(self, t: float) -> tuple[float, float, np.ndarray, np.ndarray]:
         """(mean total, its SE, per-mode mean, per-mode SE) at the recording time nearest t."""
@@ -119,6 +121,9 @@ def rollout(cfg: ExperimentConfig, controller: Controller, trajectories: int, st
     ex_q = np.zeros((steps + 1, K, N))
     ex_p = np.zeros((steps + 1, K, N))
     ex_a = np.zeros((steps, K))
+    A = cfg.action.n_actions
+    counts = np.zeros(A, np.int64)
+    steady = np.zeros(A, np.int64)
     children = np.random.SeedSequence(seed).spawn(chunks)
     bar = tqdm(total=chunks * steps, desc=f"evaluate {controller.name}", unit="step",
                unit_scale=batch, disable=not progress, leave=False)
@@ -145,6 +150,11 @@ def rollout(cfg: ExperimentConfig, controller: Controller, trajectories: int, st
                 a = controller.act(obs, env)
                 obs, _ = (env.step(a) if controller.quantised else env.step_drive(a))
                 controller.observe(obs, a, env)
+                if controller.quantised:
+                    c_k = np.bincount(np.asarray(a), minlength=A)
+                    counts += c_k
+                    if 2 * k > steps:
+                        steady += c_k
                 if c == 0:
                     ex_a[k - 1] = np.asarray(a)[:K]
                     q, p = env.state()
@@ -175,4 +185,6 @@ def rollout(cfg: ExperimentConfig, controller: Controller, trajectories: int, st
         mean_total=mt, se_total=np.sqrt(vt / M), initial=initial, final=final,
         example_q=ex_q, example_p=ex_p, example_actions=ex_a,
         meta=dict(trajectories=M, steps=steps, batch=batch, seed=seed, record_every=record_every),
+        action_counts=counts if controller.quantised else np.zeros(0),
+        steady_action_counts=steady if controller.quantised else np.zeros(0),
     )

@@ -93,6 +93,16 @@ def compute_metrics(result: RolloutResult, cfg: ExperimentConfig, settings: dict
                         "total": tot, "total_se": tot_se,
                         "per_mode": mode.tolist(), "per_mode_se": mode_se.tolist()}
     ttc = {f"{k}x": result.time_to_cool(k) for k in (2, 10, 100)}
+    actions = None
+    if result.action_counts.size:
+        levels = cfg.drive_levels()
+        n = result.action_counts.sum()
+        ns = max(1, result.steady_action_counts.sum())
+        actions = {"levels": levels.tolist(), "counts": result.action_counts.tolist(),
+                   "steady_counts": result.steady_action_counts.tolist(),
+                   "mean_action": float(result.action_counts @ np.arange(levels.size) / max(n, 1)),
+                   "steady_mean_action": float(result.steady_action_counts @ np.arange(levels.size) / ns),
+                   "steady_mean_drive": float(result.steady_action_counts @ levels / ns)}
     return {
         "config": cfg.name,
         "preset": cfg.preset,
@@ -115,6 +125,7 @@ def compute_metrics(result: RolloutResult, cfg: ExperimentConfig, settings: dict
             "mean_per_mode": result.mean_energy.T.tolist(),
             "se_per_mode": result.se_energy.T.tolist(),
         },
+        "actions": actions,
         "settings": settings,
     }
 

@@ -1,0 +1,210 @@
+"""Claims over training seeds: one config trained with seeds 0..4, each evaluated greedy on the common
+test set (eval.trajectories x eval.steps, eval.seed), summarised by median, min and max.
+
+    python -m optocool.studies.seeds run CONFIG --seeds 0 1 2 3 4 [--runs runs/seeds] [--jobs 2]
+    python -m optocool.studies.seeds summarise NAME CONFIG RUN [RUN ...] [--out docs/results]
+
+``run`` trains (resuming a run folder that holds a checkpoint) and evaluates each seed in
+``RUNS/<config name>/seed<k>``; a seed whose folder already holds metrics.json is skipped, so an
+interrupted study continues where it stopped. ``--jobs 2`` runs two seeds at a time (two
+processes, one torch thread each). ``summarise`` reads every run folder's ``config.json`` (the seed) and ``metrics.json`` (``optocool evaluate``),
+merges the entry ``NAME`` into ``OUT/learned_seeds.json``::
+
+    {"<NAME>": {"config": "configs/<file>.toml", "seeds": [{"seed": 0, "E_final": ..., "E_final_se": ...,
+                "cooling_factor": ..., "cooling_factor_se": ..., "t_final": ..., "run": ...,
+                "epochs": ..., "train_wall_s": ..., "s_per_epoch": ..., "rollout_share": ...}, ...],
+                "median_E_final": ..., "min_E_final": ..., "max_E_final": ...}}
+
+(E_final = mean total energy at the evaluation's last time, t = 1000 / omega_1 for the default
+20000 steps, in quanta) and draws ``OUT/<NAME>_seeds.png``: the learning curves of every seed
+(mean energy at the end of the training episodes; median line and min-max band) and, per seed, how
+often the greedy policy uses each action level in the steady state (second half of the test).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from optocool.studies.evaluate import METRICS
+
+SEEDS_JSON = "learned_seeds.json"
+
+
+def _curve(run: Path) -> tuple[np.ndarray, np.ndarray]:
+    with open(run / "learning_curve.csv") as f:
+        rows = list(csv.DictReader(f))
+    return (np.array([float(r["epoch"]) for r in rows]),
+            np.array([float(r["mean_final_energy"]) for r in rows]))
+
+
+def run_record(run: str | Path) -> dict:
+    """One seed's line of learned_seeds.json from its run folder (trained and evaluated)."""
+    run = Path(run)
+    if not (run / METRICS).is_file():
+        raise FileNotFoundError(f"{run / METRICS} not found (run `optocool evaluate {run}` first)")
+    m = json.loads((run / METRICS).read_text())
+    cfg = json.loads((run / "config.json").read_text())
+    rec = {"seed": int(cfg["train"]["seed"]), "E_final": m["final"]["total"], "E_final_se": m["final"]["total_se"],
+           "cooling_factor": m["cooling_factor"], "cooling_factor_se": m["cooling_factor_se"],
+           "t_final": m["final_time"], "run": str(run), "epochs": int(m["settings"].get("checkpoint_epoch", -1)),
+           "test_trajectories": m["settings"]["trajectories"], "test_seed": m["settings"]["seed"]}
+    if (run / "learning_curve.csv").is_file():
+        with open(run / "learning_curve.csv") as f:
+            rows = list(csv.DictReader(f))
+        if rows:
+            rec["train_wall_s"] = float(rows[-1]["wall_time"])
+            rec["s_per_epoch"] = rec["train_wall_s"] / len(rows)
+    if m.get("actions"):
+        rec["steady_mean_action"] = m["actions"]["steady_mean_action"]
+    return rec
+
+
+def summarise(name: str, config: str, runs) -> dict:
+    """The learned_seeds.json entry of one config from its seeds' run folders."""
+    seeds = sorted((run_record(r) for r in runs), key=lambda r: r["seed"])
+    E = np.array([s["E_final"] for s in seeds])
+    return {"config": config, "seeds": seeds, "median_E_final": float(np.median(E)),
+            "min_E_final": float(E.min()), "max_E_final": float(E.max())}
+
+
+def write_entry(out_dir: str | Path, name: str, entry: dict) -> Path:
+    """Merge ``entry`` as ``name`` into OUT/learned_seeds.json (other configs' entries are kept)."""
+    path = Path(out_dir) / SEEDS_JSON
+    data = json.loads(path.read_text()) if path.is_file() else {}
+    data[name] = entry
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def plot_seeds(name: str, runs, out_png: str | Path, baselines: dict | None = None) -> Path:
+    """Learning curves over seeds (median, min-max band, every seed thin) and action statistics."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from optocool.studies.plots import DPI
+
+    runs = [Path(r) for r in runs]
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [1.4, 1]})
+    curves = [_curve(r) for r in runs]
+    n = min(len(c[0]) for c in curves)
+    Y = np.array([c[1][:n] for c in curves])
+    x = curves[0][0][:n]
+    for r, (ep, y) in zip(runs, curves):
+        ax.plot(ep, y, lw=0.6, alpha=0.5)
+    ax.fill_between(x, Y.min(0), Y.max(0), color="C0", alpha=0.2, lw=0, label="min-max over seeds")
+    ax.plot(x, np.median(Y, 0), color="C0", lw=2, label=f"median of {len(runs)} seeds")
+    for k, (lab, val) in enumerate((baselines or {}).items()):
+        ax.axhline(val, color=f"C{k + 1}", ls="--", lw=1, label=f"{lab} (t = 1000, greedy test)")
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("mean total energy at the end of the training episodes [quanta]")
+    ax.set_title(f"{name}: learning curves (sampled actions)", fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    width = 0.8 / max(1, len(runs))
+    for k, r in enumerate(runs):
+        m = json.loads((r / METRICS).read_text())
+        a = m.get("actions")
+        if not a:
+            continue
+        c = np.asarray(a["steady_counts"], float)
+        seed = json.loads((r / "config.json").read_text())["train"]["seed"]
+        bx.bar(np.arange(c.size) + (k - (len(runs) - 1) / 2) * width, c / c.sum(), width,
+               label=f"seed {seed}: mean a = {a['steady_mean_action']:.2f}")
+    bx.set_yscale("log")
+    bx.set_xlabel("action level a")
+    bx.set_ylabel("share of steps (second half of the test)")
+    bx.set_title("greedy policy: how often each level", fontsize=10)
+    bx.legend(fontsize=7)
+    bx.grid(alpha=0.3, axis="y", which="both")
+    fig.tight_layout()
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=DPI)
+    plt.close(fig)
+    return out_png
+
+
+def run_seed(config: str, seed: int, runs_dir: str | Path, progress: bool = False) -> Path:
+    """Train (or resume) and evaluate one seed of ``config``; returns its run folder."""
+    from dataclasses import replace
+
+    from optocool.config import load_config
+    from optocool.studies.evaluate import evaluate
+    from optocool.training.engine import train
+
+    cfg = load_config(config)
+    cfg = replace(cfg, train=replace(cfg.train, seed=int(seed)))
+    run = Path(runs_dir) / cfg.name / f"seed{seed}"
+    if (run / METRICS).is_file():
+        return run
+    train(cfg, run, resume=(run / "checkpoint.pt").is_file(), progress=progress)
+    evaluate(run, progress=progress)
+    return run
+
+
+def _run_main(a) -> None:
+    import subprocess
+    import sys
+
+    if a.jobs <= 1:
+        for s in a.seeds:
+            print(f"seed {s}: {run_seed(a.config, s, a.runs, progress=True)}", flush=True)
+        return
+    pending, live = list(a.seeds), []
+    while pending or live:
+        while pending and len(live) < a.jobs:
+            s = pending.pop(0)
+            cmd = [sys.executable, "-m", "optocool.studies.seeds", "run", a.config, "--seeds", str(s),
+                   "--runs", str(a.runs), "--jobs", "1"]
+            live.append((s, subprocess.Popen(cmd)))
+        s, proc = live.pop(0)
+        if proc.wait() != 0:
+            raise SystemExit(f"error: seed {s} failed (exit {proc.returncode}); rerun the same command to resume")
+
+
+def main(argv=None) -> None:
+    top = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = top.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="train and evaluate seeds of a config (resumable)")
+    r.add_argument("config")
+    r.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    r.add_argument("--runs", default="runs/seeds", help="parent folder of the run folders")
+    r.add_argument("--jobs", type=int, default=1, help="seeds trained at the same time")
+    ap = sub.add_parser("summarise", help="write learned_seeds.json and the seeds figure")
+    ap.add_argument("name", help="entry name in learned_seeds.json (the config's name)")
+    ap.add_argument("config", help="the config file the runs were trained from (recorded as given)")
+    ap.add_argument("runs", nargs="+", help="run folders, one per seed, each trained and evaluated")
+    ap.add_argument("--out", default="docs/results", help="folder of learned_seeds.json and the figure")
+    ap.add_argument("--baseline", action="append", default=[], metavar="LABEL=E",
+                    help="a baseline's E(t=1000) to draw as a line, e.g. 'cold damping=0.2414'")
+    a = top.parse_args(argv)
+    if a.cmd == "run":
+        from optocool.config import ConfigError
+        try:
+            _run_main(a)
+        except ConfigError as e:
+            raise SystemExit(f"error: {e}")
+        return
+    try:
+        entry = summarise(a.name, a.config, a.runs)
+    except (FileNotFoundError, KeyError, ValueError) as e:
+        raise SystemExit(f"error: {e}")
+    path = write_entry(a.out, a.name, entry)
+    base = dict(b.split("=", 1) for b in a.baseline)
+    png = plot_seeds(a.name, a.runs, Path(a.out) / f"{a.name}_seeds.png", {k: float(v) for k, v in base.items()})
+    E = [s["E_final"] for s in entry["seeds"]]
+    print(f"{a.name}: E_final median {entry['median_E_final']:.4g}, min {min(E):.4g}, max {max(E):.4g} "
+          f"quanta over seeds {[s['seed'] for s in entry['seeds']]}; written to {path}, {png}")
+
+
+if __name__ == "__main__":
+    main()
