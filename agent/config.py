@@ -100,6 +100,15 @@ class TrainConfig:
     """Multiply rewards by this (paper: 1.0)."""
     checkpoint_every: int = 10
     """Write a checkpoint every this many epochs (and at the end)."""
+    validate_every: int = 0
+    """Every this many epochs (0: never), run the *greedy* policy on a fixed validation set of
+    train.batch thermal trajectories x train.steps steps (seed train.validate_seed, distinct from
+    the training and test seeds) and keep the policy with the lowest mean energy over the second
+    half of those episodes in RUN/best.pt, which ``optocool evaluate`` then tests. Model
+    selection on held-out data: it catches greedy failure modes (e.g. a stuck maximal kick) that
+    the sampled training rollouts do not show. Does not change the training itself."""
+    validate_seed: int = 99991
+    """Seed of the validation set (initial states and noise)."""
     workers: int = 1
     """FMU worker processes stepping the batch (results do not depend on it)."""
     threads: int = 0

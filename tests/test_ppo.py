@@ -205,3 +205,24 @@ def test_short_ppo_training_cools_by_a_margin_of_its_standard_error(fmu16, tmp_p
     rise = R[-k:].mean() - R[:k].mean()
     se = np.sqrt((S[:k] ** 2).sum() / B + (S[-k:] ** 2).sum() / B) / k
     assert rise > 5 * se, f"log cooling factor rose by {rise:.3g}, standard error {se:.3g}"
+
+
+def test_greedy_validation_keeps_the_best_policy_and_evaluate_uses_it(fmu16, tmp_path):
+    cfg = ppo_cfg(steps=40, epochs=4, seed=2)
+    cfg = replace(cfg, train=replace(cfg.train, validate_every=1))
+    out = train(cfg, tmp_path / "run", progress=False, fmu_path=fmu16)
+    scores = [h["validation_energy"] for h in out["history"]]
+    assert len(scores) == 4 and all(np.isfinite(scores))
+    k = int(np.argmin(scores))
+    assert out["best"] == {"epoch": k + 1, "energy": scores[k]}
+    best = torch.load(tmp_path / "run" / "best.pt", weights_only=True)
+    assert best["epoch"] == k + 1
+    _, pol, ck = load_policy(tmp_path / "run")           # the run folder's policy is the validated one
+    assert ck["epoch"] == k + 1
+    assert all(torch.equal(pol.state_dict()[n], best["policy"][n]) for n in best["policy"])
+    # validation does not touch the training: the same weights as a run without it
+    plain = train(ppo_cfg(steps=40, epochs=4, seed=2), tmp_path / "plain", progress=False, fmu_path=fmu16)
+    a = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)["policy"]
+    b = torch.load(tmp_path / "plain" / "checkpoint.pt", weights_only=True)["policy"]
+    assert all(torch.equal(a[n], b[n]) for n in a)
+    assert [h["mean_return"] for h in plain["history"]] == [h["mean_return"] for h in out["history"]]

@@ -68,9 +68,14 @@ def obs_dim(cfg: ExperimentConfig) -> int:
 
 
 def load_policy(run: str | Path) -> tuple[ExperimentConfig, Policy, dict]:
-    """(config, policy, checkpoint) of a run folder (or a checkpoint file)."""
+    """(config, policy, checkpoint) of a run folder (or a checkpoint file).
+
+    A run folder's policy is its greedy-validation choice ``best.pt`` when training validated
+    (``train.validate_every``), else the last ``checkpoint.pt``.
+    """
     run = Path(run)
-    path = run / "checkpoint.pt" if run.is_dir() else run
+    path = ((run / "best.pt" if (run / "best.pt").is_file() else run / "checkpoint.pt")
+            if run.is_dir() else run)
     ck = load_checkpoint(path)
     cfg = checkpoint_config(ck)
     pol = make_policy(cfg, obs_dim(cfg))

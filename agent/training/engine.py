@@ -59,6 +59,8 @@ CURVE_COLUMNS = ("epoch", "mean_return", "std_return", "mean_final_energy", "mea
 #: Config keys that may differ between a checkpoint and the config it is resumed with (workers do
 #: not change the results; another thread count changes them in the last bits).
 RESUMABLE_CHANGES = ("train.epochs", "train.checkpoint_every", "train.threads", "train.workers")
+#: The greedy-validation checkpoint (RUN/best.pt): format, config, epoch, policy, validation.
+BEST = "best.pt"
 #: Rows per chunk of a batched recomputation (bounds memory to ~100 MB).
 CHUNK = 65536
 
@@ -149,6 +151,23 @@ def collect(env: CoolingEnv, stepper, buf: RolloutBuffers, gen: torch.Generator,
                 q, p = env.state()
                 buf.state[t + 1, :, : q.shape[1]] = q
                 buf.state[t + 1, :, q.shape[1]:] = p
+
+
+def validate(env: CoolingEnv, stepper, seed: int, steps: int, device: torch.device) -> float:
+    """Greedy rollout on the fixed validation set: mean total energy over the second half [quanta]."""
+    env.rng = np.random.Generator(np.random.PCG64(seed))
+    obs, _ = env.reset()
+    stepper.reset()
+    acc, n = 0.0, 0
+    with torch.no_grad():
+        for t in range(steps):
+            a = stepper.logits(torch.from_numpy(obs).to(device)).argmax(dim=1)
+            stepper.push(a)
+            obs, e = env.step(a.cpu().numpy())
+            if 2 * (t + 1) > steps:
+                acc += float(e.mean())
+                n += 1
+    return acc / max(n, 1)
 
 
 # ---------------------------------------------------------------------------------- run folder
@@ -250,6 +269,13 @@ def train(cfg: ExperimentConfig, run_dir: Path, resume: bool = False, progress: 
         from torch.utils.tensorboard import SummaryWriter
         writer = SummaryWriter(str(run_dir / "tb"), purge_step=start + 1)
 
+        val_env = None
+        best = dict(ck.get("best", {})) if ck is not None else {}
+        if tc.validate_every:
+            val_env = CoolingEnv(cfg, B, seed=tc.validate_seed, fmu_path=fmu, instance_name="validate",
+                                 workers=tc.workers)
+            val_stepper = policy.stepper(B, device)
+
         buf = RolloutBuffers.allocate(T, B, D, cfg.plant.n_modes, algo.needs_state)
         gumbel = torch.empty((T, B, A), dtype=torch.float32)
         stepper = policy.stepper(B, device)
@@ -260,7 +286,7 @@ def train(cfg: ExperimentConfig, run_dir: Path, resume: bool = False, progress: 
                 "policy": {k: v.detach().cpu() for k, v in policy.state_dict().items()},
                 **algo.state_dict(),
                 "rng": {"numpy": env.rng.bit_generator.state, "torch": gen.get_state()},
-                "history": history,
+                "history": history, "best": best,
             })
 
         wall0 = history[-1]["wall_time"] if history else 0.0
@@ -279,10 +305,20 @@ def train(cfg: ExperimentConfig, run_dir: Path, resume: bool = False, progress: 
                 stats = algo.update(buf, gen)
                 t2 = time.perf_counter()
 
+                if val_env is not None and epoch % tc.validate_every == 0:
+                    torch.set_num_threads(1)
+                    score = validate(val_env, val_stepper, tc.validate_seed, T, device)
+                    stats["validation_energy"] = score
+                    if not best or score < best["energy"]:
+                        best = {"epoch": epoch, "energy": score}
+                        save_checkpoint(run_dir / BEST, {
+                            "config": cfg.to_dict(), "epoch": epoch, "validation": dict(best),
+                            "policy": {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()}})
+                t3 = time.perf_counter()
                 E = buf.E
                 rec = {"epoch": epoch, "mean_final_energy": float(E[T].mean()),
-                       "mean_initial_energy": float(E[0].mean()), "wall_time": wall0 + (t2 - t_start),
-                       **stats, "rollout_s": t1 - t0, "update_s": t2 - t1}
+                       "mean_initial_energy": float(E[0].mean()), "wall_time": wall0 + (t3 - t_start),
+                       **stats, "rollout_s": t1 - t0, "update_s": t2 - t1, "validate_s": t3 - t2}
                 history.append(rec)
                 curve.writerow([rec[c] for c in CURVE_COLUMNS])
                 curve_f.flush()
@@ -299,15 +335,17 @@ def train(cfg: ExperimentConfig, run_dir: Path, resume: bool = False, progress: 
     finally:
         torch.set_num_threads(threads_before)
         env.close()
+        if val_env is not None:
+            val_env.close()
         if writer is not None:
             writer.close()
 
     done = history[start:]
     return {
         "run_dir": str(run_dir), "checkpoint": str(ck_path), "epochs": tc.epochs,
-        "history": history, "final": history[-1] if history else None,
-        "seconds_per_epoch": (float(np.mean([h["rollout_s"] + h["update_s"] for h in done]))
-                              if done else None),
+        "history": history, "final": history[-1] if history else None, "best": best,
+        "seconds_per_epoch": (float(np.mean([h["rollout_s"] + h["update_s"] + h.get("validate_s", 0.0)
+                                              for h in done])) if done else None),
         "rollout_share": (float(sum(h["rollout_s"] for h in done)
                                 / max(1e-12, sum(h["rollout_s"] + h["update_s"] for h in done)))
                           if done else None),
