@@ -1,8 +1,9 @@
-"""Checkpoints: written atomically, loadable with ``torch.load(weights_only=True)``.
+"""Checkpoints: written atomically, loadable with ``torch.load(weights_only=True)``, checksummed.
 
 A checkpoint is a dict of plain types and tensors::
 
-    format     "optocool-checkpoint-1"
+    format     "optocool-checkpoint-2"
+    checksum   SHA-256 of the payload below (payload_checksum), verified on load
     config     ExperimentConfig.to_dict()
     epoch      completed epochs
     policy     policy state dict
@@ -11,48 +12,146 @@ A checkpoint is a dict of plain types and tensors::
     rng        {"numpy": PCG64 state dict, "torch": ByteTensor}
     history    list of per-epoch dicts (epoch, mean_return, mean_final_energy, ...)
 
-It is written to ``<file>.tmp`` then renamed over ``<file>``, so a crash never leaves a torn file.
+The checksum is taken over the *values* (every key, every tensor's dtype, shape and bytes, every
+number exactly), not over the file's bytes, so it does not depend on how torch lays out the zip
+archive; a flipped byte in a tensor that torch would load silently is caught. It guards against
+corruption, not against a forger (anyone can recompute it). Files of the earlier format
+``optocool-checkpoint-1`` (no checksum) are still read. On load every key is checked for its
+type, and a file holding anything other than tensors and plain data is refused unread.
+
+A checkpoint is written to ``<file>.tmp`` then renamed over ``<file>``, so a crash never leaves a
+torn file; if the write fails (e.g. a full disk) the ``.tmp`` is removed and the old file is kept.
 """
 from __future__ import annotations
 
+import hashlib
 import os
+import pickle
+import struct
 from pathlib import Path
 
 import torch
 
 from optocool.config import ConfigError, ExperimentConfig, config_from_full_dict
 from optocool.policy import Policy, make_policy
+from optocool.training.guard import NonFiniteError, check_finite_policy
 
-FORMAT = "optocool-checkpoint-1"
+FORMAT = "optocool-checkpoint-2"
+LEGACY_FORMATS = ("optocool-checkpoint-1",)
+#: required keys and their types (dict: any mapping of the kind torch writes)
+SCHEMA = {"config": dict, "epoch": int, "policy": dict, "optimizer": dict, "baseline": dict,
+          "rng": dict, "history": list}
 
 
 class CheckpointError(ValueError):
     """A missing, corrupt or mismatched checkpoint (one-line message with the fix)."""
 
 
+def payload_checksum(obj) -> str:
+    """SHA-256 (hex) of a nested structure of dicts, lists/tuples, tensors, numbers, str, None."""
+    h = hashlib.sha256()
+
+    def feed(x):
+        if isinstance(x, dict):
+            h.update(b"d%d:" % len(x))
+            for k in sorted(x, key=repr):
+                feed(k)
+                feed(x[k])
+        elif isinstance(x, (list, tuple)):
+            h.update(b"l%d:" % len(x))
+            for v in x:
+                feed(v)
+        elif isinstance(x, torch.Tensor):
+            t = x.detach().cpu().contiguous()
+            h.update(f"t{t.dtype}{tuple(t.shape)}:".encode())
+            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+        elif isinstance(x, bool):
+            h.update(b"b1" if x else b"b0")
+        elif isinstance(x, int):
+            h.update(f"i{x};".encode())
+        elif isinstance(x, float):
+            h.update(b"f" + struct.pack("<d", x))
+        elif isinstance(x, str):
+            b = x.encode("utf-8", "surrogatepass")
+            h.update(b"s%d:" % len(b) + b)
+        elif x is None:
+            h.update(b"n")
+        else:
+            raise TypeError(f"cannot checksum a {type(x).__name__}")
+
+    feed(obj)
+    return h.hexdigest()
+
+
 def save_checkpoint(path: str | Path, payload: dict) -> Path:
+    """Write ``payload`` (the keys of :data:`SCHEMA`) with format tag and checksum, atomically.
+
+    An ``OSError`` (full disk, read-only folder, no permission) removes the partial ``.tmp`` file
+    and raises :class:`CheckpointError` with the system's reason; the previous checkpoint is kept.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save({"format": FORMAT, **payload}, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    body = {k: v for k, v in payload.items() if k not in ("format", "checksum")}
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as f:
+            torch.save({"format": FORMAT, "checksum": payload_checksum(body), **body}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        kept = " (the previous checkpoint is kept)" if path.is_file() else ""
+        raise CheckpointError(f"cannot write checkpoint {path}: {e.strerror or e}{kept}") from None
     return path
 
 
 def load_checkpoint(path: str | Path) -> dict:
+    """The checkpoint dict, checked: format tag, checksum (format 2) and the type of every key."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path} (train first with `optocool train CONFIG`)")
+    not_ours = f"{path} is not an optocool checkpoint (format {FORMAT})"
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        if "weights only" in str(e).lower():
+            # weights_only refused an object: not something optocool writes; never load it otherwise
+            raise CheckpointError(f"{not_ours}: it holds Python objects other than tensors and plain "
+                                  "data, and was not loaded") from None
+        raise CheckpointError(f"cannot read checkpoint {path}: corrupt or truncated "
+                              f"({' '.join(str(e).split())[:200]}); delete it and retrain") from None
+    except OSError as e:
+        raise CheckpointError(f"cannot read checkpoint {path}: {e.strerror or e}") from None
     except Exception as e:
-        raise CheckpointError(f"cannot read checkpoint {path}: {type(e).__name__}: {e}"
-                              " (delete it and retrain)") from None
-    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is not an optocool checkpoint (format {FORMAT})")
+        msg = " ".join(str(e).split())[:200]
+        raise CheckpointError(f"cannot read checkpoint {path}: corrupt or truncated ({type(e).__name__}: "
+                              f"{msg}); delete it and retrain") from None
+    if not isinstance(ck, dict) or ck.get("format") not in (FORMAT, *LEGACY_FORMATS):
+        raise CheckpointError(not_ours)
+    for key, typ in SCHEMA.items():
+        if key not in ck:
+            raise CheckpointError(f"{path}: key {key!r} is missing (a damaged checkpoint or not "
+                                  "optocool's; delete it and retrain)")
+        if not isinstance(ck[key], typ) or (typ is int and isinstance(ck[key], bool)):
+            raise CheckpointError(f"{path}: key {key!r} is a {type(ck[key]).__name__}, expected "
+                                  f"{typ.__name__} (a damaged checkpoint or not optocool's)")
+    if ck["epoch"] < 0:
+        raise CheckpointError(f"{path}: epoch = {ck['epoch']} must be >= 0 (a damaged checkpoint)")
+    if not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in ck["policy"].items()):
+        raise CheckpointError(f"{path}: key 'policy' must map names to tensors (a damaged checkpoint)")
+    if ck["format"] == FORMAT:
+        body = {k: v for k, v in ck.items() if k not in ("format", "checksum")}
+        try:
+            ok = isinstance(ck.get("checksum"), str) and payload_checksum(body) == ck["checksum"]
+        except TypeError:
+            ok = False
+        if not ok:
+            raise CheckpointError(f"{path}: checksum mismatch: the file was modified or corrupted after "
+                                  "it was written (delete it and retrain, or restore a copy)")
     return ck
 
 
@@ -68,7 +167,11 @@ def obs_dim(cfg: ExperimentConfig) -> int:
 
 
 def load_policy(run: str | Path) -> tuple[ExperimentConfig, Policy, dict]:
-    """(config, policy, checkpoint) of a run folder (or a checkpoint file)."""
+    """(config, policy, checkpoint) of a run folder (or a checkpoint file).
+
+    Raises :class:`CheckpointError` for a missing, damaged or mismatched file and refuses a policy
+    with a non-finite weight (a diverged training) with :class:`CheckpointError` too.
+    """
     run = Path(run)
     path = run / "checkpoint.pt" if run.is_dir() else run
     ck = load_checkpoint(path)
@@ -77,5 +180,10 @@ def load_policy(run: str | Path) -> tuple[ExperimentConfig, Policy, dict]:
     try:
         pol.load_state_dict(ck["policy"])
     except RuntimeError as e:
-        raise CheckpointError(f"{path}: policy weights do not fit the stored config ({e})") from None
+        msg = " ".join(str(e).split())
+        raise CheckpointError(f"{path}: policy weights do not fit the stored config ({msg})") from None
+    try:
+        check_finite_policy(pol, str(path))
+    except NonFiniteError as e:
+        raise CheckpointError(str(e)) from None
     return cfg, pol, ck
