@@ -5,12 +5,23 @@ An experiment file (``configs/*.toml``) has the sections ``[plant]``, ``[action]
 ``[plant] preset = "..."`` picks the plant defaults (``four_mode_linear``,
 ``single_mode_parametric``, ``thermalization``) that the other ``[plant]`` keys then override.
 Unknown sections or keys, and values of the wrong type or range, raise :class:`ConfigError` with a
-one-line message naming the key.
+one-line message naming the key. Every float must be finite (TOML's ``inf``/``nan`` are refused) and
+within the range its field documents. The shipped files are package data (``optocool/configs``, a
+symlink to the top-level ``configs/``) and load by name; a path loads the user's own TOML file, or a
+run's ``config.json``.
+
+Machine limits (:func:`check_machine_limits`, applied to files and dicts the user gives, not to the
+config stored in a checkpoint, which another machine may have written): ``train.threads`` at most
+:data:`THREADS_PER_CPU` x cpu count, and the training buffers
+(:func:`training_buffer_bytes`) at most half the machine's memory.
 """
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
+import json
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -20,8 +31,19 @@ import numpy as np
 from optocool_plant.params import PRESETS, PlantConfig
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIG_DIR = ROOT / "configs"
+#: the shipped experiment files, as installed package data (agent/configs -> ../configs in a checkout)
+CONFIG_DIR = Path(str(importlib.resources.files("optocool") / "configs"))
 FMU_DIR = ROOT / "build" / "fmus"
+
+#: train.threads may be at most this many times the cpu count (torch crashes with 1e5 threads)
+THREADS_PER_CPU = 4
+#: largest plant.nbar_j [quanta]: the returns and advantages are float32 (max ~3e38) sums over
+#: up to ~1e7 steps of energy drops ~nbar, and the squared energies of the statistics are float64
+NBAR_MAX = 1e12
+#: train.lr at most this (Adam steps are ~lr per weight; 1 already destroys any network)
+LR_MAX = 1.0
+#: |train.reward_scale| at most this
+REWARD_SCALE_MAX = 1e6
 
 
 class ConfigError(ValueError):
@@ -167,11 +189,15 @@ def _coerce(where: str, cls, key: str, value, current):
     if isinstance(current, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}.{key} = {value!r}: must be a number")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}.{key} = {value!r}: must be a finite number")
         return float(value)
     if isinstance(current, tuple):
         vals = value if isinstance(value, list) else [value]
         if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
             raise ConfigError(f"{where}.{key} = {value!r}: must be a list of numbers")
+        if not all(math.isfinite(v) for v in vals):
+            raise ConfigError(f"{where}.{key} = {value!r}: every entry must be finite (no inf or nan)")
         return tuple(type(current[0])(v) if current else v for v in vals)
     if isinstance(current, str):
         if not isinstance(value, str):
@@ -180,11 +206,38 @@ def _coerce(where: str, cls, key: str, value, current):
     return value
 
 
+def _finite_in(x, lo: float, hi: float, lo_open: bool = False) -> bool:
+    """x is a finite number in [lo, hi] (or (lo, hi] with lo_open)."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+        return False
+    return (x > lo if lo_open else x >= lo) and x <= hi
+
+
+def _check_action(a: ActionConfig) -> None:
+    """The action set on its own (checked before plant.drive_max is derived from it)."""
+    if isinstance(a.n_actions, bool) or not isinstance(a.n_actions, int) or a.n_actions < 2:
+        raise ConfigError(f"action.n_actions = {a.n_actions!r}: must be an integer >= 2 (a policy needs "
+                          "at least two actions to choose from)")
+    if not _finite_in(a.scale, 0.0, math.inf, lo_open=True):
+        raise ConfigError(f"action.scale = {a.scale!r}: must be a finite number > 0")
+
+
 def _check(cfg: ExperimentConfig) -> ExperimentConfig:
+    from optocool.training.runfolder import RunFolderError, check_run_name
     t, e, a, p = cfg.train, cfg.eval, cfg.action, cfg.policy
+    try:
+        check_run_name(cfg.name)
+    except RunFolderError as err:
+        raise ConfigError(str(err)) from None
+    _check_action(a)
     rules = [
         (t.epochs >= 1, "train.epochs must be >= 1"), (t.batch >= 1, "train.batch must be >= 1"),
-        (t.steps >= 1, "train.steps must be >= 1"), (t.lr > 0, "train.lr must be > 0"),
+        (t.steps >= 1, "train.steps must be >= 1"),
+        (_finite_in(t.lr, 0.0, LR_MAX, lo_open=True), f"train.lr = {t.lr!r}: must be a finite number in (0, {LR_MAX:g}]"),
+        (_finite_in(abs(t.reward_scale), 0.0, REWARD_SCALE_MAX, lo_open=True),
+         f"train.reward_scale = {t.reward_scale!r}: must be a finite nonzero number with |reward_scale| <= {REWARD_SCALE_MAX:g}"),
+        (t.seed >= 0, f"train.seed = {t.seed}: must be >= 0"),
+        (e.seed >= 0, f"eval.seed = {e.seed}: must be >= 0"),
         (t.reward in ("paper", "energy_drop"), f"train.reward = {t.reward!r}: must be 'paper' or 'energy_drop'"),
         (t.baseline in ("paper", "batch", "none"), f"train.baseline = {t.baseline!r}: must be 'paper', 'batch' or 'none'"),
         (t.checkpoint_every >= 1, "train.checkpoint_every must be >= 1"),
@@ -193,12 +246,13 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         (e.trajectories >= 1 and e.batch >= 1 and e.trajectories % e.batch == 0,
          f"eval.trajectories = {e.trajectories} must be a positive multiple of eval.batch = {e.batch}"),
         (e.steps >= 1 and e.record_every >= 1, "eval.steps and eval.record_every must be >= 1"),
-        (a.n_actions >= 2, "action.n_actions must be >= 2"),
-        (a.scale > 0, "action.scale must be > 0"),
         (p.observation in ("collective", "full"), f"policy.observation = {p.observation!r}: must be 'collective' or 'full'"),
-        (all(h >= 1 for h in p.hidden) and len(p.hidden) >= 1, "policy.hidden must be a list of positive widths"),
-        (p.obs_scale >= 0, "policy.obs_scale must be >= 0 (0 = thermal rms)"),
+        (len(p.hidden) >= 1 and all(isinstance(h, int) and 1 <= h <= 65536 for h in p.hidden),
+         f"policy.hidden = {list(p.hidden)!r}: must be a non-empty list of widths in [1, 65536]"),
+        (_finite_in(p.obs_scale, 0.0, math.inf), f"policy.obs_scale = {p.obs_scale!r}: must be a finite number >= 0 (0 = thermal rms)"),
     ]
+    rules += [(_finite_in(n, 0.0, NBAR_MAX), f"plant.nbar[{j + 1}] = {n!r}: must be in [0, {NBAR_MAX:g}] (the "
+               "agent's float32 returns overflow beyond)") for j, n in enumerate(cfg.plant.nbar)]
     for ok, msg in rules:
         if not ok:
             raise ConfigError(msg)
@@ -207,6 +261,56 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         raise ConfigError(f"action.scale = {a.scale}: the largest drive {top} exceeds plant.drive_max = "
                           f"{cfg.plant.drive_max}; raise plant.drive_max or lower action.scale")
     return cfg
+
+
+def cpu_count() -> int:
+    """CPUs this process may use (the affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def memory_bytes() -> int | None:
+    """Physical memory of the machine [bytes], or None where the OS does not say."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def training_buffer_bytes(cfg: ExperimentConfig) -> int:
+    """Memory [bytes] of one epoch's training buffers, allocated up front for T = train.steps steps of
+    B = train.batch trajectories, with D observation entries and A actions::
+
+        T*B*(4 D    observations, float32
+             + 8    actions, int64
+             + 4 A  Gumbel noise for the action sampling, float32
+             + 8    energies E_t, float64
+             + 3*8  rewards, returns, advantages, float64
+             + 4)   policy-gradient weights, float32
+
+    (the chunked log-prob recomputation adds a bounded ~100 MB, not counted).
+    """
+    d = 2 * cfg.plant.n_modes if cfg.policy.observation == "full" else 2
+    per = 4 * d + 8 + 4 * cfg.action.n_actions + 8 + 3 * 8 + 4
+    return int(cfg.train.steps) * int(cfg.train.batch) * per
+
+
+def check_machine_limits(cfg: ExperimentConfig, memory: int | None = None, cpus: int | None = None) -> None:
+    """Refuse (ConfigError) a thread count above THREADS_PER_CPU x cpus, or training buffers above
+    half of ``memory`` (defaults: this machine's cpu count and memory)."""
+    cpus = cpu_count() if cpus is None else cpus
+    limit = THREADS_PER_CPU * cpus
+    if cfg.train.threads > limit:
+        raise ConfigError(f"train.threads = {cfg.train.threads}: must be in [0, {limit}] ({THREADS_PER_CPU} x "
+                          f"{cpus} cpus; 0 = automatic)")
+    memory = memory_bytes() if memory is None else memory
+    need = training_buffer_bytes(cfg)
+    if memory and need > memory // 2:
+        raise ConfigError(f"train.steps = {cfg.train.steps} x train.batch = {cfg.train.batch}: the training "
+                          f"buffers need {need / 2**30:.3g} GiB, more than half of this machine's "
+                          f"{memory / 2**30:.3g} GiB; lower train.steps or train.batch")
 
 
 def default_config(preset: str = "four_mode_linear") -> ExperimentConfig:
@@ -225,13 +329,24 @@ def default_config(preset: str = "four_mode_linear") -> ExperimentConfig:
 
 
 def config_from_dict(data: dict, where: str = "config", name: str | None = None) -> ExperimentConfig:
+    """An ExperimentConfig from a TOML-shaped dict (every key optional), validated, machine limits
+    included (:func:`check_machine_limits`)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: must be a table of sections, not a {type(data).__name__}")
     data = dict(data)
     known = {"name", "plant", *_SECTIONS}
     for k in data:
         if k not in known:
             raise ConfigError(f"{where}: unknown section or key {k!r} (known: {', '.join(sorted(known))})")
+    if "name" in data and not isinstance(data["name"], str):
+        raise ConfigError(f"{where}: name = {data['name']!r}: must be a string (the run folder's name)")
+    for sec in ("plant", *_SECTIONS):
+        if not isinstance(data.get(sec, {}), dict):
+            raise ConfigError(f"{where}: {sec} = {data[sec]!r}: must be a table ([{sec}] section)")
     plant_d = dict(data.get("plant", {}))
     preset = plant_d.pop("preset", "four_mode_linear")
+    if not isinstance(preset, str):
+        raise ConfigError(f"{where}: plant.preset = {preset!r}: must be a string, one of {sorted(PRESETS)}")
     base = default_config(preset)
     plant_kw = {k: _coerce(f"{where} [plant]", PlantConfig, k, v, getattr(base.plant, k, None))
                 for k, v in plant_d.items()}
@@ -248,25 +363,55 @@ def config_from_dict(data: dict, where: str = "config", name: str | None = None)
         parts[sec] = replace(cur, **{k: _coerce(f"{where} [{sec}]", cls, k, v, getattr(cur, k, None))
                                      for k, v in sec_d.items()})
     cfg = ExperimentConfig(name=data.get("name", name or preset), preset=preset, plant=plant, **parts)
+    _check_action(cfg.action)
     if "drive_max" not in plant_d:  # follow the action set unless given explicitly
         top = float(np.max(np.abs(cfg.drive_levels())))
         try:
             cfg = replace(cfg, plant=replace(plant, drive_max=top))
         except ValueError as e:
             raise ConfigError(f"{where} [plant]: {e}") from None
-    return _check(cfg)
+    cfg = _check(cfg)
+    check_machine_limits(cfg)
+    return cfg
+
+
+def _from_run_json(data, where: str) -> ExperimentConfig:
+    """A run's config.json (ExperimentConfig.to_dict()) through the same checks as a TOML file."""
+    if not isinstance(data, dict) or not isinstance(data.get("plant"), dict):
+        raise ConfigError(f"{where}: not a run's config.json (expected the sections name, preset, plant, "
+                          f"{', '.join(_SECTIONS)})")
+    d = {k: v for k, v in data.items() if k != "preset"}
+    d["plant"] = {"preset": data.get("preset", "four_mode_linear"), **data["plant"]}
+    return config_from_dict(d, where=where)
 
 
 def load_config(path: str | Path) -> ExperimentConfig:
-    """Load an experiment TOML file (a bare name is looked up in configs/)."""
+    """Load an experiment TOML file, or a run's ``config.json``; a bare name (``four_mode_linear``)
+    is one of the shipped files (package data, :data:`CONFIG_DIR`)."""
     p = Path(path)
-    if not p.exists() and (CONFIG_DIR / f"{path}.toml").exists():
-        p = CONFIG_DIR / f"{path}.toml"
+    shipped = CONFIG_DIR / f"{path}.toml"
+    if not p.exists() and str(path) and "/" not in str(path) and shipped.is_file():
+        p = shipped
     if not p.exists():
         avail = ", ".join(sorted(f.stem for f in CONFIG_DIR.glob("*.toml")))
-        raise ConfigError(f"config file not found: {path} (available in configs/: {avail})")
+        raise ConfigError(f"config file not found: {path} (shipped configs: {avail})")
+    if p.is_dir():
+        raise ConfigError(f"config {p} is a directory: give a TOML file (or a run's config.json)")
     try:
-        data = tomllib.loads(p.read_text())
+        text = p.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{p}: not a UTF-8 text file (byte {e.start}: {e.reason}); TOML files are "
+                          "UTF-8") from None
+    except OSError as e:
+        raise ConfigError(f"cannot read config {p}: {e.strerror or e}") from None
+    if p.suffix == ".json":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"{p}: malformed JSON: {e}") from None
+        return _from_run_json(data, str(p))
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: malformed TOML: {e}") from None
     return config_from_dict(data, where=str(p), name=p.stem)
