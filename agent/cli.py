@@ -7,19 +7,21 @@
     optocool compare CONFIG [--policy RUN]            baselines vs learned policy
     optocool thermalization [--out D]                 paper Fig. A1 (a)-(d): no feedback
 
-Every expected failure (bad config, missing or stale FMU, mismatched checkpoint) prints one line
-``error: ...`` naming the problem and the fix, and exits with status 2 — no traceback.
+Every expected failure (bad config, missing or stale FMU, mismatched or damaged checkpoint, a run
+folder in use, a diverged training, a full disk or read-only folder) prints one line ``error: ...``
+naming the problem and the fix, and exits with status 2 — no traceback. Run folders default to
+``runs/<name>`` under the current directory.
 """
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib.util
 import sys
 from pathlib import Path
 
 from optocool.config import ROOT, ConfigError, load_config
-
-RUNS = ROOT / "runs"
+from optocool.training.runfolder import RunFolderError, run_dir_for, runs_root
 
 
 def _build_module():
@@ -59,7 +61,7 @@ def _cmd_build(a):
 def _cmd_train(a):
     from optocool.training.engine import train
     cfg = load_config(a.config)
-    run_dir = Path(a.run_dir) if a.run_dir else RUNS / cfg.name
+    run_dir = Path(a.run_dir) if a.run_dir else run_dir_for(cfg.name)
     train(cfg, run_dir, resume=a.resume)
     print(f"run written to {run_dir}")
 
@@ -89,7 +91,7 @@ def _cmd_thermalization(a):
     from optocool.studies.thermalization import thermalization
     cfg = load_config("thermalization")
     ensure_fmu(cfg, a.trajectories)
-    out = Path(a.out) if a.out else RUNS / "thermalization"
+    out = Path(a.out) if a.out else runs_root() / "thermalization"
     thermalization(cfg, out, trajectories=a.trajectories)
     print(f"results: {out}/report.md (fig_a1.png, thermalization.json)")
 
@@ -100,7 +102,7 @@ def _cmd_run(a):
     cfg = load_config(a.config)
     ensure_fmu(cfg, cfg.train.batch // cfg.train.workers)
     ensure_fmu(cfg, cfg.eval.batch)
-    run_dir = Path(a.run_dir) if a.run_dir else RUNS / cfg.name
+    run_dir = Path(a.run_dir) if a.run_dir else run_dir_for(cfg.name)
     train(cfg, run_dir, resume=(run_dir / "checkpoint.pt").exists())
     evaluate(run_dir)
     print(f"results: {run_dir}/report.md (metrics.json, figures/*.png)")
@@ -148,17 +150,27 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
+def os_error_message(e: OSError) -> str:
+    """One line for an OSError: the file, the system's reason and the errno name (ENOSPC, EROFS, ...)."""
+    name = errno.errorcode.get(e.errno, "") if e.errno else ""
+    reason = e.strerror or str(e) or type(e).__name__
+    where = f"{e.filename}: " if e.filename else ""
+    tail = f" ({name})" if name else ""
+    return " ".join(f"{where}{reason}{tail}".split())
+
+
 def main(argv=None) -> int:
     from optocool.fmi import FMUError
+    from optocool.training.checkpoint import CheckpointError
+    from optocool.training.guard import NonFiniteError
     a = parser().parse_args(argv)
     try:
-        from optocool.training.checkpoint import CheckpointError
-    except ImportError:  # pragma: no cover - during development
-        CheckpointError = ConfigError
-    try:
         a.fn(a)
-    except (ConfigError, FMUError, CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    except (ConfigError, FMUError, CheckpointError, RunFolderError, NonFiniteError) as e:
+        print("error: " + " ".join(str(e).split()), file=sys.stderr)
+        return 2
+    except OSError as e:   # full disk, read-only or forbidden folder, ...: the reason, not a traceback
+        print(f"error: {os_error_message(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted (checkpoints written so far are kept; resume with --resume)", file=sys.stderr)

@@ -39,7 +39,8 @@ from optocool.controllers.baselines import (TUNE_SEED, BangBang, ColdDamping, Mo
                         learned_controller, model_based_rule, scaled_config, tune_cold_damping,
                         tune_model_based)
 from optocool.training.checkpoint import CheckpointError
-from optocool.config import ROOT, ExperimentConfig
+from optocool.config import ExperimentConfig
+from optocool.training.runfolder import runs_root
 from optocool.env import CoolingEnv, fmu_for
 from optocool.studies.evaluate import REPORT_TIMES, _resolve, compute_metrics
 from optocool.studies.report import _pm
@@ -83,7 +84,7 @@ def compare(cfg: ExperimentConfig, policy_run=None, out_dir=None, trajectories: 
     """
     trajectories, steps, _, batch = _resolve(cfg, trajectories, steps, True, batch)
     fmu = fmu_for(cfg, batch, fmu_path)
-    out_dir = Path(out_dir) if out_dir else ROOT / "runs" / f"compare_{cfg.name}"
+    out_dir = Path(out_dir) if out_dir else runs_root() / f"compare_{cfg.name}"
     learned = learned_controller(policy_run, cfg) if policy_run is not None else None  # fail early
     tasks = _tasks(cfg, scales)
     tune_kw = dict(trajectories=tune_trajectories, steps=tune_steps if tune_steps else steps,
@@ -285,7 +286,7 @@ def add_learned(cfg: ExperimentConfig, policy_run, out_dir=None, progress: bool 
     noise as every baseline there) for the task entry with the policy's kick scale, then rewrites
     comparison.json/.md and the figures.
     """
-    out_dir = Path(out_dir) if out_dir else ROOT / "runs" / f"compare_{cfg.name}"
+    out_dir = Path(out_dir) if out_dir else runs_root() / f"compare_{cfg.name}"
     path = out_dir / JSON
     if not path.is_file():
         raise CheckpointError(f"no comparison in {out_dir} (run `optocool compare {cfg.name}` first)")
