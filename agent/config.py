@@ -90,9 +90,9 @@ class TrainConfig:
     steps: int = 4000
     """Control steps per trajectory (dt each)."""
     lr: float = 6e-4
-    """Adam learning rate (paper: 8e-5 one mode, 6e-4 four modes)."""
+    """Adam learning rate, in (0, 1] (paper: 8e-5 one mode, 6e-4 four modes)."""
     seed: int = 0
-    """Seed of the agent's generator: initial states, noise normals, action sampling, weights."""
+    """Seed (>= 0) of the agent's generator: initial states, noise normals, action sampling, weights."""
     device: str = "cpu"
     """Torch device for the policy ('cpu' or e.g. 'cuda')."""
     reward: str = "paper"
@@ -104,7 +104,7 @@ class TrainConfig:
     normalize_advantages: bool = False
     """Divide advantages by their batch standard deviation (after subtracting the baseline)."""
     reward_scale: float = 1.0
-    """Multiply rewards by this (paper: 1.0)."""
+    """Multiply rewards by this; nonzero, |reward_scale| <= 1e6 (paper: 1.0)."""
     checkpoint_every: int = 10
     """Write a checkpoint every this many epochs (and at the end)."""
     workers: int = 1
@@ -113,7 +113,7 @@ class TrainConfig:
     """Torch threads for the batched policy update (0: min(cpu count, 4) when steps*batch >= 65536,
     else 1). The per-step rollout always runs on one thread: its ops are tiny and thread
     synchronisation would cost more. On a busy shared machine 1 can be faster. Results agree to
-    float rounding across thread counts, bit for bit only at the same count."""
+    float rounding across thread counts, bit for bit only at the same count. At most 4 x cpu count."""
 
 
 @dataclass(frozen=True)
@@ -127,7 +127,7 @@ class EvalConfig:
     greedy: bool = True
     """Act by argmax (paper); false samples from the policy."""
     seed: int = 12345
-    """Seed for the test set's initial states and noise (distinct from training)."""
+    """Seed (>= 0) for the test set's initial states and noise (distinct from training)."""
     record_every: int = 20
     """Record mean energies every this many steps."""
 
@@ -135,6 +135,7 @@ class EvalConfig:
 @dataclass(frozen=True)
 class ExperimentConfig:
     name: str = "four_mode_linear"
+    """Run name: the default run folder runs/<name>; one plain folder name (no '/', no leading '.')."""
     preset: str = "four_mode_linear"
     """Plant preset the [plant] keys override; also names the FMU build used."""
     plant: PlantConfig = field(default_factory=PlantConfig)

@@ -408,7 +408,8 @@ def test_a_file_with_python_objects_is_not_an_optocool_checkpoint(tmp_path):
 
 
 @pytest.mark.parametrize("change, expect", [
-    (lambda p: p.pop("optimizer"), "key 'optimizer' is missing"),
+    (lambda p: p.pop("policy"), "key 'policy' is missing"),
+    (lambda p: p.update(optimizer=[]), "key 'optimizer' is a list, expected dict"),
     (lambda p: p.update(epoch="3"), "key 'epoch' is a str, expected int"),
     (lambda p: p.update(epoch=True), "key 'epoch' is a bool, expected int"),
     (lambda p: p.update(history={}), "key 'history' is a dict, expected list"),
@@ -426,6 +427,16 @@ def test_missing_or_wrong_typed_keys(tmp_path, capsys, change, expect):
     assert expect in one_line_error(*run(capsys, "evaluate", d))
 
 
+def test_resume_needs_the_whole_training_state(tmp_path):
+    cfg, pol, opt = _policy_and_adam(1e-3)
+    payload = _payload(cfg, pol, opt)
+    del payload["rng"]
+    path = save_checkpoint(tmp_path / "checkpoint.pt", payload)
+    assert load_policy(path)[2]["epoch"] == 3            # enough for evaluation
+    with pytest.raises(CheckpointError, match="key 'rng' is missing"):
+        load_checkpoint(path)                             # not for resuming
+
+
 def test_format_1_checkpoints_still_load(tmp_path):
     cfg, pol, opt = _policy_and_adam(1e-3)
     path = tmp_path / "old.pt"
@@ -433,3 +444,49 @@ def test_format_1_checkpoints_still_load(tmp_path):
     cfg2, pol2, _ = load_policy(path)
     assert cfg2 == cfg and all(torch.equal(a, b) for a, b in zip(pol.state_dict().values(),
                                                                   pol2.state_dict().values()))
+
+
+# ----------------------------------------------------------------------------- the trainer, once wired
+def _engine_calls(name: str) -> bool:
+    import optocool.training.engine as engine
+    return name in Path(engine.__file__).read_text()
+
+
+@pytest.fixture(scope="module")
+def fmu8(build_fmu):
+    return build_fmu("four_mode_linear", 8)
+
+
+def _tiny(**kw):
+    cfg = default_config("four_mode_linear")
+    return replace(cfg, train=replace(cfg.train, **{**dict(batch=8, steps=40, epochs=4, checkpoint_every=1), **kw}))
+
+
+@pytest.mark.skipif(not _engine_calls("check_finite"), reason="the trainer does not call check_finite yet")
+def test_training_stops_at_the_first_non_finite_loss_keeping_the_last_checkpoint(fmu8, tmp_path, monkeypatch):
+    import optocool.training.engine as engine
+    real, calls = engine.step_rewards, {"n": 0}
+
+    def nan_at_epoch_3(*a, **kw):
+        calls["n"] += 1
+        r = real(*a, **kw)
+        return r * np.nan if calls["n"] == 3 else r
+
+    monkeypatch.setattr(engine, "step_rewards", nan_at_epoch_3)
+    with pytest.raises(NonFiniteError, match="epoch 3: the loss became non-finite"):
+        engine.train(_tiny(), tmp_path / "run", progress=False, fmu_path=fmu8)
+    ck = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert ck["epoch"] == 2
+    assert all(torch.isfinite(v).all() for v in ck["policy"].values())
+
+
+@pytest.mark.skipif(not _engine_calls("RunLock"), reason="the trainer does not take the RunLock yet")
+def test_a_second_training_in_a_locked_run_folder_is_refused(fmu8, tmp_path):
+    import optocool.training.engine as engine
+    d = tmp_path / "run"
+    with RunLock(d):
+        with pytest.raises(RunFolderError, match="in use by another optocool run"):
+            engine.train(_tiny(), d, progress=False, fmu_path=fmu8)
+    assert not (d / "checkpoint.pt").exists()
+    engine.train(_tiny(epochs=1), d, progress=False, fmu_path=fmu8)   # free again
+    assert load_checkpoint(d / "checkpoint.pt")["epoch"] == 1 and not (d / LOCK_NAME).exists()

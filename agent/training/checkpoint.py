@@ -38,9 +38,11 @@ from optocool.training.guard import NonFiniteError, check_finite_policy
 
 FORMAT = "optocool-checkpoint-2"
 LEGACY_FORMATS = ("optocool-checkpoint-1",)
-#: required keys and their types (dict: any mapping of the kind torch writes)
+#: the keys and their types (dict: any mapping of the kind torch writes)
 SCHEMA = {"config": dict, "epoch": int, "policy": dict, "optimizer": dict, "baseline": dict,
           "rng": dict, "history": list}
+#: the keys a policy needs (evaluation, comparison); resuming a training needs all of SCHEMA
+POLICY_KEYS = ("config", "epoch", "policy")
 
 
 class CheckpointError(ValueError):
@@ -109,8 +111,12 @@ def save_checkpoint(path: str | Path, payload: dict) -> Path:
     return path
 
 
-def load_checkpoint(path: str | Path) -> dict:
-    """The checkpoint dict, checked: format tag, checksum (format 2) and the type of every key."""
+def load_checkpoint(path: str | Path, policy_only: bool = False) -> dict:
+    """The checkpoint dict, checked: format tag, checksum (format 2) and the type of every key.
+
+    Every key of :data:`SCHEMA` must be present (what a resumed training needs), or with
+    ``policy_only`` those of :data:`POLICY_KEYS`; a present key of the wrong type is refused either way.
+    """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path} (train first with `optocool train CONFIG`)")
@@ -133,6 +139,8 @@ def load_checkpoint(path: str | Path) -> dict:
     if not isinstance(ck, dict) or ck.get("format") not in (FORMAT, *LEGACY_FORMATS):
         raise CheckpointError(not_ours)
     for key, typ in SCHEMA.items():
+        if key not in ck and policy_only and key not in POLICY_KEYS:
+            continue
         if key not in ck:
             raise CheckpointError(f"{path}: key {key!r} is missing (a damaged checkpoint or not "
                                   "optocool's; delete it and retrain)")
@@ -174,7 +182,7 @@ def load_policy(run: str | Path) -> tuple[ExperimentConfig, Policy, dict]:
     """
     run = Path(run)
     path = run / "checkpoint.pt" if run.is_dir() else run
-    ck = load_checkpoint(path)
+    ck = load_checkpoint(path, policy_only=True)
     cfg = checkpoint_config(ck)
     pol = make_policy(cfg, obs_dim(cfg))
     try:
