@@ -298,20 +298,45 @@ def training_buffer_bytes(cfg: ExperimentConfig) -> int:
     return int(cfg.train.steps) * int(cfg.train.batch) * per
 
 
+def evaluation_buffer_bytes(cfg: ExperimentConfig, trajectories: int | None = None, steps: int | None = None,
+                            batch: int | None = None, examples: int = 2) -> int:
+    """Memory [bytes] of an evaluation's recording arrays (float64; M trajectories, S steps, N modes,
+    K = min(examples, batch) example trajectories, R = S/eval.record_every + 2 recording times)::
+
+        8*((S+1)*K*N*2 + S*K      every step of the example trajectories and their actions
+           + R*(2 N + 2)          running sums of the recorded energies
+           + M*N*4)               initial and final (q, p) of every trajectory
+    """
+    e = cfg.eval
+    M = e.trajectories if trajectories is None else int(trajectories)
+    S = e.steps if steps is None else int(steps)
+    K = min(examples, e.batch if batch is None else int(batch))
+    N = cfg.plant.n_modes
+    R = S // e.record_every + 2
+    return 8 * ((S + 1) * K * N * 2 + S * K + R * (2 * N + 2) + M * N * 4)
+
+
+def check_memory(need: int, what: str, fix: str, memory: int | None = None) -> None:
+    """Refuse (ConfigError) ``need`` bytes above half of ``memory`` (default: this machine's)."""
+    memory = memory_bytes() if memory is None else memory
+    if memory and need > memory // 2:
+        raise ConfigError(f"{what}: needs {need / 2**30:.3g} GiB, more than half of this machine's "
+                          f"{memory / 2**30:.3g} GiB; {fix}")
+
+
 def check_machine_limits(cfg: ExperimentConfig, memory: int | None = None, cpus: int | None = None) -> None:
-    """Refuse (ConfigError) a thread count above THREADS_PER_CPU x cpus, or training buffers above
-    half of ``memory`` (defaults: this machine's cpu count and memory)."""
+    """Refuse (ConfigError) a thread count above THREADS_PER_CPU x cpus, or training buffers or
+    evaluation arrays above half of ``memory`` (defaults: this machine's cpu count and memory)."""
     cpus = cpu_count() if cpus is None else cpus
     limit = THREADS_PER_CPU * cpus
     if cfg.train.threads > limit:
         raise ConfigError(f"train.threads = {cfg.train.threads}: must be in [0, {limit}] ({THREADS_PER_CPU} x "
                           f"{cpus} cpus; 0 = automatic)")
-    memory = memory_bytes() if memory is None else memory
-    need = training_buffer_bytes(cfg)
-    if memory and need > memory // 2:
-        raise ConfigError(f"train.steps = {cfg.train.steps} x train.batch = {cfg.train.batch}: the training "
-                          f"buffers need {need / 2**30:.3g} GiB, more than half of this machine's "
-                          f"{memory / 2**30:.3g} GiB; lower train.steps or train.batch")
+    t, e = cfg.train, cfg.eval
+    check_memory(training_buffer_bytes(cfg), f"train.steps = {t.steps} x train.batch = {t.batch}: the "
+                 "training buffers", "lower train.steps or train.batch", memory)
+    check_memory(evaluation_buffer_bytes(cfg), f"eval.steps = {e.steps}, eval.trajectories = "
+                 f"{e.trajectories}: the evaluation's arrays", "lower eval.steps or eval.trajectories", memory)
 
 
 def default_config(preset: str = "four_mode_linear") -> ExperimentConfig:

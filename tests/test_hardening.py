@@ -20,8 +20,9 @@ import pytest
 import torch
 
 from optocool import cli
-from optocool.config import (CONFIG_DIR, ConfigError, check_machine_limits, config_from_dict, cpu_count,
-                             default_config, load_config, training_buffer_bytes, THREADS_PER_CPU)
+from optocool.config import (CONFIG_DIR, ConfigError, THREADS_PER_CPU, check_machine_limits, config_from_dict,
+                             cpu_count, default_config, evaluation_buffer_bytes, load_config,
+                             training_buffer_bytes)
 from optocool.policy import make_policy
 from optocool.training import checkpoint as ck_mod
 from optocool.training.checkpoint import (FORMAT, CheckpointError, load_checkpoint, load_policy,
@@ -61,7 +62,9 @@ def one_line_error(rc, err):
     ("[action]\nn_actions = 1", "action.n_actions = 1: must be an integer >= 2"),
     ("[action]\nscale = inf", "[action].scale = inf: must be a finite number"),
     ("[action]\nscale = 0.0", "action.scale = 0.0: must be a finite number > 0"),
-    ("[train]\nsteps = 1000000000000", "train.steps = 1000000000000 x train.batch = 80: the training buffers need"),
+    ("[train]\nsteps = 1000000000000", "train.steps = 1000000000000 x train.batch = 80: the training buffers: needs"),
+    ("[eval]\nsteps = 100000000000\ntrajectories = 1000", "eval.steps = 100000000000, eval.trajectories = 1000: "
+     "the evaluation's arrays: needs"),
     ("plant = 5", "plant = 5: must be a table"),
     ("train = 'fast'", "train = 'fast': must be a table"),
     ("name = 5", "name = 5: must be a string"),
@@ -94,8 +97,12 @@ def test_buffer_memory_estimate_and_limit():
     assert need == T * B * (4 * D + 8 + 4 * A + 8 + 3 * 8 + 4)
     full = replace(cfg, policy=replace(cfg.policy, observation="full"))
     assert training_buffer_bytes(full) - need == T * B * 4 * (2 * cfg.plant.n_modes - 2)
+    need_eval = evaluation_buffer_bytes(cfg)
+    M, S, N, R = cfg.eval.trajectories, cfg.eval.steps, cfg.plant.n_modes, cfg.eval.steps // cfg.eval.record_every + 2
+    assert need_eval == 8 * ((S + 1) * 2 * N * 2 + S * 2 + R * (2 * N + 2) + M * N * 4)
+    assert need_eval < need   # the training buffers set the limit here
     check_machine_limits(cfg, memory=2 * need, cpus=1)
-    with pytest.raises(ConfigError, match=r"training buffers need .* GiB, more than half"):
+    with pytest.raises(ConfigError, match=r"training buffers: needs .* GiB, more than half"):
         check_machine_limits(cfg, memory=2 * need - 2, cpus=1)
     many = replace(cfg, train=replace(cfg.train, threads=THREADS_PER_CPU * 3 + 1))
     check_machine_limits(replace(many, train=replace(many.train, threads=THREADS_PER_CPU * 3)), cpus=3)
@@ -490,3 +497,10 @@ def test_a_second_training_in_a_locked_run_folder_is_refused(fmu8, tmp_path):
     assert not (d / "checkpoint.pt").exists()
     engine.train(_tiny(epochs=1), d, progress=False, fmu_path=fmu8)   # free again
     assert load_checkpoint(d / "checkpoint.pt")["epoch"] == 1 and not (d / LOCK_NAME).exists()
+
+
+def test_evaluate_refuses_huge_overrides_before_running(tmp_path, capsys):
+    cfg, pol, opt = _policy_and_adam(1e-3)
+    save_checkpoint(tmp_path / "run" / "checkpoint.pt", _payload(cfg, pol, opt))
+    line = one_line_error(*run(capsys, "evaluate", tmp_path / "run", "--steps", 10**13, "--trajectories", 1000))
+    assert "steps = 10000000000000, trajectories = 1000: the evaluation's arrays: needs" in line

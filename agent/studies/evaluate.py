@@ -35,7 +35,7 @@ import torch
 from optocool_plant.core import energy as mode_energy
 
 from optocool.training.checkpoint import CheckpointError, load_policy
-from optocool.config import ConfigError, ExperimentConfig
+from optocool.config import ConfigError, ExperimentConfig, check_memory, evaluation_buffer_bytes
 from optocool.env import fmu_for
 from optocool.controllers.rollout import PolicyController, RolloutResult, rollout
 
@@ -152,6 +152,9 @@ def _resolve(cfg: ExperimentConfig, trajectories, steps, greedy, batch) -> tuple
     batch = int(batch)
     if batch < 1 or trajectories % batch:
         raise ConfigError(f"batch = {batch}: must be >= 1 and divide trajectories = {trajectories}")
+    check_memory(evaluation_buffer_bytes(cfg, trajectories, steps, batch),
+                 f"steps = {steps}, trajectories = {trajectories}: the evaluation's arrays",
+                 "lower --steps or --trajectories")
     return trajectories, steps, greedy, batch
 
 
