@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import errno
 import importlib.resources
-import importlib.util
 import json
 import os
 import signal
@@ -422,6 +421,7 @@ def test_a_file_with_python_objects_is_not_an_optocool_checkpoint(tmp_path):
     (lambda p: p.update(history={}), "key 'history' is a dict, expected list"),
     (lambda p: p.update(policy={"net.0.weight": [1.0]}), "'policy' must map names to tensors"),
     (lambda p: p.update(epoch=-1), "epoch = -1 must be >= 0"),
+    (lambda p: p.update(history=[{"epoch": 1}, 7]), "key 'history' must be a list of per-epoch dicts"),
 ])
 def test_missing_or_wrong_typed_keys(tmp_path, capsys, change, expect):
     cfg, pol, opt = _policy_and_adam(1e-3)

@@ -151,6 +151,8 @@ def load_checkpoint(path: str | Path, policy_only: bool = False) -> dict:
         raise CheckpointError(f"{path}: epoch = {ck['epoch']} must be >= 0 (a damaged checkpoint)")
     if not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in ck["policy"].items()):
         raise CheckpointError(f"{path}: key 'policy' must map names to tensors (a damaged checkpoint)")
+    if not all(isinstance(h, dict) for h in ck.get("history", [])):
+        raise CheckpointError(f"{path}: key 'history' must be a list of per-epoch dicts (a damaged checkpoint)")
     if ck["format"] == FORMAT:
         body = {k: v for k, v in ck.items() if k not in ("format", "checksum")}
         try:
