@@ -234,9 +234,11 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
     rules = [
         (t.epochs >= 1, "train.epochs must be >= 1"), (t.batch >= 1, "train.batch must be >= 1"),
         (t.steps >= 1, "train.steps must be >= 1"),
-        (_finite_in(t.lr, 0.0, LR_MAX, lo_open=True), f"train.lr = {t.lr!r}: must be a finite number in (0, {LR_MAX:g}]"),
+        (_finite_in(t.lr, 0.0, LR_MAX, lo_open=True),
+         f"train.lr = {t.lr!r}: must be a finite number in (0, {LR_MAX:g}]"),
         (_finite_in(abs(t.reward_scale), 0.0, REWARD_SCALE_MAX, lo_open=True),
-         f"train.reward_scale = {t.reward_scale!r}: must be a finite nonzero number with |reward_scale| <= {REWARD_SCALE_MAX:g}"),
+         f"train.reward_scale = {t.reward_scale!r}: must be a finite nonzero number with "
+         f"|reward_scale| <= {REWARD_SCALE_MAX:g}"),
         (t.seed >= 0, f"train.seed = {t.seed}: must be >= 0"),
         (e.seed >= 0, f"eval.seed = {e.seed}: must be >= 0"),
         (t.reward in ("paper", "energy_drop"), f"train.reward = {t.reward!r}: must be 'paper' or 'energy_drop'"),
@@ -250,7 +252,8 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         (p.observation in ("collective", "full"), f"policy.observation = {p.observation!r}: must be 'collective' or 'full'"),
         (len(p.hidden) >= 1 and all(isinstance(h, int) and 1 <= h <= 65536 for h in p.hidden),
          f"policy.hidden = {list(p.hidden)!r}: must be a non-empty list of widths in [1, 65536]"),
-        (_finite_in(p.obs_scale, 0.0, math.inf), f"policy.obs_scale = {p.obs_scale!r}: must be a finite number >= 0 (0 = thermal rms)"),
+        (_finite_in(p.obs_scale, 0.0, math.inf),
+         f"policy.obs_scale = {p.obs_scale!r}: must be a finite number >= 0 (0 = thermal rms)"),
     ]
     rules += [(_finite_in(n, 0.0, NBAR_MAX), f"plant.nbar[{j + 1}] = {n!r}: must be in [0, {NBAR_MAX:g}] (the "
                "agent's float32 returns overflow beyond)") for j, n in enumerate(cfg.plant.nbar)]
