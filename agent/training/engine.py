@@ -53,6 +53,8 @@ from optocool.env import CoolingEnv, fmu_for
 from optocool.policy import make_policy
 from optocool.training.checkpoint import (CheckpointError, checkpoint_config, load_checkpoint, obs_dim,
                                           save_checkpoint)
+from optocool.training.guard import check_finite
+from optocool.training.runfolder import RunLock
 
 CURVE_COLUMNS = ("epoch", "mean_return", "std_return", "mean_final_energy", "mean_initial_energy",
                  "baseline", "wall_time", "entropy")
@@ -225,8 +227,15 @@ def train(cfg: ExperimentConfig, run_dir: Path, resume: bool = False, progress: 
     tc = cfg.train
     if tc.epochs < 1:
         raise ConfigError(f"epochs = {tc.epochs}: must be >= 1")
-    device = torch_device(tc.device)
     run_dir = Path(run_dir)
+    # one training per run folder: a second one is refused while this one holds the lock
+    with RunLock(run_dir):
+        return _train_locked(cfg, run_dir, resume, progress, fmu_path)
+
+
+def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: bool, fmu_path) -> dict:
+    tc = cfg.train
+    device = torch_device(tc.device)
     ck_path = run_dir / "checkpoint.pt"
     ck = _open_checkpoint(ck_path, run_dir, cfg, resume)
     Algo = algorithm_class(tc.algorithm)
@@ -290,6 +299,7 @@ def train(cfg: ExperimentConfig, run_dir: Path, resume: bool = False, progress: 
             })
 
         wall0 = history[-1]["wall_time"] if history else 0.0
+        last_saved = start
         t_start = time.perf_counter()
         bar = tqdm(total=tc.epochs, initial=start, desc=f"train {cfg.name} ({tc.algorithm})", unit="epoch",
                    disable=not progress)
@@ -303,6 +313,9 @@ def train(cfg: ExperimentConfig, run_dir: Path, resume: bool = False, progress: 
                 torch.set_num_threads(tc.threads or (max(1, min(4, os.cpu_count() or 1))
                                                      if T * B >= CHUNK else 1))
                 stats = algo.update(buf, gen)
+                # stop at the first non-finite loss, gradient, weight or optimizer state, before
+                # anything of this epoch is recorded or saved (the last checkpoint stays good)
+                check_finite(stats["loss"], policy, algo.optimizer, epoch=epoch, last_good=last_saved)
                 t2 = time.perf_counter()
 
                 if val_env is not None and epoch % tc.validate_every == 0:
@@ -329,6 +342,7 @@ def train(cfg: ExperimentConfig, run_dir: Path, resume: bool = False, progress: 
                 bar.set_postfix(R=f"{rec['mean_return']:.4g}", E_T=f"{rec['mean_final_energy']:.3g}")
                 if epoch % tc.checkpoint_every == 0 or epoch == tc.epochs:
                     save(epoch)
+                    last_saved = epoch
         bar.close()
         if start == tc.epochs:   # nothing left to do: still leave a consistent folder
             save(start)
