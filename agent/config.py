@@ -131,6 +131,9 @@ class TrainConfig:
     the sampled training rollouts do not show. Does not change the training itself."""
     validate_seed: int = 99991
     """Seed of the validation set (initial states and noise)."""
+    validate_steps: int = 0
+    """Steps of each validation episode (0: train.steps); the score is the mean energy over its
+    second half, so a slow task (parametric cooling) validates on the long-time floor."""
     workers: int = 1
     """FMU worker processes stepping the batch (results do not depend on it)."""
     threads: int = 0
@@ -296,6 +299,9 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
          f"|reward_scale| <= {REWARD_SCALE_MAX:g}"),
         (t.seed >= 0, f"train.seed = {t.seed}: must be >= 0"),
         (e.seed >= 0, f"eval.seed = {e.seed}: must be >= 0"),
+        (0 <= t.validate_every <= 10**6 and 0 <= t.validate_steps <= 10**7 and t.validate_seed >= 0,
+         f"train.validate_every = {t.validate_every}, validate_steps = {t.validate_steps}, validate_seed = "
+         f"{t.validate_seed}: must be in [0, 1e6], [0, 1e7] and >= 0"),
         (t.algorithm in ("reinforce", "ppo"), f"train.algorithm = {t.algorithm!r}: must be 'reinforce' or 'ppo'"),
         (t.reward in ("paper", "energy_drop", "log_energy"),
          f"train.reward = {t.reward!r}: must be 'paper', 'energy_drop' or 'log_energy'"),

@@ -320,7 +320,7 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
 
                 if val_env is not None and epoch % tc.validate_every == 0:
                     torch.set_num_threads(1)
-                    score = validate(val_env, val_stepper, tc.validate_seed, T, device)
+                    score = validate(val_env, val_stepper, tc.validate_seed, tc.validate_steps or T, device)
                     stats["validation_energy"] = score
                     if not best or score < best["energy"]:
                         best = {"epoch": epoch, "energy": score}
