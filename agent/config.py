@@ -122,6 +122,12 @@ class TrainConfig:
     """Multiply rewards by this; nonzero, |reward_scale| <= 1e6 (paper: 1.0)."""
     checkpoint_every: int = 10
     """Write a checkpoint every this many epochs (and at the end)."""
+    displaced_starts: float = 0.0
+    """Share of each epoch's training trajectories that start in a displaced state (linear free-space
+    plants): at the equilibrium of a random held kick level, with thermal fluctuations scaled by
+    10^U(-3, 0) in energy (CoolingEnv.displaced_states). Teaches the policy to leave the states a
+    greedy policy gets stuck in (a held maximal kick); 0: all thermal (paper). Evaluation always
+    starts thermal."""
     validate_every: int = 0
     """Every this many epochs (0: never), run the *greedy* policy on a fixed validation set of
     train.batch thermal trajectories x train.steps steps (seed train.validate_seed, distinct from
@@ -302,6 +308,9 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         (0 <= t.validate_every <= 10**6 and 0 <= t.validate_steps <= 10**7 and t.validate_seed >= 0,
          f"train.validate_every = {t.validate_every}, validate_steps = {t.validate_steps}, validate_seed = "
          f"{t.validate_seed}: must be in [0, 1e6], [0, 1e7] and >= 0"),
+        (0 <= t.displaced_starts <= 1, f"train.displaced_starts = {t.displaced_starts}: must be in [0, 1]"),
+        (t.displaced_starts == 0 or (cfg.plant.coupling == "linear" and not cfg.plant.cavity),
+         "train.displaced_starts needs plant.coupling = 'linear' and cavity = false (set it to 0)"),
         (t.algorithm in ("reinforce", "ppo"), f"train.algorithm = {t.algorithm!r}: must be 'reinforce' or 'ppo'"),
         (t.reward in ("paper", "energy_drop", "log_energy"),
          f"train.reward = {t.reward!r}: must be 'paper', 'energy_drop' or 'log_energy'"),

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from optocool_plant.core import stationary_energy, thermal_state
+from optocool_plant.core import exact_coefficients, stationary_energy, thermal_state
 
 from optocool.config import ExperimentConfig
 from optocool.fmi import FMUError, FMUPlant
@@ -37,6 +37,24 @@ def fmu_for(cfg: ExperimentConfig, batch: int, fmu_path: str | Path | None = Non
         raise FMUError(f"FMU not found: {path} (build it with `optocool build-fmu --preset "
                        f"{cfg.preset} --batch {batch}`)")
     return path
+
+
+def equilibrium_state(cfg: ExperimentConfig, drive: float) -> tuple[np.ndarray, np.ndarray]:
+    """Fixed point (q_j, p_j) of the free-space linear plant under a held drive, (N,) each.
+
+    Solves x = Phi x + u F_j with F_j = -g_j drive from the core's exact one-step coefficients (no
+    damping or noise approximation): q_j = -g_j drive / omega_j, p_j = 0 to O(gamma).
+    """
+    pc = cfg.plant
+    if pc.coupling != "linear" or pc.cavity:
+        raise ValueError("equilibrium_state: needs linear coupling in free space (cavity = false)")
+    c = exact_coefficients(pc.omega, pc.gamma, 0.0, pc.nbar, pc.dt)
+    F = -np.asarray(pc.g, float) * float(drive)
+    a, b = 1.0 - c["phi11"], -c["phi12"]
+    d, e = -c["phi21"], 1.0 - c["phi22"]
+    rq, rp = c["uq"][0] * F, c["up"][0] * F
+    det = a * e - b * d
+    return (e * rq - b * rp) / det, (a * rp - d * rq) / det
 
 
 class CoolingEnv:
@@ -88,6 +106,24 @@ class CoolingEnv:
         self.t = 0
         e0 = 0.5 * (np.square(q0) + np.square(p0)).sum(axis=1)
         return self._obs(Q, Qd), e0
+
+    def displaced_states(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Initial states for training: thermal, with the first ``k`` rows moved to a stuck state.
+
+        Each of those rows sits at the equilibrium of a random held action level (1..n_actions-1:
+        a one-sided kick held for a long time displaces mode j by -g_j s a / omega_j) plus thermal
+        fluctuations scaled by 10^U(-3, 0) in energy. These are states a greedy policy can get stuck
+        in (holding a kick) and the sampled training rollouts from thermal starts rarely visit.
+        Draws from ``self.rng``.
+        """
+        q, p = thermal_state(self.rng.standard_normal((self.batch, self.n_modes, 2)), self._ebar)
+        if k:
+            lv = self.rng.integers(1, len(self.levels), size=k)
+            f = np.sqrt(10.0 ** self.rng.uniform(-3.0, 0.0, size=(k, 1)))
+            eq = np.array([equilibrium_state(self.cfg, self.levels[i]) for i in lv])   # (k, 2, N)
+            q[:k] = f * q[:k] + eq[:, 0]
+            p[:k] = f * p[:k] + eq[:, 1]
+        return q, p
 
     def step(self, actions) -> tuple[np.ndarray, np.ndarray]:
         """Apply actions (B,) ints for one dt. Returns (obs, E_total after the step (B,))."""

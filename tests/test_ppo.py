@@ -226,3 +226,34 @@ def test_greedy_validation_keeps_the_best_policy_and_evaluate_uses_it(fmu16, tmp
     b = torch.load(tmp_path / "plain" / "checkpoint.pt", weights_only=True)["policy"]
     assert all(torch.equal(a[n], b[n]) for n in a)
     assert [h["mean_return"] for h in plain["history"]] == [h["mean_return"] for h in out["history"]]
+
+
+def test_displaced_training_starts_sit_at_a_held_kick_equilibrium(fmu16):
+    from optocool.env import CoolingEnv, equilibrium_state
+    from optocool_plant.core import stationary_energy, thermal_state
+    cfg = ppo_cfg()
+    # the equilibrium of a held drive is a fixed point of the FMU's own step (no noise: nbar = 0
+    # and gamma small, so one step with zero noise input must not move it)
+    q_eq, p_eq = equilibrium_state(cfg, 10.0)
+    np.testing.assert_allclose(q_eq, -np.array(cfg.plant.g) * 10.0 / np.array(cfg.plant.omega), rtol=1e-9)
+    with CoolingEnv(cfg, B, fmu_path=fmu16) as env:
+        env.plant.reset(np.tile(q_eq, (B, 1)), np.tile(p_eq, (B, 1)))
+        env.plant.step(np.full(B, 10.0), np.zeros((B, 4, 2)), with_energy=True)
+        q1, p1 = env.state()
+        np.testing.assert_allclose(q1, np.tile(q_eq, (B, 1)), atol=1e-12)
+        np.testing.assert_allclose(p1, np.tile(p_eq, (B, 1)), atol=1e-12)
+        # rows >= k are the plain thermal draw; rows < k are displaced thermal states
+        env.seed(4)
+        rng = np.random.Generator(np.random.PCG64(4))
+        normals = rng.standard_normal((B, 4, 2))
+        q, p = env.displaced_states(5)
+        qt, pt = thermal_state(normals, stationary_energy(cfg.plant))
+        np.testing.assert_array_equal(q[5:], qt[5:])
+        np.testing.assert_array_equal(p[5:], pt[5:])
+        levels = rng.integers(1, 11, size=5)
+        f = np.sqrt(10.0 ** rng.uniform(-3.0, 0.0, size=(5, 1)))
+        for i in range(5):   # thermal fluctuation of 1e-3..1 times the energy around the equilibrium
+            qe, pe = equilibrium_state(cfg, cfg.drive_levels()[levels[i]])
+            np.testing.assert_allclose(q[i], f[i] * qt[i] + qe, rtol=1e-12)
+            np.testing.assert_allclose(p[i], f[i] * pt[i] + pe, rtol=1e-12, atol=1e-12)
+            assert np.all(qe < 0) and 1e-3 <= f[i, 0] ** 2 <= 1

@@ -127,10 +127,13 @@ class RolloutBuffers:
 
 
 def collect(env: CoolingEnv, stepper, buf: RolloutBuffers, gen: torch.Generator, n_actions: int,
-            device: torch.device, gumbel: torch.Tensor) -> None:
-    """Fill ``buf`` with one batched rollout of the policy behind ``stepper`` (sampled actions)."""
+            device: torch.device, gumbel: torch.Tensor, displaced: int = 0) -> None:
+    """Fill ``buf`` with one batched rollout of the policy behind ``stepper`` (sampled actions).
+
+    Thermal initial states; with ``displaced`` > 0 that many start in a displaced state
+    (:meth:`CoolingEnv.displaced_states`)."""
     T = buf.act.shape[0]
-    obs, buf.E[0] = env.reset()
+    obs, buf.E[0] = env.reset(*env.displaced_states(displaced)) if displaced else env.reset()
     if buf.state is not None:
         q, p = env.state()
         buf.state[0] = np.concatenate([q, p], axis=1)
@@ -308,7 +311,8 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
             for epoch in range(start + 1, tc.epochs + 1):
                 t0 = time.perf_counter()
                 torch.set_num_threads(1)
-                collect(env, stepper, buf, gen, A, device, gumbel)
+                collect(env, stepper, buf, gen, A, device, gumbel,
+                        displaced=int(round(tc.displaced_starts * B)))
                 t1 = time.perf_counter()
                 torch.set_num_threads(tc.threads or (max(1, min(4, os.cpu_count() or 1))
                                                      if T * B >= CHUNK else 1))
