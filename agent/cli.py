@@ -79,7 +79,7 @@ def _print_training(out: dict) -> None:
 def _cmd_evaluate(a):
     from optocool.studies.evaluate import evaluate
     evaluate(Path(a.run), trajectories=a.trajectories, steps=a.steps,
-             greedy=not a.sampled, batch=a.batch)
+             greedy=not a.sampled, batch=a.batch, readout=a.readout)
 
 
 def _cmd_compare(a):
@@ -149,7 +149,9 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--trajectories", type=int, default=None)
     e.add_argument("--steps", type=int, default=None)
     e.add_argument("--batch", type=int, default=None)
-    e.add_argument("--sampled", action="store_true", help="sample actions instead of argmax")
+    e.add_argument("--sampled", action="store_true", help="sample actions from the policy")
+    e.add_argument("--readout", choices=("argmax", "mean"), default=None,
+                   help="deterministic readout (default: the run's eval.readout; argmax = the paper's)")
     e.set_defaults(fn=_cmd_evaluate)
     c = sub.add_parser("compare", help="baselines and learned policy side by side")
     c.add_argument("config")

@@ -187,7 +187,11 @@ class EvalConfig:
     batch: int = 1000
     """Trajectories per FMU instance (trajectories must be a multiple)."""
     greedy: bool = True
-    """Act by argmax (paper); false samples from the policy."""
+    """Act deterministically (readout); false samples from the policy."""
+    readout: str = "argmax"
+    """Deterministic readout of the softmax policy: 'argmax' (the paper's greedy test) or 'mean'
+    (the action nearest the policy's mean action; optocool.policy.readout_actions). Training
+    validation (train.validate_every) uses the same readout."""
     seed: int = 12345
     """Seed (>= 0) for the test set's initial states and noise (distinct from training)."""
     record_every: int = 20
@@ -311,6 +315,7 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         (0 <= t.displaced_starts <= 1, f"train.displaced_starts = {t.displaced_starts}: must be in [0, 1]"),
         (t.displaced_starts == 0 or (cfg.plant.coupling == "linear" and not cfg.plant.cavity),
          "train.displaced_starts needs plant.coupling = 'linear' and cavity = false (set it to 0)"),
+        (e.readout in ("argmax", "mean"), f"eval.readout = {e.readout!r}: must be 'argmax' or 'mean'"),
         (t.algorithm in ("reinforce", "ppo"), f"train.algorithm = {t.algorithm!r}: must be 'reinforce' or 'ppo'"),
         (t.reward in ("paper", "energy_drop", "log_energy"),
          f"train.reward = {t.reward!r}: must be 'paper', 'energy_drop' or 'log_energy'"),

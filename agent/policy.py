@@ -130,6 +130,32 @@ class Policy(nn.Module):
         return sample_actions(self.net(obs), greedy, generator)
 
 
+READOUTS = ("argmax", "mean", "sample")
+
+
+def readout_actions(logits: torch.Tensor, readout: str = "argmax",
+                    generator: torch.Generator | None = None) -> torch.Tensor:
+    """Actions from logits (B, A) by a readout of the policy pi = softmax(logits):
+
+    ``argmax``  the most probable action (the paper's greedy test);
+    ``mean``    deterministic: the action nearest the mean action sum_a a pi(a) (the levels are
+                ordered intensities, so this is the level nearest the policy's mean kick: the
+                deterministic counterpart of a policy that dithers between levels, as the mean is
+                for a continuous-action policy; argmax of a bimodal pi holds a kick pi takes only
+                part of the time);
+    ``sample``  a draw from pi (the stochastic policy).
+    """
+    if readout == "argmax":
+        return logits.argmax(dim=-1)
+    if readout == "mean":
+        p = torch.softmax(logits, dim=-1)
+        m = p @ torch.arange(logits.shape[-1], dtype=p.dtype, device=p.device)
+        return torch.round(m).long()
+    if readout == "sample":
+        return sample_actions(logits, False, generator)
+    raise ValueError(f"readout = {readout!r}: must be one of {READOUTS}")
+
+
 def sample_actions(logits: torch.Tensor, greedy: bool = False,
                    generator: torch.Generator | None = None) -> torch.Tensor:
     """Argmax (greedy) or a draw from softmax(logits) by inverse CDF (one uniform per row)."""

@@ -16,7 +16,7 @@ from tqdm.auto import tqdm
 
 from optocool.config import ExperimentConfig
 from optocool.env import CoolingEnv
-from optocool.policy import sample_actions
+from optocool.policy import readout_actions
 
 
 class Controller:
@@ -39,15 +39,18 @@ class Controller:
 
 
 class PolicyController(Controller):
-    """A trained policy network: greedy (argmax, the paper's test) or sampled.
+    """A trained policy network, read out by argmax (the paper's greedy test), mean or sampling
+    (:func:`optocool.policy.readout_actions`).
 
     The policy's memory (``policy.kind = 'history'``) is carried step by step in its
     :class:`~optocool.policy.Stepper`, reset at the start of every batch of trajectories.
     """
 
-    def __init__(self, policy, greedy: bool = True, seed: int = 0, name: str = "learned policy"):
+    def __init__(self, policy, greedy: bool = True, seed: int = 0, name: str = "learned policy",
+                 readout: str | None = None):
         self.policy = policy.eval()
-        self.greedy = greedy
+        self.readout = readout or ("argmax" if greedy else "sample")
+        self.greedy = self.readout != "sample"
         self.gen = torch.Generator().manual_seed(seed)
         self.name = name
         self.stepper, self.batch = None, None
@@ -62,7 +65,7 @@ class PolicyController(Controller):
             self.reset(env, obs)
         with torch.no_grad():
             logits = self.stepper.logits(torch.from_numpy(obs))
-            a = sample_actions(logits, greedy=self.greedy, generator=self.gen)
+            a = readout_actions(logits, self.readout, generator=self.gen)
             self.stepper.push(a)
             return a.numpy()
 

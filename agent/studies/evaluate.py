@@ -170,11 +170,14 @@ def _resolve(cfg: ExperimentConfig, trajectories, steps, greedy, batch) -> tuple
 
 
 def evaluate(run_dir: str | Path, trajectories: int | None = None, steps: int | None = None,
-             greedy: bool | None = None, batch: int | None = None, progress: bool = True,
+             greedy: bool | None = None, batch: int | None = None, progress: bool = True, *,
+             readout: str | None = None, out_name: str | None = None,
              fmu_path: str | Path | None = None, figures: bool = True) -> dict:
     """Evaluate ``run_dir/checkpoint.pt``; write metrics.json, eval_trajectories.npz, figures, report.
 
-    Arguments left ``None`` come from the run's ``[eval]`` section. ``fmu_path`` overrides the FMU
+    Arguments left ``None`` come from the run's ``[eval]`` section (``readout``: 'argmax', 'mean';
+    ``greedy = False`` samples). ``out_name`` writes only ``metrics_<out_name>.json`` (a second
+    evaluation beside the main one, e.g. another readout). ``fmu_path`` overrides the FMU
     (default ``build/fmus/MembraneCavity_<preset>_b<batch>.fmu``). Returns the metrics dict.
     Raises :class:`CheckpointError` (missing or mismatched checkpoint), :class:`FMUError` (missing or
     stale FMU) or :class:`ConfigError` (bad counts), each with a one-line message.
@@ -186,8 +189,9 @@ def evaluate(run_dir: str | Path, trajectories: int | None = None, steps: int | 
     cfg, policy, ck = load_policy(run_dir)
     trajectories, steps, greedy, batch = _resolve(cfg, trajectories, steps, greedy, batch)
     fmu = fmu_for(cfg, batch, fmu_path)
-    controller = PolicyController(policy, greedy=greedy, seed=cfg.eval.seed,
-                                  name="learned policy" if greedy else "learned policy (sampled)")
+    readout = (readout or cfg.eval.readout) if greedy else "sample"
+    controller = PolicyController(policy, seed=cfg.eval.seed, readout=readout,
+                                  name="learned policy" if readout == "argmax" else f"learned policy ({readout})")
     # The policy's matmuls are tiny (B x 100): torch's intra-op threads only add spin-waiting,
     # which costs ~40x on a loaded 2-core machine. One thread for the rollout, restored after.
     threads = torch.get_num_threads()
@@ -200,17 +204,19 @@ def evaluate(run_dir: str | Path, trajectories: int | None = None, steps: int | 
         torch.set_num_threads(threads)
     wall = time.perf_counter() - t0
     settings = {
-        "trajectories": trajectories, "steps": steps, "dt": cfg.plant.dt, "greedy": greedy,
+        "trajectories": trajectories, "steps": steps, "dt": cfg.plant.dt, "greedy": greedy, "readout": readout,
         "seed": cfg.eval.seed, "batch": batch, "record_every": cfg.eval.record_every,
         "wall_time_s": round(wall, 3), "fmu": str(fmu), "checkpoint_epoch": int(ck.get("epoch", -1)),
         "integrator": cfg.plant.integrator,
     }
     metrics = compute_metrics(result, cfg, settings)
-    result.to_npz(run_dir / TRAJECTORIES)
-    tmp = run_dir / (METRICS + ".tmp")
+    name = METRICS if out_name is None else f"metrics_{out_name}.json"
+    if out_name is None:
+        result.to_npz(run_dir / TRAJECTORIES)
+    tmp = run_dir / (name + ".tmp")
     tmp.write_text(json.dumps(metrics, indent=1))
-    tmp.replace(run_dir / METRICS)
-    if figures:
+    tmp.replace(run_dir / name)
+    if figures and out_name is None:
         from optocool.studies.plots import plot_run
         from optocool.studies.report import write_report
         plot_run(cfg, result, run_dir)

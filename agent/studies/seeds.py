@@ -58,8 +58,12 @@ def run_record(run: str | Path) -> dict:
         if rows:
             rec["train_wall_s"] = float(rows[-1]["wall_time"])
             rec["s_per_epoch"] = rec["train_wall_s"] / len(rows)
+    rec["readout"] = m["settings"].get("readout", "argmax" if m["settings"].get("greedy", True) else "sample")
     if m.get("actions"):
         rec["steady_mean_action"] = m["actions"]["steady_mean_action"]
+    if (run / "metrics_argmax.json").is_file():
+        ma = json.loads((run / "metrics_argmax.json").read_text())
+        rec["E_final_argmax"], rec["E_final_argmax_se"] = ma["final"]["total"], ma["final"]["total_se"]
     return rec
 
 
@@ -67,8 +71,13 @@ def summarise(name: str, config: str, runs) -> dict:
     """The learned_seeds.json entry of one config from its seeds' run folders."""
     seeds = sorted((run_record(r) for r in runs), key=lambda r: r["seed"])
     E = np.array([s["E_final"] for s in seeds])
-    return {"config": config, "seeds": seeds, "median_E_final": float(np.median(E)),
-            "min_E_final": float(E.min()), "max_E_final": float(E.max())}
+    out = {"config": config, "readout": seeds[0]["readout"], "seeds": seeds, "median_E_final": float(np.median(E)),
+           "min_E_final": float(E.min()), "max_E_final": float(E.max())}
+    if all("E_final_argmax" in s for s in seeds):
+        Ea = np.array([s["E_final_argmax"] for s in seeds])
+        out.update(median_E_final_argmax=float(np.median(Ea)), min_E_final_argmax=float(Ea.min()),
+                   max_E_final_argmax=float(Ea.max()))
+    return out
 
 
 def write_entry(out_dir: str | Path, name: str, entry: dict) -> Path:
@@ -147,6 +156,8 @@ def run_seed(config: str, seed: int, runs_dir: str | Path, progress: bool = Fals
     if (run / METRICS).is_file():
         return run
     train(cfg, run, resume=(run / "checkpoint.pt").is_file(), progress=progress)
+    if cfg.eval.readout != "argmax" and not (run / "metrics_argmax.json").is_file():
+        evaluate(run, progress=progress, readout="argmax", out_name="argmax")   # the paper's test beside
     evaluate(run, progress=progress)
     return run
 

@@ -50,7 +50,7 @@ from tqdm.auto import tqdm
 
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.env import CoolingEnv, fmu_for
-from optocool.policy import make_policy
+from optocool.policy import make_policy, readout_actions
 from optocool.training.checkpoint import (CheckpointError, checkpoint_config, load_checkpoint, obs_dim,
                                           save_checkpoint)
 from optocool.training.guard import check_finite
@@ -158,15 +158,17 @@ def collect(env: CoolingEnv, stepper, buf: RolloutBuffers, gen: torch.Generator,
                 buf.state[t + 1, :, q.shape[1]:] = p
 
 
-def validate(env: CoolingEnv, stepper, seed: int, steps: int, device: torch.device) -> float:
-    """Greedy rollout on the fixed validation set: mean total energy over the second half [quanta]."""
+def validate(env: CoolingEnv, stepper, seed: int, steps: int, device: torch.device,
+             readout: str = "argmax") -> float:
+    """Deterministic rollout (``readout``) on the fixed validation set: mean total energy over the
+    second half [quanta]."""
     env.rng = np.random.Generator(np.random.PCG64(seed))
     obs, _ = env.reset()
     stepper.reset()
     acc, n = 0.0, 0
     with torch.no_grad():
         for t in range(steps):
-            a = stepper.logits(torch.from_numpy(obs).to(device)).argmax(dim=1)
+            a = readout_actions(stepper.logits(torch.from_numpy(obs).to(device)), readout)
             stepper.push(a)
             obs, e = env.step(a.cpu().numpy())
             if 2 * (t + 1) > steps:
@@ -324,7 +326,8 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
 
                 if val_env is not None and epoch % tc.validate_every == 0:
                     torch.set_num_threads(1)
-                    score = validate(val_env, val_stepper, tc.validate_seed, tc.validate_steps or T, device)
+                    score = validate(val_env, val_stepper, tc.validate_seed, tc.validate_steps or T, device,
+                                     cfg.eval.readout)
                     stats["validation_energy"] = score
                     if not best or score < best["energy"]:
                         best = {"epoch": epoch, "energy": score}
