@@ -257,3 +257,23 @@ def test_displaced_training_starts_sit_at_a_held_kick_equilibrium(fmu16):
             np.testing.assert_allclose(q[i], f[i] * qt[i] + qe, rtol=1e-12)
             np.testing.assert_allclose(p[i], f[i] * pt[i] + pe, rtol=1e-12, atol=1e-12)
             assert np.all(qe < 0) and 1e-3 <= f[i, 0] ** 2 <= 1
+
+
+def test_policy_readouts_against_hand_computed_values():
+    from optocool.policy import readout_actions
+    # pi = (0.45, 0, ..., 0, 0.55) over 11 levels: argmax holds the top kick, the mean readout is the
+    # level nearest 0.55 * 10 = 5.5 -> 6 (round half to even gives 6), sampling draws both ends
+    p = torch.zeros(1, 11)
+    p[0, 0], p[0, 10] = 0.45, 0.55
+    logits = torch.log(p.clamp_min(1e-30))
+    assert readout_actions(logits, "argmax").item() == 10
+    assert readout_actions(logits, "mean").item() == 6
+    q = torch.softmax(torch.tensor([[0.0, 1.0, 0.5]]), -1)
+    assert readout_actions(torch.log(q), "mean").item() == round(float(q[0, 1] + 2 * q[0, 2]))
+    g = torch.Generator().manual_seed(0)
+    draws = readout_actions(logits.expand(4000, 11), "sample", generator=g)
+    assert set(draws.unique().tolist()) == {0, 10}
+    share = float((draws == 10).float().mean())
+    assert abs(share - 0.55) < 5 * math.sqrt(0.55 * 0.45 / 4000)
+    with pytest.raises(ValueError, match="readout"):
+        readout_actions(logits, "median")
