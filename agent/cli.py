@@ -6,6 +6,7 @@
     optocool evaluate RUN                             greedy test on fresh thermal trajectories
     optocool compare CONFIG [--policy RUN]            baselines vs learned policy
     optocool thermalization [--out D]                 paper Fig. A1 (a)-(d): no feedback
+    optocool limits CONFIG [--json]                   exact lower bounds on the energy (LQR/LQG)
 
 Every expected failure (bad config, missing or stale FMU, mismatched checkpoint) prints one line
 ``error: ...`` naming the problem and the fix, and exits with status 2 — no traceback.
@@ -94,6 +95,13 @@ def _cmd_thermalization(a):
     print(f"results: {out}/report.md (fig_a1.png, thermalization.json)")
 
 
+def _cmd_limits(a):
+    import json
+    from optocool.controllers.limits import format_limits, limits
+    lim = limits(load_config(a.config))
+    print(json.dumps(lim, indent=1) if a.json else format_limits(lim))
+
+
 def _cmd_run(a):
     from optocool.studies.evaluate import evaluate
     from optocool.training.engine import train
@@ -145,6 +153,10 @@ def parser() -> argparse.ArgumentParser:
     th.add_argument("--out", default=None)
     th.add_argument("--trajectories", type=int, default=2000, help="ensemble size (= FMU batch)")
     th.set_defaults(fn=_cmd_thermalization)
+    li = sub.add_parser("limits", help="exact lower bounds on the mean energy (full state, observation)")
+    li.add_argument("config", help="TOML file or a name in configs/")
+    li.add_argument("--json", action="store_true", help="print the bounds as JSON")
+    li.set_defaults(fn=_cmd_limits)
     return ap
 
 

@@ -71,6 +71,7 @@ from optocool_plant.core import exact_coefficients
 from optocool.training.checkpoint import CheckpointError, load_policy
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.env import CoolingEnv
+from optocool.controllers.limits import equilibrium, lqr, observation_matrix, state_space
 from optocool.controllers.rollout import Controller, PolicyController, rollout
 
 #: Seed of the tuning sweeps' trajectories ("training seeds"). The comparison's test set uses
@@ -88,6 +89,13 @@ COLD_GAINS_QUADRATIC = (1.0, 10.0, 100.0, 1e3, 1e4)
 #: Default LQR control costs of the linear model-based sweep, in units of 1/s^2 (s = action.scale)
 #: [quanta per (intensity unit)^2 per step]. The quadratic task has rho = 0 only (energy descent).
 LQR_RHOS = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0)
+
+#: Default control weights of the LQR/LQG-with-offset sweep (:func:`tune_linear_feedback`), in units
+#: of 1/s^2; 0 is the cheap-control gain of the bounds (optocool.controllers.limits).
+LQR_LAW_RHOS = (0.0, 0.01, 0.1, 1.0, 10.0)
+
+#: Default drive offsets u0 of that sweep, as fractions of drive_max (one-sided drive).
+LQR_OFFSETS = (0.02, 0.05, 0.1, 0.2, 0.4)
 
 
 # ============================================================================ helpers
@@ -217,35 +225,17 @@ class ModelBased(Controller):
         self.name = name or f"{kind} + {what}"
         N = p.n_modes
         self.N, self.n = N, 2 * N
-        w = np.asarray(p.omega)
         self.levels = intensity_levels(cfg)
-        L = len(self.levels)
-        # --- the core's exact one-step coefficients, one set per level (linear: all equal)
-        D = (np.zeros((1, 1)) if self.linear
+        # --- the core's exact one-step model, one (Phi, Sigma) per level (linear: all equal)
+        D = (None if self.linear
              else 2 * np.asarray(p.g2)[None, :] * self.levels[:, None])           # (L, N)
-        c = exact_coefficients(w[None, :], np.asarray(p.gamma)[None, :], D,
-                               np.asarray(p.nbar)[None, :], p.dt)
+        Phi, self.b, Sig = state_space(p, p.dt, D)
         n = self.n
-        Phi = np.zeros((D.shape[0], n, n))
-        Sig = np.zeros((D.shape[0], n, n))
-        iq, ip = np.arange(N), N + np.arange(N)
-        for (r, k), key in (((iq, iq), "phi11"), ((iq, ip), "phi12"), ((ip, iq), "phi21"),
-                            ((ip, ip), "phi22")):
-            Phi[:, r, k] = np.broadcast_to(c[key], (D.shape[0], N))
-        Sig[:, iq, iq] = np.broadcast_to(c["Sqq"], (D.shape[0], N))
-        Sig[:, iq, ip] = Sig[:, ip, iq] = np.broadcast_to(c["Sqp"], (D.shape[0], N))
-        Sig[:, ip, ip] = np.broadcast_to(c["Spp"], (D.shape[0], N))
-        self.b = np.zeros(n)
         if self.linear:
-            g = np.asarray(p.g)
-            self.b[iq] = -g * np.broadcast_to(c["uq"][0], (1, N))[0]
-            self.b[ip] = -g * np.broadcast_to(c["up"][0], (1, N))[0]
             self.Phi, self.Sigma = Phi[0], Sig[0]
         else:
             self.Phi_tab, self.Sigma_tab = Phi, Sig
-        self.H = np.zeros((2, n))
-        self.H[0, iq] = 1.0
-        self.H[1, ip] = w
+        self.H = observation_matrix(p, "collective")
         self.R = meas_sd ** 2 * np.eye(2)
         self.P0 = np.diag(np.concatenate([np.asarray(p.nbar) + 0.5] * 2))
         # --- decision cost
@@ -288,11 +278,12 @@ class ModelBased(Controller):
     def observe(self, obs, actions, env):
         if self.oracle:
             return
-        a = np.asarray(actions, dtype=np.int64)
-        if self.linear:
-            self.m = self.m @ self.Phi.T + self.levels[a][:, None] * self.b
+        if self.linear:  # the applied drive: the action's level, or the drive itself (not quantised)
+            u = self.levels[np.asarray(actions, dtype=np.int64)] if self.quantised else np.asarray(actions, float)
+            self.m = self.m @ self.Phi.T + u[:, None] * self.b
             self.P = self.Phi @ self.P @ self.Phi.T + self.Sigma
         else:
+            a = np.asarray(actions, dtype=np.int64)
             Phi = self.Phi_tab[a]
             self.m = np.einsum("bij,bj->bi", Phi, self.m)
             self.P = Phi @ self.P @ np.swapaxes(Phi, -1, -2) + self.Sigma_tab[a]
@@ -331,6 +322,47 @@ class Oracle(ModelBased):
     def __init__(self, cfg: ExperimentConfig, rho: float = 0.0, name: str | None = None,
                  rule: str = "energy"):
         super().__init__(cfg, rho=rho, oracle=True, name=name, rule=rule)
+
+
+class LinearFeedback(ModelBased):
+    r"""Infinite-horizon LQR law around a constant drive offset, on the true state or the Kalman estimate.
+
+    u = u0 - K (x - x_eq(u0)), K the discrete LQR gain for the stage cost x^T x/2 + rho u^2
+    (:func:`optocool.controllers.limits.lqr`, rho = 0: the cheap-control limit law) and x_eq the
+    fixed point of the held drive u0 (q_j = -g_j u0 / w_j, p_j = 0; the one-sided drive needs the
+    bias u0 > 0 to push both ways). x is ``env.state()`` (``oracle=True``, "LQR") or the Kalman
+    filter's estimate (:class:`ModelBased`'s filter, "LQG"). The drive is clipped to
+    [drive_min, drive_max] and, with ``quantised`` (default), sent as the nearest action level;
+    ``quantised=False`` sends the clipped real drive (free space). With ``plant.two_sided``, a large
+    drive_max and u0 = 0, rho = 0 it is the law that attains the bounds of
+    :mod:`optocool.controllers.limits`. Linear coupling, free space only.
+    """
+
+    def __init__(self, cfg: ExperimentConfig, rho: float = 0.0, offset: float = 0.0, oracle: bool = False,
+                 quantised: bool = True, meas_sd: float = 1e-5, name: str | None = None):
+        if cfg.plant.coupling != "linear":
+            raise ConfigError("LQR/LQG controller: needs plant.coupling = 'linear'")
+        if not (math.isfinite(offset) and cfg.plant.drive_min <= offset <= cfg.plant.drive_max):
+            raise ConfigError(f"offset = {offset!r}: must be in the drive range "
+                              f"[{cfg.plant.drive_min:g}, {cfg.plant.drive_max:g}]")
+        super().__init__(cfg, rho=0.0, meas_sd=meas_sd, oracle=oracle, name="")
+        self.rho = float(rho)
+        _, self.K = lqr(cfg.plant, self.rho)
+        self.offset = float(offset)
+        self.x_eq = equilibrium(cfg.plant, self.offset)
+        self.quantised = bool(quantised)
+        self.lo, self.hi = cfg.plant.drive_min, cfg.plant.drive_max
+        kind = "LQR (full state)" if oracle else "LQG (Kalman + LQR)"
+        self.name = name or f"{kind} rho = {self.rho:.3g}, u0 = {self.offset:.3g}"
+
+    def drive(self, env) -> np.ndarray:
+        """The clipped real drive (B,) from the current state or estimate."""
+        m, _ = self.estimate(env)
+        return np.clip(self.offset - (m - self.x_eq) @ self.K, self.lo, self.hi)
+
+    def act(self, obs, env):
+        u = self.drive(env)
+        return nearest_level(self.levels, u) if self.quantised else u
 
 
 # ============================================================================ learned policy
@@ -437,6 +469,48 @@ def tune_model_based(cfg: ExperimentConfig, rhos=None, trajectories: int | None 
             rhos = (0.0,) if cfg.plant.coupling == "quadratic" else (0.0, 1e-3, 3e-3, 1e-2)
     return sweep(cfg, lambda r: ModelBased(cfg, rho=r, rule=rule), rhos, trajectories, steps, batch,
                  seed, fmu_path, progress, label="rho")
+
+
+def lqr_grids(cfg: ExperimentConfig) -> tuple[list[float], list[float]]:
+    """Default (rho, u0) grids of :func:`tune_linear_feedback`.
+
+    rho in :data:`LQR_LAW_RHOS` / s^2 (s = action.scale; 0 = the cheap-control gain of the bounds);
+    u0 in :data:`LQR_OFFSETS` times drive_max (one-sided), or 0 only (two-sided: no bias needed)."""
+    s = cfg.action.scale
+    rhos = [x / s ** 2 for x in LQR_LAW_RHOS]
+    offsets = [0.0] if cfg.plant.two_sided else [x * cfg.plant.drive_max for x in LQR_OFFSETS]
+    return rhos, offsets
+
+
+def tune_linear_feedback(cfg: ExperimentConfig, oracle: bool, rhos=None, offsets=None,
+                         trajectories: int | None = None, steps: int | None = None, batch: int | None = None,
+                         seed: int = TUNE_SEED, fmu_path=None, progress: bool = True,
+                         quantised: bool = True) -> tuple[tuple[float, float], dict]:
+    """Tune :class:`LinearFeedback` (LQR ``oracle=True`` / LQG) over the control weight and the offset.
+
+    Coordinate search on the training seed: rho over ``rhos`` at the middle offset, then u0 over
+    ``offsets`` at the best rho (grids default :func:`lqr_grids`). Returns ((rho, u0), info) with the
+    two sweep tables and ``edge``: which chosen values sit at an end of their grid (an optimum at an
+    edge may lie outside the grid). Sizes and score as :func:`tune_cold_damping`.
+    """
+    d_rhos, d_offsets = lqr_grids(cfg)
+    rhos = list(d_rhos if rhos is None else np.atleast_1d(rhos))
+    offsets = list(d_offsets if offsets is None else np.atleast_1d(offsets))
+    kw = dict(trajectories=trajectories, steps=steps, batch=batch, seed=seed, fmu_path=fmu_path,
+              progress=progress)
+    u_mid = offsets[len(offsets) // 2]
+    rho, t_rho = sweep(cfg, lambda r: LinearFeedback(cfg, r, u_mid, oracle, quantised), rhos, label="rho", **kw)
+    u0, t_off = sweep(cfg, lambda u: LinearFeedback(cfg, rho, u, oracle, quantised), offsets,
+                      label="offset", **kw)
+    for r in t_rho:
+        r["offset"] = u_mid
+    for r in t_off:
+        r["rho"] = rho
+    edge = [name for name, v, grid in (("rho", rho, rhos), ("offset", u0, offsets))
+            if len(grid) > 1 and v in (min(grid), max(grid))]
+    return (float(rho), float(u0)), {"rho_grid": [float(x) for x in rhos],
+                                     "offset_grid": [float(x) for x in offsets],
+                                     "rho_table": t_rho, "offset_table": t_off, "edge": edge}
 
 
 def scaled_config(cfg: ExperimentConfig, scale: float) -> ExperimentConfig:

@@ -1,0 +1,340 @@
+r"""Physical limits of feedback cooling: exact lower bounds on the mean steady-state energy.
+
+For the linear plants (linear coupling F_j = -g_j I, free space, Gaussian bath) the dynamics over one
+control step with the drive u held is exactly linear-Gaussian (the core's zero-order-hold
+discretisation, :func:`optocool_plant.core.exact_coefficients`)::
+
+    x_{k+1} = Phi x_k + b u_k + w_k,    w_k ~ N(0, Sigma),    x = (q_1..q_N, p_1..p_N)
+    y_k = H x_k    (collective: H x = (sum_j q_j, sum_j w_j p_j), noiseless; full: every q_j, w_j p_j)
+
+and the energy at the sampling times is the quadratic form E_k = x_k^T Q x_k with Q = 1/2. The
+linear-quadratic (LQ) optimum over *all* policies (any function of the information, linear or not)
+of the average cost E + rho u^2 is then known exactly (docs/theory.md, section 6):
+
+full-state bound (:func:`full_state_bound`)
+    u_k may depend on x_0..x_k. Average cost J(rho) = tr(S Sigma), S the stabilising solution of the
+    discrete algebraic Riccati equation (DARE) S = Q + Phi^T S Phi - Phi^T S b (b^T S b + rho)^-1
+    b^T S Phi; the optimal law u = -K x, K = (b^T S b + rho)^-1 b^T S Phi. The bound is the limit
+    rho -> 0 (free, unbounded, two-sided, continuous drive): since Q > 0, b^T S b > 0 and the DARE
+    with rho = 0 is regular, so the limit is its value (J is continuous and decreasing in rho).
+observation-limited bound (:func:`observation_bound`)
+    u_k may depend on y_0..y_k and u_0..u_{k-1}. The Kalman filter's steady state (prior M, posterior
+    P, from the dual DARE with measurement noise R = meas_sd^2, 0 = the plant's noiseless
+    measurement) and the separation principle give J = tr(Q P) + tr(S (M - P)): the energy of the
+    estimation error (``estimation``) plus the cost of controlling the estimate (``control``), whose
+    innovations have covariance M - P. J - tr(S Sigma) = (b^T S b + rho) K P K^T >= 0 is the price of
+    seeing only y (``information``).
+
+Per-mode parts are the diagonal blocks of the stationary covariances (closed loop A = Phi - b K):
+C = A C A^T + Sigma (full state), P and C_hat = A C_hat A^T + (M - P) (observation-limited), E_j =
+(C_{q_j q_j} + C_{p_j p_j})/2. With rho = 0 they sum to the bound (checked: tr(Q C) = tr(S Sigma)).
+Modes with g_j = 0 are uncontrollable: they keep their thermal energy nbar_j + 1/2 (their Riccati
+block is the Lyapunov solution, they are handled separately so the DARE sees only controllable modes).
+
+Quadratic coupling (D_j = 2 g2_j I) is not linear in the drive: :func:`parametric_bound` gives a
+simpler, rigorous but loose bound from the energy balance instead. A finite cavity (intensity alpha^2
+with a continuous-time response within the step) is outside both: :func:`limits` refuses it.
+
+Units: time 1/omega_1, energy in quanta, drive in intensity units, rho in quanta per (intensity unit)^2
+per step.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
+
+from optocool_plant.core import exact_coefficients
+from optocool_plant.params import PlantConfig
+
+from optocool.config import ConfigError
+
+
+# ============================================================================ the linear model
+def state_space(plant: PlantConfig, dt: float | None = None, D=None):
+    """The core's exact one-step model in matrix form: (Phi (L, 2N, 2N), b (2N,), Sigma (L, 2N, 2N)).
+
+    State ordering (q_1..q_N, p_1..p_N). ``D`` (L, N): spring shifts, one row per held level
+    (quadratic coupling); None = no shift (L = 1). b is the response to a unit held drive for linear
+    coupling (F_j = -g_j u), zero for quadratic coupling. Free space only (the drive is the intensity).
+    """
+    dt = plant.dt if dt is None else float(dt)
+    N = plant.n_modes
+    n = 2 * N
+    D = np.zeros((1, N)) if D is None else np.atleast_2d(np.asarray(D, dtype=float))
+    L = D.shape[0]
+    w = np.asarray(plant.omega)
+    c = exact_coefficients(w[None, :], np.asarray(plant.gamma)[None, :], D,
+                           np.asarray(plant.nbar)[None, :], dt)
+    Phi = np.zeros((L, n, n))
+    Sig = np.zeros((L, n, n))
+    iq, ip = np.arange(N), N + np.arange(N)
+    for (r, k), key in (((iq, iq), "phi11"), ((iq, ip), "phi12"), ((ip, iq), "phi21"), ((ip, ip), "phi22")):
+        Phi[:, r, k] = np.broadcast_to(c[key], (L, N))
+    Sig[:, iq, iq] = np.broadcast_to(c["Sqq"], (L, N))
+    Sig[:, iq, ip] = Sig[:, ip, iq] = np.broadcast_to(c["Sqp"], (L, N))
+    Sig[:, ip, ip] = np.broadcast_to(c["Spp"], (L, N))
+    b = np.zeros(n)
+    if plant.coupling == "linear":
+        g = np.asarray(plant.g)
+        b[iq] = -g * np.broadcast_to(c["uq"][0], (L, N))[0]
+        b[ip] = -g * np.broadcast_to(c["up"][0], (L, N))[0]
+    return Phi, b, Sig
+
+
+def observation_matrix(plant: PlantConfig, observation: str = "collective") -> np.ndarray:
+    """H with y = H x: 'collective' (Q, Qdot) = (sum_j q_j, sum_j w_j p_j), (2, 2N); 'full' every
+    (q_j, w_j p_j), (2N, 2N) (the state itself, up to scaling)."""
+    N = plant.n_modes
+    w = np.asarray(plant.omega)
+    if observation == "collective":
+        H = np.zeros((2, 2 * N))
+        H[0, :N] = 1.0
+        H[1, N:] = w
+        return H
+    if observation == "full":
+        return np.diag(np.concatenate([np.ones(N), w]))
+    raise ConfigError(f"observation = {observation!r}: must be 'collective' or 'full'")
+
+
+def equilibrium(plant: PlantConfig, u0: float, dt: float | None = None) -> np.ndarray:
+    """Fixed point x_eq of the held drive u0: x_eq = Phi x_eq + b u0, (2N,).
+
+    From the core's discretisation; it is the continuous equilibrium q_j = -g_j u0 / w_j, p_j = 0."""
+    Phi, b, _ = state_space(plant, dt)
+    return np.linalg.solve(np.eye(len(b)) - Phi[0], b * float(u0))
+
+
+def _linear_only(plant: PlantConfig, what: str):
+    if plant.coupling != "linear":
+        raise ConfigError(f"{what}: needs plant.coupling = 'linear' (the LQ bound needs a drive that "
+                          "enters linearly); for quadratic coupling see parametric_bound")
+    if plant.cavity:
+        raise ConfigError(f"{what}: needs plant.cavity = false (with a finite cavity the intensity "
+                          "alpha^2 is not a held linear input)")
+
+
+def _check_rho(rho):
+    if not (isinstance(rho, (int, float)) and math.isfinite(rho) and rho >= 0):
+        raise ConfigError(f"rho = {rho!r}: must be finite and >= 0")
+
+
+# ============================================================================ Riccati / Lyapunov
+def lqr(plant: PlantConfig, rho: float = 0.0, dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(S (2N, 2N), K (2N,)): cost-to-go and gain of the discrete LQR with stage cost x^T x/2 + rho u^2.
+
+    rho = 0 is the cheap-control limit. Uncoupled modes (g_j = 0) get the Lyapunov block and zero gain.
+    """
+    _linear_only(plant, "lqr")
+    _check_rho(rho)
+    Phi, b, _ = state_space(plant, dt)
+    Phi = Phi[0]
+    N = plant.n_modes
+    on = np.asarray(plant.g) != 0
+    c = np.concatenate([on, on])
+    u = ~c
+    S = np.zeros_like(Phi)
+    K = np.zeros(2 * N)
+    if u.any():
+        S[np.ix_(u, u)] = solve_discrete_lyapunov(Phi[np.ix_(u, u)].T, 0.5 * np.eye(int(u.sum())))
+    if c.any():
+        Pc, bc = Phi[np.ix_(c, c)], b[c]
+        try:
+            Sc = solve_discrete_are(Pc, bc[:, None], 0.5 * np.eye(int(c.sum())), np.array([[float(rho)]]))
+        except (ValueError, np.linalg.LinAlgError) as e:
+            raise ConfigError(f"lqr: the Riccati equation has no stabilising solution for this plant "
+                              f"(are two coupled modes degenerate?): {e}") from None
+        Sc = 0.5 * (Sc + Sc.T)
+        S[np.ix_(c, c)] = Sc
+        K[c] = (bc @ Sc @ Pc) / (bc @ Sc @ bc + rho)
+    return S, K
+
+
+def kalman(plant: PlantConfig, observation: str = "collective", meas_sd: float = 0.0,
+           dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Steady-state Kalman covariances (M prior, P posterior), each (2N, 2N), for y = H x + N(0, meas_sd^2).
+
+    meas_sd = 0: the plant's noiseless measurement (the innovation covariance H M H^T is positive
+    definite because the step noise Sigma is, so the filter is regular). A full-rank H gives P = 0.
+    """
+    if not (isinstance(meas_sd, (int, float)) and math.isfinite(meas_sd) and meas_sd >= 0):
+        raise ConfigError(f"meas_sd = {meas_sd!r}: must be finite and >= 0")
+    Phi, _, Sig = state_space(plant, dt)
+    Phi, Sig = Phi[0], Sig[0]
+    H = observation_matrix(plant, observation)
+    R = float(meas_sd) ** 2 * np.eye(H.shape[0])
+    if np.linalg.matrix_rank(H) == H.shape[1] and meas_sd == 0:
+        return Sig.copy(), np.zeros_like(Sig)
+    try:
+        M = solve_discrete_are(Phi.T, H.T, Sig, R)
+    except (ValueError, np.linalg.LinAlgError) as e:
+        raise ConfigError(f"kalman: the filter Riccati equation has no solution for this plant: {e}") from None
+    M = 0.5 * (M + M.T)
+    P = M - M @ H.T @ np.linalg.solve(H @ M @ H.T + R, H @ M)
+    return M, 0.5 * (P + P.T)
+
+
+def _mode_energy(C: np.ndarray) -> np.ndarray:
+    d = np.diag(C)
+    N = len(d) // 2
+    return 0.5 * (d[:N] + d[N:])
+
+
+# ============================================================================ the bounds
+@dataclass(frozen=True)
+class Bound:
+    """A lower bound on the mean steady-state total energy [quanta] and its parts.
+
+    ``total`` = sum of ``per_mode`` = ``estimation`` + ``control``; ``cost`` the LQ average cost
+    E + rho <u^2> (= total at rho = 0); ``information`` what the observation costs over the full-state
+    bound (0 for the full-state bound); ``drive_rms`` sqrt(<u^2>) of the law reaching it
+    [intensity units]; ``gain`` K of u = -K x (or of the estimate).
+    """
+
+    kind: str
+    rho: float
+    dt: float
+    total: float
+    cost: float
+    per_mode: tuple[float, ...]
+    estimation: float = 0.0
+    control: float = 0.0
+    per_mode_estimation: tuple[float, ...] = ()
+    per_mode_control: tuple[float, ...] = ()
+    information: float = 0.0
+    drive_rms: float = 0.0
+    observation: str = "full state"
+    gain: tuple[float, ...] = field(default=(), repr=False)
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items() if k != "gain"}
+
+
+def full_state_bound(plant: PlantConfig, dt: float | None = None, rho: float = 0.0) -> Bound:
+    """Lowest mean steady-state energy of any policy that knows the whole state (rho = 0: free drive).
+
+    J = tr(S Sigma); per mode from the closed-loop Lyapunov covariance C = A C A^T + Sigma."""
+    dt = plant.dt if dt is None else float(dt)
+    S, K = lqr(plant, rho, dt)
+    Phi, b, Sig = state_space(plant, dt)
+    A = Phi[0] - np.outer(b, K)
+    C = solve_discrete_lyapunov(A, Sig[0])
+    pm = _mode_energy(C)
+    return Bound(kind="full_state", rho=float(rho), dt=dt, total=float(pm.sum()),
+                 cost=float(np.trace(S @ Sig[0])), per_mode=tuple(map(float, pm)), estimation=0.0,
+                 control=float(pm.sum()), per_mode_estimation=tuple(0.0 for _ in pm),
+                 per_mode_control=tuple(map(float, pm)), information=0.0,
+                 drive_rms=float(np.sqrt(max(K @ C @ K, 0.0))), observation="full state",
+                 gain=tuple(map(float, K)))
+
+
+def observation_bound(plant: PlantConfig, dt: float | None = None, observation: str = "collective",
+                      rho: float = 0.0, meas_sd: float = 0.0) -> Bound:
+    """Lowest mean steady-state energy of any policy that sees only y_0..y_k and its own actions (LQG).
+
+    J = tr(Q P) + tr(S (M - P)); estimation part per mode from P, control part from the estimate's
+    stationary covariance C_hat = A C_hat A^T + (M - P)."""
+    dt = plant.dt if dt is None else float(dt)
+    S, K = lqr(plant, rho, dt)
+    M, P = kalman(plant, observation, meas_sd, dt)
+    Phi, b, Sig = state_space(plant, dt)
+    A = Phi[0] - np.outer(b, K)
+    Ch = solve_discrete_lyapunov(A, M - P)
+    est, ctl = _mode_energy(P), _mode_energy(Ch)
+    full = float(np.trace(S @ Sig[0]))
+    cost = float(0.5 * np.trace(P) + np.trace(S @ (M - P)))
+    return Bound(kind="observation", rho=float(rho), dt=dt, total=float(est.sum() + ctl.sum()), cost=cost,
+                 per_mode=tuple(map(float, est + ctl)), estimation=float(est.sum()),
+                 control=float(ctl.sum()), per_mode_estimation=tuple(map(float, est)),
+                 per_mode_control=tuple(map(float, ctl)), information=cost - full,
+                 drive_rms=float(np.sqrt(max(K @ Ch @ K, 0.0))), observation=observation,
+                 gain=tuple(map(float, K)))
+
+
+def parametric_bound(plant: PlantConfig) -> dict:
+    r"""A rigorous (loose) bound for quadratic coupling, any policy, any information.
+
+    From dE_j = [-D_j q_j p_j - gamma_j p_j^2 + gamma_j (nbar_j + 1/2)] dt + noise with |D_j| <= D_max,j
+    = 2 |g2_j| max |I| and |q p| <= E, p^2 <= 2E: in steady state 0 >= -(D_max,j + 2 gamma_j) <E_j> +
+    gamma_j (nbar_j + 1/2), so <E_j> >= gamma_j (nbar_j + 1/2) / (D_max,j + 2 gamma_j)."""
+    if plant.coupling != "quadratic":
+        raise ConfigError("parametric_bound: needs plant.coupling = 'quadratic'")
+    imax = max(abs(plant.drive_min), plant.drive_max)
+    if plant.cavity:
+        imax = (plant.drive_max / plant.kappa) ** 2
+    pm = [gm * (nb + 0.5) / (2 * abs(g2) * imax + 2 * gm) if gm > 0 else 0.0
+          for gm, nb, g2 in zip(plant.gamma, plant.nbar, plant.g2)]
+    return {"kind": "parametric", "total": float(sum(pm)), "per_mode": [float(x) for x in pm],
+            "D_max": [2 * abs(g2) * imax for g2 in plant.g2]}
+
+
+def limits(cfg) -> dict:
+    """All bounds that apply to an experiment config (JSON-ready dict).
+
+    Linear coupling, free space: ``full_state`` and ``observation`` (the task's own observation,
+    ``cfg.policy.observation``) and, if that is 'full', the two coincide; plus ``collective`` when the
+    task observes the full state, so both are always listed. Quadratic coupling: ``parametric``. A
+    finite cavity: ConfigError (no bound implemented).
+    """
+    p = cfg.plant
+    out = {"config": cfg.name, "coupling": p.coupling, "dt": p.dt,
+           "thermal": float(sum(n + 0.5 for n in p.nbar)), "thermal_per_mode": [n + 0.5 for n in p.nbar]}
+    if p.coupling == "quadratic":
+        out["parametric"] = parametric_bound(p)
+        return out
+    _linear_only(p, "limits")
+    out["full_state"] = full_state_bound(p).to_dict()
+    out["observation"] = observation_bound(p, observation=cfg.policy.observation).to_dict()
+    if cfg.policy.observation != "collective":
+        out["collective"] = observation_bound(p, observation="collective").to_dict()
+    return out
+
+
+def bound_lines(lim: dict) -> list[tuple[str, float]]:
+    """(label, value) of the bounds in a :func:`limits` dict, for tables and figure lines."""
+    out = []
+    if "full_state" in lim:
+        out.append(("full-state bound (LQR, free drive)", lim["full_state"]["total"]))
+        o = lim["observation"]
+        out.append((f"observation-limited bound (LQG, {o['observation']})", o["total"]))
+        if "collective" in lim:
+            out.append(("observation-limited bound (LQG, collective)", lim["collective"]["total"]))
+    if "parametric" in lim:
+        out.append(("energy-balance bound (any policy)", lim["parametric"]["total"]))
+    return out
+
+
+def format_limits(lim: dict) -> str:
+    """Human-readable report of a :func:`limits` dict (what ``optocool limits`` prints)."""
+    n = len(lim["thermal_per_mode"])
+    L = [f"physical limits for {lim['config']} ({lim['coupling']} coupling, dt = {lim['dt']:g}); "
+         "mean steady-state energy at the control steps [quanta]",
+         f"  thermal (no feedback): {lim['thermal']:.6g}"]
+    head = "  " + " " * 44 + "".join(f"{'mode ' + str(j + 1):>11}" for j in range(n))
+    if "full_state" in lim:
+        L.append(head)
+
+        def row(label, total, pm):
+            return f"  {label:<32}{total:>12.5g}" + "".join(f"{x:>11.4g}" for x in pm)
+
+        f = lim["full_state"]
+        L.append(row("full state (LQR, rho -> 0)", f["total"], f["per_mode"]))
+        for key in ("observation", "collective"):
+            if key not in lim:
+                continue
+            o = lim[key]
+            L += [row(f"{o['observation']} obs. (LQG)", o["total"], o["per_mode"]),
+                  row("  estimation (filter error)", o["estimation"], o["per_mode_estimation"]),
+                  row("  control (of the estimate)", o["control"], o["per_mode_control"]),
+                  f"  {'  information cost':<32}{o['information']:>12.5g}   (LQG - full state)"]
+        L.append(f"  drive rms of the limit laws [intensity units]: full state {f['drive_rms']:.4g}, "
+                 f"observation-limited {lim['observation']['drive_rms']:.4g} (two-sided, unbounded, "
+                 "continuous)")
+    if "parametric" in lim:
+        pb = lim["parametric"]
+        L.append(f"  energy-balance bound (quadratic coupling, any policy): {pb['total']:.5g} "
+                 f"(per mode {', '.join(f'{x:.4g}' for x in pb['per_mode'])}; "
+                 f"D_max = {', '.join(f'{x:.4g}' for x in pb['D_max'])}); LQ bounds do not apply")
+    return "\n".join(L)
