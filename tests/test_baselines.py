@@ -264,11 +264,12 @@ def test_compare_outputs_and_policy_check(fmu_b64, tmp_path):
     save_checkpoint(tmp_path / "mine" / "checkpoint.pt",
                     {"config": cfg.to_dict(), "epoch": 0, "policy": make_policy(cfg, 2).state_dict()})
     out = compare(cfg, policy_run=tmp_path / "mine", out_dir=tmp_path / "cmp", trajectories=64,
-                  steps=200, fmu_path=fmu_b64, batch=64, gains=1.0, rhos=0.1, progress=False)
+                  steps=200, fmu_path=fmu_b64, batch=64, gains=1.0, rhos=0.1, progress=False,
+                  lqr_rhos=0.01, lqr_offsets=0.5)
     assert [t["scale"] for t in out["tasks"]] == [0.1, 1.0]
     names = [list(t["controllers"]) for t in out["tasks"]]
     assert "learned policy" in names[1] and "learned policy" not in names[0]
-    assert len(names[0]) == 5
+    assert len(names[0]) == 7 and "LQG (Kalman + LQR) rho = 0.01, u0 = 0.5" in names[0]
     for t in out["tasks"]:
         m = t["controllers"]["no feedback"]
         e0 = [mm["initial"]["total"] for mm in t["controllers"].values()]
@@ -280,3 +281,8 @@ def test_compare_outputs_and_policy_check(fmu_b64, tmp_path):
     assert data["settings"]["test_seed"] == cfg.eval.seed != data["settings"]["tune_seed"]
     md = (tmp_path / "cmp" / "comparison.md").read_text()
     assert "| oracle (full state) + LQR rho = 0.1 |" in md and "kick scale s = 0.1" in md
+    # the physical limits: in the JSON, the tables ("x above the bound") and the figure legends
+    lim = data["limits"]
+    assert 0 < lim["full_state"]["total"] < lim["observation"]["total"] < 1
+    assert f"| full state (LQR, rho -> 0) | {lim['full_state']['total']:.4g} |" in md
+    assert "E(t_final) vs bound" in md

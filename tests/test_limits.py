@@ -163,3 +163,42 @@ def test_limit_laws_attain_the_bounds(fmu_b64, oracle):
     assert abs(m - target.total) < 3.5 * se, (m, se, target.total)
     assert abs(m - other.total) > 5 * se, (m, se, other.total)  # the two bounds are resolved
     assert se / m < 0.04
+
+
+def test_linear_feedback_acts_around_its_offset(fmu_b64):
+    """At the offset's equilibrium the LQR law sends u0 (the nearest level when quantised); a
+    displacement along the gain moves the drive by -K dx, clipped to the actuator range."""
+    from optocool.env import CoolingEnv
+    cfg = load_config("four_mode_linear")
+    u0 = 3.0
+    x = equilibrium(cfg.plant, u0)
+    env = CoolingEnv(cfg, 64, seed=0, fmu_path=fmu_b64)
+    try:
+        ctrl = LinearFeedback(cfg, rho=0.1, offset=u0, oracle=True, quantised=False)
+        dx = np.outer(np.linspace(-0.2, 0.2, 64), ctrl.K) / (ctrl.K @ ctrl.K)  # -K dx in [-0.2, 0.2]
+        q0, p0 = x[None, :4] + dx[:, :4], x[None, 4:] + dx[:, 4:]
+        obs, _ = env.reset(q0, p0)
+        ctrl.reset(env, obs)
+        np.testing.assert_allclose(ctrl.act(obs, env), u0 - np.linspace(-0.2, 0.2, 64), atol=1e-9)
+        ctrl_q = LinearFeedback(cfg, rho=0.1, offset=u0, oracle=True)
+        np.testing.assert_array_equal(ctrl_q.act(obs, env), np.full(64, 3))
+        big = LinearFeedback(cfg, rho=0.1, offset=u0, oracle=True, quantised=False)
+        env.reset(q0 * 50, p0 * 50)
+        u = big.act(obs, env)
+        assert u.min() >= 0 and u.max() <= cfg.plant.drive_max and ((u == 0).any() or (u == 10).any())
+    finally:
+        env.close()
+
+
+def test_tune_linear_feedback_reports_grid_and_edges(fmu_b64):
+    cfg = load_config("four_mode_linear")
+    (rho, u0), info = tune_linear_feedback(cfg, True, rhos=(1e3, 0.1), offsets=(0.2, 1.0, 5.0),
+                                           trajectories=64, steps=600, batch=64, fmu_path=fmu_b64,
+                                           progress=False)
+    t_rho, t_off = info["rho_table"], info["offset_table"]
+    assert [r["rho"] for r in t_rho] == [1e3, 0.1] and all(r["offset"] == 1.0 for r in t_rho)
+    assert [r["offset"] for r in t_off] == [0.2, 1.0, 5.0] and all(r["rho"] == rho for r in t_off)
+    # the weak law (rho = 1e3) cools far less by t = 30: the strong one wins
+    assert rho == 0.1 and t_rho[1]["final"] < t_rho[0]["final"] - 3 * (t_rho[0]["final_se"] + t_rho[1]["final_se"])
+    assert u0 == min(t_off, key=lambda r: r["final"])["offset"]
+    assert ("rho" in info["edge"]) and (("offset" in info["edge"]) == (u0 in (0.2, 5.0)))

@@ -292,6 +292,30 @@ def limits(cfg) -> dict:
     return out
 
 
+def limits_or_reason(cfg) -> dict:
+    """:func:`limits`, or ``{"config": ..., "not_applicable": reason}`` where no bound is implemented."""
+    try:
+        return limits(cfg)
+    except ConfigError as e:
+        return {"config": cfg.name, "not_applicable": str(e)}
+
+
+def reference_bound(lim: dict) -> tuple[str, float] | None:
+    """The bound a controller of this task is measured against: the observation-limited bound of the
+    task's own observation (linear), the energy-balance bound (quadratic), or None."""
+    if "observation" in lim:
+        return f"observation-limited bound ({lim['observation']['observation']})", lim["observation"]["total"]
+    if "parametric" in lim:
+        return "energy-balance bound", lim["parametric"]["total"]
+    return None
+
+
+def above(energy: float, bound: float) -> str:
+    """'x % above' (or 'x times') the bound, for tables."""
+    r = energy / bound
+    return f"{100 * (r - 1):.0f} % above" if r < 10 else f"{r:.3g}x"
+
+
 def bound_lines(lim: dict) -> list[tuple[str, float]]:
     """(label, value) of the bounds in a :func:`limits` dict, for tables and figure lines."""
     out = []

@@ -4,7 +4,9 @@
 (F_j = -g_j s a, ``action.scale = s``, ``plant.drive_max = 10 s``),
 
     no feedback, bang-bang, cold damping (gain tuned), Kalman + lookahead (rho tuned),
-    oracle (same rule on the true state), learned policy (only for cfg's own scale, if given)
+    oracle (same rule on the true state), LQR on the true state and LQG (the same law on the Kalman
+    estimate) around a drive offset, clipped and quantised (rho and offset tuned; linear only),
+    learned policy (only for cfg's own scale, if given)
 
 through the FMU with :func:`optocool.controllers.rollout.rollout`. Common random numbers: every controller of
 every scale uses ``cfg.eval.seed`` and the same batch, hence the same thermal initial states and the
@@ -14,7 +16,9 @@ same noise. The tuning sweeps (:func:`optocool.controllers.baselines.tune_cold_d
 
 Outputs in ``out_dir`` (default ``runs/compare_<cfg.name>``):
 
-``comparison.json``   settings, tuning tables, and per controller the metrics of
+``comparison.json``   settings, the physical limits (:func:`optocool.controllers.limits.limits`:
+                      full-state and observation-limited bounds, drawn as horizontal lines and
+                      quoted as "x % above" in the tables), tuning tables, and per controller the metrics of
                       :func:`optocool.studies.evaluate.compute_metrics` (energies at t = 200 and 1000 with
                       standard errors, total and per mode; cooling factor E(0)/E(T) with its paired
                       standard error; times to cool 2x, 10x, 100x; the mean-energy curves);
@@ -35,11 +39,12 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from optocool.controllers.baselines import (TUNE_SEED, BangBang, ColdDamping, ModelBased, NoFeedback, Oracle,
-                        learned_controller, model_based_rule, scaled_config, tune_cold_damping,
-                        tune_model_based)
+from optocool.controllers.baselines import (TUNE_SEED, BangBang, ColdDamping, LinearFeedback, ModelBased,
+                        NoFeedback, Oracle, learned_controller, model_based_rule, scaled_config,
+                        tune_cold_damping, tune_linear_feedback, tune_model_based)
+from optocool.controllers.limits import above, bound_lines, limits_or_reason, reference_bound
 from optocool.training.checkpoint import CheckpointError
-from optocool.config import ROOT, ExperimentConfig
+from optocool.config import ROOT, ConfigError, ExperimentConfig, load_config
 from optocool.env import CoolingEnv, fmu_for
 from optocool.studies.evaluate import REPORT_TIMES, _resolve, compute_metrics
 from optocool.studies.report import _pm
@@ -70,14 +75,16 @@ def _choose(values, tuner, task, **kw):
 def compare(cfg: ExperimentConfig, policy_run=None, out_dir=None, trajectories: int | None = None,
             steps: int | None = None, scales=(0.1, 1.0), progress: bool = True, fmu_path=None, *,
             batch: int | None = None, gains=None, rhos=None, tune_trajectories: int | None = None,
-            tune_steps: int | None = None, figures: bool = True) -> dict:
+            tune_steps: int | None = None, figures: bool = True, lqr_rhos=None, lqr_offsets=None) -> dict:
     """Run every controller on the same test set; write comparison.json/.md and figures.
 
     ``trajectories``, ``steps``, ``batch`` default to ``cfg.eval`` (4000 x 20000, batch 1000).
     ``gains`` / ``rhos``: a single value fixes the cold-damping gain / the Kalman controller's rho
     (no sweep); a sequence or None (default grids) is swept on the training seed with
     ``tune_trajectories`` (default one batch) x ``tune_steps`` (default ``steps``). ``fmu_path``: the
-    FMU for ``batch`` (default build/fmus/MembraneCavity_<preset>_b<batch>.fmu). Returns the
+    FMU for ``batch`` (default build/fmus/MembraneCavity_<preset>_b<batch>.fmu). ``lqr_rhos`` /
+    ``lqr_offsets``: the LQR/LQG control weights and drive offsets (default grids
+    :func:`~optocool.controllers.baselines.lqr_grids`; single values fix them). Returns the
     comparison dict (also written to ``out_dir/comparison.json``). Raises CheckpointError if
     ``policy_run`` was trained on another task, FMUError if the FMU is missing or stale.
     """
@@ -95,7 +102,7 @@ def compare(cfg: ExperimentConfig, policy_run=None, out_dir=None, trajectories: 
                         "record_every": cfg.eval.record_every, "fmu": str(fmu),
                         "policy_run": str(policy_run) if policy_run is not None else None,
                         "report_times": list(REPORT_TIMES)},
-           "tasks": []}
+           "limits": limits_or_reason(cfg), "tasks": []}
     t_start = time.perf_counter()
     for tag, task in tasks:
         t0 = time.perf_counter()
@@ -105,11 +112,17 @@ def compare(cfg: ExperimentConfig, policy_run=None, out_dir=None, trajectories: 
                                  task, **tune_kw)
         controllers = [NoFeedback(task), BangBang(task), ColdDamping(task, gain),
                        ModelBased(task, rho=rho, rule=rule), Oracle(task, rho=rho, rule=rule)]
+        lq_tuning = {}
+        if task.plant.coupling == "linear":
+            for key, oracle in (("lqr", True), ("lqg", False)):
+                best, info = tune_linear_feedback(task, oracle, lqr_rhos, lqr_offsets, **tune_kw)
+                lq_tuning[key] = {"best": list(best), **info}
+                controllers.append(LinearFeedback(task, best[0], best[1], oracle=oracle))
         use_learned = learned is not None and task is cfg
         jobs = controllers + ([learned[0]] if use_learned else [])
         entry = {"tag": tag, "scale": task.action.scale, "drive_max": task.plant.drive_max,
                  "tuning": {"cold_damping": {"best": gain, "table": gain_table},
-                            "model_based": {"rule": rule, "best": rho, "table": rho_table}},
+                            "model_based": {"rule": rule, "best": rho, "table": rho_table}, **lq_tuning},
                  "tuning_wall_time_s": round(time.perf_counter() - t0, 1), "controllers": {}}
         env = CoolingEnv(task, batch, seed=0, fmu_path=fmu, instance_name=f"compare-{tag}")
         try:
@@ -131,7 +144,7 @@ def compare(cfg: ExperimentConfig, policy_run=None, out_dir=None, trajectories: 
             env.close()
         if figures:
             entry["figures"] = [p.name for p in _figures(entry, task.plant.n_modes, task.plant.omega,
-                                                         _title(out, entry), out_dir)]
+                                                         _title(out, entry), out_dir, out["limits"])]
         out["tasks"].append(entry)
     out["settings"]["wall_time_s"] = round(time.perf_counter() - t_start, 1)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -165,6 +178,9 @@ def markdown(out: dict) -> str:
              "paired standard error; times in 1/omega_1 (first recorded time with mean total energy "
              "below E(0)/10 or E(0)/100).", ""]
     T = list(s["report_times"])
+    lim = out.get("limits") or {}
+    ref = reference_bound(lim)
+    lines += _limits_markdown(lim)
     for task in out["tasks"]:
         tu = task["tuning"]
         head = (f"## kick scale s = {task['scale']:g} (F_j = -g_j s a, drive_max = {task['drive_max']:g})"
@@ -177,7 +193,7 @@ def markdown(out: dict) -> str:
         tf = s["steps"] * s["dt"]
         extra = not any(math.isclose(t, tf) for t in T)  # final time not among the report times
         cols = (["controller"] + [f"E(t={t:g})" for t in T] + ([f"E(t_final={tf:g})"] if extra else [])
-                + ["cooling factor", "t 10x", "t 100x"])
+                + ["cooling factor", "t 10x", "t 100x"] + (["E(t_final) vs bound"] if ref else []))
         lines += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
         for name, m in task["controllers"].items():
             cells = [name]
@@ -188,6 +204,8 @@ def markdown(out: dict) -> str:
                 cells.append(_pm(m["final"]["total"], m["final"]["total_se"]))
             cells += [_pm(m["cooling_factor"], m["cooling_factor_se"]),
                       _time(m["time_to_cool"]["10x"]), _time(m["time_to_cool"]["100x"])]
+            if ref:
+                cells.append(above(m["final"]["total"], ref[1]))
             lines.append("| " + " | ".join(cells) + " |")
         n = len(next(iter(task["controllers"].values()))["initial"]["per_mode"])
         if n > 1:
@@ -209,14 +227,62 @@ def markdown(out: dict) -> str:
                           f"| {label} | E(t_final/2) | E(t_final) |", "|---|---|---|"]
                 lines += [f"| {r[label]:.4g} | {_pm(r['mid'], r['mid_se'])} | {_pm(r['final'], r['final_se'])} |"
                           for r in tab]
+        for key, title in (("lqr", "LQR (full state)"), ("lqg", "LQG (Kalman + LQR)")):
+            if key in tu:
+                lines += _lq_tuning_markdown(tu[key], title)
         if task.get("figures"):
             lines += [""] + [f"![{f}]({f})" for f in task["figures"]]
         lines.append("")
     return "\n".join(lines)
 
 
+def _limits_markdown(lim: dict) -> list[str]:
+    """The physical-limits paragraph (optocool limits) of comparison.md."""
+    if not lim:
+        return []
+    if "not_applicable" in lim:
+        return [f"Physical limits: none computed ({lim['not_applicable']}).", ""]
+    L = ["## Physical limits (`optocool limits`, docs/theory.md section 6)", ""]
+    if "full_state" in lim:
+        n = len(lim["thermal_per_mode"])
+        L += ["Lowest mean steady-state energy any controller can reach with a free (unbounded, two-sided, "
+              "continuous) drive held over each step, from the Riccati and Lyapunov equations of the "
+              "exact discretisation [quanta]. The observation-limited bound splits into the Kalman "
+              "filter's error (estimation) and the control of the estimate.", "",
+              "| bound | total | " + " | ".join(f"mode {j + 1}" for j in range(n)) + " |",
+              "|---|---|" + "---|" * n]
+        rows = [("full state (LQR, rho -> 0)", lim["full_state"]["total"], lim["full_state"]["per_mode"])]
+        for key in ("observation", "collective"):
+            if key in lim:
+                o = lim[key]
+                rows += [(f"{o['observation']} observation (LQG)", o["total"], o["per_mode"]),
+                         ("  of which estimation", o["estimation"], o["per_mode_estimation"]),
+                         ("  of which control", o["control"], o["per_mode_control"])]
+        L += [f"| {a} | {b:.4g} | " + " | ".join(f"{x:.4g}" for x in c) + " |" for a, b, c in rows]
+    if "parametric" in lim:
+        L += ["Quadratic coupling: the LQ bounds do not apply (the drive multiplies the state). Energy-balance "
+              f"bound for any policy, <E_j> >= gamma_j (nbar_j + 1/2) / (D_max,j + 2 gamma_j): "
+              f"{lim['parametric']['total']:.4g} quanta (loose: it assumes |q p| = E at all times)."]
+    L.append("")
+    return L
+
+
+def _lq_tuning_markdown(t: dict, title: str) -> list[str]:
+    rows = t["rho_table"] + t["offset_table"]
+    if not rows:
+        return []
+    edge = ("; optimum at the grid edge in " + ", ".join(t["edge"])) if t["edge"] else "; optimum inside both grids"
+    L = ["", f"Tuning, {title} (coordinate search: rho at u0 = {rows[0]['offset']:.4g} if swept, then u0 "
+         f"at the best rho; rho grid {', '.join(f'{x:.3g}' for x in t['rho_grid'])}, u0 grid "
+         f"{', '.join(f'{x:.3g}' for x in t['offset_grid'])}; chosen rho = {t['best'][0]:.4g}, u0 = {t['best'][1]:.4g}{edge}):", "",
+         "| rho | u0 | E(t_final/2) | E(t_final) |", "|---|---|---|---|"]
+    L += [f"| {r['rho']:.4g} | {r['offset']:.4g} | {_pm(r['mid'], r['mid_se'])} | {_pm(r['final'], r['final_se'])} |"
+          for r in rows]
+    return L
+
+
 # ----------------------------------------------------------------------------- figures
-def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path) -> list[Path]:
+def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: dict | None = None) -> list[Path]:
     """The two PNGs of one task from its metrics dicts (so they can be redrawn from the JSON)."""
     import matplotlib
     matplotlib.use("Agg")
@@ -237,6 +303,9 @@ def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path) -> list
         thermal = sum(m["thermal_energy"])
     if thermal is not None:
         ax.axhline(thermal, color="0.4", ls=":", lw=1, label=r"thermal $\sum_j (\bar n_j + 1/2)$")
+    styles = ("--", "-.", (0, (1, 1)), (0, (5, 1)))
+    for (label, value), ls in zip(bound_lines(lim or {}), styles):
+        ax.axhline(value, color="k", ls=ls, lw=1, label=f"{label}: {value:.3g}")
     ax.set_yscale("log")
     ax.set_xlabel(T_LABEL)
     ax.set_ylabel("mean total " + E_LABEL)
@@ -257,6 +326,10 @@ def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path) -> list
         ax.bar(x + (k - (len(names) - 1) / 2) * width, f["per_mode"], width, yerr=f["per_mode_se"],
                capsize=2, label=name)
     ax.set_yscale("log")
+    ref = (lim or {}).get("observation")
+    if ref:  # per-mode observation-limited bound: a short black bar over each group
+        for j, v in enumerate(ref["per_mode"]):
+            ax.hlines(v, j - 0.45, j + 0.45, color="k", lw=1.5, label="observation-limited bound" if j == 0 else None)
     ax.set_xticks(x, [rf"mode {j + 1} ($\omega$ = {omega[j]:g})" for j in range(n_modes)])
     tf = ctrls[names[0]]["final_time"]
     ax.set_ylabel(f"mean energy at t = {tf:g} [quanta]")
@@ -319,11 +392,17 @@ def replot(out_dir) -> list[Path]:
     """Redraw the figures and comparison.md from ``out_dir/comparison.json``."""
     out_dir = Path(out_dir)
     out = json.loads((out_dir / JSON).read_text())
+    if "limits" not in out:  # written before the limits existed: compute them from the named config
+        try:
+            out["limits"] = limits_or_reason(load_config(out["config"]))
+        except ConfigError:
+            out["limits"] = None
     paths = []
     for task in out["tasks"]:
         first = next(iter(task["controllers"].values()))
         n = first["n_modes"]
-        task["figures"] = [p.name for p in _figures(task, n, out.get("omega", [1.0] * n), _title(out, task), out_dir)]
+        task["figures"] = [p.name for p in _figures(task, n, out.get("omega", [1.0] * n), _title(out, task), out_dir,
+                                                    out.get("limits"))]
         paths += [out_dir / f for f in task["figures"]]
     (out_dir / MARKDOWN).write_text(markdown(out))
     return paths

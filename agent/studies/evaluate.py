@@ -37,6 +37,7 @@ from optocool_plant.core import energy as mode_energy
 from optocool.training.checkpoint import CheckpointError, load_policy
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.env import fmu_for
+from optocool.controllers.limits import limits_or_reason
 from optocool.controllers.rollout import PolicyController, RolloutResult, rollout
 
 #: Times [1/omega_1] at which metrics.json reports the mean energies (paper: t = 200 and 1000).
@@ -192,6 +193,7 @@ def evaluate(run_dir: str | Path, trajectories: int | None = None, steps: int | 
         "integrator": cfg.plant.integrator,
     }
     metrics = compute_metrics(result, cfg, settings)
+    metrics["limits"] = limits_or_reason(cfg)
     result.to_npz(run_dir / TRAJECTORIES)
     tmp = run_dir / (METRICS + ".tmp")
     tmp.write_text(json.dumps(metrics, indent=1))

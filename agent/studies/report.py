@@ -12,6 +12,7 @@ import math
 import sys
 from pathlib import Path
 
+from optocool.controllers.limits import above, reference_bound
 from optocool.studies.evaluate import METRICS, TRAJECTORIES
 
 LEARNING_CURVE = "learning_curve.csv"
@@ -48,6 +49,22 @@ def _energy_table(m: dict) -> list[str]:
     return ["| " + " | ".join(r) + " |" for r in rows]
 
 
+def _limits_paragraph(m: dict) -> list[str]:
+    """The final energy against the physical limits stored in metrics.json (``optocool limits``)."""
+    lim = m.get("limits")
+    if not lim:
+        return []
+    ref = reference_bound(lim)
+    if ref is None:
+        return [f"Physical limits: none computed ({lim.get('not_applicable', 'not applicable')}).", ""]
+    e = m["final"]["total"]
+    parts = [f"{ref[0]} {ref[1]:.4g} quanta"]
+    if "full_state" in lim:
+        parts.insert(0, f"full-state bound {lim['full_state']['total']:.4g}")
+    return [f"Physical limits (`optocool limits {m['config']}`, docs/theory.md section 6): "
+            + ", ".join(parts) + f". The final energy {e:.4g} is {above(e, ref[1])} the {ref[0]}.", ""]
+
+
 def write_report(run_dir: str | Path) -> Path:
     """run_dir/report.md from metrics.json and figures/*.png (returns its path)."""
     run_dir = Path(run_dir)
@@ -73,6 +90,7 @@ def write_report(run_dir: str | Path) -> Path:
         *_energy_table(m),
         "",
     ]
+    L += _limits_paragraph(m)
     ttc = m.get("time_to_cool", {})
     if ttc:
         L += ["Time for the mean total energy to fall by a factor: "
