@@ -285,4 +285,5 @@ def test_compare_outputs_and_policy_check(fmu_b64, tmp_path):
     lim = data["limits"]
     assert 0 < lim["full_state"]["total"] < lim["observation"]["total"] < 1
     assert f"| full state (LQR, rho -> 0) | {lim['full_state']['total']:.4g} |" in md
-    assert "E(t_final) vs bound" in md
+    assert "E(t_final) vs observation-limited bound (collective)" in md
+    assert "(full-state bound) |" in md  # the oracle-type controllers are measured against the full-state bound

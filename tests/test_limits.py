@@ -151,8 +151,8 @@ def test_limit_laws_attain_the_bounds(fmu_b64, oracle):
     """The rho = 0 LQR (true state) / LQG (Kalman estimate) law, unbounded two-sided continuous drive,
     through the FMU. Closed-loop relaxation: slowest pole 0.9948 per step (190 steps); the Kalman
     filter converges in a few beat periods 2 pi / 0.2 ~ 30 (600 steps). Start thermal, average each
-    trajectory's energy over steps [2000, 6000] (40 relaxation times of the initial excess, factor
-    e^-10 < 1e-4 of 400 quanta), 128 trajectories; tolerance 3.5 SE (SE ~ 2 %)."""
+    trajectory's energy over steps [2000, 6000] (2000 steps = 10 amplitude time constants: the
+    initial excess of 400 quanta decays by e^-20), 128 trajectories; tolerance 3.5 SE (SE ~ 2 %)."""
     cfg = _limit_cfg()
     ctrl = TimeAveraged(LinearFeedback(cfg, rho=0.0, offset=0.0, oracle=oracle, quantised=False),
                         start=2000, total=6000)

@@ -135,6 +135,7 @@ def compare(cfg: ExperimentConfig, policy_run=None, out_dir=None, trajectories: 
                             env=None if is_learned else env, fmu_path=fmu, progress=progress)
                 wall = time.perf_counter() - t1
                 m = compute_metrics(r, task, {"wall_time_s": round(wall, 1), "seed": cfg.eval.seed})
+                m["information"] = "full state" if getattr(c, "oracle", False) else "observation"
                 entry["controllers"][c.name] = m
                 if progress:
                     tqdm.write(f"  {tag} {c.name}: E(0) = {m['initial']['total']:.4g}, "
@@ -193,7 +194,8 @@ def markdown(out: dict) -> str:
         tf = s["steps"] * s["dt"]
         extra = not any(math.isclose(t, tf) for t in T)  # final time not among the report times
         cols = (["controller"] + [f"E(t={t:g})" for t in T] + ([f"E(t_final={tf:g})"] if extra else [])
-                + ["cooling factor", "t 10x", "t 100x"] + (["E(t_final) vs bound"] if ref else []))
+                + ["cooling factor", "t 10x", "t 100x"]
+                + ([f"E(t_final) vs {ref[0]}"] if ref else []))
         lines += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
         for name, m in task["controllers"].items():
             cells = [name]
@@ -205,7 +207,11 @@ def markdown(out: dict) -> str:
             cells += [_pm(m["cooling_factor"], m["cooling_factor_se"]),
                       _time(m["time_to_cool"]["10x"]), _time(m["time_to_cool"]["100x"])]
             if ref:
-                cells.append(above(m["final"]["total"], ref[1]))
+                info = m.get("information") or ("full state" if name.startswith(("oracle", "LQR (full state)"))
+                                                else "observation")  # (comparisons written before it was stored)
+                full = info == "full state" and "full_state" in lim
+                b = lim["full_state"]["total"] if full else ref[1]
+                cells.append(above(m["final"]["total"], b) + (" (full-state bound)" if full else ""))
             lines.append("| " + " | ".join(cells) + " |")
         n = len(next(iter(task["controllers"].values()))["initial"]["per_mode"])
         if n > 1:
