@@ -269,7 +269,8 @@ def test_compare_outputs_and_policy_check(fmu_b64, tmp_path):
     assert [t["scale"] for t in out["tasks"]] == [0.1, 1.0]
     names = [list(t["controllers"]) for t in out["tasks"]]
     assert "learned policy" in names[1] and "learned policy" not in names[0]
-    assert len(names[0]) == 7 and "LQG (Kalman + LQR) rho = 0.01, u0 = 0.5" in names[0]
+    assert len(names[0]) == 9 and "LQG (Kalman + LQR) rho = 0.01, u0 = 0.5" in names[0]
+    assert "LQR (full state) rho = 0.01, u0 = 0.5, continuous drive" in names[0]
     for t in out["tasks"]:
         m = t["controllers"]["no feedback"]
         e0 = [mm["initial"]["total"] for mm in t["controllers"].values()]
@@ -286,4 +287,5 @@ def test_compare_outputs_and_policy_check(fmu_b64, tmp_path):
     assert 0 < lim["full_state"]["total"] < lim["observation"]["total"] < 1
     assert f"| full state (LQR, rho -> 0) | {lim['full_state']['total']:.4g} |" in md
     assert "E(t_final) vs observation-limited bound (collective)" in md
+    assert "| LQG, observation | " in md and "Cost of the actuator's constraints" in md
     assert "(full-state bound) |" in md  # the oracle-type controllers are measured against the full-state bound

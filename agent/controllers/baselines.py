@@ -353,7 +353,8 @@ class LinearFeedback(ModelBased):
         self.quantised = bool(quantised)
         self.lo, self.hi = cfg.plant.drive_min, cfg.plant.drive_max
         kind = "LQR (full state)" if oracle else "LQG (Kalman + LQR)"
-        self.name = name or f"{kind} rho = {self.rho:.3g}, u0 = {self.offset:.3g}"
+        self.name = name or (f"{kind} rho = {self.rho:.3g}, u0 = {self.offset:.3g}"
+                             + ("" if self.quantised else ", continuous drive"))
 
     def drive(self, env) -> np.ndarray:
         """The clipped real drive (B,) from the current state or estimate."""

@@ -118,6 +118,11 @@ def compare(cfg: ExperimentConfig, policy_run=None, out_dir=None, trajectories: 
                 best, info = tune_linear_feedback(task, oracle, lqr_rhos, lqr_offsets, **tune_kw)
                 lq_tuning[key] = {"best": list(best), **info}
                 controllers.append(LinearFeedback(task, best[0], best[1], oracle=oracle))
+                # the same law with the clipped real drive: separates the one-sided/saturation cost
+                # from the quantisation cost (free space only)
+                if not task.plant.cavity:
+                    controllers.append(LinearFeedback(task, best[0], best[1], oracle=oracle, quantised=False))
+                    lq_tuning[key]["names"] = [controllers[-2].name, controllers[-1].name]
         use_learned = learned is not None and task is cfg
         jobs = controllers + ([learned[0]] if use_learned else [])
         entry = {"tag": tag, "scale": task.action.scale, "drive_max": task.plant.drive_max,
@@ -233,6 +238,7 @@ def markdown(out: dict) -> str:
                           f"| {label} | E(t_final/2) | E(t_final) |", "|---|---|---|"]
                 lines += [f"| {r[label]:.4g} | {_pm(r['mid'], r['mid_se'])} | {_pm(r['final'], r['final_se'])} |"
                           for r in tab]
+        lines += _constraint_markdown(task, lim)
         for key, title in (("lqr", "LQR (full state)"), ("lqg", "LQG (Kalman + LQR)")):
             if key in tu:
                 lines += _lq_tuning_markdown(tu[key], title)
@@ -271,6 +277,28 @@ def _limits_markdown(lim: dict) -> list[str]:
               f"{lim['parametric']['total']:.4g} quanta (loose: it assumes |q p| = E at all times)."]
     L.append("")
     return L
+
+
+def _constraint_markdown(task: dict, lim: dict) -> list[str]:
+    """The cost of the actuator's constraints: the bound (free drive) -> the same LQ law with the
+    one-sided, saturating real drive -> with the quantised levels (the tuned rho, u0)."""
+    if "full_state" not in lim:
+        return []
+    rows = []
+    for key, bkey, title in (("lqr", "full_state", "LQR, full state"), ("lqg", "observation", "LQG, observation")):
+        names = task["tuning"].get(key, {}).get("names")
+        if not names or not all(n in task["controllers"] for n in names):
+            continue
+        b = lim[bkey]["total"]
+        fin = [task["controllers"][n]["final"] for n in names]
+        rows.append(f"| {title} | {b:.4g} | {_pm(fin[1]['total'], fin[1]['total_se'])} ({above(fin[1]['total'], b)}) "
+                    f"| {_pm(fin[0]['total'], fin[0]['total_se'])} ({above(fin[0]['total'], b)}) |")
+    if not rows:
+        return []
+    return ["", "Cost of the actuator's constraints (E(t_final), the tuned law of each row; the bound is its "
+            "free-drive limit, attained by the same law with rho = 0, two-sided and unbounded):", "",
+            "| law | bound (free drive) | one-sided, saturating, continuous | + quantised levels |",
+            "|---|---|---|---|", *rows]
 
 
 def _lq_tuning_markdown(t: dict, title: str) -> list[str]:
