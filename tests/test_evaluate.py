@@ -204,12 +204,19 @@ def test_report_has_numbers_and_figures(four_mode_run):
     assert f"{m['final']['total']:.4g} ± {m['final']['total_se']:.2g}" in text
     assert "![fig3](figures/fig3.png)" in text and "figures/fig_a1e.png" in text
     assert f"optocool evaluate {run} --trajectories {M} --steps {STEPS} --batch {B}" in text
+    # the physical limits beside the result (metrics.json and the report)
+    lim = m["limits"]
+    assert 0 < lim["full_state"]["total"] < lim["observation"]["total"] < m["final"]["total"]
+    ratio = m["final"]["total"] / lim["observation"]["total"]
+    assert f"observation-limited bound (collective) {lim['observation']['total']:.4g} quanta" in text
+    assert (f"{100 * (ratio - 1):.0f} % above" if ratio < 10 else f"{ratio:.3g}x") in text
 
 
 def test_report_without_learning_curve(single_mode_run):
     cfg, run, m = single_mode_run
     text = (run / "report.md").read_text()
     assert "No learning curve: `learning_curve.csv` is not in the run folder" in text
+    assert f"energy-balance bound {m['limits']['parametric']['total']:.4g} quanta" in text
     assert not (run / "figures" / "fig_a1e.png").exists()
 
 
