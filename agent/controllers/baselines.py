@@ -94,8 +94,10 @@ LQR_RHOS = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0)
 #: of 1/s^2; 0 is the cheap-control gain of the bounds (optocool.controllers.limits).
 LQR_LAW_RHOS = (0.0, 0.01, 0.1, 1.0, 10.0)
 
-#: Default drive offsets u0 of that sweep, as fractions of drive_max (one-sided drive).
-LQR_OFFSETS = (0.02, 0.05, 0.1, 0.2, 0.4)
+#: Default drive offsets u0 of that sweep, as fractions of drive_max (one-sided drive). 0 is the
+#: physical end (no bias); the reduced-size comparison at s = 1 put the optimum at the old lower edge
+#: 0.02, so the grid reaches down to it.
+LQR_OFFSETS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.4)
 
 
 # ============================================================================ helpers
@@ -492,7 +494,7 @@ def tune_linear_feedback(cfg: ExperimentConfig, oracle: bool, rhos=None, offsets
     Coordinate search on the training seed: rho over ``rhos`` at the middle offset, then u0 over
     ``offsets`` at the best rho (grids default :func:`lqr_grids`). Returns ((rho, u0), info) with the
     two sweep tables and ``edge``: which chosen values sit at an end of their grid (an optimum at an
-    edge may lie outside the grid). Sizes and score as :func:`tune_cold_damping`.
+    edge may lie outside the grid; rho = 0 and u0 = drive_min are physical ends and do not count). Sizes and score as :func:`tune_cold_damping`.
     """
     d_rhos, d_offsets = lqr_grids(cfg)
     rhos = list(d_rhos if rhos is None else np.atleast_1d(rhos))
@@ -507,8 +509,9 @@ def tune_linear_feedback(cfg: ExperimentConfig, oracle: bool, rhos=None, offsets
         r["offset"] = u_mid
     for r in t_off:
         r["rho"] = rho
-    edge = [name for name, v, grid in (("rho", rho, rhos), ("offset", u0, offsets))
-            if len(grid) > 1 and v in (min(grid), max(grid))]
+    # an optimum at a grid end may lie outside the grid, except at the physical ends rho = 0, u0 = drive_min
+    edge = [name for name, v, grid, end in (("rho", rho, rhos, 0.0), ("offset", u0, offsets, cfg.plant.drive_min))
+            if len(grid) > 1 and v in (min(grid), max(grid)) and v != end]
     return (float(rho), float(u0)), {"rho_grid": [float(x) for x in rhos],
                                      "offset_grid": [float(x) for x in offsets],
                                      "rho_table": t_rho, "offset_table": t_off, "edge": edge}
