@@ -6,6 +6,7 @@
     optocool evaluate RUN                             greedy test on fresh thermal trajectories
     optocool compare CONFIG [--policy RUN]            baselines vs learned policy
     optocool thermalization [--out D]                 paper Fig. A1 (a)-(d): no feedback
+    optocool limits CONFIG [--json]                   exact lower bounds on the energy (LQR/LQG)
 
 Every expected failure (bad config, missing or stale FMU, mismatched or damaged checkpoint, a run
 folder in use, a diverged training, a full disk or read-only folder) prints one line ``error: ...``
@@ -106,6 +107,13 @@ def _cmd_thermalization(a):
     print(f"results: {out}/report.md (fig_a1.png, thermalization.json)")
 
 
+def _cmd_limits(a):
+    import json
+    from optocool.controllers.limits import format_limits, limits
+    lim = limits(load_config(a.config))
+    print(json.dumps(lim, indent=1) if a.json else format_limits(lim))
+
+
 def _cmd_run(a):
     """The main job: train, evaluate greedy at t = 1000, and compare with the baseline controllers
     (no feedback, bang-bang, tuned cold damping, Kalman + LQR, full-state oracle) on the same test set."""
@@ -119,7 +127,7 @@ def _cmd_run(a):
     _print_training(train(cfg, run_dir, resume=(run_dir / "checkpoint.pt").exists()))
     evaluate(run_dir)
     if not a.no_compare:
-        compare(cfg, policy_run=run_dir, out_dir=run_dir / "compare", scales=None)
+        compare(cfg, policy_run=run_dir, out_dir=run_dir / "compare", scales=None, extended=False)
     print(f"results: {run_dir}/report.md (metrics.json, figures/*.png)"
           + ("" if a.no_compare else f"; learned policy beside the baselines: {run_dir}/compare/comparison.md"))
 
@@ -167,6 +175,10 @@ def parser() -> argparse.ArgumentParser:
     th.add_argument("--out", default=None)
     th.add_argument("--trajectories", type=int, default=2000, help="ensemble size (= FMU batch)")
     th.set_defaults(fn=_cmd_thermalization)
+    li = sub.add_parser("limits", help="exact lower bounds on the mean energy (full state, observation)")
+    li.add_argument("config", help="TOML file or a name in configs/")
+    li.add_argument("--json", action="store_true", help="print the bounds as JSON")
+    li.set_defaults(fn=_cmd_limits)
     return ap
 
 

@@ -37,6 +37,7 @@ from optocool_plant.core import energy as mode_energy
 from optocool.training.checkpoint import CheckpointError, load_policy
 from optocool.config import ConfigError, ExperimentConfig, check_memory, evaluation_buffer_bytes
 from optocool.env import fmu_for
+from optocool.controllers.limits import limits_or_reason
 from optocool.controllers.rollout import PolicyController, RolloutResult, rollout
 
 #: Times [1/omega_1] at which metrics.json reports the mean energies (paper: t = 200 and 1000).
@@ -210,6 +211,7 @@ def evaluate(run_dir: str | Path, trajectories: int | None = None, steps: int | 
         "integrator": cfg.plant.integrator,
     }
     metrics = compute_metrics(result, cfg, settings)
+    metrics["limits"] = limits_or_reason(cfg)
     name = METRICS if out_name is None else f"metrics_{out_name}.json"
     if out_name is None:
         result.to_npz(run_dir / TRAJECTORIES)
