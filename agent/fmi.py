@@ -94,7 +94,11 @@ class FMUInstance:
         self._callbacks = cb
         # loggingOn must be true for the FMU to report why a call failed (FMI 2.0: with
         # loggingOn = false the logger is never called, so FMUError would carry no message).
-        self._fmu.instantiate(callbacks=cb, loggingOn=log_fmi)
+        try:
+            self._fmu.instantiate(callbacks=cb, loggingOn=log_fmi)
+        except Exception as e:  # fmpy: "Failed to instantiate model" (fmi2Instantiate gave NULL)
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            raise FMUError(f"fmi2Instantiate failed for {self.path}: {self._log_since(0, str(e))}") from None
         self._c = self._fmu.component
         f = self._fmu._functions
         self._setReal = f["fmi2SetReal"]

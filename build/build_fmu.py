@@ -30,6 +30,7 @@ class MembraneCavity(Fmi2Slave):
     N_MODES = {n}
     BATCH_SIZE = {b}
     PRESET = "{preset}"
+    BUILD_CORE_HASH = "{core_hash}"  # the bundled sources' hash: the slave refuses to run other code
 
     def __init__(self, **kwargs):
         # An explicit __init__ is needed: without it a second instance of this FMU in one
@@ -48,6 +49,7 @@ def build_fmu(preset: str = "four_mode_linear", batch: int = 1, out: Path | str 
     from pythonfmu.builder import FmuBuilder
 
     from optocool_plant import PRESETS
+    from optocool_plant.core import core_source_hash
 
     if preset not in PRESETS:
         raise ValueError(f"preset = {preset!r}: must be one of {sorted(PRESETS)}")
@@ -63,7 +65,7 @@ def build_fmu(preset: str = "four_mode_linear", batch: int = 1, out: Path | str 
         shutil.copytree(src, pkg, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
         script = tmp / "script" / f"optocool_{preset}_b{batch}.py"
         script.parent.mkdir()
-        script.write_text(SCRIPT.format(preset=preset, n=n, b=batch))
+        script.write_text(SCRIPT.format(preset=preset, n=n, b=batch, core_hash=core_source_hash(pkg)))
         built = FmuBuilder.build_FMU(script, dest=tmp / "out", project_files=[pkg],
                                      canGetAndSetFMUstate=True, canSerializeFMUstate=True,
                                      needsExecutionTool=True)

@@ -304,9 +304,12 @@ class Plant:
         return energy(self.q, self.p)
 
 
-def core_source_hash() -> str:
-    """SHA-256 (first 16 hex digits) of the physics sources; recorded in every built FMU."""
-    here = Path(__file__).parent
+def core_source_hash(folder: str | Path | None = None) -> str:
+    """SHA-256 (first 16 hex digits) of the physics sources; recorded in every built FMU.
+
+    ``folder``: a copy of the ``optocool_plant`` sources to hash (default: this module's folder).
+    """
+    here = Path(__file__).parent if folder is None else Path(folder)
     h = hashlib.sha256()
     for name in ("params.py", "core.py", "slave.py"):
         f = here / name

@@ -9,7 +9,9 @@ built (``optocool build-fmu``); variables are named with FMI structured names, 1
 ``q[b,j]``, ``xi[b,j,k]``.
 
 Status of bad input (pythonfmu maps every Python exception to fmi2Fatal and ``do_step`` returning
-False to fmi2Discard; it has no fmi2Error path):
+False to fmi2Discard; it has no fmi2Error path). Every reason goes to the FMI logger, which
+pythonfmu calls only when the host instantiated with ``loggingOn = fmi2True`` (fmpy:
+``--debug-logging``); with logging off a host sees the bare status:
 
 =====================================================  =============================================
 case                                                   result
@@ -18,16 +20,34 @@ non-finite input (drive, xi) or drive out of range     logged (error) at setReal
                                                        returns fmi2Discard, state unchanged
 doStep with step <= 0 or non-finite                    fmi2Discard, logged, state unchanged
 doStep at a time other than the FMU's current time     fmi2Discard, logged, state unchanged
-out-of-range parameter or non-finite start state       logged; fmi2ExitInitializationMode -> fmi2Fatal
+doStep before initialisation or after fmi2Terminate    fmi2Discard, logged, state unchanged
+a step whose state or outputs would be non-finite      fmi2Discard, logged, state unchanged
+(e.g. energy_total overflowing to inf)
+out-of-range parameter, non-finite start state or      logged; fmi2ExitInitializationMode -> fmi2Fatal
+a start state with non-finite outputs
 unknown string option (integrator, coupling, ...)      logged; fmi2ExitInitializationMode -> fmi2Fatal
-setting a parameter after initialisation, an output,   logged; fmi2SetXXX -> fmi2Fatal
+setting a parameter after initialisation (any type),  logged; fmi2SetXXX -> fmi2Fatal
+an output, a constant, anything after fmi2Terminate,
 or an unknown value reference
+FMU state bytes that are malformed, of another         fmi2DeSerializeFMUstate -> fmi2Fatal, reason
+build (core hash, N, B) or of another format           in the fatal log line; nothing is executed
+a state of another build given to fmi2SetFMUstate      logged; fmi2SetFMUstate -> fmi2Fatal
+this build's code not the code that runs (another     fmi2Instantiate returns NULL, reason logged
+build's optocool_plant already imported in the process)
 =====================================================  =============================================
+
+FMU state format (``fmi2SerializeFMUstate``): data only, never pickle. ``STATE_MAGIC``, then two
+little-endian uint32 (format version ``STATE_VERSION``, length L of the header), an L-byte UTF-8
+JSON header (core hash, N, B, number of Reals, life-cycle mode, time, the string/integer/boolean
+parameters, the PCG64 state as integers) and the flat float64 buffer of every Real variable
+('<f8', by value reference). Deserialising parses and checks every field; restoring a stepping
+state re-validates its parameters and state like fmi2ExitInitializationMode does.
 """
 from __future__ import annotations
 
-import copy
-import pickle
+import json
+import struct
+from pathlib import Path
 
 import numpy as np
 from pythonfmu import Fmi2Slave
@@ -38,6 +58,19 @@ from pythonfmu.variables import Boolean, Integer, Real, String
 from . import core
 from .params import (COUPLINGS, INITIAL_STATES, INTEGRATORS, NOISE_SOURCES, PRESETS, PlantConfig,
                      check_plant_values)
+
+#: the hash of the optocool_plant sources this process runs (read once, when the slave is imported)
+RUNNING_CORE_HASH = core.core_source_hash()
+
+STATE_MAGIC = b"optocool-fmu-state\n"
+STATE_VERSION = 1
+_STATE_HEAD = struct.Struct("<II")
+#: string / integer / boolean parameters held as attributes, with their Python types
+_ATTR_TYPES = {"coupling": str, "integrator": str, "noise_source": str, "initial_state": str,
+               "cavity": bool, "two_sided": bool, "rk4_substeps": int, "seed": int}
+_MODES = ("instantiated", "init", "step", "terminated")
+_META_KEYS = {"core_hash", "n_modes", "batch_size", "n_real", "mode", "time", "attrs", "rng"}
+_RNG_KEYS = {"bit_generator", "state", "has_uint32", "uinteger"}
 
 UNITS = {
     "omega_1": "frequency or rate in units of the first mode's frequency omega_1",
@@ -62,6 +95,8 @@ class MembraneCavityBase(Fmi2Slave):
     N_MODES = 4
     BATCH_SIZE = 1
     PRESET = "four_mode_linear"
+    #: hash of the sources bundled into the FMU (set by the generated build script; None: not built)
+    BUILD_CORE_HASH: str | None = None
 
     author = "optocool developers"
     license = "MIT"
@@ -69,6 +104,15 @@ class MembraneCavityBase(Fmi2Slave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
+        built = type(self).BUILD_CORE_HASH
+        if built is not None and built != RUNNING_CORE_HASH:
+            # Python shares modules by name: another optocool FMU (or an installed optocool_plant)
+            # imported first, so this FMU would run that build's physics under its own description.
+            raise RuntimeError(
+                f"this FMU was built from optocool_plant {built}, but the process already runs "
+                f"optocool_plant {RUNNING_CORE_HASH} from {Path(core.__file__).parent} (another build "
+                "imported first; Python shares modules by name): load FMUs of one build per process, "
+                "or rebuild this FMU from the same sources")
         N, B = int(self.N_MODES), int(self.BATCH_SIZE)
         self.n, self.b = N, B
         preset = PRESETS[self.PRESET]
@@ -78,7 +122,9 @@ class MembraneCavityBase(Fmi2Slave):
         self.description = (f"optocool membrane-plus-cavity plant: {N} mode(s), batch {B} "
                             f"(start values: preset {self.PRESET}). Dimensionless units: time "
                             "1/omega_1, energy in quanta. Noise enters as inputs xi[b,j,k] "
-                            "(standard normals) or from an internal seeded PCG64 source.")
+                            "(standard normals) or from an internal seeded PCG64 source. Why a call "
+                            "failed is reported only through the FMI logger with loggingOn = true "
+                            "(fmpy simulate --debug-logging).")
         self.default_experiment = DefaultExperiment(start_time=0.0, stop_time=1.0e5, step_size=50.0)
         self._meta: dict[int, tuple[str, str | None]] = {}  # vr -> (unit, ...)
         self._slices: dict[str, slice] = {}
@@ -156,7 +202,7 @@ class MembraneCavityBase(Fmi2Slave):
         self.seed = 0
         self.n_modes = N
         self.batch_size = B
-        self.core_hash = core.core_source_hash()
+        self.core_hash = built or RUNNING_CORE_HASH
         self.register_variable(String("coupling", causality=P, variability=fixed, description=f"one of {COUPLINGS}"))
         self.register_variable(String("integrator", causality=P, variability=fixed, description=f"one of {INTEGRATORS}"))
         self.register_variable(String("noise_source", causality=P, variability=fixed,
@@ -180,59 +226,84 @@ class MembraneCavityBase(Fmi2Slave):
         self._rng = None
 
     # ------------------------------------------------------------------ FMI life cycle
+    def _refuse(self, msg: str, exc=ValueError):
+        """Log ``msg`` as an error and raise (pythonfmu turns the exception into fmi2Fatal)."""
+        self.log(msg, Fmi2Status.error)
+        raise exc(msg)
+
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
+        if not np.isfinite(start_time):
+            self._refuse(f"start time = {start_time!r}: must be finite")
         self._time = float(start_time)
 
     def enter_initialization_mode(self):
+        if self._mode != "instantiated":
+            self._refuse(f"fmi2EnterInitializationMode called in mode {self._mode!r} (allowed only "
+                         "after fmi2Instantiate or fmi2Reset)")
         self._mode = "init"
 
     def exit_initialization_mode(self):
-        problems = self._parameter_problems()
+        if self._mode != "init":
+            self._refuse(f"fmi2ExitInitializationMode called in mode {self._mode!r} (allowed only "
+                         "after fmi2EnterInitializationMode)")
+        attrs = {k: getattr(self, k) for k in _ATTR_TYPES}
+        problems, cfg = self._parameter_problems(self._r, attrs)
         if problems:
             for msg in problems:
                 self.log(msg, Fmi2Status.error)
             raise ValueError("invalid parameters: " + "; ".join(problems))
-        self._solver = core.make_solver(self._plant_cfg)
+        self._plant_cfg = cfg
+        self._solver = core.make_solver(cfg)
         self._rng = np.random.Generator(np.random.PCG64(int(self.seed)))
         if self.initial_state == "thermal":
             qq, pp = core.thermal_state(self._rng.standard_normal((self.b, self.n, 2)),
-                                        core.stationary_energy(self._plant_cfg))
+                                        core.stationary_energy(cfg))
             self.q[...] = qq
             self.p[...] = pp
+        bad = self._nonfinite_outputs(self._outputs(self.q, self.p, self.alpha, self._r, cfg.cavity),
+                                      cfg.cavity)
+        if bad:
+            self._refuse(f"the start state gives {bad}: the start state's outputs must be finite")
         self._mode = "step"
         self._dirty = True
 
-    def _parameter_problems(self) -> list[str]:
-        s, r = self._slices, self._r
+    def terminate(self):
+        self._mode = "terminated"
+
+    def _parameter_problems(self, r: np.ndarray, attrs: dict) -> tuple[list[str], PlantConfig | None]:
+        """Every problem of the parameters and start state in buffer ``r`` with the string/integer/
+        boolean parameters ``attrs``, and the plant configuration when there is none."""
+        s = self._slices
         out = []
         for k, opts in (("coupling", COUPLINGS), ("integrator", INTEGRATORS),
                         ("noise_source", NOISE_SOURCES), ("initial_state", INITIAL_STATES)):
-            if getattr(self, k) not in opts:
-                out.append(f"{k} = {getattr(self, k)!r}: must be one of {opts}")
+            if attrs[k] not in opts:
+                out.append(f"{k} = {attrs[k]!r}: must be one of {opts}")
         if out:
-            return out
+            return out, None
         # .tolist(): Python floats, so messages read "gamma[1] = -1.0", not "np.float64(-1.0)"
         vals = dict(omega=tuple(r[s["omega"]].tolist()), gamma=tuple(r[s["gamma"]].tolist()),
                     nbar=tuple(r[s["nbar"]].tolist()), g=tuple(r[s["g"]].tolist()),
-                    g2=tuple(r[s["g2"]].tolist()), coupling=self.coupling,
-                    integrator=self.integrator, two_sided=bool(self.two_sided), cavity=bool(self.cavity),
-                    kappa=float(r[s["kappa"]][0]), drive_max=float(r[s["drive_max"]][0]),
-                    dt=float(r[s["dt"]][0]), rk4_substeps=int(self.rk4_substeps))
+                    g2=tuple(r[s["g2"]].tolist()), coupling=attrs["coupling"],
+                    integrator=attrs["integrator"], two_sided=bool(attrs["two_sided"]),
+                    cavity=bool(attrs["cavity"]), kappa=float(r[s["kappa"]][0]),
+                    drive_max=float(r[s["drive_max"]][0]), dt=float(r[s["dt"]][0]),
+                    rk4_substeps=int(attrs["rk4_substeps"]))
         out = check_plant_values(**vals)
-        if not (isinstance(self.seed, int) and self.seed >= 0):
-            out.append(f"seed = {self.seed!r}: must be an integer >= 0")
+        seed = attrs["seed"]
+        if not (isinstance(seed, int) and seed >= 0):
+            out.append(f"seed = {seed!r}: must be an integer >= 0")
         for k in ("q", "p", "alpha"):
             bad = ~np.isfinite(r[s[k]])
             if bad.any():
                 out.append(f"{self.vars[s[k].start + int(np.flatnonzero(bad)[0])].name} = "
                            f"{float(r[s[k]][bad][0])!r}: start state must be finite")
-        if not out:
-            self._plant_cfg = PlantConfig(**vals)
-        return out
+        return out, (None if out else PlantConfig(**vals))
 
     def do_step(self, current_time, step_size):
         if self._mode != "step":
-            self.log("doStep called before fmi2ExitInitializationMode", Fmi2Status.error)
+            when = "after fmi2Terminate" if self._mode == "terminated" else "before fmi2ExitInitializationMode"
+            self.log(f"doStep called {when}", Fmi2Status.error)
             return False
         if not (np.isfinite(step_size) and step_size > 0):
             self.log(f"communication step size = {step_size!r}: must be finite and > 0", Fmi2Status.error)
@@ -252,15 +323,19 @@ class MembraneCavityBase(Fmi2Slave):
         else:
             normals = None
         qn, pn, an = self._solver.step(self.q, self.p, self.alpha, self.drive, normals, float(step_size))
-        if not (np.isfinite(qn).all() and np.isfinite(pn).all() and np.isfinite(an).all()):
-            self.log("the step produced a non-finite state (unstable step size for rk4?); "
+        cavity = self._plant_cfg.cavity
+        outs = self._outputs(qn, pn, an, self._r, cavity)
+        bad = self._nonfinite_outputs(outs, cavity)
+        if bad:
+            self.log(f"the step from t = {current_time!r} by {step_size!r} gave {bad} (state or "
+                     "outputs overflow: a drive or parameter too large, or an unstable rk4 step); "
                      "state left unchanged", Fmi2Status.error)
             return False
         self.q[...] = qn
         self.p[...] = pn
         self.alpha[...] = an
+        self._store_outputs(outs)
         self._time = current_time + step_size
-        self._dirty = True
         return True
 
     def _input_problem(self) -> str | None:
@@ -280,18 +355,40 @@ class MembraneCavityBase(Fmi2Slave):
                 return f"{self.vars[s['xi'].start + i].name} = {float(x[i])!r}: noise input must be finite"
         return None
 
-    # ------------------------------------------------------------------ vectorised get/set
-    def _update_outputs(self):
+    # ------------------------------------------------------------------ outputs
+    def _outputs(self, q, p, alpha, r, cavity: bool) -> dict[str, np.ndarray]:
+        """The calculated outputs of state (q, p, alpha) with the parameters and drive in ``r``."""
+        s = self._slices
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow is checked by the callers
+            Q, Qd = core.observe(q, p, r[s["omega"]])
+            e = core.energy(q, p)
+            return {"Q": Q, "Qdot": Qd, "energy": e.ravel(), "energy_total": e.sum(axis=1),
+                    "intensity": alpha ** 2 if cavity else r[s["drive"]].copy()}
+
+    def _nonfinite_outputs(self, outs, cavity: bool) -> str | None:
+        """'name = value' of the first non-finite state-derived output, None when all are finite.
+
+        energy_total finite implies every q, p and energy finite; intensity = alpha^2 with a
+        cavity covers alpha (without a cavity the intensity is the drive, an input checked before)."""
+        keys = ("energy_total", "Q", "Qdot") + (("intensity",) if cavity else ())
+        for k in keys:
+            v = outs[k]
+            fin = np.isfinite(v)
+            if not fin.all():
+                i = int(np.flatnonzero(~fin)[0])
+                return f"{self.vars[self._slices[k].start + i].name} = {float(v[i])!r}"
+        return None
+
+    def _store_outputs(self, outs):
         s, r = self._slices, self._r
-        Q, Qd = core.observe(self.q, self.p, r[s["omega"]])
-        r[s["Q"]] = Q
-        r[s["Qdot"]] = Qd
-        e = core.energy(self.q, self.p)
-        r[s["energy"]] = e.ravel()
-        r[s["energy_total"]] = e.sum(axis=1)
-        r[s["intensity"]] = self.alpha ** 2 if self.cavity else self.drive
+        for k, v in outs.items():
+            r[s[k]] = v
         self._dirty = False
 
+    def _update_outputs(self):
+        self._store_outputs(self._outputs(self.q, self.p, self.alpha, self._r, bool(self.cavity)))
+
+    # ------------------------------------------------------------------ vectorised get/set
     def _real_index(self, vrs) -> np.ndarray:
         idx = np.asarray(vrs, dtype=np.intp)
         if idx.size and (idx.min() < 0 or idx.max() >= self._n_real):
@@ -310,14 +407,15 @@ class MembraneCavityBase(Fmi2Slave):
     def set_real(self, vrs, values):
         idx = self._real_index(vrs)
         vals = np.asarray(values, dtype=float)
+        if self._mode == "terminated":
+            self._refuse(f"{self.vars[int(idx[0])].name} cannot be set after fmi2Terminate "
+                         "(fmi2Reset first)")
         allowed = self._settable_step if self._mode == "step" else self._settable_init
         ok = allowed[idx]
         if not ok.all():
             name = self.vars[int(idx[~ok][0])].name
             when = "after initialisation" if self._mode == "step" else "(it is calculated)"
-            msg = f"{name} cannot be set {when}"
-            self.log(msg, Fmi2Status.error)
-            raise ValueError(msg)
+            self._refuse(f"{name} cannot be set {when}")
         fin = np.isfinite(vals)
         if not fin.all():
             i = int(np.flatnonzero(~fin)[0])
@@ -326,41 +424,94 @@ class MembraneCavityBase(Fmi2Slave):
         self._r[idx] = vals
         self._dirty = True
 
+    def _check_settable(self, vrs):
+        """Integer/Boolean/String variables: parameters only, and only before initialisation."""
+        for vr in vrs:
+            v = self.vars.get(int(vr))
+            if v is None:
+                self._refuse(f"valueReference {vr} is not a variable of this FMU", TypeError)
+            if v.causality != Fmi2Causality.parameter:
+                self._refuse(f"{v.name} cannot be set (it is a {v.variability.name} {v.causality.name})")
+            if self._mode in ("step", "terminated"):
+                when = "after fmi2Terminate" if self._mode == "terminated" else "after initialisation"
+                self._refuse(f"{v.name} cannot be set {when}")
+
+    def set_integer(self, vrs, values):
+        self._check_settable(vrs)
+        super().set_integer(vrs, values)
+
+    def set_boolean(self, vrs, values):
+        self._check_settable(vrs)
+        super().set_boolean(vrs, values)
+
+    def set_string(self, vrs, values):
+        self._check_settable(vrs)
+        super().set_string(vrs, values)
+
     # ------------------------------------------------------------------ FMU state (RNG included)
     def _get_fmu_state(self):
-        return {
-            "r": self._r.copy(),
-            "attrs": {k: getattr(self, k) for k in ("coupling", "integrator", "noise_source",
-                                                     "initial_state", "cavity", "two_sided",
-                                                     "rk4_substeps", "seed")},
-            "mode": self._mode,
-            "time": self._time,
-            "rng": None if self._rng is None else copy.deepcopy(self._rng.bit_generator.state),
-            "cfg": self._plant_cfg,
-        }
+        rng = None if self._rng is None else self._rng.bit_generator.state
+        meta = {"core_hash": self.core_hash, "n_modes": self.n, "batch_size": self.b,
+                "n_real": self._n_real, "mode": self._mode, "time": self._time,
+                "attrs": {k: getattr(self, k) for k in _ATTR_TYPES},
+                "rng": None if rng is None else {"bit_generator": rng["bit_generator"],
+                                                 "state": dict(rng["state"]),
+                                                 "has_uint32": int(rng["has_uint32"]),
+                                                 "uinteger": int(rng["uinteger"])}}
+        return {"meta": meta, "r": self._r.copy()}
 
     def _set_fmu_state(self, state):
-        self._r[...] = state["r"]
-        for k, v in state["attrs"].items():
+        try:
+            meta, r = state["meta"], state["r"]
+            check_state_meta(meta, self.n, self.b, self.core_hash)
+            if not (isinstance(r, np.ndarray) and r.dtype == np.float64 and r.shape == (self._n_real,)):
+                raise ValueError(f"the state holds {getattr(r, 'shape', '?')} Reals, this FMU has "
+                                 f"{self._n_real}")
+            if meta["n_real"] != self._n_real:
+                raise ValueError(f"n_real = {meta['n_real']!r}, this FMU has {self._n_real} Reals")
+            cfg = None
+            if meta["mode"] in ("step", "terminated"):
+                problems, cfg = self._parameter_problems(r, meta["attrs"])
+                if not problems:
+                    s = self._slices
+                    bad = self._nonfinite_outputs(self._outputs(r[s["q"]].reshape(self.b, self.n),
+                                                                r[s["p"]].reshape(self.b, self.n),
+                                                                r[s["alpha"]], r, cfg.cavity),
+                                                   cfg.cavity)
+                    problems = [f"the state gives {bad}"] if bad else []
+                if problems:
+                    raise ValueError("; ".join(problems))
+                if meta["rng"] is None:
+                    raise ValueError("a stepping state needs the PCG64 state (rng)")
+        except (KeyError, TypeError, ValueError) as e:
+            self._refuse(f"FMU state rejected: {e}")
+        self._r[...] = r
+        for k, v in meta["attrs"].items():
             setattr(self, k, v)
-        self._mode = state["mode"]
-        self._time = state["time"]
-        self._plant_cfg = state["cfg"]
-        self._solver = None if self._plant_cfg is None else core.make_solver(self._plant_cfg)
-        if state["rng"] is None:
+        self._mode = meta["mode"]
+        self._time = float(meta["time"])
+        self._plant_cfg = cfg
+        self._solver = None if cfg is None else core.make_solver(cfg)
+        if meta["rng"] is None:
             self._rng = None
         else:
             self._rng = np.random.Generator(np.random.PCG64())
-            self._rng.bit_generator.state = copy.deepcopy(state["rng"])
+            self._rng.bit_generator.state = {"bit_generator": "PCG64", "state": dict(meta["rng"]["state"]),
+                                             "has_uint32": meta["rng"]["has_uint32"],
+                                             "uinteger": meta["rng"]["uinteger"]}
         self._dirty = True
 
-    @staticmethod
-    def _fmu_state_to_bytes(state) -> bytes:
-        return pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL)
+    @classmethod
+    def _fmu_state_to_bytes(cls, state) -> bytes:
+        head = json.dumps(state["meta"], allow_nan=False, sort_keys=True).encode("utf-8")
+        return (STATE_MAGIC + _STATE_HEAD.pack(STATE_VERSION, len(head)) + head
+                + np.ascontiguousarray(state["r"], dtype="<f8").tobytes())
 
-    @staticmethod
-    def _fmu_state_from_bytes(state: bytes):
-        return pickle.loads(state)
+    @classmethod
+    def _fmu_state_from_bytes(cls, data: bytes):
+        """Parse serialised FMU state bytes (data only); ValueError naming what is wrong."""
+        return parse_state_bytes(data, int(cls.N_MODES), int(cls.BATCH_SIZE),
+                                 cls.BUILD_CORE_HASH or RUNNING_CORE_HASH)
 
     # ------------------------------------------------------------------ model description extras
     def to_xml(self, model_options=dict()):
@@ -385,6 +536,84 @@ class MembraneCavityBase(Fmi2Slave):
         for i in calculated:
             SubElement(ini, "Unknown", {"index": str(i)})
         return root
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def check_state_meta(meta, n_modes: int, batch: int, core_hash: str) -> None:
+    """Check the header of an FMU state (types, ranges, and that it belongs to this build).
+
+    Raises ValueError (or KeyError/TypeError for a wrong structure) naming the first problem."""
+    if not isinstance(meta, dict) or set(meta) != _META_KEYS:
+        raise ValueError(f"header keys {sorted(meta) if isinstance(meta, dict) else type(meta).__name__}, "
+                         f"expected {sorted(_META_KEYS)}")
+    if meta["core_hash"] != core_hash:
+        raise ValueError(f"it was saved by an FMU built from optocool_plant {meta['core_hash']!r}, "
+                         f"this FMU is built from {core_hash!r}")
+    for k, want in (("n_modes", n_modes), ("batch_size", batch)):
+        if meta[k] != want or not _is_int(meta[k]):
+            raise ValueError(f"{k} = {meta[k]!r}, this FMU has {want}")
+    if not _is_int(meta["n_real"]) or meta["n_real"] < 0:
+        raise ValueError(f"n_real = {meta['n_real']!r}: must be an integer >= 0")
+    if meta["mode"] not in _MODES:
+        raise ValueError(f"mode = {meta['mode']!r}: must be one of {_MODES}")
+    t = meta["time"]
+    if not (isinstance(t, (int, float)) and not isinstance(t, bool) and np.isfinite(t)):
+        raise ValueError(f"time = {t!r}: must be a finite number")
+    attrs = meta["attrs"]
+    if not isinstance(attrs, dict) or set(attrs) != set(_ATTR_TYPES):
+        raise ValueError(f"attrs must have exactly the keys {sorted(_ATTR_TYPES)}")
+    for k, typ in _ATTR_TYPES.items():
+        v = attrs[k]
+        if not (type(v) is typ):
+            raise ValueError(f"attrs.{k} = {v!r}: must be of type {typ.__name__}")
+    rng = meta["rng"]
+    if rng is not None:
+        if not isinstance(rng, dict) or set(rng) != _RNG_KEYS or rng["bit_generator"] != "PCG64":
+            raise ValueError("rng: must be a PCG64 state {bit_generator, state, has_uint32, uinteger}")
+        st = rng["state"]
+        if not isinstance(st, dict) or set(st) != {"state", "inc"}:
+            raise ValueError("rng.state: must have exactly the keys 'state' and 'inc'")
+        for k, v, top in (("state.state", st["state"], 2 ** 128), ("state.inc", st["inc"], 2 ** 128),
+                          ("has_uint32", rng["has_uint32"], 2), ("uinteger", rng["uinteger"], 2 ** 32)):
+            if not (_is_int(v) and 0 <= v < top):
+                raise ValueError(f"rng.{k} = {v!r}: must be an integer in [0, {top})")
+
+
+def parse_state_bytes(data: bytes, n_modes: int, batch: int, core_hash: str) -> dict:
+    """Decode serialised FMU state bytes (see the module docstring) into the in-memory state.
+
+    Data only: JSON and float64, nothing is executed. Raises ValueError naming the first problem."""
+    def bad(why):
+        return ValueError(f"FMU state rejected: {why}")
+
+    if not isinstance(data, (bytes, bytearray)):
+        raise bad(f"expected bytes, got {type(data).__name__}")
+    data = bytes(data)
+    n0 = len(STATE_MAGIC) + _STATE_HEAD.size
+    if len(data) < n0 or not data.startswith(STATE_MAGIC):
+        raise bad(f"not an optocool FMU state ({len(data)} bytes, no {STATE_MAGIC!r} header)")
+    version, n_head = _STATE_HEAD.unpack_from(data, len(STATE_MAGIC))
+    if version != STATE_VERSION:
+        raise bad(f"format version {version}, this FMU reads version {STATE_VERSION}")
+    if n0 + n_head > len(data):
+        raise bad(f"header length {n_head} exceeds the {len(data)} bytes given (truncated?)")
+
+    def no_constants(c):
+        raise ValueError(f"non-finite number {c} in the header")
+
+    try:
+        meta = json.loads(data[n0:n0 + n_head].decode("utf-8"), parse_constant=no_constants)
+        check_state_meta(meta, n_modes, batch, core_hash)
+    except (UnicodeDecodeError, ValueError, KeyError, TypeError, RecursionError) as e:
+        raise bad(f"bad header: {e}") from None
+    body = data[n0 + n_head:]
+    if len(body) != 8 * meta["n_real"]:
+        raise bad(f"{len(body)} bytes of Real values, the header announces {8 * meta['n_real']} "
+                  f"({meta['n_real']} Reals x 8 bytes; truncated?)")
+    return {"meta": meta, "r": np.frombuffer(body, dtype="<f8").astype(np.float64)}
 
 
 def _NOGET():  # Real getters are never called: get_real reads the flat buffer
