@@ -1,0 +1,215 @@
+"""Recorded noise (and drive) from files into the plant FMU, through fmpy.
+
+fmpy's CSV reader (``fmpy.util.read_csv``, used by ``fmpy simulate --input-file``) splits the header
+line at every comma, quotes or not, so it cannot read columns named like the FMU's noise inputs
+``xi[b,j,k]`` (``ValueError: field 'xi[1' occurs more than once``; see
+docs/upstream/fmpy_read_csv_commas.md). This module is the working path around it:
+
+* :func:`input_signals` turns standard normals ``xi`` (K, B, N, 2) and drives (K, B) for K
+  communication steps of length h into fmpy's input format (a structured array): each step's values
+  are held over the step, written as two rows (t_k, v_k), (t_{k+1}, v_k), so fmpy sees a time
+  event at every t_k and applies exactly v_k (bit for bit) to the step [t_k, t_k + h);
+* :func:`write_input_csv` / :func:`read_input_csv` store it as CSV with RFC 4180 quoted headers
+  (the format fmpy itself writes; values as shortest round-trip decimals, so reading is exact);
+* :func:`simulate` and the command line run fmpy on such a file::
+
+      python -m optocool.noise_file make NOISE.csv --fmu FMU --steps 1000 --step-size 0.05 --seed 1
+      python -m optocool.noise_file simulate FMU NOISE.csv --output-file out.csv \\
+          --start-values noise_source input 'q[1,1]' 10
+
+The FMU must have ``noise_source = 'input'`` (a start value) for ``xi`` to act; the communication
+step is the file's time step (uniform), so every normal is used for exactly one step, as the
+FMU's noise model requires (fresh N(0, 1) per step, scaled by the step's covariance inside the FMU).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+class NoiseFileError(ValueError):
+    """A bad noise/input file or argument (one-line message naming the file, row and column)."""
+
+
+def xi_names(batch: int, n_modes: int) -> list[str]:
+    """The FMU's noise input names ``xi[b,j,k]`` in C order of (b, j, k), 1-based."""
+    return [f"xi[{b},{j},{k}]" for b in range(1, batch + 1) for j in range(1, n_modes + 1) for k in (1, 2)]
+
+
+def input_signals(xi, h: float, drive=None, start_time: float = 0.0) -> np.ndarray:
+    """fmpy input (structured array: ``time``, ``drive[b]``, ``xi[b,j,k]``) holding step k's values
+    over [t_k, t_{k+1}], t_k = start_time + k h.
+
+    ``xi``: standard normals shaped (K, B, N, 2); ``drive``: (K, B) (default 0)."""
+    xi = np.asarray(xi, dtype=float)
+    if xi.ndim != 4 or xi.shape[-1] != 2 or xi.shape[0] < 1:
+        raise NoiseFileError(f"xi: shape {xi.shape}, expected (steps >= 1, B, N, 2)")
+    if not (isinstance(h, (int, float)) and math.isfinite(h) and h > 0):
+        raise NoiseFileError(f"step size h = {h!r}: must be finite and > 0")
+    K, B, N, _ = xi.shape
+    d = np.zeros((K, B)) if drive is None else np.asarray(drive, dtype=float)
+    if d.shape != (K, B):
+        raise NoiseFileError(f"drive: shape {d.shape}, expected (steps, B) = {(K, B)}")
+    names = ["time"] + [f"drive[{b}]" for b in range(1, B + 1)] + xi_names(B, N)
+    sig = np.zeros(2 * K, dtype=[(n, np.float64) for n in names])
+    t = start_time + np.arange(K + 1) * float(h)  # the same products fmpy forms for its time grid
+    sig["time"][0::2], sig["time"][1::2] = t[:-1], t[1:]
+    vals = np.concatenate([d, xi.reshape(K, -1)], axis=1)
+    for i, n in enumerate(names[1:]):
+        sig[n][0::2] = sig[n][1::2] = vals[:, i]
+    return sig
+
+
+def write_input_csv(path, signals: np.ndarray) -> Path:
+    """Write a structured array as CSV: quoted header, shortest round-trip values (exact)."""
+    path = Path(path)
+    with open(path, "w", newline="") as f:
+        csv.writer(f, quoting=csv.QUOTE_ALL, lineterminator="\n").writerow(signals.dtype.names)
+        w = csv.writer(f, quoting=csv.QUOTE_MINIMAL, lineterminator="\n")
+        cols = [signals[n].tolist() for n in signals.dtype.names]
+        for row in zip(*cols):
+            w.writerow([repr(v) for v in row])
+    return path
+
+
+def read_input_csv(path) -> np.ndarray:
+    """Read a CSV with quoted column names (fmpy's own output, or :func:`write_input_csv`'s) into
+    fmpy's input format. The first column must be ``time`` (non-decreasing), every value finite."""
+    path = Path(path)
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))
+    except FileNotFoundError:
+        raise NoiseFileError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError, csv.Error) as e:
+        raise NoiseFileError(f"{path}: cannot be read as CSV ({e})") from None
+    rows = [r for r in rows if r]  # blank lines
+    if len(rows) < 2:
+        raise NoiseFileError(f"{path}: needs a header row and at least one row of values")
+    names = [n.strip() for n in rows[0]]
+    if names[0] != "time":
+        raise NoiseFileError(f"{path}: the first column is {names[0]!r}, expected 'time'")
+    seen = set()
+    for n in names:
+        if not n or n in seen:
+            raise NoiseFileError(f"{path}: column name {n!r} is {'empty' if not n else 'repeated'}")
+        seen.add(n)
+    data = np.empty((len(rows) - 1, len(names)))
+    for i, r in enumerate(rows[1:], start=2):
+        if len(r) != len(names):
+            raise NoiseFileError(f"{path}, row {i}: {len(r)} values, the header has {len(names)} columns")
+        for j, lit in enumerate(r):
+            try:
+                v = float(lit)
+            except ValueError:
+                v = math.nan
+            if not math.isfinite(v):
+                raise NoiseFileError(f"{path}, row {i}, column {names[j]!r}: {lit!r} is not a finite number")
+            data[i - 2, j] = v
+    if np.any(np.diff(data[:, 0]) < 0):
+        i = int(np.flatnonzero(np.diff(data[:, 0]) < 0)[0]) + 3
+        raise NoiseFileError(f"{path}, row {i}: time decreases")
+    sig = np.zeros(len(data), dtype=[(n, np.float64) for n in names])
+    for j, n in enumerate(names):
+        sig[n] = data[:, j]
+    return sig
+
+
+def step_size(signals: np.ndarray) -> float:
+    """The uniform time step of an input (its distinct times), NoiseFileError if not uniform."""
+    t = np.unique(signals["time"])
+    if t.size < 2:
+        raise NoiseFileError("the input has fewer than two distinct times: no step size")
+    dt = np.diff(t)
+    h = float(t[-1] - t[0]) / (t.size - 1)
+    if np.abs(dt - h).max() > 1e-9 * max(h, abs(t[-1])):
+        raise NoiseFileError(f"the input's time steps are not uniform ({dt.min()!r} to {dt.max()!r})")
+    return h
+
+
+def simulate(fmu, signals: np.ndarray, start_values: dict | None = None, output=None):
+    """Run ``fmpy.simulate_fmu`` on ``fmu`` with ``signals`` as input, one communication step per
+    distinct input time step, from the first to the last time. Returns fmpy's result array.
+
+    The FMU's log goes through fmpy's logger (debug logging on), so a refused step reports its
+    reason; an fmpy failure is re-raised as NoiseFileError with the FMU's last messages."""
+    from fmpy import simulate_fmu
+
+    h = step_size(signals)
+    log: list[str] = []
+
+    def logger(component, instance_name, status, category, message):
+        log.append(message.decode(errors="replace") if isinstance(message, bytes) else str(message))
+
+    t = signals["time"]
+    try:
+        return simulate_fmu(str(fmu), start_time=float(t[0]), stop_time=float(t[-1]), output_interval=h,
+                            input=signals, start_values=dict(start_values or {}), output=output,
+                            debug_logging=True, logger=logger)
+    except Exception as e:
+        why = " | ".join(m.replace("\n", " ") for m in log[-3:]) or "no log message"
+        raise NoiseFileError(f"fmpy simulation of {fmu} failed: {e} ({why})") from None
+
+
+# ---------------------------------------------------------------------------- command line
+def _fmu_shape(fmu) -> tuple[int, int]:
+    from fmpy import read_model_description
+    md = read_model_description(str(fmu))
+    v = {x.name: x for x in md.modelVariables}
+    if "batch_size" not in v or "n_modes" not in v:
+        raise NoiseFileError(f"{fmu} is not an optocool plant FMU (no batch_size/n_modes)")
+    return int(v["batch_size"].start), int(v["n_modes"].start)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m optocool.noise_file",
+                                 description="Feed recorded noise from CSV files to the plant FMU (fmpy).")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    mk = sub.add_parser("make", help="write a noise file of seeded standard normals for an FMU")
+    mk.add_argument("output")
+    mk.add_argument("--fmu", required=True, help="the FMU (its batch size B and modes N)")
+    mk.add_argument("--steps", type=int, required=True)
+    mk.add_argument("--step-size", type=float, required=True, help="communication step h [1/omega_1]")
+    mk.add_argument("--seed", type=int, default=0, help="numpy.random.default_rng seed (>= 0)")
+    mk.add_argument("--drive", type=float, default=0.0, help="constant drive for every step")
+    sm = sub.add_parser("simulate", help="simulate an FMU with a noise file as input (fmpy)")
+    sm.add_argument("fmu")
+    sm.add_argument("input_file")
+    sm.add_argument("--output-file", default=None, help="CSV result (default: <fmu stem>_out.csv)")
+    sm.add_argument("--start-values", nargs="+", default=[], help="name-value pairs, as for fmpy")
+    sm.add_argument("--output-variables", nargs="+", default=None)
+    a = ap.parse_args(argv)
+    try:
+        if a.cmd == "make":
+            if not 1 <= a.steps <= 10 ** 7:
+                raise NoiseFileError(f"--steps = {a.steps}: must be in [1, 10000000]")
+            if a.seed < 0:
+                raise NoiseFileError(f"--seed = {a.seed}: must be >= 0")
+            B, N = _fmu_shape(a.fmu)
+            xi = np.random.default_rng(a.seed).standard_normal((a.steps, B, N, 2))
+            sig = input_signals(xi, a.step_size, np.full((a.steps, B), a.drive))
+            print(f"wrote {write_input_csv(a.output, sig)} ({a.steps} steps of {a.step_size}, B = {B}, N = {N})")
+        else:
+            if len(a.start_values) % 2:
+                raise NoiseFileError("--start-values: needs name-value pairs (an even count)")
+            if not Path(a.fmu).is_file():
+                raise NoiseFileError(f"FMU not found: {a.fmu}")
+            sv = dict(zip(a.start_values[::2], a.start_values[1::2]))
+            res = simulate(a.fmu, read_input_csv(a.input_file), sv, a.output_variables)
+            from fmpy.util import write_csv
+            out = a.output_file or f"{Path(a.fmu).stem}_out.csv"
+            write_csv(out, res)
+            print(f"wrote {out} ({len(res)} rows)")
+    except NoiseFileError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
