@@ -111,8 +111,8 @@ class MembraneCavityBase(Fmi2Slave):
             raise RuntimeError(
                 f"this FMU was built from optocool_plant {built}, but the process already runs "
                 f"optocool_plant {RUNNING_CORE_HASH} from {Path(core.__file__).parent} (another build "
-                "imported first; Python shares modules by name): load FMUs of one build per process, "
-                "or rebuild this FMU from the same sources")
+                "imported first, Python shares modules by name, or those sources changed since): load "
+                "FMUs of one build per process, or rebuild this FMU from the same sources")
         N, B = int(self.N_MODES), int(self.BATCH_SIZE)
         self.n, self.b = N, B
         preset = PRESETS[self.PRESET]
@@ -407,6 +407,8 @@ class MembraneCavityBase(Fmi2Slave):
     def set_real(self, vrs, values):
         idx = self._real_index(vrs)
         vals = np.asarray(values, dtype=float)
+        if not idx.size:
+            return
         if self._mode == "terminated":
             self._refuse(f"{self.vars[int(idx[0])].name} cannot be set after fmi2Terminate "
                          "(fmi2Reset first)")
