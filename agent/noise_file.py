@@ -159,7 +159,12 @@ def simulate(fmu, signals: np.ndarray, start_values: dict | None = None, output=
 # ---------------------------------------------------------------------------- command line
 def _fmu_shape(fmu) -> tuple[int, int]:
     from fmpy import read_model_description
-    md = read_model_description(str(fmu))
+    if not Path(fmu).is_file():
+        raise NoiseFileError(f"FMU not found: {fmu}")
+    try:
+        md = read_model_description(str(fmu))
+    except Exception as e:  # not a zip, no modelDescription.xml, invalid XML
+        raise NoiseFileError(f"{fmu}: not a readable FMU ({e})") from None
     v = {x.name: x for x in md.modelVariables}
     if "batch_size" not in v or "n_modes" not in v:
         raise NoiseFileError(f"{fmu} is not an optocool plant FMU (no batch_size/n_modes)")

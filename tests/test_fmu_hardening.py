@@ -184,6 +184,14 @@ def test_do_step_after_terminate_is_refused(fmu_b1, open_fmu):
     np.testing.assert_array_equal(get(inst, "q"), q)  # same seed, same first step
 
 
+def test_initialisation_mode_cannot_be_reentered(fmu_b1, open_fmu):
+    """fmi2EnterInitializationMode while stepping would let parameters change and re-seed the
+    internal generator mid-run (the old slave did): refused, logged."""
+    inst = started(open_fmu(fmu_b1))
+    with pytest.raises(FMUError, match=r"enterInitializationMode returned Fatal: .*called in mode 'step'"):
+        inst._call("enterInitializationMode")
+
+
 @pytest.mark.parametrize("setter", ["setReal", "setString", "setInteger"])
 def test_setting_anything_after_terminate_is_fatal(fmu_b1, open_fmu, setter):
     inst = started(open_fmu(fmu_b1))
@@ -354,6 +362,8 @@ def test_noise_file_command_line(fmu_b1, tmp_path):
     ref = noise_file.simulate(fmu_b1, sig, {"noise_source": "input"}, ["q[1,1]", "p[1,1]"])
     np.testing.assert_array_equal(out["q[1,1]"], ref["q[1,1]"])
     assert np.all(ref["p[1,1]"][1:] != 0)
+    r = run("make", "n.csv", "--fmu", "missing.fmu", "--steps", 10, "--step-size", 0.1)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == ["error: FMU not found: missing.fmu"]
     (tmp_path / "bad.csv").write_text('"time","xi[1,1,1]"\n0,x\n')
     r = run("simulate", fmu_b1, "bad.csv")
     assert r.returncode == 2 and "Traceback" not in r.stderr
