@@ -22,7 +22,6 @@ from optocool import noise_file
 from optocool.fmi import FMUError, FMUInstance
 from optocool_plant.slave import RUNNING_CORE_HASH, STATE_MAGIC, parse_state_bytes
 
-FMI_DISCARD = 2
 HEAD = struct.Struct("<II")
 
 
@@ -198,7 +197,8 @@ def test_setting_anything_after_terminate_is_fatal(fmu_b1, open_fmu, setter):
     inst._call("terminate")
     name, value = {"setReal": ("drive", 1.0), "setString": ("integrator", "rk4"),
                    "setInteger": ("seed", 3)}[setter]
-    with pytest.raises(FMUError, match=rf"returned Fatal: .*{re.escape(name)}\S* cannot be set after fmi2Terminate"):
+    pattern = rf"returned Fatal: .*{re.escape(name)}\S* cannot be set after fmi2Terminate"
+    with pytest.raises(FMUError, match=pattern):
         inst._call(setter, [int(inst.vrs(name)[0])], [value])
 
 
@@ -272,8 +272,9 @@ def test_fmu_of_another_build_refuses_to_instantiate(other_build):
     md = read_model_description(str(other_build))
     built = next(v.start for v in md.modelVariables if v.name == "core_hash")
     assert built != RUNNING_CORE_HASH
-    with pytest.raises(FMUError, match=rf"fmi2Instantiate failed .*this FMU was built from optocool_plant "
-                                       rf"{built}, but the process already runs optocool_plant {RUNNING_CORE_HASH}"):
+    pattern = (rf"fmi2Instantiate failed .*this FMU was built from optocool_plant {built}, but the "
+               rf"process already runs optocool_plant {RUNNING_CORE_HASH}")
+    with pytest.raises(FMUError, match=pattern):
         FMUInstance(other_build, check_hash=False)
 
 
@@ -367,4 +368,5 @@ def test_noise_file_command_line(fmu_b1, tmp_path):
     (tmp_path / "bad.csv").write_text('"time","xi[1,1,1]"\n0,x\n')
     r = run("simulate", fmu_b1, "bad.csv")
     assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert r.stderr.strip().splitlines() == ["error: bad.csv, row 2, column 'xi[1,1,1]': 'x' is not a finite number"]
+    assert r.stderr.strip().splitlines() == [
+        "error: bad.csv, row 2, column 'xi[1,1,1]': 'x' is not a finite number"]
