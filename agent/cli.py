@@ -1,6 +1,7 @@
 """The ``optocool`` command line.
 
-    optocool build-fmu [--preset P] [--batch B]      build the plant FMU into build/fmus/
+    optocool build-fmu [--preset P] [--batch B] [--binary native|stock]
+                                                      build the plant FMU (folder: see build-fmu -h)
     optocool run [CONFIG]                             main job: build FMUs, train, evaluate, report
     optocool train CONFIG [--run-dir D] [--resume]    REINFORCE through the FMU
     optocool evaluate RUN                             greedy test on fresh thermal trajectories
@@ -13,7 +14,6 @@ Every expected failure (bad config, missing or stale FMU, mismatched checkpoint)
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import sys
 from pathlib import Path
 
@@ -22,20 +22,15 @@ from optocool.config import ROOT, ConfigError, load_config
 RUNS = ROOT / "runs"
 
 
-def _build_module():
-    spec = importlib.util.spec_from_file_location("optocool_build_fmu", ROOT / "build" / "build_fmu.py")
-    if spec is None or not (ROOT / "build" / "build_fmu.py").exists():
-        raise ConfigError("build/build_fmu.py not found: run optocool from a source checkout "
-                          "(pip install -e .)")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def build_fmu(preset: str = "four_mode_linear", batch: int = 1, out=None, quiet: bool = False,
+              binary: str = "native") -> Path:
+    """:func:`optocool_plant.build.build_fmu` with its errors as ConfigError (one line, exit 2)."""
+    from optocool_plant.build import BuildError
+    from optocool_plant.build import build_fmu as _build
 
-
-def build_fmu(preset: str = "four_mode_linear", batch: int = 1, out=None, quiet: bool = False) -> Path:
     try:
-        return _build_module().build_fmu(preset, batch, out, quiet=quiet)
-    except ValueError as e:
+        return _build(preset, batch, out, quiet=quiet, binary=binary)
+    except BuildError as e:
         raise ConfigError(str(e)) from None
 
 
@@ -53,7 +48,10 @@ def ensure_fmu(cfg, batch: int) -> Path:
 
 
 def _cmd_build(a):
-    build_fmu(a.preset, a.batch, a.out)
+    from optocool_plant.build import fmu_dir, fmu_dir_kind
+    if a.out is None:
+        print(f"FMU folder: {fmu_dir()} ({fmu_dir_kind()})")
+    build_fmu(a.preset, a.batch, a.out, binary=a.binary)
 
 
 def _cmd_train(a):
@@ -113,7 +111,12 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--preset", default="four_mode_linear",
                    help="plant preset: four_mode_linear, single_mode_parametric, thermalization")
     b.add_argument("--batch", type=int, default=1, help="trajectories per FMU instance")
-    b.add_argument("--out", default=None, help="output folder (default build/fmus)")
+    b.add_argument("--binary", default="native", choices=("native", "stock"),
+                   help="FMI library: optocool's native one (default; compiled here, falls back to "
+                        "stock without a C compiler) or pythonfmu's stock one")
+    b.add_argument("--out", default=None,
+                   help="output folder (default: build/fmus/ of the source checkout, else "
+                        "$OPTOCOOL_HOME/fmus, $XDG_CACHE_HOME/optocool/fmus or ~/.cache/optocool/fmus)")
     b.set_defaults(fn=_cmd_build)
     r = sub.add_parser("run", help="main job: build, train, evaluate, report")
     r.add_argument("config", nargs="?", default="four_mode_linear")

@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
+from optocool_plant.build import fmu_path as plant_fmu_path
 from optocool_plant.params import PRESETS, PlantConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG_DIR = ROOT / "configs"
-FMU_DIR = ROOT / "build" / "fmus"
 
 
 class ConfigError(ValueError):
@@ -137,7 +137,9 @@ class ExperimentConfig:
         return float(math.sqrt(sum(n + 0.5 for n in self.plant.nbar)))
 
     def fmu_path(self, batch: int) -> Path:
-        return FMU_DIR / f"MembraneCavity_{self.preset}_b{batch}.fmu"
+        """The default (native-binary) FMU of this config's preset for ``batch`` trajectories
+        (:func:`optocool_plant.build.fmu_path`)."""
+        return plant_fmu_path(self.preset, batch)
 
     def to_dict(self) -> dict:
         def conv(x):

@@ -326,6 +326,22 @@ class MembraneCavityBase(Fmi2Slave):
         self._r[idx] = vals
         self._dirty = True
 
+    # ------------------------------------------------------------------ buffer path (native binary)
+    # optocool's native FMI library (optocool_plant/native/optocool_fmi2.c) calls these with
+    # memoryviews over the host's C arrays (docs/native_fmi.md): vrs holds uint32 value references,
+    # values/out float64s. Neither may be kept after the call returns (the library releases the
+    # views and refuses the instance if an export survives).
+    def set_real_buffer(self, vrs, values):
+        """fmi2SetReal from buffers: same checks and effect as :meth:`set_real`, no per-value objects."""
+        self.set_real(np.frombuffer(vrs, dtype=np.uint32), np.frombuffer(values, dtype=np.float64))
+
+    def get_real_buffer(self, vrs, out):
+        """fmi2GetReal into a writable buffer: one gather from the flat Real buffer."""
+        idx = self._real_index(np.frombuffer(vrs, dtype=np.uint32))
+        if self._dirty:
+            self._update_outputs()
+        np.take(self._r, idx, out=np.frombuffer(out, dtype=np.float64))
+
     # ------------------------------------------------------------------ FMU state (RNG included)
     def _get_fmu_state(self):
         return {

@@ -1,18 +1,20 @@
 """Shared fixtures: the FMUs the tests need, built once per session into a pytest tmp dir.
 
 The CI runs on a clean clone with no prebuilt FMUs, so every FMU is built here with
-``build/build_fmu.py`` from the installed ``optocool_plant`` sources (building is quick: well under
-a second for small batches, a few seconds for B in the thousands).
+:func:`optocool_plant.build.build_fmu` from the installed ``optocool_plant`` sources (building is
+quick: well under a second for small batches, a few seconds for B in the thousands; the native
+library is compiled once per session). The shared fixtures use the default native binary;
+``build_fmu(preset, batch, "stock")`` gives pythonfmu's stock binary.
 """
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from optocool.fmi import FMUInstance, FMUPlant
+from optocool_plant.build import build_fmu as _build
 from optocool_plant.params import PRESETS, PlantConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -22,25 +24,21 @@ B_BATCH = 64      # four_mode_linear, batched
 B_PARAM = 500     # single_mode_parametric (one mode): the ensemble tests
 
 
-def _load_build_module():
-    spec = importlib.util.spec_from_file_location("optocool_build_fmu", ROOT / "build" / "build_fmu.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+#: FMI libraries an FMU can carry (optocool_plant.build)
+BINARIES = ("native", "stock")
 
 
 class FMUBuilder:
-    """build(preset, batch) -> path, each (preset, batch) built at most once per session."""
+    """build(preset, batch, binary='native') -> path, each built at most once per session."""
 
     def __init__(self, out: Path):
         self.out = out
-        self._build = _load_build_module().build_fmu
-        self._built: dict[tuple[str, int], Path] = {}
+        self._built: dict[tuple[str, int, str], Path] = {}
 
-    def __call__(self, preset: str, batch: int) -> Path:
-        key = (preset, batch)
+    def __call__(self, preset: str, batch: int, binary: str = "native") -> Path:
+        key = (preset, batch, binary)
         if key not in self._built:
-            self._built[key] = self._build(preset, batch, out=self.out, quiet=True)
+            self._built[key] = _build(preset, batch, out=self.out, quiet=True, binary=binary)
         return self._built[key]
 
 

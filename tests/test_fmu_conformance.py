@@ -1,6 +1,12 @@
 """FMI 2.0 conformance of the plant FMU: fmpy's validator, the default experiment, life cycles,
 independent instances, fmi2Reset, FMU state (with the internal RNG), step splitting, and the
-status of bad input (the table in ``optocool_plant.slave``'s docstring)."""
+status of bad input (the table in ``optocool_plant.slave``'s docstring).
+
+Every test runs against both FMI libraries (``binary`` = native, stock: the module's FMU fixtures
+are rebuilt per binary). Where they differ by design the expected status is per binary: a Python
+exception in the slave is fmi2Error from the native library and fmi2Fatal from pythonfmu's, and a
+call out of the FMI state machine is refused by the native library itself (fmi2Error).
+"""
 from __future__ import annotations
 
 import re
@@ -11,10 +17,35 @@ from fmpy import extract, read_model_description, simulate_fmu
 from fmpy.fmi2 import FMU2Slave
 from fmpy.validation import validate_fmu
 
-from conftest import B_BATCH, four_mode, one_mode, run_plant
+from conftest import B_BATCH, B_PARAM, BINARIES, four_mode, one_mode, run_plant
 from optocool.fmi import FMUError
 
 FMI_DISCARD = 2
+#: status name of a Python exception raised by the slave, per binary
+EXC_STATUS = {"native": "Error", "stock": "Fatal"}
+
+
+@pytest.fixture(scope="module", params=BINARIES)
+def binary(request) -> str:
+    return request.param
+
+
+pytestmark = pytest.mark.usefixtures("binary")  # also for FMU fixtures taken by getfixturevalue
+
+
+@pytest.fixture(scope="module")
+def fmu_b1(build_fmu, binary):
+    return build_fmu("four_mode_linear", 1, binary)
+
+
+@pytest.fixture(scope="module")
+def fmu_b64(build_fmu, binary):
+    return build_fmu("four_mode_linear", B_BATCH, binary)
+
+
+@pytest.fixture(scope="module")
+def fmu_param(build_fmu, binary):
+    return build_fmu("single_mode_parametric", B_PARAM, binary)
 
 
 def get(inst, name) -> np.ndarray:
@@ -168,6 +199,7 @@ def test_reset_restores_start_values(fmu_b1, open_fmu):
         inst.do_step(0.05 * k, 0.05)
     assert np.all(get(inst, "q") != [1.0, 2.0, 3.0, 4.0])
     inst.reset()
+    inst.initialise(0.0)  # FMI 2.0: fmi2GetXXX is allowed from initialisation mode on
     f = inst._fmu
     for name, v in starts.items():
         vr = [v.valueReference]
@@ -181,7 +213,7 @@ def test_reset_restores_start_values(fmu_b1, open_fmu):
             assert f.getString(vr)[0].decode() == v.start, name
     # re-initialise with start values: same trajectory as a fresh instance (internal noise, seed 0)
     fresh = start_instance(open_fmu(fmu_b1, instance_name="fresh"))
-    start_instance(inst)
+    inst.exit_initialisation()
     for k in range(4):
         inst.do_step(0.5 * k, 0.5)
         fresh.do_step(0.5 * k, 0.5)
@@ -348,9 +380,12 @@ def test_mismatched_communication_point_discards(stepping, dt_off):
     stepping.do_step(stepping.t, 0.05)
 
 
-def test_step_before_initialisation_discards(fmu_b1, open_fmu):
+def test_step_before_initialisation_is_refused(fmu_b1, open_fmu, binary):
+    """native: the state machine refuses (fmi2Error); stock: the slave's own check (fmi2Discard)."""
     inst = open_fmu(fmu_b1)
-    with pytest.raises(FMUError, match="returned Discard.*before fmi2ExitInitializationMode"):
+    pattern = {"native": "returned Error.*fmi2DoStep is not allowed in state 'instantiated'",
+               "stock": "returned Discard.*before fmi2ExitInitializationMode"}[binary]
+    with pytest.raises(FMUError, match=pattern):
         inst.do_step(0.0, 0.05)
 
 
@@ -368,26 +403,34 @@ def test_step_before_initialisation_discards(fmu_b1, open_fmu):
     (lambda i: i._call("setInteger", [int(i.vrs("seed")[0])], [-1]), r"seed = -1: must be"),
     (lambda i: put(i, "q", [0.0, 0.0, np.nan, 0.0]), r"q\[1,3\] = nan: start state must be finite"),
 ])
-def test_bad_parameters_fail_initialisation(fmu_b1, open_fmu, setup, pattern):
+def test_bad_parameters_fail_initialisation(fmu_b1, open_fmu, setup, pattern, binary):
     """Out-of-range parameters, unknown options and non-finite start states: the reason is logged
-    naming the variable and fmi2ExitInitializationMode returns fmi2Fatal (after which FMUInstance
-    refuses further calls: FMI allows none, and pythonfmu's would corrupt memory)."""
+    naming the variable and fmi2ExitInitializationMode fails: native fmi2Error (the instance is in
+    the error state: doStep refused, fmi2Reset recovers it), stock fmi2Fatal (after which
+    FMUInstance refuses further calls: FMI allows none, and pythonfmu's would corrupt memory)."""
     inst = open_fmu(fmu_b1)
     inst.initialise(0.0)
     setup(inst)
-    with pytest.raises(FMUError, match="exitInitializationMode returned Fatal: .*" + pattern):
+    with pytest.raises(FMUError, match=f"exitInitializationMode returned {EXC_STATUS[binary]}: .*" + pattern):
         inst.exit_initialisation()
-    with pytest.raises(FMUError, match="returned fmi2Fatal earlier"):
+    if binary == "stock":
+        with pytest.raises(FMUError, match="returned fmi2Fatal earlier"):
+            inst.do_step(0.0, 0.05)
+        return
+    with pytest.raises(FMUError, match="returned Error: .*not allowed in state 'error'"):
         inst.do_step(0.0, 0.05)
+    inst.reset()
+    start_instance(inst)
+    inst.do_step(0.0, 0.05)
 
 
 @pytest.mark.parametrize("name,pattern", [
     ("gamma", r"gamma\[1\] cannot be set after initialisation"),
     ("Q", r"Q\[1\] cannot be set"),
 ])
-def test_setting_a_non_input_after_initialisation_is_fatal(stepping, name, pattern):
+def test_setting_a_non_input_after_initialisation_fails(stepping, name, pattern, binary):
     vr = stepping.vrs(name)[:1]
-    with pytest.raises(FMUError, match="returned Fatal: .*" + pattern):
+    with pytest.raises(FMUError, match=f"returned {EXC_STATUS[binary]}: .*" + pattern):
         stepping.set_real(vr, np.array([1.0]))
 
 

@@ -1,7 +1,11 @@
 """Physics through the FMU, against closed-form results written independently here:
 thermalisation of a cold mode (mean energy and Boltzmann histogram), noise-free damped motion under
 a held force or spring shift, the cavity's exponential response, exact vs RK4, and bit-for-bit
-agreement of the FMU with the NumPy core for the same normals."""
+agreement of the FMU with the NumPy core for the same normals.
+
+Every test runs against both FMI libraries (``binary`` = native, stock), so the native library's
+outputs are checked against the same closed forms and bit for bit against the core as pythonfmu's.
+"""
 from __future__ import annotations
 
 import math
@@ -12,10 +16,28 @@ import pytest
 from scipy import stats
 from scipy.integrate import solve_ivp
 
-from conftest import B_BATCH, B_PARAM, four_mode, one_mode
+from conftest import B_BATCH, B_PARAM, BINARIES, four_mode, one_mode
 from optocool_plant import core
 from optocool_plant.params import PRESETS
 from test_core import expm_references
+
+
+@pytest.fixture(scope="module", params=BINARIES)
+def binary(request) -> str:
+    return request.param
+
+
+pytestmark = pytest.mark.usefixtures("binary")  # also for FMU fixtures taken by getfixturevalue
+
+
+@pytest.fixture(scope="module")
+def fmu_b64(build_fmu, binary):
+    return build_fmu("four_mode_linear", B_BATCH, binary)
+
+
+@pytest.fixture(scope="module")
+def fmu_param(build_fmu, binary):
+    return build_fmu("single_mode_parametric", B_PARAM, binary)
 
 
 def damped(x0, v0, w2, gamma, t):
