@@ -9,8 +9,10 @@ choosing actions (sampled by Gumbel-max, as in training), measured side by side 
 
 1. per-instance: B separate FMU instances (batch 1 each), each stepped with fmpy's high-level
    ``setReal``/``doStep``/``getReal`` on Python lists (how FMU-RL wrappers usually do it);
-2. optocool: the agent's batched FMU path as training uses it (``CoolingEnv`` + ``RolloutForward``);
-   with ``--workers W`` also the same path with the batch split over W FMU worker processes;
+2. optocool: the agent's batched FMU path as training uses it (``CoolingEnv`` + ``RolloutForward``),
+   once with each FMI library (``optocool native``: optocool's own, the default; ``optocool stock``:
+   pythonfmu's); with ``--workers W`` also the native path with the batch split over W FMU worker
+   processes;
 3. in-process: the same physics core called directly (no FMI), same policy, same generator use.
 
 Medians of ``--repeats`` repeats (modes interleaved within each repeat), the ratios 2/1 and 2/3, and
@@ -23,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import resource
-import sys
 import tempfile
 import time
 from dataclasses import replace
@@ -32,28 +33,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "build"))
-
-from build_fmu import build_fmu, fmu_path  # noqa: E402
-
-from optocool.config import load_config  # noqa: E402
-from optocool.env import CoolingEnv  # noqa: E402
-from optocool.policy import make_policy  # noqa: E402
-from optocool.training.engine import RolloutForward  # noqa: E402
-from optocool_plant.core import Plant, stationary_energy, thermal_state  # noqa: E402
+from optocool.config import load_config
+from optocool.env import CoolingEnv
+from optocool.policy import make_policy
+from optocool.training.engine import RolloutForward
+from optocool_plant.build import build_fmu, fmu_path
+from optocool_plant.core import Plant, stationary_energy, thermal_state
 
 PRESET = "four_mode_linear"
 
 
-def ensure(batch: int) -> Path:
-    from optocool.fmi import FMUError, FMUInstance
-    p = fmu_path(PRESET, batch)
-    try:
-        FMUInstance(p).close()
-        return p
-    except FMUError:
-        return build_fmu(PRESET, batch, quiet=True)
+def ensure(batch: int, binary: str = "native") -> Path:
+    """The FMU for (batch, binary), rebuilt so it matches the installed sources and C library."""
+    return build_fmu(PRESET, batch, quiet=True, binary=binary)
 
 
 class InProcessEnv:
@@ -195,12 +187,12 @@ def main(argv=None):
     targets = {80: (20, 0.7), 1000: (None, 0.9)}
     rows = []
     for B in a.batch:
-        ensure(B)
-        if a.workers > 1:
-            ensure(B // a.workers)
-        envs = {"per-instance": PerInstanceEnv(cfg, B), "optocool": CoolingEnv(cfg, B, seed=0),
+        envs = {"per-instance": PerInstanceEnv(cfg, B),
+                "optocool native": CoolingEnv(cfg, B, seed=0, fmu_path=ensure(B, "native")),
+                "optocool stock": CoolingEnv(cfg, B, seed=0, fmu_path=ensure(B, "stock")),
                 "in-process": InProcessEnv(cfg, B)}
         if a.workers > 1:
+            ensure(B // a.workers)
             envs[f"optocool {a.workers} workers"] = CoolingEnv(cfg, B, seed=0, workers=a.workers)
         rates = {k: [] for k in envs}
         for _ in range(a.repeats):
@@ -214,18 +206,19 @@ def main(argv=None):
         print(f"B = {B}")
         for k, v in med.items():
             print(f"  {k:<22s} {v:12,.0f} trajectory-steps/s   ({1e6 * B / v:8.1f} us per batched step)")
-        r_pi = med["optocool"] / med["per-instance"]
-        r_ip = med["optocool"] / med["in-process"]
         t_pi, t_ip = targets.get(B, (None, None))
-        print(f"  optocool / per-instance = {r_pi:6.2f}" + (f"   (target >= {t_pi})" if t_pi else ""))
-        print(f"  optocool / in-process   = {r_ip:6.2f}" + (f"   (target >= {t_ip})" if t_ip else ""))
+        for binary in ("native", "stock"):
+            r_pi = med[f"optocool {binary}"] / med["per-instance"]
+            r_ip = med[f"optocool {binary}"] / med["in-process"]
+            print(f"  optocool {binary:<6s} / per-instance = {r_pi:6.2f}" + (f"   (target >= {t_pi})" if t_pi else ""))
+            print(f"  optocool {binary:<6s} / in-process   = {r_ip:6.2f}" + (f"   (target >= {t_ip})" if t_ip else ""))
         if a.workers > 1:
             k = f"optocool {a.workers} workers"
             print(f"  {k} / in-process = {med[k] / med['in-process']:6.2f}")
         print()
     if a.epoch:
         from optocool.training.engine import train
-        ensure(cfg.train.batch)
+        ensure(cfg.train.batch // cfg.train.workers)
         with tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()
             s = train(cfg, Path(d) / "run", epochs=1, progress=False)
@@ -233,7 +226,8 @@ def main(argv=None):
         h = s["history"][-1]
         print(f"one paper epoch (80 x 4000): {h['rollout_s'] + h['update_s']:.2f} s "
               f"(rollout {h['rollout_s']:.2f} s, update {h['update_s']:.2f} s; {wall:.1f} s with set-up)"
-              f" -> 400 epochs ~ {400 * (h['rollout_s'] + h['update_s']) / 60:.1f} min (target <= 10 min)")
+              f" -> 400 epochs ~ {400 * (h['rollout_s'] + h['update_s']) / 60:.1f} min (target <= 0.75 s per epoch;"
+              " native binary)")
     if a.eval:
         from optocool.training.checkpoint import obs_dim
         from optocool.controllers.rollout import PolicyController, rollout
@@ -247,7 +241,7 @@ def main(argv=None):
         wall = time.perf_counter() - t0
         label = "full evaluation" if a.eval_steps == cfg.eval.steps else f"evaluation with {a.eval_steps} steps"
         print(f"{label} ({cfg.eval.trajectories} x {a.eval_steps}, greedy, batch {cfg.eval.batch}): "
-              f"{wall:.1f} s (target for 4000 x 20000: <= 120 s)")
+              f"{wall:.1f} s (target for 4000 x 20000: <= 60 s; native binary)")
     print(f"peak memory (max RSS, this process + largest child): {peak_mb():.0f} MB")
 
 

@@ -283,9 +283,7 @@ class MembraneCavityBase(Fmi2Slave):
     # ------------------------------------------------------------------ vectorised get/set
     def _update_outputs(self):
         s, r = self._slices, self._r
-        Q, Qd = core.observe(self.q, self.p, r[s["omega"]])
-        r[s["Q"]] = Q
-        r[s["Qdot"]] = Qd
+        self._update_observation()
         e = core.energy(self.q, self.p)
         r[s["energy"]] = e.ravel()
         r[s["energy_total"]] = e.sum(axis=1)
@@ -327,20 +325,63 @@ class MembraneCavityBase(Fmi2Slave):
         self._dirty = True
 
     # ------------------------------------------------------------------ buffer path (native binary)
-    # optocool's native FMI library (optocool_plant/native/optocool_fmi2.c) calls these with
+    # optocool's native FMI library (optocool_plant/native/optocool_fmi2.c) calls these two with
     # memoryviews over the host's C arrays (docs/native_fmi.md): vrs holds uint32 value references,
     # values/out float64s. Neither may be kept after the call returns (the library releases the
-    # views and refuses the instance if an export survives).
+    # views and refuses the instance if an export survives). Hosts pass the same reference arrays
+    # step after step, so the checked index of the last array per direction is kept (a copy) and
+    # reused when the next array is equal; a contiguous run of references becomes a slice.
+    def _update_observation(self):
+        s, r = self._slices, self._r
+        Q, Qd = core.observe(self.q, self.p, r[s["omega"]])
+        r[s["Q"]] = Q
+        r[s["Qdot"]] = Qd
+
+    def _buffer_plan(self, kind: str, v: np.ndarray):
+        """(index or slice, only Q/Qdot?) for the reference array v, cached per direction."""
+        plan = self.__dict__.get("_plans", {}).get(kind)
+        if plan is not None and plan[0].size == v.size and np.array_equal(plan[0], v):
+            return plan
+        idx = self._real_index(v)
+        at = idx[0] if idx.size else 0
+        where = slice(at, at + idx.size) if idx.size and idx[-1] - at + 1 == idx.size and \
+            np.array_equal(idx, np.arange(at, at + idx.size)) else idx
+        s = self._slices
+        obs_only = bool(idx.size) and bool(np.all(((idx >= s["Q"].start) & (idx < s["Q"].stop))
+                                                  | ((idx >= s["Qdot"].start) & (idx < s["Qdot"].stop))))
+        plan = (v.copy(), where, obs_only, {})  # {} : mode -> settable (filled by set_real_buffer)
+        self.__dict__.setdefault("_plans", {})[kind] = plan
+        return plan
+
     def set_real_buffer(self, vrs, values):
         """fmi2SetReal from buffers: same checks and effect as :meth:`set_real`, no per-value objects."""
-        self.set_real(np.frombuffer(vrs, dtype=np.uint32), np.frombuffer(values, dtype=np.float64))
+        v = np.frombuffer(vrs, dtype=np.uint32)
+        vals = np.frombuffer(values, dtype=np.float64)
+        plan = self._buffer_plan("set", v)
+        settable = plan[3]
+        if settable.get(self._mode) and np.isfinite(vals).all():
+            self._r[plan[1]] = vals
+            self._dirty = True
+            return
+        self.set_real(v, vals)  # first use in this mode, or non-finite values: the full checks
+        settable[self._mode] = True
 
     def get_real_buffer(self, vrs, out):
-        """fmi2GetReal into a writable buffer: one gather from the flat Real buffer."""
-        idx = self._real_index(np.frombuffer(vrs, dtype=np.uint32))
+        """fmi2GetReal into a writable buffer: one gather (or slice copy) from the flat Real buffer.
+        Only Q/Qdot asked for after a step: only those are computed (``_dirty`` then holds the
+        truthy marker "observation", so any other read still updates every output)."""
+        plan = self._buffer_plan("get", np.frombuffer(vrs, dtype=np.uint32))
         if self._dirty:
-            self._update_outputs()
-        np.take(self._r, idx, out=np.frombuffer(out, dtype=np.float64))
+            if not plan[2]:
+                self._update_outputs()
+            elif self._dirty is True:
+                self._update_observation()
+                self._dirty = "observation"
+        dest = np.frombuffer(out, dtype=np.float64)
+        if isinstance(plan[1], slice):
+            dest[:] = self._r[plan[1]]
+        else:
+            np.take(self._r, plan[1], out=dest)
 
     # ------------------------------------------------------------------ FMU state (RNG included)
     def _get_fmu_state(self):

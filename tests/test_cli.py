@@ -48,8 +48,8 @@ def test_missing_checkpoint_for_evaluate(capsys, tmp_path):
 
 
 def test_missing_fmu_names_the_build_command(capsys, tmp_path, monkeypatch):
-    from optocool import config as config_mod
-    monkeypatch.setattr(config_mod, "FMU_DIR", tmp_path / "no_fmus")
+    from optocool_plant import build
+    monkeypatch.setattr(build, "fmu_dir", lambda: tmp_path / "no_fmus")
     f = tmp_path / "small.toml"
     f.write_text("[train]\nepochs = 1\nbatch = 4\nsteps = 5\n")
     rc, err = run(capsys, "train", str(f), "--run-dir", str(tmp_path / "run"))

@@ -136,9 +136,9 @@ def test_bad_inputs_have_clear_errors(fmu1, fmu_nb, closing):
 
 def test_fmu_built_on_first_use(monkeypatch, tmp_path, closing):
     """Without fmu_path the env builds cfg.fmu_path(B) itself, and replaces an unusable file."""
-    import optocool.config as config
+    from optocool_plant import build
 
-    monkeypatch.setattr(config, "FMU_DIR", tmp_path)
+    monkeypatch.setattr(build, "fmu_dir", lambda: tmp_path)
     path = tmp_path / "MembraneCavity_four_mode_linear_b1.fmu"
     env = closing(gymnasium.make(FOUR))
     assert path.is_file()
