@@ -8,6 +8,8 @@ library is compiled once per session). The shared fixtures use the default nativ
 """
 from __future__ import annotations
 
+import os
+import sysconfig
 from pathlib import Path
 
 import numpy as np
@@ -103,3 +105,25 @@ def run_plant(plant: FMUPlant, drives, normals=None, h=None, q0=None, p0=None, a
         q, p = plant.state()
         qs.append(q), ps.append(p)
     return np.array(qs), np.array(ps)
+
+
+def libpython_path() -> Path:
+    """The shared libpython of this interpreter, to LD_PRELOAD into a non-Python FMU host:
+    LIBDIR/INSTSONAME, the command docs/using_the_fmu.md gives."""
+    p = Path(sysconfig.get_config_var("LIBDIR")) / sysconfig.get_config_var("INSTSONAME")
+    if not p.is_file():
+        raise FileNotFoundError(f"no shared libpython at {p}: this Python is built without "
+                                "--enable-shared (Debian's own Python: apt-get install libpython3.x)")
+    return p
+
+
+def host_env(preload: bool = True) -> dict[str, str]:
+    """Environment for a non-Python host: libpython preloaded; numpy importable by the interpreter
+    it embeds (that interpreter is libpython's own installation, not this venv: PYTHONPATH adds
+    the site-packages holding this process's numpy)."""
+    env = dict(os.environ)
+    if preload:
+        env["LD_PRELOAD"] = str(libpython_path())
+    site = str(Path(np.__file__).resolve().parents[1])
+    env["PYTHONPATH"] = os.pathsep.join([site] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+    return env

@@ -18,16 +18,15 @@ Needs ``ecospy`` (pip) and Debian's ``libtbb12`` (``.ci/install_system_deps.sh``
 """
 from __future__ import annotations
 
-import os
 import shutil
 import stat
 import subprocess
-import sysconfig
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import host_env
 from test_cosim import run_fmpy   # fmpy's run of the same schedule (FMUPlant, h = 0.05)
 
 try:
@@ -38,28 +37,6 @@ except OSError as e:  # the package is there but its native library cannot load 
                        "(installs Debian's libtbb12)") from None
 
 H = 0.05
-
-
-def libpython_path() -> Path:
-    """The shared libpython of this interpreter, to LD_PRELOAD into a non-Python FMU host:
-    LIBDIR/INSTSONAME, the command docs/using_the_fmu.md gives."""
-    p = Path(sysconfig.get_config_var("LIBDIR")) / sysconfig.get_config_var("INSTSONAME")
-    if not p.is_file():
-        raise FileNotFoundError(f"no shared libpython at {p}: this Python is built without "
-                                "--enable-shared (Debian's own Python: apt-get install libpython3.x)")
-    return p
-
-
-def host_env(preload: bool = True) -> dict[str, str]:
-    """Environment for a non-Python host: libpython preloaded; numpy importable by the interpreter
-    it embeds (that interpreter is libpython's own installation, not this venv: PYTHONPATH adds
-    the site-packages holding this process's numpy)."""
-    env = dict(os.environ)
-    if preload:
-        env["LD_PRELOAD"] = str(libpython_path())
-    site = str(Path(np.__file__).resolve().parents[1])
-    env["PYTHONPATH"] = os.pathsep.join([site] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
-    return env
 
 
 def run_ecospy(path, drives, seed, q0):
