@@ -1,9 +1,9 @@
 """Cross-tool check: the plant FMU in OSP libcosim (through libcosimpy) gives the same trajectory as
 in fmpy, with the internal noise source and a fixed seed.
 
-libcosim runs in this process: libcosimpy loads libcosimc with ctypes, and the FMU's pythonfmu
+libcosim runs in this process: libcosimpy loads libcosimc with ctypes, and the FMU's (native) FMI
 binary, which does not link libpython itself, resolves the Python C API from the running
-interpreter (nothing to preload). libcosim steps the FMU from its own worker threads; pythonfmu
+interpreter (nothing to preload). libcosim steps the FMU from its own worker threads; the library
 takes the GIL for every call. libcosim counts time in integer nanoseconds and passes the
 FMU the step h_k = t_{k+1} - t_k of the time points converted to double seconds, which differs
 from 0.05 by a few ulps from step to step; the exact integrator's coefficients follow h, so:

@@ -3,7 +3,7 @@ trajectory as in fmpy, with the internal noise source and a fixed seed.
 
 Two hosts:
 
-* ``ecospy`` in this process (libecosc loaded with ctypes). Nothing to preload: the FMU's pythonfmu
+* ``ecospy`` in this process (libecosc loaded with ctypes). Nothing to preload: the FMU's (native) FMI
   binary does not link libpython, and resolves the Python C API from the running interpreter
   (a shared-libpython build loads libpython3.x.so globally; a static one exports the symbols from
   the executable). Ecos steps with the fixed double step 0.05 and applies ``set_real`` inputs at
@@ -111,7 +111,7 @@ def test_ecos_cli_needs_preloaded_libpython_and_matches_fmpy(fmu_b1, tmp_path, o
     cmd = [str(exe), "simulate", "--path", str(fmu_b1), "--stepSize", str(H),
            "--stopTime", str(steps * H), "--logLevel", "warn"]
     tmp_env = {"TMPDIR": str(tmp_path)}           # where ecos unpacks the FMU
-    # without libpython the C++ host cannot load the pythonfmu binary (the process crashes)
+    # without libpython the C++ host cannot load the FMU binary (native: dlopen fails; stock: crash)
     bare = subprocess.run(cmd, cwd=tmp_path, env={**host_env(preload=False), **tmp_env},
                           capture_output=True, text=True, timeout=120)
     assert bare.returncode != 0, "the FMU loaded without libpython: update the docs"
