@@ -28,12 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
+from optocool_plant.build import fmu_path as plant_fmu_path
 from optocool_plant.params import PRESETS, PlantConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 #: the shipped experiment files, as installed package data (agent/configs -> ../configs in a checkout)
 CONFIG_DIR = Path(str(importlib.resources.files("optocool") / "configs"))
-FMU_DIR = ROOT / "build" / "fmus"
 
 #: train.threads may be at most this many times the cpu count (torch crashes with 1e5 threads)
 THREADS_PER_CPU = 4
@@ -227,7 +227,9 @@ class ExperimentConfig:
         return float(math.sqrt(sum(n + 0.5 for n in self.plant.nbar)))
 
     def fmu_path(self, batch: int) -> Path:
-        return FMU_DIR / f"MembraneCavity_{self.preset}_b{batch}.fmu"
+        """The default (native-binary) FMU of this config's preset for ``batch`` trajectories
+        (:func:`optocool_plant.build.fmu_path`)."""
+        return plant_fmu_path(self.preset, batch)
 
     def to_dict(self) -> dict:
         def conv(x):

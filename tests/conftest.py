@@ -1,18 +1,22 @@
 """Shared fixtures: the FMUs the tests need, built once per session into a pytest tmp dir.
 
 The CI runs on a clean clone with no prebuilt FMUs, so every FMU is built here with
-``build/build_fmu.py`` from the installed ``optocool_plant`` sources (building is quick: well under
-a second for small batches, a few seconds for B in the thousands).
+:func:`optocool_plant.build.build_fmu` from the installed ``optocool_plant`` sources (building is
+quick: well under a second for small batches, a few seconds for B in the thousands; the native
+library is compiled once per session). The shared fixtures use the default native binary;
+``build_fmu(preset, batch, "stock")`` gives pythonfmu's stock binary.
 """
 from __future__ import annotations
 
-import importlib.util
+import os
+import sysconfig
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from optocool.fmi import FMUInstance, FMUPlant
+from optocool_plant.build import build_fmu as _build
 from optocool_plant.params import PRESETS, PlantConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -22,25 +26,21 @@ B_BATCH = 64      # four_mode_linear, batched
 B_PARAM = 500     # single_mode_parametric (one mode): the ensemble tests
 
 
-def _load_build_module():
-    spec = importlib.util.spec_from_file_location("optocool_build_fmu", ROOT / "build" / "build_fmu.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+#: FMI libraries an FMU can carry (optocool_plant.build)
+BINARIES = ("native", "stock")
 
 
 class FMUBuilder:
-    """build(preset, batch) -> path, each (preset, batch) built at most once per session."""
+    """build(preset, batch, binary='native') -> path, each built at most once per session."""
 
     def __init__(self, out: Path):
         self.out = out
-        self._build = _load_build_module().build_fmu
-        self._built: dict[tuple[str, int], Path] = {}
+        self._built: dict[tuple[str, int, str], Path] = {}
 
-    def __call__(self, preset: str, batch: int) -> Path:
-        key = (preset, batch)
+    def __call__(self, preset: str, batch: int, binary: str = "native") -> Path:
+        key = (preset, batch, binary)
         if key not in self._built:
-            self._built[key] = self._build(preset, batch, out=self.out, quiet=True)
+            self._built[key] = _build(preset, batch, out=self.out, quiet=True, binary=binary)
         return self._built[key]
 
 
@@ -105,3 +105,25 @@ def run_plant(plant: FMUPlant, drives, normals=None, h=None, q0=None, p0=None, a
         q, p = plant.state()
         qs.append(q), ps.append(p)
     return np.array(qs), np.array(ps)
+
+
+def libpython_path() -> Path:
+    """The shared libpython of this interpreter, to LD_PRELOAD into a non-Python FMU host:
+    LIBDIR/INSTSONAME, the command docs/using_the_fmu.md gives."""
+    p = Path(sysconfig.get_config_var("LIBDIR")) / sysconfig.get_config_var("INSTSONAME")
+    if not p.is_file():
+        raise FileNotFoundError(f"no shared libpython at {p}: this Python is built without "
+                                "--enable-shared (Debian's own Python: apt-get install libpython3.x)")
+    return p
+
+
+def host_env(preload: bool = True) -> dict[str, str]:
+    """Environment for a non-Python host: libpython preloaded; numpy importable by the interpreter
+    it embeds (that interpreter is libpython's own installation, not this venv: PYTHONPATH adds
+    the site-packages holding this process's numpy)."""
+    env = dict(os.environ)
+    if preload:
+        env["LD_PRELOAD"] = str(libpython_path())
+    site = str(Path(np.__file__).resolve().parents[1])
+    env["PYTHONPATH"] = os.pathsep.join([site] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+    return env
