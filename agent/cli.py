@@ -6,6 +6,11 @@
     optocool evaluate RUN                             greedy test on fresh thermal trajectories
     optocool compare CONFIG [--policy RUN]            baselines vs learned policy
     optocool thermalization [--out D]                 paper Fig. A1 (a)-(d): no feedback
+    optocool sweep CONFIG --seeds 0 1 .. --out D      seeds x grid of trainings on Ray (optocool.studies.sweep)
+
+``--set section.key=value`` (repeatable; train, evaluate, run, compare, sweep) overrides one key of
+the config; it is parsed and validated exactly like the TOML file's keys, and the run's config.json
+records the result. ``evaluate`` takes only ``eval.*`` keys (the rest is fixed by the checkpoint).
 
 Every expected failure (bad config, missing or stale FMU, mismatched checkpoint) prints one line
 ``error: ...`` naming the problem and the fix, and exits with status 2 — no traceback.
@@ -17,7 +22,7 @@ import importlib.util
 import sys
 from pathlib import Path
 
-from optocool.config import ROOT, ConfigError, load_config
+from optocool.config import ROOT, ConfigError, load_config, override_config
 
 RUNS = ROOT / "runs"
 
@@ -39,17 +44,27 @@ def build_fmu(preset: str = "four_mode_linear", batch: int = 1, out=None, quiet:
         raise ConfigError(str(e)) from None
 
 
-def ensure_fmu(cfg, batch: int) -> Path:
-    """Build the FMU a config needs unless an up-to-date one exists (used by ``run`` only)."""
+def ensure_fmu(cfg, batch: int, out=None, quiet: bool = False) -> Path:
+    """Build the FMU a config needs unless an up-to-date one exists; returns its path.
+
+    ``out`` is the FMU folder (default build/fmus, ``cfg.fmu_path``). Safe when several processes
+    (sweep trials) need the same FMU at once: an exclusive lock on ``<fmu>.lock`` lets one build it
+    while the others wait and then find it.
+    """
+    import fcntl
+
     from optocool.fmi import FMUError, FMUInstance
-    path = cfg.fmu_path(batch)
-    if path.is_file():
-        try:
-            FMUInstance(path).close()
-            return path
-        except FMUError:
-            pass  # stale: rebuild
-    return build_fmu(cfg.preset, batch)
+    path = cfg.fmu_path(batch) if out is None else Path(out) / cfg.fmu_path(batch).name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(path.name + ".lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if path.is_file():
+            try:
+                FMUInstance(path).close()
+                return path
+            except FMUError:
+                pass  # stale: rebuild
+        return build_fmu(cfg.preset, batch, out=path.parent, quiet=quiet)
 
 
 def _cmd_build(a):
@@ -58,21 +73,38 @@ def _cmd_build(a):
 
 def _cmd_train(a):
     from optocool.training.engine import train
-    cfg = load_config(a.config)
+    cfg = load_config(a.config, a.set)
     run_dir = Path(a.run_dir) if a.run_dir else RUNS / cfg.name
     train(cfg, run_dir, resume=a.resume)
     print(f"run written to {run_dir}")
 
 
+EVAL_OVERRIDES = ("eval.trajectories", "eval.steps", "eval.batch", "eval.greedy")
+
+
 def _cmd_evaluate(a):
     from optocool.studies.evaluate import evaluate
-    evaluate(Path(a.run), trajectories=a.trajectories, steps=a.steps,
-             greedy=not a.sampled, batch=a.batch)
+    from optocool.training.checkpoint import load_policy
+    kw = {"trajectories": a.trajectories, "steps": a.steps, "greedy": False if a.sampled else None,
+          "batch": a.batch}
+    if a.set:
+        for item in a.set:
+            if item.partition("=")[0].strip() not in EVAL_OVERRIDES:
+                raise ConfigError(f"evaluate --set {item!r}: only {', '.join(EVAL_OVERRIDES)} can be set "
+                                  "(the rest is fixed by the run's checkpoint)")
+        e = override_config(load_policy(Path(a.run))[0], a.set, where="evaluate --set").eval
+        given = {item.partition("=")[0].strip().split(".")[1] for item in a.set}
+        for k in given:   # explicit --trajectories/--steps/--batch/--sampled win over --set
+            if kw[k] is None:
+                kw[k] = getattr(e, k)
+    if kw["greedy"] is None:
+        kw["greedy"] = True    # `optocool evaluate` is the greedy test unless told otherwise
+    evaluate(Path(a.run), **kw)
 
 
 def _cmd_compare(a):
     from optocool.studies.compare import add_learned, compare
-    cfg = load_config(a.config)
+    cfg = load_config(a.config, a.set)
     if a.add_policy:
         if not a.policy:
             raise ConfigError("--add-policy needs --policy RUN")
@@ -97,13 +129,27 @@ def _cmd_thermalization(a):
 def _cmd_run(a):
     from optocool.studies.evaluate import evaluate
     from optocool.training.engine import train
-    cfg = load_config(a.config)
+    cfg = load_config(a.config, a.set)
     ensure_fmu(cfg, cfg.train.batch // cfg.train.workers)
     ensure_fmu(cfg, cfg.eval.batch)
     run_dir = Path(a.run_dir) if a.run_dir else RUNS / cfg.name
     train(cfg, run_dir, resume=(run_dir / "checkpoint.pt").exists())
     evaluate(run_dir)
     print(f"results: {run_dir}/report.md (metrics.json, figures/*.png)")
+
+
+def _cmd_sweep(a):
+    from optocool.studies.sweep import sweep
+    res = sweep(a.config, seeds=a.seeds, grid=a.grid or (), overrides=a.set or (), out=Path(a.out),
+                address=a.address, num_cpus=a.num_cpus, cpus_per_trial=a.cpus_per_trial,
+                max_retries=a.max_retries)
+    print(f"results: {a.out}/sweep.md (sweep.json, figures)")
+    return 0 if not res["counts"]["failed"] else 1
+
+
+def _add_set(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one config key (repeatable), e.g. --set train.epochs=2")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -118,11 +164,13 @@ def parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="main job: build, train, evaluate, report")
     r.add_argument("config", nargs="?", default="four_mode_linear")
     r.add_argument("--run-dir", default=None)
+    _add_set(r)
     r.set_defaults(fn=_cmd_run)
     t = sub.add_parser("train", help="train a policy (REINFORCE through the FMU)")
     t.add_argument("config", help="TOML file or a name in configs/")
     t.add_argument("--run-dir", default=None, help="output folder (default runs/<name>)")
     t.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
+    _add_set(t)
     t.set_defaults(fn=_cmd_train)
     e = sub.add_parser("evaluate", help="evaluate a trained run")
     e.add_argument("run", help="run folder written by `optocool train`")
@@ -130,6 +178,7 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--steps", type=int, default=None)
     e.add_argument("--batch", type=int, default=None)
     e.add_argument("--sampled", action="store_true", help="sample actions instead of argmax")
+    _add_set(e)
     e.set_defaults(fn=_cmd_evaluate)
     c = sub.add_parser("compare", help="baselines and learned policy side by side")
     c.add_argument("config")
@@ -140,11 +189,26 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument("--batch", type=int, default=None, help="trajectories per FMU instance")
     c.add_argument("--add-policy", action="store_true",
                    help="add --policy to the existing comparison in --out (no baseline rerun)")
+    _add_set(c)
     c.set_defaults(fn=_cmd_compare)
     th = sub.add_parser("thermalization", help="paper Fig. A1 (a)-(d)")
     th.add_argument("--out", default=None)
     th.add_argument("--trajectories", type=int, default=2000, help="ensemble size (= FMU batch)")
     th.set_defaults(fn=_cmd_thermalization)
+    s = sub.add_parser("sweep", help="seeds x parameter grid of trainings + evaluations on Ray")
+    s.add_argument("config", help="TOML file or a name in configs/")
+    s.add_argument("--seeds", type=int, nargs="+", required=True, help="training seeds (train.seed)")
+    s.add_argument("--grid", action="append", default=[], metavar="SECTION.KEY=V1,V2,...",
+                   help="scan a key over values (repeatable: the product of all grids)")
+    _add_set(s)
+    s.add_argument("--out", required=True, help="sweep folder (one run folder per trial)")
+    s.add_argument("--address", default=None,
+                   help="Ray cluster address (e.g. HEAD_IP:6379 or auto); default: a local Ray")
+    s.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
+    s.add_argument("--cpus-per-trial", type=float, default=None,
+                   help="CPUs Ray reserves per trial (default: train.workers)")
+    s.add_argument("--max-retries", type=int, default=3, help="retries of a trial whose worker died")
+    s.set_defaults(fn=_cmd_sweep)
     return ap
 
 
@@ -156,14 +220,14 @@ def main(argv=None) -> int:
     except ImportError:  # pragma: no cover - during development
         CheckpointError = ConfigError
     try:
-        a.fn(a)
+        rc = a.fn(a)
     except (ConfigError, FMUError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted (checkpoints written so far are kept; resume with --resume)", file=sys.stderr)
         return 130
-    return 0
+    return int(rc or 0)
 
 
 if __name__ == "__main__":

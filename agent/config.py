@@ -257,8 +257,48 @@ def config_from_dict(data: dict, where: str = "config", name: str | None = None)
     return _check(cfg)
 
 
-def load_config(path: str | Path) -> ExperimentConfig:
-    """Load an experiment TOML file (a bare name is looked up in configs/)."""
+def parse_override(item: str) -> tuple[list[str], object]:
+    """``"section.key=value"`` -> (["section", "key"], value), the value read as a TOML value.
+
+    ``value`` is anything TOML accepts on the right of ``=`` (``2``, ``6e-4``, ``true``,
+    ``[60, 60]``, ``"paper"``); a bare word that is not TOML (``paper``) is taken as a string.
+    """
+    key, sep, text = str(item).partition("=")
+    key, text = key.strip(), text.strip()
+    parts = key.split(".")
+    if not sep or not key or not all(parts) or len(parts) > 2 or not text:
+        raise ConfigError(f"--set {item!r}: must be section.key=value (e.g. train.epochs=2) or name=value")
+    try:
+        value = tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        if not all(c.isalnum() or c in "_-+." for c in text):
+            raise ConfigError(f"--set {item!r}: {text!r} is not a TOML value (quote strings, write lists "
+                              "as [a, b])") from None
+        value = text
+    return parts, value
+
+
+def apply_overrides(data: dict, overrides=()) -> dict:
+    """A copy of a TOML dict with ``section.key=value`` overrides merged in (validated later)."""
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    for item in overrides:
+        parts, value = parse_override(item)
+        if len(parts) == 1:
+            out[parts[0]] = value
+            continue
+        sec = out.setdefault(parts[0], {})
+        if not isinstance(sec, dict):
+            raise ConfigError(f"--set {item!r}: {parts[0]!r} is not a section")
+        sec[parts[1]] = value
+    return out
+
+
+def load_config(path: str | Path, overrides=()) -> ExperimentConfig:
+    """Load an experiment TOML file (a bare name is looked up in configs/).
+
+    ``overrides`` ("section.key=value" strings, the CLI's ``--set``) are merged into the file's
+    tables before the config is built, so they are parsed and validated exactly like the file's keys.
+    """
     p = Path(path)
     if not p.exists() and (CONFIG_DIR / f"{path}.toml").exists():
         p = CONFIG_DIR / f"{path}.toml"
@@ -269,7 +309,16 @@ def load_config(path: str | Path) -> ExperimentConfig:
         data = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: malformed TOML: {e}") from None
-    return config_from_dict(data, where=str(p), name=p.stem)
+    overrides = list(overrides or ())
+    where = f"{p} with --set" if overrides else str(p)
+    return config_from_dict(apply_overrides(data, overrides), where=where, name=p.stem)
+
+
+def override_config(cfg: ExperimentConfig, overrides=(), where: str = "--set") -> ExperimentConfig:
+    """``cfg`` with ``section.key=value`` overrides, validated like a TOML file (see :func:`load_config`)."""
+    data = cfg.to_dict()
+    data["plant"] = {"preset": data.pop("preset"), **data["plant"]}
+    return config_from_dict(apply_overrides(data, overrides), where=where, name=cfg.name)
 
 
 def config_from_full_dict(d: dict) -> ExperimentConfig:

@@ -12,6 +12,7 @@ so two FMUs whose scripts shared a name would collide in one process.
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import sys
 import tempfile
@@ -67,9 +68,16 @@ def build_fmu(preset: str = "four_mode_linear", batch: int = 1, out: Path | str 
         built = FmuBuilder.build_FMU(script, dest=tmp / "out", project_files=[pkg],
                                      canGetAndSetFMUstate=True, canSerializeFMUstate=True,
                                      needsExecutionTool=True)
-        tmp_dest = dest.with_suffix(".fmu.tmp")
-        shutil.copyfile(built, tmp_dest)
-        tmp_dest.replace(dest)  # atomic: a crash never leaves a half-written FMU
+        # a temporary name unique to this build, so that processes building the same FMU at once
+        # never write into one file; the rename is atomic: readers see the old or the new FMU whole
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
+        os.close(fd)
+        try:
+            shutil.copyfile(built, tmp_name)
+            os.replace(tmp_name, dest)
+        finally:
+            if os.path.exists(tmp_name):
+                os.unlink(tmp_name)
         sys.modules.pop(script.stem, None)
     if not quiet:
         print(f"built {dest} ({n} mode(s), batch {batch}, preset {preset})")
