@@ -1,6 +1,6 @@
 # Two commands do all set-up on a fresh machine:
 #   make run    - create .venv, install optocool, run the main job (four-mode paper experiment)
-#   make test   - create .venv, install optocool + test extras, run the test suite
+#   make test   - create .venv, install optocool + test and sweep (Ray) extras, run the test suite
 PY ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	test -x $(VENV)/bin/python || $(PY) -m venv $(VENV)
 	$(VENV)/bin/pip install --quiet --upgrade pip
-	$(VENV)/bin/pip install --quiet -e '.[dev]'
+	$(VENV)/bin/pip install --quiet -e '.[dev,sweep]'
 	touch $(STAMP)
 
 run: $(STAMP)
