@@ -20,6 +20,11 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+# Import the installed pythonfmu before any FMU is loaded: a pythonfmu FMU runs in this process's
+# interpreter and puts its extracted resources/ (which hold a copy of pythonfmu without the build
+# binaries) on sys.path, so a first `import pythonfmu` after that would load the copy and a later
+# FMU build in this process would silently produce FMUs without binaries.
+import pythonfmu.builder  # noqa: F401
 
 from optocool_plant.core import core_source_hash
 from optocool_plant.params import PlantConfig

@@ -46,6 +46,7 @@ def fmu_path(preset: str = "four_mode_linear", batch: int = 1, out: Path | str |
 def build_fmu(preset: str = "four_mode_linear", batch: int = 1, out: Path | str | None = None,
               quiet: bool = False) -> Path:
     """Build the FMU and return its path."""
+    import pythonfmu.builder
     from pythonfmu.builder import FmuBuilder
 
     from optocool_plant import PRESETS
@@ -54,6 +55,11 @@ def build_fmu(preset: str = "four_mode_linear", batch: int = 1, out: Path | str 
         raise ValueError(f"preset = {preset!r}: must be one of {sorted(PRESETS)}")
     if not (isinstance(batch, int) and 1 <= batch <= 100000):
         raise ValueError(f"batch = {batch!r}: must be an integer in [1, 100000]")
+    binaries = Path(pythonfmu.builder.__file__).parent / "resources" / "binaries"
+    if not any(binaries.rglob("*pythonfmu-export*")):
+        # pythonfmu imported from an extracted FMU's resources (see optocool.fmi): no binaries there
+        raise ValueError(f"pythonfmu imported from {binaries.parents[1]} has no FMU binaries; build the "
+                         "FMU in a fresh process (or import pythonfmu before loading any FMU)")
     n = PRESETS[preset].n_modes
     dest = fmu_path(preset, batch, out)
     dest.parent.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,211 @@
+"""Config overrides on the command line (--set) and seed/parameter sweeps on Ray (optocool sweep)."""
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from optocool import cli
+from optocool.config import CONFIG_DIR, ConfigError, load_config
+from optocool.studies import sweep as sweep_mod
+
+#: the tiny trial of the issue: 2 epochs of 8 x 50 steps, greedy test on 16 x 100 steps
+TINY = ["train.epochs=2", "train.steps=50", "train.batch=8", "eval.trajectories=16", "eval.steps=100",
+        "eval.batch=16"]
+
+
+def run(capsys, *argv):
+    rc = cli.main([str(a) for a in argv])
+    return rc, capsys.readouterr().err
+
+
+def one_line_error(rc, err, expect):
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and lines[0].startswith("error: "), err
+    assert expect in lines[0], err
+    assert "Traceback" not in err
+
+
+# ----------------------------------------------------------------------------- --set
+def test_set_gives_the_same_config_as_the_toml(tmp_path):
+    text = (CONFIG_DIR / "four_mode_linear.toml").read_text()
+    text = text.replace("epochs = 400", "epochs = 7").replace("lr = 6e-4", "lr = 1e-3")
+    text = text.replace('reward = "paper"', 'reward = "energy_drop"').replace("hidden = [100, 100]", "hidden = [60, 30]")
+    f = tmp_path / "four_mode_linear.toml"
+    f.write_text(text.replace("dt = 0.05", "dt = 0.025"))
+    from_file = load_config(f)
+    from_set = load_config("four_mode_linear", ["train.epochs=7", "train.lr=1e-3", "train.reward=energy_drop",
+                                                "policy.hidden=[60, 30]", "plant.dt=0.025"])
+    assert from_set == from_file
+    assert from_set != load_config("four_mode_linear")
+    # a quoted string and a bare word are the same string; later overrides win
+    assert load_config("four_mode_linear", ['train.reward="energy_drop"']).train.reward == "energy_drop"
+    assert load_config("four_mode_linear", ["train.epochs=3", "train.epochs=5"]).train.epochs == 5
+
+
+@pytest.mark.parametrize("cmd", ["train", "compare", "run", "sweep"])
+@pytest.mark.parametrize("item, expect", [
+    ("train.epoch=2", "unknown key 'epoch'"),
+    ("trian.epochs=2", "unknown section or key 'trian'"),
+    ("train.epochs=0", "train.epochs must be >= 1"),
+    ("train.epochs=2.5", "train].epochs = 2.5: must be an integer"),
+    ("train.lr=fast", "train].lr = 'fast': must be a number"),
+    ("policy.observation=partial", "policy.observation = 'partial'"),
+    ("train.epochs", "must be section.key=value"),
+])
+def test_set_errors_are_one_line(tmp_path, capsys, cmd, item, expect):
+    extra = {"train": ["--run-dir", tmp_path / "out"], "compare": ["--out", tmp_path / "out"],
+             "run": ["--run-dir", tmp_path / "out"], "sweep": ["--seeds", "0", "--out", tmp_path / "out"]}[cmd]
+    rc, err = run(capsys, cmd, "four_mode_linear", "--set", item, *extra)
+    one_line_error(rc, err, expect)
+    assert not (tmp_path / "out").exists()
+
+
+def test_set_is_recorded_in_config_json_and_evaluate_takes_eval_keys(tmp_path, capsys, monkeypatch, build_fmu):
+    from optocool import config as config_mod
+    fmu = build_fmu("four_mode_linear", 4)
+    build_fmu("four_mode_linear", 8)
+    monkeypatch.setattr(config_mod, "FMU_DIR", fmu.parent)
+    run_dir = tmp_path / "run"
+    rc, err = run(capsys, "train", "four_mode_linear", "--run-dir", run_dir, "--set", "train.epochs=1",
+                  "--set", "train.steps=5", "--set", "train.batch=4", "--set", "train.seed=3")
+    assert rc == 0, err
+    stored = json.loads((run_dir / "config.json").read_text())
+    assert stored == load_config("four_mode_linear", ["train.epochs=1", "train.steps=5", "train.batch=4",
+                                                      "train.seed=3"]).to_dict()
+    assert (stored["train"]["epochs"], stored["train"]["steps"], stored["train"]["seed"]) == (1, 5, 3)
+
+    rc, err = run(capsys, "evaluate", run_dir, "--set", "eval.trajectories=8", "--set", "eval.batch=8",
+                  "--set", "eval.steps=20")
+    assert rc == 0, err
+    settings = json.loads((run_dir / "metrics.json").read_text())["settings"]
+    assert (settings["trajectories"], settings["batch"], settings["steps"], settings["greedy"]) == (8, 8, 20, True)
+    # the checkpoint fixes everything else; eval values are validated like the TOML's
+    one_line_error(*run(capsys, "evaluate", run_dir, "--set", "train.lr=1e-3"), "only eval.trajectories")
+    one_line_error(*run(capsys, "evaluate", run_dir, "--set", "eval.trajectories=12"),
+                   "eval.trajectories = 12 must be a positive multiple of eval.batch = 1000")
+
+
+# ----------------------------------------------------------------------------- planning
+def test_grid_plan_is_the_product_of_the_values_times_the_seeds():
+    trials = sweep_mod.plan("four_mode_linear", [0, 4], ["policy.hidden=[60,60],[100, 100]", "train.lr=3e-4,6e-4"],
+                            overrides=TINY)
+    assert len(trials) == 2 * 2 * 2
+    got = {(tuple(t["config"]["policy"]["hidden"]), t["config"]["train"]["lr"], t["config"]["train"]["seed"])
+           for t in trials}
+    assert got == {(h, lr, s) for h in ((60, 60), (100, 100)) for lr in (3e-4, 6e-4) for s in (0, 4)}
+    assert all(t["config"]["train"]["epochs"] == 2 and t["config"]["eval"]["steps"] == 100 for t in trials)
+    names = [t["name"] for t in trials]
+    assert len(set(names)) == len(names) and "policy.hidden=60,60__train.lr=0.0003__seed=4" in names
+    for item, expect in [("train.lr=", "must be section.key=v1,v2"), ("train.lr=1e-3,,2e-3", "must be section.key"),
+                         ("train.seed=1,2", "give the seeds with --seeds"), ("train.epochs=2,0", "train.epochs must be")]:
+        with pytest.raises(ConfigError, match=expect):
+            sweep_mod.plan("four_mode_linear", [0], [item])
+    with pytest.raises(ConfigError, match="a seed is repeated"):
+        sweep_mod.plan("four_mode_linear", [1, 1])
+
+
+def _ensure(args):
+    cfg_name, batch, out = args
+    p = cli.ensure_fmu(load_config(cfg_name), batch, out=out, quiet=True)
+    return str(p), p.stat().st_ino
+
+
+def test_concurrent_builds_of_one_fmu_build_it_once(tmp_path):
+    out = tmp_path / "fmus"
+    with ProcessPoolExecutor(3, mp_context=multiprocessing.get_context("fork")) as ex:
+        res = list(ex.map(_ensure, [("four_mode_linear", 3, out)] * 3))
+    assert len({p for p, _ in res}) == 1
+    assert len({ino for _, ino in res}) == 1            # nobody rebuilt over the first build
+    from optocool.fmi import FMUInstance
+    FMUInstance(res[0][0]).close()
+    assert sorted(p.name for p in out.iterdir()) == ["MembraneCavity_four_mode_linear_b3.fmu",
+                                                     "MembraneCavity_four_mode_linear_b3.fmu.lock"]
+
+
+def test_an_fmu_built_after_loading_another_has_its_binaries(tmp_path, fmu_b1):
+    """A fresh process (a sweep worker) that loads an FMU, then builds one, gets a complete FMU."""
+    import subprocess
+    import sys
+    import zipfile
+    code = ("import sys; from optocool import cli; from optocool.config import load_config; "
+            "from optocool.fmi import FMUInstance; FMUInstance(sys.argv[1]).close(); "
+            "print(cli.ensure_fmu(load_config('four_mode_linear'), 2, out=sys.argv[2], quiet=True))")
+    out = subprocess.run([sys.executable, "-c", code, str(fmu_b1), str(tmp_path)], capture_output=True,
+                         text=True, check=True).stdout.strip().splitlines()[-1]
+    names = zipfile.ZipFile(out).namelist()
+    assert "binaries/linux64/MembraneCavity.so" in names and "resources/pythonfmu/fmi2slave.py" in names
+
+
+# ----------------------------------------------------------------------------- sweeps on a local Ray
+@pytest.fixture(scope="module")
+def local_ray():
+    ray = pytest.importorskip("ray")
+    import os
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR",
+             object_store_memory=100 * 1024 ** 2)
+    yield ray
+    ray.shutdown()
+
+
+def _energies(run_dir: Path) -> np.ndarray:
+    with np.load(run_dir / "eval_trajectories.npz") as z:
+        q, p = z["final"][..., 0], z["final"][..., 1]
+    return (0.5 * (q ** 2 + p ** 2)).sum(axis=1)
+
+
+def test_sweep_on_local_ray_retries_a_dead_worker_and_skips_finished_trials(local_ray, build_fmu, tmp_path):
+    import torch
+    fmu_dir = build_fmu("four_mode_linear", 8).parent
+    kw = dict(overrides=TINY, progress=False, fmu_dir=fmu_dir, run_figures=False)
+    a = tmp_path / "a"
+    res = sweep_mod.sweep("four_mode_linear", [0, 1], out=a, **kw)
+    assert [r["error"] for r in res["trials"]] == [None, None]
+    assert res["launched"] == 2 and res["counts"] == {"total": 2, "done": 2, "failed": 0, "unfinished": 0}
+    on_disk = json.loads((a / "sweep.json").read_text())
+    assert on_disk == {k: v for k, v in res.items() if k != "launched"}
+    for rec, seed in zip(on_disk["trials"], (0, 1)):
+        run_dir = a / rec["run_dir"]
+        assert (rec["seed"], rec["status"], rec["attempts"], rec["grid"]) == (seed, "done", 1, {})
+        stored = json.loads((run_dir / "config.json").read_text())
+        assert (stored["train"]["seed"], stored["train"]["epochs"], stored["train"]["batch"]) == (seed, 2, 8)
+        e = _energies(run_dir)                       # recomputed from the raw final states
+        assert e.size == 16
+        assert rec["E_final"] == pytest.approx(e.mean(), rel=1e-12)
+        assert rec["E_final_se"] == pytest.approx(e.std(ddof=1) / math.sqrt(e.size), rel=1e-9)
+        assert rec["final_time"] == pytest.approx(100 * stored["plant"]["dt"])
+        assert rec["epochs"] == 2 and rec["train_wall_time_s"] > 0
+    e_f = [r["E_final"] for r in on_disk["trials"]]
+    assert e_f[0] != e_f[1]                          # the seed reaches the training
+    (s,) = on_disk["summary"]
+    assert s["seeds"] == [0, 1] and s["done"] == 2
+    assert s["E_final"] == {"median": float(np.median(e_f)), "min": min(e_f), "max": max(e_f)}
+    md = (a / "sweep.md").read_text()
+    assert "2 done, 0 failed" in md and (a / "figures" / "sweep_metric.png").is_file()
+
+    # re-running the finished sweep recomputes nothing
+    def stamps_of_runs():   # every file of every run folder (DIR/sweep.md and DIR/figures are redrawn)
+        return {p: p.stat().st_mtime_ns for p in a.glob("seed=*/**/*") if p.is_file()}
+    stamps = stamps_of_runs()
+    assert len(stamps) > 10
+    again = sweep_mod.sweep("four_mode_linear", [0, 1], out=a, figures=False, **kw)
+    assert again["launched"] == 0 and again["trials"] == res["trials"]
+    assert stamps_of_runs() == stamps
+
+    # a trial whose worker dies after epoch 1 is retried, resumes, and ends where the uninterrupted one did
+    b = tmp_path / "b"
+    res_b = sweep_mod.sweep("four_mode_linear", [0], out=b, fail_once_at_epoch=1, figures=False, **kw)
+    (rec,) = res_b["trials"]
+    assert rec["status"] == "done" and rec["attempts"] == 2 and (b / "seed=0" / sweep_mod.FAULT_MARKER).exists()
+    ref = res["trials"][0]
+    for k in ("E_final", "E_final_se", "E_initial", "cooling_factor", "cooling_factor_se", "epochs"):
+        assert rec[k] == ref[k], k
+    w_a = torch.load(a / "seed=0" / "checkpoint.pt", weights_only=True)["policy"]
+    w_b = torch.load(b / "seed=0" / "checkpoint.pt", weights_only=True)["policy"]
+    assert all(torch.equal(w_a[k], w_b[k]) for k in w_a)
