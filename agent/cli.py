@@ -225,7 +225,8 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted (checkpoints written so far are kept; resume with --resume)", file=sys.stderr)
+        hint = "re-run the same command" if a.cmd in ("sweep", "run") else "resume with --resume"
+        print(f"interrupted (checkpoints written so far are kept; {hint})", file=sys.stderr)
         return 130
     return int(rc or 0)
 
