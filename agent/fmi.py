@@ -24,7 +24,7 @@ import numpy as np
 # interpreter and puts its extracted resources/ (which hold a copy of pythonfmu without the build
 # binaries) on sys.path, so a first `import pythonfmu` after that would load the copy and a later
 # FMU build in this process would silently produce FMUs without binaries.
-import pythonfmu.builder  # noqa: F401
+import pythonfmu.builder  # noqa: F401  (imported for its side effect on sys.modules)
 
 from optocool_plant.core import core_source_hash
 from optocool_plant.params import PlantConfig

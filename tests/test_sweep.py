@@ -35,7 +35,8 @@ def one_line_error(rc, err, expect):
 def test_set_gives_the_same_config_as_the_toml(tmp_path):
     text = (CONFIG_DIR / "four_mode_linear.toml").read_text()
     text = text.replace("epochs = 400", "epochs = 7").replace("lr = 6e-4", "lr = 1e-3")
-    text = text.replace('reward = "paper"', 'reward = "energy_drop"').replace("hidden = [100, 100]", "hidden = [60, 30]")
+    text = text.replace('reward = "paper"', 'reward = "energy_drop"')
+    text = text.replace("hidden = [100, 100]", "hidden = [60, 30]")
     f = tmp_path / "four_mode_linear.toml"
     f.write_text(text.replace("dt = 0.05", "dt = 0.025"))
     from_file = load_config(f)
@@ -102,12 +103,34 @@ def test_grid_plan_is_the_product_of_the_values_times_the_seeds():
     assert all(t["config"]["train"]["epochs"] == 2 and t["config"]["eval"]["steps"] == 100 for t in trials)
     names = [t["name"] for t in trials]
     assert len(set(names)) == len(names) and "policy.hidden=60,60__train.lr=0.0003__seed=4" in names
-    for item, expect in [("train.lr=", "must be section.key=v1,v2"), ("train.lr=1e-3,,2e-3", "must be section.key"),
-                         ("train.seed=1,2", "give the seeds with --seeds"), ("train.epochs=2,0", "train.epochs must be")]:
+    for item, expect in [("train.lr=", "must be section.key=v1,v2"),
+                         ("train.lr=1e-3,,2e-3", "must be section.key"),
+                         ("train.seed=1,2", "give the seeds with --seeds"),
+                         ("train.epochs=2,0", "train.epochs must be")]:
         with pytest.raises(ConfigError, match=expect):
             sweep_mod.plan("four_mode_linear", [0], [item])
     with pytest.raises(ConfigError, match="a seed is repeated"):
         sweep_mod.plan("four_mode_linear", [1, 1])
+
+
+def test_sweep_command_line_reaches_the_sweep(monkeypatch, tmp_path, capsys):
+    seen = {}
+
+    def fake_sweep(config, **kw):
+        seen.update(kw, config=config)
+        return {"counts": {"failed": 1 if kw["seeds"] == [7] else 0}}
+
+    monkeypatch.setattr(sweep_mod, "sweep", fake_sweep)
+    rc, _ = run(capsys, "sweep", "four_mode_linear", "--seeds", "0", "3", "--grid", "train.lr=1e-4,2e-4",
+                "--grid", "action.scale=0.5,1", "--set", "train.epochs=2", "--out", tmp_path / "s",
+                "--address", "auto", "--max-retries", "5")
+    assert rc == 0
+    assert seen == {"config": "four_mode_linear", "seeds": [0, 3],
+                    "grid": ["train.lr=1e-4,2e-4", "action.scale=0.5,1"], "overrides": ["train.epochs=2"],
+                    "out": tmp_path / "s", "address": "auto", "num_cpus": None, "cpus_per_trial": None,
+                    "max_retries": 5}
+    # a sweep with a failed trial exits with 1
+    assert run(capsys, "sweep", "four_mode_linear", "--seeds", "7", "--out", tmp_path / "s")[0] == 1
 
 
 def _ensure(args):

@@ -34,7 +34,7 @@ failed ones are tried again. A run folder holding a different config (other than
 error naming the keys.
 
 Results. ``DIR/sweep.json``: ``trials`` (one record per trial: ``grid`` values, ``seed``,
-``run_dir``, ``status``, ``attempts``, ``E_final`` and ``E_final_se`` = mean total energy
+``run_dir``, ``status`` (done, failed, queued = not finished yet, interrupted), ``attempts``, ``E_final`` and ``E_final_se`` = mean total energy
 [quanta] at the evaluation's last time ``final_time`` [1/omega_1] with its standard error,
 ``E_initial``, ``cooling_factor`` +- ``cooling_factor_se``, ``train_wall_time_s`` (training wall
 time summed over resumes, from learning_curve.csv), ``eval_wall_time_s``, ``epochs``, ``error``)
@@ -52,6 +52,7 @@ import json
 import math
 import os
 import socket
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -203,8 +204,9 @@ def run_trial(spec: dict, out: str, fmu_dir: str | None = None, fail_once_at_epo
     """Train (resuming from the trial's checkpoint if there is one), evaluate greedy, return the record.
 
     Runs inside a Ray worker (or directly). ``fmu_dir``: where the FMUs are found or built (default
-    build/fmus). ``run_figures``: the run folder's figures and report.md (evaluate's). ``fail_once_at_epoch`` (fault injection for tests): train to that epoch, then kill
-    this worker process once; Ray's retry then resumes from the checkpoint.
+    build/fmus). ``run_figures``: the run folder's figures and report.md (evaluate's).
+    ``fail_once_at_epoch`` (fault injection for tests): train to that epoch, then kill this worker
+    process once; Ray's retry then resumes from the checkpoint.
     """
     from optocool.cli import ensure_fmu
     from optocool.fmi import FMUError
@@ -488,8 +490,10 @@ def sweep(config: str | Path, seeds, grid=(), overrides=(), out: str | Path = "s
                                  fail_once_at_epoch, run_figures)] = t
             launched = len(refs)
             n_done = len(trials) - len(todo)
-            bar = tqdm(total=len(trials), initial=n_done, desc="sweep", unit="trial", disable=not progress)
-            t_start = time.time()
+            tty = sys.stderr.isatty()
+            bar = tqdm(total=len(trials), initial=n_done, desc="sweep", unit="trial", disable=not progress,
+                       mininterval=1 if tty else 60)
+            t_start = last_shown = time.time()
             try:
                 while refs:
                     ready, _ = ray.wait(list(refs), num_returns=len(refs), timeout=2.0)
@@ -503,6 +507,11 @@ def sweep(config: str | Path, seeds, grid=(), overrides=(), out: str | Path = "s
                             rec = _base_record(t, "failed", int(st.get("attempts", 0)),
                                                error=f"{type(e).__name__}: {msg}")
                         records[t["name"]] = rec
+                        if progress:
+                            what = (f"E(t_final) = {_pm(rec['E_final'], rec['E_final_se'])}, cooling factor "
+                                    f"{_pm(rec['cooling_factor'], rec['cooling_factor_se'])}"
+                                    if rec["status"] == "done" else f"error: {rec['error']}")
+                            bar.write(f"trial {t['name']}: {rec['status']} ({what})")
                         bar.update(1)
                         result = _result(config, trials, records, overrides, g)
                         _write_json(out / SWEEP_JSON, result)
@@ -510,10 +519,16 @@ def sweep(config: str | Path, seeds, grid=(), overrides=(), out: str | Path = "s
                                   for t in refs.values())
                     c = result["counts"]
                     bar.set_postfix_str(f"done {c['done']}, running {running}, failed {c['failed']}, "
-                                        f"queued {len(refs) - running}, {time.time() - t_start:.0f} s")
+                                        f"queued {len(refs) - running}, {time.time() - t_start:.0f} s",
+                                        refresh=False)
+                    if tty or time.time() - last_shown >= 60:   # a log file gets a line a minute
+                        bar.refresh()
+                        last_shown = time.time()
             except KeyboardInterrupt:
-                for ref in refs:
+                for ref, t in refs.items():
                     ray.cancel(ref, force=True)
+                    st = read_trial(out / t["name"]) or {}
+                    records[t["name"]] = _base_record(t, "interrupted", int(st.get("attempts", 0)))
                 raise
             finally:
                 bar.close()
