@@ -142,7 +142,7 @@ def _cmd_sweep(a):
     from optocool.studies.sweep import sweep
     res = sweep(a.config, seeds=a.seeds, grid=a.grid or (), overrides=a.set or (), out=Path(a.out),
                 address=a.address, num_cpus=a.num_cpus, cpus_per_trial=a.cpus_per_trial,
-                max_retries=a.max_retries)
+                max_retries=a.max_retries, run_figures=not a.no_run_figures)
     print(f"results: {a.out}/sweep.md (sweep.json, figures)")
     return 0 if not res["counts"]["failed"] else 1
 
@@ -208,6 +208,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--cpus-per-trial", type=float, default=None,
                    help="CPUs Ray reserves per trial (default: train.workers)")
     s.add_argument("--max-retries", type=int, default=3, help="retries of a trial whose worker died")
+    s.add_argument("--no-run-figures", action="store_true",
+                   help="skip each run folder's paper figures and report.md (sweep.md is still written)")
     s.set_defaults(fn=_cmd_sweep)
     return ap
 

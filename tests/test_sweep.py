@@ -128,7 +128,7 @@ def test_sweep_command_line_reaches_the_sweep(monkeypatch, tmp_path, capsys):
     assert seen == {"config": "four_mode_linear", "seeds": [0, 3],
                     "grid": ["train.lr=1e-4,2e-4", "action.scale=0.5,1"], "overrides": ["train.epochs=2"],
                     "out": tmp_path / "s", "address": "auto", "num_cpus": None, "cpus_per_trial": None,
-                    "max_retries": 5}
+                    "max_retries": 5, "run_figures": True}
     # a sweep with a failed trial exits with 1
     assert run(capsys, "sweep", "four_mode_linear", "--seeds", "7", "--out", tmp_path / "s")[0] == 1
 
@@ -168,11 +168,15 @@ def test_an_fmu_built_after_loading_another_has_its_binaries(tmp_path, fmu_b1):
 # ----------------------------------------------------------------------------- sweeps on a local Ray
 @pytest.fixture(scope="module")
 def local_ray():
-    ray = pytest.importorskip("ray")
-    import os
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR",
-             object_store_memory=100 * 1024 ** 2)
+    pytest.importorskip("ray")
+    try:
+        ray, started = sweep_mod.start_ray(num_cpus=2, object_store_memory=100 * 1024 ** 2)
+    except ConfigError as e:
+        if "timed out during startup" not in str(e):
+            raise
+        # Ray's fixed 30 s for its raylet to register: not met on a heavily overloaded machine
+        pytest.skip(f"local Ray did not come up in time (machine overloaded): {e}")
+    assert started
     yield ray
     ray.shutdown()
 

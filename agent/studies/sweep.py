@@ -34,8 +34,9 @@ failed ones are tried again. A run folder holding a different config (other than
 error naming the keys.
 
 Results. ``DIR/sweep.json``: ``trials`` (one record per trial: ``grid`` values, ``seed``,
-``run_dir``, ``status`` (done, failed, queued = not finished yet, interrupted), ``attempts``, ``E_final`` and ``E_final_se`` = mean total energy
-[quanta] at the evaluation's last time ``final_time`` [1/omega_1] with its standard error,
+``run_dir``, ``status`` (done, failed, queued = not finished yet, interrupted), ``attempts``,
+``E_final`` and ``E_final_se`` = mean total energy [quanta] at the evaluation's last time
+``final_time`` [1/omega_1] with its standard error,
 ``E_initial``, ``cooling_factor`` +- ``cooling_factor_se``, ``train_wall_time_s`` (training wall
 time summed over resumes, from learning_curve.csv), ``eval_wall_time_s``, ``epochs``, ``error``)
 and ``summary`` (per grid point: median, min and max over the finished seeds of E_final,
@@ -433,22 +434,37 @@ def _previous(trials: list[dict], out: Path) -> dict[str, dict]:
     return done
 
 
-def _init_ray(address, num_cpus):
+def start_ray(address: str | None = None, num_cpus: int | None = None, attempts: int = 3, **kw):
+    """(ray, started): connect to Ray (the running one, ``address``, or a new local one of ``num_cpus``).
+
+    ``started`` tells whether this call started it (the caller then shuts it down). A local Ray
+    that does not come up within Ray's fixed 30 s (an overloaded machine) is tried ``attempts``
+    times. No dashboard, no usage reporting, worker output not copied to this terminal.
+    """
     try:
         import ray
     except ImportError:
         raise ConfigError("optocool sweep needs Ray: pip install -e '.[sweep]'") from None
     if ray.is_initialized():
         return ray, False
+    if num_cpus is not None and num_cpus < 1:
+        raise ConfigError(f"--num-cpus = {num_cpus}: must be >= 1")
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")   # no reporting to the internet
-    kw = dict(include_dashboard=False, log_to_driver=False, logging_level="ERROR")
-    if address:
-        ray.init(address=address, **kw)
-    else:
-        if num_cpus is not None and num_cpus < 1:
-            raise ConfigError(f"--num-cpus = {num_cpus}: must be >= 1")
-        ray.init(num_cpus=num_cpus, **kw)
-    return ray, True
+    opts = dict(include_dashboard=False, log_to_driver=False, logging_level="ERROR", **kw)
+    for attempt in range(1, attempts + 1):
+        try:
+            if address:
+                ray.init(address=address, **opts)
+            else:
+                ray.init(num_cpus=num_cpus, **opts)
+            return ray, True
+        except Exception as e:   # Ray raises a plain Exception for a node that does not start
+            ray.shutdown()
+            msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            if address or attempt == attempts or "timed out" not in msg:
+                where = f"at {address}" if address else "locally"
+                raise ConfigError(f"cannot start or reach Ray {where}: {msg}") from None
+    raise AssertionError("unreachable")
 
 
 def sweep(config: str | Path, seeds, grid=(), overrides=(), out: str | Path = "sweeps/sweep",
@@ -478,7 +494,7 @@ def sweep(config: str | Path, seeds, grid=(), overrides=(), out: str | Path = "s
     launched = 0
     if todo:
         from tqdm.auto import tqdm
-        ray, started = _init_ray(address, num_cpus)
+        ray, started = start_ray(address, num_cpus)
         try:
             refs = {}
             remote_trial = ray.remote(run_trial)
