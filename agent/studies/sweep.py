@@ -181,7 +181,7 @@ def _base_record(spec: dict, status: str, attempts: int = 0, error: str | None =
             "status": status, "attempts": attempts, "error": error}
 
 
-def trial_record(spec: dict, run_dir: Path, attempts: int, eval_wall: float | None = None) -> dict:
+def trial_record(spec: dict, run_dir: Path, attempts: int) -> dict:
     """The sweep.json record of a finished trial, from its metrics.json and learning_curve.csv."""
     from optocool.studies.plots import read_learning_curve
     m = json.loads((run_dir / "metrics.json").read_text())
@@ -194,7 +194,7 @@ def trial_record(spec: dict, run_dir: Path, attempts: int, eval_wall: float | No
         "E_initial": m["initial"]["total"], "E_initial_se": m["initial"]["total_se"],
         "cooling_factor": m["cooling_factor"], "cooling_factor_se": m["cooling_factor_se"],
         "train_wall_time_s": float(wall[-1]) if wall is not None and len(wall) else None,
-        "eval_wall_time_s": m["settings"].get("wall_time_s") if eval_wall is None else eval_wall,
+        "eval_wall_time_s": m["settings"].get("wall_time_s"),   # the evaluation rollout (no figures)
         "epochs": int(curve["epoch"][-1]) if "epoch" in curve and len(curve["epoch"]) else 0,
     })
     return rec
@@ -236,9 +236,8 @@ def run_trial(spec: dict, out: str, fmu_dir: str | None = None, fail_once_at_epo
             (run_dir / FAULT_MARKER).touch()
             os._exit(17)   # the worker dies: Ray retries the task
         train(cfg, run_dir, resume=ck.is_file(), progress=False, fmu_path=train_fmu)
-        t0 = time.perf_counter()
         evaluate(run_dir, greedy=True, progress=False, fmu_path=eval_fmu, figures=run_figures)
-        rec = trial_record(spec, run_dir, attempts, eval_wall=round(time.perf_counter() - t0, 3))
+        rec = trial_record(spec, run_dir, attempts)
         state.update(status="done", finished=time.time(), record=rec)
     except (ConfigError, FMUError, CheckpointError) as e:
         rec = _base_record(spec, "failed", attempts, error=str(e))
