@@ -433,12 +433,12 @@ def _previous(trials: list[dict], out: Path) -> dict[str, dict]:
     return done
 
 
-def start_ray(address: str | None = None, num_cpus: int | None = None, attempts: int = 3, **kw):
+def start_ray(address: str | None = None, num_cpus: int | None = None, attempts: int = 1, **kw):
     """(ray, started): connect to Ray (the running one, ``address``, or a new local one of ``num_cpus``).
 
     ``started`` tells whether this call started it (the caller then shuts it down). A local Ray
     that does not come up within Ray's fixed 30 s (an overloaded machine) is tried ``attempts``
-    times. No dashboard, no usage reporting, worker output not copied to this terminal.
+    times (default once: a failed start can leave Ray processes behind). No dashboard, no usage reporting, worker output not copied to this terminal.
     """
     try:
         import ray
