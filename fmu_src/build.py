@@ -204,6 +204,13 @@ def build_fmu(preset: str = "four_mode_linear", batch: int = 1, out: Path | str 
     """Build the FMU and return its path (:func:`fmu_path`). Prints one line unless ``quiet``; a
     native build without compiler or headers prints why and uses the stock binary."""
     from pythonfmu.builder import FmuBuilder
+    import pythonfmu.builder
+
+    binaries = Path(pythonfmu.builder.__file__).parent / "resources" / "binaries"
+    if not any(binaries.rglob("*pythonfmu-export*")):
+        # pythonfmu imported from an extracted FMU's resources (see optocool.fmi): no binaries there
+        raise BuildError(f"pythonfmu imported from {binaries.parents[1]} has no FMU binaries; build the "
+                         "FMU in a fresh process (or import pythonfmu before loading any FMU)")
 
     from optocool_plant import PRESETS
 
