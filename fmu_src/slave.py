@@ -48,6 +48,20 @@ UNITS = {
 }
 
 
+def noise_generator(seed: int, noise_seed: float = 0.0) -> np.random.Generator:
+    """The internal noise source (and thermal initial-state draw) of an instance.
+
+    ``PCG64(seed)`` when ``noise_seed`` is 0 (its start value), else
+    ``PCG64(SeedSequence([seed, u]))`` with u the IEEE-754 bits of ``noise_seed`` as an unsigned
+    64-bit integer: every finite Real gives its own reproducible stream, so a host that can set
+    only Real variables (fmugym) draws a fresh ``noise_seed`` per episode and gets fresh noise.
+    """
+    if noise_seed == 0.0:
+        return np.random.Generator(np.random.PCG64(int(seed)))
+    bits = int(np.array(float(noise_seed), dtype=np.float64).view(np.uint64))
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed), bits])))
+
+
 def _names(prefix: str, *dims: int) -> list[str]:
     if len(dims) == 1:
         return [f"{prefix}[{i + 1}]" for i in range(dims[0])]
@@ -121,6 +135,10 @@ class MembraneCavityBase(Fmi2Slave):
         block("energy_total", _names("energy_total", B), 0.0, O, cont, calc, "quanta", "sum_j E_j")
         block("intensity", _names("intensity", B), 0.0, O, cont, calc, "intensity",
               "intensity I acting on the membrane at the end of the step")
+        # last, so that the value references above stay as they were before it existed
+        block("noise_seed", ["noise_seed"], 0.0, P, fixed, ex, "1",
+              "Real-valued seed of the internal source for hosts that set only Reals: 0 = PCG64(seed); "
+              "any other finite value x: PCG64(SeedSequence([seed, float64 bits of x]))")
 
         self._r = np.array([r[1] for r in reals], dtype=float)
         self._n_real = len(reals)
@@ -139,7 +157,8 @@ class MembraneCavityBase(Fmi2Slave):
         # settable masks: before initialisation / during stepping
         self._settable_init = np.zeros(self._n_real, bool)
         self._settable_step = np.zeros(self._n_real, bool)
-        for k in ("omega", "gamma", "nbar", "g", "g2", "kappa", "drive_max", "dt", "q", "p", "alpha"):
+        for k in ("omega", "gamma", "nbar", "g", "g2", "kappa", "drive_max", "dt", "q", "p", "alpha",
+                  "noise_seed"):
             self._settable_init[s[k]] = True
         for k in ("drive", "xi"):
             self._settable_init[s[k]] = True
@@ -193,7 +212,7 @@ class MembraneCavityBase(Fmi2Slave):
                 self.log(msg, Fmi2Status.error)
             raise ValueError("invalid parameters: " + "; ".join(problems))
         self._solver = core.make_solver(self._plant_cfg)
-        self._rng = np.random.Generator(np.random.PCG64(int(self.seed)))
+        self._rng = noise_generator(int(self.seed), float(self._r[self._slices["noise_seed"]][0]))
         if self.initial_state == "thermal":
             qq, pp = core.thermal_state(self._rng.standard_normal((self.b, self.n, 2)),
                                         core.stationary_energy(self._plant_cfg))
@@ -221,6 +240,8 @@ class MembraneCavityBase(Fmi2Slave):
         out = check_plant_values(**vals)
         if not (isinstance(self.seed, int) and self.seed >= 0):
             out.append(f"seed = {self.seed!r}: must be an integer >= 0")
+        if not np.isfinite(r[s["noise_seed"]][0]):
+            out.append(f"noise_seed = {float(r[s['noise_seed']][0])!r}: must be finite")
         for k in ("q", "p", "alpha"):
             bad = ~np.isfinite(r[s[k]])
             if bad.any():

@@ -33,6 +33,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from optocool_plant.core import energy as core_energy
 from optocool_plant.core import stationary_energy, thermal_state
 
 from optocool.config import ConfigError, ExperimentConfig, config_from_full_dict, load_config
@@ -40,6 +41,8 @@ from optocool.training.returns import REWARDS, step_rewards
 
 #: the paper's episode length (training: 80 trajectories x 4000 steps of dt = 0.05)
 PAPER_EPISODE_STEPS = 4000
+#: frames per second of rendered videos (one frame per step: 1.5 / omega_1 of plant time per second)
+RENDER_FPS = 30
 
 ENV_IDS = {
     "optocool/FourModeCooling-v0": {"config": "four_mode_linear"},
@@ -120,6 +123,7 @@ class _Episodes:
         self.e0 = np.zeros(self.batch)       # E_0 of each row's episode
         self.e = np.zeros(self.batch)        # E_t, the latest total energy
         self.t = np.zeros(self.batch, dtype=np.int64)  # steps since each row's start
+        self.frames: FrameRenderer | None = None     # set by the Gymnasium classes when rendering
 
     def start(self, mask: np.ndarray | None = None, q0=None, p0=None) -> np.ndarray:
         """(Re)start the rows in ``mask`` (all rows if None) from a thermal state, or from the
@@ -139,6 +143,8 @@ class _Episodes:
         if mask is None or mask.all():
             obs, e0 = env.reset(q0, p0) if q0 is not None else env.reset()
             self.e0[:], self.e[:], self.t[:] = e0, e0, 0
+            if self.frames is not None:
+                self.frames.restart(None, *env.state())
             return obs
         rows = np.flatnonzero(mask)
         q, p = env.state()
@@ -156,6 +162,8 @@ class _Episodes:
         e = 0.5 * (np.square(q) + np.square(p)).sum(axis=1)
         self.e0[rows] = self.e[rows] = e[rows]
         self.t[rows] = 0
+        if self.frames is not None:
+            self.frames.restart(mask, q, p)
         return env._obs(Q, Qd)
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -165,6 +173,8 @@ class _Episodes:
         r = step_rewards(np.stack([self.e0, self.e, e_new]), self.reward, self.reward_scale)[-1]
         self.e = e_new
         self.t += 1
+        if self.frames is not None:
+            self.frames.record(*self.env.state(), actions)
         return obs, r
 
     def info(self) -> dict[str, np.ndarray]:
@@ -188,6 +198,122 @@ class _Episodes:
 
 def _observation_space(dim: int) -> spaces.Box:
     return spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
+
+
+# -------------------------------------------------------------------------------------- rendering
+#: colours (RGB) of the frames
+_BG, _AXIS, _RING, _TRAIL, _DOT = (250, 250, 250), (200, 200, 200), (225, 225, 235), (70, 110, 200), (200, 40, 40)
+_BAR, _BAR_TOTAL, _BAR_ACTION, _MARK = (70, 160, 90), (60, 60, 60), (230, 140, 20), (120, 120, 120)
+
+
+class FrameRenderer:
+    """RGB frames of B trajectories for ``render_mode="rgb_array"`` (pure NumPy, no plotting library).
+
+    A frame (``uint8`` array (H, W, 3)) has one phase-space panel per mode, (q_j, p_j) in units of
+    the thermal rms sqrt(nbar_j + 1/2) (axes span +-3 rms; the grey ring is 1 rms), with the
+    trajectory's last ``trail`` steps as blue dots and the current point as a red disk; right of
+    them vertical bars: each mode's energy E_j / (nbar_j + 1/2) (green; full height = 3, the tick
+    at 1 is the thermal mean), the total E_t / E_0 of the episode (dark; full height = 1.5, tick at
+    1) and the current action a / (n_actions - 1) (orange). Panels are ``panel`` pixels square.
+
+    :meth:`restart` and :meth:`record` are called by the environments at each (re)start and step
+    (only when rendering is on: an environment with ``render_mode=None`` has no renderer).
+    """
+
+    def __init__(self, cfg: ExperimentConfig, batch: int, trail: int = 128, panel: int = 96):
+        self.n_modes, self.batch, self.trail, self.panel = cfg.plant.n_modes, int(batch), int(trail), int(panel)
+        self.n_actions = cfg.action.n_actions
+        self.rms = np.sqrt(stationary_energy(cfg.plant))            # thermal rms of q_j and p_j
+        self.ebar = stationary_energy(cfg.plant)
+        self.cols = min(self.n_modes, 2 if self.n_modes == 4 else 4)
+        self.rows = -(-self.n_modes // self.cols)
+        self.bar_w = 14
+        self.height = self.rows * self.panel
+        self.width = self.cols * self.panel + (self.n_modes + 2) * (self.bar_w + 6) + 6
+        self._hist = np.zeros((self.batch, self.trail, self.n_modes, 2))   # ring buffer of (q, p)
+        self._n = np.zeros(self.batch, dtype=np.int64)                     # points recorded per row
+        self._e0 = np.ones(self.batch)
+        self._action = np.zeros(self.batch, dtype=np.int64)
+        self._background = self._draw_background()
+
+    def restart(self, rows: np.ndarray | None, q: np.ndarray, p: np.ndarray) -> None:
+        """Rows ``rows`` (a bool mask; None: all) start a new episode at state (q, p) (B, N)."""
+        m = np.ones(self.batch, bool) if rows is None else np.asarray(rows, bool)
+        self._n[m] = 0
+        self._action[m] = 0
+        self._e0[m] = np.maximum(core_energy(q[m], p[m]).sum(axis=1), 1e-12)
+        self._push(m, q, p)
+
+    def record(self, q: np.ndarray, p: np.ndarray, actions: np.ndarray) -> None:
+        """Every row made one step with ``actions`` (B,) and is now at (q, p)."""
+        self._action[:] = actions
+        self._push(np.ones(self.batch, bool), q, p)
+
+    def _push(self, m, q, p):
+        slot = self._n[m] % self.trail
+        self._hist[np.flatnonzero(m), slot, :, 0] = q[m]
+        self._hist[np.flatnonzero(m), slot, :, 1] = p[m]
+        self._n[m] += 1
+
+    def _draw_background(self) -> np.ndarray:
+        img = np.empty((self.height, self.width, 3), np.uint8)
+        img[...] = _BG
+        P = self.panel
+        yy, xx = np.mgrid[0:P, 0:P]
+        r = np.hypot(xx - P / 2, yy - P / 2) / (P / 2 - 2) * 3            # in rms units
+        for j in range(self.n_modes):
+            y0, x0 = (j // self.cols) * P, (j % self.cols) * P
+            tile = img[y0:y0 + P, x0:x0 + P]
+            tile[np.abs(r - 1) < 0.04] = _RING
+            tile[P // 2, :], tile[:, P // 2] = _AXIS, _AXIS
+            tile[[0, -1], :], tile[:, [0, -1]] = _AXIS, _AXIS
+        for k, (top, tick) in enumerate(self._bar_scales()):
+            x = self._bar_x(k)
+            img[-1, x:x + self.bar_w] = _AXIS
+            if tick is not None:
+                y = self.height - 1 - int(round(tick / top * (self.height - 4)))
+                img[y, x - 2:x + self.bar_w + 2] = _MARK
+        return img
+
+    def _bar_scales(self):
+        """(full-scale value, tick) of each bar: modes, total, action."""
+        return [(3.0, 1.0)] * self.n_modes + [(1.5, 1.0), (1.0, None)]
+
+    def _bar_x(self, k: int) -> int:
+        return self.cols * self.panel + 6 + k * (self.bar_w + 6)
+
+    def frame(self, row: int = 0) -> np.ndarray:
+        """The frame of trajectory ``row``: uint8 (H, W, 3)."""
+        img = self._background.copy()
+        P, n = self.panel, int(min(self._n[row], self.trail))
+        if n == 0:
+            return img
+        order = (np.arange(self._n[row] - n, self._n[row]) % self.trail)
+        pts = self._hist[row, order] / self.rms[None, :, None]             # (n, N, 2) in rms units
+        pix = np.clip(np.rint(P / 2 + pts / 3 * (P / 2 - 2)), 2, P - 3).astype(np.intp)   # disk stays inside
+        for j in range(self.n_modes):
+            y0, x0 = (j // self.cols) * P, (j % self.cols) * P
+            xs, ys = x0 + pix[:, j, 0], y0 + (P - 1 - pix[:, j, 1])         # p up
+            img[ys[:-1], xs[:-1]] = _TRAIL
+            cy, cx = ys[-1], xs[-1]
+            img[cy - 2:cy + 3, cx - 2:cx + 3] = _DOT
+        q, p = self._hist[row, order[-1], :, 0], self._hist[row, order[-1], :, 1]
+        e = core_energy(q[None], p[None])[0]
+        values = list(e / self.ebar) + [e.sum() / self._e0[row], self._action[row] / max(self.n_actions - 1, 1)]
+        colours = [_BAR] * self.n_modes + [_BAR_TOTAL, _BAR_ACTION]
+        for k, ((top, _), v, c) in enumerate(zip(self._bar_scales(), values, colours)):
+            h = int(round(min(max(v, 0.0), top) / top * (self.height - 4)))
+            if h:
+                x = self._bar_x(k)
+                img[self.height - 1 - h:self.height - 1, x:x + self.bar_w] = c
+        return img
+
+
+def check_render_mode(render_mode) -> str | None:
+    """``render_mode`` if it is one the environments support, else a ValueError naming them."""
+    if render_mode not in (None, "rgb_array"):
+        raise ValueError(f"render_mode = {render_mode!r}: must be None or 'rgb_array'")
+    return render_mode
 
 
 # ------------------------------------------------------------------------------ single trajectory
@@ -261,21 +387,30 @@ class CoolingGymEnv(gymnasium.Env):
     Seeding: ``reset(seed=k)`` reseeds the generator of the initial state and of every step's noise,
     so the same seed and actions give the same trajectory, bit for bit.
 
+    ## Rendering
+
+    ``render_mode="rgb_array"``: :meth:`render` returns a uint8 (H, W, 3) frame (one phase-space
+    panel per mode with its recent trail, energy bars, the current action; see
+    :class:`FrameRenderer`), so ``gymnasium.wrappers.RecordVideo`` and SB3's ``make_vec_env``
+    defaults work. With ``render_mode=None`` (the default) nothing is recorded. For a window, wrap
+    the rgb_array env in ``gymnasium.wrappers.HumanRendering`` (needs pygame).
+
     ## Version History
 
     * v0: initial version.
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS}
 
     def __init__(self, config: str | Path | ExperimentConfig = "four_mode_linear",
                  observation: str | None = None, action_scale: float | None = None,
                  reward: str | None = None, reward_scale: float | None = None,
                  fmu_path: str | Path | None = None, render_mode: str | None = None):
-        if render_mode is not None:
-            raise ValueError(f"render_mode = {render_mode!r}: this environment does not render (use None)")
+        self.render_mode = check_render_mode(render_mode)
         self.cfg = resolve_config(config, observation, action_scale)
         self._ep = _Episodes(self.cfg, 1, fmu_path, reward, reward_scale)
+        if self.render_mode is not None:
+            self._ep.frames = FrameRenderer(self.cfg, 1)
         self.action_space = spaces.Discrete(self._ep.n_actions)
         self.observation_space = _observation_space(self._ep.obs_dim)
         self.thermal_energy = float(self._ep.ebar.sum())
@@ -300,6 +435,12 @@ class CoolingGymEnv(gymnasium.Env):
             raise ValueError(f"action = {action!r}: must be an integer in [0, {self._ep.n_actions - 1}]")
         obs, r = self._ep.step(np.array([int(action)]))
         return obs[0], float(r[0]), False, False, self._info()
+
+    def render(self):
+        """The current frame (``render_mode="rgb_array"``; see :class:`FrameRenderer`), else None."""
+        if self._ep.frames is None:
+            return None
+        return self._ep.frames.frame(0)
 
     def _info(self) -> dict[str, Any]:
         i = self._ep.info()
@@ -335,11 +476,13 @@ class CoolingVectorEnv(VectorEnv):
       single environment seeded with k + i).
     * ``info``: ``energies`` (num_envs, N), ``energy_total``, ``E0``, ``time`` (num_envs,) with the
       boolean masks ``_energies`` ... that Gymnasium's vector info convention uses.
+    * ``render_mode="rgb_array"``: :meth:`render` returns a tuple of one frame per trajectory
+      (as ``SyncVectorEnv`` does); recording costs one state read per step, so leave it off in training.
 
     Other arguments as :class:`CoolingGymEnv`; ``fmu_path`` must be a batch-``num_envs`` build.
     """
 
-    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int = 80, config: str | Path | ExperimentConfig = "four_mode_linear",
                  observation: str | None = None, action_scale: float | None = None,
@@ -347,8 +490,7 @@ class CoolingVectorEnv(VectorEnv):
                  max_episode_steps: int | None = PAPER_EPISODE_STEPS,
                  autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
                  fmu_path: str | Path | None = None, render_mode: str | None = None):
-        if render_mode is not None:
-            raise ValueError(f"render_mode = {render_mode!r}: this environment does not render (use None)")
+        self.render_mode = check_render_mode(render_mode)
         if not (isinstance(num_envs, (int, np.integer)) and 1 <= num_envs <= 100000):
             raise ValueError(f"num_envs = {num_envs!r}: must be an integer in [1, 100000]")
         if max_episode_steps is not None and not (isinstance(max_episode_steps, (int, np.integer))
@@ -364,6 +506,8 @@ class CoolingVectorEnv(VectorEnv):
         self.num_envs = int(num_envs)
         self.max_episode_steps = max_episode_steps
         self._ep = _Episodes(self.cfg, self.num_envs, fmu_path, reward, reward_scale)
+        if self.render_mode is not None:
+            self._ep.frames = FrameRenderer(self.cfg, self.num_envs)
         self.single_action_space = spaces.Discrete(self._ep.n_actions)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.single_observation_space = _observation_space(self._ep.obs_dim)
@@ -431,6 +575,12 @@ class CoolingVectorEnv(VectorEnv):
         for k, v in self._ep.info().items():
             out[k], out["_" + k] = v, m.copy()
         return out
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        """One frame per trajectory (``render_mode="rgb_array"``; see :class:`FrameRenderer`), else None."""
+        if self._ep.frames is None:
+            return None
+        return tuple(self._ep.frames.frame(i) for i in range(self.num_envs))
 
     def close_extras(self, **kwargs):
         if hasattr(self, "_ep"):
