@@ -6,7 +6,6 @@ import json
 import math
 import os
 import subprocess
-import sys
 import warnings
 from pathlib import Path
 
@@ -154,6 +153,27 @@ def test_sb3_make_vec_env_with_its_defaults(fmu1):
 
 
 # ----------------------------------------------------------------------------- the VecEnv adapter
+def test_vec_video_recorder_on_the_adapter(fmu_nb, tmp_path):
+    """SB3's VecVideoRecorder: get_images() gives one frame per trajectory, SB3 tiles them."""
+    pytest.importorskip("moviepy")
+    from stable_baselines3.common.vec_env import VecVideoRecorder
+
+    venv = make_vec_env(FOUR, n_envs=NB, seed=0, render_mode="rgb_array", env_kwargs=dict(fmu_path=fmu_nb))
+    frames = venv.get_images()
+    r = venv.unwrapped.venv._ep.frames
+    assert len(frames) == NB and frames[0].shape == (r.height, r.width, 3)
+    rec = VecVideoRecorder(venv, str(tmp_path / "v"), record_video_trigger=lambda k: k == 0, video_length=10)
+    try:
+        rec.reset()
+        for _ in range(12):
+            rec.step(np.zeros(NB, dtype=np.int64))
+        big = rec.render()
+        assert big.shape == (4 * r.height, 4 * r.width, 3)            # 16 frames tiled 4 x 4
+    finally:
+        rec.close()
+    assert len(list((tmp_path / "v").glob("*.mp4"))) == 1
+
+
 def test_adapter_follows_sb3_vecenv_conventions(fmu_nb):
     T = 5
     venv = make_vec_env(FOUR, n_envs=NB, seed=3, monitor=False, env_kwargs=dict(fmu_path=fmu_nb, max_episode_steps=T))
