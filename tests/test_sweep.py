@@ -68,10 +68,10 @@ def test_set_errors_are_one_line(tmp_path, capsys, cmd, item, expect):
 
 
 def test_set_is_recorded_in_config_json_and_evaluate_takes_eval_keys(tmp_path, capsys, monkeypatch, build_fmu):
-    from optocool import config as config_mod
+    import optocool_plant.build as plant_build
     fmu = build_fmu("four_mode_linear", 4)
     build_fmu("four_mode_linear", 8)
-    monkeypatch.setattr(config_mod, "FMU_DIR", fmu.parent)
+    monkeypatch.setattr(plant_build, "fmu_dir", lambda: fmu.parent)
     run_dir = tmp_path / "run"
     rc, err = run(capsys, "train", "four_mode_linear", "--run-dir", run_dir, "--set", "train.epochs=1",
                   "--set", "train.steps=5", "--set", "train.batch=4", "--set", "train.seed=3")
@@ -147,8 +147,9 @@ def test_concurrent_builds_of_one_fmu_build_it_once(tmp_path):
     assert len({ino for _, ino in res}) == 1            # nobody rebuilt over the first build
     from optocool.fmi import FMUInstance
     FMUInstance(res[0][0]).close()
-    assert sorted(p.name for p in out.iterdir()) == ["MembraneCavity_four_mode_linear_b3.fmu",
-                                                     "MembraneCavity_four_mode_linear_b3.fmu.lock"]
+    # the FMU, its build lock, and the native library's compile cache (.native)
+    assert sorted(p.name for p in out.iterdir() if p.name != ".native") == [
+        "MembraneCavity_four_mode_linear_b3.fmu", "MembraneCavity_four_mode_linear_b3.fmu.lock"]
 
 
 def test_an_fmu_built_after_loading_another_has_its_binaries(tmp_path, fmu_b1):
