@@ -1,6 +1,6 @@
 """Ablation of the four-mode recipe: what each change buys alone and together, at a reduced budget.
 
-    python -m optocool.studies.ablation [--epochs 30] [--seeds 0 1] [--trajectories 1000]
+    python -m optocool.studies.ablation [--epochs 15] [--seeds 0 1] [--trajectories 400]
                                         [--runs runs/ablation] [--out docs/results]
 
 Each variant is the recipe ``configs/four_mode_linear_ppo.toml`` with one part changed back (or the
@@ -24,7 +24,8 @@ RECIPE = "four_mode_linear_ppo"
 
 #: name -> (base config, overrides merged into its TOML tables)
 VARIANTS: dict[str, tuple[str, dict]] = {
-    "recipe: PPO + log-energy reward + memory (k = 16) + window normalisation": (RECIPE, {}),
+    "recipe: PPO + log-energy reward + memory (k = 16) + window normalisation, mean readout": (RECIPE, {}),
+    "recipe with the argmax readout (the paper's greedy test)": (RECIPE, {"eval": {"readout": "argmax"}}),
     "no memory (history = 1: current (Q, Qdot) and last action, normalised)":
         (RECIPE, {"policy": {"history": 1, "stride": 1}}),
     "no normalisation (window fed at the fixed thermal scale)": (RECIPE, {"policy": {"normalize": "fixed"}}),
@@ -47,7 +48,8 @@ def variant_config(name: str, epochs: int, seed: int):
     base, over = VARIANTS[name]
     data = tomllib.loads((CONFIG_DIR / f"{base}.toml").read_text())
     data = _merge(data, over)
-    data = _merge(data, {"train": {"epochs": epochs, "seed": seed, "threads": 1}})
+    data = _merge(data, {"train": {"epochs": epochs, "seed": seed, "threads": 1,
+                                   "validate_every": max(1, epochs // 3) if base == RECIPE else 0}})
     return config_from_dict(data, where=f"ablation variant {name!r}", name=base)
 
 
@@ -87,7 +89,8 @@ def markdown(res: dict) -> str:
              f"Each variant trained {res['epochs']} epochs (80 trajectories x 4000 steps each) per seed "
              f"{res['seeds']}, evaluated greedy on the first {res['test_trajectories']} trajectories of the "
              "common test set (seed 12345) for 20000 steps; E = mean total energy at t = 1000 [quanta], "
-             "± its standard error. Reduced budget: the full recipe trains 100 epochs "
+             "± its standard error. Variants of the recipe validate every epochs/3 epochs with their own readout. "
+             "Reduced budget: the full recipe trains 80 epochs "
              "(docs/results/learned_seeds.json). Reproduce: `python -m optocool.studies.ablation`.", "",
              "| variant | " + " | ".join(f"seed {s}" for s in res["seeds"]) + " | median | train time / seed |",
              "|---|" + "---|" * (len(res["seeds"]) + 2)]
@@ -102,9 +105,9 @@ def markdown(res: dict) -> str:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description="Ablation of the four-mode recipe at a reduced budget.")
-    ap.add_argument("--epochs", type=int, default=30)
+    ap.add_argument("--epochs", type=int, default=15)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
-    ap.add_argument("--trajectories", type=int, default=1000)
+    ap.add_argument("--trajectories", type=int, default=400)
     ap.add_argument("--runs", default="runs/ablation")
     ap.add_argument("--out", default="docs/results")
     a = ap.parse_args(argv)

@@ -153,12 +153,12 @@ def run_seed(config: str, seed: int, runs_dir: str | Path, progress: bool = Fals
     cfg = load_config(config)
     cfg = replace(cfg, train=replace(cfg.train, seed=int(seed)))
     run = Path(runs_dir) / cfg.name / f"seed{seed}"
-    if (run / METRICS).is_file():
-        return run
-    train(cfg, run, resume=(run / "checkpoint.pt").is_file(), progress=progress)
-    if cfg.eval.readout != "argmax" and not (run / "metrics_argmax.json").is_file():
-        evaluate(run, progress=progress, readout="argmax", out_name="argmax")   # the paper's test beside
-    evaluate(run, progress=progress)
+    want_argmax = cfg.eval.readout != "argmax"          # the paper's greedy test beside the readout
+    if not (run / METRICS).is_file():
+        train(cfg, run, resume=(run / "checkpoint.pt").is_file(), progress=progress)
+        evaluate(run, progress=progress)
+    if want_argmax and not (run / "metrics_argmax.json").is_file():
+        evaluate(run, progress=progress, readout="argmax", out_name="argmax")
     return run
 
 
