@@ -92,8 +92,11 @@ def write_entry(out_dir: str | Path, name: str, entry: dict) -> Path:
     return path
 
 
-def plot_seeds(name: str, runs, out_png: str | Path, baselines: dict | None = None) -> Path:
-    """Learning curves over seeds (median, min-max band, every seed thin) and action statistics."""
+def plot_seeds(name: str, runs, out_png: str | Path, baselines: dict | None = None,
+               comparison: str | Path | None = None, scale: float | None = None) -> Path:
+    """Learning curves over seeds (median, min-max band, every seed thin), action statistics and,
+    with ``comparison`` (a comparison.json on the same test set), energy against time for every
+    seed's policy beside the baseline controllers of the task with kick scale ``scale``."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -101,7 +104,7 @@ def plot_seeds(name: str, runs, out_png: str | Path, baselines: dict | None = No
     from optocool.studies.plots import DPI
 
     runs = [Path(r) for r in runs]
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [1.4, 1]})
+    fig, (ax, bx, cx) = plt.subplots(1, 3, figsize=(16, 4.6), gridspec_kw={"width_ratios": [1.3, 1, 1.3]})
     curves = [_curve(r) for r in runs]
     n = min(len(c[0]) for c in curves)
     Y = np.array([c[1][:n] for c in curves])
@@ -131,9 +134,30 @@ def plot_seeds(name: str, runs, out_png: str | Path, baselines: dict | None = No
     bx.set_yscale("log")
     bx.set_xlabel("action level a")
     bx.set_ylabel("share of steps (second half of the test)")
-    bx.set_title("greedy policy: how often each level", fontsize=10)
+    bx.set_title("test policy (its readout): how often each level", fontsize=10)
     bx.legend(fontsize=7)
     bx.grid(alpha=0.3, axis="y", which="both")
+    for k, (lab, val) in enumerate((baselines or {}).items()):
+        cx.axhline(val, color=f"C{k + 1}", ls="--", lw=1, label=f"{lab}: E(t = 1000)")
+    if comparison is not None:
+        comp = json.loads(Path(comparison).read_text())
+        tasks = comp["tasks"]
+        task = next((t for t in tasks if scale is None or abs(t["scale"] - scale) < 1e-12), tasks[0])
+        for cname, m in task["controllers"].items():
+            if cname.startswith("learned"):
+                continue
+            cx.plot(m["curve"]["times"], m["curve"]["mean_total"], lw=1.2, ls="--", label=cname)
+    for k, r in enumerate(runs):
+        m = json.loads((r / METRICS).read_text())
+        cx.plot(m["curve"]["times"], m["curve"]["mean_total"], lw=1.0, color="k",
+                alpha=0.6, label="learned, every seed" if k == 0 else None)
+    if True:
+        cx.set_yscale("log")
+        cx.set_xlabel(r"time $t$ [$1/\omega_1$]")
+        cx.set_ylabel("mean total energy [quanta]")
+        cx.set_title("test set: learned policies beside the baselines", fontsize=10)
+        cx.grid(alpha=0.3, which="both")
+        cx.legend(fontsize=6)
     fig.tight_layout()
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
@@ -195,6 +219,8 @@ def main(argv=None) -> None:
     ap.add_argument("config", help="the config file the runs were trained from (recorded as given)")
     ap.add_argument("runs", nargs="+", help="run folders, one per seed, each trained and evaluated")
     ap.add_argument("--out", default="docs/results", help="folder of learned_seeds.json and the figure")
+    ap.add_argument("--comparison", default=None, help="comparison.json on the same test set (baseline curves)")
+    ap.add_argument("--scale", type=float, default=None, help="kick scale of the comparison's task")
     ap.add_argument("--baseline", action="append", default=[], metavar="LABEL=E",
                     help="a baseline's E(t=1000) to draw as a line, e.g. 'cold damping=0.2414'")
     a = top.parse_args(argv)
@@ -211,7 +237,8 @@ def main(argv=None) -> None:
         raise SystemExit(f"error: {e}")
     path = write_entry(a.out, a.name, entry)
     base = dict(b.split("=", 1) for b in a.baseline)
-    png = plot_seeds(a.name, a.runs, Path(a.out) / f"{a.name}_seeds.png", {k: float(v) for k, v in base.items()})
+    png = plot_seeds(a.name, a.runs, Path(a.out) / f"{a.name}_seeds.png", {k: float(v) for k, v in base.items()},
+                     comparison=a.comparison, scale=a.scale)
     E = [s["E_final"] for s in entry["seeds"]]
     print(f"{a.name}: E_final median {entry['median_E_final']:.4g}, min {min(E):.4g}, max {max(E):.4g} "
           f"quanta over seeds {[s['seed'] for s in entry['seeds']]}; written to {path}, {png}")
