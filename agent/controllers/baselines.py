@@ -374,7 +374,8 @@ def _differences(a, b, prefix: str) -> list[str]:
 
 
 def learned_controller(run: str | Path, cfg: ExperimentConfig) -> tuple[PolicyController, ExperimentConfig]:
-    """(greedy PolicyController, the run's config) for a trained run folder (or checkpoint file).
+    """(deterministic PolicyController with the run's ``eval.readout``, the run's config) for a
+    trained run folder (or checkpoint file).
 
     The run's plant and action set must equal ``cfg``'s (same task, same drive levels); otherwise
     :class:`CheckpointError` names the differing keys. The policy is rolled out with the run's own
@@ -385,7 +386,9 @@ def learned_controller(run: str | Path, cfg: ExperimentConfig) -> tuple[PolicyCo
     if diff:
         raise CheckpointError(f"{run}: policy trained for config {pcfg.name!r}, which differs from "
                               f"{cfg.name!r} in {', '.join(diff)}; pass a run trained on this task")
-    return PolicyController(policy, greedy=True, seed=cfg.eval.seed, name="learned policy"), pcfg
+    readout = pcfg.eval.readout   # the run's own deterministic readout (argmax: the paper's)
+    name = "learned policy" if readout == "argmax" else f"learned policy ({readout} readout)"
+    return PolicyController(policy, seed=cfg.eval.seed, readout=readout, name=name), pcfg
 
 
 # ============================================================================ tuning sweeps
