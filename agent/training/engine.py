@@ -126,7 +126,7 @@ class RolloutBuffers:
         return torch.from_numpy(self.act)
 
 
-def collect(env: CoolingEnv, stepper, buf: RolloutBuffers, gen: torch.Generator, n_actions: int,
+def collect(env: CoolingEnv, stepper, buf: RolloutBuffers, gen: torch.Generator,
             device: torch.device, gumbel: torch.Tensor, displaced: int = 0) -> None:
     """Fill ``buf`` with one batched rollout of the policy behind ``stepper`` (sampled actions).
 
@@ -313,7 +313,7 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
             for epoch in range(start + 1, tc.epochs + 1):
                 t0 = time.perf_counter()
                 torch.set_num_threads(1)
-                collect(env, stepper, buf, gen, A, device, gumbel,
+                collect(env, stepper, buf, gen, device, gumbel,
                         displaced=int(round(tc.displaced_starts * B)))
                 t1 = time.perf_counter()
                 torch.set_num_threads(tc.threads or (max(1, min(4, os.cpu_count() or 1))

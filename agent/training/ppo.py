@@ -25,10 +25,9 @@ from torch import nn
 
 from optocool.config import ExperimentConfig
 from optocool.policy import mlp
+from optocool.training.engine import CHUNK
 from optocool.training.returns import gae, step_rewards
 
-#: Rows per chunk of the no-grad recomputations (old log-probs, values).
-CHUNK = 65536
 
 
 def ppo_loss(logits: torch.Tensor, actions: torch.Tensor, old_logp: torch.Tensor, adv: torch.Tensor,

@@ -16,10 +16,9 @@ import numpy as np
 import torch
 
 from optocool.config import ExperimentConfig
+from optocool.training.engine import CHUNK
 from optocool.training.returns import PaperBaseline, advantages, batch_baseline, reward_to_go, step_rewards
 
-#: Rows per chunk of the batched log-prob recomputation (bounds memory to ~100 MB).
-CHUNK = 65536
 
 
 class Reinforce:
