@@ -46,6 +46,7 @@ state re-validates its parameters and state like fmi2ExitInitializationMode does
 from __future__ import annotations
 
 import json
+import math
 import struct
 from pathlib import Path
 
@@ -363,13 +364,18 @@ class MembraneCavityBase(Fmi2Slave):
         s, r = self._slices, self._r
         d = r[s["drive"]]
         cfg = self._plant_cfg
+        x = r[s["xi"]] if self.noise_source == "input" else None
+        # fast path: min/max propagate NaN (a comparison with NaN is False), a finite sum means
+        # finite values; anything else is located exactly below
+        if (cfg.drive_min <= np.minimum.reduce(d) and np.maximum.reduce(d) <= cfg.drive_max
+                and (x is None or math.isfinite(np.add.reduce(x)))):
+            return None
         ok = np.isfinite(d) & (d >= cfg.drive_min) & (d <= cfg.drive_max)
         if not ok.all():
             i = int(np.flatnonzero(~ok)[0])
             return (f"{self.vars[s['drive'].start + i].name} = {float(d[i])!r}: must be finite and in "
                     f"[{cfg.drive_min!r}, {cfg.drive_max!r}]")
-        if self.noise_source == "input":
-            x = r[s["xi"]]
+        if x is not None:
             fin = np.isfinite(x)
             if not fin.all():
                 i = int(np.flatnonzero(~fin)[0])
@@ -383,7 +389,7 @@ class MembraneCavityBase(Fmi2Slave):
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is checked by the callers
             Q, Qd = core.observe(q, p, r[s["omega"]])
             e = core.energy(q, p)
-            return {"Q": Q, "Qdot": Qd, "energy": e.ravel(), "energy_total": e.sum(axis=1),
+            return {"Q": Q, "Qdot": Qd, "energy": e.ravel(), "energy_total": np.add.reduce(e, axis=1),
                     "intensity": alpha ** 2 if cavity else r[s["drive"]].copy()}
 
     def _nonfinite_outputs(self, outs, cavity: bool) -> str | None:
@@ -392,6 +398,8 @@ class MembraneCavityBase(Fmi2Slave):
         energy_total finite implies every q, p and energy finite; intensity = alpha^2 with a
         cavity covers alpha (without a cavity the intensity is the drive, an input checked before)."""
         keys = ("energy_total", "Q", "Qdot") + (("intensity",) if cavity else ())
+        if math.isfinite(sum([np.add.reduce(outs[k]) for k in keys])):   # fast path: all finite
+            return None
         for k in keys:
             v = outs[k]
             fin = np.isfinite(v)
@@ -486,8 +494,9 @@ class MembraneCavityBase(Fmi2Slave):
 
     def _buffer_plan(self, kind: str, v: np.ndarray):
         """(index or slice, only Q/Qdot?) for the reference array v, cached per direction."""
+        key = v.tobytes()          # a few hundred bytes: comparing them is cheaper than array_equal
         plan = self.__dict__.get("_plans", {}).get(kind)
-        if plan is not None and plan[0].size == v.size and np.array_equal(plan[0], v):
+        if plan is not None and plan[0] == key:
             return plan
         idx = self._real_index(v)
         at = idx[0] if idx.size else 0
@@ -496,7 +505,7 @@ class MembraneCavityBase(Fmi2Slave):
         s = self._slices
         obs_only = bool(idx.size) and bool(np.all(((idx >= s["Q"].start) & (idx < s["Q"].stop))
                                                   | ((idx >= s["Qdot"].start) & (idx < s["Qdot"].stop))))
-        plan = (v.copy(), where, obs_only, {})  # {} : mode -> settable (filled by set_real_buffer)
+        plan = (key, where, obs_only, {})  # {} : mode -> settable (filled by set_real_buffer)
         self.__dict__.setdefault("_plans", {})[kind] = plan
         return plan
 
@@ -506,7 +515,8 @@ class MembraneCavityBase(Fmi2Slave):
         vals = np.frombuffer(values, dtype=np.float64)
         plan = self._buffer_plan("set", v)
         settable = plan[3]
-        if settable.get(self._mode) and np.isfinite(vals).all():
+        # a finite sum means finite values (an overflowing sum of finite ones takes the full path)
+        if settable.get(self._mode) and math.isfinite(np.add.reduce(vals)):
             self._r[plan[1]] = vals
             self._dirty = True
             return

@@ -692,6 +692,9 @@ EXPORT fmi2Status fmi2Reset(fmi2Component h) {
 
 /* Release a memoryview the slave was handed; fails if the slave kept an export of it. */
 static int release_view(PyObject *mv) {
+    /* Only the library holds the view: no export of it can be alive (an export, e.g. an array made
+     * with np.frombuffer, holds a reference to the view), so dropping it is enough. */
+    if (Py_REFCNT(mv) == 1) return 1;
     PyObject *r = PyObject_CallMethod(mv, "release", NULL);
     if (!r) return 0;
     Py_DECREF(r);
