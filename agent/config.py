@@ -87,6 +87,9 @@ class PolicyConfig:
     normalize: str = "window"
     """kind = 'history': 'window' divides the window's observations by their rms and appends its
     log (scale-free input); 'fixed' feeds them as they are."""
+    head: str = "softmax"
+    """'softmax': free logits over the levels (paper); 'gaussian': a discretised Gaussian over the
+    ordered levels (unimodal, so the greedy argmax is the policy's centre; optocool.policy)."""
 
 
 @dataclass(frozen=True)
@@ -326,6 +329,7 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         (1 <= p.history <= 1024, f"policy.history = {p.history}: must be in [1, 1024]"),
         (1 <= p.stride <= 1000, f"policy.stride = {p.stride}: must be in [1, 1000]"),
         (p.normalize in ("fixed", "window"), f"policy.normalize = {p.normalize!r}: must be 'fixed' or 'window'"),
+        (p.head in ("softmax", "gaussian"), f"policy.head = {p.head!r}: must be 'softmax' or 'gaussian'"),
         (0 <= o.gae_lambda <= 1, f"ppo.gae_lambda = {o.gae_lambda}: must be in [0, 1]"),
         (0 < o.clip < 1, f"ppo.clip = {o.clip}: must be in (0, 1)"),
         (1 <= o.update_epochs <= 100, f"ppo.update_epochs = {o.update_epochs}: must be in [1, 100]"),

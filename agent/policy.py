@@ -23,14 +23,30 @@ Every kind offers
                                          ``optocool compare --policy``).
 The two paths give the same logits (to float rounding; tested). The memory is a rollout state, not
 a parameter, so checkpoints hold weights only and load with ``torch.load(weights_only=True)``.
+
+Two heads (``policy.head``) turn the dense layers' output into the logits over the A ordered levels:
+
+``softmax`` (paper)  A free logits: pi can be any distribution over the levels, also a bimodal one.
+``gaussian``         a Gaussian over the level index k = 0..A-1 (a discretised normal):
+                     logits_k = -(k - mu)^2 / (2 sigma^2), mu = (A-1)/2 (1 + u) from the network's
+                     one output u, sigma a learned number (state-independent, as PPO's Gaussian
+                     policies). pi is unimodal, so its argmax (the greedy action) is the level
+                     nearest mu, its mode and, away from the edges, its mean: the greedy policy is
+                     the policy's own centre, never a kick the stochastic policy takes only part of
+                     the time.
 """
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import nn
 
 KINDS = ("mlp", "history")
 NORMALIZE = ("fixed", "window")
+HEADS = ("softmax", "gaussian")
+#: range of the gaussian head's log sigma (in level units): 0.05 .. 7.4 levels
+LOG_SIGMA_RANGE = (-3.0, 2.0)
 
 
 def mlp(width_in: int, hidden, width_out: int) -> nn.Sequential:
@@ -42,6 +58,40 @@ def mlp(width_in: int, hidden, width_out: int) -> nn.Sequential:
         width = h
     layers.append(nn.Linear(width, width_out))
     return nn.Sequential(*layers)
+
+
+class GaussianLevels(nn.Module):
+    """Head: the network's output u (..., 1) -> logits (..., A) of a Gaussian over the levels.
+
+    mu = c (1 + u) with c = (A-1)/2 (u = 0 is the middle level, u = +-1 the edges);
+    logits_k = -(k - mu)^2 / (2 sigma^2), ln sigma a parameter clamped to LOG_SIGMA_RANGE.
+    """
+
+    def __init__(self, n_actions: int, sigma0: float = 2.0):
+        super().__init__()
+        self.n_actions = int(n_actions)
+        self.centre = (self.n_actions - 1) / 2
+        self.log_sigma = nn.Parameter(torch.tensor(math.log(sigma0)))
+        self.register_buffer("levels", torch.arange(self.n_actions, dtype=torch.float32), persistent=False)
+
+    def mean_level(self, u: torch.Tensor) -> torch.Tensor:
+        return self.centre * (1.0 + u[..., 0])
+
+    def forward(self, u: torch.Tensor) -> torch.Tensor:
+        mu = self.mean_level(u)[..., None]
+        inv = 0.5 * torch.exp(-2.0 * self.log_sigma.clamp(*LOG_SIGMA_RANGE))
+        return (self.levels - mu).square().mul(-inv)
+
+
+def head_net(width_in: int, hidden, n_actions: int, head: str = "softmax") -> nn.Sequential:
+    """Dense layers and the head: logits (..., n_actions) from features (..., width_in)."""
+    if head not in HEADS:
+        raise ValueError(f"head = {head!r}: must be one of {HEADS}")
+    if head == "softmax":
+        return mlp(width_in, hidden, n_actions)
+    net = mlp(width_in, hidden, 1)
+    net.append(GaussianLevels(n_actions))
+    return net
 
 
 class DenseForward:
@@ -60,6 +110,8 @@ class DenseForward:
                 self.ops.append((m.weight.detach().t(), m.bias.detach(), out))  # views: follow updates
             elif isinstance(m, nn.ReLU):
                 self.ops.append(None)
+            elif isinstance(m, GaussianLevels):
+                self.ops.append(m)                 # a small head: applied as it is
             else:
                 self.ops = None
                 break
@@ -72,6 +124,8 @@ class DenseForward:
         for op in self.ops:
             if op is None:
                 x.relu_()
+            elif isinstance(op, nn.Module):
+                x = op(x)
             else:
                 x = torch.addmm(op[1], x, op[0], out=op[2])
         return x
@@ -106,10 +160,10 @@ class Policy(nn.Module):
 
     kind = "mlp"
 
-    def __init__(self, obs_dim: int = 2, hidden=(100, 100), n_actions: int = 11):
+    def __init__(self, obs_dim: int = 2, hidden=(100, 100), n_actions: int = 11, head: str = "softmax"):
         super().__init__()
-        self.net = mlp(obs_dim, hidden, n_actions)
-        self.obs_dim, self.hidden, self.n_actions = obs_dim, tuple(hidden), n_actions
+        self.net = head_net(obs_dim, hidden, n_actions, head)
+        self.obs_dim, self.hidden, self.n_actions, self.head = obs_dim, tuple(hidden), n_actions, head
         self.feature_dim = obs_dim
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
@@ -172,15 +226,15 @@ class HistoryPolicy(nn.Module):
     kind = "history"
 
     def __init__(self, obs_dim: int = 2, hidden=(100, 100), n_actions: int = 11, history: int = 16,
-                 stride: int = 4, normalize: str = "window"):
+                 stride: int = 4, normalize: str = "window", head: str = "softmax"):
         super().__init__()
         if normalize not in NORMALIZE:
             raise ValueError(f"normalize = {normalize!r}: must be one of {NORMALIZE}")
-        self.obs_dim, self.hidden, self.n_actions = obs_dim, tuple(hidden), n_actions
+        self.obs_dim, self.hidden, self.n_actions, self.head = obs_dim, tuple(hidden), n_actions, head
         self.history, self.stride, self.normalize = int(history), int(stride), normalize
         self.span = (self.history - 1) * self.stride + 1          # steps covered by the window
         self.feature_dim = self.history * (obs_dim + 1) + (1 if normalize == "window" else 0)
-        self.net = mlp(self.feature_dim, hidden, n_actions)
+        self.net = head_net(self.feature_dim, hidden, n_actions, head)
 
     # -------------------------------------------------------------- features
     def _features(self, win: torch.Tensor) -> torch.Tensor:
@@ -243,6 +297,7 @@ class HistoryStepper(Stepper):
 def make_policy(cfg, obs_dim: int) -> nn.Module:
     """The policy network of an ExperimentConfig (kind, widths, memory and action count from it)."""
     p = cfg.policy
+    head = getattr(p, "head", "softmax")
     if getattr(p, "kind", "mlp") == "history":
-        return HistoryPolicy(obs_dim, p.hidden, cfg.action.n_actions, p.history, p.stride, p.normalize)
-    return Policy(obs_dim, p.hidden, cfg.action.n_actions)
+        return HistoryPolicy(obs_dim, p.hidden, cfg.action.n_actions, p.history, p.stride, p.normalize, head)
+    return Policy(obs_dim, p.hidden, cfg.action.n_actions, head)

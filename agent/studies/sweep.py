@@ -196,7 +196,11 @@ def trial_record(spec: dict, run_dir: Path, attempts: int) -> dict:
         "train_wall_time_s": float(wall[-1]) if wall is not None and len(wall) else None,
         "eval_wall_time_s": m["settings"].get("wall_time_s"),   # the evaluation rollout (no figures)
         "epochs": int(curve["epoch"][-1]) if "epoch" in curve and len(curve["epoch"]) else 0,
+        "readout": m["settings"].get("readout", "argmax"),
     })
+    if (run_dir / "metrics_argmax.json").is_file():
+        a = json.loads((run_dir / "metrics_argmax.json").read_text())
+        rec.update({"E_final_argmax": a["final"]["total"], "E_final_argmax_se": a["final"]["total_se"]})
     return rec
 
 
@@ -237,6 +241,9 @@ def run_trial(spec: dict, out: str, fmu_dir: str | None = None, fail_once_at_epo
             os._exit(17)   # the worker dies: Ray retries the task
         train(cfg, run_dir, resume=ck.is_file(), progress=False, fmu_path=train_fmu)
         evaluate(run_dir, greedy=True, progress=False, fmu_path=eval_fmu, figures=run_figures)
+        if cfg.eval.readout != "argmax":     # the paper's greedy (argmax) test beside the readout
+            evaluate(run_dir, greedy=True, progress=False, fmu_path=eval_fmu, figures=False,
+                     readout="argmax", out_name="argmax")
         rec = trial_record(spec, run_dir, attempts)
         state.update(status="done", finished=time.time(), record=rec)
     except (ConfigError, FMUError, CheckpointError) as e:
