@@ -128,6 +128,36 @@ def test_policy_kinds_from_the_config_and_their_errors():
             config_from_dict(bad)
 
 
+def test_gaussian_head_against_hand_computed_logits_and_its_greedy_action():
+    torch.manual_seed(3)
+    pol = Policy(2, (8,), 11, head="gaussian")
+    head = pol.net[-1]
+    with torch.no_grad():
+        head.log_sigma.fill_(math.log(1.5))
+        x = torch.randn(5, 2)
+        u = pol.net[:-1](x)                                       # the dense layers' one output
+        mu = 5.0 * (1.0 + u[:, 0])
+        want = -((torch.arange(11.0)[None, :] - mu[:, None]) ** 2) / (2 * 1.5 ** 2)
+        torch.testing.assert_close(pol(x), want)
+        # unimodal: the greedy (argmax) action is the level nearest mu, clipped to the range
+        torch.testing.assert_close(pol(x).argmax(-1), mu.round().clamp(0, 10).long())
+        # far inside the range the mean action is mu (to 0.01 level: the levels are discrete and the
+        # tails cut at 0 and 10)
+        inside = pol.net[-1](torch.tensor([[0.1]]))
+        p = torch.softmax(inside, -1)
+        assert abs(float(p @ torch.arange(11.0)) - 5.5) < 0.01
+        # sigma is bounded: no infinite logits however far training pushes it
+        head.log_sigma.fill_(-50.0)
+        assert torch.isfinite(pol(x)).all()
+    # the dense fast path used in rollouts gives the same logits as the module
+    from optocool.policy import DenseForward
+    with torch.no_grad():
+        head.log_sigma.fill_(0.3)
+        torch.testing.assert_close(DenseForward(pol.net, 5, torch.device("cpu"))(x.clone()), pol(x))
+    with pytest.raises(ConfigError, match="policy.head"):
+        config_from_dict({"policy": {"head": "beta"}})
+
+
 # ------------------------------------------------------------------ training through the FMU
 def ppo_cfg(**train_kw):
     cfg = config_from_dict({
@@ -167,14 +197,19 @@ def test_ppo_resume_after_a_kill_is_bit_identical(fmu16, tmp_path, monkeypatch):
     assert set(a) >= {"format", "config", "epoch", "policy", "critic", "optimizer", "rng", "history"}
 
 
-@pytest.mark.parametrize("kind", ["mlp", "history"])
-def test_checkpoints_of_every_policy_kind_load_weights_only_and_evaluate(fmu16, tmp_path, kind):
+@pytest.mark.parametrize("kind,head", [("mlp", "softmax"), ("history", "softmax"), ("history", "gaussian"),
+                                       ("mlp", "gaussian")])
+def test_checkpoints_of_every_policy_kind_load_weights_only_and_evaluate(fmu16, tmp_path, kind, head):
     cfg = ppo_cfg(steps=20, epochs=1)
-    cfg = replace(cfg, policy=replace(cfg.policy, kind=kind))
+    cfg = replace(cfg, policy=replace(cfg.policy, kind=kind, head=head))
     train(cfg, tmp_path / kind, progress=False, fmu_path=fmu16)
     torch.load(tmp_path / kind / "checkpoint.pt", weights_only=True)        # no pickle needed
     cfg2, pol, _ = load_policy(tmp_path / kind)
-    assert pol.kind == kind and cfg2.policy.kind == kind
+    assert pol.kind == kind and cfg2.policy.kind == kind and cfg2.policy.head == head
+    if head == "gaussian":   # the trained log sigma came back from the checkpoint
+        ck = torch.load(tmp_path / kind / "checkpoint.pt", weights_only=True)
+        (name,) = [k for k in ck["policy"] if k.endswith("log_sigma")]
+        assert torch.equal(pol.state_dict()[name], ck["policy"][name])
     # the greedy controller carries the memory through an evaluation rollout: same actions as the
     # batched recomputation of the recorded observations
     res = rollout(cfg2, PolicyController(pol), trajectories=B, steps=30, batch=B, seed=1,
