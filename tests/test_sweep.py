@@ -237,3 +237,48 @@ def test_sweep_on_local_ray_retries_a_dead_worker_and_skips_finished_trials(loca
     w_a = torch.load(a / "seed=0" / "checkpoint.pt", weights_only=True)["policy"]
     w_b = torch.load(b / "seed=0" / "checkpoint.pt", weights_only=True)["policy"]
     assert all(torch.equal(w_a[k], w_b[k]) for k in w_a)
+
+
+@pytest.mark.slow
+def test_sweep_on_an_existing_cluster_given_by_address(tmp_path):
+    """`ray start --head` (a cluster of its own processes), then `optocool sweep --address`: the trial
+    runs in the cluster's worker, not in the driver. Slow (a cluster start, ~1 min): `-m slow`."""
+    import os
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    pytest.importorskip("ray")
+    bin_dir = Path(sys.executable).parent
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    # --block keeps `ray start` in the foreground; killing its process group stops this cluster only
+    # (`ray stop` would stop every Ray on the machine)
+    head = subprocess.Popen([str(bin_dir / "ray"), "start", "--head", f"--port={port}", "--num-cpus=2",
+                             "--include-dashboard=false", "--disable-usage-stats", "--block"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
+                            env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
+    try:
+        time.sleep(15)
+        assert head.poll() is None, head.stdout.read().decode()[-2000:]
+        out = tmp_path / "s"
+        cmd = [str(bin_dir / "optocool"), "sweep", "four_mode_linear", "--seeds", "3", "--out", str(out),
+               "--address", f"127.0.0.1:{port}", "--no-run-figures"]
+        for item in TINY:
+            cmd += ["--set", item]
+        driver = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        assert driver.returncode == 0, driver.stderr[-2000:]
+        (rec,) = json.loads((out / "sweep.json").read_text())["trials"]
+        assert rec["status"] == "done" and rec["seed"] == 3 and math.isfinite(rec["E_final"])
+        trial = json.loads((out / "seed=3" / "trial.json").read_text())
+        # the trial ran in a worker of that cluster (its GCS at our port), not in a local Ray
+        assert trial["status"] == "done" and trial["ray_address"].endswith(f":{port}")
+    finally:
+        os.killpg(head.pid, signal.SIGTERM)
+        try:
+            head.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(head.pid, signal.SIGKILL)

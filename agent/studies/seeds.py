@@ -1,14 +1,14 @@
 """Claims over training seeds: one config trained with seeds 0..4, each evaluated greedy on the common
 test set (eval.trajectories x eval.steps, eval.seed), summarised by median, min and max.
 
-    python -m optocool.studies.seeds run CONFIG --seeds 0 1 2 3 4 [--runs runs/seeds] [--jobs 2]
-    python -m optocool.studies.seeds summarise NAME CONFIG RUN [RUN ...] [--out docs/results]
+The seeds are trained and evaluated by ``optocool sweep`` (Ray; resumable, one run folder per seed)::
 
-``run`` trains (resuming a run folder that holds a checkpoint) and evaluates each seed in
-``RUNS/<config name>/seed<k>``; a seed whose folder already holds metrics.json is skipped, so an
-interrupted study continues where it stopped. ``--jobs 2`` runs two seeds at a time (two
-processes, one torch thread each). ``summarise`` reads every run folder's ``config.json`` (the seed) and ``metrics.json`` (``optocool evaluate``),
-merges the entry ``NAME`` into ``OUT/learned_seeds.json``::
+    optocool sweep CONFIG --seeds 0 1 2 3 4 --out runs/sweeps/NAME
+    python -m optocool.studies.seeds summarise NAME CONFIG runs/sweeps/NAME/seed=* [--out docs/results]
+
+``summarise`` reads every run folder's ``config.json`` (the seed) and ``metrics.json`` (``optocool
+evaluate``; ``metrics_argmax.json`` too when the run's readout is not argmax), merges the entry
+``NAME`` into ``OUT/learned_seeds.json``::
 
     {"<NAME>": {"config": "configs/<file>.toml", "seeds": [{"seed": 0, "E_final": ..., "E_final_se": ...,
                 "cooling_factor": ..., "cooling_factor_se": ..., "t_final": ..., "run": ...,
@@ -166,54 +166,9 @@ def plot_seeds(name: str, runs, out_png: str | Path, baselines: dict | None = No
     return out_png
 
 
-def run_seed(config: str, seed: int, runs_dir: str | Path, progress: bool = False) -> Path:
-    """Train (or resume) and evaluate one seed of ``config``; returns its run folder."""
-    from dataclasses import replace
-
-    from optocool.config import load_config
-    from optocool.studies.evaluate import evaluate
-    from optocool.training.engine import train
-
-    cfg = load_config(config)
-    cfg = replace(cfg, train=replace(cfg.train, seed=int(seed)))
-    run = Path(runs_dir) / cfg.name / f"seed{seed}"
-    want_argmax = cfg.eval.readout != "argmax"          # the paper's greedy test beside the readout
-    if not (run / METRICS).is_file():
-        train(cfg, run, resume=(run / "checkpoint.pt").is_file(), progress=progress)
-        evaluate(run, progress=progress)
-    if want_argmax and not (run / "metrics_argmax.json").is_file():
-        evaluate(run, progress=progress, readout="argmax", out_name="argmax")
-    return run
-
-
-def _run_main(a) -> None:
-    import subprocess
-    import sys
-
-    if a.jobs <= 1:
-        for s in a.seeds:
-            print(f"seed {s}: {run_seed(a.config, s, a.runs, progress=True)}", flush=True)
-        return
-    pending, live = list(a.seeds), []
-    while pending or live:
-        while pending and len(live) < a.jobs:
-            s = pending.pop(0)
-            cmd = [sys.executable, "-m", "optocool.studies.seeds", "run", a.config, "--seeds", str(s),
-                   "--runs", str(a.runs), "--jobs", "1"]
-            live.append((s, subprocess.Popen(cmd)))
-        s, proc = live.pop(0)
-        if proc.wait() != 0:
-            raise SystemExit(f"error: seed {s} failed (exit {proc.returncode}); rerun the same command to resume")
-
-
 def main(argv=None) -> None:
-    top = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    top = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     sub = top.add_subparsers(dest="cmd", required=True)
-    r = sub.add_parser("run", help="train and evaluate seeds of a config (resumable)")
-    r.add_argument("config")
-    r.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    r.add_argument("--runs", default="runs/seeds", help="parent folder of the run folders")
-    r.add_argument("--jobs", type=int, default=1, help="seeds trained at the same time")
     ap = sub.add_parser("summarise", help="write learned_seeds.json and the seeds figure")
     ap.add_argument("name", help="entry name in learned_seeds.json (the config's name)")
     ap.add_argument("config", help="the config file the runs were trained from (recorded as given)")
@@ -224,13 +179,6 @@ def main(argv=None) -> None:
     ap.add_argument("--baseline", action="append", default=[], metavar="LABEL=E",
                     help="a baseline's E(t=1000) to draw as a line, e.g. 'cold damping=0.2414'")
     a = top.parse_args(argv)
-    if a.cmd == "run":
-        from optocool.config import ConfigError
-        try:
-            _run_main(a)
-        except ConfigError as e:
-            raise SystemExit(f"error: {e}")
-        return
     try:
         entry = summarise(a.name, a.config, a.runs)
     except (FileNotFoundError, KeyError, ValueError) as e:

@@ -204,6 +204,15 @@ def trial_record(spec: dict, run_dir: Path, attempts: int) -> dict:
     return rec
 
 
+def _ray_address() -> str | None:
+    """The address (GCS host:port) of the Ray cluster this process works for, None outside Ray."""
+    ray = sys.modules.get("ray")
+    try:
+        return ray.get_runtime_context().gcs_address if ray is not None and ray.is_initialized() else None
+    except Exception:   # an older Ray without the field: the record just lacks it
+        return None
+
+
 def run_trial(spec: dict, out: str, fmu_dir: str | None = None, fail_once_at_epoch: int | None = None,
               run_figures: bool = True) -> dict:
     """Train (resuming from the trial's checkpoint if there is one), evaluate greedy, return the record.
@@ -224,7 +233,8 @@ def run_trial(spec: dict, out: str, fmu_dir: str | None = None, fail_once_at_epo
     old = read_trial(run_dir) or {}
     attempts = int(old.get("attempts", 0)) + 1
     state = {"status": "running", "attempts": attempts, "config": spec["config"], "grid": spec["grid"],
-             "seed": spec["seed"], "host": socket.gethostname(), "pid": os.getpid(), "started": time.time()}
+             "seed": spec["seed"], "host": socket.gethostname(), "pid": os.getpid(),
+             "ray_address": _ray_address(), "started": time.time()}
     _write_json(run_dir / TRIAL_FILE, state)
     try:
         cfg: ExperimentConfig = config_from_full_dict(spec["config"])
@@ -440,6 +450,13 @@ def _previous(trials: list[dict], out: Path) -> dict[str, dict]:
     return done
 
 
+def _ray_token_available() -> bool:
+    """Whether a Ray authentication token is available where Ray looks for one."""
+    if os.environ.get("RAY_AUTH_TOKEN") or os.environ.get("RAY_AUTH_TOKEN_PATH"):
+        return True
+    return (Path.home() / ".ray" / "auth_token").is_file()
+
+
 def start_ray(address: str | None = None, num_cpus: int | None = None, attempts: int = 1, **kw):
     """(ray, started): connect to Ray (the running one, ``address``, or a new local one of ``num_cpus``).
 
@@ -447,6 +464,11 @@ def start_ray(address: str | None = None, num_cpus: int | None = None, attempts:
     that does not come up within Ray's fixed 30 s (an overloaded machine) is tried ``attempts``
     times (default once: a failed start can leave Ray processes behind). No dashboard, no usage reporting, worker output not copied to this terminal.
     """
+    if address and "RAY_AUTH_MODE" not in os.environ and _ray_token_available():
+        # `ray start` turns token authentication on when a token is available (Ray >= 2.52); a
+        # driver that connects must then send it, so follow the same rule (RAY_AUTH_MODE overrides;
+        # set before Ray is imported: Ray reads it into its config at import)
+        os.environ["RAY_AUTH_MODE"] = "token"
     try:
         import ray
     except ImportError:
