@@ -282,3 +282,25 @@ def test_sweep_on_an_existing_cluster_given_by_address(tmp_path):
             head.wait(timeout=30)
         except subprocess.TimeoutExpired:
             os.killpg(head.pid, signal.SIGKILL)
+
+
+def test_ablation_variants_each_change_only_their_own_keys_of_the_recipe():
+    from optocool.studies.ablation import RECIPE, VARIANTS, variant_overrides
+
+    def flat(d, pre=""):
+        out = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{pre}{k}.") if isinstance(v, dict) else {f"{pre}{k}": v})
+        return out
+
+    (ref,) = sweep_mod.plan(RECIPE, [0], overrides=variant_overrides(next(iter(VARIANTS)), 25, 400))
+    ref = flat(ref["config"])
+    assert (ref["train.epochs"], ref["eval.trajectories"], ref["eval.steps"]) == (25, 400, 20000)
+    for name, (base, own) in VARIANTS.items():
+        (t,) = sweep_mod.plan(base, [0], overrides=variant_overrides(name, 25, 400))
+        cfg = flat(t["config"])
+        if base != RECIPE:
+            assert cfg["train.algorithm"] == "reinforce" and cfg["train.epochs"] == 25
+            continue
+        changed = {k for k in ref if cfg[k] != ref[k]}
+        assert changed == {item.split("=")[0] for item in own}, name
