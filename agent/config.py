@@ -199,6 +199,9 @@ class EvalConfig:
     """Seed (>= 0) for the test set's initial states and noise (distinct from training)."""
     record_every: int = 20
     """Record mean energies every this many steps."""
+    workers: int = 1
+    """Processes for the evaluation rollout: the chunks of ``batch`` trajectories run in parallel,
+    each with its own FMU instance (bit-identical to 1; deterministic readouts only)."""
 
 
 @dataclass(frozen=True)
@@ -347,6 +350,7 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         (e.trajectories >= 1 and e.batch >= 1 and e.trajectories % e.batch == 0,
          f"eval.trajectories = {e.trajectories} must be a positive multiple of eval.batch = {e.batch}"),
         (e.steps >= 1 and e.record_every >= 1, "eval.steps and eval.record_every must be >= 1"),
+        (e.workers >= 1, f"eval.workers = {e.workers}: must be >= 1"),
         (p.observation in ("collective", "full"), f"policy.observation = {p.observation!r}: must be 'collective' or 'full'"),
         (len(p.hidden) >= 1 and all(isinstance(h, int) and 1 <= h <= 65536 for h in p.hidden),
          f"policy.hidden = {list(p.hidden)!r}: must be a non-empty list of widths in [1, 65536]"),
@@ -433,6 +437,9 @@ def check_machine_limits(cfg: ExperimentConfig, memory: int | None = None, cpus:
     if cfg.train.threads > limit:
         raise ConfigError(f"train.threads = {cfg.train.threads}: must be in [0, {limit}] ({THREADS_PER_CPU} x "
                           f"{cpus} cpus; 0 = automatic)")
+    if not 1 <= cfg.eval.workers <= limit:
+        raise ConfigError(f"eval.workers = {cfg.eval.workers}: must be in [1, {limit}] ({THREADS_PER_CPU} x "
+                          f"{cpus} cpus)")
     t, e = cfg.train, cfg.eval
     check_memory(training_buffer_bytes(cfg), f"train.steps = {t.steps} x train.batch = {t.batch}: the "
                  "training buffers", "lower train.steps or train.batch", memory)

@@ -18,7 +18,8 @@ choosing actions (sampled by Gumbel-max, as in training), measured side by side 
 Medians of ``--repeats`` repeats (modes interleaved within each repeat), the ratios 2/1 and 2/3, and
 the targets. ``--epoch`` also times one paper training epoch (80 x 4000, rollout + update) with
 ``optocool.training.engine.train``; ``--eval`` times the full evaluation (4000 x 20000, greedy, batch 1000)
-through ``optocool.controllers.rollout`` (``--eval-steps`` to shorten it, printed as such). Peak memory is the
+through ``optocool.controllers.rollout``, serially and over ``--eval-workers`` processes (``eval.workers``;
+``--eval-steps`` to shorten it, printed as such). Peak memory is the
 process's maximum resident set size (plus worker processes', if any).
 """
 from __future__ import annotations
@@ -180,6 +181,7 @@ def main(argv=None):
     ap.add_argument("--epoch", action="store_true", help="time one paper training epoch")
     ap.add_argument("--eval", action="store_true", help="time the full paper evaluation")
     ap.add_argument("--eval-steps", type=int, default=20000)
+    ap.add_argument("--eval-workers", type=int, default=2, help="also time the evaluation over W processes")
     a = ap.parse_args(argv)
     cfg = load_config(PRESET)
     print(f"four-mode task, exact integrator, noise as inputs, policy {cfg.policy.hidden}, "
@@ -235,13 +237,14 @@ def main(argv=None):
         torch.manual_seed(0)
         pol = make_policy(cfg, obs_dim(cfg))
         torch.set_num_threads(1)
-        t0 = time.perf_counter()
-        rollout(cfg, PolicyController(pol, greedy=True), cfg.eval.trajectories, a.eval_steps,
-                cfg.eval.batch, cfg.eval.seed, cfg.eval.record_every, progress=False)
-        wall = time.perf_counter() - t0
         label = "full evaluation" if a.eval_steps == cfg.eval.steps else f"evaluation with {a.eval_steps} steps"
-        print(f"{label} ({cfg.eval.trajectories} x {a.eval_steps}, greedy, batch {cfg.eval.batch}): "
-              f"{wall:.1f} s (target for 4000 x 20000: <= 60 s; native binary)")
+        for w in sorted({1, a.eval_workers}):
+            t0 = time.perf_counter()
+            rollout(cfg, PolicyController(pol, greedy=True), cfg.eval.trajectories, a.eval_steps,
+                    cfg.eval.batch, cfg.eval.seed, cfg.eval.record_every, progress=False, workers=w)
+            wall = time.perf_counter() - t0
+            print(f"{label} ({cfg.eval.trajectories} x {a.eval_steps}, greedy, batch {cfg.eval.batch}, "
+                  f"eval.workers = {w}): {wall:.1f} s (target for 4000 x 20000: <= 60 s; native binary)")
     print(f"peak memory (max RSS, this process + largest child): {peak_mb():.0f} MB")
 
 

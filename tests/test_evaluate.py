@@ -266,3 +266,23 @@ def test_thermalization_follows_the_analytic_law(build_fmu, tmp_path):
     assert png_size(tmp_path / "fig_a1.png") == (13 * 110, int(10.5 * 110))
     assert png_spread(tmp_path / "fig_a1.png") > 0.05
     assert "| 25000 |" in (tmp_path / "report.md").read_text()
+
+
+def test_parallel_evaluation_is_bit_identical_to_the_serial_one(build_fmu):
+    """eval.workers = 2: the chunks run in two processes (their own FMU instances); every sum,
+    state and count equals the serial rollout's bit for bit."""
+    from optocool.controllers.baselines import ColdDamping
+    from optocool.controllers.rollout import PolicyController, rollout
+    cfg = load_config("four_mode_linear")
+    fmu = build_fmu("four_mode_linear", B)
+    pol = bang_bang_policy(cfg)
+    for ctrl in (lambda: PolicyController(pol), lambda: ColdDamping(cfg, gain=0.5)):
+        kw = dict(trajectories=3 * B, steps=60, batch=B, seed=7, record_every=20, fmu_path=fmu, progress=False)
+        one = rollout(cfg, ctrl(), workers=1, **kw)
+        two = rollout(cfg, ctrl(), workers=2, **kw)
+        for k, v in one.__dict__.items():
+            if isinstance(v, np.ndarray):
+                assert np.array_equal(v, getattr(two, k)), k
+        assert one.mean_total[-1] < one.mean_total[0]        # it did control something
+    with pytest.raises(ValueError, match="deterministic"):
+        rollout(cfg, PolicyController(pol, readout="sample"), workers=2, **kw)

@@ -101,32 +101,98 @@ class RolloutResult:
         np.savez_compressed(path, **{k: v for k, v in self.__dict__.items() if isinstance(v, np.ndarray)})
 
 
+def _run_chunk(env: CoolingEnv, controller: Controller, child, steps: int, rec: np.ndarray, K: int, A: int,
+               tick=None) -> dict:
+    """One batch of trajectories (test-set chunk with SeedSequence ``child``): its partial sums.
+
+    Sums over the batch of the per-mode and total energies (and squares) at the recording steps
+    ``rec``, initial and final states, action counts, and the first ``K`` trajectories' paths."""
+    R, N, B = len(rec), env.n_modes, env.batch
+    out = {"s1": np.zeros((R, N)), "s2": np.zeros((R, N)), "st": np.zeros(R), "st2": np.zeros(R),
+           "counts": np.zeros(A, np.int64), "steady": np.zeros(A, np.int64),
+           "initial": np.zeros((B, N, 2)), "final": np.zeros((B, N, 2))}
+    if K:
+        out.update(ex_q=np.zeros((steps + 1, K, N)), ex_p=np.zeros((steps + 1, K, N)), ex_a=np.zeros((steps, K)))
+    s1, s2, st, st2, counts, steady = (out[k] for k in ("s1", "s2", "st", "st2", "counts", "steady"))
+    env.rng = np.random.Generator(np.random.PCG64(child))
+    obs, _ = env.reset()
+    controller.reset(env, obs)
+    q, p = env.state()
+    out["initial"][:, :, 0], out["initial"][:, :, 1] = q, p
+    if K:
+        out["ex_q"][0], out["ex_p"][0] = q[:K], p[:K]
+    r = 0
+    e = env.energies()
+    s1[r] += e.sum(0); s2[r] += (e * e).sum(0)
+    et = e.sum(1); st[r] += et.sum(); st2[r] += (et * et).sum()
+    r += 1
+    for k in range(1, steps + 1):
+        a = controller.act(obs, env)
+        obs, _ = (env.step(a) if controller.quantised else env.step_drive(a))
+        controller.observe(obs, a, env)
+        if controller.quantised:
+            c_k = np.bincount(np.asarray(a), minlength=A)
+            counts += c_k
+            if 2 * k > steps:
+                steady += c_k
+        if K:
+            out["ex_a"][k - 1] = np.asarray(a)[:K]
+            q, p = env.state()
+            out["ex_q"][k], out["ex_p"][k] = q[:K], p[:K]
+        if r < R and k == rec[r]:
+            e = env.energies()
+            s1[r] += e.sum(0); s2[r] += (e * e).sum(0)
+            et = e.sum(1); st[r] += et.sum(); st2[r] += (et * et).sum()
+            r += 1
+        if tick is not None and k % 200 == 0:
+            tick(200)
+    if tick is not None:
+        tick(steps % 200)
+    q, p = env.state()
+    out["final"][:, :, 0], out["final"][:, :, 1] = q, p
+    return out
+
+
+# worker processes of a parallel rollout: one environment and controller each, made once
+_WORKER: dict = {}
+
+
+def _init_worker(cfg: ExperimentConfig, controller_bytes: bytes, batch: int, fmu_path) -> None:
+    import pickle
+    torch.set_num_threads(1)
+    controller = pickle.loads(controller_bytes)
+    _WORKER["env"] = CoolingEnv(cfg, batch, seed=0, fmu_path=fmu_path, instance_name=f"eval-{controller.name}")
+    _WORKER["controller"] = controller
+
+
+def _worker_chunk(child, steps: int, rec: np.ndarray, K: int, A: int) -> dict:
+    return _run_chunk(_WORKER["env"], _WORKER["controller"], child, steps, rec, K, A)
+
+
 def rollout(cfg: ExperimentConfig, controller: Controller, trajectories: int, steps: int,
             batch: int, seed: int, record_every: int = 20, examples: int = 2,
-            fmu_path=None, env: CoolingEnv | None = None, progress: bool = True) -> RolloutResult:
-    """Run ``controller`` on ``trajectories`` thermal trajectories for ``steps`` steps of dt."""
+            fmu_path=None, env: CoolingEnv | None = None, progress: bool = True,
+            workers: int = 1) -> RolloutResult:
+    """Run ``controller`` on ``trajectories`` thermal trajectories for ``steps`` steps of dt.
+
+    ``workers > 1`` runs the chunks of ``batch`` trajectories in that many processes (each with its
+    own FMU instance and a copy of the controller, which must then be deterministic: no readout
+    'sample'); the chunks' sums are added in chunk order, so the result is bit-identical to
+    ``workers = 1``. The progress bar then advances per finished chunk.
+    """
     if trajectories % batch:
         raise ValueError(f"trajectories = {trajectories}: must be a multiple of batch = {batch}")
-    own = env is None
-    env = env or CoolingEnv(cfg, batch, seed=0, fmu_path=fmu_path, instance_name=f"eval-{controller.name}")
     N = cfg.plant.n_modes
     chunks = trajectories // batch
+    workers = max(1, min(int(workers), chunks))
+    if workers > 1 and getattr(controller, "readout", None) == "sample":
+        raise ValueError("workers > 1 needs a deterministic controller (sampled actions draw from one "
+                         "generator in chunk order)")
     rec = np.arange(0, steps + 1, record_every)
     if rec[-1] != steps:
         rec = np.append(rec, steps)
-    s1 = np.zeros((len(rec), N))
-    s2 = np.zeros((len(rec), N))
-    st = np.zeros(len(rec))
-    st2 = np.zeros(len(rec))
-    initial = np.zeros((trajectories, N, 2))
-    final = np.zeros((trajectories, N, 2))
     K = min(examples, batch)
-    ex_q = np.zeros((steps + 1, K, N))
-    ex_p = np.zeros((steps + 1, K, N))
-    ex_a = np.zeros((steps, K))
     A = cfg.action.n_actions
-    counts = np.zeros(A, np.int64)
-    steady = np.zeros(A, np.int64)
     children = np.random.SeedSequence(seed).spawn(chunks)
     bar = tqdm(total=chunks * steps, desc=f"evaluate {controller.name}", unit="step",
                unit_scale=batch, disable=not progress, leave=False)
@@ -134,50 +200,44 @@ def rollout(cfg: ExperimentConfig, controller: Controller, trajectories: int, st
     # (up to 40x slower on a loaded 2-core machine), so the rollout runs on one thread
     threads_before = torch.get_num_threads()
     torch.set_num_threads(1)
+    parts: list[dict] = []
+    own = False
     try:
-        for c in range(chunks):
-            env.rng = np.random.Generator(np.random.PCG64(children[c]))
-            obs, _ = env.reset()
-            controller.reset(env, obs)
-            q, p = env.state()
-            initial[c * batch:(c + 1) * batch, :, 0] = q
-            initial[c * batch:(c + 1) * batch, :, 1] = p
-            if c == 0:
-                ex_q[0], ex_p[0] = q[:K], p[:K]
-            r = 0
-            e = env.energies()
-            s1[r] += e.sum(0); s2[r] += (e * e).sum(0)
-            et = e.sum(1); st[r] += et.sum(); st2[r] += (et * et).sum()
-            r += 1
-            for k in range(1, steps + 1):
-                a = controller.act(obs, env)
-                obs, _ = (env.step(a) if controller.quantised else env.step_drive(a))
-                controller.observe(obs, a, env)
-                if controller.quantised:
-                    c_k = np.bincount(np.asarray(a), minlength=A)
-                    counts += c_k
-                    if 2 * k > steps:
-                        steady += c_k
-                if c == 0:
-                    ex_a[k - 1] = np.asarray(a)[:K]
-                    q, p = env.state()
-                    ex_q[k], ex_p[k] = q[:K], p[:K]
-                if r < len(rec) and k == rec[r]:
-                    e = env.energies()
-                    s1[r] += e.sum(0); s2[r] += (e * e).sum(0)
-                    et = e.sum(1); st[r] += et.sum(); st2[r] += (et * et).sum()
-                    r += 1
-                if k % 200 == 0:
-                    bar.update(200)
-            bar.update(steps % 200)
-            q, p = env.state()
-            final[c * batch:(c + 1) * batch, :, 0] = q
-            final[c * batch:(c + 1) * batch, :, 1] = p
+        if workers > 1:
+            import multiprocessing
+            import pickle
+            from concurrent.futures import ProcessPoolExecutor
+            # plain pickle (tensors by value): torch's own reducers would pass them through shared
+            # memory file descriptors, which a sandbox may not allow
+            blob = pickle.dumps(controller)
+            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                     initializer=_init_worker, initargs=(cfg, blob, batch, fmu_path)) as ex:
+                futs = [ex.submit(_worker_chunk, children[c], steps, rec, K if c == 0 else 0, A)
+                        for c in range(chunks)]
+                for f in futs:
+                    parts.append(f.result())
+                    bar.update(steps)
+        else:
+            own = env is None
+            env = env or CoolingEnv(cfg, batch, seed=0, fmu_path=fmu_path, instance_name=f"eval-{controller.name}")
+            for c in range(chunks):
+                parts.append(_run_chunk(env, controller, children[c], steps, rec, K if c == 0 else 0, A, bar.update))
     finally:
         torch.set_num_threads(threads_before)
         bar.close()
         if own:
             env.close()
+    s1, s2 = np.zeros((len(rec), N)), np.zeros((len(rec), N))
+    st, st2 = np.zeros(len(rec)), np.zeros(len(rec))
+    counts, steady = np.zeros(A, np.int64), np.zeros(A, np.int64)
+    for part in parts:                       # in chunk order, as the serial sums
+        s1 += part["s1"]; s2 += part["s2"]; st += part["st"]; st2 += part["st2"]
+        counts += part["counts"]; steady += part["steady"]
+    initial = np.concatenate([part["initial"] for part in parts])
+    final = np.concatenate([part["final"] for part in parts])
+    ex_q = parts[0].get("ex_q", np.zeros((steps + 1, 0, N)))
+    ex_p = parts[0].get("ex_p", np.zeros((steps + 1, 0, N)))
+    ex_a = parts[0].get("ex_a", np.zeros((steps, 0)))
     M = trajectories
     mean = s1 / M
     var = np.maximum(s2 / M - mean ** 2, 0.0) * M / max(M - 1, 1)

@@ -200,7 +200,8 @@ def evaluate(run_dir: str | Path, trajectories: int | None = None, steps: int | 
     t0 = time.perf_counter()
     try:
         result = rollout(cfg, controller, trajectories, steps, batch, seed=cfg.eval.seed,
-                         record_every=cfg.eval.record_every, fmu_path=fmu, progress=progress)
+                         record_every=cfg.eval.record_every, fmu_path=fmu, progress=progress,
+                         workers=cfg.eval.workers if greedy else 1)
     finally:
         torch.set_num_threads(threads)
     wall = time.perf_counter() - t0

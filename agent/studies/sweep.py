@@ -444,7 +444,10 @@ def _previous(trials: list[dict], out: Path) -> dict[str, dict]:
         if diff:
             raise ConfigError(f"{run_dir} holds a trial with another config (differs in {', '.join(diff)}): "
                               "re-run the sweep's own command or use another --out")
-        if (st and st.get("status") == "done" and stored == t["config"] and st.get("record")
+        # done = the same config, keys added since with their defaults and eval.workers aside (it
+        # does not change the results)
+        same = not config_differences(config_from_full_dict(stored), planned, ignore=("eval.workers",))
+        if (st and st.get("status") == "done" and same and st.get("record")
                 and (run_dir / "metrics.json").is_file()):
             done[t["name"]] = st["record"]
     return done
@@ -483,8 +486,8 @@ def start_ray(address: str | None = None, num_cpus: int | None = None, attempts:
         try:
             if address:
                 ray.init(address=address, **opts)
-            else:
-                ray.init(num_cpus=num_cpus, **opts)
+            else:   # "local": a new Ray of this process, never a cluster someone else started here
+                ray.init(address="local", num_cpus=num_cpus, **opts)
             return ray, True
         except Exception as e:   # Ray raises a plain Exception for a node that does not start
             ray.shutdown()

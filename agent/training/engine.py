@@ -60,7 +60,7 @@ CURVE_COLUMNS = ("epoch", "mean_return", "std_return", "mean_final_energy", "mea
                  "baseline", "wall_time", "entropy")
 #: Config keys that may differ between a checkpoint and the config it is resumed with (workers do
 #: not change the results; another thread count changes them in the last bits).
-RESUMABLE_CHANGES = ("train.epochs", "train.checkpoint_every", "train.threads", "train.workers")
+RESUMABLE_CHANGES = ("train.epochs", "train.checkpoint_every", "train.threads", "train.workers", "eval.workers")
 #: The greedy-validation checkpoint (RUN/best.pt): format, config, epoch, policy, validation.
 BEST = "best.pt"
 #: Rows per chunk of a batched recomputation (bounds memory to ~100 MB).
