@@ -90,14 +90,14 @@ def _print_training(out: dict) -> None:
               f"update {100 * (1 - out['rollout_share']):.0f} %")
 
 
-EVAL_OVERRIDES = ("eval.trajectories", "eval.steps", "eval.batch", "eval.greedy", "eval.readout")
+EVAL_OVERRIDES = ("eval.trajectories", "eval.steps", "eval.batch", "eval.greedy", "eval.readout", "eval.workers")
 
 
 def _cmd_evaluate(a):
     from optocool.studies.evaluate import evaluate
     from optocool.training.checkpoint import load_policy
     kw = {"trajectories": a.trajectories, "steps": a.steps, "greedy": False if a.sampled else None,
-          "batch": a.batch, "readout": a.readout}
+          "batch": a.batch, "readout": a.readout, "workers": None}
     if a.set:
         for item in a.set:
             if item.partition("=")[0].strip() not in EVAL_OVERRIDES:

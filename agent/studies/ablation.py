@@ -23,9 +23,9 @@ RECIPE = "four_mode_linear_ppo"
 
 #: name -> (base config, --set overrides)
 VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
-    "recipe: PPO + log-energy reward + memory (k = 16) + window normalisation + gaussian head": (RECIPE, ()),
-    "softmax head (free logits) instead of the gaussian head; mean readout (argmax in brackets)":
-        (RECIPE, ("policy.head=softmax", "eval.readout=mean")),
+    "recipe: PPO + log-energy reward + memory (k = 16) + window normalisation; mean readout (argmax in brackets)":
+        (RECIPE, ()),
+    "gaussian head instead of the softmax; argmax readout": (RECIPE, ("policy.head=gaussian", "eval.readout=argmax")),
     "no memory (history = 1: current (Q, Qdot) and last action, normalised)":
         (RECIPE, ("policy.history=1", "policy.stride=1")),
     "no normalisation (window fed at the fixed thermal scale)": (RECIPE, ("policy.normalize=fixed",)),
@@ -33,7 +33,7 @@ VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "REINFORCE instead of PPO (reward-to-go, batch baseline, normalised advantages)":
         (RECIPE, ("train.algorithm=reinforce", "train.reward_to_go=true", "train.baseline=batch",
                   "train.normalize_advantages=true", "train.lr=1e-3")),
-    "paper recipe (REINFORCE, paper reward, memoryless MLP at the thermal scale)": ("four_mode_linear", ()),
+    "paper recipe (REINFORCE, paper reward, memoryless MLP at the thermal scale; argmax)": ("four_mode_linear", ()),
 }
 
 

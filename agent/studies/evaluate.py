@@ -173,7 +173,7 @@ def _resolve(cfg: ExperimentConfig, trajectories, steps, greedy, batch) -> tuple
 def evaluate(run_dir: str | Path, trajectories: int | None = None, steps: int | None = None,
              greedy: bool | None = None, batch: int | None = None, progress: bool = True, *,
              readout: str | None = None, out_name: str | None = None,
-             fmu_path: str | Path | None = None, figures: bool = True) -> dict:
+             fmu_path: str | Path | None = None, figures: bool = True, workers: int | None = None) -> dict:
     """Evaluate ``run_dir/checkpoint.pt``; write metrics.json, eval_trajectories.npz, figures, report.
 
     Arguments left ``None`` come from the run's ``[eval]`` section (``readout``: 'argmax', 'mean';
@@ -201,7 +201,7 @@ def evaluate(run_dir: str | Path, trajectories: int | None = None, steps: int | 
     try:
         result = rollout(cfg, controller, trajectories, steps, batch, seed=cfg.eval.seed,
                          record_every=cfg.eval.record_every, fmu_path=fmu, progress=progress,
-                         workers=cfg.eval.workers if greedy else 1)
+                         workers=(cfg.eval.workers if workers is None else int(workers)) if greedy else 1)
     finally:
         torch.set_num_threads(threads)
     wall = time.perf_counter() - t0
