@@ -209,7 +209,7 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--steps", type=int, default=None)
     e.add_argument("--batch", type=int, default=None)
     e.add_argument("--sampled", action="store_true", help="sample actions from the policy")
-    e.add_argument("--readout", choices=("argmax", "mean"), default=None,
+    e.add_argument("--readout", choices=("argmax", "mean", "dither"), default=None,
                    help="deterministic readout (default: the run's eval.readout; argmax = the paper's)")
     _add_set(e)
     e.set_defaults(fn=_cmd_evaluate)

@@ -192,8 +192,9 @@ class EvalConfig:
     greedy: bool = True
     """Act deterministically (readout); false samples from the policy."""
     readout: str = "argmax"
-    """Deterministic readout of the softmax policy: 'argmax' (the paper's greedy test) or 'mean'
-    (the action nearest the policy's mean action; optocool.policy.readout_actions). Training
+    """Deterministic readout of the softmax policy: 'argmax' (the paper's greedy test), 'mean'
+    (the action nearest the policy's mean action) or 'dither' (error-diffusion quantisation of the
+    mean action: the levels follow it on average; optocool.policy.Readout). Training
     validation (train.validate_every) uses the same readout."""
     seed: int = 12345
     """Seed (>= 0) for the test set's initial states and noise (distinct from training)."""
@@ -323,7 +324,8 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         (0 <= t.displaced_starts <= 1, f"train.displaced_starts = {t.displaced_starts}: must be in [0, 1]"),
         (t.displaced_starts == 0 or (cfg.plant.coupling == "linear" and not cfg.plant.cavity),
          "train.displaced_starts needs plant.coupling = 'linear' and cavity = false (set it to 0)"),
-        (e.readout in ("argmax", "mean"), f"eval.readout = {e.readout!r}: must be 'argmax' or 'mean'"),
+        (e.readout in ("argmax", "mean", "dither"),
+         f"eval.readout = {e.readout!r}: must be 'argmax', 'mean' or 'dither'"),
         (t.algorithm in ("reinforce", "ppo"), f"train.algorithm = {t.algorithm!r}: must be 'reinforce' or 'ppo'"),
         (t.reward in ("paper", "energy_drop", "log_energy"),
          f"train.reward = {t.reward!r}: must be 'paper', 'energy_drop' or 'log_energy'"),

@@ -184,7 +184,7 @@ class Policy(nn.Module):
         return sample_actions(self.net(obs), greedy, generator)
 
 
-READOUTS = ("argmax", "mean", "sample")
+READOUTS = ("argmax", "mean", "dither", "sample")
 
 
 def readout_actions(logits: torch.Tensor, readout: str = "argmax",
@@ -198,16 +198,54 @@ def readout_actions(logits: torch.Tensor, readout: str = "argmax",
                 for a continuous-action policy; argmax of a bimodal pi holds a kick pi takes only
                 part of the time);
     ``sample``  a draw from pi (the stochastic policy).
+
+    ``dither`` carries a state from step to step: use :class:`Readout`.
     """
     if readout == "argmax":
         return logits.argmax(dim=-1)
     if readout == "mean":
-        p = torch.softmax(logits, dim=-1)
-        m = p @ torch.arange(logits.shape[-1], dtype=p.dtype, device=p.device)
-        return torch.round(m).long()
+        return torch.round(mean_action(logits)).long()
     if readout == "sample":
         return sample_actions(logits, False, generator)
+    if readout == "dither":
+        raise ValueError("readout = 'dither' carries a residual from step to step: use optocool.policy.Readout")
     raise ValueError(f"readout = {readout!r}: must be one of {READOUTS}")
+
+
+def mean_action(logits: torch.Tensor) -> torch.Tensor:
+    """The policy's mean action sum_a a pi(a) for logits (B, A) (a real number per row)."""
+    p = torch.softmax(logits, dim=-1)
+    return p @ torch.arange(logits.shape[-1], dtype=p.dtype, device=p.device)
+
+
+class Readout:
+    """A readout of the policy step by step, with the state a readout may carry.
+
+    ``argmax``, ``mean`` and ``sample`` as :func:`readout_actions`. ``dither`` is a deterministic
+    error-diffusion (sigma-delta) quantiser of the mean action m_t = sum_a a pi(a | x_t): per
+    trajectory u_t = m_t + e_{t-1}, a_t = round(u_t), e_t = u_t - a_t (|e| <= 1/2), so the levels
+    taken follow the policy's mean kick on average, as the sampled policy does, without drawing
+    random numbers. ``reset(B)`` at an episode start (the residual is zeroed).
+    """
+
+    def __init__(self, kind: str = "argmax", generator: torch.Generator | None = None):
+        if kind not in READOUTS:
+            raise ValueError(f"readout = {kind!r}: must be one of {READOUTS}")
+        self.kind, self.generator, self.residual = kind, generator, None
+
+    def reset(self, batch: int) -> None:
+        self.residual = torch.zeros(batch) if self.kind == "dither" else None
+
+    def __call__(self, logits: torch.Tensor) -> torch.Tensor:
+        if self.kind != "dither":
+            return readout_actions(logits, self.kind, self.generator)
+        m = mean_action(logits)
+        if self.residual is None or self.residual.shape != m.shape:
+            self.residual = torch.zeros_like(m)
+        u = m + self.residual
+        a = torch.round(u).clamp_(0, logits.shape[-1] - 1)
+        self.residual = u - a
+        return a.long()
 
 
 def sample_actions(logits: torch.Tensor, greedy: bool = False,

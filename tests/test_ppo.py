@@ -312,3 +312,28 @@ def test_policy_readouts_against_hand_computed_values():
     assert abs(share - 0.55) < 5 * math.sqrt(0.55 * 0.45 / 4000)
     with pytest.raises(ValueError, match="readout"):
         readout_actions(logits, "median")
+
+
+def test_dither_readout_follows_the_mean_action_with_a_bounded_residual():
+    from optocool.policy import Readout, mean_action
+    torch.manual_seed(4)
+    A, T = 11, 1000
+    logits = torch.randn(3, A) * 2.0
+    logits[0] = torch.full((A,), -30.0)
+    logits[0, 0], logits[0, 1] = 0.0, math.log(0.35 / 0.65)    # pi = 0.65 a=0, 0.35 a=1: mean 0.35
+    m = mean_action(logits)
+    assert abs(float(m[0]) - 0.35) < 1e-6
+    read = Readout("dither")
+    read.reset(3)
+    acts = torch.stack([read(logits) for _ in range(T)])         # (T, 3)
+    # error diffusion: the running sum of the actions stays within 1/2 of the running sum of m
+    run = acts.double().cumsum(0) - torch.arange(1, T + 1, dtype=torch.float64)[:, None] * m.double()
+    assert float(run.abs().max()) <= 0.5 + 1e-3
+    # hand-computed start for m = 0.35: u = 0.35, 0.70, 0.05, 0.40, 0.75, 0.10 (no ties)
+    assert acts[:6, 0].tolist() == [0, 1, 0, 0, 1, 0]
+    assert set(acts[:, 0].tolist()) == {0, 1} and int(acts[:, 0].sum()) == 350
+    read.reset(3)                                                # an episode start forgets the residual
+    torch.testing.assert_close(read(logits), torch.stack([acts[0]])[0])
+    with pytest.raises(ValueError, match="Readout"):
+        from optocool.policy import readout_actions
+        readout_actions(logits, "dither")

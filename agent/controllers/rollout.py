@@ -16,7 +16,7 @@ from tqdm.auto import tqdm
 
 from optocool.config import ExperimentConfig
 from optocool.env import CoolingEnv
-from optocool.policy import readout_actions
+from optocool.policy import Readout
 
 
 class Controller:
@@ -40,7 +40,7 @@ class Controller:
 
 class PolicyController(Controller):
     """A trained policy network, read out by argmax (the paper's greedy test), mean or sampling
-    (:func:`optocool.policy.readout_actions`).
+    (:class:`optocool.policy.Readout`: argmax, mean, dither or sample).
 
     The policy's memory (``policy.kind = 'history'``) is carried step by step in its
     :class:`~optocool.policy.Stepper`, reset at the start of every batch of trajectories.
@@ -52,6 +52,7 @@ class PolicyController(Controller):
         self.readout = readout or ("argmax" if greedy else "sample")
         self.greedy = self.readout != "sample"
         self.gen = torch.Generator().manual_seed(seed)
+        self.readout_fn = Readout(self.readout, self.gen)
         self.name = name
         self.stepper, self.batch = None, None
 
@@ -59,13 +60,14 @@ class PolicyController(Controller):
         if self.batch != len(obs):
             self.stepper, self.batch = self.policy.stepper(len(obs)), len(obs)
         self.stepper.reset()
+        self.readout_fn.reset(len(obs))
 
     def act(self, obs, env):
         if self.stepper is None:
             self.reset(env, obs)
         with torch.no_grad():
             logits = self.stepper.logits(torch.from_numpy(obs))
-            a = readout_actions(logits, self.readout, generator=self.gen)
+            a = self.readout_fn(logits)
             self.stepper.push(a)
             return a.numpy()
 

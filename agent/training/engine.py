@@ -50,7 +50,7 @@ from tqdm.auto import tqdm
 
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.env import CoolingEnv, fmu_for
-from optocool.policy import make_policy, readout_actions
+from optocool.policy import Readout, make_policy
 from optocool.training.checkpoint import (CheckpointError, checkpoint_config, load_checkpoint, obs_dim,
                                           save_checkpoint)
 from optocool.training.guard import check_finite
@@ -165,10 +165,12 @@ def validate(env: CoolingEnv, stepper, seed: int, steps: int, device: torch.devi
     env.rng = np.random.Generator(np.random.PCG64(seed))
     obs, _ = env.reset()
     stepper.reset()
+    read = Readout(readout)
+    read.reset(len(obs))
     acc, n = 0.0, 0
     with torch.no_grad():
         for t in range(steps):
-            a = readout_actions(stepper.logits(torch.from_numpy(obs).to(device)), readout)
+            a = read(stepper.logits(torch.from_numpy(obs).to(device)))
             stepper.push(a)
             obs, e = env.step(a.cpu().numpy())
             if 2 * (t + 1) > steps:
