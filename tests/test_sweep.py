@@ -304,3 +304,31 @@ def test_ablation_variants_each_change_only_their_own_keys_of_the_recipe():
             continue
         changed = {k for k in ref if cfg[k] != ref[k]}
         assert changed == {item.split("=")[0] for item in own}, name
+
+
+def test_seed_summary_takes_the_chosen_readout_and_reports_the_others(tmp_path):
+    from optocool.studies import seeds as seeds_mod
+
+    def metrics(E, readout):
+        return {"final": {"total": E, "total_se": E / 100}, "cooling_factor": 400 / E, "cooling_factor_se": 1.0,
+                "final_time": 1000.0, "settings": {"checkpoint_epoch": 80, "trajectories": 4000, "seed": 12345,
+                                                   "readout": readout}}
+
+    runs = []
+    for seed, (e_mean, e_dither, e_argmax) in enumerate([(0.22, 0.20, 6.6), (0.21, 0.205, 0.23), (0.23, 0.21, 1.4)]):
+        run = tmp_path / f"seed={seed}"
+        run.mkdir()
+        (run / "config.json").write_text(json.dumps({"train": {"seed": seed}}))
+        (run / "metrics.json").write_text(json.dumps(metrics(e_mean, "mean")))
+        (run / "metrics_dither.json").write_text(json.dumps(metrics(e_dither, "dither")))
+        (run / "metrics_argmax.json").write_text(json.dumps(metrics(e_argmax, "argmax")))
+        runs.append(run)
+    entry = seeds_mod.summarise("x", "configs/x.toml", runs, main="dither")
+    assert entry["readout"] == "dither" and [s["E_final"] for s in entry["seeds"]] == [0.20, 0.205, 0.21]
+    assert entry["median_E_final"] == 0.205 and entry["max_E_final"] == 0.21
+    assert entry["median_E_final_mean"] == 0.22 and entry["median_E_final_argmax"] == 1.4
+    assert "E_final_dither" not in entry["seeds"][0]
+    plain = seeds_mod.summarise("x", "configs/x.toml", runs)          # metrics.json as the result
+    assert plain["readout"] == "mean" and plain["median_E_final"] == 0.22 and plain["max_E_final_dither"] == 0.21
+    with pytest.raises(FileNotFoundError, match="--readout sample"):
+        seeds_mod.summarise("x", "configs/x.toml", runs, main="sample")

@@ -41,12 +41,25 @@ def _curve(run: Path) -> tuple[np.ndarray, np.ndarray]:
             np.array([float(r["mean_final_energy"]) for r in rows]))
 
 
-def run_record(run: str | Path) -> dict:
-    """One seed's line of learned_seeds.json from its run folder (trained and evaluated)."""
+#: second evaluations beside a run's main one (``optocool evaluate RUN --readout R`` -> metrics_R.json)
+OTHER_READOUTS = ("argmax", "mean", "dither")
+
+
+def _metrics_file(run: Path, main: str | None) -> Path:
+    return run / (f"metrics_{main}.json" if main else METRICS)
+
+
+def run_record(run: str | Path, main: str | None = None) -> dict:
+    """One seed's line of learned_seeds.json from its run folder (trained and evaluated).
+
+    ``main``: take the evaluation ``metrics_<main>.json`` as the seed's result (default metrics.json);
+    the others found are added as ``E_final_<readout>``."""
     run = Path(run)
-    if not (run / METRICS).is_file():
-        raise FileNotFoundError(f"{run / METRICS} not found (run `optocool evaluate {run}` first)")
-    m = json.loads((run / METRICS).read_text())
+    path = _metrics_file(run, main)
+    if not path.is_file():
+        how = f" --readout {main}" if main else ""
+        raise FileNotFoundError(f"{path} not found (run `optocool evaluate {run}{how}` first)")
+    m = json.loads(path.read_text())
     cfg = json.loads((run / "config.json").read_text())
     rec = {"seed": int(cfg["train"]["seed"]), "E_final": m["final"]["total"], "E_final_se": m["final"]["total_se"],
            "cooling_factor": m["cooling_factor"], "cooling_factor_se": m["cooling_factor_se"],
@@ -61,22 +74,27 @@ def run_record(run: str | Path) -> dict:
     rec["readout"] = m["settings"].get("readout", "argmax" if m["settings"].get("greedy", True) else "sample")
     if m.get("actions"):
         rec["steady_mean_action"] = m["actions"]["steady_mean_action"]
-    if (run / "metrics_argmax.json").is_file():
-        ma = json.loads((run / "metrics_argmax.json").read_text())
-        rec["E_final_argmax"], rec["E_final_argmax_se"] = ma["final"]["total"], ma["final"]["total_se"]
+    for r in OTHER_READOUTS:
+        other = [p for p in (run / f"metrics_{r}.json", run / METRICS) if p.is_file() and p != path]
+        for p in other:
+            mo = json.loads(p.read_text())
+            if mo["settings"].get("readout") == r and r != rec["readout"]:
+                rec[f"E_final_{r}"], rec[f"E_final_{r}_se"] = mo["final"]["total"], mo["final"]["total_se"]
+                break
     return rec
 
 
-def summarise(name: str, config: str, runs) -> dict:
+def summarise(name: str, config: str, runs, main: str | None = None) -> dict:
     """The learned_seeds.json entry of one config from its seeds' run folders."""
-    seeds = sorted((run_record(r) for r in runs), key=lambda r: r["seed"])
+    seeds = sorted((run_record(r, main) for r in runs), key=lambda r: r["seed"])
     E = np.array([s["E_final"] for s in seeds])
     out = {"config": config, "readout": seeds[0]["readout"], "seeds": seeds, "median_E_final": float(np.median(E)),
            "min_E_final": float(E.min()), "max_E_final": float(E.max())}
-    if all("E_final_argmax" in s for s in seeds):
-        Ea = np.array([s["E_final_argmax"] for s in seeds])
-        out.update(median_E_final_argmax=float(np.median(Ea)), min_E_final_argmax=float(Ea.min()),
-                   max_E_final_argmax=float(Ea.max()))
+    for r in OTHER_READOUTS:
+        if all(f"E_final_{r}" in s for s in seeds):
+            Ea = np.array([s[f"E_final_{r}"] for s in seeds])
+            out.update({f"median_E_final_{r}": float(np.median(Ea)), f"min_E_final_{r}": float(Ea.min()),
+                        f"max_E_final_{r}": float(Ea.max())})
     return out
 
 
@@ -93,7 +111,7 @@ def write_entry(out_dir: str | Path, name: str, entry: dict) -> Path:
 
 
 def plot_seeds(name: str, runs, out_png: str | Path, baselines: dict | None = None,
-               comparison: str | Path | None = None, scale: float | None = None) -> Path:
+               comparison: str | Path | None = None, scale: float | None = None, main: str | None = None) -> Path:
     """Learning curves over seeds (median, min-max band, every seed thin), action statistics and,
     with ``comparison`` (a comparison.json on the same test set), energy against time for every
     seed's policy beside the baseline controllers of the task with kick scale ``scale``."""
@@ -123,7 +141,7 @@ def plot_seeds(name: str, runs, out_png: str | Path, baselines: dict | None = No
     ax.legend(fontsize=7)
     width = 0.8 / max(1, len(runs))
     for k, r in enumerate(runs):
-        m = json.loads((r / METRICS).read_text())
+        m = json.loads(_metrics_file(r, main).read_text())
         a = m.get("actions")
         if not a:
             continue
@@ -148,7 +166,7 @@ def plot_seeds(name: str, runs, out_png: str | Path, baselines: dict | None = No
                 continue
             cx.plot(m["curve"]["times"], m["curve"]["mean_total"], lw=1.2, ls="--", label=cname)
     for k, r in enumerate(runs):
-        m = json.loads((r / METRICS).read_text())
+        m = json.loads(_metrics_file(r, main).read_text())
         cx.plot(m["curve"]["times"], m["curve"]["mean_total"], lw=1.0, color="k",
                 alpha=0.6, label="learned, every seed" if k == 0 else None)
     if True:
@@ -174,19 +192,21 @@ def main(argv=None) -> None:
     ap.add_argument("config", help="the config file the runs were trained from (recorded as given)")
     ap.add_argument("runs", nargs="+", help="run folders, one per seed, each trained and evaluated")
     ap.add_argument("--out", default="docs/results", help="folder of learned_seeds.json and the figure")
+    ap.add_argument("--metrics", default=None, metavar="READOUT",
+                    help="take each run's metrics_READOUT.json (optocool evaluate --readout READOUT) as its result")
     ap.add_argument("--comparison", default=None, help="comparison.json on the same test set (baseline curves)")
     ap.add_argument("--scale", type=float, default=None, help="kick scale of the comparison's task")
     ap.add_argument("--baseline", action="append", default=[], metavar="LABEL=E",
                     help="a baseline's E(t=1000) to draw as a line, e.g. 'cold damping=0.2414'")
     a = top.parse_args(argv)
     try:
-        entry = summarise(a.name, a.config, a.runs)
+        entry = summarise(a.name, a.config, a.runs, a.metrics)
     except (FileNotFoundError, KeyError, ValueError) as e:
         raise SystemExit(f"error: {e}")
     path = write_entry(a.out, a.name, entry)
     base = dict(b.split("=", 1) for b in a.baseline)
     png = plot_seeds(a.name, a.runs, Path(a.out) / f"{a.name}_seeds.png", {k: float(v) for k, v in base.items()},
-                     comparison=a.comparison, scale=a.scale)
+                     comparison=a.comparison, scale=a.scale, main=a.metrics)
     E = [s["E_final"] for s in entry["seeds"]]
     print(f"{a.name}: E_final median {entry['median_E_final']:.4g}, min {min(E):.4g}, max {max(E):.4g} "
           f"quanta over seeds {[s['seed'] for s in entry['seeds']]}; written to {path}, {png}")
