@@ -56,6 +56,11 @@ class PolicyController(Controller):
         self.name = name
         self.stepper, self.batch = None, None
 
+    def __setstate__(self, state):   # a controller pickled by an older optocool has no readout_fn
+        self.__dict__.update(state)
+        if "readout_fn" not in state:
+            self.readout_fn = Readout(self.readout, self.gen)
+
     def reset(self, env, obs):
         if self.batch != len(obs):
             self.stepper, self.batch = self.policy.stepper(len(obs)), len(obs)
