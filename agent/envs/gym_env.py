@@ -18,7 +18,8 @@ in one FMU instance), so both of these work::
 
 Both classes step the FMU through :class:`optocool.env.CoolingEnv` (no raw FMI calls here) and take
 the reward from :func:`optocool.training.returns.step_rewards`, the one definition of the paper's reward.
-Unless ``fmu_path`` is given, the FMU is ``cfg.fmu_path(B)`` under build/fmus/, built there on first
+Unless ``fmu_path`` is given, the FMU is ``cfg.fmu_path(B)`` in the FMU folder
+(:func:`optocool_plant.build.fmu_dir`: build/fmus/ of a source checkout, else the per-user cache), built there on first
 use (and rebuilt if it is stale) so that ``gymnasium.make`` just works.
 """
 from __future__ import annotations
@@ -79,7 +80,7 @@ def resolve_config(config: str | Path | ExperimentConfig = "four_mode_linear",
 
 
 def _open_cooling_env(cfg: ExperimentConfig, batch: int, fmu_path: str | Path | None):
-    """A CoolingEnv on ``fmu_path``, or on build/fmus' FMU for (preset, batch), built if missing or
+    """A CoolingEnv on ``fmu_path``, or on the FMU folder's FMU for (preset, batch), built if missing or
     unusable (stale core, truncated file). An explicit ``fmu_path`` is never rebuilt."""
     from optocool.env import CoolingEnv
 
@@ -380,7 +381,7 @@ class CoolingGymEnv(gymnasium.Env):
     * ``observation``: 'collective' (Q, Qdot) or 'full'; default from the config.
     * ``action_scale``: kick scale s (drive per action unit); ``plant.drive_max`` follows.
     * ``reward``: 'paper' or 'energy_drop'; ``reward_scale``: c > 0 (defaults: the config's).
-    * ``fmu_path``: the FMU (a B = 1 build of the config's preset); default build/fmus/, built on
+    * ``fmu_path``: the FMU (a B = 1 build of the config's preset); default in the FMU folder, built on
       first use.
     * ``max_episode_steps``: the time limit (a ``gymnasium.make`` argument).
 
