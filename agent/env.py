@@ -98,11 +98,12 @@ class CoolingEnv:
             return (np.concatenate([q, p * self.omega], axis=1) / self.scale).astype(np.float32)
         return (np.stack([Q, Qd], axis=1) / self.scale).astype(np.float32)
 
-    def reset(self, q0=None, p0=None) -> tuple[np.ndarray, np.ndarray]:
-        """New thermal batch (or the given state). Returns (obs, E_0 total energy (B,))."""
+    def reset(self, q0=None, p0=None, alpha0=None) -> tuple[np.ndarray, np.ndarray]:
+        """New thermal batch (or the given state (q0, p0) (B, N), and cavity field ``alpha0`` (B,)
+        with a cavity; default empty), at t = 0. Returns (obs, E_0 total energy (B,))."""
         if q0 is None:
             q0, p0 = thermal_state(self.rng.standard_normal((self.batch, self.n_modes, 2)), self._ebar)
-        Q, Qd = self.plant.reset(q0, p0)
+        Q, Qd = self.plant.reset(q0, p0, alpha0)
         self.t = 0
         e0 = 0.5 * (np.square(q0) + np.square(p0)).sum(axis=1)
         return self._obs(Q, Qd), e0

@@ -158,14 +158,12 @@ class _Episodes:
             fmu = env.plant.fmu
             alpha = fmu.get_real(fmu.vrs("alpha"), np.zeros(B)).copy()
             alpha[rows] = 0.0                      # a new episode starts with an empty cavity
-        Q, Qd = env.plant.reset(q, p, alpha)
-        env.t = 0
-        e = 0.5 * (np.square(q) + np.square(p)).sum(axis=1)
+        obs, e = env.reset(q, p, alpha0=alpha)
         self.e0[rows] = self.e[rows] = e[rows]
         self.t[rows] = 0
         if self.frames is not None:
             self.frames.restart(mask, q, p)
-        return env._obs(Q, Qd)
+        return obs
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One dt for every row. Returns (obs (B, d), rewards (B,))."""

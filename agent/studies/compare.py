@@ -47,8 +47,8 @@ from optocool.training.checkpoint import CheckpointError
 from optocool.config import ConfigError, ExperimentConfig, load_config
 from optocool.training.runfolder import runs_root
 from optocool.env import CoolingEnv, fmu_for
-from optocool.studies.evaluate import REPORT_TIMES, _resolve, compute_metrics
-from optocool.studies.report import _pm
+from optocool.studies.evaluate import REPORT_TIMES, compute_metrics, resolve_settings
+from optocool.studies.report import pm
 from optocool.controllers.rollout import rollout
 
 JSON = "comparison.json"
@@ -92,7 +92,7 @@ def compare(cfg: ExperimentConfig, policy_run=None, out_dir=None, trajectories: 
     comparison dict (also written to ``out_dir/comparison.json``). Raises CheckpointError if
     ``policy_run`` was trained on another task, FMUError if the FMU is missing or stale.
     """
-    trajectories, steps, _, batch = _resolve(cfg, trajectories, steps, True, batch)
+    trajectories, steps, _, batch = resolve_settings(cfg, trajectories, steps, True, batch)
     fmu = fmu_for(cfg, batch, fmu_path)
     out_dir = Path(out_dir) if out_dir else runs_root() / f"compare_{cfg.name}"
     learned = learned_controller(policy_run, cfg) if policy_run is not None else None  # fail early
@@ -150,7 +150,7 @@ def compare(cfg: ExperimentConfig, policy_run=None, out_dir=None, trajectories: 
                 entry["controllers"][c.name] = m
                 if progress:
                     tqdm.write(f"  {tag} {c.name}: E(0) = {m['initial']['total']:.4g}, "
-                               f"E(T) = {_pm(m['final']['total'], m['final']['total_se'])} quanta "
+                               f"E(T) = {pm(m['final']['total'], m['final']['total_se'])} quanta "
                                f"({wall:.0f} s)")
         finally:
             env.close()
@@ -212,10 +212,10 @@ def markdown(out: dict) -> str:
             cells = [name]
             for t in T:
                 a = _at(m, t)
-                cells.append(_pm(a[0], a[1]) if a else "beyond T")
+                cells.append(pm(a[0], a[1]) if a else "beyond T")
             if extra:
-                cells.append(_pm(m["final"]["total"], m["final"]["total_se"]))
-            cells += [_pm(m["cooling_factor"], m["cooling_factor_se"]),
+                cells.append(pm(m["final"]["total"], m["final"]["total_se"]))
+            cells += [pm(m["cooling_factor"], m["cooling_factor_se"]),
                       _time(m["time_to_cool"]["10x"]), _time(m["time_to_cool"]["100x"])]
             if ref:
                 info = m.get("information") or ("full state" if name.startswith(("oracle", "LQR (full state)"))
@@ -235,14 +235,14 @@ def markdown(out: dict) -> str:
                     rows.append((f"{tf:g}", (None, None, m["final"]["per_mode"], m["final"]["per_mode_se"])))
                 for t, a in rows:
                     if a:
-                        lines.append("| " + " | ".join([name, t] + [_pm(v, e, 3) for v, e in zip(a[2], a[3])]) + " |")
+                        lines.append("| " + " | ".join([name, t] + [pm(v, e, 3) for v, e in zip(a[2], a[3])]) + " |")
         for key, title in (("cold_damping", "cold-damping gain sweep"), ("model_based", "model-based rho sweep")):
             tab = tu[key]["table"]
             if tab:
                 label = "gain" if key == "cold_damping" else "rho"
                 lines += ["", f"Tuning, {title} ({tab[0]['time_final']:g} / omega_1, lowest final energy wins):", "",
                           f"| {label} | E(t_final/2) | E(t_final) |", "|---|---|---|"]
-                lines += [f"| {r[label]:.4g} | {_pm(r['mid'], r['mid_se'])} | {_pm(r['final'], r['final_se'])} |"
+                lines += [f"| {r[label]:.4g} | {pm(r['mid'], r['mid_se'])} | {pm(r['final'], r['final_se'])} |"
                           for r in tab]
         lines += _constraint_markdown(task, lim)
         for key, title in (("lqr", "LQR (full state)"), ("lqg", "LQG (Kalman + LQR)")):
@@ -297,8 +297,8 @@ def _constraint_markdown(task: dict, lim: dict) -> list[str]:
             continue
         b = lim[bkey]["total"]
         fin = [task["controllers"][n]["final"] for n in names]
-        rows.append(f"| {title} | {b:.4g} | {_pm(fin[1]['total'], fin[1]['total_se'])} ({above(fin[1]['total'], b)}) "
-                    f"| {_pm(fin[0]['total'], fin[0]['total_se'])} ({above(fin[0]['total'], b)}) |")
+        rows.append(f"| {title} | {b:.4g} | {pm(fin[1]['total'], fin[1]['total_se'])} ({above(fin[1]['total'], b)}) "
+                    f"| {pm(fin[0]['total'], fin[0]['total_se'])} ({above(fin[0]['total'], b)}) |")
     if not rows:
         return []
     return ["", "Cost of the actuator's constraints (E(t_final), the tuned law of each row; the bound is its "
@@ -316,7 +316,7 @@ def _lq_tuning_markdown(t: dict, title: str) -> list[str]:
          f"at the best rho; rho grid {', '.join(f'{x:.3g}' for x in t['rho_grid'])}, u0 grid "
          f"{', '.join(f'{x:.3g}' for x in t['offset_grid'])}; chosen rho = {t['best'][0]:.4g}, u0 = {t['best'][1]:.4g}{edge}):", "",
          "| rho | u0 | E(t_final/2) | E(t_final) |", "|---|---|---|---|"]
-    L += [f"| {r['rho']:.4g} | {r['offset']:.4g} | {_pm(r['mid'], r['mid_se'])} | {_pm(r['final'], r['final_se'])} |"
+    L += [f"| {r['rho']:.4g} | {r['offset']:.4g} | {pm(r['mid'], r['mid_se'])} | {pm(r['final'], r['final_se'])} |"
           for r in rows]
     return L
 

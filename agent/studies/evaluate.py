@@ -146,7 +146,10 @@ def load_result(run_dir: str | Path, name: str = "learned policy") -> RolloutRes
     return RolloutResult(name=name, meta=meta, **arrays)
 
 
-def _resolve(cfg: ExperimentConfig, trajectories, steps, greedy, batch) -> tuple[int, int, bool, int]:
+def resolve_settings(cfg: ExperimentConfig, trajectories, steps, greedy, batch) -> tuple[int, int, bool, int]:
+    """(trajectories, steps, greedy, batch) of a test: each None taken from ``cfg.eval`` (batch: eval.batch,
+    or one FMU instance holding all trajectories when there are fewer), checked (ConfigError) against each
+    other and the machine's memory."""
     e = cfg.eval
     trajectories = e.trajectories if trajectories is None else int(trajectories)
     steps = e.steps if steps is None else int(steps)
@@ -188,7 +191,7 @@ def evaluate(run_dir: str | Path, trajectories: int | None = None, steps: int | 
         raise CheckpointError(f"run folder not found: {run_dir} (train first with `optocool train CONFIG "
                               f"--run-dir {run_dir}`)")
     cfg, policy, ck = load_policy(run_dir)
-    trajectories, steps, greedy, batch = _resolve(cfg, trajectories, steps, greedy, batch)
+    trajectories, steps, greedy, batch = resolve_settings(cfg, trajectories, steps, greedy, batch)
     fmu = fmu_for(cfg, batch, fmu_path)
     readout = (readout or cfg.eval.readout) if greedy else "sample"
     controller = PolicyController(policy, seed=cfg.eval.seed, readout=readout,

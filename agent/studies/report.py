@@ -18,7 +18,9 @@ from optocool.studies.evaluate import METRICS, TRAJECTORIES
 LEARNING_CURVE = "learning_curve.csv"
 
 
-def _pm(m, s, digits: int = 4) -> str:
+def pm(m, s, digits: int = 4) -> str:
+    """``m ± s`` for tables: m to ``digits`` significant digits, s to 2; just m when s is None or not
+    finite, ``n/a`` when m is None."""
     if m is None:
         return "n/a"
     if s is None or not math.isfinite(s):
@@ -34,8 +36,8 @@ def _energy_table(m: dict) -> list[str]:
     def row(name, d):
         if d is None:
             return [name] + ["n/a"] * (n + 1)
-        cells = [_pm(v, s) for v, s in zip(d["per_mode"], d["per_mode_se"])] if n > 1 else []
-        return [name] + cells + [_pm(d["total"], d["total_se"])]
+        cells = [pm(v, s) for v, s in zip(d["per_mode"], d["per_mode_se"])] if n > 1 else []
+        return [name] + cells + [pm(d["total"], d["total_se"])]
 
     rows.append(row("thermal  n̄ + 1/2", {"per_mode": m["thermal_energy"], "per_mode_se": [None] * n,
                                           "total": sum(m["thermal_energy"]), "total_se": None}))
@@ -44,8 +46,8 @@ def _energy_table(m: dict) -> list[str]:
         rows.append(row(f"t = {key}", d) if d else [f"t = {key}"] + ["beyond T"] * (len(head) - 1))
     rows.append(row(f"final  (t = {m['final_time']:g})", m["final"]))
     cf = m["cooling_factor_per_mode"], m["cooling_factor_per_mode_se"]
-    rows.append(["cooling factor E(0)/E(T)"] + ([_pm(c, s) for c, s in zip(*cf)] if n > 1 else [])
-                + [_pm(m["cooling_factor"], m["cooling_factor_se"])])
+    rows.append(["cooling factor E(0)/E(T)"] + ([pm(c, s) for c, s in zip(*cf)] if n > 1 else [])
+                + [pm(m["cooling_factor"], m["cooling_factor_se"])])
     return ["| " + " | ".join(r) + " |" for r in rows]
 
 
@@ -146,7 +148,7 @@ def write_thermalization_report(out_dir: str | Path, summary: dict) -> Path:
         "| --- | --- | --- | --- | --- |",
     ]
     for r in s["checkpoints"]:
-        L.append(f"| {r['time']:g} | {r['gamma_t']:.3g} | {_pm(r['mean'], r['se'])} | "
+        L.append(f"| {r['time']:g} | {r['gamma_t']:.3g} | {pm(r['mean'], r['se'])} | "
                  f"{r['analytic']:.4g} | {r['z']:+.2f} |")
     L += [
         "",

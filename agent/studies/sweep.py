@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import math
 import os
 import socket
 import sys
@@ -288,12 +287,6 @@ def summarize(records: list[dict], grid_keys: list[str]) -> list[dict]:
     return out
 
 
-def _pm(m, s) -> str:
-    if m is None:
-        return "n/a"
-    return f"{m:.4g} ± {s:.2g}" if s is not None and math.isfinite(s) else f"{m:.4g}"
-
-
 def _mmm(d) -> str:
     return "n/a" if d is None else f"{d['median']:.4g} [{d['min']:.4g}, {d['max']:.4g}]"
 
@@ -379,6 +372,7 @@ def plot_sweep(records: list[dict], grid_keys: list[str], out: Path) -> list[Pat
 
 def write_report(result: dict, out: Path, figures: bool = True) -> Path:
     """DIR/sweep.md: per-trial table, per-grid-point summary, figures."""
+    from optocool.studies.report import pm
     keys = list(result["grid"])
     recs = result["trials"]
     paths = plot_sweep(recs, keys, out) if figures else []
@@ -406,8 +400,8 @@ def write_report(result: dict, out: Path, figures: bool = True) -> Path:
         wall = r.get("train_wall_time_s")
         status = r["status"] + (f" ({r['error']})" if r.get("error") else "")
         lines.append("| " + " | ".join([_fmt(r["grid"][k]) for k in keys] + [
-            str(r["seed"]), status.replace("|", "/"), _pm(r.get("E_final"), r.get("E_final_se")),
-            _pm(r.get("cooling_factor"), r.get("cooling_factor_se")),
+            str(r["seed"]), status.replace("|", "/"), pm(r.get("E_final"), r.get("E_final_se")),
+            pm(r.get("cooling_factor"), r.get("cooling_factor_se")),
             "n/a" if wall is None else f"{wall:.1f}", f"[{r['run_dir']}]({r['run_dir']}/)"]) + " |")
     for p in paths:
         lines += ["", f"![{p.stem}](figures/{p.name})"]
@@ -508,6 +502,7 @@ def sweep(config: str | Path, seeds, grid=(), overrides=(), out: str | Path = "s
     starts a local Ray (``num_cpus``) or connects to ``address``, and shuts it down at the end.
     ``figures``: DIR/figures; ``run_figures``: each run folder's figures and report.md.
     """
+    from optocool.studies.report import pm
     overrides = list(overrides)
     out = Path(out).resolve()
     trials = plan(config, seeds, grid, overrides)
@@ -555,8 +550,8 @@ def sweep(config: str | Path, seeds, grid=(), overrides=(), out: str | Path = "s
                                                error=f"{type(e).__name__}: {msg}")
                         records[t["name"]] = rec
                         if progress:
-                            what = (f"E(t_final) = {_pm(rec['E_final'], rec['E_final_se'])}, cooling factor "
-                                    f"{_pm(rec['cooling_factor'], rec['cooling_factor_se'])}"
+                            what = (f"E(t_final) = {pm(rec['E_final'], rec['E_final_se'])}, cooling factor "
+                                    f"{pm(rec['cooling_factor'], rec['cooling_factor_se'])}"
                                     if rec["status"] == "done" else f"error: {rec['error']}")
                             bar.write(f"trial {t['name']}: {rec['status']} ({what})")
                         bar.update(1)
