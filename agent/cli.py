@@ -26,7 +26,7 @@ import errno
 import sys
 from pathlib import Path
 
-from optocool.config import ROOT, ConfigError, load_config, override_config
+from optocool.config import ConfigError, load_config, override_config
 from optocool.training.runfolder import RunFolderError, run_dir_for, runs_root
 
 

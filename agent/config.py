@@ -31,7 +31,6 @@ import numpy as np
 from optocool_plant.build import fmu_path as plant_fmu_path
 from optocool_plant.params import PRESETS, PlantConfig
 
-ROOT = Path(__file__).resolve().parents[1]
 #: the shipped experiment files, as installed package data (agent/configs -> ../configs in a checkout)
 CONFIG_DIR = Path(str(importlib.resources.files("optocool") / "configs"))
 

@@ -390,9 +390,6 @@ class FMUPlant:
         """Per-mode energies (B, N) in quanta (a copy)."""
         return self.fmu.get_real(self._energy_vr, self._energy).reshape(self.batch, self.n_modes).copy()
 
-    def energy_total(self) -> np.ndarray:
-        return self.fmu.get_real(self._etot_vr, np.zeros(self.batch))
-
     def state(self) -> tuple[np.ndarray, np.ndarray]:
         """(q, p), each (B, N) (copies)."""
         x = self.fmu.get_real(self._state_vr, self._state)

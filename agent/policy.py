@@ -42,7 +42,6 @@ import math
 import torch
 from torch import nn
 
-KINDS = ("mlp", "history")
 NORMALIZE = ("fixed", "window")
 HEADS = ("softmax", "gaussian")
 #: range of the gaussian head's log sigma (in level units): 0.05 .. 7.4 levels
@@ -175,9 +174,6 @@ class Policy(nn.Module):
 
     def stepper(self, batch: int, device: torch.device | str = "cpu") -> Stepper:
         return Stepper(self, batch, torch.device(device))
-
-    def probs(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.softmax(self.net(obs), dim=-1)
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, greedy: bool = False, generator: torch.Generator | None = None):

@@ -140,9 +140,6 @@ class Solver:
         self.sigma = np.sqrt((2 * self.nbar + 1) * self.gamma)
         self.linear = cfg.coupling == "linear"
 
-    def intensity_free(self, drive: np.ndarray) -> np.ndarray:
-        return drive
-
     def step(self, q, p, alpha, drive, normals, h: float):
         """Return (q, p, alpha) after a step h. ``normals`` (batch, modes, 2) or None (no noise)."""
         raise NotImplementedError

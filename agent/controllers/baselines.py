@@ -123,12 +123,6 @@ def nearest_level(levels: np.ndarray, u: np.ndarray) -> np.ndarray:
     return np.clip(np.rint((np.asarray(u, float) - levels[0]) / step), 0, len(levels) - 1).astype(np.int64)
 
 
-def collective_velocity_rms(cfg: ExperimentConfig) -> float:
-    """Thermal rms of Qdot = sum_j w_j p_j: sqrt(sum_j w_j^2 (nbar_j + 1/2))."""
-    w, n = np.asarray(cfg.plant.omega), np.asarray(cfg.plant.nbar)
-    return float(np.sqrt(np.sum(w * w * (n + 0.5))))
-
-
 def _free_space(cfg: ExperimentConfig, what: str):
     if cfg.plant.cavity:
         raise ConfigError(f"{what}: needs plant.cavity = false (the drive must be the intensity); "

@@ -37,7 +37,6 @@ from __future__ import annotations
 import numpy as np
 
 REWARDS = ("paper", "energy_drop", "log_energy")
-BASELINES = ("paper", "batch", "none")
 
 
 def _energies(E) -> np.ndarray:
