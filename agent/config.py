@@ -116,10 +116,12 @@ class TrainConfig:
     """Discount per step (REINFORCE: paper 1; PPO: horizon 1/(1-gamma) steps)."""
     reward_to_go: bool = False
     """Weight log pi(a_t|s_t) by the return from t on instead of the whole trajectory's return."""
-    baseline: str = "paper"
-    """'paper': mean of earlier epochs' average returns; 'batch': this batch's mean; 'none'."""
+    return_baseline: str = "paper"
+    """REINFORCE's return baseline b, subtracted from the returns: 'paper': mean of earlier epochs'
+    average returns; 'batch': this batch's mean; 'none'. (Formerly ``baseline``, still read: see
+    :data:`RENAMED_KEYS`. Not the baseline *controllers* of optocool.controllers.baselines.)"""
     normalize_advantages: bool = False
-    """Divide advantages by their batch standard deviation (after subtracting the baseline)."""
+    """Divide advantages by their batch standard deviation (after subtracting the return baseline)."""
     reward_scale: float = 1.0
     """Multiply rewards by this; nonzero, |reward_scale| <= 1e6 (paper: 1.0)."""
     checkpoint_every: int = 10
@@ -250,6 +252,21 @@ class ExperimentConfig:
 _SECTIONS = {"action": ActionConfig, "policy": PolicyConfig, "train": TrainConfig, "ppo": PPOConfig,
              "eval": EvalConfig}
 
+#: keys renamed since runs were written, per section: old name -> new name. The old name is still
+#: read (TOML files, --set, a run's config.json, checkpoints); giving both is an error.
+RENAMED_KEYS = {"train": {"baseline": "return_baseline"}}
+
+
+def _renamed(sec: str, d: dict, where: str) -> dict:
+    """``d`` (a section's table) with the old names of :data:`RENAMED_KEYS` replaced by the new ones."""
+    for old, new in RENAMED_KEYS.get(sec, {}).items():
+        if old in d:
+            if new in d:
+                raise ConfigError(f"{where} [{sec}]: both {old!r} and {new!r} given ({old!r} is the old "
+                                  f"name of {new!r}; keep only {new!r})")
+            d = {new if k == old else k: v for k, v in d.items()}
+    return d
+
 
 def _coerce(where: str, cls, key: str, value, current):
     known = {f.name: f for f in fields(cls)}
@@ -344,7 +361,8 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         (0 < o.max_grad_norm < 1e6, f"ppo.max_grad_norm = {o.max_grad_norm}: must be in (0, 1e6)"),
         (len(o.critic_hidden) >= 1 and all(h >= 1 for h in o.critic_hidden),
          "ppo.critic_hidden must be a list of positive widths"),
-        (t.baseline in ("paper", "batch", "none"), f"train.baseline = {t.baseline!r}: must be 'paper', 'batch' or 'none'"),
+        (t.return_baseline in ("paper", "batch", "none"),
+         f"train.return_baseline = {t.return_baseline!r}: must be 'paper', 'batch' or 'none'"),
         (t.checkpoint_every >= 1, "train.checkpoint_every must be >= 1"),
         (t.threads >= 0, "train.threads must be >= 0 (0 = min(cpu count, 4))"),
         (t.workers >= 1 and t.batch % t.workers == 0, f"train.workers = {t.workers}: must be >= 1 and divide train.batch"),
@@ -495,6 +513,7 @@ def config_from_dict(data: dict, where: str = "config", name: str | None = None)
         sec_d = data.get(sec, {})
         if not isinstance(sec_d, dict):
             raise ConfigError(f"{where}: [{sec}] must be a table")
+        sec_d = _renamed(sec, sec_d, where)
         parts[sec] = replace(cur, **{k: _coerce(f"{where} [{sec}]", cls, k, v, getattr(cur, k, None))
                                      for k, v in sec_d.items()})
     cfg = ExperimentConfig(name=data.get("name", name or preset), preset=preset, plant=plant, **parts)
@@ -606,7 +625,8 @@ def config_from_full_dict(d: dict) -> ExperimentConfig:
     try:
         plant = PlantConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["plant"].items()})
         # sections and keys added since a run was written take their defaults
-        parts = {sec: cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.get(sec, {}).items()})
+        parts = {sec: cls(**{k: tuple(v) if isinstance(v, list) else v
+                             for k, v in _renamed(sec, d.get(sec, {}), "stored configuration").items()})
                  for sec, cls in _SECTIONS.items()}
         return _check(ExperimentConfig(name=d["name"], preset=d["preset"], plant=plant, **parts))
     except (KeyError, TypeError, ValueError) as e:

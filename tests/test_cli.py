@@ -74,3 +74,24 @@ def test_drive_max_follows_the_kick_scale_unless_given():
     assert config_from_dict({"action": {"scale": 0.1}}).plant.drive_max == pytest.approx(1.0)
     with pytest.raises(ConfigError, match="exceeds plant.drive_max"):
         config_from_dict({"action": {"scale": 2.0}, "plant": {"drive_max": 10.0}})
+
+
+def test_the_old_name_of_train_return_baseline_still_loads(tmp_path):
+    # train.baseline was renamed train.return_baseline (the REINFORCE return baseline, not a baseline
+    # controller): TOML files, --set and stored configs with the old name load; both names is an error
+    from optocool.config import config_from_full_dict
+    f = tmp_path / "old.toml"
+    f.write_text("[train]\nbaseline = 'batch'\n")
+    assert load_config(f).train.return_baseline == "batch"
+    assert load_config("four_mode_linear", ["train.baseline=none"]).train.return_baseline == "none"
+    assert load_config("four_mode_linear", ["train.return_baseline=none"]).train.return_baseline == "none"
+    d = load_config("four_mode_linear").to_dict()
+    assert d["train"]["return_baseline"] == "paper" and "baseline" not in d["train"]
+    d["train"]["baseline"] = d["train"].pop("return_baseline")
+    d["train"]["baseline"] = "batch"
+    assert config_from_full_dict(d).train.return_baseline == "batch"
+    f.write_text("[train]\nbaseline = 'batch'\nreturn_baseline = 'none'\n")
+    with pytest.raises(ConfigError, match="both 'baseline' and 'return_baseline'"):
+        load_config(f)
+    with pytest.raises(ConfigError, match="train.return_baseline = 'mean': must be 'paper', 'batch' or 'none'"):
+        config_from_dict({"train": {"baseline": "mean"}})

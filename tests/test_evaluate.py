@@ -66,7 +66,7 @@ def parametric_policy(cfg):
 def make_run(run_dir, cfg, policy, history=None):
     save_checkpoint(run_dir / "checkpoint.pt", {
         "config": cfg.to_dict(), "epoch": 7, "policy": policy.state_dict(), "optimizer": {},
-        "baseline": {"sum": 0.0, "count": 0}, "rng": {}, "history": history or []})
+        "return_baseline": {"sum": 0.0, "count": 0}, "rng": {}, "history": history or []})
     return run_dir
 
 

@@ -322,7 +322,7 @@ def _payload(cfg, pol, opt=None, epoch=3):
     opt = opt or torch.optim.Adam(pol.parameters(), lr=1e-3)
     return {"config": cfg.to_dict(), "epoch": epoch,
             "policy": {k: v.detach().clone() for k, v in pol.state_dict().items()},
-            "optimizer": opt.state_dict(), "baseline": {"sum": 1.5, "count": 2},
+            "optimizer": opt.state_dict(), "return_baseline": {"sum": 1.5, "count": 2},
             "rng": {"numpy": np.random.default_rng(0).bit_generator.state,
                     "torch": torch.Generator().manual_seed(0).get_state()},
             "history": [{"epoch": 1, "mean_return": 0.5}]}

@@ -1,4 +1,4 @@
-"""Rewards, returns, reward-to-go, baselines and advantages against values worked out by hand."""
+"""Rewards, returns, reward-to-go, return baselines and advantages against values worked out by hand."""
 from __future__ import annotations
 
 import math
@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from optocool.training.returns import (PaperBaseline, advantages, batch_baseline, reward_to_go, step_rewards,
-                              total_return)
+from optocool.training.returns import (PaperReturnBaseline, advantages, batch_return_baseline, reward_to_go,
+                                       step_rewards, total_return)
 
 # Energies E (T+1 = 4, B = 3); column b is one trajectory, row 0 is E_0.
 #   b=0: 10, 8, 9, 5   drops E_t - E_{t+1}: 2, -1, 4
@@ -55,8 +55,8 @@ def test_reward_to_go_by_hand():
     np.testing.assert_array_equal(G[0], total_return(PAPER))
 
 
-def test_paper_baseline_is_mean_of_earlier_epochs():
-    b = PaperBaseline()
+def test_paper_return_baseline_is_mean_of_earlier_epochs():
+    b = PaperReturnBaseline()
     assert b.value() == 0.0               # b_1 = 0
     b.update(10.0)
     assert b.value() == 10.0              # b_2 = 10
@@ -65,7 +65,7 @@ def test_paper_baseline_is_mean_of_earlier_epochs():
     b.update(-3.0)
     assert b.value() == 9.0               # b_4 = (10 + 20 - 3) / 3
     # state dict round trip, then both continue identically: b_5 = (27 + 5) / 4 = 8
-    c = PaperBaseline()
+    c = PaperReturnBaseline()
     c.load_state_dict(b.state_dict())
     assert b.state_dict() == {"sum": 27.0, "count": 3}
     b.update(5.0)
@@ -73,21 +73,21 @@ def test_paper_baseline_is_mean_of_earlier_epochs():
     assert b.value() == c.value() == 8.0
 
 
-def test_paper_baseline_per_step_vector():
+def test_paper_return_baseline_per_step_vector():
     # reward-to-go: b_n(t) is the mean over earlier epochs of the batch-mean G_t
-    b = PaperBaseline()
+    b = PaperReturnBaseline()
     b.update(np.array([1.0, 2.0]))
     b.update(np.array([3.0, 6.0]))
     np.testing.assert_array_equal(b.value(), [2.0, 4.0])
-    c = PaperBaseline()
+    c = PaperReturnBaseline()
     c.load_state_dict(b.state_dict())
     np.testing.assert_array_equal(c.value(), [2.0, 4.0])
 
 
-def test_batch_baseline_by_hand():
-    assert batch_baseline(np.array([7.0, 3.0, -1.0])) == 3.0
+def test_batch_return_baseline_by_hand():
+    assert batch_return_baseline(np.array([7.0, 3.0, -1.0])) == 3.0
     # per-step means of G rows: (7+3-1)/3 = 3, (5+2-1)/3 = 2, (5+2+1)/3 = 8/3
-    np.testing.assert_allclose(batch_baseline(reward_to_go(PAPER)), [[3.0], [2.0], [8.0 / 3.0]])
+    np.testing.assert_allclose(batch_return_baseline(reward_to_go(PAPER)), [[3.0], [2.0], [8.0 / 3.0]])
 
 
 def test_advantages_by_hand():
@@ -96,7 +96,7 @@ def test_advantages_by_hand():
     # std of (4, 0, -4) = sqrt(32/3); 4 / sqrt(32/3) = sqrt(3/2)
     s = math.sqrt(1.5)
     np.testing.assert_allclose(advantages(R, 3.0, normalize=True), [s, 0.0, -s], rtol=1e-7)
-    # a per-step baseline (T,) broadcasts over the batch of G (T, B)
+    # a per-step return baseline (T,) broadcasts over the batch of G (T, B)
     G = reward_to_go(PAPER)
     np.testing.assert_array_equal(advantages(G, np.array([1.0, 2.0, 3.0])),
                                   [[6.0, 2.0, -2.0], [3.0, 0.0, -3.0], [2.0, -1.0, -2.0]])

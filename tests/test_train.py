@@ -46,9 +46,9 @@ def read_curve(path):
 
 
 def test_training_raises_the_mean_return(fmu16, tmp_path):
-    # energy-drop reward R = E_0 - E_T, batch baseline, normalised advantages, lr 1e-2: the random
+    # energy-drop reward R = E_0 - E_T, batch return baseline, normalised advantages, lr 1e-2: the random
     # initial policy heats (R < 0); after 30 updates it cools. Seeds 0-3 give z = 7.6-10.6.
-    cfg = small_cfg(steps=300, epochs=30, lr=1e-2, reward="energy_drop", baseline="batch",
+    cfg = small_cfg(steps=300, epochs=30, lr=1e-2, reward="energy_drop", return_baseline="batch",
                     normalize_advantages=True, seed=0)
     h = train(cfg, tmp_path / "run", progress=False, fmu_path=fmu16)["history"]
     R = np.array([x["mean_return"] for x in h])
@@ -110,13 +110,13 @@ def test_checkpoint_loads_with_weights_only(straight_run):
     d, out = straight_run
     ck = torch.load(d / "checkpoint.pt", weights_only=True)
     assert ck["epoch"] == 6 and len(ck["history"]) == 6
-    assert set(ck) >= {"format", "config", "epoch", "policy", "optimizer", "baseline", "rng", "history"}
-    # paper baseline state: the sum of the 6 epochs' mean returns
-    assert ck["baseline"]["count"] == 6
-    assert ck["baseline"]["sum"] == pytest.approx(sum(h["mean_return"] for h in out["history"]), rel=1e-12)
-    # epoch n's baseline is the mean of epochs 1..n-1 (0 at the first)
+    assert set(ck) >= {"format", "config", "epoch", "policy", "optimizer", "return_baseline", "rng", "history"}
+    # paper return baseline state: the sum of the 6 epochs' mean returns
+    assert ck["return_baseline"]["count"] == 6
+    assert ck["return_baseline"]["sum"] == pytest.approx(sum(h["mean_return"] for h in out["history"]), rel=1e-12)
+    # epoch n's return baseline is the mean of epochs 1..n-1 (0 at the first)
     R = [h["mean_return"] for h in out["history"]]
-    assert [h["baseline"] for h in out["history"]] == pytest.approx([0.0] + [np.mean(R[:n]) for n in range(1, 6)])
+    assert [h["return_baseline"] for h in out["history"]] == pytest.approx([0.0] + [np.mean(R[:n]) for n in range(1, 6)])
     assert json.loads((d / "config.json").read_text()) == small_cfg(**RESUME_KW).to_dict()
     assert any((d / "tb").iterdir())
 
@@ -168,3 +168,35 @@ def test_worker_processes_give_the_same_weights(fmu16, build_fmu, tmp_path):
         train(small_cfg(steps=50, epochs=2, workers=w), tmp_path / f"w{w}", progress=False, fmu_path=fmu)
         states.append(load_policy(tmp_path / f"w{w}")[1].state_dict())
     assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+
+
+def test_a_run_written_before_the_return_baseline_rename_resumes(straight_run, fmu16, tmp_path):
+    # old name of the REINFORCE return baseline: "baseline" (config key train.baseline, checkpoint key,
+    # history records, learning_curve.csv column); such a run resumes with its return baseline state
+    from optocool.studies.plots import read_learning_curve
+    from optocool.training.checkpoint import load_checkpoint, save_checkpoint
+    d_straight, out_straight = straight_run
+    d = tmp_path / "old"
+    ck = load_checkpoint(d_straight / "checkpoint.pt")
+    old = {k: v for k, v in ck.items() if k not in ("format", "checksum", "return_baseline")}
+    old["baseline"] = ck["return_baseline"]
+    old["history"] = [{("baseline" if k == "return_baseline" else k): v for k, v in h.items()} for h in ck["history"]]
+    old["config"] = json.loads(json.dumps(ck["config"]))
+    old["config"]["train"]["baseline"] = old["config"]["train"].pop("return_baseline")
+    save_checkpoint(d / "checkpoint.pt", old)
+    text = (d_straight / "learning_curve.csv").read_text()
+    assert text.startswith("epoch,") and ",return_baseline," in text.splitlines()[0]
+    (d / "learning_curve.csv").write_text(text.replace(",return_baseline,", ",baseline,", 1))
+    c = read_learning_curve(d / "learning_curve.csv")
+    assert "baseline" not in c and c["return_baseline"].tolist() == pytest.approx(
+        [h["return_baseline"] for h in out_straight["history"]])
+
+    out = train(small_cfg(**{**RESUME_KW, "epochs": 7}), d, resume=True, progress=False, fmu_path=fmu16)
+    R = [h["mean_return"] for h in out["history"]]
+    assert len(R) == 7 and R[:6] == [h["mean_return"] for h in out_straight["history"]]
+    # epoch 7's return baseline is the mean of epochs 1..6: the old checkpoint's state was carried over
+    assert out["history"][6]["return_baseline"] == pytest.approx(np.mean(R[:6]), rel=1e-12)
+    rows = read_curve(d / "learning_curve.csv")
+    assert len(rows) == 7 and "return_baseline" in rows[0] and "baseline" not in rows[0]
+    assert rows[6]["return_baseline"] == pytest.approx(np.mean(R[:6]), rel=1e-12)
+

@@ -30,8 +30,8 @@ VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
         (RECIPE, ("policy.history=1", "policy.stride=1")),
     "no normalisation (window fed at the fixed thermal scale)": (RECIPE, ("policy.normalize=fixed",)),
     "linear reward (energy_drop: E_t - E_{t+1})": (RECIPE, ("train.reward=energy_drop",)),
-    "REINFORCE instead of PPO (reward-to-go, batch baseline, normalised advantages)":
-        (RECIPE, ("train.algorithm=reinforce", "train.reward_to_go=true", "train.baseline=batch",
+    "REINFORCE instead of PPO (reward-to-go, batch return baseline, normalised advantages)":
+        (RECIPE, ("train.algorithm=reinforce", "train.reward_to_go=true", "train.return_baseline=batch",
                   "train.normalize_advantages=true", "train.lr=1e-3")),
     "paper recipe (REINFORCE, paper reward, memoryless MLP at the thermal scale; argmax)": ("four_mode_linear", ()),
 }

@@ -357,7 +357,8 @@ def panel_figures(cfg: ExperimentConfig, r: RolloutResult, out_dir: str | Path, 
 
 
 def read_learning_curve(path: str | Path) -> dict[str, np.ndarray]:
-    """Columns of learning_curve.csv (written by training) as float arrays."""
+    """Columns of learning_curve.csv (written by training) as float arrays. A file written before the
+    rename of its ``baseline`` column gives that column as ``return_baseline``."""
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     if not rows:
@@ -368,6 +369,8 @@ def read_learning_curve(path: str | Path) -> dict[str, np.ndarray]:
             cols[k] = np.array([float(r[k]) if r[k] not in ("", None) else np.nan for r in rows])
         except ValueError:
             continue
+    if "baseline" in cols and "return_baseline" not in cols:
+        cols["return_baseline"] = cols.pop("baseline")
     return cols
 
 

@@ -8,7 +8,8 @@ A checkpoint is a dict of plain types and tensors::
     epoch      completed epochs
     policy     policy state dict
     optimizer  Adam state dict
-    baseline   {"sum": float, "count": int}   (paper baseline: mean of earlier epochs' returns)
+    return_baseline  {"sum": float, "count": int}   (REINFORCE's paper return baseline: mean of
+               earlier epochs' returns; ``baseline`` in checkpoints written before the rename)
     rng        {"numpy": PCG64 state dict, "torch": ByteTensor}
     history    list of per-epoch dicts (epoch, mean_return, mean_final_energy, ...)
 
@@ -40,11 +41,14 @@ FORMAT = "optocool-checkpoint-2"
 LEGACY_FORMATS = ("optocool-checkpoint-1",)
 #: the keys and their types (dict: any mapping of the kind torch writes)
 SCHEMA = {"config": dict, "epoch": int, "policy": dict, "optimizer": dict, "rng": dict, "history": list}
-#: keys only some algorithms write (REINFORCE: baseline; PPO: critic; validated runs: best): their
-#: types are checked when present, their presence by the algorithm that resumes
-OPTIONAL = {"baseline": dict, "critic": dict, "best": dict, "validation": dict}
+#: keys only some algorithms write (REINFORCE: return_baseline, formerly baseline; PPO: critic;
+#: validated runs: best): their types are checked when present, their presence by the algorithm that resumes
+OPTIONAL = {"return_baseline": dict, "baseline": dict, "critic": dict, "best": dict, "validation": dict}
 #: the keys a policy needs (evaluation, comparison); resuming a training needs all of SCHEMA
 POLICY_KEYS = ("config", "epoch", "policy")
+#: keys renamed since checkpoints were written (old -> new), at the top level and in the history
+#: records; :func:`load_checkpoint` returns them under the new names
+RENAMED = {"baseline": "return_baseline"}
 
 
 class CheckpointError(ValueError):
@@ -168,6 +172,17 @@ def load_checkpoint(path: str | Path, policy_only: bool = False) -> dict:
         if not ok:
             raise CheckpointError(f"{path}: checksum mismatch: the file was modified or corrupted after "
                                   "it was written (delete it and retrain, or restore a copy)")
+    return _renamed(ck)
+
+
+def _renamed(ck: dict) -> dict:
+    """``ck`` with the old key names of :data:`RENAMED` replaced (after the checksum was verified)."""
+    for old, new in RENAMED.items():
+        if old in ck and new not in ck:
+            ck[new] = ck.pop(old)
+        if "history" in ck:
+            ck["history"] = [{new if k == old and new not in h else k: v for k, v in h.items()}
+                             for h in ck["history"]]
     return ck
 
 

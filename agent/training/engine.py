@@ -24,7 +24,7 @@ exactly by the batched ``features_sequence`` in the update.
 Reproducibility: ``train.seed`` seeds the env's NumPy PCG64 (initial states and the noise normals fed
 to the FMU), the torch generator for action sampling (and PPO's minibatches), and (through a forked
 global torch RNG) the weight initialisation. Checkpoints store both generator states and the
-algorithm's state (optimizer, baseline or critic), so ``resume=True`` continues a killed run to the
+algorithm's state (optimizer, return baseline or critic), so ``resume=True`` continues a killed run to the
 same weights, bit for bit, as an uninterrupted run.
 
 Run folder ``run_dir``::
@@ -32,7 +32,8 @@ Run folder ``run_dir``::
     checkpoint.pt        every train.checkpoint_every epochs and at the end (optocool.training.checkpoint)
     config.json          the run's full ExperimentConfig (ExperimentConfig.to_dict())
     learning_curve.csv   epoch, mean_return, std_return, mean_final_energy, mean_initial_energy,
-                         baseline, wall_time [s since the start of training], entropy [nats]
+                         return_baseline (REINFORCE: b subtracted from the returns; PPO: the critic's
+                         mean V(s_0)), wall_time [s since the start of training], entropy [nats]
     tb/                  TensorBoard event files (the same scalars, plus loss and timings)
 """
 from __future__ import annotations
@@ -57,7 +58,7 @@ from optocool.training.guard import check_finite
 from optocool.training.runfolder import RunLock
 
 CURVE_COLUMNS = ("epoch", "mean_return", "std_return", "mean_final_energy", "mean_initial_energy",
-                 "baseline", "wall_time", "entropy")
+                 "return_baseline", "wall_time", "entropy")
 #: Config keys that may differ between a checkpoint and the config it is resumed with (workers do
 #: not change the results; another thread count changes them in the last bits).
 RESUMABLE_CHANGES = ("train.epochs", "train.checkpoint_every", "train.threads", "train.workers", "eval.workers")

@@ -124,6 +124,6 @@ class PPO:
         stats = {k: v / steps for k, v in sums.items()}
         R = r.sum(axis=0)
         stats.update({"mean_return": float(R.mean()), "std_return": float(R.std(ddof=1)) if B > 1 else 0.0,
-                      "baseline": float(V[0].mean()), "explained_variance":
+                      "return_baseline": float(V[0].mean()), "explained_variance":
                       float(1 - np.var(target - V[:-1]) / max(np.var(target), 1e-12))})
         return stats

@@ -3,12 +3,12 @@
 Per epoch, from the rollout buffers (optocool.training.engine)::
 
     R_t from the energies (optocool.training.returns), R = sum_t R_t  (or reward-to-go G_t)
-    A = R - b  (baseline: paper running mean / batch mean / none; optionally / std(A))
+    A = R - b  (return baseline b: paper running mean / batch mean / none; optionally / std(A))
     loss = -(1/B) sum_b sum_t A_{b,t} log pi_theta(a_{b,t}|s_{b,t});  one Adam step
 
 The gradient comes from one batched recomputation of log pi for all T*B (features, action) pairs, in
-chunks of ``CHUNK`` rows. Checkpoint state: ``optimizer`` (Adam) and ``baseline`` (the paper's
-running mean: {"sum", "count"}).
+chunks of ``CHUNK`` rows. Checkpoint state: ``optimizer`` (Adam) and ``return_baseline`` (the
+paper's running mean: {"sum", "count"}).
 """
 from __future__ import annotations
 
@@ -17,26 +17,27 @@ import torch
 
 from optocool.config import ExperimentConfig
 from optocool.training.engine import CHUNK
-from optocool.training.returns import PaperBaseline, advantages, batch_baseline, reward_to_go, step_rewards
+from optocool.training.returns import (PaperReturnBaseline, advantages, batch_return_baseline, reward_to_go,
+                                       step_rewards)
 
 
 
 class Reinforce:
-    """The paper's policy gradient with its running-mean baseline (or a batch / no baseline)."""
+    """The paper's policy gradient with its running-mean return baseline (or a batch / no baseline)."""
 
     needs_state = False
 
     def __init__(self, cfg: ExperimentConfig, policy: torch.nn.Module, device: torch.device):
         self.cfg, self.policy, self.device = cfg, policy, device
         self.optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.train.lr)
-        self.paper_b = PaperBaseline()
+        self.paper_b = PaperReturnBaseline()
 
     def state_dict(self) -> dict:
-        return {"optimizer": self.optimizer.state_dict(), "baseline": self.paper_b.state_dict()}
+        return {"optimizer": self.optimizer.state_dict(), "return_baseline": self.paper_b.state_dict()}
 
     def load_state_dict(self, ck: dict) -> None:
         self.optimizer.load_state_dict(ck["optimizer"])
-        self.paper_b.load_state_dict(ck["baseline"])
+        self.paper_b.load_state_dict(ck["return_baseline"])
 
     def update(self, buf, gen: torch.Generator) -> dict:
         tc, device, policy = self.cfg.train, self.device, self.policy
@@ -46,14 +47,14 @@ class Reinforce:
             r = r * tc.gamma ** np.arange(T)[:, None]            # discounted from t = 0
         R = r.sum(axis=0)                                         # (B,)
         g = reward_to_go(r) if tc.reward_to_go else R             # (T, B) or (B,)
-        if tc.baseline == "paper":
+        if tc.return_baseline == "paper":
             b = self.paper_b.value()
-        elif tc.baseline == "batch":
-            b = batch_baseline(g)
+        elif tc.return_baseline == "batch":
+            b = batch_return_baseline(g)
         else:
             b = 0.0
         adv = advantages(g, b, tc.normalize_advantages)
-        if tc.baseline == "paper":
+        if tc.return_baseline == "paper":
             self.paper_b.update(g.mean(axis=1) if tc.reward_to_go else R.mean())
         w = np.broadcast_to(adv, (T, B)) if adv.ndim == 1 else adv
         w_t = torch.from_numpy(np.ascontiguousarray(w, dtype=np.float32)).reshape(-1)
@@ -74,5 +75,5 @@ class Reinforce:
                 ent_sum += float(-(logp.exp() * logp).sum())
         self.optimizer.step()
         return {"mean_return": float(R.mean()), "std_return": float(R.std(ddof=1)) if B > 1 else 0.0,
-                "baseline": float(np.ravel(b)[0]) if np.ndim(b) else float(b),
+                "return_baseline": float(np.ravel(b)[0]) if np.ndim(b) else float(b),
                 "entropy": ent_sum / (T * B), "loss": loss_sum}

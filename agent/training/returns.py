@@ -1,4 +1,4 @@
-"""Rewards, returns, baselines and advantages for REINFORCE (paper: Reinforcement learning, Methods C).
+"""Rewards, returns, return baselines and advantages for REINFORCE (paper: Reinforcement learning, Methods C).
 
 All functions are pure NumPy on the rollout's energy sequence ``E`` of shape (T+1, B): ``E[0]`` is the
 total energy E_0 of each of the B trajectories at the start, ``E[t]`` the total energy after t control
@@ -16,9 +16,10 @@ Returns
     whole trajectory   R = sum_{t=0}^{T-1} R_t                              (B,)
     reward-to-go       G_t = sum_{t'=t}^{T-1} R_t'                          (T, B), G_0 = R
 
-Baselines
+Return baselines (``train.return_baseline``; b is subtracted from the returns, it is not one of
+the baseline controllers of :mod:`optocool.controllers.baselines`)
     'paper'  b_n = (1/(n-1)) sum_{i=1}^{n-1} Rbar^(i), the mean of the batch-average returns of the
-             earlier epochs, b_1 = 0 (paper, after Eq. 4).  :class:`PaperBaseline`.
+             earlier epochs, b_1 = 0 (paper, after Eq. 4).  :class:`PaperReturnBaseline`.
     'batch'  b = mean over the batch of this epoch's returns (per step t for reward-to-go).
     'none'   b = 0.
 
@@ -78,10 +79,10 @@ def reward_to_go(rewards) -> np.ndarray:
     return np.flip(np.cumsum(np.flip(r, axis=0), axis=0), axis=0).copy()
 
 
-class PaperBaseline:
-    """The paper's baseline b_n = (1/(n-1)) sum_{i=1}^{n-1} Rbar^(i), b_1 = 0.
+class PaperReturnBaseline:
+    """The paper's return baseline b_n = (1/(n-1)) sum_{i=1}^{n-1} Rbar^(i), b_1 = 0.
 
-    ``value()`` is the baseline for the current epoch n (the mean of the ``update``s so far);
+    ``value()`` is the return baseline for the current epoch n (the mean of the ``update``s so far);
     ``update(rbar)`` records epoch n's batch-average return Rbar^(n) after the update. ``rbar`` may
     be a scalar (whole-trajectory returns) or an array (T,) of per-step batch-mean reward-to-go, in
     which case b_n is a per-step vector. ``state_dict``/``load_state_dict`` round-trip it exactly
@@ -112,7 +113,7 @@ class PaperBaseline:
         self.count = int(d["count"])
 
 
-def batch_baseline(returns) -> np.ndarray | float:
+def batch_return_baseline(returns) -> np.ndarray | float:
     """This batch's mean return: R (B,) -> scalar, or G (T, B) -> per-step means (T, 1)."""
     g = np.asarray(returns, dtype=np.float64)
     if g.ndim == 1:
@@ -120,13 +121,13 @@ def batch_baseline(returns) -> np.ndarray | float:
     return g.mean(axis=1, keepdims=True)
 
 
-def advantages(returns, baseline=0.0, normalize: bool = False, eps: float = 1e-8) -> np.ndarray:
-    """A = returns - baseline, and with ``normalize`` A / (std(A) + eps) (std over every entry).
+def advantages(returns, b=0.0, normalize: bool = False, eps: float = 1e-8) -> np.ndarray:
+    """A = returns - b (the return baseline), and with ``normalize`` A / (std(A) + eps) (std over every entry).
 
-    ``returns``: R (B,) or G (T, B); ``baseline``: scalar, (T,) or (T, 1) for G.
+    ``returns``: R (B,) or G (T, B); ``b``: scalar, (T,) or (T, 1) for G.
     """
     g = np.asarray(returns, dtype=np.float64)
-    b = np.asarray(baseline, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
     if g.ndim == 2 and b.ndim == 1:
         b = b[:, None]
     a = g - b
