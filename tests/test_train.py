@@ -200,3 +200,11 @@ def test_a_run_written_before_the_return_baseline_rename_resumes(straight_run, f
     assert len(rows) == 7 and "return_baseline" in rows[0] and "baseline" not in rows[0]
     assert rows[6]["return_baseline"] == pytest.approx(np.mean(R[:6]), rel=1e-12)
 
+
+def test_a_checkpoint_without_the_algorithms_state_cannot_resume(straight_run, fmu16, tmp_path):
+    # the one-line CheckpointError, not an error of the clean-up (the validation env not yet opened)
+    from optocool.training.checkpoint import load_checkpoint, save_checkpoint
+    ck = load_checkpoint(straight_run[0] / "checkpoint.pt")
+    save_checkpoint(tmp_path / "checkpoint.pt", {k: v for k, v in ck.items() if k != "return_baseline"})
+    with pytest.raises(CheckpointError, match=r"cannot resume .*KeyError: 'return_baseline' \(delete the run"):
+        train(small_cfg(**{**RESUME_KW, "epochs": 7}), tmp_path, resume=True, progress=False, fmu_path=fmu16)

@@ -266,7 +266,7 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
     T, B, A = tc.steps, tc.batch, cfg.action.n_actions
     threads_before = torch.get_num_threads()
     env = CoolingEnv(cfg, B, seed=tc.seed, fmu_path=fmu, instance_name="train", workers=tc.workers)
-    writer = None
+    writer = val_env = None
     try:
         if ck is not None:
             try:
@@ -286,7 +286,6 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
         from torch.utils.tensorboard import SummaryWriter
         writer = SummaryWriter(str(run_dir / "tb"), purge_step=start + 1)
 
-        val_env = None
         best = dict(ck.get("best", {})) if ck is not None else {}
         if tc.validate_every:
             val_env = CoolingEnv(cfg, B, seed=tc.validate_seed, fmu_path=fmu, instance_name="validate",
