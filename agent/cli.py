@@ -139,6 +139,7 @@ def _cmd_thermalization(a):
 
 def _cmd_limits(a):
     import json
+
     from optocool.controllers.limits import format_limits, limits
     lim = limits(load_config(a.config))
     print(json.dumps(lim, indent=1) if a.json else format_limits(lim))

@@ -20,6 +20,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+
 # Import the installed pythonfmu before any FMU is loaded: a pythonfmu FMU runs in this process's
 # interpreter and puts its extracted resources/ (which hold a copy of pythonfmu without the build
 # binaries) on sys.path, so a first `import pythonfmu` after that would load the copy and a later
@@ -81,9 +82,13 @@ class FMUInstance:
         self._messages: list[str] = []
         self._n_log = 0  # messages received in total (the list above is bounded)
 
-        from fmpy.fmi2 import fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, \
-            fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
         from fmpy import calloc, free
+        from fmpy.fmi2 import (
+            fmi2CallbackAllocateMemoryTYPE,
+            fmi2CallbackFreeMemoryTYPE,
+            fmi2CallbackFunctions,
+            fmi2CallbackLoggerTYPE,
+        )
 
         def logger(env, inst, status, category, message):
             msg = message.decode(errors="replace") if message else ""

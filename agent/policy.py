@@ -137,7 +137,7 @@ class Stepper:
     once the actions of this step are chosen. The returned logits live in a reused buffer.
     """
 
-    def __init__(self, policy: "Policy", batch: int, device: torch.device):
+    def __init__(self, policy: Policy, batch: int, device: torch.device):
         self.forward = DenseForward(policy.net, batch, device)
 
     def reset(self) -> None:
@@ -298,7 +298,7 @@ class HistoryPolicy(nn.Module):
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return self.net(features)
 
-    def stepper(self, batch: int, device: torch.device | str = "cpu") -> "HistoryStepper":
+    def stepper(self, batch: int, device: torch.device | str = "cpu") -> HistoryStepper:
         return HistoryStepper(self, batch, torch.device(device))
 
 

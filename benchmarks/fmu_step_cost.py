@@ -20,10 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from optocool.fmi import FMUPlant
 from optocool_plant.build import build_fmu
 from optocool_plant.core import Plant
 from optocool_plant.params import PRESETS
+
+from optocool.fmi import FMUPlant
 
 CFG = PRESETS["four_mode_linear"]
 

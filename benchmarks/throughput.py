@@ -28,18 +28,17 @@ import argparse
 import resource
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from optocool_plant.build import build_fmu
+from optocool_plant.core import Plant, stationary_energy, thermal_state
+
 from optocool.config import load_config
 from optocool.env import CoolingEnv
-from optocool.policy import make_policy
-from optocool.policy import DenseForward
-from optocool_plant.build import build_fmu, fmu_path
-from optocool_plant.core import Plant, stationary_energy, thermal_state
+from optocool.policy import DenseForward, make_policy
 
 PRESET = "four_mode_linear"
 
@@ -231,8 +230,8 @@ def main(argv=None):
               f" -> 400 epochs ~ {400 * (h['rollout_s'] + h['update_s']) / 60:.1f} min (target <= 0.75 s per epoch;"
               " native binary)")
     if a.eval:
-        from optocool.training.checkpoint import obs_dim
         from optocool.controllers.rollout import PolicyController, rollout
+        from optocool.training.checkpoint import obs_dim
         ensure(cfg.eval.batch)
         torch.manual_seed(0)
         pol = make_policy(cfg, obs_dim(cfg))

@@ -2,4 +2,4 @@
 
 Installed as the package ``optocool_plant``; bundled unchanged into every built FMU.
 """
-from .params import PlantConfig, PRESETS  # noqa: F401
+from .params import PRESETS, PlantConfig  # noqa: F401

@@ -203,8 +203,8 @@ def build_fmu(preset: str = "four_mode_linear", batch: int = 1, out: Path | str 
               quiet: bool = False, binary: str = "native") -> Path:
     """Build the FMU and return its path (:func:`fmu_path`). Prints one line unless ``quiet``; a
     native build without compiler or headers prints why and uses the stock binary."""
-    from pythonfmu.builder import FmuBuilder
     import pythonfmu.builder
+    from pythonfmu.builder import FmuBuilder
 
     binaries = Path(pythonfmu.builder.__file__).parent / "resources" / "binaries"
     if not any(binaries.rglob("*pythonfmu-export*")):

@@ -93,7 +93,7 @@ class PlantConfig:
             rk4_substeps=self.rk4_substeps,
         )
 
-    def with_modes(self, n: int) -> "PlantConfig":
+    def with_modes(self, n: int) -> PlantConfig:
         """The first n modes of this configuration."""
         return replace(self, **{k: getattr(self, k)[:n] for k in ("omega", "gamma", "nbar", "g", "g2")})
 

@@ -57,8 +57,7 @@ from pythonfmu.enums import Fmi2Causality, Fmi2Initial, Fmi2Status, Fmi2Variabil
 from pythonfmu.variables import Boolean, Integer, Real, String
 
 from . import core
-from .params import (COUPLINGS, INITIAL_STATES, INTEGRATORS, NOISE_SOURCES, PRESETS, PlantConfig,
-                     check_plant_values)
+from .params import COUPLINGS, INITIAL_STATES, INTEGRATORS, NOISE_SOURCES, PRESETS, PlantConfig, check_plant_values
 
 #: the hash of the optocool_plant sources this process runs (read once, when the slave is imported)
 RUNNING_CORE_HASH = core.core_source_hash()
@@ -659,7 +658,7 @@ def check_state_meta(meta, n_modes: int, batch: int, core_hash: str) -> None:
         raise ValueError(f"attrs must have exactly the keys {sorted(_ATTR_TYPES)}")
     for k, typ in _ATTR_TYPES.items():
         v = attrs[k]
-        if not (type(v) is typ):
+        if type(v) is not typ:
             raise ValueError(f"attrs.{k} = {v!r}: must be of type {typ.__name__}")
     rng = meta["rng"]
     if rng is not None:

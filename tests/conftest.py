@@ -15,9 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from optocool.fmi import FMUInstance, FMUPlant
 from optocool_plant.build import build_fmu as _build
 from optocool_plant.params import PRESETS, PlantConfig
+
+from optocool.fmi import FMUInstance, FMUPlant
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -12,17 +12,29 @@ import math
 import numpy as np
 import pytest
 
-from optocool.controllers.baselines import (BangBang, ColdDamping, ModelBased, NoFeedback, Oracle,
-                                cold_damping_energy, cold_damping_energy_discrete, learned_controller,
-                                parametric_floor, parametric_rate, parametric_rate_sampled,
-                                parametric_rate_switching, scaled_config, tune_cold_damping)
-from optocool.training.checkpoint import CheckpointError, save_checkpoint
-from optocool.studies.compare import compare
 from optocool.config import ConfigError, config_from_dict, load_config
-from optocool.env import CoolingEnv
-from optocool.studies.evaluate import mean_se, ratio_with_error
-from optocool.policy import make_policy
+from optocool.controllers.baselines import (
+    BangBang,
+    ColdDamping,
+    ModelBased,
+    NoFeedback,
+    Oracle,
+    cold_damping_energy,
+    cold_damping_energy_discrete,
+    learned_controller,
+    parametric_floor,
+    parametric_rate,
+    parametric_rate_sampled,
+    parametric_rate_switching,
+    scaled_config,
+    tune_cold_damping,
+)
 from optocool.controllers.rollout import Controller, rollout
+from optocool.env import CoolingEnv
+from optocool.policy import make_policy
+from optocool.studies.compare import compare
+from optocool.studies.evaluate import mean_se, ratio_with_error
+from optocool.training.checkpoint import CheckpointError, save_checkpoint
 
 G2 = 1e-8          # single_mode_parametric preset: D = 2 g2 I
 DT = 0.05

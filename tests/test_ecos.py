@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 
 from conftest import host_env
-from test_cosim import run_fmpy   # fmpy's run of the same schedule (FMUPlant, h = 0.05)
+from test_cosim import run_fmpy  # fmpy's run of the same schedule (FMUPlant, h = 0.05)
 
 try:
     import ecospy

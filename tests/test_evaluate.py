@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 import torch
 
-from optocool.training.checkpoint import CheckpointError, obs_dim, save_checkpoint
 from optocool.config import load_config
-from optocool.studies.evaluate import evaluate
 from optocool.fmi import FMUError
 from optocool.policy import make_policy
+from optocool.studies.evaluate import evaluate
 from optocool.studies.thermalization import analytic_mean_energy, thermalization
+from optocool.training.checkpoint import CheckpointError, obs_dim, save_checkpoint
 
 B = 20            # FMU batch of the evaluation tests
 M = 40            # trajectories (two chunks)

@@ -17,10 +17,11 @@ import numpy as np
 import pytest
 from fmpy import read_model_description
 
+from optocool_plant.slave import RUNNING_CORE_HASH, STATE_MAGIC, parse_state_bytes
+
 from conftest import ROOT, four_mode
 from optocool import noise_file
 from optocool.fmi import FMUError, FMUInstance
-from optocool_plant.slave import RUNNING_CORE_HASH, STATE_MAGIC, parse_state_bytes
 
 HEAD = struct.Struct("<II")
 

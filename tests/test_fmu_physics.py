@@ -16,9 +16,10 @@ import pytest
 from scipy import stats
 from scipy.integrate import solve_ivp
 
-from conftest import B_BATCH, B_PARAM, BINARIES, four_mode, one_mode
 from optocool_plant import core
 from optocool_plant.params import PRESETS
+
+from conftest import B_BATCH, B_PARAM, BINARIES, four_mode, one_mode
 from test_core import expm_references
 
 

@@ -11,10 +11,11 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
 
-from optocool.envs import gym_env
-from optocool.config import ConfigError, config_from_dict
-from optocool.envs.gym_env import CoolingGymEnv, CoolingVectorEnv
 from optocool_plant.params import PRESETS
+
+from optocool.config import ConfigError, config_from_dict
+from optocool.envs import gym_env
+from optocool.envs.gym_env import CoolingGymEnv, CoolingVectorEnv
 
 FOUR = "optocool/FourModeCooling-v0"
 NB = 16            # trajectories of the batched FMU used here

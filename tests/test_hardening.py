@@ -19,13 +19,28 @@ import pytest
 import torch
 
 from optocool import cli
-from optocool.config import (CONFIG_DIR, ConfigError, THREADS_PER_CPU, check_machine_limits, config_from_dict,
-                             cpu_count, default_config, evaluation_buffer_bytes, load_config,
-                             training_buffer_bytes)
+from optocool.config import (
+    CONFIG_DIR,
+    THREADS_PER_CPU,
+    ConfigError,
+    check_machine_limits,
+    config_from_dict,
+    cpu_count,
+    default_config,
+    evaluation_buffer_bytes,
+    load_config,
+    training_buffer_bytes,
+)
 from optocool.policy import make_policy
 from optocool.training import checkpoint as ck_mod
-from optocool.training.checkpoint import (FORMAT, CheckpointError, load_checkpoint, load_policy,
-                                          payload_checksum, save_checkpoint)
+from optocool.training.checkpoint import (
+    FORMAT,
+    CheckpointError,
+    load_checkpoint,
+    load_policy,
+    payload_checksum,
+    save_checkpoint,
+)
 from optocool.training.guard import NonFiniteError, check_finite, check_finite_policy
 from optocool.training.runfolder import LOCK_NAME, RunFolderError, RunLock, run_dir_for, runs_root
 

@@ -13,16 +13,26 @@ import math
 
 import numpy as np
 import pytest
-from test_baselines import TimeAveraged
 
 from optocool import cli
 from optocool.config import ConfigError, config_from_dict, load_config
-from optocool.controllers.baselines import (LinearFeedback, parametric_floor, parametric_rate_sampled,
-                                            tune_linear_feedback)
-from optocool.controllers.limits import (equilibrium, full_state_bound, limits, observation_bound,
-                                         parametric_bound, state_space)
+from optocool.controllers.baselines import (
+    LinearFeedback,
+    parametric_floor,
+    parametric_rate_sampled,
+    tune_linear_feedback,
+)
+from optocool.controllers.limits import (
+    equilibrium,
+    full_state_bound,
+    limits,
+    observation_bound,
+    parametric_bound,
+    state_space,
+)
 from optocool.controllers.rollout import rollout
 from optocool.studies.evaluate import mean_se
+from test_baselines import TimeAveraged
 
 
 def one_mode(gamma=1e-3, g=0.5, nbar=100.0, dt=0.05):

@@ -23,8 +23,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import B_BATCH, four_mode, host_env
 from optocool_plant import build
+
+from conftest import B_BATCH, four_mode, host_env
 
 FMI = {"OK": 0, "Warning": 1, "Discard": 2, "Error": 3, "Fatal": 4}
 

@@ -264,8 +264,9 @@ def test_greedy_validation_keeps_the_best_policy_and_evaluate_uses_it(fmu16, tmp
 
 
 def test_displaced_training_starts_sit_at_a_held_kick_equilibrium(fmu16):
-    from optocool.env import CoolingEnv, equilibrium_state
     from optocool_plant.core import stationary_energy, thermal_state
+
+    from optocool.env import CoolingEnv, equilibrium_state
     cfg = ppo_cfg()
     # the equilibrium of a held drive is a fixed point of the FMU's own step (no noise: nbar = 0
     # and gamma small, so one step with zero noise input must not move it)

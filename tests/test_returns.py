@@ -6,8 +6,14 @@ import math
 import numpy as np
 import pytest
 
-from optocool.training.returns import (PaperReturnBaseline, advantages, batch_return_baseline, reward_to_go,
-                                       step_rewards, total_return)
+from optocool.training.returns import (
+    PaperReturnBaseline,
+    advantages,
+    batch_return_baseline,
+    reward_to_go,
+    step_rewards,
+    total_return,
+)
 
 # Energies E (T+1 = 4, B = 3); column b is one trajectory, row 0 is E_0.
 #   b=0: 10, 8, 9, 5   drops E_t - E_{t+1}: 2, -1, 4

@@ -15,11 +15,12 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
 
+from optocool_plant.params import PRESETS
+from optocool_plant.slave import noise_generator
+
 from optocool.envs.gym_env import CoolingGymEnv, CoolingVectorEnv, FrameRenderer
 from optocool.fmi import FMUError, FMUInstance
 from optocool.training.returns import step_rewards
-from optocool_plant.params import PRESETS
-from optocool_plant.slave import noise_generator
 
 sb3 = pytest.importorskip("stable_baselines3")
 from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, VecNormalize  # noqa: E402

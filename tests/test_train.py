@@ -10,9 +10,9 @@ import pytest
 import torch
 
 import optocool.training.reinforce as reinforce_mod
-from optocool.training.checkpoint import CheckpointError, load_policy
 from optocool.config import default_config
 from optocool.fmi import FMUError
+from optocool.training.checkpoint import CheckpointError, load_policy
 from optocool.training.engine import CURVE_COLUMNS, train
 
 B = 16
@@ -146,8 +146,7 @@ def test_resume_without_checkpoint_and_missing_fmu(tmp_path, fmu16):
 
 
 def test_rollout_forward_matches_the_policy_bit_for_bit():
-    from optocool.policy import Policy
-    from optocool.policy import DenseForward
+    from optocool.policy import DenseForward, Policy
     torch.manual_seed(0)
     pol = Policy(2, (100, 100), 11)
     fwd = DenseForward(pol.net, 80, torch.device("cpu"))

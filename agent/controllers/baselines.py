@@ -68,11 +68,11 @@ from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 
 from optocool_plant.core import exact_coefficients
 
-from optocool.training.checkpoint import CheckpointError, load_policy
 from optocool.config import ConfigError, ExperimentConfig
-from optocool.env import CoolingEnv
 from optocool.controllers.limits import equilibrium, lqr, observation_matrix, state_space
 from optocool.controllers.rollout import Controller, PolicyController, rollout
+from optocool.env import CoolingEnv
+from optocool.training.checkpoint import CheckpointError, load_policy
 
 #: Seed of the tuning sweeps' trajectories ("training seeds"). The comparison's test set uses
 #: ``cfg.eval.seed`` (12345 by default); tuning refuses to run on that seed.

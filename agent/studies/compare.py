@@ -39,17 +39,29 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from optocool.controllers.baselines import (TUNE_SEED, BangBang, ColdDamping, LinearFeedback, ModelBased,
-                        NoFeedback, Oracle, learned_controller, model_based_rule, scaled_config,
-                        tune_cold_damping, tune_linear_feedback, tune_model_based)
-from optocool.controllers.limits import above, bound_lines, limits_or_reason, reference_bound
-from optocool.training.checkpoint import CheckpointError
 from optocool.config import ConfigError, ExperimentConfig, load_config
-from optocool.training.runfolder import runs_root
+from optocool.controllers.baselines import (
+    TUNE_SEED,
+    BangBang,
+    ColdDamping,
+    LinearFeedback,
+    ModelBased,
+    NoFeedback,
+    Oracle,
+    learned_controller,
+    model_based_rule,
+    scaled_config,
+    tune_cold_damping,
+    tune_linear_feedback,
+    tune_model_based,
+)
+from optocool.controllers.limits import above, bound_lines, limits_or_reason, reference_bound
+from optocool.controllers.rollout import rollout
 from optocool.env import CoolingEnv, fmu_for
 from optocool.studies.evaluate import REPORT_TIMES, compute_metrics, resolve_settings
 from optocool.studies.report import pm
-from optocool.controllers.rollout import rollout
+from optocool.training.checkpoint import CheckpointError
+from optocool.training.runfolder import runs_root
 
 JSON = "comparison.json"
 MARKDOWN = "comparison.md"

@@ -34,11 +34,11 @@ import torch
 
 from optocool_plant.core import energy as mode_energy
 
-from optocool.training.checkpoint import CheckpointError, load_policy
 from optocool.config import ConfigError, ExperimentConfig, check_memory, evaluation_buffer_bytes
-from optocool.env import fmu_for
 from optocool.controllers.limits import limits_or_reason
 from optocool.controllers.rollout import PolicyController, RolloutResult, rollout
+from optocool.env import fmu_for
+from optocool.training.checkpoint import CheckpointError, load_policy
 
 #: Times [1/omega_1] at which metrics.json reports the mean energies (paper: t = 200 and 1000).
 REPORT_TIMES = (200.0, 1000.0)

@@ -29,7 +29,6 @@ from optocool.training.engine import CHUNK
 from optocool.training.returns import gae, step_rewards
 
 
-
 def ppo_loss(logits: torch.Tensor, actions: torch.Tensor, old_logp: torch.Tensor, adv: torch.Tensor,
              values: torch.Tensor, targets: torch.Tensor, clip: float, value_coef: float,
              entropy_coef: float) -> tuple[torch.Tensor, dict]:

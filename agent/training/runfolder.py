@@ -89,7 +89,7 @@ class RunLock:
         return RunFolderError(f"cannot {what} run folder {self.run_dir}: {e.strerror or e} "
                               "(use a writable --run-dir)")
 
-    def acquire(self) -> "RunLock":
+    def acquire(self) -> RunLock:
         if self._fd is not None:
             raise RunFolderError(f"run folder {self.run_dir} is already locked by this process")
         try:
@@ -160,7 +160,7 @@ class RunLock:
     def held(self) -> bool:
         return self._fd is not None
 
-    def __enter__(self) -> "RunLock":
+    def __enter__(self) -> RunLock:
         return self.acquire()
 
     def __exit__(self, *exc) -> None:
