@@ -45,9 +45,9 @@ def build_fmu(preset: str = "four_mode_linear", batch: int = 1, out=None, quiet:
 def ensure_fmu(cfg, batch: int, out=None, quiet: bool = False) -> Path:
     """Build the FMU a config needs unless an up-to-date one exists; returns its path.
 
-    ``out`` is the FMU folder (default :func:`optocool_plant.build.fmu_dir`, ``cfg.fmu_path``). Safe when several processes
-    (sweep trials) need the same FMU at once: an exclusive lock on ``<fmu>.lock`` lets one build it
-    while the others wait and then find it.
+    ``out`` is the FMU folder (default :func:`optocool_plant.build.fmu_dir`, ``cfg.fmu_path``). Safe
+    when several processes (sweep trials) need the same FMU at once: an exclusive lock on
+    ``<fmu>.lock`` lets one build it while the others wait and then find it.
     """
     import fcntl
 

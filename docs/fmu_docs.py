@@ -34,7 +34,7 @@ def variables_table(fmu: str | Path) -> str:
     by_name = {v.name: v for v in md.modelVariables}
     n_modes = int(by_name["n_modes"].start)
     batch = int(by_name["batch_size"].start)
-    groups: "OrderedDict[str, list]" = OrderedDict()
+    groups: OrderedDict[str, list] = OrderedDict()
     for v in md.modelVariables:
         m = re.match(r"^(\w+)(?:\[([\d,]+)\])?$", v.name)
         groups.setdefault(m.group(1), []).append((m.group(2), v))

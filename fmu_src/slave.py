@@ -605,7 +605,7 @@ class MembraneCavityBase(Fmi2Slave):
                                  cls.BUILD_CORE_HASH or RUNNING_CORE_HASH)
 
     # ------------------------------------------------------------------ model description extras
-    def to_xml(self, model_options=dict()):
+    def to_xml(self, model_options=dict()):  # noqa: B006 (pythonfmu's signature; never mutated here)
         from xml.etree.ElementTree import Element, SubElement
         root = super().to_xml(model_options)
         # units on Real variables

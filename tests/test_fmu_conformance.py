@@ -304,8 +304,7 @@ def test_results_do_not_depend_on_step_splitting(case, request, open_fmu):
     np.testing.assert_allclose(xa, xb, rtol=0, atol=c["atol"] * scale)
     assert np.abs(xa - np.concatenate([q0, p0])).max() > 1e-3 * scale  # the state did move
     if cfg.cavity:
-        alpha = lambda pl: get(pl.fmu, "alpha")
-        np.testing.assert_allclose(alpha(a), alpha(b), rtol=1e-12)
+        np.testing.assert_allclose(get(a.fmu, "alpha"), get(b.fmu, "alpha"), rtol=1e-12)
 
 
 # ---------------------------------------------------------------------------- bad input

@@ -353,8 +353,9 @@ def test_bad_noise_file_gives_one_line_error(tmp_path, text, pattern):
 def test_noise_file_command_line(fmu_b1, tmp_path):
     """`python -m optocool.noise_file make` then `simulate`: the result equals the in-process
     simulation of the same file; a bad file exits 2 with one `error:` line."""
-    run = lambda *a: subprocess.run([sys.executable, "-m", "optocool.noise_file", *map(str, a)],
-                                    capture_output=True, text=True, cwd=tmp_path)
+    def run(*a):
+        return subprocess.run([sys.executable, "-m", "optocool.noise_file", *map(str, a)],
+                              capture_output=True, text=True, cwd=tmp_path)
     r = run("make", "noise.csv", "--fmu", fmu_b1, "--steps", 10, "--step-size", 0.1, "--seed", 3, "--drive", 2)
     assert r.returncode == 0, r.stderr
     r = run("simulate", fmu_b1, "noise.csv", "--output-file", "out.csv",

@@ -384,6 +384,6 @@ def test_fmugym_recipe(fmu1):
     res = json.loads(out.stdout)
     assert all(res["checks"].values()), res["checks"]
     assert res["c"] == pytest.approx(1 / THERMAL4)
-    for name, (energies, rewards) in res["runs"].items():
+    for energies, rewards in res["runs"].values():
         E = np.array(energies)[:, None]
         np.testing.assert_allclose(rewards, step_rewards(E, "paper", res["c"])[:, 0], rtol=1e-12, atol=1e-15)

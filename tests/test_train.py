@@ -116,7 +116,8 @@ def test_checkpoint_loads_with_weights_only(straight_run):
     assert ck["return_baseline"]["sum"] == pytest.approx(sum(h["mean_return"] for h in out["history"]), rel=1e-12)
     # epoch n's return baseline is the mean of epochs 1..n-1 (0 at the first)
     R = [h["mean_return"] for h in out["history"]]
-    assert [h["return_baseline"] for h in out["history"]] == pytest.approx([0.0] + [np.mean(R[:n]) for n in range(1, 6)])
+    b = [h["return_baseline"] for h in out["history"]]
+    assert b == pytest.approx([0.0] + [np.mean(R[:n]) for n in range(1, 6)])
     assert json.loads((d / "config.json").read_text()) == small_cfg(**RESUME_KW).to_dict()
     assert any((d / "tb").iterdir())
 

@@ -31,6 +31,7 @@ Outputs in ``out_dir`` (default ``runs/compare_<cfg.name>``):
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 import time
@@ -124,8 +125,7 @@ def compare(cfg: ExperimentConfig, policy_run=None, out_dir=None, trajectories: 
         t0 = time.perf_counter()
         gain, gain_table = _choose(gains, tune_cold_damping, task, **tune_kw)
         rule = model_based_rule(task)
-        rho, rho_table = _choose(rhos, lambda c, v, **kw: tune_model_based(c, v, rule=rule, **kw),
-                                 task, **tune_kw)
+        rho, rho_table = _choose(rhos, functools.partial(tune_model_based, rule=rule), task, **tune_kw)
         controllers = [NoFeedback(task), BangBang(task), ColdDamping(task, gain),
                        ModelBased(task, rho=rho, rule=rule), Oracle(task, rho=rho, rule=rule)]
         if not extended:   # the main job's short list: no feedback, cold damping, Kalman + LQR

@@ -469,7 +469,8 @@ def start_ray(address: str | None = None, num_cpus: int | None = None, attempts:
     try:
         import ray
     except ImportError:
-        raise ConfigError("optocool sweep needs Ray: pip install 'optocool[sweep]' (in a checkout: pip install -e '.[sweep]')") from None
+        raise ConfigError("optocool sweep needs Ray: pip install 'optocool[sweep]' "
+                          "(in a checkout: pip install -e '.[sweep]')") from None
     if ray.is_initialized():
         return ray, False
     if num_cpus is not None and num_cpus < 1:
