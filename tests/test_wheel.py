@@ -40,8 +40,11 @@ def wheel(tmp_path_factory) -> Path:
         else:
             shutil.copy2(p, src / name)
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index",
-                        "-q", "-w", str(tmp / "dist"), str(src)], capture_output=True, text=True)
+                        "-v", "-w", str(tmp / "dist"), str(src)], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
+    # a data folder missing from [tool.setuptools] packages: "Package 'x' is absent from the `packages`
+    # configuration ... would be ignored" (by future setuptools: the files would silently go missing)
+    assert "absent from the `packages` configuration" not in r.stdout + r.stderr, r.stdout + r.stderr
     (whl,) = (tmp / "dist").glob("optocool-*.whl")
     return whl
 
