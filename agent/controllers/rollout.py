@@ -130,8 +130,11 @@ def _run_chunk(env: CoolingEnv, controller: Controller, child, steps: int, rec: 
         out["ex_q"][0], out["ex_p"][0] = q[:K], p[:K]
     r = 0
     e = env.energies()
-    s1[r] += e.sum(0); s2[r] += (e * e).sum(0)
-    et = e.sum(1); st[r] += et.sum(); st2[r] += (et * et).sum()
+    s1[r] += e.sum(0)
+    s2[r] += (e * e).sum(0)
+    et = e.sum(1)
+    st[r] += et.sum()
+    st2[r] += (et * et).sum()
     r += 1
     for k in range(1, steps + 1):
         a = controller.act(obs, env)
@@ -148,8 +151,11 @@ def _run_chunk(env: CoolingEnv, controller: Controller, child, steps: int, rec: 
             out["ex_q"][k], out["ex_p"][k] = q[:K], p[:K]
         if r < R and k == rec[r]:
             e = env.energies()
-            s1[r] += e.sum(0); s2[r] += (e * e).sum(0)
-            et = e.sum(1); st[r] += et.sum(); st2[r] += (et * et).sum()
+            s1[r] += e.sum(0)
+            s2[r] += (e * e).sum(0)
+            et = e.sum(1)
+            st[r] += et.sum()
+            st2[r] += (et * et).sum()
             r += 1
         if tick is not None and k % 200 == 0:
             tick(200)
@@ -238,8 +244,12 @@ def rollout(cfg: ExperimentConfig, controller: Controller, trajectories: int, st
     st, st2 = np.zeros(len(rec)), np.zeros(len(rec))
     counts, steady = np.zeros(A, np.int64), np.zeros(A, np.int64)
     for part in parts:                       # in chunk order, as the serial sums
-        s1 += part["s1"]; s2 += part["s2"]; st += part["st"]; st2 += part["st2"]
-        counts += part["counts"]; steady += part["steady"]
+        s1 += part["s1"]
+        s2 += part["s2"]
+        st += part["st"]
+        st2 += part["st2"]
+        counts += part["counts"]
+        steady += part["steady"]
     initial = np.concatenate([part["initial"] for part in parts])
     final = np.concatenate([part["final"] for part in parts])
     ex_q = parts[0].get("ex_q", np.zeros((steps + 1, 0, N)))

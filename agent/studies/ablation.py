@@ -114,7 +114,7 @@ def main(argv=None) -> None:
     try:
         res = run(a.epochs, a.seeds, a.trajectories, Path(a.runs), Path(a.out), address=a.address)
     except ConfigError as e:
-        raise SystemExit(f"error: {e}")
+        raise SystemExit(f"error: {e}") from None
     print(markdown(res))
 
 

@@ -127,7 +127,7 @@ def plot_seeds(name: str, runs, out_png: str | Path, baselines: dict | None = No
     n = min(len(c[0]) for c in curves)
     Y = np.array([c[1][:n] for c in curves])
     x = curves[0][0][:n]
-    for r, (ep, y) in zip(runs, curves):
+    for ep, y in curves:
         ax.plot(ep, y, lw=0.6, alpha=0.5)
     ax.fill_between(x, Y.min(0), Y.max(0), color="C0", alpha=0.2, lw=0, label="min-max over seeds")
     ax.plot(x, np.median(Y, 0), color="C0", lw=2, label=f"median of {len(runs)} seeds")
@@ -202,7 +202,7 @@ def main(argv=None) -> None:
     try:
         entry = summarise(a.name, a.config, a.runs, a.metrics)
     except (FileNotFoundError, KeyError, ValueError) as e:
-        raise SystemExit(f"error: {e}")
+        raise SystemExit(f"error: {e}") from None
     path = write_entry(a.out, a.name, entry)
     base = dict(b.split("=", 1) for b in a.baseline)
     png = plot_seeds(a.name, a.runs, Path(a.out) / f"{a.name}_seeds.png", {k: float(v) for k, v in base.items()},
