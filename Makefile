@@ -1,6 +1,6 @@
 # Two commands do all set-up on a fresh machine:
 #   make run    - create .venv, install optocool, run the main job (best four-mode recipe vs baselines)
-#   make test   - create .venv, install optocool + test and sweep (Ray) extras, run the test suite
+#   make test   - create .venv, install optocool + test and sweep (Ray) extras, ruff (lint + format check), the test suite
 PY ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
@@ -16,8 +16,12 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(VENV)/bin/optocool run
 
+LINTED := agent fmu_src tests benchmarks examples build docs
+
 test: $(STAMP)
 	bash .ci/install_system_deps.sh
+	$(VENV)/bin/ruff check $(LINTED)
+	$(VENV)/bin/ruff format --check $(LINTED)
 	$(VENV)/bin/python -m pytest -n 2 -q
 
 bench: $(STAMP)
