@@ -1,4 +1,5 @@
 """optocool: learn feedback controllers that cool many mechanical modes, through an FMI plant."""
+
 __version__ = "0.1.0"
 
 # registers optocool/FourModeCooling-v0, optocool/ParametricCooling-v0, ... with Gymnasium

@@ -19,6 +19,7 @@ folder in use, a diverged training, a full disk or read-only folder) prints one 
 naming the problem and the fix, and exits with status 2 — no traceback. Run folders default to
 ``runs/<name>`` under the current directory.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,8 +31,9 @@ from optocool.config import ConfigError, load_config, override_config
 from optocool.training.runfolder import RunFolderError, run_dir_for, runs_root
 
 
-def build_fmu(preset: str = "four_mode_linear", batch: int = 1, out=None, quiet: bool = False,
-              binary: str = "native") -> Path:
+def build_fmu(
+    preset: str = "four_mode_linear", batch: int = 1, out=None, quiet: bool = False, binary: str = "native"
+) -> Path:
     """:func:`optocool_plant.build.build_fmu` with its errors as ConfigError (one line, exit 2)."""
     from optocool_plant.build import BuildError
     from optocool_plant.build import build_fmu as _build
@@ -52,6 +54,7 @@ def ensure_fmu(cfg, batch: int, out=None, quiet: bool = False) -> Path:
     import fcntl
 
     from optocool.fmi import FMUError, FMUInstance
+
     path = cfg.fmu_path(batch) if out is None else Path(out) / cfg.fmu_path(batch).name
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path.with_name(path.name + ".lock"), "a") as lock:
@@ -67,6 +70,7 @@ def ensure_fmu(cfg, batch: int, out=None, quiet: bool = False) -> Path:
 
 def _cmd_build(a):
     from optocool_plant.build import fmu_dir, fmu_dir_kind
+
     if a.out is None:
         print(f"FMU folder: {fmu_dir()} ({fmu_dir_kind()})")
     build_fmu(a.preset, a.batch, a.out, binary=a.binary)
@@ -74,6 +78,7 @@ def _cmd_build(a):
 
 def _cmd_train(a):
     from optocool.training.engine import train
+
     cfg = load_config(a.config, a.set)
     run_dir = Path(a.run_dir) if a.run_dir else run_dir_for(cfg.name)
     out = train(cfg, run_dir, resume=a.resume)
@@ -85,9 +90,11 @@ def _print_training(out: dict) -> None:
     if out.get("seconds_per_epoch"):
         done = [h for h in out["history"] if "rollout_s" in h]
         total = sum(h["rollout_s"] + h["update_s"] for h in done)
-        print(f"training: {out['seconds_per_epoch']:.2f} s/epoch, {total / 60:.1f} min for {len(done)} epochs "
-              f"this session; rollout (FMU stepping + per-step policy) {100 * out['rollout_share']:.0f} %, "
-              f"update {100 * (1 - out['rollout_share']):.0f} %")
+        print(
+            f"training: {out['seconds_per_epoch']:.2f} s/epoch, {total / 60:.1f} min for {len(done)} epochs "
+            f"this session; rollout (FMU stepping + per-step policy) {100 * out['rollout_share']:.0f} %, "
+            f"update {100 * (1 - out['rollout_share']):.0f} %"
+        )
 
 
 EVAL_OVERRIDES = ("eval.trajectories", "eval.steps", "eval.batch", "eval.greedy", "eval.readout", "eval.workers")
@@ -96,25 +103,35 @@ EVAL_OVERRIDES = ("eval.trajectories", "eval.steps", "eval.batch", "eval.greedy"
 def _cmd_evaluate(a):
     from optocool.studies.evaluate import evaluate
     from optocool.training.checkpoint import load_policy
-    kw = {"trajectories": a.trajectories, "steps": a.steps, "greedy": False if a.sampled else None,
-          "batch": a.batch, "readout": a.readout, "workers": None}
+
+    kw = {
+        "trajectories": a.trajectories,
+        "steps": a.steps,
+        "greedy": False if a.sampled else None,
+        "batch": a.batch,
+        "readout": a.readout,
+        "workers": None,
+    }
     if a.set:
         for item in a.set:
             if item.partition("=")[0].strip() not in EVAL_OVERRIDES:
-                raise ConfigError(f"evaluate --set {item!r}: only {', '.join(EVAL_OVERRIDES)} can be set "
-                                  "(the rest is fixed by the run's checkpoint)")
+                raise ConfigError(
+                    f"evaluate --set {item!r}: only {', '.join(EVAL_OVERRIDES)} can be set "
+                    "(the rest is fixed by the run's checkpoint)"
+                )
         e = override_config(load_policy(Path(a.run))[0], a.set, where="evaluate --set").eval
         given = {item.partition("=")[0].strip().split(".")[1] for item in a.set}
-        for k in given:   # explicit --trajectories/--steps/--batch/--sampled win over --set
+        for k in given:  # explicit --trajectories/--steps/--batch/--sampled win over --set
             if kw[k] is None:
                 kw[k] = getattr(e, k)
     if kw["greedy"] is None:
-        kw["greedy"] = True    # `optocool evaluate` is the greedy test unless told otherwise
+        kw["greedy"] = True  # `optocool evaluate` is the greedy test unless told otherwise
     evaluate(Path(a.run), **kw)
 
 
 def _cmd_compare(a):
     from optocool.studies.compare import add_learned, compare
+
     cfg = load_config(a.config, a.set)
     if a.add_policy:
         if not a.policy:
@@ -123,13 +140,19 @@ def _cmd_compare(a):
         add_learned(cfg, Path(a.policy), out_dir=Path(a.out) if a.out else None)
         return
     ensure_fmu(cfg, a.batch or cfg.eval.batch)
-    compare(cfg, policy_run=Path(a.policy) if a.policy else None,
-            out_dir=Path(a.out) if a.out else None, trajectories=a.trajectories, steps=a.steps,
-            batch=a.batch)
+    compare(
+        cfg,
+        policy_run=Path(a.policy) if a.policy else None,
+        out_dir=Path(a.out) if a.out else None,
+        trajectories=a.trajectories,
+        steps=a.steps,
+        batch=a.batch,
+    )
 
 
 def _cmd_thermalization(a):
     from optocool.studies.thermalization import thermalization
+
     cfg = load_config("thermalization")
     ensure_fmu(cfg, a.trajectories)
     out = Path(a.out) if a.out else runs_root() / "thermalization"
@@ -141,6 +164,7 @@ def _cmd_limits(a):
     import json
 
     from optocool.controllers.limits import format_limits, limits
+
     lim = limits(load_config(a.config))
     print(json.dumps(lim, indent=1) if a.json else format_limits(lim))
 
@@ -151,6 +175,7 @@ def _cmd_run(a):
     from optocool.studies.compare import compare
     from optocool.studies.evaluate import evaluate
     from optocool.training.engine import train
+
     cfg = load_config(a.config, a.set)
     ensure_fmu(cfg, cfg.train.batch // cfg.train.workers)
     ensure_fmu(cfg, cfg.eval.batch)
@@ -159,41 +184,72 @@ def _cmd_run(a):
     evaluate(run_dir)
     if not a.no_compare:
         compare(cfg, policy_run=run_dir, out_dir=run_dir / "compare", scales=None, extended=False)
-    print(f"results: {run_dir}/report.md (metrics.json, figures/*.png)"
-          + ("" if a.no_compare else f"; learned policy beside the baselines: {run_dir}/compare/comparison.md"))
+    print(
+        f"results: {run_dir}/report.md (metrics.json, figures/*.png)"
+        + ("" if a.no_compare else f"; learned policy beside the baselines: {run_dir}/compare/comparison.md")
+    )
 
 
 def _cmd_sweep(a):
     from optocool.studies.sweep import sweep
-    res = sweep(a.config, seeds=a.seeds, grid=a.grid or (), overrides=a.set or (), out=Path(a.out),
-                address=a.address, num_cpus=a.num_cpus, cpus_per_trial=a.cpus_per_trial,
-                max_retries=a.max_retries, run_figures=not a.no_run_figures)
+
+    res = sweep(
+        a.config,
+        seeds=a.seeds,
+        grid=a.grid or (),
+        overrides=a.set or (),
+        out=Path(a.out),
+        address=a.address,
+        num_cpus=a.num_cpus,
+        cpus_per_trial=a.cpus_per_trial,
+        max_retries=a.max_retries,
+        run_figures=not a.no_run_figures,
+    )
     print(f"results: {a.out}/sweep.md (sweep.json, figures)")
     return 0 if not res["counts"]["failed"] else 1
 
 
 def _add_set(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override one config key (repeatable), e.g. --set train.epochs=2")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override one config key (repeatable), e.g. --set train.epochs=2",
+    )
 
 
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="optocool", description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     b = sub.add_parser("build-fmu", help="build the plant FMU")
-    b.add_argument("--preset", default="four_mode_linear",
-                   help="plant preset: four_mode_linear, single_mode_parametric, thermalization")
+    b.add_argument(
+        "--preset",
+        default="four_mode_linear",
+        help="plant preset: four_mode_linear, single_mode_parametric, thermalization",
+    )
     b.add_argument("--batch", type=int, default=1, help="trajectories per FMU instance")
-    b.add_argument("--binary", default="native", choices=("native", "stock"),
-                   help="FMI library: optocool's native one (default; compiled here, falls back to "
-                        "stock without a C compiler) or pythonfmu's stock one")
-    b.add_argument("--out", default=None,
-                   help="output folder (default: build/fmus/ of the source checkout, else "
-                        "$OPTOCOOL_HOME/fmus, $XDG_CACHE_HOME/optocool/fmus or ~/.cache/optocool/fmus)")
+    b.add_argument(
+        "--binary",
+        default="native",
+        choices=("native", "stock"),
+        help="FMI library: optocool's native one (default; compiled here, falls back to "
+        "stock without a C compiler) or pythonfmu's stock one",
+    )
+    b.add_argument(
+        "--out",
+        default=None,
+        help="output folder (default: build/fmus/ of the source checkout, else "
+        "$OPTOCOOL_HOME/fmus, $XDG_CACHE_HOME/optocool/fmus or ~/.cache/optocool/fmus)",
+    )
     b.set_defaults(fn=_cmd_build)
     r = sub.add_parser("run", help="main job: build, train, evaluate, report")
-    r.add_argument("config", nargs="?", default="four_mode_linear_ppo",
-                   help="TOML file or a name in configs/ (default: the best four-mode recipe)")
+    r.add_argument(
+        "config",
+        nargs="?",
+        default="four_mode_linear_ppo",
+        help="TOML file or a name in configs/ (default: the best four-mode recipe)",
+    )
     r.add_argument("--run-dir", default=None)
     r.add_argument("--no-compare", action="store_true", help="skip the baseline comparison")
     _add_set(r)
@@ -210,8 +266,12 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--steps", type=int, default=None)
     e.add_argument("--batch", type=int, default=None)
     e.add_argument("--sampled", action="store_true", help="sample actions from the policy")
-    e.add_argument("--readout", choices=("argmax", "mean", "dither"), default=None,
-                   help="deterministic readout (default: the run's eval.readout; argmax = the paper's)")
+    e.add_argument(
+        "--readout",
+        choices=("argmax", "mean", "dither"),
+        default=None,
+        help="deterministic readout (default: the run's eval.readout; argmax = the paper's)",
+    )
     _add_set(e)
     e.set_defaults(fn=_cmd_evaluate)
     c = sub.add_parser("compare", help="baselines and learned policy side by side")
@@ -221,8 +281,9 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument("--trajectories", type=int, default=None)
     c.add_argument("--steps", type=int, default=None)
     c.add_argument("--batch", type=int, default=None, help="trajectories per FMU instance")
-    c.add_argument("--add-policy", action="store_true",
-                   help="add --policy to the existing comparison in --out (no baseline rerun)")
+    c.add_argument(
+        "--add-policy", action="store_true", help="add --policy to the existing comparison in --out (no baseline rerun)"
+    )
     _add_set(c)
     c.set_defaults(fn=_cmd_compare)
     th = sub.add_parser("thermalization", help="paper Fig. A1 (a)-(d)")
@@ -236,18 +297,28 @@ def parser() -> argparse.ArgumentParser:
     s = sub.add_parser("sweep", help="seeds x parameter grid of trainings + evaluations on Ray")
     s.add_argument("config", help="TOML file or a name in configs/")
     s.add_argument("--seeds", type=int, nargs="+", required=True, help="training seeds (train.seed)")
-    s.add_argument("--grid", action="append", default=[], metavar="SECTION.KEY=V1,V2,...",
-                   help="scan a key over values (repeatable: the product of all grids)")
+    s.add_argument(
+        "--grid",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=V1,V2,...",
+        help="scan a key over values (repeatable: the product of all grids)",
+    )
     _add_set(s)
     s.add_argument("--out", required=True, help="sweep folder (one run folder per trial)")
-    s.add_argument("--address", default=None,
-                   help="Ray cluster address (e.g. HEAD_IP:6379 or auto); default: a local Ray")
+    s.add_argument(
+        "--address", default=None, help="Ray cluster address (e.g. HEAD_IP:6379 or auto); default: a local Ray"
+    )
     s.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
-    s.add_argument("--cpus-per-trial", type=float, default=None,
-                   help="CPUs Ray reserves per trial (default: train.workers)")
+    s.add_argument(
+        "--cpus-per-trial", type=float, default=None, help="CPUs Ray reserves per trial (default: train.workers)"
+    )
     s.add_argument("--max-retries", type=int, default=3, help="retries of a trial whose worker died")
-    s.add_argument("--no-run-figures", action="store_true",
-                   help="skip each run folder's paper figures and report.md (sweep.md is still written)")
+    s.add_argument(
+        "--no-run-figures",
+        action="store_true",
+        help="skip each run folder's paper figures and report.md (sweep.md is still written)",
+    )
     s.set_defaults(fn=_cmd_sweep)
     return ap
 
@@ -265,13 +336,14 @@ def main(argv=None) -> int:
     from optocool.fmi import FMUError
     from optocool.training.checkpoint import CheckpointError
     from optocool.training.guard import NonFiniteError
+
     a = parser().parse_args(argv)
     try:
         rc = a.fn(a)
     except (ConfigError, FMUError, CheckpointError, RunFolderError, NonFiniteError) as e:
         print("error: " + " ".join(str(e).split()), file=sys.stderr)
         return 2
-    except OSError as e:   # full disk, read-only or forbidden folder, ...: the reason, not a traceback
+    except OSError as e:  # full disk, read-only or forbidden folder, ...: the reason, not a traceback
         print(f"error: {os_error_message(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -15,6 +15,7 @@ config stored in a checkpoint, which another machine may have written): ``train.
 :data:`THREADS_PER_CPU` x cpu count, and the training buffers
 (:func:`training_buffer_bytes`) at most half the machine's memory.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -246,11 +247,11 @@ class ExperimentConfig:
             if isinstance(x, tuple):
                 return list(x)
             return x
+
         return conv(self)
 
 
-_SECTIONS = {"action": ActionConfig, "policy": PolicyConfig, "train": TrainConfig, "ppo": PPOConfig,
-             "eval": EvalConfig}
+_SECTIONS = {"action": ActionConfig, "policy": PolicyConfig, "train": TrainConfig, "ppo": PPOConfig, "eval": EvalConfig}
 
 #: keys renamed since runs were written, per section: old name -> new name. The old name is still
 #: read (TOML files, --set, a run's config.json, checkpoints); giving both is an error.
@@ -262,8 +263,10 @@ def _renamed(sec: str, d: dict, where: str) -> dict:
     for old, new in RENAMED_KEYS.get(sec, {}).items():
         if old in d:
             if new in d:
-                raise ConfigError(f"{where} [{sec}]: both {old!r} and {new!r} given ({old!r} is the old "
-                                  f"name of {new!r}; keep only {new!r})")
+                raise ConfigError(
+                    f"{where} [{sec}]: both {old!r} and {new!r} given ({old!r} is the old "
+                    f"name of {new!r}; keep only {new!r})"
+                )
             d = {new if k == old else k: v for k, v in d.items()}
     return d
 
@@ -310,14 +313,17 @@ def _finite_in(x, lo: float, hi: float, lo_open: bool = False) -> bool:
 def _check_action(a: ActionConfig) -> None:
     """The action set on its own (checked before plant.drive_max is derived from it)."""
     if isinstance(a.n_actions, bool) or not isinstance(a.n_actions, int) or a.n_actions < 2:
-        raise ConfigError(f"action.n_actions = {a.n_actions!r}: must be an integer >= 2 (a policy needs "
-                          "at least two actions to choose from)")
+        raise ConfigError(
+            f"action.n_actions = {a.n_actions!r}: must be an integer >= 2 (a policy needs "
+            "at least two actions to choose from)"
+        )
     if not _finite_in(a.scale, 0.0, math.inf, lo_open=True):
         raise ConfigError(f"action.scale = {a.scale!r}: must be a finite number > 0")
 
 
 def _check(cfg: ExperimentConfig) -> ExperimentConfig:
     from optocool.training.runfolder import RunFolderError, check_run_name
+
     t, e, a, p, o = cfg.train, cfg.eval, cfg.action, cfg.policy, cfg.ppo
     try:
         check_run_name(cfg.name)
@@ -325,26 +331,39 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         raise ConfigError(str(err)) from None
     _check_action(a)
     rules = [
-        (t.epochs >= 1, "train.epochs must be >= 1"), (t.batch >= 1, "train.batch must be >= 1"),
+        (t.epochs >= 1, "train.epochs must be >= 1"),
+        (t.batch >= 1, "train.batch must be >= 1"),
         (t.steps >= 1, "train.steps must be >= 1"),
-        (_finite_in(t.lr, 0.0, LR_MAX, lo_open=True),
-         f"train.lr = {t.lr!r}: must be a finite number in (0, {LR_MAX:g}]"),
-        (_finite_in(abs(t.reward_scale), 0.0, REWARD_SCALE_MAX, lo_open=True),
-         f"train.reward_scale = {t.reward_scale!r}: must be a finite nonzero number with "
-         f"|reward_scale| <= {REWARD_SCALE_MAX:g}"),
+        (
+            _finite_in(t.lr, 0.0, LR_MAX, lo_open=True),
+            f"train.lr = {t.lr!r}: must be a finite number in (0, {LR_MAX:g}]",
+        ),
+        (
+            _finite_in(abs(t.reward_scale), 0.0, REWARD_SCALE_MAX, lo_open=True),
+            f"train.reward_scale = {t.reward_scale!r}: must be a finite nonzero number with "
+            f"|reward_scale| <= {REWARD_SCALE_MAX:g}",
+        ),
         (t.seed >= 0, f"train.seed = {t.seed}: must be >= 0"),
         (e.seed >= 0, f"eval.seed = {e.seed}: must be >= 0"),
-        (0 <= t.validate_every <= 10**6 and 0 <= t.validate_steps <= 10**7 and t.validate_seed >= 0,
-         f"train.validate_every = {t.validate_every}, validate_steps = {t.validate_steps}, validate_seed = "
-         f"{t.validate_seed}: must be in [0, 1e6], [0, 1e7] and >= 0"),
+        (
+            0 <= t.validate_every <= 10**6 and 0 <= t.validate_steps <= 10**7 and t.validate_seed >= 0,
+            f"train.validate_every = {t.validate_every}, validate_steps = {t.validate_steps}, validate_seed = "
+            f"{t.validate_seed}: must be in [0, 1e6], [0, 1e7] and >= 0",
+        ),
         (0 <= t.displaced_starts <= 1, f"train.displaced_starts = {t.displaced_starts}: must be in [0, 1]"),
-        (t.displaced_starts == 0 or (cfg.plant.coupling == "linear" and not cfg.plant.cavity),
-         "train.displaced_starts needs plant.coupling = 'linear' and cavity = false (set it to 0)"),
-        (e.readout in ("argmax", "mean", "dither"),
-         f"eval.readout = {e.readout!r}: must be 'argmax', 'mean' or 'dither'"),
+        (
+            t.displaced_starts == 0 or (cfg.plant.coupling == "linear" and not cfg.plant.cavity),
+            "train.displaced_starts needs plant.coupling = 'linear' and cavity = false (set it to 0)",
+        ),
+        (
+            e.readout in ("argmax", "mean", "dither"),
+            f"eval.readout = {e.readout!r}: must be 'argmax', 'mean' or 'dither'",
+        ),
         (t.algorithm in ("reinforce", "ppo"), f"train.algorithm = {t.algorithm!r}: must be 'reinforce' or 'ppo'"),
-        (t.reward in ("paper", "energy_drop", "log_energy"),
-         f"train.reward = {t.reward!r}: must be 'paper', 'energy_drop' or 'log_energy'"),
+        (
+            t.reward in ("paper", "energy_drop", "log_energy"),
+            f"train.reward = {t.reward!r}: must be 'paper', 'energy_drop' or 'log_energy'",
+        ),
         (0 < t.gamma <= 1, f"train.gamma = {t.gamma}: must be in (0, 1]"),
         (p.kind in ("mlp", "history"), f"policy.kind = {p.kind!r}: must be 'mlp' or 'history'"),
         (1 <= p.history <= 1024, f"policy.history = {p.history}: must be in [1, 1024]"),
@@ -359,32 +378,55 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         (0 <= o.value_coef < 1e6, f"ppo.value_coef = {o.value_coef}: must be in [0, 1e6)"),
         (0 <= o.entropy_coef < 1e3, f"ppo.entropy_coef = {o.entropy_coef}: must be in [0, 1e3)"),
         (0 < o.max_grad_norm < 1e6, f"ppo.max_grad_norm = {o.max_grad_norm}: must be in (0, 1e6)"),
-        (len(o.critic_hidden) >= 1 and all(h >= 1 for h in o.critic_hidden),
-         "ppo.critic_hidden must be a list of positive widths"),
-        (t.return_baseline in ("paper", "batch", "none"),
-         f"train.return_baseline = {t.return_baseline!r}: must be 'paper', 'batch' or 'none'"),
+        (
+            len(o.critic_hidden) >= 1 and all(h >= 1 for h in o.critic_hidden),
+            "ppo.critic_hidden must be a list of positive widths",
+        ),
+        (
+            t.return_baseline in ("paper", "batch", "none"),
+            f"train.return_baseline = {t.return_baseline!r}: must be 'paper', 'batch' or 'none'",
+        ),
         (t.checkpoint_every >= 1, "train.checkpoint_every must be >= 1"),
         (t.threads >= 0, "train.threads must be >= 0 (0 = min(cpu count, 4))"),
-        (t.workers >= 1 and t.batch % t.workers == 0, f"train.workers = {t.workers}: must be >= 1 and divide train.batch"),
-        (e.trajectories >= 1 and e.batch >= 1 and e.trajectories % e.batch == 0,
-         f"eval.trajectories = {e.trajectories} must be a positive multiple of eval.batch = {e.batch}"),
+        (
+            t.workers >= 1 and t.batch % t.workers == 0,
+            f"train.workers = {t.workers}: must be >= 1 and divide train.batch",
+        ),
+        (
+            e.trajectories >= 1 and e.batch >= 1 and e.trajectories % e.batch == 0,
+            f"eval.trajectories = {e.trajectories} must be a positive multiple of eval.batch = {e.batch}",
+        ),
         (e.steps >= 1 and e.record_every >= 1, "eval.steps and eval.record_every must be >= 1"),
         (e.workers >= 1, f"eval.workers = {e.workers}: must be >= 1"),
-        (p.observation in ("collective", "full"), f"policy.observation = {p.observation!r}: must be 'collective' or 'full'"),
-        (len(p.hidden) >= 1 and all(isinstance(h, int) and 1 <= h <= 65536 for h in p.hidden),
-         f"policy.hidden = {list(p.hidden)!r}: must be a non-empty list of widths in [1, 65536]"),
-        (_finite_in(p.obs_scale, 0.0, math.inf),
-         f"policy.obs_scale = {p.obs_scale!r}: must be a finite number >= 0 (0 = thermal rms)"),
+        (
+            p.observation in ("collective", "full"),
+            f"policy.observation = {p.observation!r}: must be 'collective' or 'full'",
+        ),
+        (
+            len(p.hidden) >= 1 and all(isinstance(h, int) and 1 <= h <= 65536 for h in p.hidden),
+            f"policy.hidden = {list(p.hidden)!r}: must be a non-empty list of widths in [1, 65536]",
+        ),
+        (
+            _finite_in(p.obs_scale, 0.0, math.inf),
+            f"policy.obs_scale = {p.obs_scale!r}: must be a finite number >= 0 (0 = thermal rms)",
+        ),
     ]
-    rules += [(_finite_in(n, 0.0, NBAR_MAX), f"plant.nbar[{j + 1}] = {n!r}: must be in [0, {NBAR_MAX:g}] (the "
-               "agent's float32 returns overflow beyond)") for j, n in enumerate(cfg.plant.nbar)]
+    rules += [
+        (
+            _finite_in(n, 0.0, NBAR_MAX),
+            f"plant.nbar[{j + 1}] = {n!r}: must be in [0, {NBAR_MAX:g}] (the agent's float32 returns overflow beyond)",
+        )
+        for j, n in enumerate(cfg.plant.nbar)
+    ]
     for ok, msg in rules:
         if not ok:
             raise ConfigError(msg)
     top = float(np.max(np.abs(cfg.drive_levels()))) if not cfg.plant.cavity else float(np.max(cfg.drive_levels()))
     if top > cfg.plant.drive_max * (1 + 1e-12):
-        raise ConfigError(f"action.scale = {a.scale}: the largest drive {top} exceeds plant.drive_max = "
-                          f"{cfg.plant.drive_max}; raise plant.drive_max or lower action.scale")
+        raise ConfigError(
+            f"action.scale = {a.scale}: the largest drive {top} exceeds plant.drive_max = "
+            f"{cfg.plant.drive_max}; raise plant.drive_max or lower action.scale"
+        )
     return cfg
 
 
@@ -422,8 +464,13 @@ def training_buffer_bytes(cfg: ExperimentConfig) -> int:
     return int(cfg.train.steps) * int(cfg.train.batch) * per
 
 
-def evaluation_buffer_bytes(cfg: ExperimentConfig, trajectories: int | None = None, steps: int | None = None,
-                            batch: int | None = None, examples: int = 2) -> int:
+def evaluation_buffer_bytes(
+    cfg: ExperimentConfig,
+    trajectories: int | None = None,
+    steps: int | None = None,
+    batch: int | None = None,
+    examples: int = 2,
+) -> int:
     """Memory [bytes] of an evaluation's recording arrays (float64; M trajectories, S steps, N modes,
     K = min(examples, batch) example trajectories, R = S/eval.record_every + 2 recording times)::
 
@@ -444,8 +491,9 @@ def check_memory(need: int, what: str, fix: str, memory: int | None = None) -> N
     """Refuse (ConfigError) ``need`` bytes above half of ``memory`` (default: this machine's)."""
     memory = memory_bytes() if memory is None else memory
     if memory and need > memory // 2:
-        raise ConfigError(f"{what}: needs {need / 2**30:.3g} GiB, more than half of this machine's "
-                          f"{memory / 2**30:.3g} GiB; {fix}")
+        raise ConfigError(
+            f"{what}: needs {need / 2**30:.3g} GiB, more than half of this machine's {memory / 2**30:.3g} GiB; {fix}"
+        )
 
 
 def check_machine_limits(cfg: ExperimentConfig, memory: int | None = None, cpus: int | None = None) -> None:
@@ -454,16 +502,27 @@ def check_machine_limits(cfg: ExperimentConfig, memory: int | None = None, cpus:
     cpus = cpu_count() if cpus is None else cpus
     limit = THREADS_PER_CPU * cpus
     if cfg.train.threads > limit:
-        raise ConfigError(f"train.threads = {cfg.train.threads}: must be in [0, {limit}] ({THREADS_PER_CPU} x "
-                          f"{cpus} cpus; 0 = automatic)")
+        raise ConfigError(
+            f"train.threads = {cfg.train.threads}: must be in [0, {limit}] ({THREADS_PER_CPU} x "
+            f"{cpus} cpus; 0 = automatic)"
+        )
     if not 1 <= cfg.eval.workers <= limit:
-        raise ConfigError(f"eval.workers = {cfg.eval.workers}: must be in [1, {limit}] ({THREADS_PER_CPU} x "
-                          f"{cpus} cpus)")
+        raise ConfigError(
+            f"eval.workers = {cfg.eval.workers}: must be in [1, {limit}] ({THREADS_PER_CPU} x {cpus} cpus)"
+        )
     t, e = cfg.train, cfg.eval
-    check_memory(training_buffer_bytes(cfg), f"train.steps = {t.steps} x train.batch = {t.batch}: the "
-                 "training buffers", "lower train.steps or train.batch", memory)
-    check_memory(evaluation_buffer_bytes(cfg), f"eval.steps = {e.steps}, eval.trajectories = "
-                 f"{e.trajectories}: the evaluation's arrays", "lower eval.steps or eval.trajectories", memory)
+    check_memory(
+        training_buffer_bytes(cfg),
+        f"train.steps = {t.steps} x train.batch = {t.batch}: the training buffers",
+        "lower train.steps or train.batch",
+        memory,
+    )
+    check_memory(
+        evaluation_buffer_bytes(cfg),
+        f"eval.steps = {e.steps}, eval.trajectories = {e.trajectories}: the evaluation's arrays",
+        "lower eval.steps or eval.trajectories",
+        memory,
+    )
 
 
 def default_config(preset: str = "four_mode_linear") -> ExperimentConfig:
@@ -472,12 +531,26 @@ def default_config(preset: str = "four_mode_linear") -> ExperimentConfig:
         raise ConfigError(f"plant.preset = {preset!r}: must be one of {sorted(PRESETS)}")
     plant = PRESETS[preset]
     if preset == "single_mode_parametric":
-        return _check(ExperimentConfig(name=preset, preset=preset, plant=plant,
-                                       action=ActionConfig(scale=plant.drive_max / 10),
-                                       policy=PolicyConfig(hidden=(60, 60)), train=TrainConfig(lr=8e-5)))
+        return _check(
+            ExperimentConfig(
+                name=preset,
+                preset=preset,
+                plant=plant,
+                action=ActionConfig(scale=plant.drive_max / 10),
+                policy=PolicyConfig(hidden=(60, 60)),
+                train=TrainConfig(lr=8e-5),
+            )
+        )
     if preset == "thermalization":
-        return _check(ExperimentConfig(name=preset, preset=preset, plant=plant,
-                                       policy=PolicyConfig(hidden=(60, 60)), train=TrainConfig(lr=8e-5)))
+        return _check(
+            ExperimentConfig(
+                name=preset,
+                preset=preset,
+                plant=plant,
+                policy=PolicyConfig(hidden=(60, 60)),
+                train=TrainConfig(lr=8e-5),
+            )
+        )
     return _check(ExperimentConfig(name=preset, preset=preset, plant=plant))
 
 
@@ -501,8 +574,9 @@ def config_from_dict(data: dict, where: str = "config", name: str | None = None)
     if not isinstance(preset, str):
         raise ConfigError(f"{where}: plant.preset = {preset!r}: must be a string, one of {sorted(PRESETS)}")
     base = default_config(preset)
-    plant_kw = {k: _coerce(f"{where} [plant]", PlantConfig, k, v, getattr(base.plant, k, None))
-                for k, v in plant_d.items()}
+    plant_kw = {
+        k: _coerce(f"{where} [plant]", PlantConfig, k, v, getattr(base.plant, k, None)) for k, v in plant_d.items()
+    }
     try:
         plant = replace(base.plant, **plant_kw)
     except ValueError as e:
@@ -514,8 +588,9 @@ def config_from_dict(data: dict, where: str = "config", name: str | None = None)
         if not isinstance(sec_d, dict):
             raise ConfigError(f"{where}: [{sec}] must be a table")
         sec_d = _renamed(sec, sec_d, where)
-        parts[sec] = replace(cur, **{k: _coerce(f"{where} [{sec}]", cls, k, v, getattr(cur, k, None))
-                                     for k, v in sec_d.items()})
+        parts[sec] = replace(
+            cur, **{k: _coerce(f"{where} [{sec}]", cls, k, v, getattr(cur, k, None)) for k, v in sec_d.items()}
+        )
     cfg = ExperimentConfig(name=data.get("name", name or preset), preset=preset, plant=plant, **parts)
     _check_action(cfg.action)
     if "drive_max" not in plant_d:  # follow the action set unless given explicitly
@@ -532,8 +607,9 @@ def config_from_dict(data: dict, where: str = "config", name: str | None = None)
 def _from_run_json(data, where: str) -> ExperimentConfig:
     """A run's config.json (ExperimentConfig.to_dict()) through the same checks as a TOML file."""
     if not isinstance(data, dict) or not isinstance(data.get("plant"), dict):
-        raise ConfigError(f"{where}: not a run's config.json (expected the sections name, preset, plant, "
-                          f"{', '.join(_SECTIONS)})")
+        raise ConfigError(
+            f"{where}: not a run's config.json (expected the sections name, preset, plant, {', '.join(_SECTIONS)})"
+        )
     d = {k: v for k, v in data.items() if k != "preset"}
     d["plant"] = {"preset": data.get("preset", "four_mode_linear"), **data["plant"]}
     return config_from_dict(d, where=where)
@@ -554,8 +630,9 @@ def parse_override(item: str) -> tuple[list[str], object]:
         value = tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
         if not all(c.isalnum() or c in "_-+." for c in text):
-            raise ConfigError(f"--set {item!r}: {text!r} is not a TOML value (quote strings, write lists "
-                              "as [a, b])") from None
+            raise ConfigError(
+                f"--set {item!r}: {text!r} is not a TOML value (quote strings, write lists as [a, b])"
+            ) from None
         value = text
     return parts, value
 
@@ -594,8 +671,7 @@ def load_config(path: str | Path, overrides=()) -> ExperimentConfig:
     try:
         text = p.read_bytes().decode("utf-8")
     except UnicodeDecodeError as e:
-        raise ConfigError(f"{p}: not a UTF-8 text file (byte {e.start}: {e.reason}); TOML files are "
-                          "UTF-8") from None
+        raise ConfigError(f"{p}: not a UTF-8 text file (byte {e.start}: {e.reason}); TOML files are UTF-8") from None
     except OSError as e:
         raise ConfigError(f"cannot read config {p}: {e.strerror or e}") from None
     if p.suffix == ".json":
@@ -625,9 +701,15 @@ def config_from_full_dict(d: dict) -> ExperimentConfig:
     try:
         plant = PlantConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["plant"].items()})
         # sections and keys added since a run was written take their defaults
-        parts = {sec: cls(**{k: tuple(v) if isinstance(v, list) else v
-                             for k, v in _renamed(sec, d.get(sec, {}), "stored configuration").items()})
-                 for sec, cls in _SECTIONS.items()}
+        parts = {
+            sec: cls(
+                **{
+                    k: tuple(v) if isinstance(v, list) else v
+                    for k, v in _renamed(sec, d.get(sec, {}), "stored configuration").items()
+                }
+            )
+            for sec, cls in _SECTIONS.items()
+        }
         return _check(ExperimentConfig(name=d["name"], preset=d["preset"], plant=plant, **parts))
     except (KeyError, TypeError, ValueError) as e:
         raise ConfigError(f"stored configuration does not match this optocool version: {e}") from None

@@ -18,6 +18,7 @@ Energies
     ``step`` returns the total energy E_t = sum_j (q_j^2 + p_j^2)/2 after the step [quanta]; the
     reward is computed from these by :mod:`optocool.training.returns`.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -34,8 +35,9 @@ def fmu_for(cfg: ExperimentConfig, batch: int, fmu_path: str | Path | None = Non
     """The FMU file for this config and batch size, with a one-line error naming the fix."""
     path = Path(fmu_path) if fmu_path else cfg.fmu_path(batch)
     if not path.is_file():
-        raise FMUError(f"FMU not found: {path} (build it with `optocool build-fmu --preset "
-                       f"{cfg.preset} --batch {batch}`)")
+        raise FMUError(
+            f"FMU not found: {path} (build it with `optocool build-fmu --preset {cfg.preset} --batch {batch}`)"
+        )
     return path
 
 
@@ -60,8 +62,15 @@ def equilibrium_state(cfg: ExperimentConfig, drive: float) -> tuple[np.ndarray, 
 class CoolingEnv:
     """B thermal trajectories of the configured plant, stepped through one FMU instance."""
 
-    def __init__(self, cfg: ExperimentConfig, batch: int, seed: int = 0,
-                 fmu_path: str | Path | None = None, instance_name: str = "plant", workers: int = 1):
+    def __init__(
+        self,
+        cfg: ExperimentConfig,
+        batch: int,
+        seed: int = 0,
+        fmu_path: str | Path | None = None,
+        instance_name: str = "plant",
+        workers: int = 1,
+    ):
         """``workers > 1`` splits the batch over that many FMU worker processes
         (:class:`optocool.parallel.ParallelFMUPlant`, FMU of batch ``batch // workers``); the
         results are bit-identical to ``workers = 1``."""
@@ -71,13 +80,16 @@ class CoolingEnv:
         self.workers = int(workers)
         if self.workers > 1:
             from optocool.parallel import ParallelFMUPlant
+
             if self.batch % self.workers:
                 raise FMUError(f"workers = {workers}: must divide the batch {batch}")
-            self.plant = ParallelFMUPlant(fmu_for(cfg, self.batch // self.workers, fmu_path),
-                                          cfg.plant, self.batch, self.workers)
+            self.plant = ParallelFMUPlant(
+                fmu_for(cfg, self.batch // self.workers, fmu_path), cfg.plant, self.batch, self.workers
+            )
         else:
-            self.plant = FMUPlant(fmu_for(cfg, batch, fmu_path), cfg.plant, noise_source="input",
-                                  instance_name=instance_name)
+            self.plant = FMUPlant(
+                fmu_for(cfg, batch, fmu_path), cfg.plant, noise_source="input", instance_name=instance_name
+            )
         if self.plant.batch != self.batch:
             raise FMUError(f"{fmu_path}: built for batch {self.plant.batch}, asked for {self.batch}")
         self.levels = cfg.drive_levels()
@@ -121,7 +133,7 @@ class CoolingEnv:
         if k:
             lv = self.rng.integers(1, len(self.levels), size=k)
             f = np.sqrt(10.0 ** self.rng.uniform(-3.0, 0.0, size=(k, 1)))
-            eq = np.array([equilibrium_state(self.cfg, self.levels[i]) for i in lv])   # (k, 2, N)
+            eq = np.array([equilibrium_state(self.cfg, self.levels[i]) for i in lv])  # (k, 2, N)
             q[:k] = f * q[:k] + eq[:, 0]
             p[:k] = f * p[:k] + eq[:, 1]
         return q, p

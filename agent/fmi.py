@@ -11,6 +11,7 @@ Two layers, like FMPy's own:
 Errors are :class:`FMUError` with one-line messages (a missing FMU, a stale FMU built from another
 core than the installed one, an FMI call that returned a non-OK status with the FMU's own log line).
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -54,8 +55,9 @@ def _group(names: list[str]) -> dict[str, list[tuple[tuple[int, ...], int]]]:
 class FMUInstance:
     """One instance of the optocool plant FMU, with vectorised access by variable name."""
 
-    def __init__(self, fmu_path: str | Path, instance_name: str = "plant", check_hash: bool = True,
-                 log_fmi: bool = True):
+    def __init__(
+        self, fmu_path: str | Path, instance_name: str = "plant", check_hash: bool = True, log_fmi: bool = True
+    ):
         from fmpy import extract, read_model_description
         from fmpy.fmi2 import FMU2Slave
 
@@ -69,16 +71,21 @@ class FMUInstance:
             raise FMUError(f"{self.path} is not an optocool plant FMU (no core_hash/batch_size)")
         fmu_hash = self._vars["core_hash"].start
         if check_hash and fmu_hash != core_source_hash():
-            raise FMUError(f"stale FMU {self.path}: built from core {fmu_hash}, installed core is "
-                           f"{core_source_hash()} (rebuild with `optocool build-fmu`)")
+            raise FMUError(
+                f"stale FMU {self.path}: built from core {fmu_hash}, installed core is "
+                f"{core_source_hash()} (rebuild with `optocool build-fmu`)"
+            )
         self.n_modes = int(self._vars["n_modes"].start)
         self.batch = int(self._vars["batch_size"].start)
         self._groups = _group([(v.name, v.valueReference) for v in md.modelVariables])
         self._tmp = tempfile.mkdtemp(prefix="optocool_fmu_")
         unzip = extract(str(self.path), unzipdir=self._tmp)
-        self._fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzip,
-                              modelIdentifier=md.coSimulation.modelIdentifier,
-                              instanceName=instance_name)
+        self._fmu = FMU2Slave(
+            guid=md.guid,
+            unzipDirectory=unzip,
+            modelIdentifier=md.coSimulation.modelIdentifier,
+            instanceName=instance_name,
+        )
         self._messages: list[str] = []
         self._n_log = 0  # messages received in total (the list above is bounded)
 
@@ -135,7 +142,7 @@ class FMUInstance:
         """The FMU's messages logged since message count n0, without pythonfmu's generic
         'Fatal py exception encountered' line when the slave logged the actual reason."""
         k = min(self._n_log - n0, len(self._messages))
-        new = self._messages[len(self._messages) - k:] if k > 0 else []
+        new = self._messages[len(self._messages) - k :] if k > 0 else []
         useful = [m for m in new if "Fatal py exception encountered" not in m] or new
         return " | ".join(m.replace("\n", " ") for m in useful) or default
 
@@ -143,13 +150,14 @@ class FMUInstance:
         if status > 1:
             if status == 4:
                 self._fatal = True
-            raise FMUError(f"{fname} returned {_STATUS[status] if status < 6 else status}: "
-                           f"{self._log_since(n0)}")
+            raise FMUError(f"{fname} returned {_STATUS[status] if status < 6 else status}: {self._log_since(n0)}")
 
     def _call(self, fname: str, *args):
         if self._fatal:
-            raise FMUError(f"{fname}: this FMU instance returned fmi2Fatal earlier and cannot be "
-                           "used any more (create a new instance)")
+            raise FMUError(
+                f"{fname}: this FMU instance returned fmi2Fatal earlier and cannot be "
+                "used any more (create a new instance)"
+            )
         n0 = self._n_log
         try:
             return getattr(self._fmu, fname)(*args)
@@ -166,8 +174,12 @@ class FMUInstance:
         if self._fatal:
             self._call("setReal")
         n0 = self._n_log
-        st = self._setReal(self._c, vr.ctypes.data_as(ctypes.POINTER(ctypes.c_uint32)), vr.size,
-                           values.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+        st = self._setReal(
+            self._c,
+            vr.ctypes.data_as(ctypes.POINTER(ctypes.c_uint32)),
+            vr.size,
+            values.ctypes.data_as(ctypes.POINTER(ctypes.c_double)),
+        )
         if st > 1:
             self._check("fmi2SetReal", st, n0)
 
@@ -175,8 +187,12 @@ class FMUInstance:
         if self._fatal:
             self._call("getReal")
         n0 = self._n_log
-        st = self._getReal(self._c, vr.ctypes.data_as(ctypes.POINTER(ctypes.c_uint32)), vr.size,
-                           out.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+        st = self._getReal(
+            self._c,
+            vr.ctypes.data_as(ctypes.POINTER(ctypes.c_uint32)),
+            vr.size,
+            out.ctypes.data_as(ctypes.POINTER(ctypes.c_double)),
+        )
         if st > 1:
             self._check("fmi2GetReal", st, n0)
         return out
@@ -197,6 +213,7 @@ class FMUInstance:
             st = f(c, pv, n, px)
             if st > 1:
                 self._check("fmi2SetReal", st, n0)
+
         call._keep = (vr, values)  # keep the buffers alive as long as the closure
         return call
 
@@ -214,6 +231,7 @@ class FMUInstance:
             if st > 1:
                 self._check("fmi2GetReal", st, n0)
             return out
+
         call._keep = (vr, out)
         return call
 
@@ -229,8 +247,10 @@ class FMUInstance:
     def set_parameters(self, cfg: PlantConfig, **options):
         """Set every plant parameter from ``cfg`` plus string/int options (noise_source, seed...)."""
         if cfg.n_modes != self.n_modes:
-            raise FMUError(f"the FMU has {self.n_modes} mode(s), the config {cfg.n_modes} "
-                           f"(build one with `optocool build-fmu --preset ...`)")
+            raise FMUError(
+                f"the FMU has {self.n_modes} mode(s), the config {cfg.n_modes} "
+                f"(build one with `optocool build-fmu --preset ...`)"
+            )
         reals, vals = [], []
         for name in ("omega", "gamma", "nbar", "g", "g2"):
             reals.append(self.vrs(name))
@@ -322,8 +342,15 @@ class FMUPlant:
     caller's seed; ``'internal'`` uses the FMU's PCG64(seed); ``'off'`` runs noise-free.
     """
 
-    def __init__(self, fmu_path, cfg: PlantConfig, noise_source: str = "input", seed: int = 0,
-                 instance_name: str = "plant", check_hash: bool = True):
+    def __init__(
+        self,
+        fmu_path,
+        cfg: PlantConfig,
+        noise_source: str = "input",
+        seed: int = 0,
+        instance_name: str = "plant",
+        check_hash: bool = True,
+    ):
         self.cfg = cfg
         self.fmu = FMUInstance(fmu_path, instance_name=instance_name, check_hash=check_hash)
         self.batch, self.n_modes = self.fmu.batch, self.fmu.n_modes
@@ -332,8 +359,9 @@ class FMUPlant:
         B, N = self.batch, self.n_modes
         v = self.fmu.vrs
         # inputs: drive then noise, one setReal per step
-        self._in_vr = np.ascontiguousarray(np.concatenate([v("drive"), v("xi")]) if noise_source == "input"
-                                           else v("drive"))
+        self._in_vr = np.ascontiguousarray(
+            np.concatenate([v("drive"), v("xi")]) if noise_source == "input" else v("drive")
+        )
         self._in = np.zeros(self._in_vr.size)
         self._obs_vr = np.ascontiguousarray(np.concatenate([v("Q"), v("Qdot")]))
         self._obs = np.zeros(2 * B)
@@ -360,8 +388,12 @@ class FMUPlant:
         f.initialise(0.0)
         if q0 is not None or p0 is not None:
             B, N = self.batch, self.n_modes
-            x = np.concatenate([np.broadcast_to(np.asarray(q0 if q0 is not None else 0.0, float), (B, N)).ravel(),
-                                np.broadcast_to(np.asarray(p0 if p0 is not None else 0.0, float), (B, N)).ravel()])
+            x = np.concatenate(
+                [
+                    np.broadcast_to(np.asarray(q0 if q0 is not None else 0.0, float), (B, N)).ravel(),
+                    np.broadcast_to(np.asarray(p0 if p0 is not None else 0.0, float), (B, N)).ravel(),
+                ]
+            )
             f.set_real(self._state_vr, np.ascontiguousarray(x))
         if alpha0 is not None:
             f.set_real(f.vrs("alpha"), np.ascontiguousarray(np.broadcast_to(alpha0, (self.batch,)), float))
@@ -384,12 +416,12 @@ class FMUPlant:
         self.time += h
         if with_energy:
             o = self._get_obs_e()
-            return o[:B], o[B:2 * B], o[2 * B:]
+            return o[:B], o[B : 2 * B], o[2 * B :]
         return self.observe()
 
     def observe(self):
         o = self._get_obs()
-        return o[:self.batch], o[self.batch:]
+        return o[: self.batch], o[self.batch :]
 
     def energy(self) -> np.ndarray:
         """Per-mode energies (B, N) in quanta (a copy)."""
@@ -399,8 +431,7 @@ class FMUPlant:
         """(q, p), each (B, N) (copies)."""
         x = self.fmu.get_real(self._state_vr, self._state)
         n = self.batch * self.n_modes
-        return (x[:n].reshape(self.batch, self.n_modes).copy(),
-                x[n:].reshape(self.batch, self.n_modes).copy())
+        return (x[:n].reshape(self.batch, self.n_modes).copy(), x[n:].reshape(self.batch, self.n_modes).copy())
 
     def close(self):
         self.fmu.close()
@@ -410,4 +441,3 @@ class FMUPlant:
 
     def __exit__(self, *exc):
         self.close()
-

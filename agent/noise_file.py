@@ -21,6 +21,7 @@ The FMU must have ``noise_source = 'input'`` (a start value) for ``xi`` to act; 
 step is the file's time step (uniform), so every normal is used for exactly one step, as the
 FMU's noise model requires (fresh N(0, 1) per step, scaled by the step's covariance inside the FMU).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -148,9 +149,17 @@ def simulate(fmu, signals: np.ndarray, start_values: dict | None = None, output=
 
     t = signals["time"]
     try:
-        return simulate_fmu(str(fmu), start_time=float(t[0]), stop_time=float(t[-1]), output_interval=h,
-                            input=signals, start_values=dict(start_values or {}), output=output,
-                            debug_logging=True, logger=logger)
+        return simulate_fmu(
+            str(fmu),
+            start_time=float(t[0]),
+            stop_time=float(t[-1]),
+            output_interval=h,
+            input=signals,
+            start_values=dict(start_values or {}),
+            output=output,
+            debug_logging=True,
+            logger=logger,
+        )
     except Exception as e:
         why = " | ".join(m.replace("\n", " ") for m in log[-3:]) or "no log message"
         raise NoiseFileError(f"fmpy simulation of {fmu} failed: {e} ({why})") from None
@@ -159,6 +168,7 @@ def simulate(fmu, signals: np.ndarray, start_values: dict | None = None, output=
 # ---------------------------------------------------------------------------- command line
 def _fmu_shape(fmu) -> tuple[int, int]:
     from fmpy import read_model_description
+
     if not Path(fmu).is_file():
         raise NoiseFileError(f"FMU not found: {fmu}")
     try:
@@ -172,8 +182,9 @@ def _fmu_shape(fmu) -> tuple[int, int]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m optocool.noise_file",
-                                 description="Feed recorded noise from CSV files to the plant FMU (fmpy).")
+    ap = argparse.ArgumentParser(
+        prog="python -m optocool.noise_file", description="Feed recorded noise from CSV files to the plant FMU (fmpy)."
+    )
     sub = ap.add_subparsers(dest="cmd", required=True)
     mk = sub.add_parser("make", help="write a noise file of seeded standard normals for an FMU")
     mk.add_argument("output")
@@ -191,7 +202,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     try:
         if a.cmd == "make":
-            if not 1 <= a.steps <= 10 ** 7:
+            if not 1 <= a.steps <= 10**7:
                 raise NoiseFileError(f"--steps = {a.steps}: must be in [1, 10000000]")
             if a.seed < 0:
                 raise NoiseFileError(f"--seed = {a.seed}: must be >= 0")
@@ -207,6 +218,7 @@ def main(argv=None) -> int:
             sv = dict(zip(a.start_values[::2], a.start_values[1::2]))
             res = simulate(a.fmu, read_input_csv(a.input_file), sv, a.output_variables)
             from fmpy.util import write_csv
+
             out = a.output_file or f"{Path(a.fmu).stem}_out.csv"
             write_csv(out, res)
             print(f"wrote {out} ({len(res)} rows)")

@@ -9,6 +9,7 @@ the results are bit-identical whatever the worker count (tested).
 Workers are started with the 'spawn' method (no fork of a process that holds torch threads or a
 loaded FMU). Start-up costs about a second per worker; use it for long runs.
 """
+
 from __future__ import annotations
 
 import multiprocessing as mp
@@ -24,8 +25,16 @@ from optocool.fmi import FMUError, FMUPlant
 
 def _arrays(buf, B: int, N: int):
     """Views into one shared buffer: (drive, normals, q, p, Q, Qd, E_total, energy)."""
-    sizes = [("drive", (B,)), ("normals", (B, N, 2)), ("q", (B, N)), ("p", (B, N)), ("Q", (B,)),
-             ("Qd", (B,)), ("etot", (B,)), ("energy", (B, N))]
+    sizes = [
+        ("drive", (B,)),
+        ("normals", (B, N, 2)),
+        ("q", (B, N)),
+        ("p", (B, N)),
+        ("Q", (B,)),
+        ("Qd", (B,)),
+        ("etot", (B,)),
+        ("energy", (B, N)),
+    ]
     out, off = {}, 0
     for name, shape in sizes:
         n = int(np.prod(shape))
@@ -34,13 +43,13 @@ def _arrays(buf, B: int, N: int):
     return out, off
 
 
-def _worker(conn, shm_name: str, B: int, N: int, lo: int, hi: int, fmu_path: str, cfg: PlantConfig,
-            noise_source: str, seed: int):
+def _worker(
+    conn, shm_name: str, B: int, N: int, lo: int, hi: int, fmu_path: str, cfg: PlantConfig, noise_source: str, seed: int
+):
     shm = shared_memory.SharedMemory(name=shm_name)
     try:
         a, _ = _arrays(shm.buf, B, N)
-        plant = FMUPlant(fmu_path, cfg, noise_source=noise_source, seed=seed,
-                         instance_name=f"worker-{lo}")
+        plant = FMUPlant(fmu_path, cfg, noise_source=noise_source, seed=seed, instance_name=f"worker-{lo}")
         conn.send(("ready", plant.batch))
         sl = slice(lo, hi)
         while True:
@@ -48,8 +57,12 @@ def _worker(conn, shm_name: str, B: int, N: int, lo: int, hi: int, fmu_path: str
             try:
                 if cmd == "step":
                     h, with_energy = arg
-                    r = plant.step(a["drive"][sl], a["normals"][sl] if noise_source == "input" else None,
-                                   h=h, with_energy=with_energy)
+                    r = plant.step(
+                        a["drive"][sl],
+                        a["normals"][sl] if noise_source == "input" else None,
+                        h=h,
+                        with_energy=with_energy,
+                    )
                     a["Q"][sl], a["Qd"][sl] = r[0], r[1]
                     if with_energy:
                         a["etot"][sl] = r[2]
@@ -79,8 +92,9 @@ class ParallelFMUPlant:
     normals, h, with_energy), energy(), state(), close().
     """
 
-    def __init__(self, fmu_path, cfg: PlantConfig, batch: int, workers: int = 2,
-                 noise_source: str = "input", seed: int = 0):
+    def __init__(
+        self, fmu_path, cfg: PlantConfig, batch: int, workers: int = 2, noise_source: str = "input", seed: int = 0
+    ):
         if batch % workers:
             raise ValueError(f"workers = {workers}: must divide batch = {batch}")
         self.cfg, self.batch, self.workers = cfg, batch, workers
@@ -94,9 +108,22 @@ class ParallelFMUPlant:
         per = batch // workers
         for w in range(workers):
             parent, child = ctx.Pipe()
-            p = ctx.Process(target=_worker, daemon=True,
-                            args=(child, self._shm.name, batch, N, w * per, (w + 1) * per,
-                                  str(Path(fmu_path)), cfg, noise_source, seed + w))
+            p = ctx.Process(
+                target=_worker,
+                daemon=True,
+                args=(
+                    child,
+                    self._shm.name,
+                    batch,
+                    N,
+                    w * per,
+                    (w + 1) * per,
+                    str(Path(fmu_path)),
+                    cfg,
+                    noise_source,
+                    seed + w,
+                ),
+            )
             p.start()
             self._conns.append(parent)
             self._procs.append(p)
@@ -107,8 +134,10 @@ class ParallelFMUPlant:
                 raise FMUError(f"FMU worker failed to start: {arg}")
             if arg != per:
                 self.close()
-                raise FMUError(f"{fmu_path}: built for batch {arg}, workers need batch {per} "
-                               f"(build it with `optocool build-fmu --batch {per}`)")
+                raise FMUError(
+                    f"{fmu_path}: built for batch {arg}, workers need batch {per} "
+                    f"(build it with `optocool build-fmu --batch {per}`)"
+                )
         self.time = 0.0
 
     @staticmethod

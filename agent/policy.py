@@ -35,6 +35,7 @@ Two heads (``policy.head``) turn the dense layers' output into the logits over t
                      the policy's own centre, never a kick the stochastic policy takes only part of
                      the time.
 """
+
 from __future__ import annotations
 
 import math
@@ -110,11 +111,11 @@ class DenseForward:
             elif isinstance(m, nn.ReLU):
                 self.ops.append(None)
             elif isinstance(m, GaussianLevels):
-                self.ops.append(m)                 # a small head: applied as it is
+                self.ops.append(m)  # a small head: applied as it is
             else:
                 self.ops = None
                 break
-        if self.ops and self.ops[0] is None:   # an in-place ReLU would write into the caller's input
+        if self.ops and self.ops[0] is None:  # an in-place ReLU would write into the caller's input
             self.ops = None
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
@@ -183,8 +184,9 @@ class Policy(nn.Module):
 READOUTS = ("argmax", "mean", "dither", "sample")
 
 
-def readout_actions(logits: torch.Tensor, readout: str = "argmax",
-                    generator: torch.Generator | None = None) -> torch.Tensor:
+def readout_actions(
+    logits: torch.Tensor, readout: str = "argmax", generator: torch.Generator | None = None
+) -> torch.Tensor:
     """Actions from logits (B, A) by a readout of the policy pi = softmax(logits):
 
     ``argmax``  the most probable action (the paper's greedy test);
@@ -244,8 +246,9 @@ class Readout:
         return a.long()
 
 
-def sample_actions(logits: torch.Tensor, greedy: bool = False,
-                   generator: torch.Generator | None = None) -> torch.Tensor:
+def sample_actions(
+    logits: torch.Tensor, greedy: bool = False, generator: torch.Generator | None = None
+) -> torch.Tensor:
     """Argmax (greedy) or a draw from softmax(logits) by inverse CDF (one uniform per row)."""
     if greedy:
         return logits.argmax(dim=-1)
@@ -259,14 +262,22 @@ class HistoryPolicy(nn.Module):
 
     kind = "history"
 
-    def __init__(self, obs_dim: int = 2, hidden=(100, 100), n_actions: int = 11, history: int = 16,
-                 stride: int = 4, normalize: str = "window", head: str = "softmax"):
+    def __init__(
+        self,
+        obs_dim: int = 2,
+        hidden=(100, 100),
+        n_actions: int = 11,
+        history: int = 16,
+        stride: int = 4,
+        normalize: str = "window",
+        head: str = "softmax",
+    ):
         super().__init__()
         if normalize not in NORMALIZE:
             raise ValueError(f"normalize = {normalize!r}: must be one of {NORMALIZE}")
         self.obs_dim, self.hidden, self.n_actions, self.head = obs_dim, tuple(hidden), n_actions, head
         self.history, self.stride, self.normalize = int(history), int(stride), normalize
-        self.span = (self.history - 1) * self.stride + 1          # steps covered by the window
+        self.span = (self.history - 1) * self.stride + 1  # steps covered by the window
         self.feature_dim = self.history * (obs_dim + 1) + (1 if normalize == "window" else 0)
         self.net = head_net(self.feature_dim, hidden, n_actions, head)
 
@@ -276,7 +287,7 @@ class HistoryPolicy(nn.Module):
         o, a = win[..., : self.obs_dim], win[..., self.obs_dim]
         lead = win.shape[:-2]
         if self.normalize == "window":
-            r = torch.sqrt(o.square().mean(dim=(-2, -1)) + 1e-12)            # (...,)
+            r = torch.sqrt(o.square().mean(dim=(-2, -1)) + 1e-12)  # (...,)
             o = o / r[..., None, None]
             return torch.cat([o.reshape(*lead, -1), a, torch.log(r)[..., None]], dim=-1)
         return torch.cat([o.reshape(*lead, -1), a], dim=-1)
@@ -285,14 +296,14 @@ class HistoryPolicy(nn.Module):
         """Rows z_t = (o_t, a_{t-1}/(A-1)) of a rollout, front-padded with span-1 zero rows."""
         T, B, D = obs.shape
         z = torch.zeros((T + self.span - 1, B, D + 1), dtype=obs.dtype, device=obs.device)
-        z[self.span - 1:, :, :D] = obs
-        z[self.span:, :, D] = actions[:-1].to(obs.dtype) / (self.n_actions - 1)
+        z[self.span - 1 :, :, :D] = obs
+        z[self.span :, :, D] = actions[:-1].to(obs.dtype) / (self.n_actions - 1)
         return z
 
     def features_sequence(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """obs (T, B, D), actions (T, B) -> features (T, B, F) of every step's window."""
         z = self.rows_sequence(obs, actions)
-        win = z.unfold(0, self.span, 1)[..., :: self.stride]            # (T, B, D+1, k)
+        win = z.unfold(0, self.span, 1)[..., :: self.stride]  # (T, B, D+1, k)
         return self._features(win.transpose(-1, -2))
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:

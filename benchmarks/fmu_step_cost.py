@@ -12,6 +12,7 @@ step + observe for the same inputs (the physics the FMU runs, without FMI). Targ
 FMI cost <= 0.15 us per trajectory-step at B = 1000 with noise as inputs. The modes are
 interleaved within each repeat so machine load hits them alike.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -70,8 +71,10 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 80, 1000])
     a = ap.parse_args(argv)
-    print(f"{'B':>6} {'noise':>8} {'mode':>7} {'median ms/step':>15} {'IQR ms':>15} "
-          f"{'us/trajectory':>14} {'FMI cost us/traj-step':>22}")
+    print(
+        f"{'B':>6} {'noise':>8} {'mode':>7} {'median ms/step':>15} {'IQR ms':>15} "
+        f"{'us/trajectory':>14} {'FMI cost us/traj-step':>22}"
+    )
     for B in a.batch:
         paths = {b: build_fmu("four_mode_linear", B, quiet=True, binary=b) for b in ("native", "stock")}
         for noise in ("input", "internal"):
@@ -85,8 +88,10 @@ def main(argv=None):
                 x = np.concatenate(t[mode]) * 1e3
                 q1, med, q3 = np.percentile(x, [25, 50, 75])
                 cost = "" if mode == "core" else f"{1e3 * (med - core_med) / B:.3f}"
-                print(f"{B:>6} {noise:>8} {mode:>7} {med:>15.3f} {f'{q1:.3f}-{q3:.3f}':>15} "
-                      f"{1e3 * med / B:>14.3f} {cost:>22}")
+                print(
+                    f"{B:>6} {noise:>8} {mode:>7} {med:>15.3f} {f'{q1:.3f}-{q3:.3f}':>15} "
+                    f"{1e3 * med / B:>14.3f} {cost:>22}"
+                )
     print("target: FMI cost <= 0.15 us per trajectory-step at B = 1000, noise as inputs (native)")
 
 

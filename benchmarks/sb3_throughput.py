@@ -18,6 +18,7 @@ n_envs x 128 steps per measurement; medians of ``--repeats`` (paths interleaved 
 repeat) and the ratio adapter / DummyVecEnv (target: >= 10 at n_envs = 80). Also the env alone
 (random actions, no learning), for reference. Set-up (FMU instance creation) is not timed.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -47,18 +48,21 @@ def adapter(n: int):
 
 def dummy(n: int):
     from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
+
     return sb3_make_vec_env(ENV_ID, n_envs=n, seed=0, env_kwargs=dict(fmu_path=ensure(1), render_mode=None))
 
 
 def time_learn(make_env, n: int, rollouts: int, algo: str = "ppo") -> float:
     """Env-steps/s of learn() over ``rollouts`` rollouts (model construction not timed)."""
     from stable_baselines3 import PPO
+
     venv = make_env(n)
     try:
         if algo == "ppo":
             model = PPO("MlpPolicy", venv, seed=0, **PPO_KW)
         else:
             from sb3_contrib import RecurrentPPO
+
             model = RecurrentPPO("MlpLstmPolicy", venv, seed=0, **PPO_KW)
         steps = rollouts * n * PPO_KW["n_steps"]
         t = time.perf_counter()
@@ -96,8 +100,10 @@ def main(argv=None) -> int:
         print(f"error: --n-envs = {args.n_envs}: must be integers >= 1", file=sys.stderr)
         return 2
     torch.set_num_threads(1)
-    print(f"SB3 PPO env-steps/s (rollouts + updates), {args.rollouts} rollouts x n_envs x "
-          f"{PPO_KW['n_steps']} steps, median of {args.repeats}; PPO {PPO_KW}")
+    print(
+        f"SB3 PPO env-steps/s (rollouts + updates), {args.rollouts} rollouts x n_envs x "
+        f"{PPO_KW['n_steps']} steps, median of {args.repeats}; PPO {PPO_KW}"
+    )
     print("| n_envs | path | PPO.learn steps/s | env only steps/s |")
     print("|---|---|---|---|")
     for n in args.n_envs:
@@ -116,8 +122,10 @@ def main(argv=None) -> int:
             print(f"| {n} | {name} | {med[name]:,.0f} | {'' if env_only is None else f'{env_only:,.0f}'} |")
         ratio = med["adapter"] / med["DummyVecEnv"]
         target = " (target >= 10)" if n == 80 else ""
-        print(f"| {n} | ratio adapter / DummyVecEnv | {ratio:.1f}x{target} | "
-              f"{med['adapter env'] / med['DummyVecEnv env']:.1f}x |")
+        print(
+            f"| {n} | ratio adapter / DummyVecEnv | {ratio:.1f}x{target} | "
+            f"{med['adapter env'] / med['DummyVecEnv env']:.1f}x |"
+        )
     return 0
 
 

@@ -22,6 +22,7 @@ through ``optocool.controllers.rollout``, serially and over ``--eval-workers`` p
 ``--eval-steps`` to shorten it, printed as such). Peak memory is the
 process's maximum resident set size (plus worker processes', if any).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -81,6 +82,7 @@ class PerInstanceEnv:
     def __init__(self, cfg, batch: int, seed: int = 0):
         from fmpy import extract, read_model_description
         from fmpy.fmi2 import FMU2Slave
+
         path = ensure(1)
         md = read_model_description(str(path))
         self._dir = tempfile.mkdtemp(prefix="optocool_bench_")
@@ -92,8 +94,12 @@ class PerInstanceEnv:
         self.vr_state = [vr[f"q[1,{j}]"] for j in range(1, N + 1)] + [vr[f"p[1,{j}]"] for j in range(1, N + 1)]
         self.fmus = []
         for i in range(batch):
-            f = FMU2Slave(guid=md.guid, unzipDirectory=unzip,
-                          modelIdentifier=md.coSimulation.modelIdentifier, instanceName=f"i{i}")
+            f = FMU2Slave(
+                guid=md.guid,
+                unzipDirectory=unzip,
+                modelIdentifier=md.coSimulation.modelIdentifier,
+                instanceName=f"i{i}",
+            )
             f.instantiate()
             self.fmus.append(f)
         self.vr_noise = vr["noise_source"]
@@ -175,23 +181,31 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--batch", type=int, nargs="+", default=[80, 1000])
     ap.add_argument("--workers", type=int, default=2, help="also measure the batched path over W workers (1: skip)")
-    ap.add_argument("--per-instance-steps", type=int, default=None,
-                    help="steps for the (slow) per-instance mode (default: min(steps, 100))")
+    ap.add_argument(
+        "--per-instance-steps",
+        type=int,
+        default=None,
+        help="steps for the (slow) per-instance mode (default: min(steps, 100))",
+    )
     ap.add_argument("--epoch", action="store_true", help="time one paper training epoch")
     ap.add_argument("--eval", action="store_true", help="time the full paper evaluation")
     ap.add_argument("--eval-steps", type=int, default=20000)
     ap.add_argument("--eval-workers", type=int, default=2, help="also time the evaluation over W processes")
     a = ap.parse_args(argv)
     cfg = load_config(PRESET)
-    print(f"four-mode task, exact integrator, noise as inputs, policy {cfg.policy.hidden}, "
-          f"{a.steps} steps x {a.repeats} repeats (medians)\n")
+    print(
+        f"four-mode task, exact integrator, noise as inputs, policy {cfg.policy.hidden}, "
+        f"{a.steps} steps x {a.repeats} repeats (medians)\n"
+    )
     targets = {80: (20, 0.7), 1000: (None, 0.9)}
     rows = []
     for B in a.batch:
-        envs = {"per-instance": PerInstanceEnv(cfg, B),
-                "optocool native": CoolingEnv(cfg, B, seed=0, fmu_path=ensure(B, "native")),
-                "optocool stock": CoolingEnv(cfg, B, seed=0, fmu_path=ensure(B, "stock")),
-                "in-process": InProcessEnv(cfg, B)}
+        envs = {
+            "per-instance": PerInstanceEnv(cfg, B),
+            "optocool native": CoolingEnv(cfg, B, seed=0, fmu_path=ensure(B, "native")),
+            "optocool stock": CoolingEnv(cfg, B, seed=0, fmu_path=ensure(B, "stock")),
+            "in-process": InProcessEnv(cfg, B),
+        }
         if a.workers > 1:
             ensure(B // a.workers)
             envs[f"optocool {a.workers} workers"] = CoolingEnv(cfg, B, seed=0, workers=a.workers)
@@ -219,19 +233,23 @@ def main(argv=None):
         print()
     if a.epoch:
         from optocool.training.engine import train
+
         ensure(cfg.train.batch // cfg.train.workers)
         with tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()
             s = train(cfg, Path(d) / "run", epochs=1, progress=False)
             wall = time.perf_counter() - t0
         h = s["history"][-1]
-        print(f"one paper epoch (80 x 4000): {h['rollout_s'] + h['update_s']:.2f} s "
-              f"(rollout {h['rollout_s']:.2f} s, update {h['update_s']:.2f} s; {wall:.1f} s with set-up)"
-              f" -> 400 epochs ~ {400 * (h['rollout_s'] + h['update_s']) / 60:.1f} min (target <= 0.75 s per epoch;"
-              " native binary)")
+        print(
+            f"one paper epoch (80 x 4000): {h['rollout_s'] + h['update_s']:.2f} s "
+            f"(rollout {h['rollout_s']:.2f} s, update {h['update_s']:.2f} s; {wall:.1f} s with set-up)"
+            f" -> 400 epochs ~ {400 * (h['rollout_s'] + h['update_s']) / 60:.1f} min (target <= 0.75 s per epoch;"
+            " native binary)"
+        )
     if a.eval:
         from optocool.controllers.rollout import PolicyController, rollout
         from optocool.training.checkpoint import obs_dim
+
         ensure(cfg.eval.batch)
         torch.manual_seed(0)
         pol = make_policy(cfg, obs_dim(cfg))
@@ -239,11 +257,22 @@ def main(argv=None):
         label = "full evaluation" if a.eval_steps == cfg.eval.steps else f"evaluation with {a.eval_steps} steps"
         for w in sorted({1, a.eval_workers}):
             t0 = time.perf_counter()
-            rollout(cfg, PolicyController(pol, greedy=True), cfg.eval.trajectories, a.eval_steps,
-                    cfg.eval.batch, cfg.eval.seed, cfg.eval.record_every, progress=False, workers=w)
+            rollout(
+                cfg,
+                PolicyController(pol, greedy=True),
+                cfg.eval.trajectories,
+                a.eval_steps,
+                cfg.eval.batch,
+                cfg.eval.seed,
+                cfg.eval.record_every,
+                progress=False,
+                workers=w,
+            )
             wall = time.perf_counter() - t0
-            print(f"{label} ({cfg.eval.trajectories} x {a.eval_steps}, greedy, batch {cfg.eval.batch}, "
-                  f"eval.workers = {w}): {wall:.1f} s (target for 4000 x 20000: <= 60 s; native binary)")
+            print(
+                f"{label} ({cfg.eval.trajectories} x {a.eval_steps}, greedy, batch {cfg.eval.batch}, "
+                f"eval.workers = {w}): {wall:.1f} s (target for 4000 x 20000: <= 60 s; native binary)"
+            )
     print(f"peak memory (max RSS, this process + largest child): {peak_mb():.0f} MB")
 
 

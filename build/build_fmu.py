@@ -3,6 +3,7 @@
 
     python build/build_fmu.py [--preset four_mode_linear] [--batch 1] [--binary native|stock] [--out DIR]
 """
+
 import sys
 
 from optocool_plant.build import main

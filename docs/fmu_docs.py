@@ -9,6 +9,7 @@ plot of the energies in a CSV written by ``fmpy simulate``.
 ``plot`` draws the mode energies E_j(t) and the total with the no-feedback mean
 <E_j(t)> = (nbar_j + 1/2)(1 - exp(-gamma_j t)) of a start at rest (gamma, nbar read from the FMU).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,16 +39,17 @@ def variables_table(fmu: str | Path) -> str:
     for v in md.modelVariables:
         m = re.match(r"^(\w+)(?:\[([\d,]+)\])?$", v.name)
         groups.setdefault(m.group(1), []).append((m.group(2), v))
-    rows = ["| name | count | type | causality | variability | unit | start | description |",
-            "|---|---|---|---|---|---|---|---|"]
+    rows = [
+        "| name | count | type | causality | variability | unit | start | description |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for base, items in groups.items():
         idx, v = items[0]
         if idx is None:
             pattern = base
         else:
             arity = idx.count(",") + 1
-            letters = {1: "j" if len(items) == n_modes and len(items) != batch else "b",
-                       2: "b,j", 3: "b,j,k"}[arity]
+            letters = {1: "j" if len(items) == n_modes and len(items) != batch else "b", 2: "b,j", 3: "b,j,k"}[arity]
             pattern = f"{base}[{letters}]"
         starts = [it[1].start for it in items]
         if all(s is None for s in starts):
@@ -57,17 +59,22 @@ def variables_table(fmu: str | Path) -> str:
         else:
             start = ", ".join(_fmt(s) for s in starts)
         desc = (v.description or "").replace("|", "\\|")
-        rows.append(f"| `{pattern}` | {len(items)} | {v.type} | {v.causality} | {v.variability} | "
-                    f"{v.unit or ''} | {start} | {desc} |")
+        rows.append(
+            f"| `{pattern}` | {len(items)} | {v.type} | {v.causality} | {v.variability} | "
+            f"{v.unit or ''} | {start} | {desc} |"
+        )
     de = md.defaultExperiment
-    head = (f"{md.modelName}: {n_modes} mode(s), batch {batch}, FMI {md.fmiVersion} co-simulation; "
-            f"default experiment t = {_fmt(de.startTime)} to {_fmt(de.stopTime)}, step {_fmt(de.stepSize)}.")
+    head = (
+        f"{md.modelName}: {n_modes} mode(s), batch {batch}, FMI {md.fmiVersion} co-simulation; "
+        f"default experiment t = {_fmt(de.startTime)} to {_fmt(de.stopTime)}, step {_fmt(de.stepSize)}."
+    )
     return head + "\n\n" + "\n".join(rows)
 
 
 def plot_energies(csv_path: str | Path, png: str | Path, fmu: str | Path | None = None) -> Path:
     """Plot E_j(t) and E_total(t) of trajectory 1 from an ``fmpy simulate`` CSV into ``png``."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -76,14 +83,15 @@ def plot_energies(csv_path: str | Path, png: str | Path, fmu: str | Path | None 
     head, data = rows[0], np.array(rows[1:], dtype=float)
     col = {h: data[:, i] for i, h in enumerate(head)}
     t = col["time"]
-    modes = sorted((h for h in head if re.fullmatch(r"energy\[1,\d+\]", h)),
-                   key=lambda h: int(h.split(",")[1][:-1]))
+    modes = sorted((h for h in head if re.fullmatch(r"energy\[1,\d+\]", h)), key=lambda h: int(h.split(",")[1][:-1]))
     if not modes:
-        raise SystemExit(f"{csv_path}: no energy[1,j] columns (simulate with --output-variables "
-                         "energy[1,1] ... energy_total[1])")
+        raise SystemExit(
+            f"{csv_path}: no energy[1,j] columns (simulate with --output-variables energy[1,1] ... energy_total[1])"
+        )
     gamma = nbar = None
     if fmu is not None:
         from fmpy import read_model_description
+
         v = {x.name: x for x in read_model_description(str(fmu)).modelVariables}
         gamma = [float(v[f"gamma[{j + 1}]"].start) for j in range(len(modes))]
         nbar = [float(v[f"nbar[{j + 1}]"].start) for j in range(len(modes))]

@@ -42,6 +42,7 @@ The reward is the paper's, R_t = c (E_0 - E_{t+dt}) theta(E_t - E_{t+dt}), c = 1
 (``optocool.training.returns.step_rewards`` with ``reward_scale`` = c; restated here because
 optocool cannot be imported beside fmugym's gymnasium; the test checks the two agree).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -56,12 +57,13 @@ try:
     from fmpy import read_model_description
     from fmugym import FMUGym, FMUGymConfig, VarSpace
 except ImportError as exc:  # the recipe's own venv is missing something
-    print(f"error: {exc.name or exc}: not importable (install fmugym==0.2.0 fmpy==0.3.32 in this venv)",
-          file=sys.stderr)
+    print(
+        f"error: {exc.name or exc}: not importable (install fmugym==0.2.0 fmpy==0.3.32 in this venv)", file=sys.stderr
+    )
     sys.exit(2)
 
-DT = 0.05            # the control step [1/omega_1]
-N_LEVELS = 11        # the paper's action set: drive s * a, a = 0..10
+DT = 0.05  # the control step [1/omega_1]
+N_LEVELS = 11  # the paper's action set: drive s * a, a = 0..10
 
 
 class OptocoolFMUGym(FMUGym):
@@ -77,7 +79,7 @@ class OptocoolFMUGym(FMUGym):
         if int(self.start["batch_size"]) != 1:
             raise ValueError(f"{fmu_path}: batch {self.start['batch_size']}, this recipe needs a batch-1 build")
         self.ebar = np.array([float(self.start[f"nbar[{j + 1}]"]) + 0.5 for j in range(self.n_modes)])
-        self.sigma = math.sqrt(self.ebar.sum())                 # optocool's obs_scale (thermal rms)
+        self.sigma = math.sqrt(self.ebar.sum())  # optocool's obs_scale (thermal rms)
         self.c = 1.0 / self.ebar.sum()
         self.levels = drive_scale * np.arange(N_LEVELS)
         inputs = VarSpace("inputs")
@@ -85,15 +87,22 @@ class OptocoolFMUGym(FMUGym):
         outputs = VarSpace("outputs")
         for name in ("Q[1]", "Qdot[1]", "energy_total[1]"):
             outputs.add_var_box(name, -np.inf, np.inf)
-        config = FMUGymConfig(fmu_path=fmu_path, start_time=0.0, stop_time=episode_steps * DT,
-                              sim_step_size=DT, action_step_size=DT, inputs=inputs, outputs=outputs,
-                              random_vars=VarSpace("random_vars"))       # issue 1: None fails
+        config = FMUGymConfig(
+            fmu_path=fmu_path,
+            start_time=0.0,
+            stop_time=episode_steps * DT,
+            sim_step_size=DT,
+            action_step_size=DT,
+            inputs=inputs,
+            outputs=outputs,
+            random_vars=VarSpace("random_vars"),
+        )  # issue 1: None fails
         self.e0 = self.e = 0.0
         super().__init__(config)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
 
     # --- fmugym hooks
-    def _noisy_init(self):                   # issue 2: fresh, seeded Reals only
+    def _noisy_init(self):  # issue 2: fresh, seeded Reals only
         rng = self.np_random
         init = {self.vr["noise_seed"]: float(rng.integers(1, 2**53))}
         qp = rng.standard_normal((self.n_modes, 2)) * np.sqrt(self.ebar)[:, None]
@@ -103,7 +112,7 @@ class OptocoolFMUGym(FMUGym):
         self.e0 = self.e = 0.5 * float(np.square(qp).sum())
         return init
 
-    def _get_terminated(self):               # issue 3: truncate the step that reaches stop_time
+    def _get_terminated(self):  # issue 3: truncate the step that reaches stop_time
         return False, bool(self.time + self.dt_action >= self.stop_time - 1e-9 * self.dt_action)
 
     def _create_action_space(self, inputs):  # issue 5
@@ -114,8 +123,9 @@ class OptocoolFMUGym(FMUGym):
 
     def _get_obs(self):
         self._get_fmu_output()
-        return np.array([self.observation["Q[1]"][0], self.observation["Qdot[1]"][0]],
-                        dtype=np.float32) / np.float32(self.sigma)
+        return np.array([self.observation["Q[1]"][0], self.observation["Qdot[1]"][0]], dtype=np.float32) / np.float32(
+            self.sigma
+        )
 
     def _get_info(self):
         return {"energy_total": float(self.fmu.getReal([self.vr["energy_total[1]"]])[0]), "E0": self.e0}
@@ -150,16 +160,26 @@ def main(argv=None) -> int:
         return 2
     env = OptocoolFMUGym(args.fmu, episode_steps=args.steps)
     try:
-        runs = {"feedback_seed7_a": episode(env, 7, "feedback"), "feedback_seed7_b": episode(env, 7, "feedback"),
-                "feedback_next": episode(env, None, "feedback"), "off_seed7": episode(env, 7, "off")}
+        runs = {
+            "feedback_seed7_a": episode(env, 7, "feedback"),
+            "feedback_seed7_b": episode(env, 7, "feedback"),
+            "feedback_next": episode(env, None, "feedback"),
+            "off_seed7": episode(env, 7, "off"),
+        }
     finally:
         env.close()
     a, b, nxt = runs["feedback_seed7_a"], runs["feedback_seed7_b"], runs["feedback_next"]
-    checks = {"steps": len(a[1]) == args.steps,
-              "same_seed_same_episode": a == b,
-              "next_episode_fresh": a[0][1:] != nxt[0][1:] and a[0][0] != nxt[0][0]}
-    out = {"checks": checks, "final_energy": {k: v[0][-1] for k, v in runs.items()},
-           "c": env.c, "thermal_energy": float(env.ebar.sum())}
+    checks = {
+        "steps": len(a[1]) == args.steps,
+        "same_seed_same_episode": a == b,
+        "next_episode_fresh": a[0][1:] != nxt[0][1:] and a[0][0] != nxt[0][0],
+    }
+    out = {
+        "checks": checks,
+        "final_energy": {k: v[0][-1] for k, v in runs.items()},
+        "c": env.c,
+        "thermal_energy": float(env.ebar.sum()),
+    }
     if args.json:
         out["runs"] = runs
     print(json.dumps(out))

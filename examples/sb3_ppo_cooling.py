@@ -18,6 +18,7 @@ Settings that work (the paper's task: four modes, kick scale s = 1, 11 levels, o
   steps, see tests/test_gym.py::test_ppo_learns_to_cool), gamma = 0.98;
 * episodes of 1000 steps (50 / omega_1; the modes cool in ~40 / omega_1 under feedback).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -67,13 +68,27 @@ def main(argv=None) -> int:
             return 2
     from stable_baselines3 import PPO
 
-    torch.set_num_threads(1)       # tiny networks: more threads only contend on shared cores
+    torch.set_num_threads(1)  # tiny networks: more threads only contend on shared cores
     cfg = load_config(CONFIG)
-    venv = make_vec_env("optocool/FourModeCooling-v0", n_envs=args.n_envs, seed=args.seed,
-                        env_kwargs=dict(config=CONFIG, max_episode_steps=args.episode_steps,
-                                        fmu_path=fmu(cfg, args.n_envs), **REWARD))
-    model = PPO("MlpPolicy", venv, n_steps=128, batch_size=1024, n_epochs=5, learning_rate=1e-3,
-                gamma=0.98, ent_coef=0.0, seed=args.seed, device="cpu", verbose=0)
+    venv = make_vec_env(
+        "optocool/FourModeCooling-v0",
+        n_envs=args.n_envs,
+        seed=args.seed,
+        env_kwargs=dict(config=CONFIG, max_episode_steps=args.episode_steps, fmu_path=fmu(cfg, args.n_envs), **REWARD),
+    )
+    model = PPO(
+        "MlpPolicy",
+        venv,
+        n_steps=128,
+        batch_size=1024,
+        n_epochs=5,
+        learning_rate=1e-3,
+        gamma=0.98,
+        ent_coef=0.0,
+        seed=args.seed,
+        device="cpu",
+        verbose=0,
+    )
     t0 = time.perf_counter()
     model.learn(args.timesteps)
     train_s = time.perf_counter() - t0
@@ -81,19 +96,21 @@ def main(argv=None) -> int:
 
     batch = min(args.eval_trajectories, 200)
     if args.eval_trajectories % batch:
-        print(f"error: --eval-trajectories = {args.eval_trajectories}: must be a multiple of {batch}",
-              file=sys.stderr)
+        print(f"error: --eval-trajectories = {args.eval_trajectories}: must be a multiple of {batch}", file=sys.stderr)
         return 2
     controllers = [NoFeedback(cfg), BangBang(cfg), ColdDamping(cfg, 2.0), SB3Controller(model)]
     t_end = args.eval_steps * cfg.plant.dt
-    print(f"SB3 PPO: {args.timesteps} env-steps in {train_s:.0f} s ({args.timesteps / train_s:.0f} steps/s, "
-          f"updates included); evaluation {args.eval_trajectories} thermal trajectories x "
-          f"{args.eval_steps} steps, seed 12345\n")
+    print(
+        f"SB3 PPO: {args.timesteps} env-steps in {train_s:.0f} s ({args.timesteps / train_s:.0f} steps/s, "
+        f"updates included); evaluation {args.eval_trajectories} thermal trajectories x "
+        f"{args.eval_steps} steps, seed 12345\n"
+    )
     print(f"| controller | E(0) | E(t=50) | E(t={t_end:g}) | cooling factor E(0)/E(t={t_end:g}) |")
     print("|---|---|---|---|---|")
     for c in controllers:
-        res = rollout(cfg, c, args.eval_trajectories, args.eval_steps, batch, seed=12345,
-                      fmu_path=fmu(cfg, batch), progress=False)
+        res = rollout(
+            cfg, c, args.eval_trajectories, args.eval_steps, batch, seed=12345, fmu_path=fmu(cfg, batch), progress=False
+        )
         e0, s0 = res.energy_at(0.0)[:2]
         e50, s50 = res.energy_at(50.0)[:2]
         e1, s1 = res.energy_at(t_end)[:2]

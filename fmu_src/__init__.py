@@ -2,4 +2,5 @@
 
 Installed as the package ``optocool_plant``; bundled unchanged into every built FMU.
 """
+
 from .params import PRESETS, PlantConfig  # noqa: F401

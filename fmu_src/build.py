@@ -24,6 +24,7 @@ Binaries (``binaries/linux64/MembraneCavity.so``):
 Every file is written under a unique temporary name and renamed into place (atomic on POSIX), so
 concurrent builds of the same FMU are safe and a crash never leaves a half-written file.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -99,8 +100,9 @@ def fmu_dir_kind() -> str:
     return "per-user cache, $XDG_CACHE_HOME" if os.environ.get("XDG_CACHE_HOME") else "per-user cache"
 
 
-def fmu_path(preset: str = "four_mode_linear", batch: int = 1, binary: str = "native",
-             out: Path | str | None = None) -> Path:
+def fmu_path(
+    preset: str = "four_mode_linear", batch: int = 1, binary: str = "native", out: Path | str | None = None
+) -> Path:
     """Where the FMU for (preset, batch, binary) lives: ``<out or fmu_dir()>/MembraneCavity_<preset>_b<B>.fmu``
     (native; also what a native build that fell back to the stock binary writes) or
     ``..._b<B>_stock.fmu``."""
@@ -125,6 +127,7 @@ def _atomic_copy(src: Path, dest: Path):
 def fmi_headers() -> Path:
     """fmpy's copy of the FMI 2.0 headers (fmi2Functions.h, ...)."""
     import fmpy
+
     return Path(fmpy.__file__).parent / "c-code"
 
 
@@ -156,8 +159,12 @@ def compile_native(cache: Path | str | None = None) -> Path:
     extra = shlex.split(os.environ.get("OPTOCOOL_NATIVE_CFLAGS", ""))
     flags = [*CFLAGS, *extra]
     h = hashlib.sha256()
-    for part in (NATIVE_SOURCE.read_bytes(), " ".join(cc + flags + inc).encode(), sys.version.encode(),
-                 (fmi_headers() / "fmi2FunctionTypes.h").read_bytes()):
+    for part in (
+        NATIVE_SOURCE.read_bytes(),
+        " ".join(cc + flags + inc).encode(),
+        sys.version.encode(),
+        (fmi_headers() / "fmi2FunctionTypes.h").read_bytes(),
+    ):
         h.update(part)
     cache = Path(cache) if cache else fmu_dir() / ".native"
     cache.mkdir(parents=True, exist_ok=True)
@@ -199,8 +206,13 @@ def _use_native_binary(fmu: Path, lib: Path):
 
 
 # ---------------------------------------------------------------------------- the build
-def build_fmu(preset: str = "four_mode_linear", batch: int = 1, out: Path | str | None = None,
-              quiet: bool = False, binary: str = "native") -> Path:
+def build_fmu(
+    preset: str = "four_mode_linear",
+    batch: int = 1,
+    out: Path | str | None = None,
+    quiet: bool = False,
+    binary: str = "native",
+) -> Path:
     """Build the FMU and return its path (:func:`fmu_path`). Prints one line unless ``quiet``; a
     native build without compiler or headers prints why and uses the stock binary."""
     import pythonfmu.builder
@@ -209,8 +221,10 @@ def build_fmu(preset: str = "four_mode_linear", batch: int = 1, out: Path | str 
     binaries = Path(pythonfmu.builder.__file__).parent / "resources" / "binaries"
     if not any(binaries.rglob("*pythonfmu-export*")):
         # pythonfmu imported from an extracted FMU's resources (see optocool.fmi): no binaries there
-        raise BuildError(f"pythonfmu imported from {binaries.parents[1]} has no FMU binaries; build the "
-                         "FMU in a fresh process (or import pythonfmu before loading any FMU)")
+        raise BuildError(
+            f"pythonfmu imported from {binaries.parents[1]} has no FMU binaries; build the "
+            "FMU in a fresh process (or import pythonfmu before loading any FMU)"
+        )
 
     from optocool_plant import PRESETS
 
@@ -236,10 +250,16 @@ def build_fmu(preset: str = "four_mode_linear", batch: int = 1, out: Path | str 
         script = tmp / "script" / f"optocool_{preset}_b{batch}.py"
         script.parent.mkdir()
         from optocool_plant.core import core_source_hash
+
         script.write_text(SCRIPT.format(preset=preset, n=n, b=batch, core_hash=core_source_hash(pkg)))
-        built = FmuBuilder.build_FMU(script, dest=tmp / "out", project_files=[pkg],
-                                     canGetAndSetFMUstate=True, canSerializeFMUstate=True,
-                                     needsExecutionTool=True)
+        built = FmuBuilder.build_FMU(
+            script,
+            dest=tmp / "out",
+            project_files=[pkg],
+            canGetAndSetFMUstate=True,
+            canSerializeFMUstate=True,
+            needsExecutionTool=True,
+        )
         sys.modules.pop(script.stem, None)
         if lib is not None:
             _use_native_binary(Path(built), lib)

@@ -30,6 +30,7 @@ Solvers (small classes that declare their order):
 Cholesky ordering is (p, q): p takes xi_1 (as RK4 does) and q the correlated rest, so the exact and
 RK4 paths agree pathwise at small steps.
 """
+
 from __future__ import annotations
 
 import hashlib

@@ -10,6 +10,7 @@ This module is NumPy-free and dependency-free so the FMU, the agent and the test
 defaults. ``PlantConfig`` is frozen and validates itself: a bad value raises ``ValueError`` whose
 message names the parameter and its allowed range.
 """
+
 from __future__ import annotations
 
 import math
@@ -87,9 +88,18 @@ class PlantConfig:
     def problems(self) -> list[str]:
         """Every violated constraint, each naming the parameter and its allowed range."""
         return check_plant_values(
-            omega=self.omega, gamma=self.gamma, nbar=self.nbar, g=self.g, g2=self.g2,
-            coupling=self.coupling, integrator=self.integrator, two_sided=self.two_sided,
-            cavity=self.cavity, kappa=self.kappa, drive_max=self.drive_max, dt=self.dt,
+            omega=self.omega,
+            gamma=self.gamma,
+            nbar=self.nbar,
+            g=self.g,
+            g2=self.g2,
+            coupling=self.coupling,
+            integrator=self.integrator,
+            two_sided=self.two_sided,
+            cavity=self.cavity,
+            kappa=self.kappa,
+            drive_max=self.drive_max,
+            dt=self.dt,
             rk4_substeps=self.rk4_substeps,
         )
 
@@ -98,16 +108,16 @@ class PlantConfig:
         return replace(self, **{k: getattr(self, k)[:n] for k in ("omega", "gamma", "nbar", "g", "g2")})
 
     def to_dict(self) -> dict:
-        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
-                for f in fields(self)}
+        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v) for f in fields(self)}
 
 
 def _finite(x) -> bool:
     return isinstance(x, (int, float)) and math.isfinite(x)
 
 
-def check_plant_values(*, omega, gamma, nbar, g, g2, coupling, integrator, two_sided, cavity,
-                       kappa, drive_max, dt, rk4_substeps) -> list[str]:
+def check_plant_values(
+    *, omega, gamma, nbar, g, g2, coupling, integrator, two_sided, cavity, kappa, drive_max, dt, rk4_substeps
+) -> list[str]:
     """Validate raw plant values (shared by PlantConfig and the FMU slave).
 
     Returns a list of messages, empty when everything is in range.
@@ -133,11 +143,15 @@ def check_plant_values(*, omega, gamma, nbar, g, g2, coupling, integrator, two_s
         if not (_finite(kappa) and kappa > 0):
             out.append(f"kappa = {kappa!r}: must be finite and > 0 when cavity is on")
         if two_sided:
-            out.append("two_sided = true with cavity = true: a cavity's radiation pressure "
-                       "-g|alpha|^2 has one sign; use cavity = false for two-sided kicks")
+            out.append(
+                "two_sided = true with cavity = true: a cavity's radiation pressure "
+                "-g|alpha|^2 has one sign; use cavity = false for two-sided kicks"
+            )
         if integrator == "exact" and coupling == "quadratic":
-            out.append("integrator = 'exact' with cavity = true and coupling = 'quadratic': the "
-                       "spring constant varies within a step, no closed form; use integrator = 'rk4'")
+            out.append(
+                "integrator = 'exact' with cavity = true and coupling = 'quadratic': the "
+                "spring constant varies within a step, no closed form; use integrator = 'rk4'"
+            )
     for j in range(n):
         w = omega[j]
         if not (_finite(w) and w > 0):
@@ -148,8 +162,10 @@ def check_plant_values(*, omega, gamma, nbar, g, g2, coupling, integrator, two_s
             if not (_finite(gm) and gm >= 0):
                 out.append(f"gamma[{j + 1}] = {gm!r}: must be finite and >= 0")
             elif gm >= 2 * w:
-                out.append(f"gamma[{j + 1}] = {gm!r}: must be < 2*omega[{j + 1}] = {2 * w!r} "
-                           "(the exact integrator assumes underdamped modes)")
+                out.append(
+                    f"gamma[{j + 1}] = {gm!r}: must be < 2*omega[{j + 1}] = {2 * w!r} "
+                    "(the exact integrator assumes underdamped modes)"
+                )
         if j < len(nbar) and not (_finite(nbar[j]) and nbar[j] >= 0):
             out.append(f"nbar[{j + 1}] = {nbar[j]!r}: must be finite and >= 0")
         if j < len(g) and not _finite(g[j]):
@@ -157,8 +173,14 @@ def check_plant_values(*, omega, gamma, nbar, g, g2, coupling, integrator, two_s
         if j < len(g2) and not _finite(g2[j]):
             out.append(f"g2[{j + 1}] = {g2[j]!r}: must be finite")
         # the softest spring reachable must stay underdamped: w (w + D) > gamma^2 / 4
-        if (coupling == "quadratic" and j < len(g2) and j < len(gamma) and _finite(g2[j])
-                and _finite(drive_max) and _finite(gamma[j])):
+        if (
+            coupling == "quadratic"
+            and j < len(g2)
+            and j < len(gamma)
+            and _finite(g2[j])
+            and _finite(drive_max)
+            and _finite(gamma[j])
+        ):
             if cavity:
                 i_ext = ((drive_max / kappa) ** 2,) if _finite(kappa) and kappa > 0 else (0.0,)
                 i_ext = (0.0,) + i_ext
@@ -166,8 +188,10 @@ def check_plant_values(*, omega, gamma, nbar, g, g2, coupling, integrator, two_s
                 i_ext = (-drive_max if two_sided else 0.0, drive_max)
             d_min = min(2 * g2[j] * i for i in i_ext)
             if w * (w + d_min) <= gamma[j] ** 2 / 4:
-                out.append(f"g2[{j + 1}] = {g2[j]!r} with drive_max = {drive_max!r}: the spring "
-                           f"w(w + 2 g2 I) must stay > gamma^2/4 over the drive range")
+                out.append(
+                    f"g2[{j + 1}] = {g2[j]!r} with drive_max = {drive_max!r}: the spring "
+                    f"w(w + 2 g2 I) must stay > gamma^2/4 over the drive range"
+                )
     return out
 
 
@@ -176,7 +200,12 @@ FOUR_MODE_LINEAR = PlantConfig()
 
 #: The paper's single-mode parametric task (Fig. 2): 2 g2 I_max = 0.1 omega.
 SINGLE_MODE_PARAMETRIC = PlantConfig(
-    omega=(1.0,), gamma=(4e-5,), nbar=(100.0,), coupling="quadratic", g=(0.0,), g2=(1e-8,),
+    omega=(1.0,),
+    gamma=(4e-5,),
+    nbar=(100.0,),
+    coupling="quadratic",
+    g=(0.0,),
+    g2=(1e-8,),
     drive_max=0.5e7,
 )
 

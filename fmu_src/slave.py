@@ -43,6 +43,7 @@ parameters, the PCG64 state as integers) and the flat float64 buffer of every Re
 ('<f8', by value reference). Deserialising parses and checks every field; restoring a stepping
 state re-validates its parameters and state like fmi2ExitInitializationMode does.
 """
+
 from __future__ import annotations
 
 import json
@@ -66,8 +67,16 @@ STATE_MAGIC = b"optocool-fmu-state\n"
 STATE_VERSION = 1
 _STATE_HEAD = struct.Struct("<II")
 #: string / integer / boolean parameters held as attributes, with their Python types
-_ATTR_TYPES = {"coupling": str, "integrator": str, "noise_source": str, "initial_state": str,
-               "cavity": bool, "two_sided": bool, "rk4_substeps": int, "seed": int}
+_ATTR_TYPES = {
+    "coupling": str,
+    "integrator": str,
+    "noise_source": str,
+    "initial_state": str,
+    "cavity": bool,
+    "two_sided": bool,
+    "rk4_substeps": int,
+    "seed": int,
+}
 _MODES = ("instantiated", "init", "step", "terminated")
 _META_KEYS = {"core_hash", "n_modes", "batch_size", "n_real", "mode", "time", "attrs", "rng"}
 _RNG_KEYS = {"bit_generator", "state", "has_uint32", "uinteger"}
@@ -126,19 +135,22 @@ class MembraneCavityBase(Fmi2Slave):
                 f"this FMU was built from optocool_plant {built}, but the process already runs "
                 f"optocool_plant {RUNNING_CORE_HASH} from {Path(core.__file__).parent} (another build "
                 "imported first, Python shares modules by name, or those sources changed since): load "
-                "FMUs of one build per process, or rebuild this FMU from the same sources")
+                "FMUs of one build per process, or rebuild this FMU from the same sources"
+            )
         N, B = int(self.N_MODES), int(self.BATCH_SIZE)
         self.n, self.b = N, B
         preset = PRESETS[self.PRESET]
         if preset.n_modes < N:
             raise ValueError(f"preset {self.PRESET!r} has {preset.n_modes} modes, build asked for {N}")
         cfg = preset.with_modes(N)
-        self.description = (f"optocool membrane-plus-cavity plant: {N} mode(s), batch {B} "
-                            f"(start values: preset {self.PRESET}). Dimensionless units: time "
-                            "1/omega_1, energy in quanta. Noise enters as inputs xi[b,j,k] "
-                            "(standard normals) or from an internal seeded PCG64 source. Why a call "
-                            "failed is reported only through the FMI logger with loggingOn = true "
-                            "(fmpy simulate --debug-logging).")
+        self.description = (
+            f"optocool membrane-plus-cavity plant: {N} mode(s), batch {B} "
+            f"(start values: preset {self.PRESET}). Dimensionless units: time "
+            "1/omega_1, energy in quanta. Noise enters as inputs xi[b,j,k] "
+            "(standard normals) or from an internal seeded PCG64 source. Why a call "
+            "failed is reported only through the FMI logger with loggingOn = true "
+            "(fmpy simulate --debug-logging)."
+        )
         self.default_experiment = DefaultExperiment(start_time=0.0, stop_time=1.0e5, step_size=50.0)
         self._meta: dict[int, tuple[str, str | None]] = {}  # vr -> (unit, ...)
         self._slices: dict[str, slice] = {}
@@ -154,43 +166,103 @@ class MembraneCavityBase(Fmi2Slave):
         fixed, cont = Fmi2Variability.fixed, Fmi2Variability.continuous
         ex, calc = Fmi2Initial.exact, Fmi2Initial.calculated
         block("omega", _names("omega", N), cfg.omega, P, fixed, ex, "omega_1", "mode frequency w_j")
-        block("gamma", _names("gamma", N), cfg.gamma, P, fixed, ex, "omega_1",
-              "mechanical damping rate gamma_j (>= 0, < 2 w_j)")
+        block(
+            "gamma",
+            _names("gamma", N),
+            cfg.gamma,
+            P,
+            fixed,
+            ex,
+            "omega_1",
+            "mechanical damping rate gamma_j (>= 0, < 2 w_j)",
+        )
         block("nbar", _names("nbar", N), cfg.nbar, P, fixed, ex, "quanta", "bath occupancy nbar_j (>= 0)")
-        block("g", _names("g", N), cfg.g, P, fixed, ex, "omega_1",
-              "linear coupling: force F_j = -g_j I per unit intensity")
-        block("g2", _names("g2", N), cfg.g2, P, fixed, ex, "omega_1",
-              "quadratic coupling: spring shift D_j = 2 g2_j I")
+        block(
+            "g",
+            _names("g", N),
+            cfg.g,
+            P,
+            fixed,
+            ex,
+            "omega_1",
+            "linear coupling: force F_j = -g_j I per unit intensity",
+        )
+        block("g2", _names("g2", N), cfg.g2, P, fixed, ex, "omega_1", "quadratic coupling: spring shift D_j = 2 g2_j I")
         block("kappa", ["kappa"], cfg.kappa, P, fixed, ex, "omega_1", "cavity amplitude decay rate (> 0)")
-        block("drive_max", ["drive_max"], cfg.drive_max, P, fixed, ex, "intensity",
-              "largest allowed |drive| (> 0)")
-        block("dt", ["dt"], cfg.dt, P, fixed, ex, "1/omega_1",
-              "largest RK4 drift step (rk4 integrator only; exact is exact for any step)")
-        block("drive", _names("drive", B), 0.0, I, cont, None, "intensity",
-              "drive held over the step: intensity (free space) or cavity input amplitude")
-        block("xi", _names("xi", B, N, 2), 0.0, I, cont, None, "1",
-              "standard-normal noise input for the step (used when noise_source = 'input')")
+        block("drive_max", ["drive_max"], cfg.drive_max, P, fixed, ex, "intensity", "largest allowed |drive| (> 0)")
+        block(
+            "dt",
+            ["dt"],
+            cfg.dt,
+            P,
+            fixed,
+            ex,
+            "1/omega_1",
+            "largest RK4 drift step (rk4 integrator only; exact is exact for any step)",
+        )
+        block(
+            "drive",
+            _names("drive", B),
+            0.0,
+            I,
+            cont,
+            None,
+            "intensity",
+            "drive held over the step: intensity (free space) or cavity input amplitude",
+        )
+        block(
+            "xi",
+            _names("xi", B, N, 2),
+            0.0,
+            I,
+            cont,
+            None,
+            "1",
+            "standard-normal noise input for the step (used when noise_source = 'input')",
+        )
         block("q", _names("q", B, N), 0.0, O, cont, ex, "1", "mode position quadrature q_j (settable start)")
         block("p", _names("p", B, N), 0.0, O, cont, ex, "1", "mode momentum quadrature p_j (settable start)")
         block("alpha", _names("alpha", B), 0.0, O, cont, ex, "1", "cavity amplitude alpha (settable start)")
         block("Q", _names("Q", B), 0.0, O, cont, calc, "1", "collective position Q = sum_j q_j")
-        block("Qdot", _names("Qdot", B), 0.0, O, cont, calc, "omega_1",
-              "collective velocity Qdot = sum_j w_j p_j")
-        block("energy", _names("energy", B, N), 0.0, O, cont, calc, "quanta",
-              "mode energy E_j = (q_j^2 + p_j^2)/2")
+        block("Qdot", _names("Qdot", B), 0.0, O, cont, calc, "omega_1", "collective velocity Qdot = sum_j w_j p_j")
+        block("energy", _names("energy", B, N), 0.0, O, cont, calc, "quanta", "mode energy E_j = (q_j^2 + p_j^2)/2")
         block("energy_total", _names("energy_total", B), 0.0, O, cont, calc, "quanta", "sum_j E_j")
-        block("intensity", _names("intensity", B), 0.0, O, cont, calc, "intensity",
-              "intensity I acting on the membrane at the end of the step")
+        block(
+            "intensity",
+            _names("intensity", B),
+            0.0,
+            O,
+            cont,
+            calc,
+            "intensity",
+            "intensity I acting on the membrane at the end of the step",
+        )
         # last, so that the value references above stay as they were before it existed
-        block("noise_seed", ["noise_seed"], 0.0, P, fixed, ex, "1",
-              "Real-valued seed of the internal source for hosts that set only Reals: 0 = PCG64(seed); "
-              "any other finite value x: PCG64(SeedSequence([seed, float64 bits of x]))")
+        block(
+            "noise_seed",
+            ["noise_seed"],
+            0.0,
+            P,
+            fixed,
+            ex,
+            "1",
+            "Real-valued seed of the internal source for hosts that set only Reals: 0 = PCG64(seed); "
+            "any other finite value x: PCG64(SeedSequence([seed, float64 bits of x]))",
+        )
 
         self._r = np.array([r[1] for r in reals], dtype=float)
         self._n_real = len(reals)
         for name, start, caus, var, init, unit, desc in reals:
-            v = Real(name, start=start if init != calc else None, causality=caus, variability=var,
-                     initial=init, description=desc, getter=_NOGET, setter=None)
+            v = Real(
+                name,
+                start=start if init != calc else None,
+                causality=caus,
+                variability=var,
+                initial=init,
+                description=desc,
+                getter=_NOGET,
+                setter=None,
+            )
             self.register_variable(v, nested=False)
             self._meta[v.value_reference] = unit
         # views
@@ -203,8 +275,7 @@ class MembraneCavityBase(Fmi2Slave):
         # settable masks: before initialisation / during stepping
         self._settable_init = np.zeros(self._n_real, bool)
         self._settable_step = np.zeros(self._n_real, bool)
-        for k in ("omega", "gamma", "nbar", "g", "g2", "kappa", "drive_max", "dt", "q", "p", "alpha",
-                  "noise_seed"):
+        for k in ("omega", "gamma", "nbar", "g", "g2", "kappa", "drive_max", "dt", "q", "p", "alpha", "noise_seed"):
             self._settable_init[s[k]] = True
         for k in ("drive", "xi"):
             self._settable_init[s[k]] = True
@@ -223,18 +294,61 @@ class MembraneCavityBase(Fmi2Slave):
         self.batch_size = B
         self.core_hash = built or RUNNING_CORE_HASH
         self.register_variable(String("coupling", causality=P, variability=fixed, description=f"one of {COUPLINGS}"))
-        self.register_variable(String("integrator", causality=P, variability=fixed, description=f"one of {INTEGRATORS}"))
-        self.register_variable(String("noise_source", causality=P, variability=fixed,
-                                      description=f"one of {NOISE_SOURCES}: inputs xi, internal PCG64(seed), or no noise"))
-        self.register_variable(String("initial_state", causality=P, variability=fixed,
-                                      description=f"one of {INITIAL_STATES}: start values of q, p, alpha or thermal draw from the internal source"))
-        self.register_variable(Boolean("cavity", causality=P, variability=fixed, description="finite cavity alpha' = -kappa alpha + drive"))
-        self.register_variable(Boolean("two_sided", causality=P, variability=fixed, description="allow negative drive (free space only)"))
-        self.register_variable(Integer("rk4_substeps", causality=P, variability=fixed, description="RK4 sub-steps per dt (1..10000)"))
-        self.register_variable(Integer("seed", causality=P, variability=fixed, description="seed of the internal PCG64 noise source"))
-        self.register_variable(Integer("n_modes", causality=Fmi2Causality.local, variability=Fmi2Variability.constant, description="number of modes N (build-time)"))
-        self.register_variable(Integer("batch_size", causality=Fmi2Causality.local, variability=Fmi2Variability.constant, description="trajectories per instance B (build-time)"))
-        self.register_variable(String("core_hash", causality=Fmi2Causality.local, variability=Fmi2Variability.constant, description="hash of the physics sources this FMU was built from"))
+        self.register_variable(
+            String("integrator", causality=P, variability=fixed, description=f"one of {INTEGRATORS}")
+        )
+        self.register_variable(
+            String(
+                "noise_source",
+                causality=P,
+                variability=fixed,
+                description=f"one of {NOISE_SOURCES}: inputs xi, internal PCG64(seed), or no noise",
+            )
+        )
+        self.register_variable(
+            String(
+                "initial_state",
+                causality=P,
+                variability=fixed,
+                description=f"one of {INITIAL_STATES}: start values of q, p, alpha or thermal draw from the internal source",
+            )
+        )
+        self.register_variable(
+            Boolean("cavity", causality=P, variability=fixed, description="finite cavity alpha' = -kappa alpha + drive")
+        )
+        self.register_variable(
+            Boolean("two_sided", causality=P, variability=fixed, description="allow negative drive (free space only)")
+        )
+        self.register_variable(
+            Integer("rk4_substeps", causality=P, variability=fixed, description="RK4 sub-steps per dt (1..10000)")
+        )
+        self.register_variable(
+            Integer("seed", causality=P, variability=fixed, description="seed of the internal PCG64 noise source")
+        )
+        self.register_variable(
+            Integer(
+                "n_modes",
+                causality=Fmi2Causality.local,
+                variability=Fmi2Variability.constant,
+                description="number of modes N (build-time)",
+            )
+        )
+        self.register_variable(
+            Integer(
+                "batch_size",
+                causality=Fmi2Causality.local,
+                variability=Fmi2Variability.constant,
+                description="trajectories per instance B (build-time)",
+            )
+        )
+        self.register_variable(
+            String(
+                "core_hash",
+                causality=Fmi2Causality.local,
+                variability=Fmi2Variability.constant,
+                description="hash of the physics sources this FMU was built from",
+            )
+        )
 
         self._mode = "instantiated"
         self._time = 0.0
@@ -257,14 +371,18 @@ class MembraneCavityBase(Fmi2Slave):
 
     def enter_initialization_mode(self):
         if self._mode != "instantiated":
-            self._refuse(f"fmi2EnterInitializationMode called in mode {self._mode!r} (allowed only "
-                         "after fmi2Instantiate or fmi2Reset)")
+            self._refuse(
+                f"fmi2EnterInitializationMode called in mode {self._mode!r} (allowed only "
+                "after fmi2Instantiate or fmi2Reset)"
+            )
         self._mode = "init"
 
     def exit_initialization_mode(self):
         if self._mode != "init":
-            self._refuse(f"fmi2ExitInitializationMode called in mode {self._mode!r} (allowed only "
-                         "after fmi2EnterInitializationMode)")
+            self._refuse(
+                f"fmi2ExitInitializationMode called in mode {self._mode!r} (allowed only "
+                "after fmi2EnterInitializationMode)"
+            )
         attrs = {k: getattr(self, k) for k in _ATTR_TYPES}
         problems, cfg = self._parameter_problems(self._r, attrs)
         if problems:
@@ -275,12 +393,10 @@ class MembraneCavityBase(Fmi2Slave):
         self._solver = core.make_solver(cfg)
         self._rng = noise_generator(int(self.seed), float(self._r[self._slices["noise_seed"]][0]))
         if self.initial_state == "thermal":
-            qq, pp = core.thermal_state(self._rng.standard_normal((self.b, self.n, 2)),
-                                        core.stationary_energy(cfg))
+            qq, pp = core.thermal_state(self._rng.standard_normal((self.b, self.n, 2)), core.stationary_energy(cfg))
             self.q[...] = qq
             self.p[...] = pp
-        bad = self._nonfinite_outputs(self._outputs(self.q, self.p, self.alpha, self._r, cfg.cavity),
-                                      cfg.cavity)
+        bad = self._nonfinite_outputs(self._outputs(self.q, self.p, self.alpha, self._r, cfg.cavity), cfg.cavity)
         if bad:
             self._refuse(f"the start state gives {bad}: the start state's outputs must be finite")
         self._mode = "step"
@@ -294,20 +410,32 @@ class MembraneCavityBase(Fmi2Slave):
         boolean parameters ``attrs``, and the plant configuration when there is none."""
         s = self._slices
         out = []
-        for k, opts in (("coupling", COUPLINGS), ("integrator", INTEGRATORS),
-                        ("noise_source", NOISE_SOURCES), ("initial_state", INITIAL_STATES)):
+        for k, opts in (
+            ("coupling", COUPLINGS),
+            ("integrator", INTEGRATORS),
+            ("noise_source", NOISE_SOURCES),
+            ("initial_state", INITIAL_STATES),
+        ):
             if attrs[k] not in opts:
                 out.append(f"{k} = {attrs[k]!r}: must be one of {opts}")
         if out:
             return out, None
         # .tolist(): Python floats, so messages read "gamma[1] = -1.0", not "np.float64(-1.0)"
-        vals = dict(omega=tuple(r[s["omega"]].tolist()), gamma=tuple(r[s["gamma"]].tolist()),
-                    nbar=tuple(r[s["nbar"]].tolist()), g=tuple(r[s["g"]].tolist()),
-                    g2=tuple(r[s["g2"]].tolist()), coupling=attrs["coupling"],
-                    integrator=attrs["integrator"], two_sided=bool(attrs["two_sided"]),
-                    cavity=bool(attrs["cavity"]), kappa=float(r[s["kappa"]][0]),
-                    drive_max=float(r[s["drive_max"]][0]), dt=float(r[s["dt"]][0]),
-                    rk4_substeps=int(attrs["rk4_substeps"]))
+        vals = dict(
+            omega=tuple(r[s["omega"]].tolist()),
+            gamma=tuple(r[s["gamma"]].tolist()),
+            nbar=tuple(r[s["nbar"]].tolist()),
+            g=tuple(r[s["g"]].tolist()),
+            g2=tuple(r[s["g2"]].tolist()),
+            coupling=attrs["coupling"],
+            integrator=attrs["integrator"],
+            two_sided=bool(attrs["two_sided"]),
+            cavity=bool(attrs["cavity"]),
+            kappa=float(r[s["kappa"]][0]),
+            drive_max=float(r[s["drive_max"]][0]),
+            dt=float(r[s["dt"]][0]),
+            rk4_substeps=int(attrs["rk4_substeps"]),
+        )
         out = check_plant_values(**vals)
         seed = attrs["seed"]
         if not (isinstance(seed, int) and seed >= 0):
@@ -317,8 +445,10 @@ class MembraneCavityBase(Fmi2Slave):
         for k in ("q", "p", "alpha"):
             bad = ~np.isfinite(r[s[k]])
             if bad.any():
-                out.append(f"{self.vars[s[k].start + int(np.flatnonzero(bad)[0])].name} = "
-                           f"{float(r[s[k]][bad][0])!r}: start state must be finite")
+                out.append(
+                    f"{self.vars[s[k].start + int(np.flatnonzero(bad)[0])].name} = "
+                    f"{float(r[s[k]][bad][0])!r}: start state must be finite"
+                )
         return out, (None if out else PlantConfig(**vals))
 
     def do_step(self, current_time, step_size):
@@ -330,8 +460,11 @@ class MembraneCavityBase(Fmi2Slave):
             self.log(f"communication step size = {step_size!r}: must be finite and > 0", Fmi2Status.error)
             return False
         if abs(current_time - self._time) > 1e-9 * max(1.0, abs(self._time)):
-            self.log(f"doStep at t = {current_time!r}, but the FMU is at t = {self._time!r} "
-                     "(mismatched communication point)", Fmi2Status.error)
+            self.log(
+                f"doStep at t = {current_time!r}, but the FMU is at t = {self._time!r} "
+                "(mismatched communication point)",
+                Fmi2Status.error,
+            )
             return False
         msg = self._input_problem()
         if msg:
@@ -348,9 +481,12 @@ class MembraneCavityBase(Fmi2Slave):
         outs = self._outputs(qn, pn, an, self._r, cavity)
         bad = self._nonfinite_outputs(outs, cavity)
         if bad:
-            self.log(f"the step from t = {current_time!r} by {step_size!r} gave {bad} (state or "
-                     "outputs overflow: a drive or parameter too large, or an unstable rk4 step); "
-                     "state left unchanged", Fmi2Status.error)
+            self.log(
+                f"the step from t = {current_time!r} by {step_size!r} gave {bad} (state or "
+                "outputs overflow: a drive or parameter too large, or an unstable rk4 step); "
+                "state left unchanged",
+                Fmi2Status.error,
+            )
             return False
         self.q[...] = qn
         self.p[...] = pn
@@ -366,14 +502,19 @@ class MembraneCavityBase(Fmi2Slave):
         x = r[s["xi"]] if self.noise_source == "input" else None
         # fast path: min/max propagate NaN (a comparison with NaN is False), a finite sum means
         # finite values; anything else is located exactly below
-        if (cfg.drive_min <= np.minimum.reduce(d) and np.maximum.reduce(d) <= cfg.drive_max
-                and (x is None or math.isfinite(np.add.reduce(x)))):
+        if (
+            cfg.drive_min <= np.minimum.reduce(d)
+            and np.maximum.reduce(d) <= cfg.drive_max
+            and (x is None or math.isfinite(np.add.reduce(x)))
+        ):
             return None
         ok = np.isfinite(d) & (d >= cfg.drive_min) & (d <= cfg.drive_max)
         if not ok.all():
             i = int(np.flatnonzero(~ok)[0])
-            return (f"{self.vars[s['drive'].start + i].name} = {float(d[i])!r}: must be finite and in "
-                    f"[{cfg.drive_min!r}, {cfg.drive_max!r}]")
+            return (
+                f"{self.vars[s['drive'].start + i].name} = {float(d[i])!r}: must be finite and in "
+                f"[{cfg.drive_min!r}, {cfg.drive_max!r}]"
+            )
         if x is not None:
             fin = np.isfinite(x)
             if not fin.all():
@@ -388,8 +529,13 @@ class MembraneCavityBase(Fmi2Slave):
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is checked by the callers
             Q, Qd = core.observe(q, p, r[s["omega"]])
             e = core.energy(q, p)
-            return {"Q": Q, "Qdot": Qd, "energy": e.ravel(), "energy_total": np.add.reduce(e, axis=1),
-                    "intensity": alpha ** 2 if cavity else r[s["drive"]].copy()}
+            return {
+                "Q": Q,
+                "Qdot": Qd,
+                "energy": e.ravel(),
+                "energy_total": np.add.reduce(e, axis=1),
+                "intensity": alpha**2 if cavity else r[s["drive"]].copy(),
+            }
 
     def _nonfinite_outputs(self, outs, cavity: bool) -> str | None:
         """'name = value' of the first non-finite state-derived output, None when all are finite.
@@ -397,7 +543,7 @@ class MembraneCavityBase(Fmi2Slave):
         energy_total finite implies every q, p and energy finite; intensity = alpha^2 with a
         cavity covers alpha (without a cavity the intensity is the drive, an input checked before)."""
         keys = ("energy_total", "Q", "Qdot") + (("intensity",) if cavity else ())
-        if math.isfinite(sum([np.add.reduce(outs[k]) for k in keys])):   # fast path: all finite
+        if math.isfinite(sum([np.add.reduce(outs[k]) for k in keys])):  # fast path: all finite
             return None
         for k in keys:
             v = outs[k]
@@ -438,8 +584,7 @@ class MembraneCavityBase(Fmi2Slave):
         if not idx.size:
             return
         if self._mode == "terminated":
-            self._refuse(f"{self.vars[int(idx[0])].name} cannot be set after fmi2Terminate "
-                         "(fmi2Reset first)")
+            self._refuse(f"{self.vars[int(idx[0])].name} cannot be set after fmi2Terminate (fmi2Reset first)")
         allowed = self._settable_step if self._mode == "step" else self._settable_init
         ok = allowed[idx]
         if not ok.all():
@@ -449,8 +594,10 @@ class MembraneCavityBase(Fmi2Slave):
         fin = np.isfinite(vals)
         if not fin.all():
             i = int(np.flatnonzero(~fin)[0])
-            self.log(f"{self.vars[int(idx[i])].name} = {float(vals[i])!r}: must be finite "
-                     "(the next doStep will refuse)", Fmi2Status.error)
+            self.log(
+                f"{self.vars[int(idx[i])].name} = {float(vals[i])!r}: must be finite (the next doStep will refuse)",
+                Fmi2Status.error,
+            )
         self._r[idx] = vals
         self._dirty = True
 
@@ -493,17 +640,21 @@ class MembraneCavityBase(Fmi2Slave):
 
     def _buffer_plan(self, kind: str, v: np.ndarray):
         """(index or slice, only Q/Qdot?) for the reference array v, cached per direction."""
-        key = v.tobytes()          # a few hundred bytes: comparing them is cheaper than array_equal
+        key = v.tobytes()  # a few hundred bytes: comparing them is cheaper than array_equal
         plan = self.__dict__.get("_plans", {}).get(kind)
         if plan is not None and plan[0] == key:
             return plan
         idx = self._real_index(v)
         at = idx[0] if idx.size else 0
-        where = slice(at, at + idx.size) if idx.size and idx[-1] - at + 1 == idx.size and \
-            np.array_equal(idx, np.arange(at, at + idx.size)) else idx
+        where = (
+            slice(at, at + idx.size)
+            if idx.size and idx[-1] - at + 1 == idx.size and np.array_equal(idx, np.arange(at, at + idx.size))
+            else idx
+        )
         s = self._slices
-        obs_only = bool(idx.size) and bool(np.all(((idx >= s["Q"].start) & (idx < s["Q"].stop))
-                                                  | ((idx >= s["Qdot"].start) & (idx < s["Qdot"].stop))))
+        obs_only = bool(idx.size) and bool(
+            np.all(((idx >= s["Q"].start) & (idx < s["Q"].stop)) | ((idx >= s["Qdot"].start) & (idx < s["Qdot"].stop)))
+        )
         plan = (key, where, obs_only, {})  # {} : mode -> settable (filled by set_real_buffer)
         self.__dict__.setdefault("_plans", {})[kind] = plan
         return plan
@@ -542,13 +693,23 @@ class MembraneCavityBase(Fmi2Slave):
     # ------------------------------------------------------------------ FMU state (RNG included)
     def _get_fmu_state(self):
         rng = None if self._rng is None else self._rng.bit_generator.state
-        meta = {"core_hash": self.core_hash, "n_modes": self.n, "batch_size": self.b,
-                "n_real": self._n_real, "mode": self._mode, "time": self._time,
-                "attrs": {k: getattr(self, k) for k in _ATTR_TYPES},
-                "rng": None if rng is None else {"bit_generator": rng["bit_generator"],
-                                                 "state": dict(rng["state"]),
-                                                 "has_uint32": int(rng["has_uint32"]),
-                                                 "uinteger": int(rng["uinteger"])}}
+        meta = {
+            "core_hash": self.core_hash,
+            "n_modes": self.n,
+            "batch_size": self.b,
+            "n_real": self._n_real,
+            "mode": self._mode,
+            "time": self._time,
+            "attrs": {k: getattr(self, k) for k in _ATTR_TYPES},
+            "rng": None
+            if rng is None
+            else {
+                "bit_generator": rng["bit_generator"],
+                "state": dict(rng["state"]),
+                "has_uint32": int(rng["has_uint32"]),
+                "uinteger": int(rng["uinteger"]),
+            },
+        }
         return {"meta": meta, "r": self._r.copy()}
 
     def _set_fmu_state(self, state):
@@ -556,8 +717,7 @@ class MembraneCavityBase(Fmi2Slave):
             meta, r = state["meta"], state["r"]
             check_state_meta(meta, self.n, self.b, self.core_hash)
             if not (isinstance(r, np.ndarray) and r.dtype == np.float64 and r.shape == (self._n_real,)):
-                raise ValueError(f"the state holds {getattr(r, 'shape', '?')} Reals, this FMU has "
-                                 f"{self._n_real}")
+                raise ValueError(f"the state holds {getattr(r, 'shape', '?')} Reals, this FMU has {self._n_real}")
             if meta["n_real"] != self._n_real:
                 raise ValueError(f"n_real = {meta['n_real']!r}, this FMU has {self._n_real} Reals")
             cfg = None
@@ -565,10 +725,16 @@ class MembraneCavityBase(Fmi2Slave):
                 problems, cfg = self._parameter_problems(r, meta["attrs"])
                 if not problems:
                     s = self._slices
-                    bad = self._nonfinite_outputs(self._outputs(r[s["q"]].reshape(self.b, self.n),
-                                                                r[s["p"]].reshape(self.b, self.n),
-                                                                r[s["alpha"]], r, cfg.cavity),
-                                                   cfg.cavity)
+                    bad = self._nonfinite_outputs(
+                        self._outputs(
+                            r[s["q"]].reshape(self.b, self.n),
+                            r[s["p"]].reshape(self.b, self.n),
+                            r[s["alpha"]],
+                            r,
+                            cfg.cavity,
+                        ),
+                        cfg.cavity,
+                    )
                     problems = [f"the state gives {bad}"] if bad else []
                 if problems:
                     raise ValueError("; ".join(problems))
@@ -587,26 +753,33 @@ class MembraneCavityBase(Fmi2Slave):
             self._rng = None
         else:
             self._rng = np.random.Generator(np.random.PCG64())
-            self._rng.bit_generator.state = {"bit_generator": "PCG64", "state": dict(meta["rng"]["state"]),
-                                             "has_uint32": meta["rng"]["has_uint32"],
-                                             "uinteger": meta["rng"]["uinteger"]}
+            self._rng.bit_generator.state = {
+                "bit_generator": "PCG64",
+                "state": dict(meta["rng"]["state"]),
+                "has_uint32": meta["rng"]["has_uint32"],
+                "uinteger": meta["rng"]["uinteger"],
+            }
         self._dirty = True
 
     @classmethod
     def _fmu_state_to_bytes(cls, state) -> bytes:
         head = json.dumps(state["meta"], allow_nan=False, sort_keys=True).encode("utf-8")
-        return (STATE_MAGIC + _STATE_HEAD.pack(STATE_VERSION, len(head)) + head
-                + np.ascontiguousarray(state["r"], dtype="<f8").tobytes())
+        return (
+            STATE_MAGIC
+            + _STATE_HEAD.pack(STATE_VERSION, len(head))
+            + head
+            + np.ascontiguousarray(state["r"], dtype="<f8").tobytes()
+        )
 
     @classmethod
     def _fmu_state_from_bytes(cls, data: bytes):
         """Parse serialised FMU state bytes (data only); ValueError naming what is wrong."""
-        return parse_state_bytes(data, int(cls.N_MODES), int(cls.BATCH_SIZE),
-                                 cls.BUILD_CORE_HASH or RUNNING_CORE_HASH)
+        return parse_state_bytes(data, int(cls.N_MODES), int(cls.BATCH_SIZE), cls.BUILD_CORE_HASH or RUNNING_CORE_HASH)
 
     # ------------------------------------------------------------------ model description extras
     def to_xml(self, model_options=dict()):  # noqa: B006 (pythonfmu's signature; never mutated here)
         from xml.etree.ElementTree import Element, SubElement
+
         root = super().to_xml(model_options)
         # units on Real variables
         units = Element("UnitDefinitions")
@@ -638,11 +811,15 @@ def check_state_meta(meta, n_modes: int, batch: int, core_hash: str) -> None:
 
     Raises ValueError (or KeyError/TypeError for a wrong structure) naming the first problem."""
     if not isinstance(meta, dict) or set(meta) != _META_KEYS:
-        raise ValueError(f"header keys {sorted(meta) if isinstance(meta, dict) else type(meta).__name__}, "
-                         f"expected {sorted(_META_KEYS)}")
+        raise ValueError(
+            f"header keys {sorted(meta) if isinstance(meta, dict) else type(meta).__name__}, "
+            f"expected {sorted(_META_KEYS)}"
+        )
     if meta["core_hash"] != core_hash:
-        raise ValueError(f"it was saved by an FMU built from optocool_plant {meta['core_hash']!r}, "
-                         f"this FMU is built from {core_hash!r}")
+        raise ValueError(
+            f"it was saved by an FMU built from optocool_plant {meta['core_hash']!r}, "
+            f"this FMU is built from {core_hash!r}"
+        )
     for k, want in (("n_modes", n_modes), ("batch_size", batch)):
         if meta[k] != want or not _is_int(meta[k]):
             raise ValueError(f"{k} = {meta[k]!r}, this FMU has {want}")
@@ -667,8 +844,12 @@ def check_state_meta(meta, n_modes: int, batch: int, core_hash: str) -> None:
         st = rng["state"]
         if not isinstance(st, dict) or set(st) != {"state", "inc"}:
             raise ValueError("rng.state: must have exactly the keys 'state' and 'inc'")
-        for k, v, top in (("state.state", st["state"], 2 ** 128), ("state.inc", st["inc"], 2 ** 128),
-                          ("has_uint32", rng["has_uint32"], 2), ("uinteger", rng["uinteger"], 2 ** 32)):
+        for k, v, top in (
+            ("state.state", st["state"], 2**128),
+            ("state.inc", st["inc"], 2**128),
+            ("has_uint32", rng["has_uint32"], 2),
+            ("uinteger", rng["uinteger"], 2**32),
+        ):
             if not (_is_int(v) and 0 <= v < top):
                 raise ValueError(f"rng.{k} = {v!r}: must be an integer in [0, {top})")
 
@@ -677,6 +858,7 @@ def parse_state_bytes(data: bytes, n_modes: int, batch: int, core_hash: str) -> 
     """Decode serialised FMU state bytes (see the module docstring) into the in-memory state.
 
     Data only: JSON and float64, nothing is executed. Raises ValueError naming the first problem."""
+
     def bad(why):
         return ValueError(f"FMU state rejected: {why}")
 
@@ -696,14 +878,16 @@ def parse_state_bytes(data: bytes, n_modes: int, batch: int, core_hash: str) -> 
         raise ValueError(f"non-finite number {c} in the header")
 
     try:
-        meta = json.loads(data[n0:n0 + n_head].decode("utf-8"), parse_constant=no_constants)
+        meta = json.loads(data[n0 : n0 + n_head].decode("utf-8"), parse_constant=no_constants)
         check_state_meta(meta, n_modes, batch, core_hash)
     except (UnicodeDecodeError, ValueError, KeyError, TypeError, RecursionError) as e:
         raise bad(f"bad header: {e}") from None
-    body = data[n0 + n_head:]
+    body = data[n0 + n_head :]
     if len(body) != 8 * meta["n_real"]:
-        raise bad(f"{len(body)} bytes of Real values, the header announces {8 * meta['n_real']} "
-                  f"({meta['n_real']} Reals x 8 bytes; truncated?)")
+        raise bad(
+            f"{len(body)} bytes of Real values, the header announces {8 * meta['n_real']} "
+            f"({meta['n_real']} Reals x 8 bytes; truncated?)"
+        )
     return {"meta": meta, "r": np.frombuffer(body, dtype="<f8").astype(np.float64)}
 
 

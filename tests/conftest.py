@@ -6,6 +6,7 @@ quick: well under a second for small batches, a few seconds for B in the thousan
 library is compiled once per session). The shared fixtures use the default native binary;
 ``build_fmu(preset, batch, "stock")`` gives pythonfmu's stock binary.
 """
+
 from __future__ import annotations
 
 import os
@@ -23,8 +24,8 @@ from optocool.fmi import FMUInstance, FMUPlant
 ROOT = Path(__file__).resolve().parents[1]
 
 #: batch sizes of the shared builds
-B_BATCH = 64      # four_mode_linear, batched
-B_PARAM = 500     # single_mode_parametric (one mode): the ensemble tests
+B_BATCH = 64  # four_mode_linear, batched
+B_PARAM = 500  # single_mode_parametric (one mode): the ensemble tests
 
 
 #: FMI libraries an FMU can carry (optocool_plant.build)
@@ -86,12 +87,14 @@ def open_fmu():
 def four_mode(**changes) -> PlantConfig:
     """The paper's four-mode linear preset with some fields replaced."""
     from dataclasses import replace
+
     return replace(PRESETS["four_mode_linear"], **changes)
 
 
 def one_mode(**changes) -> PlantConfig:
     """A single linear mode (the thermalisation preset) with some fields replaced."""
     from dataclasses import replace
+
     return replace(PRESETS["thermalization"], **changes)
 
 
@@ -113,8 +116,10 @@ def libpython_path() -> Path:
     LIBDIR/INSTSONAME, the command docs/using_the_fmu.md gives."""
     p = Path(sysconfig.get_config_var("LIBDIR")) / sysconfig.get_config_var("INSTSONAME")
     if not p.is_file():
-        raise FileNotFoundError(f"no shared libpython at {p}: this Python is built without "
-                                "--enable-shared (Debian's own Python: apt-get install libpython3.x)")
+        raise FileNotFoundError(
+            f"no shared libpython at {p}: this Python is built without "
+            "--enable-shared (Debian's own Python: apt-get install libpython3.x)"
+        )
     return p
 
 

@@ -4,6 +4,7 @@ Theory checks run through the FMU with the rollout engine (dt = 0.05 control ste
 the closed forms of optocool.controllers.baselines (derived in docs/theory.md). Tolerances are k standard
 errors from independent trajectories (fixed seeds) plus a stated bound on the neglected theory terms.
 """
+
 from __future__ import annotations
 
 import json
@@ -36,7 +37,7 @@ from optocool.studies.compare import compare
 from optocool.studies.evaluate import mean_se, ratio_with_error
 from optocool.training.checkpoint import CheckpointError, save_checkpoint
 
-G2 = 1e-8          # single_mode_parametric preset: D = 2 g2 I
+G2 = 1e-8  # single_mode_parametric preset: D = 2 g2 I
 DT = 0.05
 
 
@@ -68,8 +69,9 @@ class TimeAveraged(Controller):
 
 def parametric_cfg(eps: float, gamma: float):
     """single_mode_parametric with the top level giving D = eps w exactly (w = 1)."""
-    return config_from_dict({"plant": {"preset": "single_mode_parametric", "gamma": [gamma]},
-                             "action": {"scale": eps / (2 * G2 * 10)}})
+    return config_from_dict(
+        {"plant": {"preset": "single_mode_parametric", "gamma": [gamma]}, "action": {"scale": eps / (2 * G2 * 10)}}
+    )
 
 
 # ----------------------------------------------------------------------------- cold damping
@@ -92,8 +94,9 @@ def test_cold_damping_stationary_energy(build_fmu):
     t in [150, 300]; 1000 independent trajectories; tolerance 3.5 SE (SE ~ 1.7 %).
     """
     B, gamma, G = 1000, 1e-2, 3e-2
-    cfg = config_from_dict({"plant": {"preset": "thermalization", "gamma": [gamma], "g": [1.0],
-                                      "two_sided": True, "drive_max": 1e3}})
+    cfg = config_from_dict(
+        {"plant": {"preset": "thermalization", "gamma": [gamma], "g": [1.0], "two_sided": True, "drive_max": 1e3}}
+    )
     fmu = build_fmu("thermalization", B)
     ctrl = TimeAveraged(ColdDamping(cfg, gain=G / (1.0 * 1.0), quantised=False), start=3000, total=6000)
     rollout(cfg, ctrl, B, 6000, B, seed=11, fmu_path=fmu, progress=False, record_every=1000)
@@ -119,14 +122,14 @@ def test_parametric_bang_bang_rate(fmu_param, eps):
     assert 2 * G2 * cfg.drive_levels()[-1] == pytest.approx(eps)
     B = 500
     r = rollout(cfg, BangBang(cfg), B, 2000, B, seed=11, fmu_path=fmu_param, progress=False)
-    e0 = 0.5 * (r.initial ** 2).sum((1, 2))
-    ef = 0.5 * (r.final ** 2).sum((1, 2))
+    e0 = 0.5 * (r.initial**2).sum((1, 2))
+    ef = 0.5 * (r.final**2).sum((1, 2))
     c, c_se = ratio_with_error(e0, ef)
     T = r.times[-1]
     rate, rel_se = math.log(c) / T, c_se / c / math.log(c)
     refined = parametric_rate_sampled(eps, 1.0, DT)
     assert abs(rate / refined - 1) < 3 * rel_se + 2e-4, (rate, refined, rel_se)
-    assert abs(rate / parametric_rate(eps) - 1) < eps / 4 + DT ** 2 + 3 * rel_se
+    assert abs(rate / parametric_rate(eps) - 1) < eps / 4 + DT**2 + 3 * rel_se
     # the O(eps) relative correction is real and resolved: the sampled rate is below eps w / pi
     assert rate < parametric_rate(eps) * (1 - eps / 8)
 
@@ -202,8 +205,9 @@ def test_kalman_tracks_noise_free_plant(build_fmu, preset):
     converges to the true state (linear: through the input response b; quadratic: through the
     per-level spring-shifted transition matrices)."""
     cfg = load_config(preset)
-    cfg = config_from_dict({"plant": {"preset": preset, "gamma": [0.0] * cfg.plant.n_modes},
-                            "action": {"scale": cfg.action.scale}})
+    cfg = config_from_dict(
+        {"plant": {"preset": preset, "gamma": [0.0] * cfg.plant.n_modes}, "action": {"scale": cfg.action.scale}}
+    )
     recs = _run_filter(cfg, build_fmu(preset, 8), 8, 600, check_every=600)
     _, x, m, _ = recs[-1]
     assert np.max(np.abs(x - m)) < 1e-3 * np.max(np.abs(x)), np.max(np.abs(x - m))
@@ -224,8 +228,13 @@ def test_controllers_cool_on_common_random_numbers(fmu_b64):
     """Four modes, s = 1, t = 50: every feedback cools by > 3x, no feedback stays thermal; all see
     the same initial states (common random numbers)."""
     cfg = load_config("four_mode_linear")
-    ctrls = [NoFeedback(cfg), BangBang(cfg), ColdDamping(cfg, 1.0), ModelBased(cfg, rho=0.1, rule="lqr"),
-             Oracle(cfg, rho=0.1, rule="lqr")]
+    ctrls = [
+        NoFeedback(cfg),
+        BangBang(cfg),
+        ColdDamping(cfg, 1.0),
+        ModelBased(cfg, rho=0.1, rule="lqr"),
+        Oracle(cfg, rho=0.1, rule="lqr"),
+    ]
     res = [rollout(cfg, c, 64, 1000, 64, seed=5, fmu_path=fmu_b64, progress=False) for c in ctrls]
     for r in res[1:]:
         np.testing.assert_array_equal(r.initial, res[0].initial)
@@ -253,10 +262,10 @@ def test_cold_damping_quantisation_and_clip(fmu_b64):
 def test_tune_cold_damping_picks_best_on_training_seed(fmu_b64):
     cfg = load_config("four_mode_linear")
     with pytest.raises(ConfigError, match="eval.seed"):
-        tune_cold_damping(cfg, (0.1, 1.0), trajectories=64, steps=10, batch=64, seed=cfg.eval.seed,
-                          fmu_path=fmu_b64)
-    best, table = tune_cold_damping(cfg, (0.01, 1.0), trajectories=64, steps=600, batch=64,
-                                    fmu_path=fmu_b64, progress=False)
+        tune_cold_damping(cfg, (0.1, 1.0), trajectories=64, steps=10, batch=64, seed=cfg.eval.seed, fmu_path=fmu_b64)
+    best, table = tune_cold_damping(
+        cfg, (0.01, 1.0), trajectories=64, steps=600, batch=64, fmu_path=fmu_b64, progress=False
+    )
     assert best == 1.0 and [r["gain"] for r in table] == [0.01, 1.0]
     assert table[1]["final"] < table[0]["final"] - 3 * (table[0]["final_se"] + table[1]["final_se"])
 
@@ -266,18 +275,41 @@ def test_compare_outputs_and_policy_check(fmu_b64, tmp_path):
     cfg = load_config("four_mode_linear")
     # a policy trained (here: initialised) for another task is refused with a one-line error
     other = scaled_config(cfg, 0.5)
-    save_checkpoint(tmp_path / "other" / "checkpoint.pt",
-                    {"config": other.to_dict(), "epoch": 0, "policy": make_policy(other, 2).state_dict()})
+    save_checkpoint(
+        tmp_path / "other" / "checkpoint.pt",
+        {"config": other.to_dict(), "epoch": 0, "policy": make_policy(other, 2).state_dict()},
+    )
     with pytest.raises(CheckpointError, match=r"action\.scale"):
         learned_controller(tmp_path / "other", cfg)
     with pytest.raises(CheckpointError):
-        compare(cfg, policy_run=tmp_path / "other", out_dir=tmp_path / "x", trajectories=64, steps=10,
-                fmu_path=fmu_b64, batch=64, progress=False)
-    save_checkpoint(tmp_path / "mine" / "checkpoint.pt",
-                    {"config": cfg.to_dict(), "epoch": 0, "policy": make_policy(cfg, 2).state_dict()})
-    out = compare(cfg, policy_run=tmp_path / "mine", out_dir=tmp_path / "cmp", trajectories=64,
-                  steps=200, fmu_path=fmu_b64, batch=64, gains=1.0, rhos=0.1, progress=False,
-                  lqr_rhos=0.01, lqr_offsets=0.5)
+        compare(
+            cfg,
+            policy_run=tmp_path / "other",
+            out_dir=tmp_path / "x",
+            trajectories=64,
+            steps=10,
+            fmu_path=fmu_b64,
+            batch=64,
+            progress=False,
+        )
+    save_checkpoint(
+        tmp_path / "mine" / "checkpoint.pt",
+        {"config": cfg.to_dict(), "epoch": 0, "policy": make_policy(cfg, 2).state_dict()},
+    )
+    out = compare(
+        cfg,
+        policy_run=tmp_path / "mine",
+        out_dir=tmp_path / "cmp",
+        trajectories=64,
+        steps=200,
+        fmu_path=fmu_b64,
+        batch=64,
+        gains=1.0,
+        rhos=0.1,
+        progress=False,
+        lqr_rhos=0.01,
+        lqr_offsets=0.5,
+    )
     assert [t["scale"] for t in out["tasks"]] == [0.1, 1.0]
     names = [list(t["controllers"]) for t in out["tasks"]]
     assert "learned policy" in names[1] and "learned policy" not in names[0]

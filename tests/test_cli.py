@@ -1,4 +1,5 @@
 """The CLI's one-line errors for bad configs, missing FMUs and checkpoints (no tracebacks)."""
+
 from __future__ import annotations
 
 import pytest
@@ -13,16 +14,19 @@ def run(capsys, *argv):
     return rc, err
 
 
-@pytest.mark.parametrize("text, expect", [
-    ("[train\nepochs = 3", "malformed TOML"),
-    ("[train]\nlrr = 0.1", "unknown key 'lrr'"),
-    ("[trian]\nlr = 0.1", "unknown section or key 'trian'"),
-    ("[train]\nepochs = 'many'", "train].epochs = 'many': must be an integer"),
-    ("[plant]\ngamma = [-1.0, 1e-5, 1e-5, 1e-5]", "gamma[1] = -1.0: must be finite and >= 0"),
-    ("[plant]\npreset = 'five_mode'", "plant.preset = 'five_mode'"),
-    ("[policy]\nobservation = 'partial'", "policy.observation = 'partial'"),
-    ("[plant]\nintegrator = 'euler'", "integrator = 'euler': must be one of"),
-])
+@pytest.mark.parametrize(
+    "text, expect",
+    [
+        ("[train\nepochs = 3", "malformed TOML"),
+        ("[train]\nlrr = 0.1", "unknown key 'lrr'"),
+        ("[trian]\nlr = 0.1", "unknown section or key 'trian'"),
+        ("[train]\nepochs = 'many'", "train].epochs = 'many': must be an integer"),
+        ("[plant]\ngamma = [-1.0, 1e-5, 1e-5, 1e-5]", "gamma[1] = -1.0: must be finite and >= 0"),
+        ("[plant]\npreset = 'five_mode'", "plant.preset = 'five_mode'"),
+        ("[policy]\nobservation = 'partial'", "policy.observation = 'partial'"),
+        ("[plant]\nintegrator = 'euler'", "integrator = 'euler': must be one of"),
+    ],
+)
 def test_bad_config_gives_one_line_error(tmp_path, capsys, text, expect):
     f = tmp_path / "bad.toml"
     f.write_text(text)
@@ -49,6 +53,7 @@ def test_missing_checkpoint_for_evaluate(capsys, tmp_path):
 
 def test_missing_fmu_names_the_build_command(capsys, tmp_path, monkeypatch):
     from optocool_plant import build
+
     monkeypatch.setattr(build, "fmu_dir", lambda: tmp_path / "no_fmus")
     f = tmp_path / "small.toml"
     f.write_text("[train]\nepochs = 1\nbatch = 4\nsteps = 5\n")
@@ -80,6 +85,7 @@ def test_the_old_name_of_train_return_baseline_still_loads(tmp_path):
     # train.baseline was renamed train.return_baseline (the REINFORCE return baseline, not a baseline
     # controller): TOML files, --set and stored configs with the old name load; both names is an error
     from optocool.config import config_from_full_dict
+
     f = tmp_path / "old.toml"
     f.write_text("[train]\nbaseline = 'batch'\n")
     assert load_config(f).train.return_baseline == "batch"

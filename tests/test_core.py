@@ -1,6 +1,7 @@
 """The NumPy core against independent references: scipy.linalg.expm (transition matrix, held-input
 response through an augmented matrix, Van Loan's noise covariance), the Lyapunov equation, the
 exponential (Boltzmann) energy law, and PlantConfig's validation."""
+
 from __future__ import annotations
 
 import math
@@ -50,10 +51,10 @@ CASES = [
     (1.0, 4e-5, 0.0, 100.0, 0.05),
     (0.8, 0.3, 0.1, 2.0, 0.5),
     (1.2, 0.05, -0.2, 10.0, 7.3),
-    (1.0, 1.9, 0.0, 0.0, 3.0),          # close to critical damping (gamma < 2 w)
+    (1.0, 1.9, 0.0, 0.0, 3.0),  # close to critical damping (gamma < 2 w)
     (0.6, 2e-5, 0.0, 100.0, 1e3),
     (1.0, 0.1, 0.0, 1.0, 200.0),
-    (1.0, 4e-5, 1e-3, 100.0, 5e4),      # gamma h = 2
+    (1.0, 4e-5, 1e-3, 100.0, 5e4),  # gamma h = 2
 ]
 
 
@@ -74,8 +75,9 @@ def test_exact_coefficients_match_expm(w, gamma, D, nbar, h):
     for i, k in enumerate((0.0, kappa, 2 * kappa)):
         u = u0 if k == 0 else expm_references(w, gamma, D, nbar, h, k)[1]
         got_u = np.array([c["uq"][i], c["up"][i]], dtype=float)
-        np.testing.assert_allclose(got_u, u, rtol=0, atol=tol * max(1.0, np.abs(u).max()),
-                                   err_msg=f"forced response, decay rate {k}")
+        np.testing.assert_allclose(
+            got_u, u, rtol=0, atol=tol * max(1.0, np.abs(u).max()), err_msg=f"forced response, decay rate {k}"
+        )
     got_S = np.array([[c["Sqq"], c["Sqp"]], [c["Sqp"], c["Spp"]]], dtype=float)
     scale = np.abs(Sigma).max()
     np.testing.assert_allclose(got_S, Sigma, rtol=0, atol=tol * scale if scale > 0 else 1e-300)
@@ -111,8 +113,7 @@ def test_zero_damping_has_no_noise_and_is_a_rotation():
 def test_exact_solver_semigroup_and_noise_statistics():
     """Two exact half steps equal one full step in distribution: the one-step covariance from the
     solver's own draws matches Phi S(h/2) Phi^T + S(h/2) (sample covariance, 5 standard errors)."""
-    cfg = PlantConfig(omega=(1.0, 0.6), gamma=(0.05, 0.2), nbar=(3.0, 1.0), g=(0.0, 0.0),
-                      g2=(0.0, 0.0))
+    cfg = PlantConfig(omega=(1.0, 0.6), gamma=(0.05, 0.2), nbar=(3.0, 1.0), g=(0.0, 0.0), g2=(0.0, 0.0))
     B, h = 40000, 1.7
     rng = np.random.default_rng(11)
     plant = core.Plant(cfg, B)
@@ -124,7 +125,7 @@ def test_exact_solver_semigroup_and_noise_statistics():
         S = np.cov(x, bias=True)
         ref = np.array([[c["Sqq"], c["Sqp"]], [c["Sqp"], c["Spp"]]], dtype=float)
         # SE of a (co)variance estimate of Gaussians: sqrt((S_ab^2 + S_aa S_bb) / B)
-        se = np.sqrt((ref ** 2 + np.outer(np.diag(ref), np.diag(ref))) / B)
+        se = np.sqrt((ref**2 + np.outer(np.diag(ref), np.diag(ref))) / B)
         assert np.all(np.abs(S - ref) < 5 * se), (j, S, ref)
 
 
@@ -156,7 +157,7 @@ def test_observe_and_energy():
     Q, Qd = core.observe(q, p, (1.0, 0.5))
     np.testing.assert_array_equal(Q, [3.0, 2.0])
     np.testing.assert_array_equal(Qd, [0.0, 1.0])
-    np.testing.assert_array_equal(core.energy(q, p), 0.5 * (q ** 2 + p ** 2))
+    np.testing.assert_array_equal(core.energy(q, p), 0.5 * (q**2 + p**2))
 
 
 def test_rk4_substeps_follow_dt():
@@ -184,7 +185,7 @@ BAD = [
     (dict(omega=(0.0, 0.8, 1.2, 0.6)), "omega[1]"),
     (dict(omega=(1.0, float("nan"), 1.2, 0.6)), "omega[2]"),
     (dict(gamma=(4e-5, -1e-5, 5e-5, 2e-5)), "gamma[2]"),
-    (dict(gamma=(4e-5, 3e-5, 2.4, 2e-5)), "gamma[3]"),       # overdamped: >= 2 omega
+    (dict(gamma=(4e-5, 3e-5, 2.4, 2e-5)), "gamma[3]"),  # overdamped: >= 2 omega
     (dict(gamma=(4e-5, 3e-5)), "gamma: has 2 entries"),
     (dict(nbar=(100.0, 100.0, 100.0, -1.0)), "nbar[4]"),
     (dict(g=(0.3, float("inf"), 0.4, 0.3)), "g[2]"),

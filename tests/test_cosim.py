@@ -12,6 +12,7 @@ from 0.05 by a few ulps from step to step; the exact integrator's coefficients f
 * fmpy stepped with h = 0.05: equal within 1e-12 relative to the state's magnitude (measured
   ~5e-15).
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -16,6 +16,7 @@ Two hosts:
 
 Needs ``ecospy`` (pip) and Debian's ``libtbb12`` (``.ci/install_system_deps.sh``).
 """
+
 from __future__ import annotations
 
 import shutil
@@ -33,8 +34,9 @@ try:
     import ecospy
     from ecospy import EcosSimulation, EcosSimulationStructure
 except OSError as e:  # the package is there but its native library cannot load (libtbb12 missing)
-    raise RuntimeError(f"ecospy cannot load its library ({e}): run `bash .ci/install_system_deps.sh` "
-                       "(installs Debian's libtbb12)") from None
+    raise RuntimeError(
+        f"ecospy cannot load its library ({e}): run `bash .ci/install_system_deps.sh` (installs Debian's libtbb12)"
+    ) from None
 
 H = 0.05
 
@@ -73,7 +75,7 @@ def test_ecospy_matches_fmpy(request, fixture, open_fmu):
     ec = run_ecospy(path, drives, seed, q0)
     fm = run_fmpy(path, drives, seed, q0, open_fmu)
     assert ec.shape == fm.shape == (steps, 2 * B * 4) and np.all(np.isfinite(ec))
-    np.testing.assert_array_equal(ec, fm)                    # tolerance: none, bit for bit
+    np.testing.assert_array_equal(ec, fm)  # tolerance: none, bit for bit
     # the comparison has teeth: another seed, or the drive one step late, give other trajectories
     other = run_fmpy(path, drives, seed + 1, q0, open_fmu)
     assert np.abs(other - fm).max() > 1e-6 * np.abs(fm).max()
@@ -108,15 +110,25 @@ def read_ecos_csv(path: Path) -> dict[str, np.ndarray]:
 def test_ecos_cli_needs_preloaded_libpython_and_matches_fmpy(fmu_b1, tmp_path, open_fmu):
     steps = 200
     exe = _ecos_cli(tmp_path)
-    cmd = [str(exe), "simulate", "--path", str(fmu_b1), "--stepSize", str(H),
-           "--stopTime", str(steps * H), "--logLevel", "warn"]
-    tmp_env = {"TMPDIR": str(tmp_path)}           # where ecos unpacks the FMU
+    cmd = [
+        str(exe),
+        "simulate",
+        "--path",
+        str(fmu_b1),
+        "--stepSize",
+        str(H),
+        "--stopTime",
+        str(steps * H),
+        "--logLevel",
+        "warn",
+    ]
+    tmp_env = {"TMPDIR": str(tmp_path)}  # where ecos unpacks the FMU
     # without libpython the C++ host cannot load the FMU binary (native: dlopen fails; stock: crash)
-    bare = subprocess.run(cmd, cwd=tmp_path, env={**host_env(preload=False), **tmp_env},
-                          capture_output=True, text=True, timeout=120)
+    bare = subprocess.run(
+        cmd, cwd=tmp_path, env={**host_env(preload=False), **tmp_env}, capture_output=True, text=True, timeout=120
+    )
     assert bare.returncode != 0, "the FMU loaded without libpython: update the docs"
-    run = subprocess.run(cmd, cwd=tmp_path, env={**host_env(), **tmp_env},
-                         capture_output=True, text=True, timeout=120)
+    run = subprocess.run(cmd, cwd=tmp_path, env={**host_env(), **tmp_env}, capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stdout + run.stderr
     out = tmp_path / f"{Path(fmu_b1).stem}.csv"
     assert out.is_file(), sorted(p.name for p in tmp_path.iterdir())
@@ -128,8 +140,7 @@ def test_ecos_cli_needs_preloaded_libpython_and_matches_fmpy(fmu_b1, tmp_path, o
     ec = np.stack([cols[f"{v}[1,{j}]"] for v in ("q", "p") for j in range(1, 5)], axis=1)[1:]
     # fmpy with the FMU's own start values: internal noise, seed 0, at rest, no drive
     fm = run_fmpy(fmu_b1, np.zeros((n, 1)), 0, np.zeros((1, 4)), open_fmu)
-    assert np.abs(fm).max() > 0.05                  # the noise moved the modes well above 1e-6
-    np.testing.assert_allclose(ec, fm, rtol=0, atol=1e-6)   # the CSV has 6 decimals
+    assert np.abs(fm).max() > 0.05  # the noise moved the modes well above 1e-6
+    np.testing.assert_allclose(ec, fm, rtol=0, atol=1e-6)  # the CSV has 6 decimals
     e_total = cols["energy_total[1]"][1:]
-    np.testing.assert_allclose(e_total, 0.5 * (fm ** 2).sum(axis=1), rtol=0, atol=1e-5)
-
+    np.testing.assert_allclose(e_total, 0.5 * (fm**2).sum(axis=1), rtol=0, atol=1e-5)

@@ -5,6 +5,7 @@ the four-mode task (kick a = 10 when Qdot > 0, else 0; F_j = -g_j a pushes every
 parametric one for the single mode (stiffen the spring, a = 10, when q p > 0: dE/dt = -2 g2 I q p).
 Both cool, so the metrics must show a cooling factor well above 1, not just be self-consistent.
 """
+
 from __future__ import annotations
 
 import json
@@ -22,9 +23,9 @@ from optocool.studies.evaluate import evaluate
 from optocool.studies.thermalization import analytic_mean_energy, thermalization
 from optocool.training.checkpoint import CheckpointError, obs_dim, save_checkpoint
 
-B = 20            # FMU batch of the evaluation tests
-M = 40            # trajectories (two chunks)
-STEPS = 4100      # T = 205 > 200, so the t = 200 metric exists and t = 1000 does not
+B = 20  # FMU batch of the evaluation tests
+M = 40  # trajectories (two chunks)
+STEPS = 4100  # T = 205 > 200, so the t = 200 metric exists and t = 1000 does not
 
 
 def zeroed_policy(cfg):
@@ -42,7 +43,7 @@ def bang_bang_policy(cfg):
     """Four modes: argmax = 10 if Qdot > 0 else 0 (Q, Qdot are the observation)."""
     pol, lin = zeroed_policy(cfg)
     with torch.no_grad():
-        lin[0].weight[0, 1], lin[0].weight[1, 1] = 10.0, -10.0        # relu(+-Qdot)
+        lin[0].weight[0, 1], lin[0].weight[1, 1] = 10.0, -10.0  # relu(+-Qdot)
         lin[1].weight[0, 0], lin[1].weight[1, 1] = 1.0, 1.0
         lin[2].bias.fill_(-1.0)
         lin[2].weight[10, 0], lin[2].bias[10] = 1.0, 0.0
@@ -55,8 +56,8 @@ def parametric_policy(cfg):
     pol, lin = zeroed_policy(cfg)
     with torch.no_grad():
         lin[0].weight[:4] = torch.tensor([[1.0, 1.0], [-1.0, -1.0], [1.0, -1.0], [-1.0, 1.0]]) * 10
-        lin[1].weight[0, 0] = lin[1].weight[0, 1] = 1.0                # |q + p|
-        lin[1].weight[1, 2] = lin[1].weight[1, 3] = 1.0                # |q - p|
+        lin[1].weight[0, 0] = lin[1].weight[0, 1] = 1.0  # |q + p|
+        lin[1].weight[1, 2] = lin[1].weight[1, 3] = 1.0  # |q - p|
         lin[2].bias.fill_(-1.0)
         lin[2].weight[10, 0], lin[2].weight[10, 1], lin[2].bias[10] = 1.0, -1.0, 0.0
         lin[2].bias[0] = 0.0
@@ -64,9 +65,18 @@ def parametric_policy(cfg):
 
 
 def make_run(run_dir, cfg, policy, history=None):
-    save_checkpoint(run_dir / "checkpoint.pt", {
-        "config": cfg.to_dict(), "epoch": 7, "policy": policy.state_dict(), "optimizer": {},
-        "return_baseline": {"sum": 0.0, "count": 0}, "rng": {}, "history": history or []})
+    save_checkpoint(
+        run_dir / "checkpoint.pt",
+        {
+            "config": cfg.to_dict(),
+            "epoch": 7,
+            "policy": policy.state_dict(),
+            "optimizer": {},
+            "return_baseline": {"sum": 0.0, "count": 0},
+            "rng": {},
+            "history": history or [],
+        },
+    )
     return run_dir
 
 
@@ -80,6 +90,7 @@ def png_size(path) -> tuple[int, int]:
 def png_spread(path) -> float:
     """Standard deviation of the grey levels: a blank or near-blank image is ~0."""
     import matplotlib.image as mpimg
+
     img = mpimg.imread(path)[..., :3].mean(-1)
     return float(img.std())
 
@@ -115,7 +126,7 @@ def test_metrics_recomputed_from_saved_trajectories(four_mode_run):
     z = np.load(run / "eval_trajectories.npz")
     assert z["initial"].shape == z["final"].shape == (M, 4, 2)
     for key in ("initial", "final"):
-        e = _energies(z[key])                                   # (M, 4)
+        e = _energies(z[key])  # (M, 4)
         mean = e.sum(0) / M
         se = np.sqrt(((e - mean) ** 2).sum(0) / (M - 1) / M)
         np.testing.assert_allclose(m[key]["per_mode"], mean, rtol=1e-12)
@@ -152,7 +163,7 @@ def test_cooling_factor_and_its_uncertainty_by_hand(four_mode_run):
         vy = ((y - my) ** 2).sum() / (M - 1)
         cxy = ((x - mx) * (y - my)).sum() / (M - 1)
         c = mx / my
-        return c, c * math.sqrt(vx / (M * mx ** 2) + vy / (M * my ** 2) - 2 * cxy / (M * mx * my))
+        return c, c * math.sqrt(vx / (M * mx**2) + vy / (M * my**2) - 2 * cxy / (M * mx * my))
 
     c, s = by_hand(e0.sum(1), ef.sum(1))
     assert m["cooling_factor"] == pytest.approx(c, rel=1e-12)
@@ -227,7 +238,7 @@ def test_missing_or_mismatched_checkpoint(tmp_path, build_fmu):
     with pytest.raises(CheckpointError, match=r"checkpoint not found: .*checkpoint\.pt \(train first"):
         evaluate(tmp_path / "empty", progress=False)
     cfg = load_config("four_mode_linear")
-    other = make_policy(load_config("single_mode_parametric"), 2)     # (60, 60) hidden, config says (100, 100)
+    other = make_policy(load_config("single_mode_parametric"), 2)  # (60, 60) hidden, config says (100, 100)
     run = make_run(tmp_path / "bad", cfg, other)
     with pytest.raises(CheckpointError, match="policy weights do not fit the stored config"):
         evaluate(run, progress=False)
@@ -235,6 +246,7 @@ def test_missing_or_mismatched_checkpoint(tmp_path, build_fmu):
     with pytest.raises(FMUError, match="FMU not found: .*build-fmu --preset four_mode_linear --batch 20"):
         evaluate(run, trajectories=40, batch=20, steps=10, fmu_path=tmp_path / "missing.fmu", progress=False)
     from optocool.config import ConfigError
+
     with pytest.raises(ConfigError, match="batch = 30: must be >= 1 and divide trajectories = 40"):
         evaluate(run, trajectories=40, batch=30, steps=10, progress=False)
 
@@ -243,13 +255,14 @@ def test_thermalization_follows_the_analytic_law(build_fmu, tmp_path):
     cfg = load_config("thermalization")
     n_traj, gamma = 1000, cfg.plant.gamma[0]
     fmu = build_fmu("thermalization", n_traj)
-    s = thermalization(cfg, tmp_path, trajectories=n_traj, t_end=2.0 / gamma, h=50.0, initial_energy=0.0,
-                       progress=False, fmu_path=fmu)
+    s = thermalization(
+        cfg, tmp_path, trajectories=n_traj, t_end=2.0 / gamma, h=50.0, initial_energy=0.0, progress=False, fmu_path=fmu
+    )
     c = s["curve"]
     t, mean, se = (np.array(c[k]) for k in ("times", "mean", "se"))
     assert t[-1] == pytest.approx(2.0 / gamma) and len(t) == 1001
-    assert mean[0] == 0.0                                    # everything starts at the origin
-    paper = (100 + 0.5) * (1 - np.exp(-gamma * t[1:]))      # the paper's law for E_0 = 0
+    assert mean[0] == 0.0  # everything starts at the origin
+    paper = (100 + 0.5) * (1 - np.exp(-gamma * t[1:]))  # the paper's law for E_0 = 0
     np.testing.assert_allclose(np.array(c["analytic"])[1:], paper, rtol=1e-12)
     assert np.all(np.abs(mean[1:] - paper) < 5 * se[1:]), np.max(np.abs(mean[1:] - paper) / se[1:])
     # not a trivially wide tolerance: the SE is ~3% of the mean (1/sqrt(1000) for an exponential law)
@@ -273,6 +286,7 @@ def test_parallel_evaluation_is_bit_identical_to_the_serial_one(build_fmu):
     state and count equals the serial rollout's bit for bit."""
     from optocool.controllers.baselines import ColdDamping
     from optocool.controllers.rollout import PolicyController, rollout
+
     cfg = load_config("four_mode_linear")
     fmu = build_fmu("four_mode_linear", B)
     pol = bang_bang_policy(cfg)
@@ -283,6 +297,6 @@ def test_parallel_evaluation_is_bit_identical_to_the_serial_one(build_fmu):
         for k, v in one.__dict__.items():
             if isinstance(v, np.ndarray):
                 assert np.array_equal(v, getattr(two, k)), k
-        assert one.mean_total[-1] < one.mean_total[0]        # it did control something
+        assert one.mean_total[-1] < one.mean_total[0]  # it did control something
     with pytest.raises(ValueError, match="deterministic"):
         rollout(cfg, PolicyController(pol, readout="sample"), workers=2, **kw)

@@ -7,6 +7,7 @@ are rebuilt per binary). Where they differ by design the expected status is per 
 exception in the slave is fmi2Error from the native library and fmi2Fatal from pythonfmu's, and a
 call out of the FMI state machine is refused by the native library itself (fmi2Error).
 """
+
 from __future__ import annotations
 
 import re
@@ -90,8 +91,11 @@ def test_default_experiment(request, fixture):
     N = int(next(v.start for v in md.modelVariables if v.name == "n_modes"))
     bj = [f"[{b},{j}]" for b in range(1, B + 1) for j in range(1, N + 1)]
     b_ = [f"[{b}]" for b in range(1, B + 1)]
-    expected = {"time"} | {f"{v}{i}" for v in ("q", "p", "energy") for i in bj} \
+    expected = (
+        {"time"}
+        | {f"{v}{i}" for v in ("q", "p", "energy") for i in bj}
         | {f"{v}{i}" for v in ("alpha", "Q", "Qdot", "energy_total", "intensity") for i in b_}
+    )
     assert set(res.dtype.names) == expected
     assert res["time"][0] == float(ex.startTime) and res["time"][-1] == pytest.approx(float(ex.stopTime))
     assert len(res) > 10
@@ -100,9 +104,10 @@ def test_default_experiment(request, fixture):
     q = np.stack([res[f"q{i}"] for i in bj], axis=1).reshape(len(res), B, N)
     p = np.stack([res[f"p{i}"] for i in bj], axis=1).reshape(len(res), B, N)
     E = np.stack([res[f"energy{i}"] for i in bj], axis=1).reshape(len(res), B, N)
-    np.testing.assert_allclose(E, 0.5 * (q ** 2 + p ** 2), rtol=1e-12, atol=1e-300)
-    np.testing.assert_allclose(np.stack([res[f"Q{i}"] for i in b_], axis=1), q.sum(-1),
-                               rtol=1e-12, atol=1e-12 * np.abs(q).max())
+    np.testing.assert_allclose(E, 0.5 * (q**2 + p**2), rtol=1e-12, atol=1e-300)
+    np.testing.assert_allclose(
+        np.stack([res[f"Q{i}"] for i in b_], axis=1), q.sum(-1), rtol=1e-12, atol=1e-12 * np.abs(q).max()
+    )
     assert np.abs(q[-1]).max() > 0  # the internal noise did act
     if B >= 64:
         # from rest, <E_j(t)> = (nbar + 1/2)(1 - e^{-gamma t}) (preset start values), 5 SE
@@ -122,8 +127,12 @@ def test_instantiate_terminate_free_cycles(fmu_b1, tmp_path, open_fmu):
     vq = [v.valueReference for v in md.modelVariables if v.name.startswith("q[")]
     results = []
     for cycle in range(4):
-        fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzip,
-                        modelIdentifier=md.coSimulation.modelIdentifier, instanceName=f"c{cycle}")
+        fmu = FMU2Slave(
+            guid=md.guid,
+            unzipDirectory=unzip,
+            modelIdentifier=md.coSimulation.modelIdentifier,
+            instanceName=f"c{cycle}",
+        )
         fmu.instantiate()
         fmu.setupExperiment(startTime=0.0)
         fmu.enterInitializationMode()
@@ -186,8 +195,9 @@ def test_reset_restores_start_values(fmu_b1, open_fmu):
     inst = open_fmu(fmu_b1)
     md = inst.model_description
     starts = {v.name: v for v in md.modelVariables if v.start is not None}
-    cfg = four_mode(gamma=(0.1, 0.2, 0.3, 0.4), nbar=(1.0, 2.0, 3.0, 4.0), integrator="rk4",
-                    cavity=True, kappa=2.0, rk4_substeps=3)
+    cfg = four_mode(
+        gamma=(0.1, 0.2, 0.3, 0.4), nbar=(1.0, 2.0, 3.0, 4.0), integrator="rk4", cavity=True, kappa=2.0, rk4_substeps=3
+    )
     inst.set_parameters(cfg, noise_source="off", seed=17)
     inst.initialise(0.0)
     put(inst, "q", [1.0, 2.0, 3.0, 4.0])
@@ -273,8 +283,7 @@ def test_fmu_state_round_trip_includes_rng(fmu_b64, open_fmu):
 SPLIT_CASES = {
     "linear": dict(cfg=four_mode(), fixture="fmu_b64", atol=1e-12),
     "cavity": dict(cfg=four_mode(cavity=True, kappa=2.0), fixture="fmu_b64", atol=1e-12),
-    "quadratic": dict(cfg=one_mode(coupling="quadratic", g2=(0.02,), gamma=(0.01,)),
-                      fixture="fmu_param", atol=1e-12),
+    "quadratic": dict(cfg=one_mode(coupling="quadratic", g2=(0.02,), gamma=(0.01,)), fixture="fmu_param", atol=1e-12),
     # rk4 takes rk4_substeps per dt, so 1 step of 20 dt is the same arithmetic as 20 steps of dt
     "rk4": dict(cfg=four_mode(integrator="rk4", rk4_substeps=2), fixture="fmu_b64", atol=1e-12),
 }
@@ -339,17 +348,24 @@ def _expect_discard(inst, t, h, pattern):
     assert raw_status(inst, "fmi2DoStep", t, h, 1) == FMI_DISCARD  # and it stays refused
 
 
-@pytest.mark.parametrize("name,index,value", [
-    ("drive", 17, np.nan), ("drive", 0, np.inf), ("xi", 5 * 8 + 3, np.nan), ("xi", 0, -np.inf),
-    ("drive", 2, -0.5), ("drive", 63, 10.5),
-])
+@pytest.mark.parametrize(
+    "name,index,value",
+    [
+        ("drive", 17, np.nan),
+        ("drive", 0, np.inf),
+        ("xi", 5 * 8 + 3, np.nan),
+        ("xi", 0, -np.inf),
+        ("drive", 2, -0.5),
+        ("drive", 63, 10.5),
+    ],
+)
 def test_bad_input_discards_step(stepping, name, index, value):
     """Non-finite drive or xi, or a drive out of [0, drive_max]: doStep -> Discard, the variable
     named in the log, state unchanged; valid input then steps on from the same time."""
     inst = stepping
     vr = inst.vrs(name)
     good = get(inst, name)
-    inst.set_real(vr[index:index + 1], np.array([value]))
+    inst.set_real(vr[index : index + 1], np.array([value]))
     var = inst.model_description.modelVariables[int(vr[index])].name
     assert var.startswith(name + "[")
     _expect_discard(inst, inst.t, 0.05, re.escape(var) + r" = ")
@@ -382,26 +398,37 @@ def test_mismatched_communication_point_discards(stepping, dt_off):
 def test_step_before_initialisation_is_refused(fmu_b1, open_fmu, binary):
     """native: the state machine refuses (fmi2Error); stock: the slave's own check (fmi2Discard)."""
     inst = open_fmu(fmu_b1)
-    pattern = {"native": "returned Error.*fmi2DoStep is not allowed in state 'instantiated'",
-               "stock": "returned Discard.*before fmi2ExitInitializationMode"}[binary]
+    pattern = {
+        "native": "returned Error.*fmi2DoStep is not allowed in state 'instantiated'",
+        "stock": "returned Discard.*before fmi2ExitInitializationMode",
+    }[binary]
     with pytest.raises(FMUError, match=pattern):
         inst.do_step(0.0, 0.05)
 
 
-@pytest.mark.parametrize("setup,pattern", [
-    (lambda i: put(i, "gamma", [4e-5, -1e-3, 5e-5, 2e-5]), r"gamma\[2\] = -0\.001: must be"),
-    (lambda i: put(i, "nbar", [-3.0, 100, 100, 100]), r"nbar\[1\] = -3\.0: must be"),
-    (lambda i: put(i, "omega", [1.0, 0.8, 0.0, 0.6]), r"omega\[3\] = 0\.0: must be"),
-    (lambda i: put(i, "kappa", -1.0) or i._call("setBoolean", [int(i.vrs("cavity")[0])], [True]),
-     r"kappa = -1\.0: must be"),
-    (lambda i: i._call("setString", [int(i.vrs("integrator")[0])], ["euler"]),
-     r"integrator = 'euler': must be one of"),
-    (lambda i: i._call("setString", [int(i.vrs("noise_source")[0])], ["thermal"]),
-     r"noise_source = 'thermal': must be one of"),
-    (lambda i: i._call("setInteger", [int(i.vrs("rk4_substeps")[0])], [0]), r"rk4_substeps = 0"),
-    (lambda i: i._call("setInteger", [int(i.vrs("seed")[0])], [-1]), r"seed = -1: must be"),
-    (lambda i: put(i, "q", [0.0, 0.0, np.nan, 0.0]), r"q\[1,3\] = nan: start state must be finite"),
-])
+@pytest.mark.parametrize(
+    "setup,pattern",
+    [
+        (lambda i: put(i, "gamma", [4e-5, -1e-3, 5e-5, 2e-5]), r"gamma\[2\] = -0\.001: must be"),
+        (lambda i: put(i, "nbar", [-3.0, 100, 100, 100]), r"nbar\[1\] = -3\.0: must be"),
+        (lambda i: put(i, "omega", [1.0, 0.8, 0.0, 0.6]), r"omega\[3\] = 0\.0: must be"),
+        (
+            lambda i: put(i, "kappa", -1.0) or i._call("setBoolean", [int(i.vrs("cavity")[0])], [True]),
+            r"kappa = -1\.0: must be",
+        ),
+        (
+            lambda i: i._call("setString", [int(i.vrs("integrator")[0])], ["euler"]),
+            r"integrator = 'euler': must be one of",
+        ),
+        (
+            lambda i: i._call("setString", [int(i.vrs("noise_source")[0])], ["thermal"]),
+            r"noise_source = 'thermal': must be one of",
+        ),
+        (lambda i: i._call("setInteger", [int(i.vrs("rk4_substeps")[0])], [0]), r"rk4_substeps = 0"),
+        (lambda i: i._call("setInteger", [int(i.vrs("seed")[0])], [-1]), r"seed = -1: must be"),
+        (lambda i: put(i, "q", [0.0, 0.0, np.nan, 0.0]), r"q\[1,3\] = nan: start state must be finite"),
+    ],
+)
 def test_bad_parameters_fail_initialisation(fmu_b1, open_fmu, setup, pattern, binary):
     """Out-of-range parameters, unknown options and non-finite start states: the reason is logged
     naming the variable and fmi2ExitInitializationMode fails: native fmi2Error (the instance is in
@@ -423,10 +450,13 @@ def test_bad_parameters_fail_initialisation(fmu_b1, open_fmu, setup, pattern, bi
     inst.do_step(0.0, 0.05)
 
 
-@pytest.mark.parametrize("name,pattern", [
-    ("gamma", r"gamma\[1\] cannot be set after initialisation"),
-    ("Q", r"Q\[1\] cannot be set"),
-])
+@pytest.mark.parametrize(
+    "name,pattern",
+    [
+        ("gamma", r"gamma\[1\] cannot be set after initialisation"),
+        ("Q", r"Q\[1\] cannot be set"),
+    ],
+)
 def test_setting_a_non_input_after_initialisation_fails(stepping, name, pattern, binary):
     vr = stepping.vrs(name)[:1]
     with pytest.raises(FMUError, match=f"returned {EXC_STATUS[binary]}: .*" + pattern):

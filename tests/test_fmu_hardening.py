@@ -1,6 +1,7 @@
 """The FMU against hostile or clumsy hosts (issue 11, items 1, 8, 9, 10): crafted FMU state bytes,
 calls after fmi2Terminate, steps that overflow, parameters changed after initialisation, two builds
 of the plant in one process, and recorded noise fed from files through fmpy."""
+
 from __future__ import annotations
 
 import json
@@ -54,7 +55,7 @@ def saved_bytes(inst) -> bytes:
 def split(data: bytes) -> tuple[dict, bytes]:
     n0 = len(STATE_MAGIC) + HEAD.size
     _, n = HEAD.unpack_from(data, len(STATE_MAGIC))
-    return json.loads(data[n0:n0 + n]), data[n0 + n:]
+    return json.loads(data[n0 : n0 + n]), data[n0 + n :]
 
 
 def join(meta: dict, body: bytes, version: int = 1) -> bytes:
@@ -76,8 +77,11 @@ class _Payload:
 def test_crafted_pickle_state_is_rejected_not_executed(fmu_b1, open_fmu, tmp_path):
     marker = tmp_path / "executed"
     inst = started(open_fmu(fmu_b1))
-    with pytest.raises(FMUError, match=r"deSerializeFMUstate returned (?:Fatal|Error): .*FMU state rejected: "
-                                       r"not an optocool FMU state"):
+    with pytest.raises(
+        FMUError,
+        match=r"deSerializeFMUstate returned (?:Fatal|Error): .*FMU state rejected: "
+        r"not an optocool FMU state",
+    ):
         inst.deserialize_state(pickle.dumps(_Payload(marker)))
     assert not marker.exists()
 
@@ -112,6 +116,7 @@ def _edit(key, value):
             node = node[k]
         node[last] = value
         return join(m, body)
+
     return f
 
 
@@ -138,7 +143,9 @@ def test_malformed_or_foreign_state_bytes_are_rejected(fmu_b1, open_fmu, case):
     meta, body = split(saved_bytes(src))
     make, pattern = BAD_BYTES[case]
     inst = started(open_fmu(fmu_b1, instance_name="dst"))
-    with pytest.raises(FMUError, match=r"deSerializeFMUstate returned (?:Fatal|Error): .*FMU state rejected: .*" + pattern):
+    with pytest.raises(
+        FMUError, match=r"deSerializeFMUstate returned (?:Fatal|Error): .*FMU state rejected: .*" + pattern
+    ):
         inst.deserialize_state(make(meta, body))
 
 
@@ -151,11 +158,14 @@ def test_state_of_another_batch_size_is_rejected(fmu_b1, fmu_b64, open_fmu):
         small.deserialize_state(data)
 
 
-@pytest.mark.parametrize("name,value,pattern", [
-    ("gamma", -1.0, r"gamma\[1\] = -1\.0: must be finite and >= 0"),
-    ("q", np.inf, r"q\[1,1\] = inf: start state must be finite"),
-    ("q", 1e200, r"the state gives energy_total\[1\] = inf"),
-])
+@pytest.mark.parametrize(
+    "name,value,pattern",
+    [
+        ("gamma", -1.0, r"gamma\[1\] = -1\.0: must be finite and >= 0"),
+        ("q", np.inf, r"q\[1,1\] = inf: start state must be finite"),
+        ("q", 1e200, r"the state gives energy_total\[1\] = inf"),
+    ],
+)
 def test_well_formed_state_with_bad_values_is_rejected_at_set(fmu_b1, open_fmu, name, value, pattern):
     """A stepping state is re-validated like fmi2ExitInitializationMode: bad parameters or a
     non-finite state are refused (logged) by fmi2SetFMUstate."""
@@ -165,7 +175,9 @@ def test_well_formed_state_with_bad_values_is_rejected_at_set(fmu_b1, open_fmu, 
     r[int(src.vrs(name)[0])] = value
     inst = started(open_fmu(fmu_b1, instance_name="dst"))
     state = inst.deserialize_state(join(meta, r.astype("<f8").tobytes()))
-    with pytest.raises(FMUError, match=r"setFMUstate returned (?:Fatal|Error): \[Error\] FMU state rejected: " + pattern):
+    with pytest.raises(
+        FMUError, match=r"setFMUstate returned (?:Fatal|Error): \[Error\] FMU state rejected: " + pattern
+    ):
         inst.set_state(state)
 
 
@@ -175,8 +187,11 @@ def test_do_step_after_terminate_is_refused(fmu_b1, open_fmu):
     inst.do_step(0.0, 0.5)
     q = get(inst, "q")
     inst._call("terminate")
-    with pytest.raises(FMUError, match=r"fmi2DoStep returned (?:Discard|Error): .*(?:doStep called after fmi2Terminate|"
-                       r"fmi2DoStep is not allowed in state 'terminated')"):
+    with pytest.raises(
+        FMUError,
+        match=r"fmi2DoStep returned (?:Discard|Error): .*(?:doStep called after fmi2Terminate|"
+        r"fmi2DoStep is not allowed in state 'terminated')",
+    ):
         inst.do_step(0.5, 0.5)
     np.testing.assert_array_equal(get(inst, "q"), q)  # outputs stay readable and unchanged
     inst.reset()  # fmi2Reset is allowed after fmi2Terminate and starts over
@@ -189,8 +204,11 @@ def test_initialisation_mode_cannot_be_reentered(fmu_b1, open_fmu):
     """fmi2EnterInitializationMode while stepping would let parameters change and re-seed the
     internal generator mid-run (the old slave did): refused, logged."""
     inst = started(open_fmu(fmu_b1))
-    with pytest.raises(FMUError, match=r"enterInitializationMode returned (?:Fatal|Error): .*(?:called in mode 'step'|"
-                       r"is not allowed in state 'slave initialized)"):
+    with pytest.raises(
+        FMUError,
+        match=r"enterInitializationMode returned (?:Fatal|Error): .*(?:called in mode 'step'|"
+        r"is not allowed in state 'slave initialized)",
+    ):
         inst._call("enterInitializationMode")
 
 
@@ -198,17 +216,23 @@ def test_initialisation_mode_cannot_be_reentered(fmu_b1, open_fmu):
 def test_setting_anything_after_terminate_is_fatal(fmu_b1, open_fmu, setter):
     inst = started(open_fmu(fmu_b1))
     inst._call("terminate")
-    name, value = {"setReal": ("drive", 1.0), "setString": ("integrator", "rk4"),
-                   "setInteger": ("seed", 3)}[setter]
-    pattern = (rf"returned (?:Fatal|Error): .*(?:{re.escape(name)}\S* cannot be set after fmi2Terminate|"
-               r"is not allowed in state 'terminated')")
+    name, value = {"setReal": ("drive", 1.0), "setString": ("integrator", "rk4"), "setInteger": ("seed", 3)}[setter]
+    pattern = (
+        rf"returned (?:Fatal|Error): .*(?:{re.escape(name)}\S* cannot be set after fmi2Terminate|"
+        r"is not allowed in state 'terminated')"
+    )
     with pytest.raises(FMUError, match=pattern):
         inst._call(setter, [int(inst.vrs(name)[0])], [value])
 
 
-@pytest.mark.parametrize("setter,name,value", [
-    ("setString", "integrator", "rk4"), ("setInteger", "seed", 4), ("setBoolean", "cavity", True),
-])
+@pytest.mark.parametrize(
+    "setter,name,value",
+    [
+        ("setString", "integrator", "rk4"),
+        ("setInteger", "seed", 4),
+        ("setBoolean", "cavity", True),
+    ],
+)
 def test_non_real_parameter_cannot_change_after_initialisation(fmu_b1, open_fmu, setter, name, value):
     """The options are read at fmi2ExitInitializationMode; changing one later would only make
     fmi2GetString/Integer/Boolean disagree with the running plant, so it is refused."""
@@ -239,10 +263,13 @@ def test_step_that_overflows_is_discarded(fmu_b1, open_fmu):
     assert np.all(get(inst, "p") != 0) and np.isfinite(get(inst, "energy_total")).all()
 
 
-@pytest.mark.parametrize("q0,pattern", [
-    (1e200, r"the start state gives energy_total\[1\] = inf"),
-    (1e154, r"the start state gives energy_total\[1\] = inf"),  # each E_j finite, the sum overflows
-])
+@pytest.mark.parametrize(
+    "q0,pattern",
+    [
+        (1e200, r"the start state gives energy_total\[1\] = inf"),
+        (1e154, r"the start state gives energy_total\[1\] = inf"),  # each E_j finite, the sum overflows
+    ],
+)
 def test_start_state_with_infinite_outputs_fails_initialisation(fmu_b1, open_fmu, q0, pattern):
     inst = open_fmu(fmu_b1)
     inst.initialise(0.0)
@@ -258,13 +285,27 @@ def other_build(tmp_path_factory) -> Path:
     a user has after editing the sources and rebuilding one FMU but not another."""
     tmp = tmp_path_factory.mktemp("other_build")
     src = tmp / "src" / "optocool_plant"
-    shutil.copytree(Path(__import__("optocool_plant").__file__).parent, src,
-                    ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(
+        Path(__import__("optocool_plant").__file__).parent, src, ignore=shutil.ignore_patterns("__pycache__")
+    )
     with open(src / "core.py", "a") as f:
         f.write("\n# a later edit of the physics sources\n")
     env = {**os.environ, "PYTHONPATH": str(src.parent)}
-    subprocess.run([sys.executable, str(ROOT / "build" / "build_fmu.py"), "--preset", "thermalization",
-                    "--batch", "1", "--out", str(tmp / "out")], env=env, check=True, capture_output=True)
+    subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "build" / "build_fmu.py"),
+            "--preset",
+            "thermalization",
+            "--batch",
+            "1",
+            "--out",
+            str(tmp / "out"),
+        ],
+        env=env,
+        check=True,
+        capture_output=True,
+    )
     return tmp / "out" / "MembraneCavity_thermalization_b1.fmu"
 
 
@@ -276,8 +317,10 @@ def test_fmu_of_another_build_refuses_to_instantiate(other_build):
     md = read_model_description(str(other_build))
     built = next(v.start for v in md.modelVariables if v.name == "core_hash")
     assert built != RUNNING_CORE_HASH
-    pattern = (rf"fmi2Instantiate failed .*this FMU was built from optocool_plant {built}, but the "
-               rf"process already runs optocool_plant {RUNNING_CORE_HASH}")
+    pattern = (
+        rf"fmi2Instantiate failed .*this FMU was built from optocool_plant {built}, but the "
+        rf"process already runs optocool_plant {RUNNING_CORE_HASH}"
+    )
     with pytest.raises(FMUError, match=pattern):
         FMUInstance(other_build, check_hash=False)
 
@@ -285,11 +328,14 @@ def test_fmu_of_another_build_refuses_to_instantiate(other_build):
 def test_fmu_of_another_build_runs_its_own_code_alone(other_build):
     """The same FMU in a fresh fmpy process (nothing imported first) runs the bundled sources:
     it instantiates and its core_hash reads back as built."""
-    code = ("import sys; from fmpy import simulate_fmu; "
-            "r = simulate_fmu(sys.argv[1], stop_time=100.0, output=['energy_total[1]']); "
-            "print(len(r), r['energy_total[1]'][-1] > 0)")
-    out = subprocess.run([sys.executable, "-c", code, str(other_build)], capture_output=True, text=True,
-                         cwd=str(other_build.parent))
+    code = (
+        "import sys; from fmpy import simulate_fmu; "
+        "r = simulate_fmu(sys.argv[1], stop_time=100.0, output=['energy_total[1]']); "
+        "print(len(r), r['energy_total[1]'][-1] > 0)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(other_build)], capture_output=True, text=True, cwd=str(other_build.parent)
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split() == ["3", "True"]
 
@@ -328,6 +374,7 @@ def test_fmpy_output_with_comma_names_reads_back_exactly(fmu_b1, tmp_path):
     """fmpy's own CSV output (quoted names with commas) through read_input_csv: every value exact."""
     from fmpy import simulate_fmu
     from fmpy.util import write_csv
+
     res = simulate_fmu(str(fmu_b1), stop_time=500.0, output_interval=50.0)
     write_csv(tmp_path / "out.csv", res)
     back = noise_file.read_input_csv(tmp_path / "out.csv")
@@ -336,13 +383,16 @@ def test_fmpy_output_with_comma_names_reads_back_exactly(fmu_b1, tmp_path):
         np.testing.assert_array_equal(back[n], res[n])
 
 
-@pytest.mark.parametrize("text,pattern", [
-    ('"drive[1]","xi[1,1,1]"\n0,1\n', r"first column is 'drive\[1\]', expected 'time'"),
-    ('"time","xi[1,1,1]","xi[1,1,1]"\n0,1,2\n', r"column name 'xi\[1,1,1\]' is repeated"),
-    ('"time","xi[1,1,1]"\n0,1\n0.05\n', r"row 3: 1 values, the header has 2 columns"),
-    ('"time","xi[1,1,1]"\n0,1\n0.05,nan\n', r"row 3, column 'xi\[1,1,1\]': 'nan' is not a finite number"),
-    ('"time","xi[1,1,1]"\n0.1,1\n0.05,1\n', r"row 3: time decreases"),
-])
+@pytest.mark.parametrize(
+    "text,pattern",
+    [
+        ('"drive[1]","xi[1,1,1]"\n0,1\n', r"first column is 'drive\[1\]', expected 'time'"),
+        ('"time","xi[1,1,1]","xi[1,1,1]"\n0,1,2\n', r"column name 'xi\[1,1,1\]' is repeated"),
+        ('"time","xi[1,1,1]"\n0,1\n0.05\n', r"row 3: 1 values, the header has 2 columns"),
+        ('"time","xi[1,1,1]"\n0,1\n0.05,nan\n', r"row 3, column 'xi\[1,1,1\]': 'nan' is not a finite number"),
+        ('"time","xi[1,1,1]"\n0.1,1\n0.05,1\n', r"row 3: time decreases"),
+    ],
+)
 def test_bad_noise_file_gives_one_line_error(tmp_path, text, pattern):
     f = tmp_path / "bad.csv"
     f.write_text(text)
@@ -353,18 +403,33 @@ def test_bad_noise_file_gives_one_line_error(tmp_path, text, pattern):
 def test_noise_file_command_line(fmu_b1, tmp_path):
     """`python -m optocool.noise_file make` then `simulate`: the result equals the in-process
     simulation of the same file; a bad file exits 2 with one `error:` line."""
+
     def run(*a):
-        return subprocess.run([sys.executable, "-m", "optocool.noise_file", *map(str, a)],
-                              capture_output=True, text=True, cwd=tmp_path)
+        return subprocess.run(
+            [sys.executable, "-m", "optocool.noise_file", *map(str, a)], capture_output=True, text=True, cwd=tmp_path
+        )
+
     r = run("make", "noise.csv", "--fmu", fmu_b1, "--steps", 10, "--step-size", 0.1, "--seed", 3, "--drive", 2)
     assert r.returncode == 0, r.stderr
-    r = run("simulate", fmu_b1, "noise.csv", "--output-file", "out.csv",
-            "--start-values", "noise_source", "input", "--output-variables", "q[1,1]", "p[1,1]")
+    r = run(
+        "simulate",
+        fmu_b1,
+        "noise.csv",
+        "--output-file",
+        "out.csv",
+        "--start-values",
+        "noise_source",
+        "input",
+        "--output-variables",
+        "q[1,1]",
+        "p[1,1]",
+    )
     assert r.returncode == 0, r.stderr
     out = noise_file.read_input_csv(tmp_path / "out.csv")
     sig = noise_file.read_input_csv(tmp_path / "noise.csv")
-    np.testing.assert_array_equal(sig["xi[1,2,1]"][::2],
-                                  np.random.default_rng(3).standard_normal((10, 1, 4, 2))[:, 0, 1, 0])
+    np.testing.assert_array_equal(
+        sig["xi[1,2,1]"][::2], np.random.default_rng(3).standard_normal((10, 1, 4, 2))[:, 0, 1, 0]
+    )
     ref = noise_file.simulate(fmu_b1, sig, {"noise_source": "input"}, ["q[1,1]", "p[1,1]"])
     np.testing.assert_array_equal(out["q[1,1]"], ref["q[1,1]"])
     assert np.all(ref["p[1,1]"][1:] != 0)
@@ -373,5 +438,4 @@ def test_noise_file_command_line(fmu_b1, tmp_path):
     (tmp_path / "bad.csv").write_text('"time","xi[1,1,1]"\n0,x\n')
     r = run("simulate", fmu_b1, "bad.csv")
     assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert r.stderr.strip().splitlines() == [
-        "error: bad.csv, row 2, column 'xi[1,1,1]': 'x' is not a finite number"]
+    assert r.stderr.strip().splitlines() == ["error: bad.csv, row 2, column 'xi[1,1,1]': 'x' is not a finite number"]

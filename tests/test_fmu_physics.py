@@ -6,6 +6,7 @@ agreement of the FMU with the NumPy core for the same normals.
 Every test runs against both FMI libraries (``binary`` = native, stock), so the native library's
 outputs are checked against the same closed forms and bit for bit against the core as pythonfmu's.
 """
+
 from __future__ import annotations
 
 import math
@@ -149,8 +150,7 @@ def test_noise_free_linear_matches_damped_solution(fmu_b64, open_fmu):
         np.testing.assert_allclose(p, pr, rtol=0, atol=1e-11 * scale, err_msg=f"t = {t}")
     # the check is sensitive to both effects: without the force, or without damping, the
     # first segment's end state would be far off
-    for alt in (held_linear(q0, p0, w, gm, g, 0.0, t_switch), held_linear(q0, p0, w, 0 * gm, g,
-                                                                          I1[:, None], t_switch)):
+    for alt in (held_linear(q0, p0, w, gm, g, 0.0, t_switch), held_linear(q0, p0, w, 0 * gm, g, I1[:, None], t_switch)):
         assert np.abs(alt[0] - q1).max() > 0.1
 
 
@@ -190,21 +190,28 @@ def test_noise_free_cavity_matches_ode(fmu_b64, open_fmu):
     w, gm, g = (np.array(getattr(cfg, k)) for k in ("omega", "gamma", "g"))
 
     def rhs(t, y):
-        q, p, a = y[:4 * B].reshape(B, 4), y[4 * B:8 * B].reshape(B, 4), y[8 * B:]
+        q, p, a = y[: 4 * B].reshape(B, 4), y[4 * B : 8 * B].reshape(B, 4), y[8 * B :]
         dq = w * p
         dp = -w * q - gm * p - g * (a * a)[:, None]
         return np.concatenate([dq.ravel(), dp.ravel(), -kappa * a + drive])
 
     ts = [t for t, *_ in run]
-    sol = solve_ivp(rhs, (0, ts[-1]), np.concatenate([q0.ravel(), p0.ravel(), a0]),
-                    method="DOP853", t_eval=ts, rtol=1e-12, atol=1e-12)
+    sol = solve_ivp(
+        rhs,
+        (0, ts[-1]),
+        np.concatenate([q0.ravel(), p0.ravel(), a0]),
+        method="DOP853",
+        t_eval=ts,
+        rtol=1e-12,
+        atol=1e-12,
+    )
     assert sol.success
-    scale = np.abs(sol.y[:8 * B]).max()
+    scale = np.abs(sol.y[: 8 * B]).max()
     for k, (t, q, p, alpha) in enumerate(run):
         a_ref = drive / kappa + (a0 - drive / kappa) * math.exp(-kappa * t)
         np.testing.assert_allclose(alpha, a_ref, rtol=1e-13, atol=1e-13)
-        np.testing.assert_allclose(q.ravel(), sol.y[:4 * B, k], rtol=0, atol=1e-8 * scale)
-        np.testing.assert_allclose(p.ravel(), sol.y[4 * B:8 * B, k], rtol=0, atol=1e-8 * scale)
+        np.testing.assert_allclose(q.ravel(), sol.y[: 4 * B, k], rtol=0, atol=1e-8 * scale)
+        np.testing.assert_allclose(p.ravel(), sol.y[4 * B : 8 * B, k], rtol=0, atol=1e-8 * scale)
     # the intensity output is alpha^2 with a cavity
     inten = plant.fmu.get_real(plant.fmu.vrs("intensity"), np.empty(B))
     np.testing.assert_allclose(inten, run[-1][3] ** 2, rtol=1e-15)
@@ -216,8 +223,7 @@ def test_exact_and_rk4_agree_without_noise(fmu_b64, open_fmu):
     (drift error ~ t h^4 / 120, measured 2.5e-10) agrees with the exact integrator to 1e-9."""
     cfg = four_mode()
     ex = open_fmu(fmu_b64, cfg, noise_source="off", instance_name="exact")
-    rk = open_fmu(fmu_b64, replace(cfg, integrator="rk4", rk4_substeps=10), noise_source="off",
-                  instance_name="rk4")
+    rk = open_fmu(fmu_b64, replace(cfg, integrator="rk4", rk4_substeps=10), noise_source="off", instance_name="rk4")
     rng = np.random.default_rng(10)
     q0, p0 = rng.normal(0, 10, (B_BATCH, 4)), rng.normal(0, 10, (B_BATCH, 4))
     ex.reset(q0, p0)
@@ -276,8 +282,10 @@ CORE_CASES = {
     "quadratic-rk4": ("fmu_param", replace(PRESETS["single_mode_parametric"], integrator="rk4")),
     "cavity-linear-exact": ("fmu_b64", four_mode(cavity=True, kappa=2.0)),
     "cavity-linear-rk4": ("fmu_b64", four_mode(cavity=True, kappa=2.0, integrator="rk4")),
-    "cavity-quadratic-rk4": ("fmu_param", replace(PRESETS["single_mode_parametric"], cavity=True,
-                                                  kappa=10.0, drive_max=1e4, integrator="rk4")),
+    "cavity-quadratic-rk4": (
+        "fmu_param",
+        replace(PRESETS["single_mode_parametric"], cavity=True, kappa=10.0, drive_max=1e4, integrator="rk4"),
+    ),
 }
 
 
@@ -328,8 +336,7 @@ def test_internal_source_equals_core_with_pcg64(fmu_b64, open_fmu):
     inst.exit_initialisation()
     rng = np.random.Generator(np.random.PCG64(seed))
     ref = core.Plant(cfg, B_BATCH)
-    ref.set_state(*core.thermal_state(rng.standard_normal((B_BATCH, 4, 2)),
-                                      core.stationary_energy(cfg)))
+    ref.set_state(*core.thermal_state(rng.standard_normal((B_BATCH, 4, 2)), core.stationary_energy(cfg)))
     vq, vp, vd = inst.vrs("q"), inst.vrs("p"), inst.vrs("drive")
     q = inst.get_real(vq, np.empty(vq.size)).reshape(B_BATCH, 4)
     assert np.array_equal(q, ref.q)

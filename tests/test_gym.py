@@ -1,6 +1,7 @@
 """Gymnasium environments over the FMU (optocool.envs.gym_env): registration, API checks, the reward and
 observation against closed forms, seeding, vector autoreset semantics, and a short PPO run that must
 cool the modes by far more than its statistical noise."""
+
 from __future__ import annotations
 
 import warnings
@@ -18,9 +19,9 @@ from optocool.envs import gym_env
 from optocool.envs.gym_env import CoolingGymEnv, CoolingVectorEnv
 
 FOUR = "optocool/FourModeCooling-v0"
-NB = 16            # trajectories of the batched FMU used here
-NE = 64            # evaluation trajectories of the PPO test
-THERMAL4 = sum(n + 0.5 for n in PRESETS["four_mode_linear"].nbar)   # 402 quanta
+NB = 16  # trajectories of the batched FMU used here
+NE = 64  # evaluation trajectories of the PPO test
+THERMAL4 = sum(n + 0.5 for n in PRESETS["four_mode_linear"].nbar)  # 402 quanta
 
 
 @pytest.fixture(scope="session")
@@ -65,7 +66,7 @@ def rollout(env, actions, seed):
 # --------------------------------------------------------------------------- registration, API
 def test_registered_ids_make_and_make_vec(fmu1, fmu_nb, fmu_param1, closing):
     for env_id in gym_env.ENV_IDS:
-        assert gymnasium.spec(env_id).max_episode_steps == 4000   # the paper's episode
+        assert gymnasium.spec(env_id).max_episode_steps == 4000  # the paper's episode
     env = closing(gymnasium.make(FOUR, fmu_path=fmu1))
     assert isinstance(env.unwrapped, CoolingGymEnv)
     assert env.action_space == gymnasium.spaces.Discrete(11)
@@ -93,8 +94,7 @@ def test_time_limit_truncates(fmu1, closing):
     assert flags == [False] * 4 + [True]
 
 
-@pytest.mark.parametrize("env_id", [FOUR, "optocool/FourModeCoolingFullState-v0",
-                                    "optocool/ParametricCooling-v0"])
+@pytest.mark.parametrize("env_id", [FOUR, "optocool/FourModeCoolingFullState-v0", "optocool/ParametricCooling-v0"])
 def test_check_env_passes(env_id, fmu1, fmu_param1, closing):
     fmu = fmu_param1 if "Parametric" in env_id else fmu1
     env = closing(gymnasium.make(env_id, fmu_path=fmu, max_episode_steps=50))
@@ -172,7 +172,7 @@ def test_observation_and_energy_from_given_state(fmu1, closing):
     obs, info = env.reset(seed=0, options={"q0": q0, "p0": p0})
     assert env.unwrapped.obs_scale == pytest.approx(sigma)
     np.testing.assert_allclose(obs, np.array([q0.sum(), w @ p0]) / sigma, rtol=1e-6)
-    np.testing.assert_allclose(info["energies"], 0.5 * (q0 ** 2 + p0 ** 2), rtol=1e-12)
+    np.testing.assert_allclose(info["energies"], 0.5 * (q0**2 + p0**2), rtol=1e-12)
     assert info["E0"] == pytest.approx(0.5 * (q0 @ q0 + p0 @ p0), rel=1e-12)
     full = closing(gymnasium.make("optocool/FourModeCoolingFullState-v0", fmu_path=fmu1))
     obs, _ = full.reset(seed=0, options={"q0": q0, "p0": p0})
@@ -186,8 +186,8 @@ def test_seed_reproduces_initial_state_and_noise(fmu1, closing):
     b = rollout(env, actions, seed=11)
     c = rollout(env, actions, seed=12)
     for x, y in zip(a, b):
-        np.testing.assert_array_equal(x, y)          # bit for bit
-    assert not np.allclose(a[0][0], c[0][0])         # another seed: another start
+        np.testing.assert_array_equal(x, y)  # bit for bit
+    assert not np.allclose(a[0][0], c[0][0])  # another seed: another start
     # same start, other seed's noise: reset with a given state, the trajectories must part
     q0 = np.full(4, 5.0)
     env.reset(seed=1, options={"q0": q0})
@@ -200,7 +200,7 @@ def test_seed_reproduces_initial_state_and_noise(fmu1, closing):
 def test_thermal_start_statistics(fmu_nb, closing):
     """Initial mode energies are exponential with mean nbar + 1/2 (checked within 4 standard errors)."""
     envs = closing(CoolingVectorEnv(num_envs=NB, fmu_path=fmu_nb))
-    e = np.concatenate([envs.reset(seed=s)[1]["energies"] for s in range(40)])   # (640, 4)
+    e = np.concatenate([envs.reset(seed=s)[1]["energies"] for s in range(40)])  # (640, 4)
     mean, se = e.mean(axis=0), e.std(axis=0, ddof=1) / np.sqrt(len(e))
     ebar = np.array(PRESETS["four_mode_linear"].nbar) + 0.5
     assert np.all(np.abs(mean - ebar) < 4 * se), (mean, se)
@@ -220,19 +220,18 @@ def test_vector_next_step_autoreset(fmu_nb, closing):
         assert not term.any() and trunc.all() == (k == T - 1) and not (trunc.any() and k < T - 1)
     final_obs, final_e = obs.copy(), info["energy_total"].copy()
     np.testing.assert_allclose(info["time"], T * 0.05)
-    obs, r, term, trunc, info = envs.step(np.full(NB, 10))     # the autoreset step
+    obs, r, term, trunc, info = envs.step(np.full(NB, 10))  # the autoreset step
     assert (r == 0).all() and not trunc.any() and (info["time"] == 0).all()
-    np.testing.assert_array_equal(info["E0"], info["energy_total"])     # fresh thermal starts
+    np.testing.assert_array_equal(info["E0"], info["energy_total"])  # fresh thermal starts
     assert not np.allclose(info["energy_total"], final_e) and not np.allclose(obs, final_obs)
     assert info["_energies"].all()
-    obs, r, term, trunc, info = envs.step(np.zeros(NB, int))   # stepping again
+    obs, r, term, trunc, info = envs.step(np.zeros(NB, int))  # stepping again
     assert (info["time"] == 0.05).all() and (r != 0).all()
 
 
 def test_vector_same_step_and_disabled_autoreset(fmu_nb, closing):
     T = 4
-    same = closing(CoolingVectorEnv(num_envs=NB, fmu_path=fmu_nb, max_episode_steps=T,
-                                    autoreset_mode="SameStep"))
+    same = closing(CoolingVectorEnv(num_envs=NB, fmu_path=fmu_nb, max_episode_steps=T, autoreset_mode="SameStep"))
     same.reset(seed=5)
     for _ in range(T):
         obs, r, term, trunc, info = same.step(np.zeros(NB, int))
@@ -241,8 +240,9 @@ def test_vector_same_step_and_disabled_autoreset(fmu_nb, closing):
     assert not np.allclose(np.stack(info["final_obs"]), obs)
     np.testing.assert_array_equal(info["E0"], info["energy_total"])
 
-    off = closing(CoolingVectorEnv(num_envs=NB, fmu_path=fmu_nb, max_episode_steps=T,
-                                   autoreset_mode=AutoresetMode.DISABLED))
+    off = closing(
+        CoolingVectorEnv(num_envs=NB, fmu_path=fmu_nb, max_episode_steps=T, autoreset_mode=AutoresetMode.DISABLED)
+    )
     off.reset(seed=5)
     for _ in range(T):
         off.step(np.zeros(NB, int))
@@ -273,7 +273,7 @@ def test_partial_reset_carries_the_other_trajectories(cavity, fmu_nb, closing):
     obs, info = envs.reset(options={"reset_mask": mask})
     np.testing.assert_array_equal(info["energies"][~mask], before[~mask])
     np.testing.assert_array_equal(alpha()[~mask], alpha_before[~mask])
-    assert (alpha()[mask] == 0).all()                       # restarted: empty cavity
+    assert (alpha()[mask] == 0).all()  # restarted: empty cavity
     assert not np.allclose(info["energies"][mask], before[mask])
     np.testing.assert_allclose(info["time"], np.where(mask, 0.0, 0.5))
     np.testing.assert_array_equal(info["E0"][mask], info["energy_total"][mask])
@@ -303,10 +303,19 @@ def test_ppo_learns_to_cool(fmu1, fmu_eval, closing):
     T, scale, kw = 500, 2.0, dict(action_scale=2.0, reward="energy_drop", reward_scale=1 / THERMAL4)
     env = closing(gymnasium.make(FOUR, fmu_path=fmu1, max_episode_steps=T, **kw))
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)           # tiny networks: threads only contend on shared cores
+    torch.set_num_threads(1)  # tiny networks: threads only contend on shared cores
     try:
-        model = PPO("MlpPolicy", env, seed=0, n_steps=512, batch_size=64, learning_rate=1e-3,
-                    gamma=0.98, device="cpu", verbose=0)
+        model = PPO(
+            "MlpPolicy",
+            env,
+            seed=0,
+            n_steps=512,
+            batch_size=64,
+            learning_rate=1e-3,
+            gamma=0.98,
+            device="cpu",
+            verbose=0,
+        )
         model.learn(8192)
     finally:
         torch.set_num_threads(threads)
@@ -321,7 +330,7 @@ def test_ppo_learns_to_cool(fmu1, fmu_eval, closing):
             obs, _, _, trunc, info = envs.step(policy(obs))
             e.append(info["energy_total"])
         assert trunc.all()
-        return np.mean(e, axis=0)                      # (NE,)
+        return np.mean(e, axis=0)  # (NE,)
 
     e_off = mean_episode_energy(lambda o: np.zeros(NE, dtype=np.int64))
     e_ppo = mean_episode_energy(lambda o: model.predict(o, deterministic=True)[0].astype(np.int64))
@@ -329,6 +338,6 @@ def test_ppo_learns_to_cool(fmu1, fmu_eval, closing):
     se = d.std(ddof=1) / np.sqrt(NE)
     print(f"no feedback {e_off.mean():.1f}, PPO {e_ppo.mean():.1f}, drop {d.mean():.1f} +- {se:.1f} quanta")
     assert d.mean() > 5 * se, (e_off.mean(), e_ppo.mean(), d.mean(), se)
-    assert d.mean() > 0.2 * e_off.mean()               # and a sizeable cooling: > 20 %
+    assert d.mean() > 0.2 * e_off.mean()  # and a sizeable cooling: > 20 %
     se_off = e_off.std(ddof=1) / np.sqrt(NE)
     assert abs(e_off.mean() - THERMAL4) < 4 * se_off, (e_off.mean(), se_off)

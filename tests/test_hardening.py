@@ -1,5 +1,6 @@
 """Hostile or clumsy input (issue 11 items 2-7, issue 12 items 2-4): one-line errors with exit 2,
 finite config ranges, the run-folder lock, the finiteness guard, checkpoint integrity."""
+
 from __future__ import annotations
 
 import errno
@@ -60,38 +61,46 @@ def one_line_error(rc, err):
 
 
 # ----------------------------------------------------------------------------- config values
-@pytest.mark.parametrize("text, expect", [
-    ("[train]\nlr = inf", "[train].lr = inf: must be a finite number"),
-    ("[train]\nlr = 1e30", "train.lr = 1e+30: must be a finite number in (0, 1]"),
-    ("[train]\nreward_scale = nan", "[train].reward_scale = nan: must be a finite number"),
-    ("[train]\nreward_scale = 0.0", "train.reward_scale = 0.0: must be a finite nonzero number"),
-    ("[plant]\nnbar = [1e300, 100.0, 100.0, 100.0]", "plant.nbar[1] = 1e+300: must be in [0, 1e+12]"),
-    ("[plant]\nkappa = inf", "[plant].kappa = inf: must be a finite number"),
-    ("[plant]\ng = [0.3, nan, 0.4, 0.3]", "[plant].g = [0.3, nan, 0.4, 0.3]: every entry must be finite"),
-    ("[policy]\nobs_scale = inf", "[policy].obs_scale = inf: must be a finite number"),
-    ("[train]\nthreads = 100000", "train.threads = 100000: must be in [0, "),
-    ("[train]\nseed = -1", "train.seed = -1: must be >= 0"),
-    ("[eval]\nseed = -3", "eval.seed = -3: must be >= 0"),
-    ("[action]\nn_actions = 0", "action.n_actions = 0: must be an integer >= 2"),
-    ("[action]\nn_actions = 1", "action.n_actions = 1: must be an integer >= 2"),
-    ("[action]\nscale = inf", "[action].scale = inf: must be a finite number"),
-    ("[action]\nscale = 0.0", "action.scale = 0.0: must be a finite number > 0"),
-    ("[train]\nsteps = 1000000000000", "train.steps = 1000000000000 x train.batch = 80: the training buffers: needs"),
-    ("[eval]\nsteps = 100000000000\ntrajectories = 1000", "eval.steps = 100000000000, eval.trajectories = 1000: "
-     "the evaluation's arrays: needs"),
-    ("plant = 5", "plant = 5: must be a table"),
-    ("train = 'fast'", "train = 'fast': must be a table"),
-    ("name = 5", "name = 5: must be a string"),
-    ("name = '../../escaped'", "name = '../../escaped': must be one plain folder name"),
-    ("[plant]\npreset = 5", "plant.preset = 5: must be a string"),
-    ("[policy]\nhidden = [100, 10000000]", "policy.hidden = [100, 10000000]: must be a non-empty list of widths"),
-])
+@pytest.mark.parametrize(
+    "text, expect",
+    [
+        ("[train]\nlr = inf", "[train].lr = inf: must be a finite number"),
+        ("[train]\nlr = 1e30", "train.lr = 1e+30: must be a finite number in (0, 1]"),
+        ("[train]\nreward_scale = nan", "[train].reward_scale = nan: must be a finite number"),
+        ("[train]\nreward_scale = 0.0", "train.reward_scale = 0.0: must be a finite nonzero number"),
+        ("[plant]\nnbar = [1e300, 100.0, 100.0, 100.0]", "plant.nbar[1] = 1e+300: must be in [0, 1e+12]"),
+        ("[plant]\nkappa = inf", "[plant].kappa = inf: must be a finite number"),
+        ("[plant]\ng = [0.3, nan, 0.4, 0.3]", "[plant].g = [0.3, nan, 0.4, 0.3]: every entry must be finite"),
+        ("[policy]\nobs_scale = inf", "[policy].obs_scale = inf: must be a finite number"),
+        ("[train]\nthreads = 100000", "train.threads = 100000: must be in [0, "),
+        ("[train]\nseed = -1", "train.seed = -1: must be >= 0"),
+        ("[eval]\nseed = -3", "eval.seed = -3: must be >= 0"),
+        ("[action]\nn_actions = 0", "action.n_actions = 0: must be an integer >= 2"),
+        ("[action]\nn_actions = 1", "action.n_actions = 1: must be an integer >= 2"),
+        ("[action]\nscale = inf", "[action].scale = inf: must be a finite number"),
+        ("[action]\nscale = 0.0", "action.scale = 0.0: must be a finite number > 0"),
+        (
+            "[train]\nsteps = 1000000000000",
+            "train.steps = 1000000000000 x train.batch = 80: the training buffers: needs",
+        ),
+        (
+            "[eval]\nsteps = 100000000000\ntrajectories = 1000",
+            "eval.steps = 100000000000, eval.trajectories = 1000: the evaluation's arrays: needs",
+        ),
+        ("plant = 5", "plant = 5: must be a table"),
+        ("train = 'fast'", "train = 'fast': must be a table"),
+        ("name = 5", "name = 5: must be a string"),
+        ("name = '../../escaped'", "name = '../../escaped': must be one plain folder name"),
+        ("[plant]\npreset = 5", "plant.preset = 5: must be a string"),
+        ("[policy]\nhidden = [100, 10000000]", "policy.hidden = [100, 10000000]: must be a non-empty list of widths"),
+    ],
+)
 def test_bad_values_give_one_line_errors(tmp_path, capsys, text, expect):
     f = tmp_path / "bad.toml"
     f.write_text(text)
     line = one_line_error(*run(capsys, "train", f, "--run-dir", tmp_path / "run"))
     assert expect in line
-    assert "drive_max" not in line   # n_actions / scale problems used to blame plant.drive_max
+    assert "drive_max" not in line  # n_actions / scale problems used to blame plant.drive_max
     assert not (tmp_path / "run").exists() and not (tmp_path / "escaped").exists()
 
 
@@ -114,7 +123,7 @@ def test_buffer_memory_estimate_and_limit():
     need_eval = evaluation_buffer_bytes(cfg)
     M, S, N, R = cfg.eval.trajectories, cfg.eval.steps, cfg.plant.n_modes, cfg.eval.steps // cfg.eval.record_every + 2
     assert need_eval == 8 * ((S + 1) * 2 * N * 2 + S * 2 + R * (2 * N + 2) + M * N * 4)
-    assert need_eval < need   # the training buffers set the limit here
+    assert need_eval < need  # the training buffers set the limit here
     check_machine_limits(cfg, memory=2 * need, cpus=1)
     with pytest.raises(ConfigError, match=r"training buffers: needs .* GiB, more than half"):
         check_machine_limits(cfg, memory=2 * need - 2, cpus=1)
@@ -127,6 +136,7 @@ def test_buffer_memory_estimate_and_limit():
 def test_checkpoint_config_is_not_held_to_this_machines_limits():
     # a run trained elsewhere with more threads must still load here (evaluate, resume checks)
     from optocool.config import config_from_full_dict
+
     cfg = default_config("four_mode_linear")
     big = replace(cfg, train=replace(cfg.train, threads=THREADS_PER_CPU * cpu_count() + 1))
     assert config_from_full_dict(big.to_dict()) == big
@@ -134,8 +144,14 @@ def test_checkpoint_config_is_not_held_to_this_machines_limits():
 
 def test_a_runs_config_json_loads_as_a_config(tmp_path):
     # the resume-mismatch message points at RUN/config.json: it must load, and give the same config
-    cfg = config_from_dict({"name": "mine", "train": {"lr": 1e-3, "batch": 16, "seed": 3},
-                            "plant": {"nbar": [50.0, 60.0, 70.0, 80.0]}, "policy": {"hidden": [30]}})
+    cfg = config_from_dict(
+        {
+            "name": "mine",
+            "train": {"lr": 1e-3, "batch": 16, "seed": 3},
+            "plant": {"nbar": [50.0, 60.0, 70.0, 80.0]},
+            "policy": {"hidden": [30]},
+        }
+    )
     f = tmp_path / "config.json"
     f.write_text(json.dumps(cfg.to_dict(), indent=2))
     assert load_config(f) == cfg
@@ -152,11 +168,11 @@ def test_shipped_configs_are_package_data(tmp_path, monkeypatch):
     shipped = sorted(p.name for p in (ROOT / "configs").glob("*.toml"))
     assert shipped and sorted(p.name for p in pkg.iterdir() if p.name.endswith(".toml")) == shipped
     assert CONFIG_DIR == Path(str(pkg))
-    for name in shipped:   # one copy: the package's file is the top-level file
+    for name in shipped:  # one copy: the package's file is the top-level file
         assert (pkg / name).read_bytes() == (ROOT / "configs" / name).read_bytes()
-    monkeypatch.chdir(tmp_path)   # by name from anywhere; a path is the user's own file
+    monkeypatch.chdir(tmp_path)  # by name from anywhere; a path is the user's own file
     assert load_config("four_mode_linear").train.lr == 6e-4
-    (tmp_path / "four_mode_linear").mkdir()   # a folder of that name in the cwd does not shadow it
+    (tmp_path / "four_mode_linear").mkdir()  # a folder of that name in the cwd does not shadow it
     own = tmp_path / "own.toml"
     own.write_text("[train]\nlr = 1e-3\n")
     assert load_config("own.toml").train.lr == 1e-3
@@ -166,14 +182,16 @@ def test_shipped_configs_are_package_data(tmp_path, monkeypatch):
 
 def test_requires_python_matches_tomllib():
     from packaging.specifiers import SpecifierSet
+
     spec = SpecifierSet(tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["requires-python"])
-    assert "3.10" not in spec and "3.11" in spec   # tomllib is 3.11+
+    assert "3.10" not in spec and "3.11" in spec  # tomllib is 3.11+
     assert "sys.version" in (ROOT / ".ci" / "run").read_text()
 
 
 # ----------------------------------------------------------------------------- run folders
 def test_run_folders_go_under_the_current_directory(tmp_path, monkeypatch, capsys):
     import optocool.training.engine as engine
+
     seen = {}
     monkeypatch.setattr(engine, "train", lambda cfg, run_dir, resume=False: seen.setdefault("dir", run_dir) and {})
     monkeypatch.chdir(tmp_path)
@@ -202,8 +220,8 @@ def test_second_lock_on_a_run_folder_is_refused(tmp_path):
         with pytest.raises(RunFolderError, match=rf"in use by another optocool run \(pid {os.getpid()},"):
             RunLock(d).acquire()
         (d / "checkpoint.pt").write_bytes(b"x")
-    assert not (d / LOCK_NAME).exists() and (d / "checkpoint.pt").exists()   # folder kept, lock gone
-    with RunLock(d):   # free again
+    assert not (d / LOCK_NAME).exists() and (d / "checkpoint.pt").exists()  # folder kept, lock gone
+    with RunLock(d):  # free again
         pass
 
 
@@ -225,9 +243,9 @@ time.sleep(60)
 
 def test_lock_of_another_process_and_its_stale_lock_after_kill_9(tmp_path):
     from optocool.training import runfolder
+
     d = tmp_path / "run"
-    p = subprocess.Popen([sys.executable, "-c", _HOLDER, runfolder.__file__, str(d)], stdout=subprocess.PIPE,
-                         text=True)
+    p = subprocess.Popen([sys.executable, "-c", _HOLDER, runfolder.__file__, str(d)], stdout=subprocess.PIPE, text=True)
     try:
         assert p.stdout.readline().strip() == "locked"
         with pytest.raises(RunFolderError, match=rf"pid {p.pid},") as e:
@@ -237,7 +255,7 @@ def test_lock_of_another_process_and_its_stale_lock_after_kill_9(tmp_path):
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
         p.stdout.close()
-    assert (d / LOCK_NAME).read_text().strip() == str(p.pid)   # the dead run's lock file is left
+    assert (d / LOCK_NAME).read_text().strip() == str(p.pid)  # the dead run's lock file is left
     with RunLock(d) as lock:
         assert lock.stale_pid == p.pid
         assert (d / LOCK_NAME).read_text().strip() == str(os.getpid())
@@ -245,6 +263,7 @@ def test_lock_of_another_process_and_its_stale_lock_after_kill_9(tmp_path):
 
 def test_unwritable_run_folder_is_a_one_line_error(tmp_path, monkeypatch):
     from optocool.training import runfolder
+
     real_open = os.open
 
     def ro(path, *a, **kw):
@@ -260,6 +279,7 @@ def test_unwritable_run_folder_is_a_one_line_error(tmp_path, monkeypatch):
 
 def test_cli_maps_run_folder_and_os_errors_to_one_line(tmp_path, monkeypatch, capsys):
     import optocool.training.engine as engine
+
     d = tmp_path / "busy"
 
     def locked_train(cfg, run_dir, resume=False):
@@ -268,8 +288,9 @@ def test_cli_maps_run_folder_and_os_errors_to_one_line(tmp_path, monkeypatch, ca
 
     monkeypatch.setattr(engine, "train", locked_train)
     with RunLock(d):
-        assert "in use by another optocool run" in one_line_error(*run(capsys, "train", "four_mode_linear",
-                                                                       "--run-dir", d))
+        assert "in use by another optocool run" in one_line_error(
+            *run(capsys, "train", "four_mode_linear", "--run-dir", d)
+        )
 
     def full_disk(cfg, run_dir, resume=False):
         raise OSError(errno.ENOSPC, "No space left on device", str(run_dir / "learning_curve.csv"))
@@ -282,8 +303,7 @@ def test_cli_maps_run_folder_and_os_errors_to_one_line(tmp_path, monkeypatch, ca
         raise NonFiniteError("epoch 3: the loss became non-finite")
 
     monkeypatch.setattr(engine, "train", diverged)
-    assert "the loss became non-finite" in one_line_error(*run(capsys, "train", "four_mode_linear",
-                                                               "--run-dir", d))
+    assert "the loss became non-finite" in one_line_error(*run(capsys, "train", "four_mode_linear", "--run-dir", d))
 
 
 # ----------------------------------------------------------------------------- finiteness guard
@@ -304,7 +324,7 @@ def test_check_finite_passes_a_sane_update_and_names_what_diverged():
     loss = _loss(pol)
     loss.backward()
     opt.step()
-    check_finite(loss, pol, opt, epoch=1)        # nothing raised
+    check_finite(loss, pol, opt, epoch=1)  # nothing raised
     with pytest.raises(NonFiniteError, match=r"epoch 4: the loss became non-finite \(= nan\).*epoch 3\) is kept"):
         check_finite(torch.tensor(float("nan")), pol, opt, epoch=4, last_good=3)
     pol.net[2].weight.grad[0, 0] = float("inf")
@@ -335,16 +355,23 @@ def test_check_finite_catches_a_huge_learning_rate():
 
 def _payload(cfg, pol, opt=None, epoch=3):
     opt = opt or torch.optim.Adam(pol.parameters(), lr=1e-3)
-    return {"config": cfg.to_dict(), "epoch": epoch,
-            "policy": {k: v.detach().clone() for k, v in pol.state_dict().items()},
-            "optimizer": opt.state_dict(), "return_baseline": {"sum": 1.5, "count": 2},
-            "rng": {"numpy": np.random.default_rng(0).bit_generator.state,
-                    "torch": torch.Generator().manual_seed(0).get_state()},
-            "history": [{"epoch": 1, "mean_return": 0.5}]}
+    return {
+        "config": cfg.to_dict(),
+        "epoch": epoch,
+        "policy": {k: v.detach().clone() for k, v in pol.state_dict().items()},
+        "optimizer": opt.state_dict(),
+        "return_baseline": {"sum": 1.5, "count": 2},
+        "rng": {
+            "numpy": np.random.default_rng(0).bit_generator.state,
+            "torch": torch.Generator().manual_seed(0).get_state(),
+        },
+        "history": [{"epoch": 1, "mean_return": 0.5}],
+    }
 
 
 def test_evaluate_refuses_a_non_finite_policy(tmp_path, capsys):
     from optocool.studies.evaluate import evaluate
+
     cfg, pol, opt = _policy_and_adam(1e-3)
     with torch.no_grad():
         pol.net[0].weight[1, 1] = float("nan")
@@ -383,7 +410,7 @@ def test_flipped_bytes_in_a_tensor_fail_the_checksum(tmp_path):
     for i in rng.choice(size, 50, replace=False):
         raw[off + i] ^= 0xFF
     path.write_bytes(bytes(raw))
-    torch.load(path, weights_only=True)   # torch itself reads the damaged file without complaint
+    torch.load(path, weights_only=True)  # torch itself reads the damaged file without complaint
     with pytest.raises(CheckpointError, match="checksum mismatch"):
         load_checkpoint(path)
 
@@ -392,9 +419,13 @@ def test_checksum_sees_every_value_and_type():
     base = {"a": [1, 2.0, "x", None, True], "t": torch.arange(4, dtype=torch.float32)}
     ref = payload_checksum(base)
     assert payload_checksum({"t": torch.arange(4, dtype=torch.float32), "a": [1, 2.0, "x", None, True]}) == ref
-    for changed in ({**base, "a": [1, 2.0, "x", None, 1]}, {**base, "a": [1, 2.0000000000000004, "x", None, True]},
-                    {**base, "t": torch.arange(4, dtype=torch.float64)}, {**base, "t": torch.arange(4.0).reshape(2, 2)},
-                    {**base, "b": None}):
+    for changed in (
+        {**base, "a": [1, 2.0, "x", None, 1]},
+        {**base, "a": [1, 2.0000000000000004, "x", None, True]},
+        {**base, "t": torch.arange(4, dtype=torch.float64)},
+        {**base, "t": torch.arange(4.0).reshape(2, 2)},
+        {**base, "b": None},
+    ):
         assert payload_checksum(changed) != ref
 
 
@@ -404,7 +435,7 @@ def test_full_disk_during_a_checkpoint_write(tmp_path, monkeypatch):
     before = path.read_bytes()
 
     def full(obj, f):
-        f.write(b"\0" * 4096)   # part of the file made it to disk
+        f.write(b"\0" * 4096)  # part of the file made it to disk
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(ck_mod.torch, "save", full)
@@ -412,7 +443,7 @@ def test_full_disk_during_a_checkpoint_write(tmp_path, monkeypatch):
         save_checkpoint(path, _payload(cfg, pol, opt, epoch=4))
     msg = str(e.value)
     assert "\n" not in msg and "No space left on device" in msg and "previous checkpoint is kept" in msg
-    assert not (tmp_path / "checkpoint.pt.tmp").exists()   # the torn file does not keep filling the disk
+    assert not (tmp_path / "checkpoint.pt.tmp").exists()  # the torn file does not keep filling the disk
     assert path.read_bytes() == before
 
 
@@ -428,22 +459,25 @@ def test_a_file_with_python_objects_is_not_an_optocool_checkpoint(tmp_path):
     assert "weights_only" not in str(e.value) and "\n" not in str(e.value)
 
 
-@pytest.mark.parametrize("change, expect", [
-    (lambda p: p.pop("policy"), "key 'policy' is missing"),
-    (lambda p: p.update(optimizer=[]), "key 'optimizer' is a list, expected dict"),
-    (lambda p: p.update(epoch="3"), "key 'epoch' is a str, expected int"),
-    (lambda p: p.update(epoch=True), "key 'epoch' is a bool, expected int"),
-    (lambda p: p.update(history={}), "key 'history' is a dict, expected list"),
-    (lambda p: p.update(policy={"net.0.weight": [1.0]}), "'policy' must map names to tensors"),
-    (lambda p: p.update(epoch=-1), "epoch = -1 must be >= 0"),
-    (lambda p: p.update(history=[{"epoch": 1}, 7]), "key 'history' must be a list of per-epoch dicts"),
-])
+@pytest.mark.parametrize(
+    "change, expect",
+    [
+        (lambda p: p.pop("policy"), "key 'policy' is missing"),
+        (lambda p: p.update(optimizer=[]), "key 'optimizer' is a list, expected dict"),
+        (lambda p: p.update(epoch="3"), "key 'epoch' is a str, expected int"),
+        (lambda p: p.update(epoch=True), "key 'epoch' is a bool, expected int"),
+        (lambda p: p.update(history={}), "key 'history' is a dict, expected list"),
+        (lambda p: p.update(policy={"net.0.weight": [1.0]}), "'policy' must map names to tensors"),
+        (lambda p: p.update(epoch=-1), "epoch = -1 must be >= 0"),
+        (lambda p: p.update(history=[{"epoch": 1}, 7]), "key 'history' must be a list of per-epoch dicts"),
+    ],
+)
 def test_missing_or_wrong_typed_keys(tmp_path, capsys, change, expect):
     cfg, pol, opt = _policy_and_adam(1e-3)
     payload = _payload(cfg, pol, opt)
     change(payload)
     d = tmp_path / "run"
-    save_checkpoint(d / "checkpoint.pt", payload)   # right format tag and checksum, wrong content
+    save_checkpoint(d / "checkpoint.pt", payload)  # right format tag and checksum, wrong content
     with pytest.raises(CheckpointError, match=expect):
         load_policy(d)
     assert expect in one_line_error(*run(capsys, "evaluate", d))
@@ -454,9 +488,9 @@ def test_resume_needs_the_whole_training_state(tmp_path):
     payload = _payload(cfg, pol, opt)
     del payload["rng"]
     path = save_checkpoint(tmp_path / "checkpoint.pt", payload)
-    assert load_policy(path)[2]["epoch"] == 3            # enough for evaluation
+    assert load_policy(path)[2]["epoch"] == 3  # enough for evaluation
     with pytest.raises(CheckpointError, match="key 'rng' is missing"):
-        load_checkpoint(path)                             # not for resuming
+        load_checkpoint(path)  # not for resuming
 
 
 def test_format_1_checkpoints_still_load(tmp_path):
@@ -464,8 +498,7 @@ def test_format_1_checkpoints_still_load(tmp_path):
     path = tmp_path / "old.pt"
     torch.save({"format": "optocool-checkpoint-1", **_payload(cfg, pol, opt)}, path)
     cfg2, pol2, _ = load_policy(path)
-    assert cfg2 == cfg and all(torch.equal(a, b) for a, b in zip(pol.state_dict().values(),
-                                                                  pol2.state_dict().values()))
+    assert cfg2 == cfg and all(torch.equal(a, b) for a, b in zip(pol.state_dict().values(), pol2.state_dict().values()))
 
 
 # ----------------------------------------------------------------------------- the trainer, once wired
@@ -482,6 +515,7 @@ def _tiny(**kw):
 def test_training_stops_at_the_first_non_finite_loss_keeping_the_last_checkpoint(fmu8, tmp_path, monkeypatch):
     import optocool.training.engine as engine
     import optocool.training.reinforce as reinforce
+
     real, calls = reinforce.step_rewards, {"n": 0}
 
     def nan_at_epoch_3(*a, **kw):
@@ -499,12 +533,13 @@ def test_training_stops_at_the_first_non_finite_loss_keeping_the_last_checkpoint
 
 def test_a_second_training_in_a_locked_run_folder_is_refused(fmu8, tmp_path):
     import optocool.training.engine as engine
+
     d = tmp_path / "run"
     with RunLock(d):
         with pytest.raises(RunFolderError, match="in use by another optocool run"):
             engine.train(_tiny(), d, progress=False, fmu_path=fmu8)
     assert not (d / "checkpoint.pt").exists()
-    engine.train(_tiny(epochs=1), d, progress=False, fmu_path=fmu8)   # free again
+    engine.train(_tiny(epochs=1), d, progress=False, fmu_path=fmu8)  # free again
     assert load_checkpoint(d / "checkpoint.pt")["epoch"] == 1 and not (d / LOCK_NAME).exists()
 
 

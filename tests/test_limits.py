@@ -7,6 +7,7 @@
   two-sided, unbounded, continuous drive) reproduce the Riccati/Lyapunov values within their
   standard errors, and are resolved from each other.
 """
+
 from __future__ import annotations
 
 import math
@@ -36,8 +37,9 @@ from test_baselines import TimeAveraged
 
 
 def one_mode(gamma=1e-3, g=0.5, nbar=100.0, dt=0.05):
-    return config_from_dict({"plant": {"preset": "thermalization", "gamma": [gamma], "g": [g],
-                                       "nbar": [nbar], "dt": dt}})
+    return config_from_dict(
+        {"plant": {"preset": "thermalization", "gamma": [gamma], "g": [g], "nbar": [nbar], "dt": dt}}
+    )
 
 
 def cheap_control_one_mode(plant) -> float:
@@ -98,7 +100,7 @@ def test_bounds_decrease_monotonically_as_rho_goes_to_zero():
         u0 = seq[-1].drive_rms ** 2
         for x in seq[:-1]:
             d = x.cost - seq[-1].cost
-            assert x.rho * x.drive_rms ** 2 * (1 - 1e-9) <= d <= x.rho * u0 * (1 + 1e-9), (x.rho, d)
+            assert x.rho * x.drive_rms**2 * (1 - 1e-9) <= d <= x.rho * u0 * (1 + 1e-9), (x.rho, d)
             assert x.total >= seq[-1].total
         for x in seq:
             assert x.total <= x.cost * (1 + 1e-12)
@@ -152,8 +154,9 @@ def test_limits_cli(capsys, tmp_path):
 # ----------------------------------------------------------------------------- simulation
 def _limit_cfg():
     """four_mode_linear with a two-sided drive range wide enough never to clip the limit laws."""
-    return config_from_dict({"plant": {"preset": "four_mode_linear", "two_sided": True, "drive_max": 1e3},
-                             "action": {"scale": 1.0}})
+    return config_from_dict(
+        {"plant": {"preset": "four_mode_linear", "two_sided": True, "drive_max": 1e3}, "action": {"scale": 1.0}}
+    )
 
 
 @pytest.mark.parametrize("oracle", [True, False], ids=["lqr_full_state", "lqg_observation"])
@@ -164,8 +167,9 @@ def test_limit_laws_attain_the_bounds(fmu_b64, oracle):
     trajectory's energy over steps [2000, 6000] (2000 steps = 10 amplitude time constants: the
     initial excess of 400 quanta decays by e^-20), 128 trajectories; tolerance 3.5 SE (SE ~ 2 %)."""
     cfg = _limit_cfg()
-    ctrl = TimeAveraged(LinearFeedback(cfg, rho=0.0, offset=0.0, oracle=oracle, quantised=False),
-                        start=2000, total=6000)
+    ctrl = TimeAveraged(
+        LinearFeedback(cfg, rho=0.0, offset=0.0, oracle=oracle, quantised=False), start=2000, total=6000
+    )
     rollout(cfg, ctrl, 128, 6000, 64, seed=7, fmu_path=fmu_b64, progress=False, record_every=1000)
     m, se = mean_se(np.concatenate(ctrl.samples))
     f, o = full_state_bound(cfg.plant), observation_bound(cfg.plant)
@@ -179,6 +183,7 @@ def test_linear_feedback_acts_around_its_offset(fmu_b64):
     """At the offset's equilibrium the LQR law sends u0 (the nearest level when quantised); a
     displacement along the gain moves the drive by -K dx, clipped to the actuator range."""
     from optocool.env import CoolingEnv
+
     cfg = load_config("four_mode_linear")
     u0 = 3.0
     x = equilibrium(cfg.plant, u0)
@@ -202,9 +207,17 @@ def test_linear_feedback_acts_around_its_offset(fmu_b64):
 
 def test_tune_linear_feedback_reports_grid_and_edges(fmu_b64):
     cfg = load_config("four_mode_linear")
-    (rho, u0), info = tune_linear_feedback(cfg, True, rhos=(1e3, 0.1), offsets=(0.2, 1.0, 5.0),
-                                           trajectories=64, steps=600, batch=64, fmu_path=fmu_b64,
-                                           progress=False)
+    (rho, u0), info = tune_linear_feedback(
+        cfg,
+        True,
+        rhos=(1e3, 0.1),
+        offsets=(0.2, 1.0, 5.0),
+        trajectories=64,
+        steps=600,
+        batch=64,
+        fmu_path=fmu_b64,
+        progress=False,
+    )
     t_rho, t_off = info["rho_table"], info["offset_table"]
     assert [r["rho"] for r in t_rho] == [1e3, 0.1] and all(r["offset"] == 1.0 for r in t_rho)
     assert [r["offset"] for r in t_off] == [0.2, 1.0, 5.0] and all(r["rho"] == rho for r in t_off)

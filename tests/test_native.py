@@ -9,6 +9,7 @@
   and gets fmpy's trajectory bit for bit, FMU state serialisation included, and exits with 0;
 * the builder: the fallback to the stock binary, the FMU folder rules, concurrent builds.
 """
+
 from __future__ import annotations
 
 import json
@@ -56,8 +57,9 @@ def test_native_and_stock_are_bit_identical(fmu_b64, fmu_stock64, open_fmu, nois
         plant = open_fmu(path, cfg, noise_source=noise_source, seed=5)
         plant.reset(q0, -q0)
         f = plant.fmu
-        out_vr = np.ascontiguousarray(np.concatenate([f.vrs(n) for n in (
-            "q", "p", "alpha", "Q", "Qdot", "energy", "energy_total", "intensity")]))
+        out_vr = np.ascontiguousarray(
+            np.concatenate([f.vrs(n) for n in ("q", "p", "alpha", "Q", "Qdot", "energy", "energy_total", "intensity")])
+        )
         rows = []
         for k in range(40):
             Q, Qd = plant.step(drives[k], normals[k] if noise_source == "input" else None)
@@ -68,7 +70,7 @@ def test_native_and_stock_are_bit_identical(fmu_b64, fmu_stock64, open_fmu, nois
 
 
 # ---------------------------------------------------------------------------- misuse, in a subprocess
-MISUSE = textwrap.dedent(r'''
+MISUSE = textwrap.dedent(r"""
     import ctypes, json, sys
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, \
@@ -168,7 +170,7 @@ MISUSE = textwrap.dedent(r'''
     fn5["fmi2FreeInstance"](c5)
     f5.freeLibrary()
     print(json.dumps(out))
-''')
+""")
 
 #: case -> (status, regex the logged messages must match, or None: nothing logged at all)
 EXPECTED = {
@@ -187,8 +189,10 @@ EXPECTED = {
     "deserialize garbage": (FMI["Error"], r"fmi2DeSerializeFMUstate: .*Error"),
     "freeFMUstate": (0, None),
     "setFMUstate of a freed state": (FMI["Error"], r"not a state of this instance"),
-    "bad value reference (Python exception, loggingOn false)":
-        (FMI["Error"], r"fmi2GetReal: TypeError: valueReference 999999 is not a Real variable"),
+    "bad value reference (Python exception, loggingOn false)": (
+        FMI["Error"],
+        r"fmi2GetReal: TypeError: valueReference 999999 is not a Real variable",
+    ),
     "doStep in error state": (FMI["Error"], r"not allowed in state 'error'.*after an error call fmi2Reset"),
     "reset after error": (0, None),
     "doStep after reset": (0, None),
@@ -208,8 +212,9 @@ def test_misuse_gives_documented_status_and_never_kills_the_process(fmu_b1, tmp_
     status fmi2Error reach the logger, and every refusal says why); the process exits with 0."""
     script = tmp_path / "misuse.py"
     script.write_text(MISUSE)
-    r = subprocess.run([sys.executable, str(script), str(fmu_b1), str(tmp_path / "unzip")],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, str(script), str(fmu_b1), str(tmp_path / "unzip")], capture_output=True, text=True, timeout=300
+    )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert set(out) == set(EXPECTED)
@@ -228,7 +233,7 @@ def test_misuse_gives_documented_status_and_never_kills_the_process(fmu_b1, tmp_
 
 
 # ---------------------------------------------------------------------------- a C host
-HOST = r'''
+HOST = r"""
 #include <dlfcn.h>
 #include <stdarg.h>
 #include <stdio.h>
@@ -304,7 +309,7 @@ int main(int argc, char **argv) {
     printf("done\n");
     return 0;
 }
-'''
+"""
 
 
 def test_c_host_runs_the_native_fmu_with_libpython_preloaded(fmu_b1, tmp_path, open_fmu):
@@ -313,6 +318,7 @@ def test_c_host_runs_the_native_fmu_with_libpython_preloaded(fmu_b1, tmp_path, o
     with 17 digits), and the replay from the deserialised state equals the first pass. Without
     the preload dlopen fails cleanly (undefined Python symbol), not with a crash."""
     from fmpy import extract, read_model_description
+
     cc = shutil.which("gcc") or shutil.which("cc")
     if cc is None:
         pytest.skip("no C compiler")
@@ -324,8 +330,9 @@ def test_c_host_runs_the_native_fmu_with_libpython_preloaded(fmu_b1, tmp_path, o
     unzip = Path(extract(str(fmu_b1), unzipdir=str(tmp_path / "unzip")))
     lib = unzip / "binaries" / "linux64" / f"{md.coSimulation.modelIdentifier}.so"
     vr = {v.name: v.valueReference for v in md.modelVariables}
-    assert [vr[f"q[1,{j}]"] for j in range(1, 5)] + [vr[f"p[1,{j}]"] for j in range(1, 5)] == \
-        list(range(vr["q[1,1]"], vr["q[1,1]"] + 8))
+    assert [vr[f"q[1,{j}]"] for j in range(1, 5)] + [vr[f"p[1,{j}]"] for j in range(1, 5)] == list(
+        range(vr["q[1,1]"], vr["q[1,1]"] + 8)
+    )
     steps = 40
     args = [str(exe), str(lib), (unzip / "resources").as_uri(), md.guid, str(vr["q[1,1]"]), str(steps)]
     r = subprocess.run(args, env=host_env(), capture_output=True, text=True, timeout=120)
@@ -334,7 +341,7 @@ def test_c_host_runs_the_native_fmu_with_libpython_preloaded(fmu_b1, tmp_path, o
     assert lines[-1] == "done"
     first = np.array([[float(x) for x in ln.split()] for ln in lines[:steps]])
     again = np.array([[float(x) for x in ln.split()[1:]] for ln in lines[steps:-1]])
-    np.testing.assert_array_equal(again, first[steps // 2:])
+    np.testing.assert_array_equal(again, first[steps // 2 :])
     # fmpy in this process, the same start values and internal noise (seed 0)
     plant = open_fmu(fmu_b1, four_mode(), noise_source="internal", seed=0)
     q0 = np.zeros((1, 4))
@@ -355,8 +362,9 @@ def test_fallback_to_stock_binary_says_so_in_one_line(tmp_path, monkeypatch, cap
     monkeypatch.setattr(build, "native_toolchain", lambda: "no C compiler found (install gcc or set CC)")
     path = build.build_fmu("thermalization", 1, out=tmp_path)
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["native FMI library unavailable: no C compiler found (install gcc or set CC); "
-                   "using pythonfmu's stock binary"]
+    assert err == [
+        "native FMI library unavailable: no C compiler found (install gcc or set CC); using pythonfmu's stock binary"
+    ]
     assert path == build.fmu_path("thermalization", 1, out=tmp_path) and not _is_native(path)
 
 
@@ -382,14 +390,19 @@ def test_fmu_folder_rules(tmp_path, monkeypatch):
 def test_concurrent_builds_of_one_fmu(tmp_path):
     """Two processes building the same FMU (and the native library) into one folder at once: both
     succeed, the file is a valid native FMU, and no temporary file is left behind."""
-    code = ("import sys; from optocool_plant.build import build_fmu; "
-            "build_fmu('thermalization', 2, out=sys.argv[1], quiet=True)")
-    procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stderr=subprocess.PIPE, text=True)
-             for _ in range(2)]
+    code = (
+        "import sys; from optocool_plant.build import build_fmu; "
+        "build_fmu('thermalization', 2, out=sys.argv[1], quiet=True)"
+    )
+    procs = [
+        subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stderr=subprocess.PIPE, text=True)
+        for _ in range(2)
+    ]
     errs = [p.communicate(timeout=300)[1] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], errs
     path = build.fmu_path("thermalization", 2, out=tmp_path)
     from fmpy.validation import validate_fmu
+
     assert _is_native(path) and validate_fmu(str(path)) == []
     leftovers = [p.name for p in tmp_path.rglob("*") if p.is_file() and p.name.endswith((".tmp", ".native"))]
     assert leftovers == []
@@ -397,6 +410,7 @@ def test_concurrent_builds_of_one_fmu(tmp_path):
 
 def test_cli_build_fmu_prints_the_folder_and_rejects_a_bad_batch(tmp_path, capsys):
     from optocool.cli import main
+
     assert main(["build-fmu", "--preset", "thermalization", "--batch", "0", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err == "error: batch = 0: must be an integer in [1, 100000]"

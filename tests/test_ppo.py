@@ -1,5 +1,6 @@
 """PPO, GAE, the log-energy reward and policies with memory: hand-computed values, rollout/batch
 agreement, bit-identical resume, checkpoints, and a short training that cools."""
+
 from __future__ import annotations
 
 import math
@@ -36,9 +37,9 @@ def test_gae_against_hand_computed_values():
     r = np.array([[1.0], [0.0], [2.0]])
     v = np.array([[0.5], [1.0], [-1.0], [3.0]])
     g, lam = 0.9, 0.5
-    d0 = 1.0 + g * 1.0 - 0.5          # 1.4
-    d1 = 0.0 + g * (-1.0) - 1.0       # -1.9
-    d2 = 2.0 + g * 3.0 - (-1.0)       # 5.7
+    d0 = 1.0 + g * 1.0 - 0.5  # 1.4
+    d1 = 0.0 + g * (-1.0) - 1.0  # -1.9
+    d2 = 2.0 + g * 3.0 - (-1.0)  # 5.7
     a2 = d2
     a1 = d1 + g * lam * a2
     a0 = d0 + g * lam * a1
@@ -47,7 +48,7 @@ def test_gae_against_hand_computed_values():
     np.testing.assert_allclose(tgt[:, 0], [a0 + 0.5, a1 + 1.0, a2 - 1.0], rtol=1e-14)
     # lambda = 1: discounted Monte-Carlo return bootstrapped with V_T; lambda = 0: one-step TD
     adv1, _ = gae(r, v, g, 1.0)
-    assert adv1[0, 0] == pytest.approx(1.0 + g * 0.0 + g ** 2 * 2.0 + g ** 3 * 3.0 - 0.5)
+    assert adv1[0, 0] == pytest.approx(1.0 + g * 0.0 + g**2 * 2.0 + g**3 * 3.0 - 0.5)
     adv0, _ = gae(r, v, g, 0.0)
     np.testing.assert_allclose(adv0[:, 0], [d0, d1, d2])
     with pytest.raises(ValueError, match="values shape"):
@@ -55,7 +56,7 @@ def test_gae_against_hand_computed_values():
 
 
 def test_ppo_loss_against_hand_computed_values():
-    logits = torch.tensor([[0.0, math.log(3.0)], [math.log(2.0), 0.0]])   # pi = (1/4, 3/4), (2/3, 1/3)
+    logits = torch.tensor([[0.0, math.log(3.0)], [math.log(2.0), 0.0]])  # pi = (1/4, 3/4), (2/3, 1/3)
     actions = torch.tensor([1, 0])
     old_logp = torch.log(torch.tensor([0.5, 0.5]))
     adv = torch.tensor([1.0, -2.0])
@@ -65,7 +66,7 @@ def test_ppo_loss_against_hand_computed_values():
     # ratios 1.5 and 4/3: sample 0 (A > 0) clipped at 1.2; sample 1 (A < 0) min(-8/3, -2.4) = -8/3
     pg = -(1.2 * 1.0 + (4 / 3) * -2.0) / 2
     vl = 0.5 * (1.0 + 4.0) / 2
-    h = lambda p: -sum(x * math.log(x) for x in p)                                # noqa: E731
+    h = lambda p: -sum(x * math.log(x) for x in p)  # noqa: E731
     ent = (h([0.25, 0.75]) + h([2 / 3, 1 / 3])) / 2
     assert parts["policy_loss"] == pytest.approx(pg, rel=1e-6)
     assert parts["value_loss"] == pytest.approx(vl, rel=1e-6)
@@ -80,7 +81,7 @@ def test_history_policy_step_by_step_equals_batched_recomputation(normalize):
     torch.manual_seed(1)
     pol = HistoryPolicy(2, (32, 32), 11, history=5, stride=3, normalize=normalize)
     T, Bn = 40, 6
-    obs = torch.randn(T, Bn, 2) * torch.logspace(1, -1, T)[:, None, None]   # energies spanning decades
+    obs = torch.randn(T, Bn, 2) * torch.logspace(1, -1, T)[:, None, None]  # energies spanning decades
     act = torch.randint(0, 11, (T, Bn))
     batched = pol(pol.features_sequence(obs, act))
     st = pol.stepper(Bn)
@@ -109,11 +110,12 @@ def test_window_normalisation_is_scale_free():
     torch.manual_seed(2)
     pol = HistoryPolicy(2, (16,), 5, history=4, stride=2, normalize="window")
     obs, act = torch.randn(10, 3, 2), torch.randint(0, 5, (10, 3))
-    f1 = pol.features_sequence(obs, act)[pol.span:]           # full windows (no zero padding)
-    f2 = pol.features_sequence(obs * 1e-3, act)[pol.span:]
-    torch.testing.assert_close(f1[..., :-1], f2[..., :-1], rtol=1e-5, atol=1e-6)   # shape and actions
-    torch.testing.assert_close(f1[..., -1] - f2[..., -1], torch.full(f1.shape[:2], math.log(1e3)),
-                               rtol=1e-5, atol=1e-5)                                 # ln r moves
+    f1 = pol.features_sequence(obs, act)[pol.span :]  # full windows (no zero padding)
+    f2 = pol.features_sequence(obs * 1e-3, act)[pol.span :]
+    torch.testing.assert_close(f1[..., :-1], f2[..., :-1], rtol=1e-5, atol=1e-6)  # shape and actions
+    torch.testing.assert_close(
+        f1[..., -1] - f2[..., -1], torch.full(f1.shape[:2], math.log(1e3)), rtol=1e-5, atol=1e-5
+    )  # ln r moves
 
 
 def test_policy_kinds_from_the_config_and_their_errors():
@@ -121,9 +123,14 @@ def test_policy_kinds_from_the_config_and_their_errors():
     pol = make_policy(cfg, 2)
     assert isinstance(pol, HistoryPolicy) and pol.feature_dim == 8 * 3 + 1 and pol.span == 15
     assert isinstance(make_policy(default_config(), 2), Policy)
-    for bad, msg in [({"policy": {"kind": "gru"}}, "policy.kind"), ({"policy": {"history": 0}}, "policy.history"),
-                     ({"train": {"algorithm": "sac"}}, "train.algorithm"), ({"train": {"gamma": 1.5}}, "train.gamma"),
-                     ({"ppo": {"clip": 0}}, "ppo.clip"), ({"ppo": {"sample_fraction": 2.0}}, "ppo.sample_fraction")]:
+    for bad, msg in [
+        ({"policy": {"kind": "gru"}}, "policy.kind"),
+        ({"policy": {"history": 0}}, "policy.history"),
+        ({"train": {"algorithm": "sac"}}, "train.algorithm"),
+        ({"train": {"gamma": 1.5}}, "train.gamma"),
+        ({"ppo": {"clip": 0}}, "ppo.clip"),
+        ({"ppo": {"sample_fraction": 2.0}}, "ppo.sample_fraction"),
+    ]:
         with pytest.raises(ConfigError, match=msg):
             config_from_dict(bad)
 
@@ -135,9 +142,9 @@ def test_gaussian_head_against_hand_computed_logits_and_its_greedy_action():
     with torch.no_grad():
         head.log_sigma.fill_(math.log(1.5))
         x = torch.randn(5, 2)
-        u = pol.net[:-1](x)                                       # the dense layers' one output
+        u = pol.net[:-1](x)  # the dense layers' one output
         mu = 5.0 * (1.0 + u[:, 0])
-        want = -((torch.arange(11.0)[None, :] - mu[:, None]) ** 2) / (2 * 1.5 ** 2)
+        want = -((torch.arange(11.0)[None, :] - mu[:, None]) ** 2) / (2 * 1.5**2)
         torch.testing.assert_close(pol(x), want)
         # unimodal: the greedy (argmax) action is the level nearest mu, clipped to the range
         torch.testing.assert_close(pol(x).argmax(-1), mu.round().clamp(0, 10).long())
@@ -151,6 +158,7 @@ def test_gaussian_head_against_hand_computed_logits_and_its_greedy_action():
         assert torch.isfinite(pol(x)).all()
     # the dense fast path used in rollouts gives the same logits as the module
     from optocool.policy import DenseForward
+
     with torch.no_grad():
         head.log_sigma.fill_(0.3)
         torch.testing.assert_close(DenseForward(pol.net, 5, torch.device("cpu"))(x.clone()), pol(x))
@@ -160,11 +168,13 @@ def test_gaussian_head_against_hand_computed_logits_and_its_greedy_action():
 
 # ------------------------------------------------------------------ training through the FMU
 def ppo_cfg(**train_kw):
-    cfg = config_from_dict({
-        "policy": {"kind": "history", "history": 4, "stride": 2, "hidden": [32, 32]},
-        "train": {"algorithm": "ppo", "reward": "log_energy", "gamma": 0.99, "lr": 1e-3, "batch": B},
-        "ppo": {"minibatch": 256, "sample_fraction": 0.5, "update_epochs": 2, "critic_hidden": [32]},
-    })
+    cfg = config_from_dict(
+        {
+            "policy": {"kind": "history", "history": 4, "stride": 2, "hidden": [32, 32]},
+            "train": {"algorithm": "ppo", "reward": "log_energy", "gamma": 0.99, "lr": 1e-3, "batch": B},
+            "ppo": {"minibatch": 256, "sample_fraction": 0.5, "update_epochs": 2, "critic_hidden": [32]},
+        }
+    )
     return replace(cfg, train=replace(cfg.train, **train_kw))
 
 
@@ -197,25 +207,36 @@ def test_ppo_resume_after_a_kill_is_bit_identical(fmu16, tmp_path, monkeypatch):
     assert set(a) >= {"format", "config", "epoch", "policy", "critic", "optimizer", "rng", "history"}
 
 
-@pytest.mark.parametrize("kind,head", [("mlp", "softmax"), ("history", "softmax"), ("history", "gaussian"),
-                                       ("mlp", "gaussian")])
+@pytest.mark.parametrize(
+    "kind,head", [("mlp", "softmax"), ("history", "softmax"), ("history", "gaussian"), ("mlp", "gaussian")]
+)
 def test_checkpoints_of_every_policy_kind_load_weights_only_and_evaluate(fmu16, tmp_path, kind, head):
     cfg = ppo_cfg(steps=20, epochs=1)
     cfg = replace(cfg, policy=replace(cfg.policy, kind=kind, head=head))
     train(cfg, tmp_path / kind, progress=False, fmu_path=fmu16)
-    torch.load(tmp_path / kind / "checkpoint.pt", weights_only=True)        # no pickle needed
+    torch.load(tmp_path / kind / "checkpoint.pt", weights_only=True)  # no pickle needed
     cfg2, pol, _ = load_policy(tmp_path / kind)
     assert pol.kind == kind and cfg2.policy.kind == kind and cfg2.policy.head == head
-    if head == "gaussian":   # the trained log sigma came back from the checkpoint
+    if head == "gaussian":  # the trained log sigma came back from the checkpoint
         ck = torch.load(tmp_path / kind / "checkpoint.pt", weights_only=True)
         (name,) = [k for k in ck["policy"] if k.endswith("log_sigma")]
         assert torch.equal(pol.state_dict()[name], ck["policy"][name])
     # the greedy controller carries the memory through an evaluation rollout: same actions as the
     # batched recomputation of the recorded observations
-    res = rollout(cfg2, PolicyController(pol), trajectories=B, steps=30, batch=B, seed=1,
-                  fmu_path=fmu16, progress=False, examples=B)
+    res = rollout(
+        cfg2,
+        PolicyController(pol),
+        trajectories=B,
+        steps=30,
+        batch=B,
+        seed=1,
+        fmu_path=fmu16,
+        progress=False,
+        examples=B,
+    )
     from optocool.env import CoolingEnv
-    with CoolingEnv(cfg2, B, fmu_path=fmu16) as env:     # replay the recorded actions, record obs
+
+    with CoolingEnv(cfg2, B, fmu_path=fmu16) as env:  # replay the recorded actions, record obs
         env.rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(1).spawn(1)[0]))
         obs, _ = env.reset()
         O = []
@@ -252,7 +273,7 @@ def test_greedy_validation_keeps_the_best_policy_and_evaluate_uses_it(fmu16, tmp
     assert out["best"] == {"epoch": k + 1, "energy": scores[k]}
     best = torch.load(tmp_path / "run" / "best.pt", weights_only=True)
     assert best["epoch"] == k + 1
-    _, pol, ck = load_policy(tmp_path / "run")           # the run folder's policy is the validated one
+    _, pol, ck = load_policy(tmp_path / "run")  # the run folder's policy is the validated one
     assert ck["epoch"] == k + 1
     assert all(torch.equal(pol.state_dict()[n], best["policy"][n]) for n in best["policy"])
     # validation does not touch the training: the same weights as a run without it
@@ -267,6 +288,7 @@ def test_displaced_training_starts_sit_at_a_held_kick_equilibrium(fmu16):
     from optocool_plant.core import stationary_energy, thermal_state
 
     from optocool.env import CoolingEnv, equilibrium_state
+
     cfg = ppo_cfg()
     # the equilibrium of a held drive is a fixed point of the FMU's own step (no noise: nbar = 0
     # and gamma small, so one step with zero noise input must not move it)
@@ -288,7 +310,7 @@ def test_displaced_training_starts_sit_at_a_held_kick_equilibrium(fmu16):
         np.testing.assert_array_equal(p[5:], pt[5:])
         levels = rng.integers(1, 11, size=5)
         f = np.sqrt(10.0 ** rng.uniform(-3.0, 0.0, size=(5, 1)))
-        for i in range(5):   # thermal fluctuation of 1e-3..1 times the energy around the equilibrium
+        for i in range(5):  # thermal fluctuation of 1e-3..1 times the energy around the equilibrium
             qe, pe = equilibrium_state(cfg, cfg.drive_levels()[levels[i]])
             np.testing.assert_allclose(q[i], f[i] * qt[i] + qe, rtol=1e-12)
             np.testing.assert_allclose(p[i], f[i] * pt[i] + pe, rtol=1e-12, atol=1e-12)
@@ -297,6 +319,7 @@ def test_displaced_training_starts_sit_at_a_held_kick_equilibrium(fmu16):
 
 def test_policy_readouts_against_hand_computed_values():
     from optocool.policy import readout_actions
+
     # pi = (0.45, 0, ..., 0, 0.55) over 11 levels: argmax holds the top kick, the mean readout is the
     # level nearest 0.55 * 10 = 5.5 -> 6 (round half to even gives 6), sampling draws both ends
     p = torch.zeros(1, 11)
@@ -317,24 +340,26 @@ def test_policy_readouts_against_hand_computed_values():
 
 def test_dither_readout_follows_the_mean_action_with_a_bounded_residual():
     from optocool.policy import Readout, mean_action
+
     torch.manual_seed(4)
     A, T = 11, 1000
     logits = torch.randn(3, A) * 2.0
     logits[0] = torch.full((A,), -30.0)
-    logits[0, 0], logits[0, 1] = 0.0, math.log(0.35 / 0.65)    # pi = 0.65 a=0, 0.35 a=1: mean 0.35
+    logits[0, 0], logits[0, 1] = 0.0, math.log(0.35 / 0.65)  # pi = 0.65 a=0, 0.35 a=1: mean 0.35
     m = mean_action(logits)
     assert abs(float(m[0]) - 0.35) < 1e-6
     read = Readout("dither")
     read.reset(3)
-    acts = torch.stack([read(logits) for _ in range(T)])         # (T, 3)
+    acts = torch.stack([read(logits) for _ in range(T)])  # (T, 3)
     # error diffusion: the running sum of the actions stays within 1/2 of the running sum of m
     run = acts.double().cumsum(0) - torch.arange(1, T + 1, dtype=torch.float64)[:, None] * m.double()
     assert float(run.abs().max()) <= 0.5 + 1e-3
     # hand-computed start for m = 0.35: u = 0.35, 0.70, 0.05, 0.40, 0.75, 0.10 (no ties)
     assert acts[:6, 0].tolist() == [0, 1, 0, 0, 1, 0]
     assert set(acts[:, 0].tolist()) == {0, 1} and int(acts[:, 0].sum()) == 350
-    read.reset(3)                                                # an episode start forgets the residual
+    read.reset(3)  # an episode start forgets the residual
     torch.testing.assert_close(read(logits), torch.stack([acts[0]])[0])
     with pytest.raises(ValueError, match="Readout"):
         from optocool.policy import readout_actions
+
         readout_actions(logits, "dither")

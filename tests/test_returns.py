@@ -1,4 +1,5 @@
 """Rewards, returns, reward-to-go, return baselines and advantages against values worked out by hand."""
+
 from __future__ import annotations
 
 import math
@@ -19,22 +20,15 @@ from optocool.training.returns import (
 #   b=0: 10, 8, 9, 5   drops E_t - E_{t+1}: 2, -1, 4
 #   b=1:  4, 3, 3, 2   drops: 1, 0 (equality: theta(0) = 0), 1
 #   b=2:  2, 5, 4, 1   drops: -3, 1, 3 (the t=1 drop leaves E above E_0 -> negative paper reward)
-E = np.array([[10.0, 4.0, 2.0],
-              [8.0, 3.0, 5.0],
-              [9.0, 3.0, 4.0],
-              [5.0, 2.0, 1.0]])
+E = np.array([[10.0, 4.0, 2.0], [8.0, 3.0, 5.0], [9.0, 3.0, 4.0], [5.0, 2.0, 1.0]])
 
 # paper: R_t = (E_0 - E_{t+1}) theta(E_t - E_{t+1})
 #   b=0: (10-8)*1 = 2, (10-9)*0 = 0, (10-5)*1 = 5        -> R = 7
 #   b=1: (4-3)*1 = 1,  (4-3)*0 = 0,  (4-2)*1 = 2          -> R = 3
 #   b=2: (2-5)*0 = 0,  (2-4)*1 = -2, (2-1)*1 = 1          -> R = -1
-PAPER = np.array([[2.0, 1.0, 0.0],
-                  [0.0, 0.0, -2.0],
-                  [5.0, 2.0, 1.0]])
+PAPER = np.array([[2.0, 1.0, 0.0], [0.0, 0.0, -2.0], [5.0, 2.0, 1.0]])
 # energy_drop: R_t = E_t - E_{t+1}; sums to E_0 - E_T = 5, 2, 1
-DROP = np.array([[2.0, 1.0, -3.0],
-                 [-1.0, 0.0, 1.0],
-                 [4.0, 1.0, 3.0]])
+DROP = np.array([[2.0, 1.0, -3.0], [-1.0, 0.0, 1.0], [4.0, 1.0, 3.0]])
 
 
 def test_paper_reward_by_hand():
@@ -45,7 +39,7 @@ def test_paper_reward_by_hand():
 def test_energy_drop_reward_telescopes():
     r = step_rewards(E, "energy_drop")
     np.testing.assert_array_equal(r, DROP)
-    np.testing.assert_array_equal(total_return(r), E[0] - E[-1])   # 5, 2, 1
+    np.testing.assert_array_equal(total_return(r), E[0] - E[-1])  # 5, 2, 1
 
 
 def test_reward_scale_multiplies():
@@ -55,21 +49,19 @@ def test_reward_scale_multiplies():
 def test_reward_to_go_by_hand():
     # G_t = sum_{t' >= t} R_t'.  b=0: 2+0+5, 0+5, 5;  b=1: 3, 2, 2;  b=2: -1, -1, 1
     G = reward_to_go(PAPER)
-    np.testing.assert_array_equal(G, [[7.0, 3.0, -1.0],
-                                      [5.0, 2.0, -1.0],
-                                      [5.0, 2.0, 1.0]])
+    np.testing.assert_array_equal(G, [[7.0, 3.0, -1.0], [5.0, 2.0, -1.0], [5.0, 2.0, 1.0]])
     np.testing.assert_array_equal(G[0], total_return(PAPER))
 
 
 def test_paper_return_baseline_is_mean_of_earlier_epochs():
     b = PaperReturnBaseline()
-    assert b.value() == 0.0               # b_1 = 0
+    assert b.value() == 0.0  # b_1 = 0
     b.update(10.0)
-    assert b.value() == 10.0              # b_2 = 10
+    assert b.value() == 10.0  # b_2 = 10
     b.update(20.0)
-    assert b.value() == 15.0              # b_3 = (10 + 20) / 2
+    assert b.value() == 15.0  # b_3 = (10 + 20) / 2
     b.update(-3.0)
-    assert b.value() == 9.0               # b_4 = (10 + 20 - 3) / 3
+    assert b.value() == 9.0  # b_4 = (10 + 20 - 3) / 3
     # state dict round trip, then both continue identically: b_5 = (27 + 5) / 4 = 8
     c = PaperReturnBaseline()
     c.load_state_dict(b.state_dict())
@@ -104,8 +96,9 @@ def test_advantages_by_hand():
     np.testing.assert_allclose(advantages(R, 3.0, normalize=True), [s, 0.0, -s], rtol=1e-7)
     # a per-step return baseline (T,) broadcasts over the batch of G (T, B)
     G = reward_to_go(PAPER)
-    np.testing.assert_array_equal(advantages(G, np.array([1.0, 2.0, 3.0])),
-                                  [[6.0, 2.0, -2.0], [3.0, 0.0, -3.0], [2.0, -1.0, -2.0]])
+    np.testing.assert_array_equal(
+        advantages(G, np.array([1.0, 2.0, 3.0])), [[6.0, 2.0, -2.0], [3.0, 0.0, -3.0], [2.0, -1.0, -2.0]]
+    )
 
 
 def test_bad_inputs_raise():

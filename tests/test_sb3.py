@@ -1,5 +1,6 @@
 """Rendering (Gymnasium conventions), the SB3 VecEnv adapter over one batched FMU
 (optocool.envs.sb3), the FMU's Real-valued noise seed, and the fmugym recipe."""
+
 from __future__ import annotations
 
 import json
@@ -30,7 +31,7 @@ from optocool.envs.sb3 import CoolingSB3VecEnv, make_vec_env  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 FOUR = "optocool/FourModeCooling-v0"
 NB = 16
-THERMAL4 = sum(n + 0.5 for n in PRESETS["four_mode_linear"].nbar)   # 402 quanta
+THERMAL4 = sum(n + 0.5 for n in PRESETS["four_mode_linear"].nbar)  # 402 quanta
 
 
 @pytest.fixture(scope="session")
@@ -47,6 +48,7 @@ def fmu_nb(build_fmu):
 def one_thread():
     """Tiny networks: torch's intra-op threads only contend on shared cores (10x slower under load)."""
     import torch
+
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     yield
@@ -65,7 +67,7 @@ def dot_centre(frame: np.ndarray, renderer: FrameRenderer, j: int) -> tuple[floa
     """Centre (x, y) of the red current-state disk in mode j's panel."""
     P = renderer.panel
     y0, x0 = (j // renderer.cols) * P, (j % renderer.cols) * P
-    tile = frame[y0:y0 + P, x0:x0 + P].astype(int)
+    tile = frame[y0 : y0 + P, x0 : x0 + P].astype(int)
     ys, xs = np.nonzero((tile[..., 0] == 200) & (tile[..., 1] == 40) & (tile[..., 2] == 40))
     assert ys.size, f"no current-state disk in panel {j}"
     return xs.mean(), ys.mean()
@@ -77,7 +79,7 @@ def test_check_env_with_render_modes(fmu1, closing):
     assert env.metadata["render_modes"] == ["rgb_array"] and env.metadata["render_fps"] > 0
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        check_env(env.unwrapped)                 # render check included (and per render mode)
+        check_env(env.unwrapped)  # render check included (and per render mode)
     other = [str(w.message) for w in caught if "infinity" not in str(w.message)]
     assert other == []
 
@@ -86,7 +88,7 @@ def test_frame_shows_the_state_and_costs_nothing_when_off(fmu1, closing):
     env = closing(gymnasium.make(FOUR, fmu_path=fmu1, render_mode="rgb_array"))
     off = closing(gymnasium.make(FOUR, fmu_path=fmu1))
     off.reset(seed=4)
-    assert off.unwrapped._ep.frames is None and off.render() is None   # nothing recorded when off
+    assert off.unwrapped._ep.frames is None and off.render() is None  # nothing recorded when off
     env.reset(seed=4)
     for k in range(30):
         env.step(k % 11)
@@ -96,7 +98,7 @@ def test_frame_shows_the_state_and_costs_nothing_when_off(fmu1, closing):
     q, p = env.unwrapped._ep.env.state()
     rms = np.sqrt(np.array(PRESETS["four_mode_linear"].nbar) + 0.5)
     half = r.panel / 2 - 2
-    for j in range(4):     # the disk sits at (q_j, p_j) / rms scaled to +-3 rms (clipped at the edge)
+    for j in range(4):  # the disk sits at (q_j, p_j) / rms scaled to +-3 rms (clipped at the edge)
         x, y = dot_centre(frame, r, j)
         xq = np.clip(round(r.panel / 2 + q[0, j] / rms[j] / 3 * half), 2, r.panel - 3)
         yp = r.panel - 1 - np.clip(round(r.panel / 2 + p[0, j] / rms[j] / 3 * half), 2, r.panel - 3)
@@ -115,7 +117,7 @@ def test_vector_frames_one_per_trajectory(fmu1, fmu_nb, closing):
     r = envs._ep.frames
     assert len(frames) == NB and not np.array_equal(frames[0], frames[1])
     q, p = envs._ep.env.state()
-    for i in (0, NB - 1):        # frame i shows trajectory i (mode 1's disk)
+    for i in (0, NB - 1):  # frame i shows trajectory i (mode 1's disk)
         x, _ = dot_centre(frames[i], r, 0)
         assert x == np.clip(round(r.panel / 2 + q[i, 0] / math.sqrt(100.5) / 3 * (r.panel / 2 - 2)), 2, r.panel - 3)
     with pytest.raises(ValueError, match="render_mode = 'human': must be None or 'rgb_array'"):
@@ -125,8 +127,9 @@ def test_vector_frames_one_per_trajectory(fmu1, fmu_nb, closing):
 def test_record_video(fmu1, tmp_path):
     pytest.importorskip("moviepy")
     T = 20
-    env = gymnasium.wrappers.RecordVideo(gymnasium.make(FOUR, fmu_path=fmu1, max_episode_steps=T,
-                                                        render_mode="rgb_array"), str(tmp_path / "videos"))
+    env = gymnasium.wrappers.RecordVideo(
+        gymnasium.make(FOUR, fmu_path=fmu1, max_episode_steps=T, render_mode="rgb_array"), str(tmp_path / "videos")
+    )
     env.reset(seed=0)
     for _ in range(T):
         env.step(0)
@@ -148,7 +151,7 @@ def test_sb3_make_vec_env_with_its_defaults(fmu1):
         venv.step(np.array([0, 10]))
         img = venv.render()
         r = venv.envs[0].unwrapped._ep.frames
-        assert img.dtype == np.uint8 and img.shape == (2 * r.height, r.width, 3)      # SB3 tiles 2 frames
+        assert img.dtype == np.uint8 and img.shape == (2 * r.height, r.width, 3)  # SB3 tiles 2 frames
     finally:
         venv.close()
 
@@ -169,7 +172,7 @@ def test_vec_video_recorder_on_the_adapter(fmu_nb, tmp_path):
         for _ in range(12):
             rec.step(np.zeros(NB, dtype=np.int64))
         big = rec.render()
-        assert big.shape == (4 * r.height, 4 * r.width, 3)            # 16 frames tiled 4 x 4
+        assert big.shape == (4 * r.height, 4 * r.width, 3)  # 16 frames tiled 4 x 4
     finally:
         rec.close()
     assert len(list((tmp_path / "v").glob("*.mp4"))) == 1
@@ -194,7 +197,7 @@ def test_adapter_follows_sb3_vecenv_conventions(fmu_nb):
                 if dones[i]:
                     assert infos[i]["TimeLimit.truncated"] is True
                     assert venv.observation_space.contains(infos[i]["terminal_observation"])
-                    assert not np.array_equal(infos[i]["terminal_observation"], obs[i])   # auto-reset
+                    assert not np.array_equal(infos[i]["terminal_observation"], obs[i])  # auto-reset
                 else:
                     assert infos[i] == {}
         assert venv.get_attr("max_episode_steps") == [T] * NB
@@ -204,12 +207,15 @@ def test_adapter_follows_sb3_vecenv_conventions(fmu_nb):
             venv.set_attr("max_episode_steps", 9, indices=[0])
         venv.set_attr("max_episode_steps", 9)
         assert venv.get_attr("max_episode_steps") == [9] * NB
-        assert venv.env_method("render") == [None] * NB                   # render_mode None
+        assert venv.env_method("render") == [None] * NB  # render_mode None
         assert venv.seed(11) == list(range(11, 11 + NB))
     finally:
         venv.close()
-    for bad, msg in [(dict(env_id="CartPole-v1"), "env_id = 'CartPole-v1'"), (dict(n_envs=0), "n_envs = 0"),
-                     (dict(env_kwargs=dict(autoreset_mode="NextStep")), "autoreset_mode")]:
+    for bad, msg in [
+        (dict(env_id="CartPole-v1"), "env_id = 'CartPole-v1'"),
+        (dict(n_envs=0), "n_envs = 0"),
+        (dict(env_kwargs=dict(autoreset_mode="NextStep")), "autoreset_mode"),
+    ]:
         with pytest.raises(ValueError, match=msg):
             make_vec_env(**{"env_id": FOUR, "n_envs": NB, **bad})
 
@@ -235,11 +241,11 @@ def test_adapter_trajectories_equal_cooling_vector_env(fmu_nb, closing):
             if d.any():
                 for i in np.flatnonzero(d):
                     assert np.array_equal(infos[i]["terminal_observation"], info["final_obs"][i])
-            if k < T:           # NEXT_STEP: the same first episode; its last obs is SAME_STEP's final_obs
+            if k < T:  # NEXT_STEP: the same first episode; its last obs is SAME_STEP's final_obs
                 o_n, r_n, _, trunc_n, _ = nxt.step(acts[k])
                 assert np.array_equal(o_n, o_ref if k < T - 1 else np.stack(info["final_obs"]))
                 assert np.array_equal(r_n, r_ref) and np.array_equal(trunc_n, trunc)
-        assert venv.episode_count == 2 * NB           # VecMonitor on top counted both episodes
+        assert venv.episode_count == 2 * NB  # VecMonitor on top counted both episodes
     finally:
         venv.close()
 
@@ -250,7 +256,7 @@ def test_vecnormalize_and_vecmonitor_on_the_adapter(fmu_nb):
     try:
         venv.reset()
         rets = np.zeros(NB)
-        raw = venv.venv                              # the VecMonitor
+        raw = venv.venv  # the VecMonitor
         for k in range(T):
             _, _, d, infos = venv.step(np.full(NB, k % 11))
             rets += venv.get_original_reward()
@@ -276,7 +282,7 @@ def test_ppo_on_the_adapter_cools(fmu_nb, closing, one_thread):
 
     def mean_episode_energy(policy, seeds=(101, 102, 103, 104)):
         out = []
-        for s in seeds:                            # 4 x 16 = 64 evaluation trajectories
+        for s in seeds:  # 4 x 16 = 64 evaluation trajectories
             obs, info = evalenv.reset(seed=s)
             e = []
             for _ in range(T):
@@ -286,8 +292,18 @@ def test_ppo_on_the_adapter_cools(fmu_nb, closing, one_thread):
         return np.concatenate(out)
 
     try:
-        model = PPO("MlpPolicy", venv, seed=0, n_steps=64, batch_size=256, n_epochs=5, learning_rate=1e-3,
-                    gamma=0.98, device="cpu", verbose=0)
+        model = PPO(
+            "MlpPolicy",
+            venv,
+            seed=0,
+            n_steps=64,
+            batch_size=256,
+            n_epochs=5,
+            learning_rate=1e-3,
+            gamma=0.98,
+            device="cpu",
+            verbose=0,
+        )
         greedy = lambda o: model.predict(o, deterministic=True)[0].astype(np.int64)  # noqa: E731
         e_before = mean_episode_energy(greedy)
         model.learn(8192)
@@ -311,8 +327,16 @@ def test_recurrent_ppo_runs_on_the_adapter(fmu_nb, one_thread):
     T = 32
     venv = make_vec_env(FOUR, n_envs=NB, seed=0, env_kwargs=dict(fmu_path=fmu_nb, max_episode_steps=T))
     try:
-        model = sb3_contrib.RecurrentPPO("MlpLstmPolicy", venv, n_steps=T, batch_size=128, n_epochs=1,
-                                         policy_kwargs=dict(lstm_hidden_size=16), seed=0, device="cpu")
+        model = sb3_contrib.RecurrentPPO(
+            "MlpLstmPolicy",
+            venv,
+            n_steps=T,
+            batch_size=128,
+            n_epochs=1,
+            policy_kwargs=dict(lstm_hidden_size=16),
+            seed=0,
+            device="cpu",
+        )
         model.learn(4 * T * NB)
         assert model.num_timesteps == 4 * T * NB
         lengths = [ep["l"] for ep in model.ep_info_buffer]
@@ -359,8 +383,9 @@ def test_noise_seed_gives_fresh_reproducible_noise(fmu1, open_fmu):
             plant.step(np.zeros(1), gen.standard_normal((1, 4, 2)))
             ref.append(plant.state()[0][0])
         np.testing.assert_array_equal(got, np.array(ref))
-    assert np.array_equal(noise_generator(5, 0.0).standard_normal(4),
-                          np.random.Generator(np.random.PCG64(5)).standard_normal(4))
+    assert np.array_equal(
+        noise_generator(5, 0.0).standard_normal(4), np.random.Generator(np.random.PCG64(5)).standard_normal(4)
+    )
 
 
 def test_noise_seed_must_be_finite(fmu1, open_fmu):
@@ -378,8 +403,12 @@ def test_fmugym_recipe(fmu1):
     py = os.environ.get("OPTOCOOL_FMUGYM_PYTHON")
     if not py:
         pytest.skip("OPTOCOOL_FMUGYM_PYTHON not set (a Python with fmugym==0.2.0; see examples/fmugym_recipe.py)")
-    out = subprocess.run([py, str(ROOT / "examples" / "fmugym_recipe.py"), str(fmu1), "--steps", "60", "--json"],
-                         capture_output=True, text=True, timeout=300)
+    out = subprocess.run(
+        [py, str(ROOT / "examples" / "fmugym_recipe.py"), str(fmu1), "--steps", "60", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr + out.stdout
     res = json.loads(out.stdout)
     assert all(res["checks"].values()), res["checks"]

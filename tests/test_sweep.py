@@ -1,4 +1,5 @@
 """Config overrides on the command line (--set) and seed/parameter sweeps on Ray (optocool sweep)."""
+
 from __future__ import annotations
 
 import json
@@ -15,8 +16,7 @@ from optocool.config import CONFIG_DIR, ConfigError, load_config
 from optocool.studies import sweep as sweep_mod
 
 #: the tiny trial of the issue: 2 epochs of 8 x 50 steps, greedy test on 16 x 100 steps
-TINY = ["train.epochs=2", "train.steps=50", "train.batch=8", "eval.trajectories=16", "eval.steps=100",
-        "eval.batch=16"]
+TINY = ["train.epochs=2", "train.steps=50", "train.batch=8", "eval.trajectories=16", "eval.steps=100", "eval.batch=16"]
 
 
 def run(capsys, *argv):
@@ -40,8 +40,10 @@ def test_set_gives_the_same_config_as_the_toml(tmp_path):
     f = tmp_path / "four_mode_linear.toml"
     f.write_text(text.replace("dt = 0.05", "dt = 0.025"))
     from_file = load_config(f)
-    from_set = load_config("four_mode_linear", ["train.epochs=7", "train.lr=1e-3", "train.reward=energy_drop",
-                                                "policy.hidden=[60, 30]", "plant.dt=0.025"])
+    from_set = load_config(
+        "four_mode_linear",
+        ["train.epochs=7", "train.lr=1e-3", "train.reward=energy_drop", "policy.hidden=[60, 30]", "plant.dt=0.025"],
+    )
     assert from_set == from_file
     assert from_set != load_config("four_mode_linear")
     # a quoted string and a bare word are the same string; later overrides win
@@ -50,18 +52,25 @@ def test_set_gives_the_same_config_as_the_toml(tmp_path):
 
 
 @pytest.mark.parametrize("cmd", ["train", "compare", "run", "sweep"])
-@pytest.mark.parametrize("item, expect", [
-    ("train.epoch=2", "unknown key 'epoch'"),
-    ("trian.epochs=2", "unknown section or key 'trian'"),
-    ("train.epochs=0", "train.epochs must be >= 1"),
-    ("train.epochs=2.5", "train].epochs = 2.5: must be an integer"),
-    ("train.lr=fast", "train].lr = 'fast': must be a number"),
-    ("policy.observation=partial", "policy.observation = 'partial'"),
-    ("train.epochs", "must be section.key=value"),
-])
+@pytest.mark.parametrize(
+    "item, expect",
+    [
+        ("train.epoch=2", "unknown key 'epoch'"),
+        ("trian.epochs=2", "unknown section or key 'trian'"),
+        ("train.epochs=0", "train.epochs must be >= 1"),
+        ("train.epochs=2.5", "train].epochs = 2.5: must be an integer"),
+        ("train.lr=fast", "train].lr = 'fast': must be a number"),
+        ("policy.observation=partial", "policy.observation = 'partial'"),
+        ("train.epochs", "must be section.key=value"),
+    ],
+)
 def test_set_errors_are_one_line(tmp_path, capsys, cmd, item, expect):
-    extra = {"train": ["--run-dir", tmp_path / "out"], "compare": ["--out", tmp_path / "out"],
-             "run": ["--run-dir", tmp_path / "out"], "sweep": ["--seeds", "0", "--out", tmp_path / "out"]}[cmd]
+    extra = {
+        "train": ["--run-dir", tmp_path / "out"],
+        "compare": ["--out", tmp_path / "out"],
+        "run": ["--run-dir", tmp_path / "out"],
+        "sweep": ["--seeds", "0", "--out", tmp_path / "out"],
+    }[cmd]
     rc, err = run(capsys, cmd, "four_mode_linear", "--set", item, *extra)
     one_line_error(rc, err, expect)
     assert not (tmp_path / "out").exists()
@@ -69,44 +78,70 @@ def test_set_errors_are_one_line(tmp_path, capsys, cmd, item, expect):
 
 def test_set_is_recorded_in_config_json_and_evaluate_takes_eval_keys(tmp_path, capsys, monkeypatch, build_fmu):
     import optocool_plant.build as plant_build
+
     fmu = build_fmu("four_mode_linear", 4)
     build_fmu("four_mode_linear", 8)
     monkeypatch.setattr(plant_build, "fmu_dir", lambda: fmu.parent)
     run_dir = tmp_path / "run"
-    rc, err = run(capsys, "train", "four_mode_linear", "--run-dir", run_dir, "--set", "train.epochs=1",
-                  "--set", "train.steps=5", "--set", "train.batch=4", "--set", "train.seed=3")
+    rc, err = run(
+        capsys,
+        "train",
+        "four_mode_linear",
+        "--run-dir",
+        run_dir,
+        "--set",
+        "train.epochs=1",
+        "--set",
+        "train.steps=5",
+        "--set",
+        "train.batch=4",
+        "--set",
+        "train.seed=3",
+    )
     assert rc == 0, err
     stored = json.loads((run_dir / "config.json").read_text())
-    assert stored == load_config("four_mode_linear", ["train.epochs=1", "train.steps=5", "train.batch=4",
-                                                      "train.seed=3"]).to_dict()
+    assert (
+        stored
+        == load_config(
+            "four_mode_linear", ["train.epochs=1", "train.steps=5", "train.batch=4", "train.seed=3"]
+        ).to_dict()
+    )
     assert (stored["train"]["epochs"], stored["train"]["steps"], stored["train"]["seed"]) == (1, 5, 3)
 
-    rc, err = run(capsys, "evaluate", run_dir, "--set", "eval.trajectories=8", "--set", "eval.batch=8",
-                  "--set", "eval.steps=20")
+    rc, err = run(
+        capsys, "evaluate", run_dir, "--set", "eval.trajectories=8", "--set", "eval.batch=8", "--set", "eval.steps=20"
+    )
     assert rc == 0, err
     settings = json.loads((run_dir / "metrics.json").read_text())["settings"]
     assert (settings["trajectories"], settings["batch"], settings["steps"], settings["greedy"]) == (8, 8, 20, True)
     # the checkpoint fixes everything else; eval values are validated like the TOML's
     one_line_error(*run(capsys, "evaluate", run_dir, "--set", "train.lr=1e-3"), "only eval.trajectories")
-    one_line_error(*run(capsys, "evaluate", run_dir, "--set", "eval.trajectories=12"),
-                   "eval.trajectories = 12 must be a positive multiple of eval.batch = 1000")
+    one_line_error(
+        *run(capsys, "evaluate", run_dir, "--set", "eval.trajectories=12"),
+        "eval.trajectories = 12 must be a positive multiple of eval.batch = 1000",
+    )
 
 
 # ----------------------------------------------------------------------------- planning
 def test_grid_plan_is_the_product_of_the_values_times_the_seeds():
-    trials = sweep_mod.plan("four_mode_linear", [0, 4], ["policy.hidden=[60,60],[100, 100]", "train.lr=3e-4,6e-4"],
-                            overrides=TINY)
+    trials = sweep_mod.plan(
+        "four_mode_linear", [0, 4], ["policy.hidden=[60,60],[100, 100]", "train.lr=3e-4,6e-4"], overrides=TINY
+    )
     assert len(trials) == 2 * 2 * 2
-    got = {(tuple(t["config"]["policy"]["hidden"]), t["config"]["train"]["lr"], t["config"]["train"]["seed"])
-           for t in trials}
+    got = {
+        (tuple(t["config"]["policy"]["hidden"]), t["config"]["train"]["lr"], t["config"]["train"]["seed"])
+        for t in trials
+    }
     assert got == {(h, lr, s) for h in ((60, 60), (100, 100)) for lr in (3e-4, 6e-4) for s in (0, 4)}
     assert all(t["config"]["train"]["epochs"] == 2 and t["config"]["eval"]["steps"] == 100 for t in trials)
     names = [t["name"] for t in trials]
     assert len(set(names)) == len(names) and "policy.hidden=60,60__train.lr=0.0003__seed=4" in names
-    for item, expect in [("train.lr=", "must be section.key=v1,v2"),
-                         ("train.lr=1e-3,,2e-3", "must be section.key"),
-                         ("train.seed=1,2", "give the seeds with --seeds"),
-                         ("train.epochs=2,0", "train.epochs must be")]:
+    for item, expect in [
+        ("train.lr=", "must be section.key=v1,v2"),
+        ("train.lr=1e-3,,2e-3", "must be section.key"),
+        ("train.seed=1,2", "give the seeds with --seeds"),
+        ("train.epochs=2,0", "train.epochs must be"),
+    ]:
         with pytest.raises(ConfigError, match=expect):
             sweep_mod.plan("four_mode_linear", [0], [item])
     with pytest.raises(ConfigError, match="a seed is repeated"):
@@ -121,14 +156,39 @@ def test_sweep_command_line_reaches_the_sweep(monkeypatch, tmp_path, capsys):
         return {"counts": {"failed": 1 if kw["seeds"] == [7] else 0}}
 
     monkeypatch.setattr(sweep_mod, "sweep", fake_sweep)
-    rc, _ = run(capsys, "sweep", "four_mode_linear", "--seeds", "0", "3", "--grid", "train.lr=1e-4,2e-4",
-                "--grid", "action.scale=0.5,1", "--set", "train.epochs=2", "--out", tmp_path / "s",
-                "--address", "auto", "--max-retries", "5")
+    rc, _ = run(
+        capsys,
+        "sweep",
+        "four_mode_linear",
+        "--seeds",
+        "0",
+        "3",
+        "--grid",
+        "train.lr=1e-4,2e-4",
+        "--grid",
+        "action.scale=0.5,1",
+        "--set",
+        "train.epochs=2",
+        "--out",
+        tmp_path / "s",
+        "--address",
+        "auto",
+        "--max-retries",
+        "5",
+    )
     assert rc == 0
-    assert seen == {"config": "four_mode_linear", "seeds": [0, 3],
-                    "grid": ["train.lr=1e-4,2e-4", "action.scale=0.5,1"], "overrides": ["train.epochs=2"],
-                    "out": tmp_path / "s", "address": "auto", "num_cpus": None, "cpus_per_trial": None,
-                    "max_retries": 5, "run_figures": True}
+    assert seen == {
+        "config": "four_mode_linear",
+        "seeds": [0, 3],
+        "grid": ["train.lr=1e-4,2e-4", "action.scale=0.5,1"],
+        "overrides": ["train.epochs=2"],
+        "out": tmp_path / "s",
+        "address": "auto",
+        "num_cpus": None,
+        "cpus_per_trial": None,
+        "max_retries": 5,
+        "run_figures": True,
+    }
     # a sweep with a failed trial exits with 1
     assert run(capsys, "sweep", "four_mode_linear", "--seeds", "7", "--out", tmp_path / "s")[0] == 1
 
@@ -144,12 +204,15 @@ def test_concurrent_builds_of_one_fmu_build_it_once(tmp_path):
     with ProcessPoolExecutor(3, mp_context=multiprocessing.get_context("fork")) as ex:
         res = list(ex.map(_ensure, [("four_mode_linear", 3, out)] * 3))
     assert len({p for p, _ in res}) == 1
-    assert len({ino for _, ino in res}) == 1            # nobody rebuilt over the first build
+    assert len({ino for _, ino in res}) == 1  # nobody rebuilt over the first build
     from optocool.fmi import FMUInstance
+
     FMUInstance(res[0][0]).close()
     # the FMU, its build lock, and the native library's compile cache (.native)
     assert sorted(p.name for p in out.iterdir() if p.name != ".native") == [
-        "MembraneCavity_four_mode_linear_b3.fmu", "MembraneCavity_four_mode_linear_b3.fmu.lock"]
+        "MembraneCavity_four_mode_linear_b3.fmu",
+        "MembraneCavity_four_mode_linear_b3.fmu.lock",
+    ]
 
 
 def test_an_fmu_built_after_loading_another_has_its_binaries(tmp_path, fmu_b1):
@@ -157,11 +220,19 @@ def test_an_fmu_built_after_loading_another_has_its_binaries(tmp_path, fmu_b1):
     import subprocess
     import sys
     import zipfile
-    code = ("import sys; from optocool import cli; from optocool.config import load_config; "
-            "from optocool.fmi import FMUInstance; FMUInstance(sys.argv[1]).close(); "
-            "print(cli.ensure_fmu(load_config('four_mode_linear'), 2, out=sys.argv[2], quiet=True))")
-    out = subprocess.run([sys.executable, "-c", code, str(fmu_b1), str(tmp_path)], capture_output=True,
-                         text=True, check=True).stdout.strip().splitlines()[-1]
+
+    code = (
+        "import sys; from optocool import cli; from optocool.config import load_config; "
+        "from optocool.fmi import FMUInstance; FMUInstance(sys.argv[1]).close(); "
+        "print(cli.ensure_fmu(load_config('four_mode_linear'), 2, out=sys.argv[2], quiet=True))"
+    )
+    out = (
+        subprocess.run(
+            [sys.executable, "-c", code, str(fmu_b1), str(tmp_path)], capture_output=True, text=True, check=True
+        )
+        .stdout.strip()
+        .splitlines()[-1]
+    )
     names = zipfile.ZipFile(out).namelist()
     assert "binaries/linux64/MembraneCavity.so" in names and "resources/pythonfmu/fmi2slave.py" in names
 
@@ -171,7 +242,7 @@ def test_an_fmu_built_after_loading_another_has_its_binaries(tmp_path, fmu_b1):
 def local_ray():
     pytest.importorskip("ray")
     try:
-        ray, started = sweep_mod.start_ray(num_cpus=2, object_store_memory=100 * 1024 ** 2)
+        ray, started = sweep_mod.start_ray(num_cpus=2, object_store_memory=100 * 1024**2)
     except ConfigError as e:
         if "timed out during startup" not in str(e):
             raise
@@ -185,11 +256,12 @@ def local_ray():
 def _energies(run_dir: Path) -> np.ndarray:
     with np.load(run_dir / "eval_trajectories.npz") as z:
         q, p = z["final"][..., 0], z["final"][..., 1]
-    return (0.5 * (q ** 2 + p ** 2)).sum(axis=1)
+    return (0.5 * (q**2 + p**2)).sum(axis=1)
 
 
 def test_sweep_on_local_ray_retries_a_dead_worker_and_skips_finished_trials(local_ray, build_fmu, tmp_path):
     import torch
+
     fmu_dir = build_fmu("four_mode_linear", 8).parent
     kw = dict(overrides=TINY, progress=False, fmu_dir=fmu_dir, run_figures=False)
     a = tmp_path / "a"
@@ -203,14 +275,14 @@ def test_sweep_on_local_ray_retries_a_dead_worker_and_skips_finished_trials(loca
         assert (rec["seed"], rec["status"], rec["attempts"], rec["grid"]) == (seed, "done", 1, {})
         stored = json.loads((run_dir / "config.json").read_text())
         assert (stored["train"]["seed"], stored["train"]["epochs"], stored["train"]["batch"]) == (seed, 2, 8)
-        e = _energies(run_dir)                       # recomputed from the raw final states
+        e = _energies(run_dir)  # recomputed from the raw final states
         assert e.size == 16
         assert rec["E_final"] == pytest.approx(e.mean(), rel=1e-12)
         assert rec["E_final_se"] == pytest.approx(e.std(ddof=1) / math.sqrt(e.size), rel=1e-9)
         assert rec["final_time"] == pytest.approx(100 * stored["plant"]["dt"])
         assert rec["epochs"] == 2 and rec["train_wall_time_s"] > 0
     e_f = [r["E_final"] for r in on_disk["trials"]]
-    assert e_f[0] != e_f[1]                          # the seed reaches the training
+    assert e_f[0] != e_f[1]  # the seed reaches the training
     (s,) = on_disk["summary"]
     assert s["seeds"] == [0, 1] and s["done"] == 2
     assert s["E_final"] == {"median": float(np.median(e_f)), "min": min(e_f), "max": max(e_f)}
@@ -218,8 +290,9 @@ def test_sweep_on_local_ray_retries_a_dead_worker_and_skips_finished_trials(loca
     assert "2 done, 0 failed" in md and (a / "figures" / "sweep_metric.png").is_file()
 
     # re-running the finished sweep recomputes nothing
-    def stamps_of_runs():   # every file of every run folder (DIR/sweep.md and DIR/figures are redrawn)
+    def stamps_of_runs():  # every file of every run folder (DIR/sweep.md and DIR/figures are redrawn)
         return {p: p.stat().st_mtime_ns for p in a.glob("seed=*/**/*") if p.is_file()}
+
     stamps = stamps_of_runs()
     assert len(stamps) > 10
     again = sweep_mod.sweep("four_mode_linear", [0, 1], out=a, figures=False, **kw)
@@ -257,16 +330,38 @@ def test_sweep_on_an_existing_cluster_given_by_address(tmp_path):
         port = s.getsockname()[1]
     # --block keeps `ray start` in the foreground; killing its process group stops this cluster only
     # (`ray stop` would stop every Ray on the machine)
-    head = subprocess.Popen([str(bin_dir / "ray"), "start", "--head", f"--port={port}", "--num-cpus=2",
-                             "--include-dashboard=false", "--disable-usage-stats", "--block"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
-                            env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
+    head = subprocess.Popen(
+        [
+            str(bin_dir / "ray"),
+            "start",
+            "--head",
+            f"--port={port}",
+            "--num-cpus=2",
+            "--include-dashboard=false",
+            "--disable-usage-stats",
+            "--block",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+        env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"},
+    )
     try:
         time.sleep(15)
         assert head.poll() is None, head.stdout.read().decode()[-2000:]
         out = tmp_path / "s"
-        cmd = [str(bin_dir / "optocool"), "sweep", "four_mode_linear", "--seeds", "3", "--out", str(out),
-               "--address", f"127.0.0.1:{port}", "--no-run-figures"]
+        cmd = [
+            str(bin_dir / "optocool"),
+            "sweep",
+            "four_mode_linear",
+            "--seeds",
+            "3",
+            "--out",
+            str(out),
+            "--address",
+            f"127.0.0.1:{port}",
+            "--no-run-figures",
+        ]
         for item in TINY:
             cmd += ["--set", item]
         driver = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
@@ -310,9 +405,13 @@ def test_seed_summary_takes_the_chosen_readout_and_reports_the_others(tmp_path):
     from optocool.studies import seeds as seeds_mod
 
     def metrics(E, readout):
-        return {"final": {"total": E, "total_se": E / 100}, "cooling_factor": 400 / E, "cooling_factor_se": 1.0,
-                "final_time": 1000.0, "settings": {"checkpoint_epoch": 80, "trajectories": 4000, "seed": 12345,
-                                                   "readout": readout}}
+        return {
+            "final": {"total": E, "total_se": E / 100},
+            "cooling_factor": 400 / E,
+            "cooling_factor_se": 1.0,
+            "final_time": 1000.0,
+            "settings": {"checkpoint_epoch": 80, "trajectories": 4000, "seed": 12345, "readout": readout},
+        }
 
     runs = []
     for seed, (e_mean, e_dither, e_argmax) in enumerate([(0.22, 0.20, 6.6), (0.21, 0.205, 0.23), (0.23, 0.21, 1.4)]):
@@ -328,7 +427,7 @@ def test_seed_summary_takes_the_chosen_readout_and_reports_the_others(tmp_path):
     assert entry["median_E_final"] == 0.205 and entry["max_E_final"] == 0.21
     assert entry["median_E_final_mean"] == 0.22 and entry["median_E_final_argmax"] == 1.4
     assert "E_final_dither" not in entry["seeds"][0]
-    plain = seeds_mod.summarise("x", "configs/x.toml", runs)          # metrics.json as the result
+    plain = seeds_mod.summarise("x", "configs/x.toml", runs)  # metrics.json as the result
     assert plain["readout"] == "mean" and plain["median_E_final"] == 0.22 and plain["max_E_final_dither"] == 0.21
     with pytest.raises(FileNotFoundError, match="--readout sample"):
         seeds_mod.summarise("x", "configs/x.toml", runs, main="sample")

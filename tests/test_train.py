@@ -1,4 +1,5 @@
 """REINFORCE through the FMU: learning, checkpoints, bit-identical resume, run-folder errors."""
+
 from __future__ import annotations
 
 import csv
@@ -48,8 +49,9 @@ def read_curve(path):
 def test_training_raises_the_mean_return(fmu16, tmp_path):
     # energy-drop reward R = E_0 - E_T, batch return baseline, normalised advantages, lr 1e-2: the random
     # initial policy heats (R < 0); after 30 updates it cools. Seeds 0-3 give z = 7.6-10.6.
-    cfg = small_cfg(steps=300, epochs=30, lr=1e-2, reward="energy_drop", return_baseline="batch",
-                    normalize_advantages=True, seed=0)
+    cfg = small_cfg(
+        steps=300, epochs=30, lr=1e-2, reward="energy_drop", return_baseline="batch", normalize_advantages=True, seed=0
+    )
     h = train(cfg, tmp_path / "run", progress=False, fmu_path=fmu16)["history"]
     R = np.array([x["mean_return"] for x in h])
     S = np.array([x["std_return"] for x in h])
@@ -148,6 +150,7 @@ def test_resume_without_checkpoint_and_missing_fmu(tmp_path, fmu16):
 
 def test_rollout_forward_matches_the_policy_bit_for_bit():
     from optocool.policy import DenseForward, Policy
+
     torch.manual_seed(0)
     pol = Policy(2, (100, 100), 11)
     fwd = DenseForward(pol.net, 80, torch.device("cpu"))
@@ -155,8 +158,8 @@ def test_rollout_forward_matches_the_policy_bit_for_bit():
     x0 = x.clone()
     with torch.no_grad():
         assert torch.equal(fwd(x), pol(x))
-        assert torch.equal(x, x0)                     # the input is not modified
-        for p in pol.parameters():                    # in-place updates (Adam) are followed
+        assert torch.equal(x, x0)  # the input is not modified
+        for p in pol.parameters():  # in-place updates (Adam) are followed
             p.mul_(1.5)
         assert torch.equal(fwd(x), pol(x))
 
@@ -175,6 +178,7 @@ def test_a_run_written_before_the_return_baseline_rename_resumes(straight_run, f
     # history records, learning_curve.csv column); such a run resumes with its return baseline state
     from optocool.studies.plots import read_learning_curve
     from optocool.training.checkpoint import load_checkpoint, save_checkpoint
+
     d_straight, out_straight = straight_run
     d = tmp_path / "old"
     ck = load_checkpoint(d_straight / "checkpoint.pt")
@@ -189,7 +193,8 @@ def test_a_run_written_before_the_return_baseline_rename_resumes(straight_run, f
     (d / "learning_curve.csv").write_text(text.replace(",return_baseline,", ",baseline,", 1))
     c = read_learning_curve(d / "learning_curve.csv")
     assert "baseline" not in c and c["return_baseline"].tolist() == pytest.approx(
-        [h["return_baseline"] for h in out_straight["history"]])
+        [h["return_baseline"] for h in out_straight["history"]]
+    )
 
     out = train(small_cfg(**{**RESUME_KW, "epochs": 7}), d, resume=True, progress=False, fmu_path=fmu16)
     R = [h["mean_return"] for h in out["history"]]
@@ -204,6 +209,7 @@ def test_a_run_written_before_the_return_baseline_rename_resumes(straight_run, f
 def test_a_checkpoint_without_the_algorithms_state_cannot_resume(straight_run, fmu16, tmp_path):
     # the one-line CheckpointError, not an error of the clean-up (the validation env not yet opened)
     from optocool.training.checkpoint import load_checkpoint, save_checkpoint
+
     ck = load_checkpoint(straight_run[0] / "checkpoint.pt")
     save_checkpoint(tmp_path / "checkpoint.pt", {k: v for k, v in ck.items() if k != "return_baseline"})
     with pytest.raises(CheckpointError, match=r"cannot resume .*KeyError: 'return_baseline' \(delete the run"):

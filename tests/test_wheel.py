@@ -7,6 +7,7 @@ it sees the test venv's dependencies (numpy, torch, fmpy, ...) through a ``.pth`
 line only adds a folder to sys.path (the ``.pth`` files inside it are not run), so the test venv's
 editable install of optocool is not visible there: ``optocool`` can only come from the wheel.
 """
+
 from __future__ import annotations
 
 import json
@@ -24,8 +25,20 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 #: what the build reads (pyproject's readme and package-dir; agent/configs links to ../configs)
 SOURCES = ("pyproject.toml", "README.md", "agent", "fmu_src", "configs")
-TINY = ["--set", "train.epochs=2", "--set", "train.steps=50", "--set", "train.batch=4",
-        "--set", "eval.trajectories=8", "--set", "eval.batch=4", "--set", "eval.steps=100"]
+TINY = [
+    "--set",
+    "train.epochs=2",
+    "--set",
+    "train.steps=50",
+    "--set",
+    "train.batch=4",
+    "--set",
+    "eval.trajectories=8",
+    "--set",
+    "eval.batch=4",
+    "--set",
+    "eval.steps=100",
+]
 
 
 @pytest.fixture(scope="module")
@@ -39,8 +52,23 @@ def wheel(tmp_path_factory) -> Path:
             shutil.copytree(p, src / name, symlinks=True, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
         else:
             shutil.copy2(p, src / name)
-    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index",
-                        "-v", "-w", str(tmp / "dist"), str(src)], capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "--no-index",
+            "-v",
+            "-w",
+            str(tmp / "dist"),
+            str(src),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     # a data folder missing from [tool.setuptools] packages: "Package 'x' is absent from the `packages`
     # configuration ... would be ignored" (by future setuptools: the files would silently go missing)
@@ -55,12 +83,21 @@ def venv(wheel, tmp_path_factory) -> Path:
     env_dir = tmp_path_factory.mktemp("venv") / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(env_dir)], check=True)
     py = env_dir / "bin" / "python"
-    site = Path(subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                               capture_output=True, text=True, check=True).stdout.strip())
+    site = Path(
+        subprocess.run(
+            [str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+    )
     ours = dict.fromkeys(sysconfig.get_paths()[k] for k in ("purelib", "platlib"))
     (site / "_optocool_test_deps.pth").write_text("".join(p + "\n" for p in ours))
-    r = subprocess.run([sys.executable, "-m", "pip", "--python", str(py), "install", "--no-deps", "--no-index",
-                        "-q", str(wheel)], capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "pip", "--python", str(py), "install", "--no-deps", "--no-index", "-q", str(wheel)],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     return env_dir
 
@@ -97,9 +134,19 @@ def test_installed_wheel_builds_trains_evaluates_and_makes_gym_envs_from_an_empt
     env = _environ(home)
 
     # the package is the wheel's copy in the venv, not the checkout (editable install) the tests run from
-    where = json.loads(_run([py, "-c", "import json, optocool, optocool_plant, optocool.config as c; "
-                                       "print(json.dumps([optocool.__file__, optocool_plant.__file__, "
-                                       "str(c.CONFIG_DIR)]))"], cwd, env).splitlines()[-1])
+    where = json.loads(
+        _run(
+            [
+                py,
+                "-c",
+                "import json, optocool, optocool_plant, optocool.config as c; "
+                "print(json.dumps([optocool.__file__, optocool_plant.__file__, "
+                "str(c.CONFIG_DIR)]))",
+            ],
+            cwd,
+            env,
+        ).splitlines()[-1]
+    )
     for f in where:
         assert Path(f).resolve().is_relative_to(venv.resolve()), where
         assert not Path(f).resolve().is_relative_to(ROOT), where
@@ -119,7 +166,7 @@ def test_installed_wheel_builds_trains_evaluates_and_makes_gym_envs_from_an_empt
     for name in ("checkpoint.pt", "config.json", "learning_curve.csv"):
         assert (run / name).is_file(), name
     curve = (run / "learning_curve.csv").read_text().splitlines()
-    assert len(curve) == 3 and curve[0].startswith("epoch,")   # header + 2 epochs
+    assert len(curve) == 3 and curve[0].startswith("epoch,")  # header + 2 epochs
     assert json.loads((run / "config.json").read_text())["train"]["epochs"] == 2
 
     # evaluate the run: metrics with finite numbers, the report and figures
@@ -128,24 +175,32 @@ def test_installed_wheel_builds_trains_evaluates_and_makes_gym_envs_from_an_empt
     m = json.loads((run / "metrics.json").read_text())
     assert m["settings"]["trajectories"] == 8 and m["settings"]["steps"] == 100
     assert Path(m["settings"]["fmu"]) == fmu
-    for x in (m["cooling_factor"], m["cooling_factor_se"], m["initial"]["total"], m["final"]["total"],
-              *m["final"]["per_mode"], *m["curve"]["mean_total"]):
+    for x in (
+        m["cooling_factor"],
+        m["cooling_factor_se"],
+        m["initial"]["total"],
+        m["final"]["total"],
+        *m["final"]["per_mode"],
+        *m["curve"]["mean_total"],
+    ):
         assert isinstance(x, float) and math.isfinite(x), m
     assert 0 < m["final"]["total"] < 1e4 and m["cooling_factor"] > 0
     assert (run / "report.md").is_file() and list((run / "figures").glob("*.png"))
 
     # gymnasium.make on the registered id: builds its B = 1 FMU into the cache on first use
-    code = ("import json, gymnasium, optocool.envs.gym_env as g\n"
-            "env = gymnasium.make('optocool/FourModeCooling-v0', max_episode_steps=10)\n"
-            "obs, info = env.reset(seed=0)\n"
-            "obs2, r, term, trunc, info2 = env.step(env.action_space.sample())\n"
-            "print(json.dumps({'file': g.__file__, 'obs': obs.tolist(), 'obs2': obs2.tolist(), 'r': float(r),"
-            " 'done': bool(term or trunc), 'E0': float(info['energy_total'])}))\n"
-            "env.close()\n")
+    code = (
+        "import json, gymnasium, optocool.envs.gym_env as g\n"
+        "env = gymnasium.make('optocool/FourModeCooling-v0', max_episode_steps=10)\n"
+        "obs, info = env.reset(seed=0)\n"
+        "obs2, r, term, trunc, info2 = env.step(env.action_space.sample())\n"
+        "print(json.dumps({'file': g.__file__, 'obs': obs.tolist(), 'obs2': obs2.tolist(), 'r': float(r),"
+        " 'done': bool(term or trunc), 'E0': float(info['energy_total'])}))\n"
+        "env.close()\n"
+    )
     res = json.loads(_run([py, "-c", code], cwd, env).splitlines()[-1])
     assert Path(res["file"]).resolve().is_relative_to(venv.resolve())
     assert len(res["obs"]) == len(res["obs2"]) == 2 and res["obs"] != res["obs2"]
     assert all(math.isfinite(v) for v in (*res["obs"], *res["obs2"], res["r"], res["E0"]))
     assert not res["done"] and res["E0"] > 0
     assert (home / "fmus" / "MembraneCavity_four_mode_linear_b1.fmu").is_file()
-    assert sorted(p.name for p in cwd.iterdir()) == ["runs"]   # nothing else written to the cwd
+    assert sorted(p.name for p in cwd.iterdir()) == ["runs"]  # nothing else written to the cwd

@@ -57,6 +57,7 @@ Theory (checked in ``tests/test_baselines.py``, derived in ``docs/theory.md``)
     :func:`parametric_rate_sampled`       the same with the switch decided once per control step;
     :func:`parametric_floor`              E_inf = gamma (nbar + 1/2) / (gamma + Gamma).
 """
+
 from __future__ import annotations
 
 import math
@@ -125,8 +126,10 @@ def nearest_level(levels: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 def _free_space(cfg: ExperimentConfig, what: str):
     if cfg.plant.cavity:
-        raise ConfigError(f"{what}: needs plant.cavity = false (the drive must be the intensity); "
-                          "the cavity's own dynamics are not part of this baseline")
+        raise ConfigError(
+            f"{what}: needs plant.cavity = false (the drive must be the intensity); "
+            "the cavity's own dynamics are not part of this baseline"
+        )
 
 
 # ============================================================================ simple controllers
@@ -201,8 +204,15 @@ class ModelBased(Controller):
     ``meas_sd`` measurement regulariser r, ``oracle`` use the true state from ``env.state()``.
     """
 
-    def __init__(self, cfg: ExperimentConfig, rho: float = 0.0, meas_sd: float = 1e-5,
-                 oracle: bool = False, name: str | None = None, rule: str = "energy"):
+    def __init__(
+        self,
+        cfg: ExperimentConfig,
+        rho: float = 0.0,
+        meas_sd: float = 1e-5,
+        oracle: bool = False,
+        name: str | None = None,
+        rule: str = "energy",
+    ):
         _free_space(cfg, "model-based controller")
         p = cfg.plant
         if not (math.isfinite(rho) and rho >= 0):
@@ -216,15 +226,19 @@ class ModelBased(Controller):
             raise ConfigError("rule = 'lqr': needs linear coupling and rho > 0")
         self.rho, self.meas_sd, self.oracle = float(rho), float(meas_sd), bool(oracle)
         kind = "oracle (full state)" if oracle else "Kalman"
-        what = (f"LQR rho = {rho:.3g}" if rule == "lqr" else "energy descent" if rho == 0
-                else f"energy descent rho = {rho:.3g}")
+        what = (
+            f"LQR rho = {rho:.3g}"
+            if rule == "lqr"
+            else "energy descent"
+            if rho == 0
+            else f"energy descent rho = {rho:.3g}"
+        )
         self.name = name or f"{kind} + {what}"
         N = p.n_modes
         self.N, self.n = N, 2 * N
         self.levels = intensity_levels(cfg)
         # --- the core's exact one-step model, one (Phi, Sigma) per level (linear: all equal)
-        D = (None if self.linear
-             else 2 * np.asarray(p.g2)[None, :] * self.levels[:, None])           # (L, N)
+        D = None if self.linear else 2 * np.asarray(p.g2)[None, :] * self.levels[:, None]  # (L, N)
         Phi, self.b, Sig = state_space(p, p.dt, D)
         n = self.n
         if self.linear:
@@ -232,7 +246,7 @@ class ModelBased(Controller):
         else:
             self.Phi_tab, self.Sigma_tab = Phi, Sig
         self.H = observation_matrix(p, "collective")
-        self.R = meas_sd ** 2 * np.eye(2)
+        self.R = meas_sd**2 * np.eye(2)
         self.P0 = np.diag(np.concatenate([np.asarray(p.nbar) + 0.5] * 2))
         # --- decision cost
         if rule == "lqr":
@@ -243,8 +257,8 @@ class ModelBased(Controller):
             self._sb = self.S @ self.b
             self._quad = float(self.b @ self._sb + rho)
         else:
-            self._M = np.einsum("aji,jk,akl->ail", Phi, self.S, Phi)               # Phi^T S Phi
-            self._trS = np.einsum("jk,akj->a", self.S, Sig)                          # tr(S Sigma)
+            self._M = np.einsum("aji,jk,akl->ail", Phi, self.S, Phi)  # Phi^T S Phi
+            self._trS = np.einsum("jk,akj->a", self.S, Sig)  # tr(S Sigma)
         self.m = None
         self.P = None
 
@@ -258,10 +272,10 @@ class ModelBased(Controller):
         Q, Qd = measurement(obs, env)
         y = np.stack([Q, Qd], axis=1)
         H, P = self.H, self.P
-        PHt = P @ H.T                                           # (..., n, 2)
-        Sinn = H @ PHt + self.R                                 # (..., 2, 2)
-        K = np.linalg.solve(Sinn, np.swapaxes(PHt, -1, -2))     # S^-1 (P H^T)^T = K^T
-        K = np.swapaxes(K, -1, -2)                              # (..., n, 2)
+        PHt = P @ H.T  # (..., n, 2)
+        Sinn = H @ PHt + self.R  # (..., 2, 2)
+        K = np.linalg.solve(Sinn, np.swapaxes(PHt, -1, -2))  # S^-1 (P H^T)^T = K^T
+        K = np.swapaxes(K, -1, -2)  # (..., n, 2)
         innov = y - self.m @ H.T
         if K.ndim == 2:
             self.m = self.m + innov @ K.T
@@ -297,7 +311,7 @@ class ModelBased(Controller):
         """J(level) for every trajectory and level, (B, L), up to a level-independent constant."""
         I = self.levels
         if self.linear:
-            lin = (m @ self.Phi.T) @ self._sb                       # (Phi m)^T S b
+            lin = (m @ self.Phi.T) @ self._sb  # (Phi m)^T S b
             return 2 * lin[:, None] * I[None, :] + self._quad * (I * I)[None, :]
         J = np.einsum("bi,ail,bl->ba", m, self._M, m) + self._trS[None, :]
         if np.ndim(P) > 0:
@@ -315,8 +329,7 @@ class ModelBased(Controller):
 class Oracle(ModelBased):
     """:class:`ModelBased`'s decision rule on the true state (``env.state()``): the information limit."""
 
-    def __init__(self, cfg: ExperimentConfig, rho: float = 0.0, name: str | None = None,
-                 rule: str = "energy"):
+    def __init__(self, cfg: ExperimentConfig, rho: float = 0.0, name: str | None = None, rule: str = "energy"):
         super().__init__(cfg, rho=rho, oracle=True, name=name, rule=rule)
 
 
@@ -334,13 +347,22 @@ class LinearFeedback(ModelBased):
     :mod:`optocool.controllers.limits`. Linear coupling, free space only.
     """
 
-    def __init__(self, cfg: ExperimentConfig, rho: float = 0.0, offset: float = 0.0, oracle: bool = False,
-                 quantised: bool = True, meas_sd: float = 1e-5, name: str | None = None):
+    def __init__(
+        self,
+        cfg: ExperimentConfig,
+        rho: float = 0.0,
+        offset: float = 0.0,
+        oracle: bool = False,
+        quantised: bool = True,
+        meas_sd: float = 1e-5,
+        name: str | None = None,
+    ):
         if cfg.plant.coupling != "linear":
             raise ConfigError("LQR/LQG controller: needs plant.coupling = 'linear'")
         if not (math.isfinite(offset) and cfg.plant.drive_min <= offset <= cfg.plant.drive_max):
-            raise ConfigError(f"offset = {offset!r}: must be in the drive range "
-                              f"[{cfg.plant.drive_min:g}, {cfg.plant.drive_max:g}]")
+            raise ConfigError(
+                f"offset = {offset!r}: must be in the drive range [{cfg.plant.drive_min:g}, {cfg.plant.drive_max:g}]"
+            )
         super().__init__(cfg, rho=0.0, meas_sd=meas_sd, oracle=oracle, name="")
         self.rho = float(rho)
         _, self.K = lqr(cfg.plant, self.rho)
@@ -349,8 +371,9 @@ class LinearFeedback(ModelBased):
         self.quantised = bool(quantised)
         self.lo, self.hi = cfg.plant.drive_min, cfg.plant.drive_max
         kind = "LQR (full state)" if oracle else "LQG (Kalman + LQR)"
-        self.name = name or (f"{kind} rho = {self.rho:.3g}, u0 = {self.offset:.3g}"
-                             + ("" if self.quantised else ", continuous drive"))
+        self.name = name or (
+            f"{kind} rho = {self.rho:.3g}, u0 = {self.offset:.3g}" + ("" if self.quantised else ", continuous drive")
+        )
 
     def drive(self, env) -> np.ndarray:
         """The clipped real drive (B,) from the current state or estimate."""
@@ -378,9 +401,11 @@ def learned_controller(run: str | Path, cfg: ExperimentConfig) -> tuple[PolicyCo
     pcfg, policy, _ = load_policy(run)
     diff = _differences(pcfg.plant, cfg.plant, "plant") + _differences(pcfg.action, cfg.action, "action")
     if diff:
-        raise CheckpointError(f"{run}: policy trained for config {pcfg.name!r}, which differs from "
-                              f"{cfg.name!r} in {', '.join(diff)}; pass a run trained on this task")
-    readout = pcfg.eval.readout   # the run's own deterministic readout (argmax: the paper's)
+        raise CheckpointError(
+            f"{run}: policy trained for config {pcfg.name!r}, which differs from "
+            f"{cfg.name!r} in {', '.join(diff)}; pass a run trained on this task"
+        )
+    readout = pcfg.eval.readout  # the run's own deterministic readout (argmax: the paper's)
     name = "learned policy" if readout == "argmax" else f"learned policy ({readout} readout)"
     return PolicyController(policy, seed=cfg.eval.seed, readout=readout, name=name), pcfg
 
@@ -391,17 +416,29 @@ def _tuning_sizes(cfg, trajectories, steps, batch, seed):
     trajectories = batch if trajectories is None else int(trajectories)
     steps = cfg.eval.steps if steps is None else int(steps)
     if seed == cfg.eval.seed:
-        raise ConfigError(f"tuning seed = {seed}: equals eval.seed, the comparison's test set; "
-                          "tune on other (training) seeds")
+        raise ConfigError(
+            f"tuning seed = {seed}: equals eval.seed, the comparison's test set; tune on other (training) seeds"
+        )
     if steps < 1 or trajectories < 1 or trajectories % batch:
-        raise ConfigError(f"tuning: trajectories = {trajectories} must be a positive multiple of "
-                          f"batch = {batch}, steps = {steps} >= 1")
+        raise ConfigError(
+            f"tuning: trajectories = {trajectories} must be a positive multiple of "
+            f"batch = {batch}, steps = {steps} >= 1"
+        )
     return trajectories, steps, batch
 
 
-def sweep(cfg: ExperimentConfig, make, values, trajectories: int | None = None, steps: int | None = None,
-          batch: int | None = None, seed: int = TUNE_SEED, fmu_path=None, progress: bool = True,
-          label: str = "value") -> tuple[float, list[dict]]:
+def sweep(
+    cfg: ExperimentConfig,
+    make,
+    values,
+    trajectories: int | None = None,
+    steps: int | None = None,
+    batch: int | None = None,
+    seed: int = TUNE_SEED,
+    fmu_path=None,
+    progress: bool = True,
+    label: str = "value",
+) -> tuple[float, list[dict]]:
     """Roll out ``make(v)`` for each v on the tuning seed; pick the lowest final mean total energy.
 
     Returns (best v, table); each table row has the value, the mean total energy at the end of the
@@ -416,20 +453,45 @@ def sweep(cfg: ExperimentConfig, make, values, trajectories: int | None = None, 
     table = []
     try:
         for v in values:
-            r = rollout(cfg, make(v), trajectories, steps, batch, seed, record_every=max(1, steps // 100),
-                        env=env, progress=progress, examples=0)
+            r = rollout(
+                cfg,
+                make(v),
+                trajectories,
+                steps,
+                batch,
+                seed,
+                record_every=max(1, steps // 100),
+                env=env,
+                progress=progress,
+                examples=0,
+            )
             mid = r.energy_at(r.times[-1] / 2)
-            table.append({label: float(v), "final": float(r.mean_total[-1]), "final_se": float(r.se_total[-1]),
-                          "mid": mid[0], "mid_se": mid[1], "time_final": float(r.times[-1])})
+            table.append(
+                {
+                    label: float(v),
+                    "final": float(r.mean_total[-1]),
+                    "final_se": float(r.se_total[-1]),
+                    "mid": mid[0],
+                    "mid_se": mid[1],
+                    "time_final": float(r.times[-1]),
+                }
+            )
     finally:
         env.close()
     best = min(range(len(table)), key=lambda i: table[i]["final"])
     return table[best][label], table
 
 
-def tune_cold_damping(cfg: ExperimentConfig, gains=None, trajectories: int | None = None,
-                      steps: int | None = None, batch: int | None = None, seed: int = TUNE_SEED,
-                      fmu_path=None, progress: bool = True) -> tuple[float, list[dict]]:
+def tune_cold_damping(
+    cfg: ExperimentConfig,
+    gains=None,
+    trajectories: int | None = None,
+    steps: int | None = None,
+    batch: int | None = None,
+    seed: int = TUNE_SEED,
+    fmu_path=None,
+    progress: bool = True,
+) -> tuple[float, list[dict]]:
     """Sweep the cold-damping gain G on training seeds; return (best G, sweep table).
 
     ``gains`` default: :data:`COLD_GAINS_LINEAR` (linear), or :data:`COLD_GAINS_QUADRATIC` times
@@ -443,8 +505,9 @@ def tune_cold_damping(cfg: ExperimentConfig, gains=None, trajectories: int | Non
             gains = [x * ref for x in COLD_GAINS_QUADRATIC]
         else:
             gains = COLD_GAINS_LINEAR
-    return sweep(cfg, lambda G: ColdDamping(cfg, G), gains, trajectories, steps, batch, seed, fmu_path,
-                 progress, label="gain")
+    return sweep(
+        cfg, lambda G: ColdDamping(cfg, G), gains, trajectories, steps, batch, seed, fmu_path, progress, label="gain"
+    )
 
 
 def model_based_rule(cfg: ExperimentConfig) -> str:
@@ -452,10 +515,17 @@ def model_based_rule(cfg: ExperimentConfig) -> str:
     return "lqr" if cfg.plant.coupling == "linear" else "energy"
 
 
-def tune_model_based(cfg: ExperimentConfig, rhos=None, trajectories: int | None = None,
-                     steps: int | None = None, batch: int | None = None, seed: int = TUNE_SEED,
-                     fmu_path=None, progress: bool = True,
-                     rule: str | None = None) -> tuple[float, list[dict]]:
+def tune_model_based(
+    cfg: ExperimentConfig,
+    rhos=None,
+    trajectories: int | None = None,
+    steps: int | None = None,
+    batch: int | None = None,
+    seed: int = TUNE_SEED,
+    fmu_path=None,
+    progress: bool = True,
+    rule: str | None = None,
+) -> tuple[float, list[dict]]:
     """Sweep the Kalman controller's control cost rho on training seeds; return (best rho, table).
 
     ``rule`` default :func:`model_based_rule`; ``rhos`` default :data:`LQR_RHOS` / s^2 for 'lqr',
@@ -464,11 +534,21 @@ def tune_model_based(cfg: ExperimentConfig, rhos=None, trajectories: int | None 
     rule = rule or model_based_rule(cfg)
     if rhos is None:
         if rule == "lqr":
-            rhos = [x / cfg.action.scale ** 2 for x in LQR_RHOS]
+            rhos = [x / cfg.action.scale**2 for x in LQR_RHOS]
         else:
             rhos = (0.0,) if cfg.plant.coupling == "quadratic" else (0.0, 1e-3, 3e-3, 1e-2)
-    return sweep(cfg, lambda r: ModelBased(cfg, rho=r, rule=rule), rhos, trajectories, steps, batch,
-                 seed, fmu_path, progress, label="rho")
+    return sweep(
+        cfg,
+        lambda r: ModelBased(cfg, rho=r, rule=rule),
+        rhos,
+        trajectories,
+        steps,
+        batch,
+        seed,
+        fmu_path,
+        progress,
+        label="rho",
+    )
 
 
 def lqr_grids(cfg: ExperimentConfig) -> tuple[list[float], list[float]]:
@@ -477,15 +557,24 @@ def lqr_grids(cfg: ExperimentConfig) -> tuple[list[float], list[float]]:
     rho in :data:`LQR_LAW_RHOS` / s^2 (s = action.scale; 0 = the cheap-control gain of the bounds);
     u0 in :data:`LQR_OFFSETS` times drive_max (one-sided), or 0 only (two-sided: no bias needed)."""
     s = cfg.action.scale
-    rhos = [x / s ** 2 for x in LQR_LAW_RHOS]
+    rhos = [x / s**2 for x in LQR_LAW_RHOS]
     offsets = [0.0] if cfg.plant.two_sided else [x * cfg.plant.drive_max for x in LQR_OFFSETS]
     return rhos, offsets
 
 
-def tune_linear_feedback(cfg: ExperimentConfig, oracle: bool, rhos=None, offsets=None,
-                         trajectories: int | None = None, steps: int | None = None, batch: int | None = None,
-                         seed: int = TUNE_SEED, fmu_path=None, progress: bool = True,
-                         quantised: bool = True) -> tuple[tuple[float, float], dict]:
+def tune_linear_feedback(
+    cfg: ExperimentConfig,
+    oracle: bool,
+    rhos=None,
+    offsets=None,
+    trajectories: int | None = None,
+    steps: int | None = None,
+    batch: int | None = None,
+    seed: int = TUNE_SEED,
+    fmu_path=None,
+    progress: bool = True,
+    quantised: bool = True,
+) -> tuple[tuple[float, float], dict]:
     """Tune :class:`LinearFeedback` (LQR ``oracle=True`` / LQG) over the control weight and the offset.
 
     Coordinate search on the training seed: rho over ``rhos`` at the middle offset, then u0 over
@@ -496,22 +585,27 @@ def tune_linear_feedback(cfg: ExperimentConfig, oracle: bool, rhos=None, offsets
     d_rhos, d_offsets = lqr_grids(cfg)
     rhos = list(d_rhos if rhos is None else np.atleast_1d(rhos))
     offsets = list(d_offsets if offsets is None else np.atleast_1d(offsets))
-    kw = dict(trajectories=trajectories, steps=steps, batch=batch, seed=seed, fmu_path=fmu_path,
-              progress=progress)
+    kw = dict(trajectories=trajectories, steps=steps, batch=batch, seed=seed, fmu_path=fmu_path, progress=progress)
     u_mid = offsets[len(offsets) // 2]
     rho, t_rho = sweep(cfg, lambda r: LinearFeedback(cfg, r, u_mid, oracle, quantised), rhos, label="rho", **kw)
-    u0, t_off = sweep(cfg, lambda u: LinearFeedback(cfg, rho, u, oracle, quantised), offsets,
-                      label="offset", **kw)
+    u0, t_off = sweep(cfg, lambda u: LinearFeedback(cfg, rho, u, oracle, quantised), offsets, label="offset", **kw)
     for r in t_rho:
         r["offset"] = u_mid
     for r in t_off:
         r["rho"] = rho
     # an optimum at a grid end may lie outside the grid, except at the physical ends rho = 0, u0 = drive_min
-    edge = [name for name, v, grid, end in (("rho", rho, rhos, 0.0), ("offset", u0, offsets, cfg.plant.drive_min))
-            if len(grid) > 1 and v in (min(grid), max(grid)) and v != end]
-    return (float(rho), float(u0)), {"rho_grid": [float(x) for x in rhos],
-                                     "offset_grid": [float(x) for x in offsets],
-                                     "rho_table": t_rho, "offset_table": t_off, "edge": edge}
+    edge = [
+        name
+        for name, v, grid, end in (("rho", rho, rhos, 0.0), ("offset", u0, offsets, cfg.plant.drive_min))
+        if len(grid) > 1 and v in (min(grid), max(grid)) and v != end
+    ]
+    return (float(rho), float(u0)), {
+        "rho_grid": [float(x) for x in rhos],
+        "offset_grid": [float(x) for x in offsets],
+        "rho_table": t_rho,
+        "offset_table": t_off,
+        "edge": edge,
+    }
 
 
 def scaled_config(cfg: ExperimentConfig, scale: float) -> ExperimentConfig:

@@ -38,6 +38,7 @@ with a continuous-time response within the step) is outside both: :func:`limits`
 Units: time 1/omega_1, energy in quanta, drive in intensity units, rho in quanta per (intensity unit)^2
 per step.
 """
+
 from __future__ import annotations
 
 import math
@@ -66,8 +67,7 @@ def state_space(plant: PlantConfig, dt: float | None = None, D=None):
     D = np.zeros((1, N)) if D is None else np.atleast_2d(np.asarray(D, dtype=float))
     L = D.shape[0]
     w = np.asarray(plant.omega)
-    c = exact_coefficients(w[None, :], np.asarray(plant.gamma)[None, :], D,
-                           np.asarray(plant.nbar)[None, :], dt)
+    c = exact_coefficients(w[None, :], np.asarray(plant.gamma)[None, :], D, np.asarray(plant.nbar)[None, :], dt)
     Phi = np.zeros((L, n, n))
     Sig = np.zeros((L, n, n))
     iq, ip = np.arange(N), N + np.arange(N)
@@ -109,11 +109,15 @@ def equilibrium(plant: PlantConfig, u0: float, dt: float | None = None) -> np.nd
 
 def _linear_only(plant: PlantConfig, what: str):
     if plant.coupling != "linear":
-        raise ConfigError(f"{what}: needs plant.coupling = 'linear' (the LQ bound needs a drive that "
-                          "enters linearly); for quadratic coupling see parametric_bound")
+        raise ConfigError(
+            f"{what}: needs plant.coupling = 'linear' (the LQ bound needs a drive that "
+            "enters linearly); for quadratic coupling see parametric_bound"
+        )
     if plant.cavity:
-        raise ConfigError(f"{what}: needs plant.cavity = false (with a finite cavity the intensity "
-                          "alpha^2 is not a held linear input)")
+        raise ConfigError(
+            f"{what}: needs plant.cavity = false (with a finite cavity the intensity "
+            "alpha^2 is not a held linear input)"
+        )
 
 
 def _check_rho(rho):
@@ -144,16 +148,19 @@ def lqr(plant: PlantConfig, rho: float = 0.0, dt: float | None = None) -> tuple[
         try:
             Sc = solve_discrete_are(Pc, bc[:, None], 0.5 * np.eye(int(c.sum())), np.array([[float(rho)]]))
         except (ValueError, np.linalg.LinAlgError) as e:
-            raise ConfigError(f"lqr: the Riccati equation has no stabilising solution for this plant "
-                              f"(are two coupled modes degenerate?): {e}") from None
+            raise ConfigError(
+                f"lqr: the Riccati equation has no stabilising solution for this plant "
+                f"(are two coupled modes degenerate?): {e}"
+            ) from None
         Sc = 0.5 * (Sc + Sc.T)
         S[np.ix_(c, c)] = Sc
         K[c] = (bc @ Sc @ Pc) / (bc @ Sc @ bc + rho)
     return S, K
 
 
-def kalman(plant: PlantConfig, observation: str = "collective", meas_sd: float = 0.0,
-           dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def kalman(
+    plant: PlantConfig, observation: str = "collective", meas_sd: float = 0.0, dt: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Steady-state Kalman covariances (M prior, P posterior), each (2N, 2N), for y = H x + N(0, meas_sd^2).
 
     meas_sd = 0: the plant's noiseless measurement (the innovation covariance H M H^T is positive
@@ -222,16 +229,27 @@ def full_state_bound(plant: PlantConfig, dt: float | None = None, rho: float = 0
     A = Phi[0] - np.outer(b, K)
     C = solve_discrete_lyapunov(A, Sig[0])
     pm = _mode_energy(C)
-    return Bound(kind="full_state", rho=float(rho), dt=dt, total=float(pm.sum()),
-                 cost=float(np.trace(S @ Sig[0])), per_mode=tuple(map(float, pm)), estimation=0.0,
-                 control=float(pm.sum()), per_mode_estimation=tuple(0.0 for _ in pm),
-                 per_mode_control=tuple(map(float, pm)), information=0.0,
-                 drive_rms=float(np.sqrt(max(K @ C @ K, 0.0))), observation="full state",
-                 gain=tuple(map(float, K)))
+    return Bound(
+        kind="full_state",
+        rho=float(rho),
+        dt=dt,
+        total=float(pm.sum()),
+        cost=float(np.trace(S @ Sig[0])),
+        per_mode=tuple(map(float, pm)),
+        estimation=0.0,
+        control=float(pm.sum()),
+        per_mode_estimation=tuple(0.0 for _ in pm),
+        per_mode_control=tuple(map(float, pm)),
+        information=0.0,
+        drive_rms=float(np.sqrt(max(K @ C @ K, 0.0))),
+        observation="full state",
+        gain=tuple(map(float, K)),
+    )
 
 
-def observation_bound(plant: PlantConfig, dt: float | None = None, observation: str = "collective",
-                      rho: float = 0.0, meas_sd: float = 0.0) -> Bound:
+def observation_bound(
+    plant: PlantConfig, dt: float | None = None, observation: str = "collective", rho: float = 0.0, meas_sd: float = 0.0
+) -> Bound:
     """Lowest mean steady-state energy of any policy that sees only y_0..y_k and its own actions (LQG).
 
     J = tr(Q P) + tr(S (M - P)); estimation part per mode from P, control part from the estimate's
@@ -245,12 +263,22 @@ def observation_bound(plant: PlantConfig, dt: float | None = None, observation: 
     est, ctl = _mode_energy(P), _mode_energy(Ch)
     full = float(np.trace(S @ Sig[0]))
     cost = float(0.5 * np.trace(P) + np.trace(S @ (M - P)))
-    return Bound(kind="observation", rho=float(rho), dt=dt, total=float(est.sum() + ctl.sum()), cost=cost,
-                 per_mode=tuple(map(float, est + ctl)), estimation=float(est.sum()),
-                 control=float(ctl.sum()), per_mode_estimation=tuple(map(float, est)),
-                 per_mode_control=tuple(map(float, ctl)), information=cost - full,
-                 drive_rms=float(np.sqrt(max(K @ Ch @ K, 0.0))), observation=observation,
-                 gain=tuple(map(float, K)))
+    return Bound(
+        kind="observation",
+        rho=float(rho),
+        dt=dt,
+        total=float(est.sum() + ctl.sum()),
+        cost=cost,
+        per_mode=tuple(map(float, est + ctl)),
+        estimation=float(est.sum()),
+        control=float(ctl.sum()),
+        per_mode_estimation=tuple(map(float, est)),
+        per_mode_control=tuple(map(float, ctl)),
+        information=cost - full,
+        drive_rms=float(np.sqrt(max(K @ Ch @ K, 0.0))),
+        observation=observation,
+        gain=tuple(map(float, K)),
+    )
 
 
 def parametric_bound(plant: PlantConfig) -> dict:
@@ -264,10 +292,16 @@ def parametric_bound(plant: PlantConfig) -> dict:
     imax = max(abs(plant.drive_min), plant.drive_max)
     if plant.cavity:
         imax = (plant.drive_max / plant.kappa) ** 2
-    pm = [gm * (nb + 0.5) / (2 * abs(g2) * imax + 2 * gm) if gm > 0 else 0.0
-          for gm, nb, g2 in zip(plant.gamma, plant.nbar, plant.g2)]
-    return {"kind": "parametric", "total": float(sum(pm)), "per_mode": [float(x) for x in pm],
-            "D_max": [2 * abs(g2) * imax for g2 in plant.g2]}
+    pm = [
+        gm * (nb + 0.5) / (2 * abs(g2) * imax + 2 * gm) if gm > 0 else 0.0
+        for gm, nb, g2 in zip(plant.gamma, plant.nbar, plant.g2)
+    ]
+    return {
+        "kind": "parametric",
+        "total": float(sum(pm)),
+        "per_mode": [float(x) for x in pm],
+        "D_max": [2 * abs(g2) * imax for g2 in plant.g2],
+    }
 
 
 def limits(cfg) -> dict:
@@ -279,8 +313,13 @@ def limits(cfg) -> dict:
     finite cavity: ConfigError (no bound implemented).
     """
     p = cfg.plant
-    out = {"config": cfg.name, "coupling": p.coupling, "dt": p.dt,
-           "thermal": float(sum(n + 0.5 for n in p.nbar)), "thermal_per_mode": [n + 0.5 for n in p.nbar]}
+    out = {
+        "config": cfg.name,
+        "coupling": p.coupling,
+        "dt": p.dt,
+        "thermal": float(sum(n + 0.5 for n in p.nbar)),
+        "thermal_per_mode": [n + 0.5 for n in p.nbar],
+    }
     if p.coupling == "quadratic":
         out["parametric"] = parametric_bound(p)
         return out
@@ -333,9 +372,11 @@ def bound_lines(lim: dict) -> list[tuple[str, float]]:
 def format_limits(lim: dict) -> str:
     """Human-readable report of a :func:`limits` dict (what ``optocool limits`` prints)."""
     n = len(lim["thermal_per_mode"])
-    L = [f"physical limits for {lim['config']} ({lim['coupling']} coupling, dt = {lim['dt']:g}); "
-         "mean steady-state energy at the control steps [quanta]",
-         f"  thermal (no feedback): {lim['thermal']:.6g}"]
+    L = [
+        f"physical limits for {lim['config']} ({lim['coupling']} coupling, dt = {lim['dt']:g}); "
+        "mean steady-state energy at the control steps [quanta]",
+        f"  thermal (no feedback): {lim['thermal']:.6g}",
+    ]
     head = "  " + " " * 44 + "".join(f"{'mode ' + str(j + 1):>11}" for j in range(n))
     if "full_state" in lim:
         L.append(head)
@@ -349,16 +390,22 @@ def format_limits(lim: dict) -> str:
             if key not in lim:
                 continue
             o = lim[key]
-            L += [row(f"{o['observation']} obs. (LQG)", o["total"], o["per_mode"]),
-                  row("  estimation (filter error)", o["estimation"], o["per_mode_estimation"]),
-                  row("  control (of the estimate)", o["control"], o["per_mode_control"]),
-                  f"  {'  information cost':<32}{o['information']:>12.5g}   (LQG - full state)"]
-        L.append(f"  drive rms of the limit laws [intensity units]: full state {f['drive_rms']:.4g}, "
-                 f"observation-limited {lim['observation']['drive_rms']:.4g} (two-sided, unbounded, "
-                 "continuous)")
+            L += [
+                row(f"{o['observation']} obs. (LQG)", o["total"], o["per_mode"]),
+                row("  estimation (filter error)", o["estimation"], o["per_mode_estimation"]),
+                row("  control (of the estimate)", o["control"], o["per_mode_control"]),
+                f"  {'  information cost':<32}{o['information']:>12.5g}   (LQG - full state)",
+            ]
+        L.append(
+            f"  drive rms of the limit laws [intensity units]: full state {f['drive_rms']:.4g}, "
+            f"observation-limited {lim['observation']['drive_rms']:.4g} (two-sided, unbounded, "
+            "continuous)"
+        )
     if "parametric" in lim:
         pb = lim["parametric"]
-        L.append(f"  energy-balance bound (quadratic coupling, any policy): {pb['total']:.5g} "
-                 f"(per mode {', '.join(f'{x:.4g}' for x in pb['per_mode'])}; "
-                 f"D_max = {', '.join(f'{x:.4g}' for x in pb['D_max'])}); LQ bounds do not apply")
+        L.append(
+            f"  energy-balance bound (quadratic coupling, any policy): {pb['total']:.5g} "
+            f"(per mode {', '.join(f'{x:.4g}' for x in pb['per_mode'])}; "
+            f"D_max = {', '.join(f'{x:.4g}' for x in pb['D_max'])}); LQ bounds do not apply"
+        )
     return "\n".join(L)

@@ -6,6 +6,7 @@ function of the seed only: chunk k of ``batch`` trajectories uses the k-th child
 ``SeedSequence(seed)`` for its initial states and noise, so every controller evaluated with the
 same seed and batch sees the same initial states and the same noise (common random numbers).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -46,8 +47,9 @@ class PolicyController(Controller):
     :class:`~optocool.policy.Stepper`, reset at the start of every batch of trajectories.
     """
 
-    def __init__(self, policy, greedy: bool = True, seed: int = 0, name: str = "learned policy",
-                 readout: str | None = None):
+    def __init__(
+        self, policy, greedy: bool = True, seed: int = 0, name: str = "learned policy", readout: str | None = None
+    ):
         self.policy = policy.eval()
         self.readout = readout or ("argmax" if greedy else "sample")
         self.greedy = self.readout != "sample"
@@ -56,7 +58,7 @@ class PolicyController(Controller):
         self.name = name
         self.stepper, self.batch = None, None
 
-    def __setstate__(self, state):   # a controller pickled by an older optocool has no readout_fn
+    def __setstate__(self, state):  # a controller pickled by an older optocool has no readout_fn
         self.__dict__.update(state)
         if "readout_fn" not in state:
             self.readout_fn = Readout(self.readout, self.gen)
@@ -80,18 +82,18 @@ class PolicyController(Controller):
 @dataclass
 class RolloutResult:
     name: str
-    times: np.ndarray                 # (R,) [1/omega_1], R recording times incl. t = 0
-    mean_energy: np.ndarray           # (R, N) mean per-mode energy [quanta]
-    se_energy: np.ndarray             # (R, N) standard error of the mean
-    mean_total: np.ndarray            # (R,)
-    se_total: np.ndarray              # (R,)
-    initial: np.ndarray               # (M, N, 2) initial (q, p) of every trajectory
-    final: np.ndarray                 # (M, N, 2) final (q, p)
-    example_q: np.ndarray             # (S+1, K, N) q of the first K trajectories, every step
-    example_p: np.ndarray             # (S+1, K, N)
-    example_actions: np.ndarray       # (S, K) actions (or drive values) of those trajectories
+    times: np.ndarray  # (R,) [1/omega_1], R recording times incl. t = 0
+    mean_energy: np.ndarray  # (R, N) mean per-mode energy [quanta]
+    se_energy: np.ndarray  # (R, N) standard error of the mean
+    mean_total: np.ndarray  # (R,)
+    se_total: np.ndarray  # (R,)
+    initial: np.ndarray  # (M, N, 2) initial (q, p) of every trajectory
+    final: np.ndarray  # (M, N, 2) final (q, p)
+    example_q: np.ndarray  # (S+1, K, N) q of the first K trajectories, every step
+    example_p: np.ndarray  # (S+1, K, N)
+    example_actions: np.ndarray  # (S, K) actions (or drive values) of those trajectories
     meta: dict = field(default_factory=dict)
-    action_counts: np.ndarray = field(default_factory=lambda: np.zeros(0))   # (A,) all steps, all trajectories
+    action_counts: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (A,) all steps, all trajectories
     steady_action_counts: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (A,) second half only
 
     def energy_at(self, t: float) -> tuple[float, float, np.ndarray, np.ndarray]:
@@ -108,16 +110,24 @@ class RolloutResult:
         np.savez_compressed(path, **{k: v for k, v in self.__dict__.items() if isinstance(v, np.ndarray)})
 
 
-def _run_chunk(env: CoolingEnv, controller: Controller, child, steps: int, rec: np.ndarray, K: int, A: int,
-               tick=None) -> dict:
+def _run_chunk(
+    env: CoolingEnv, controller: Controller, child, steps: int, rec: np.ndarray, K: int, A: int, tick=None
+) -> dict:
     """One batch of trajectories (test-set chunk with SeedSequence ``child``): its partial sums.
 
     Sums over the batch of the per-mode and total energies (and squares) at the recording steps
     ``rec``, initial and final states, action counts, and the first ``K`` trajectories' paths."""
     R, N, B = len(rec), env.n_modes, env.batch
-    out = {"s1": np.zeros((R, N)), "s2": np.zeros((R, N)), "st": np.zeros(R), "st2": np.zeros(R),
-           "counts": np.zeros(A, np.int64), "steady": np.zeros(A, np.int64),
-           "initial": np.zeros((B, N, 2)), "final": np.zeros((B, N, 2))}
+    out = {
+        "s1": np.zeros((R, N)),
+        "s2": np.zeros((R, N)),
+        "st": np.zeros(R),
+        "st2": np.zeros(R),
+        "counts": np.zeros(A, np.int64),
+        "steady": np.zeros(A, np.int64),
+        "initial": np.zeros((B, N, 2)),
+        "final": np.zeros((B, N, 2)),
+    }
     if K:
         out.update(ex_q=np.zeros((steps + 1, K, N)), ex_p=np.zeros((steps + 1, K, N)), ex_a=np.zeros((steps, K)))
     s1, s2, st, st2, counts, steady = (out[k] for k in ("s1", "s2", "st", "st2", "counts", "steady"))
@@ -138,7 +148,7 @@ def _run_chunk(env: CoolingEnv, controller: Controller, child, steps: int, rec: 
     r += 1
     for k in range(1, steps + 1):
         a = controller.act(obs, env)
-        obs, _ = (env.step(a) if controller.quantised else env.step_drive(a))
+        obs, _ = env.step(a) if controller.quantised else env.step_drive(a)
         controller.observe(obs, a, env)
         if controller.quantised:
             c_k = np.bincount(np.asarray(a), minlength=A)
@@ -172,6 +182,7 @@ _WORKER: dict = {}
 
 def _init_worker(cfg: ExperimentConfig, controller_bytes: bytes, batch: int, fmu_path) -> None:
     import pickle
+
     torch.set_num_threads(1)
     controller = pickle.loads(controller_bytes)
     _WORKER["env"] = CoolingEnv(cfg, batch, seed=0, fmu_path=fmu_path, instance_name=f"eval-{controller.name}")
@@ -182,10 +193,20 @@ def _worker_chunk(child, steps: int, rec: np.ndarray, K: int, A: int) -> dict:
     return _run_chunk(_WORKER["env"], _WORKER["controller"], child, steps, rec, K, A)
 
 
-def rollout(cfg: ExperimentConfig, controller: Controller, trajectories: int, steps: int,
-            batch: int, seed: int, record_every: int = 20, examples: int = 2,
-            fmu_path=None, env: CoolingEnv | None = None, progress: bool = True,
-            workers: int = 1) -> RolloutResult:
+def rollout(
+    cfg: ExperimentConfig,
+    controller: Controller,
+    trajectories: int,
+    steps: int,
+    batch: int,
+    seed: int,
+    record_every: int = 20,
+    examples: int = 2,
+    fmu_path=None,
+    env: CoolingEnv | None = None,
+    progress: bool = True,
+    workers: int = 1,
+) -> RolloutResult:
     """Run ``controller`` on ``trajectories`` thermal trajectories for ``steps`` steps of dt.
 
     ``workers > 1`` runs the chunks of ``batch`` trajectories in that many processes (each with its
@@ -199,16 +220,23 @@ def rollout(cfg: ExperimentConfig, controller: Controller, trajectories: int, st
     chunks = trajectories // batch
     workers = max(1, min(int(workers), chunks))
     if workers > 1 and getattr(controller, "readout", None) == "sample":
-        raise ValueError("workers > 1 needs a deterministic controller (sampled actions draw from one "
-                         "generator in chunk order)")
+        raise ValueError(
+            "workers > 1 needs a deterministic controller (sampled actions draw from one generator in chunk order)"
+        )
     rec = np.arange(0, steps + 1, record_every)
     if rec[-1] != steps:
         rec = np.append(rec, steps)
     K = min(examples, batch)
     A = cfg.action.n_actions
     children = np.random.SeedSequence(seed).spawn(chunks)
-    bar = tqdm(total=chunks * steps, desc=f"evaluate {controller.name}", unit="step",
-               unit_scale=batch, disable=not progress, leave=False)
+    bar = tqdm(
+        total=chunks * steps,
+        desc=f"evaluate {controller.name}",
+        unit="step",
+        unit_scale=batch,
+        disable=not progress,
+        leave=False,
+    )
     # the per-step policy forward is tiny: torch's intra-op threads only add synchronisation
     # (up to 40x slower on a loaded 2-core machine), so the rollout runs on one thread
     threads_before = torch.get_num_threads()
@@ -220,13 +248,17 @@ def rollout(cfg: ExperimentConfig, controller: Controller, trajectories: int, st
             import multiprocessing
             import pickle
             from concurrent.futures import ProcessPoolExecutor
+
             # plain pickle (tensors by value): torch's own reducers would pass them through shared
             # memory file descriptors, which a sandbox may not allow
             blob = pickle.dumps(controller)
-            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                     initializer=_init_worker, initargs=(cfg, blob, batch, fmu_path)) as ex:
-                futs = [ex.submit(_worker_chunk, children[c], steps, rec, K if c == 0 else 0, A)
-                        for c in range(chunks)]
+            with ProcessPoolExecutor(
+                workers,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_init_worker,
+                initargs=(cfg, blob, batch, fmu_path),
+            ) as ex:
+                futs = [ex.submit(_worker_chunk, children[c], steps, rec, K if c == 0 else 0, A) for c in range(chunks)]
                 for f in futs:
                     parts.append(f.result())
                     bar.update(steps)
@@ -243,7 +275,7 @@ def rollout(cfg: ExperimentConfig, controller: Controller, trajectories: int, st
     s1, s2 = np.zeros((len(rec), N)), np.zeros((len(rec), N))
     st, st2 = np.zeros(len(rec)), np.zeros(len(rec))
     counts, steady = np.zeros(A, np.int64), np.zeros(A, np.int64)
-    for part in parts:                       # in chunk order, as the serial sums
+    for part in parts:  # in chunk order, as the serial sums
         s1 += part["s1"]
         s2 += part["s2"]
         st += part["st"]
@@ -257,13 +289,21 @@ def rollout(cfg: ExperimentConfig, controller: Controller, trajectories: int, st
     ex_a = parts[0].get("ex_a", np.zeros((steps, 0)))
     M = trajectories
     mean = s1 / M
-    var = np.maximum(s2 / M - mean ** 2, 0.0) * M / max(M - 1, 1)
+    var = np.maximum(s2 / M - mean**2, 0.0) * M / max(M - 1, 1)
     mt = st / M
-    vt = np.maximum(st2 / M - mt ** 2, 0.0) * M / max(M - 1, 1)
+    vt = np.maximum(st2 / M - mt**2, 0.0) * M / max(M - 1, 1)
     return RolloutResult(
-        name=controller.name, times=rec * cfg.plant.dt, mean_energy=mean, se_energy=np.sqrt(var / M),
-        mean_total=mt, se_total=np.sqrt(vt / M), initial=initial, final=final,
-        example_q=ex_q, example_p=ex_p, example_actions=ex_a,
+        name=controller.name,
+        times=rec * cfg.plant.dt,
+        mean_energy=mean,
+        se_energy=np.sqrt(var / M),
+        mean_total=mt,
+        se_total=np.sqrt(vt / M),
+        initial=initial,
+        final=final,
+        example_q=ex_q,
+        example_p=ex_p,
+        example_actions=ex_a,
         meta=dict(trajectories=M, steps=steps, batch=batch, seed=seed, record_every=record_every),
         action_counts=counts if controller.quantised else np.zeros(0),
         steady_action_counts=steady if controller.quantised else np.zeros(0),

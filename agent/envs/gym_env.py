@@ -22,6 +22,7 @@ Unless ``fmu_path`` is given, the FMU is ``cfg.fmu_path(B)`` in the FMU folder
 (:func:`optocool_plant.build.fmu_dir`: build/fmus/ of a source checkout, else the per-user cache), built there on first
 use (and rebuilt if it is stale) so that ``gymnasium.make`` just works.
 """
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -53,9 +54,11 @@ ENV_IDS = {
 
 
 # ---------------------------------------------------------------------------------------- helpers
-def resolve_config(config: str | Path | ExperimentConfig = "four_mode_linear",
-                   observation: str | None = None,
-                   action_scale: float | None = None) -> ExperimentConfig:
+def resolve_config(
+    config: str | Path | ExperimentConfig = "four_mode_linear",
+    observation: str | None = None,
+    action_scale: float | None = None,
+) -> ExperimentConfig:
     """The experiment config an environment runs: a name in configs/, a TOML path or a config,
     with the observation ('collective' or 'full') and the action scale optionally replaced.
 
@@ -94,7 +97,7 @@ def _open_cooling_env(cfg: ExperimentConfig, batch: int, fmu_path: str | Path | 
     try:
         return CoolingEnv(cfg, batch, fmu_path=path)
     except Exception:  # stale core (FMUError), truncated or foreign file (zip/XML errors)
-        build_fmu(cfg.preset, batch, out=path.parent, quiet=True)   # rebuild once, then let it raise
+        build_fmu(cfg.preset, batch, out=path.parent, quiet=True)  # rebuild once, then let it raise
         return CoolingEnv(cfg, batch, fmu_path=path)
 
 
@@ -105,8 +108,7 @@ class _Episodes:
     point it at their ``np_random`` so that ``reset(seed=...)`` fixes everything.
     """
 
-    def __init__(self, cfg: ExperimentConfig, batch: int, fmu_path, reward: str | None,
-                 reward_scale: float | None):
+    def __init__(self, cfg: ExperimentConfig, batch: int, fmu_path, reward: str | None, reward_scale: float | None):
         reward = cfg.train.reward if reward is None else reward
         scale = cfg.train.reward_scale if reward_scale is None else reward_scale
         if reward not in REWARDS:
@@ -121,10 +123,10 @@ class _Episodes:
         self.obs_dim = self.env.obs_dim
         self.dt = cfg.plant.dt
         self.ebar = stationary_energy(cfg.plant)
-        self.e0 = np.zeros(self.batch)       # E_0 of each row's episode
-        self.e = np.zeros(self.batch)        # E_t, the latest total energy
+        self.e0 = np.zeros(self.batch)  # E_0 of each row's episode
+        self.e = np.zeros(self.batch)  # E_t, the latest total energy
         self.t = np.zeros(self.batch, dtype=np.int64)  # steps since each row's start
-        self.frames: FrameRenderer | None = None     # set by the Gymnasium classes when rendering
+        self.frames: FrameRenderer | None = None  # set by the Gymnasium classes when rendering
 
     def start(self, mask: np.ndarray | None = None, q0=None, p0=None) -> np.ndarray:
         """(Re)start the rows in ``mask`` (all rows if None) from a thermal state, or from the
@@ -157,7 +159,7 @@ class _Episodes:
         if self.cfg.plant.cavity:
             fmu = env.plant.fmu
             alpha = fmu.get_real(fmu.vrs("alpha"), np.zeros(B)).copy()
-            alpha[rows] = 0.0                      # a new episode starts with an empty cavity
+            alpha[rows] = 0.0  # a new episode starts with an empty cavity
         obs, e = env.reset(q, p, alpha0=alpha)
         self.e0[rows] = self.e[rows] = e[rows]
         self.t[rows] = 0
@@ -178,14 +180,20 @@ class _Episodes:
 
     def info(self) -> dict[str, np.ndarray]:
         """Per-row diagnostics: mode energies (B, N), total energy, E_0 [quanta], time [1/omega_1]."""
-        return {"energies": self.env.energies(), "energy_total": self.e.copy(),
-                "E0": self.e0.copy(), "time": self.t * self.dt}
+        return {
+            "energies": self.env.energies(),
+            "energy_total": self.e.copy(),
+            "E0": self.e0.copy(),
+            "time": self.t * self.dt,
+        }
 
     def check_actions(self, actions) -> np.ndarray:
         a = np.asarray(actions)
         if a.shape != (self.batch,) or not np.issubdtype(a.dtype, np.integer):
-            raise ValueError(f"actions: got shape {a.shape} dtype {a.dtype}, expected {self.batch} "
-                             f"integers in [0, {self.n_actions - 1}]")
+            raise ValueError(
+                f"actions: got shape {a.shape} dtype {a.dtype}, expected {self.batch} "
+                f"integers in [0, {self.n_actions - 1}]"
+            )
         if a.min() < 0 or a.max() >= self.n_actions:
             bad = a[(a < 0) | (a >= self.n_actions)][0]
             raise ValueError(f"action = {bad}: must be an integer in [0, {self.n_actions - 1}]")
@@ -222,15 +230,15 @@ class FrameRenderer:
     def __init__(self, cfg: ExperimentConfig, batch: int, trail: int = 128, panel: int = 96):
         self.n_modes, self.batch, self.trail, self.panel = cfg.plant.n_modes, int(batch), int(trail), int(panel)
         self.n_actions = cfg.action.n_actions
-        self.rms = np.sqrt(stationary_energy(cfg.plant))            # thermal rms of q_j and p_j
+        self.rms = np.sqrt(stationary_energy(cfg.plant))  # thermal rms of q_j and p_j
         self.ebar = stationary_energy(cfg.plant)
         self.cols = min(self.n_modes, 2 if self.n_modes == 4 else 4)
         self.rows = -(-self.n_modes // self.cols)
         self.bar_w = 14
         self.height = self.rows * self.panel
         self.width = self.cols * self.panel + (self.n_modes + 2) * (self.bar_w + 6) + 6
-        self._hist = np.zeros((self.batch, self.trail, self.n_modes, 2))   # ring buffer of (q, p)
-        self._n = np.zeros(self.batch, dtype=np.int64)                     # points recorded per row
+        self._hist = np.zeros((self.batch, self.trail, self.n_modes, 2))  # ring buffer of (q, p)
+        self._n = np.zeros(self.batch, dtype=np.int64)  # points recorded per row
         self._e0 = np.ones(self.batch)
         self._action = np.zeros(self.batch, dtype=np.int64)
         self._background = self._draw_background()
@@ -259,19 +267,19 @@ class FrameRenderer:
         img[...] = _BG
         P = self.panel
         yy, xx = np.mgrid[0:P, 0:P]
-        r = np.hypot(xx - P / 2, yy - P / 2) / (P / 2 - 2) * 3            # in rms units
+        r = np.hypot(xx - P / 2, yy - P / 2) / (P / 2 - 2) * 3  # in rms units
         for j in range(self.n_modes):
             y0, x0 = (j // self.cols) * P, (j % self.cols) * P
-            tile = img[y0:y0 + P, x0:x0 + P]
+            tile = img[y0 : y0 + P, x0 : x0 + P]
             tile[np.abs(r - 1) < 0.04] = _RING
             tile[P // 2, :], tile[:, P // 2] = _AXIS, _AXIS
             tile[[0, -1], :], tile[:, [0, -1]] = _AXIS, _AXIS
         for k, (top, tick) in enumerate(self._bar_scales()):
             x = self._bar_x(k)
-            img[-1, x:x + self.bar_w] = _AXIS
+            img[-1, x : x + self.bar_w] = _AXIS
             if tick is not None:
                 y = self.height - 1 - int(round(tick / top * (self.height - 4)))
-                img[y, x - 2:x + self.bar_w + 2] = _MARK
+                img[y, x - 2 : x + self.bar_w + 2] = _MARK
         return img
 
     def _bar_scales(self):
@@ -287,15 +295,15 @@ class FrameRenderer:
         P, n = self.panel, int(min(self._n[row], self.trail))
         if n == 0:
             return img
-        order = (np.arange(self._n[row] - n, self._n[row]) % self.trail)
-        pts = self._hist[row, order] / self.rms[None, :, None]             # (n, N, 2) in rms units
-        pix = np.clip(np.rint(P / 2 + pts / 3 * (P / 2 - 2)), 2, P - 3).astype(np.intp)   # disk stays inside
+        order = np.arange(self._n[row] - n, self._n[row]) % self.trail
+        pts = self._hist[row, order] / self.rms[None, :, None]  # (n, N, 2) in rms units
+        pix = np.clip(np.rint(P / 2 + pts / 3 * (P / 2 - 2)), 2, P - 3).astype(np.intp)  # disk stays inside
         for j in range(self.n_modes):
             y0, x0 = (j // self.cols) * P, (j % self.cols) * P
-            xs, ys = x0 + pix[:, j, 0], y0 + (P - 1 - pix[:, j, 1])         # p up
+            xs, ys = x0 + pix[:, j, 0], y0 + (P - 1 - pix[:, j, 1])  # p up
             img[ys[:-1], xs[:-1]] = _TRAIL
             cy, cx = ys[-1], xs[-1]
-            img[cy - 2:cy + 3, cx - 2:cx + 3] = _DOT
+            img[cy - 2 : cy + 3, cx - 2 : cx + 3] = _DOT
         q, p = self._hist[row, order[-1], :, 0], self._hist[row, order[-1], :, 1]
         e = core_energy(q[None], p[None])[0]
         values = list(e / self.ebar) + [e.sum() / self._e0[row], self._action[row] / max(self.n_actions - 1, 1)]
@@ -304,7 +312,7 @@ class FrameRenderer:
             h = int(round(min(max(v, 0.0), top) / top * (self.height - 4)))
             if h:
                 x = self._bar_x(k)
-                img[self.height - 1 - h:self.height - 1, x:x + self.bar_w] = c
+                img[self.height - 1 - h : self.height - 1, x : x + self.bar_w] = c
         return img
 
 
@@ -401,10 +409,16 @@ class CoolingGymEnv(gymnasium.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS}
 
-    def __init__(self, config: str | Path | ExperimentConfig = "four_mode_linear",
-                 observation: str | None = None, action_scale: float | None = None,
-                 reward: str | None = None, reward_scale: float | None = None,
-                 fmu_path: str | Path | None = None, render_mode: str | None = None):
+    def __init__(
+        self,
+        config: str | Path | ExperimentConfig = "four_mode_linear",
+        observation: str | None = None,
+        action_scale: float | None = None,
+        reward: str | None = None,
+        reward_scale: float | None = None,
+        fmu_path: str | Path | None = None,
+        render_mode: str | None = None,
+    ):
         self.render_mode = check_render_mode(render_mode)
         self.cfg = resolve_config(config, observation, action_scale)
         self._ep = _Episodes(self.cfg, 1, fmu_path, reward, reward_scale)
@@ -443,8 +457,12 @@ class CoolingGymEnv(gymnasium.Env):
 
     def _info(self) -> dict[str, Any]:
         i = self._ep.info()
-        return {"energies": i["energies"][0], "energy_total": float(i["energy_total"][0]),
-                "E0": float(i["E0"][0]), "time": float(i["time"][0])}
+        return {
+            "energies": i["energies"][0],
+            "energy_total": float(i["energy_total"][0]),
+            "E0": float(i["E0"][0]),
+            "time": float(i["time"][0]),
+        }
 
     def close(self):
         if hasattr(self, "_ep"):
@@ -483,23 +501,32 @@ class CoolingVectorEnv(VectorEnv):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, num_envs: int = 80, config: str | Path | ExperimentConfig = "four_mode_linear",
-                 observation: str | None = None, action_scale: float | None = None,
-                 reward: str | None = None, reward_scale: float | None = None,
-                 max_episode_steps: int | None = PAPER_EPISODE_STEPS,
-                 autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
-                 fmu_path: str | Path | None = None, render_mode: str | None = None):
+    def __init__(
+        self,
+        num_envs: int = 80,
+        config: str | Path | ExperimentConfig = "four_mode_linear",
+        observation: str | None = None,
+        action_scale: float | None = None,
+        reward: str | None = None,
+        reward_scale: float | None = None,
+        max_episode_steps: int | None = PAPER_EPISODE_STEPS,
+        autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
+        fmu_path: str | Path | None = None,
+        render_mode: str | None = None,
+    ):
         self.render_mode = check_render_mode(render_mode)
         if not (isinstance(num_envs, (int, np.integer)) and 1 <= num_envs <= 100000):
             raise ValueError(f"num_envs = {num_envs!r}: must be an integer in [1, 100000]")
-        if max_episode_steps is not None and not (isinstance(max_episode_steps, (int, np.integer))
-                                                  and max_episode_steps >= 1):
+        if max_episode_steps is not None and not (
+            isinstance(max_episode_steps, (int, np.integer)) and max_episode_steps >= 1
+        ):
             raise ValueError(f"max_episode_steps = {max_episode_steps!r}: must be an integer >= 1 or None")
         try:
             self.autoreset_mode = AutoresetMode(autoreset_mode)
         except ValueError:
-            raise ValueError(f"autoreset_mode = {autoreset_mode!r}: must be one of "
-                             f"{[m.value for m in AutoresetMode]}") from None
+            raise ValueError(
+                f"autoreset_mode = {autoreset_mode!r}: must be one of {[m.value for m in AutoresetMode]}"
+            ) from None
         self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode}
         self.cfg = resolve_config(config, observation, action_scale)
         self.num_envs = int(num_envs)
@@ -513,7 +540,7 @@ class CoolingVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.thermal_energy = float(self._ep.ebar.sum())
         self.obs_scale = self._ep.env.scale
-        self._ended = np.zeros(self.num_envs, dtype=bool)   # truncated at the previous step
+        self._ended = np.zeros(self.num_envs, dtype=bool)  # truncated at the previous step
         self._started = False
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -527,8 +554,9 @@ class CoolingVectorEnv(VectorEnv):
         if mask is not None:
             mask = np.asarray(mask)
             if mask.shape != (self.num_envs,) or mask.dtype != np.bool_ or not mask.any():
-                raise ValueError(f"options['reset_mask']: must be a bool array of shape "
-                                 f"({self.num_envs},) with at least one True")
+                raise ValueError(
+                    f"options['reset_mask']: must be a bool array of shape ({self.num_envs},) with at least one True"
+                )
             if not self._started and not mask.all():
                 raise RuntimeError("reset(options={'reset_mask': ...}) before a full reset()")
         obs = self._ep.start(mask)
@@ -545,8 +573,10 @@ class CoolingVectorEnv(VectorEnv):
         rewards = np.zeros(n)
         restart = self._ended if self.autoreset_mode == AutoresetMode.NEXT_STEP else np.zeros(n, bool)
         if self.autoreset_mode == AutoresetMode.DISABLED and self._ended.any():
-            raise RuntimeError(f"trajectories {np.flatnonzero(self._ended).tolist()} ended: call "
-                               "reset(options={'reset_mask': mask}) first (autoreset_mode=DISABLED)")
+            raise RuntimeError(
+                f"trajectories {np.flatnonzero(self._ended).tolist()} ended: call "
+                "reset(options={'reset_mask': mask}) first (autoreset_mode=DISABLED)"
+            )
         if restart.all():
             obs = self._ep.start()
         else:
@@ -554,16 +584,18 @@ class CoolingVectorEnv(VectorEnv):
             if restart.any():
                 obs = self._ep.start(restart)
                 rewards[restart] = 0.0
-        truncated = np.zeros(n, bool) if self.max_episode_steps is None else \
-            (self._ep.t >= self.max_episode_steps) & ~restart
+        truncated = (
+            np.zeros(n, bool) if self.max_episode_steps is None else (self._ep.t >= self.max_episode_steps) & ~restart
+        )
         if self.autoreset_mode == AutoresetMode.SAME_STEP and truncated.any():
             final_obs = np.full(n, None, dtype=object)
             for i in np.flatnonzero(truncated):
                 final_obs[i] = obs[i].copy()
             final = self._infos(truncated)
             obs = self._ep.start(truncated)
-            infos.update(final_obs=final_obs, _final_obs=truncated.copy(),
-                         final_info=final, _final_info=truncated.copy())
+            infos.update(
+                final_obs=final_obs, _final_obs=truncated.copy(), final_info=final, _final_info=truncated.copy()
+            )
         self._ended = truncated if self.autoreset_mode != AutoresetMode.SAME_STEP else np.zeros(n, bool)
         infos.update(self._infos())
         return obs, rewards, np.zeros(n, bool), truncated, infos
@@ -594,9 +626,13 @@ def register_envs() -> None:
     for env_id, kwargs in ENV_IDS.items():
         if env_id in registry:
             continue
-        gymnasium.register(id=env_id, entry_point="optocool.envs.gym_env:CoolingGymEnv",
-                           vector_entry_point="optocool.envs.gym_env:CoolingVectorEnv",
-                           max_episode_steps=PAPER_EPISODE_STEPS, kwargs=dict(kwargs))
+        gymnasium.register(
+            id=env_id,
+            entry_point="optocool.envs.gym_env:CoolingGymEnv",
+            vector_entry_point="optocool.envs.gym_env:CoolingVectorEnv",
+            max_episode_steps=PAPER_EPISODE_STEPS,
+            kwargs=dict(kwargs),
+        )
 
 
 register_envs()

@@ -32,6 +32,7 @@ SB3's conventions, as ``DummyVecEnv`` follows them:
 
 This module needs the ``sb3`` extra (``pip install 'optocool[sb3]'``: stable-baselines3, sb3-contrib).
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -56,8 +57,9 @@ class CoolingSB3VecEnv(VecEnv):
         if not isinstance(venv, CoolingVectorEnv):
             raise TypeError(f"venv: must be a CoolingVectorEnv, got {type(venv).__name__}")
         if venv.autoreset_mode != AutoresetMode.SAME_STEP:
-            raise ValueError(f"venv.autoreset_mode = {venv.autoreset_mode}: must be AutoresetMode.SAME_STEP "
-                             "(SB3's convention)")
+            raise ValueError(
+                f"venv.autoreset_mode = {venv.autoreset_mode}: must be AutoresetMode.SAME_STEP (SB3's convention)"
+            )
         self.venv = venv
         self._actions: np.ndarray | None = None
         super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
@@ -85,10 +87,13 @@ class CoolingSB3VecEnv(VecEnv):
         if dones.any():
             final_obs, final = info["final_obs"], info["final_info"]
             for i in np.flatnonzero(dones):
-                infos[i] = {"terminal_observation": final_obs[i],
-                            "TimeLimit.truncated": bool(truncated[i] and not terminated[i]),
-                            "energy_total": float(final["energy_total"][i]), "E0": float(final["E0"][i]),
-                            "energies": final["energies"][i]}
+                infos[i] = {
+                    "terminal_observation": final_obs[i],
+                    "TimeLimit.truncated": bool(truncated[i] and not terminated[i]),
+                    "energy_total": float(final["energy_total"][i]),
+                    "E0": float(final["E0"][i]),
+                    "energies": final["energies"][i],
+                }
         return obs, rewards.astype(np.float32), dones, infos
 
     def close(self) -> None:
@@ -98,8 +103,10 @@ class CoolingSB3VecEnv(VecEnv):
     def _all_indices(self, indices, what: str) -> None:
         idx = list(self._get_indices(indices))
         if sorted(idx) != list(range(self.num_envs)):
-            raise ValueError(f"indices = {indices!r}: {what} acts on the one batched FMU env, so it "
-                             "needs indices=None (all trajectories)")
+            raise ValueError(
+                f"indices = {indices!r}: {what} acts on the one batched FMU env, so it "
+                "needs indices=None (all trajectories)"
+            )
 
     def get_attr(self, attr_name: str, indices=None) -> list[Any]:
         value = getattr(self.venv, attr_name)
@@ -122,9 +129,15 @@ class CoolingSB3VecEnv(VecEnv):
         return [None] * self.num_envs if frames is None else list(frames)
 
 
-def make_vec_env(env_id: str = "optocool/FourModeCooling-v0", n_envs: int = 1, seed: int | None = None,
-                 env_kwargs: dict[str, Any] | None = None, monitor: bool = True,
-                 monitor_file: str | None = None, render_mode: str | None = None) -> VecEnv:
+def make_vec_env(
+    env_id: str = "optocool/FourModeCooling-v0",
+    n_envs: int = 1,
+    seed: int | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    monitor: bool = True,
+    monitor_file: str | None = None,
+    render_mode: str | None = None,
+) -> VecEnv:
     """SB3's ``make_vec_env`` for the optocool ids, on one batched FMU instance of ``n_envs``.
 
     ``env_kwargs`` go to :class:`CoolingVectorEnv` (``config``, ``observation``, ``reward``,
@@ -142,8 +155,14 @@ def make_vec_env(env_id: str = "optocool/FourModeCooling-v0", n_envs: int = 1, s
     kwargs = dict(env_kwargs or {})
     if "autoreset_mode" in kwargs:
         raise ValueError("env_kwargs['autoreset_mode']: fixed to SAME_STEP (SB3's auto-reset convention)")
-    venv = gymnasium.make_vec(env_id, num_envs=int(n_envs), vectorization_mode="vector_entry_point",
-                              autoreset_mode=AutoresetMode.SAME_STEP, render_mode=render_mode, **kwargs)
+    venv = gymnasium.make_vec(
+        env_id,
+        num_envs=int(n_envs),
+        vectorization_mode="vector_entry_point",
+        autoreset_mode=AutoresetMode.SAME_STEP,
+        render_mode=render_mode,
+        **kwargs,
+    )
     env: VecEnv = CoolingSB3VecEnv(venv)
     if seed is not None:
         env.seed(seed)

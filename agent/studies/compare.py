@@ -29,6 +29,7 @@ Outputs in ``out_dir`` (default ``runs/compare_<cfg.name>``):
 ``python -m optocool.studies.compare OUT_DIR`` (:func:`replot`) redraws the figures and the Markdown from
 ``comparison.json`` alone.
 """
+
 from __future__ import annotations
 
 import functools
@@ -86,11 +87,26 @@ def _choose(values, tuner, task, **kw):
     return tuner(task, values, **kw)
 
 
-def compare(cfg: ExperimentConfig, policy_run=None, out_dir=None, trajectories: int | None = None,
-            steps: int | None = None, scales=(0.1, 1.0), progress: bool = True, fmu_path=None, *,
-            batch: int | None = None, gains=None, rhos=None, tune_trajectories: int | None = None,
-            tune_steps: int | None = None, figures: bool = True, lqr_rhos=None, lqr_offsets=None,
-            extended: bool = True) -> dict:
+def compare(
+    cfg: ExperimentConfig,
+    policy_run=None,
+    out_dir=None,
+    trajectories: int | None = None,
+    steps: int | None = None,
+    scales=(0.1, 1.0),
+    progress: bool = True,
+    fmu_path=None,
+    *,
+    batch: int | None = None,
+    gains=None,
+    rhos=None,
+    tune_trajectories: int | None = None,
+    tune_steps: int | None = None,
+    figures: bool = True,
+    lqr_rhos=None,
+    lqr_offsets=None,
+    extended: bool = True,
+) -> dict:
     """Run every controller on the same test set; write comparison.json/.md and figures.
 
     ``trajectories``, ``steps``, ``batch`` default to ``cfg.eval`` (4000 x 20000, batch 1000).
@@ -110,25 +126,48 @@ def compare(cfg: ExperimentConfig, policy_run=None, out_dir=None, trajectories: 
     out_dir = Path(out_dir) if out_dir else runs_root() / f"compare_{cfg.name}"
     learned = learned_controller(policy_run, cfg) if policy_run is not None else None  # fail early
     tasks = _tasks(cfg, scales)
-    tune_kw = dict(trajectories=tune_trajectories, steps=tune_steps if tune_steps else steps,
-                   batch=batch, seed=TUNE_SEED, fmu_path=fmu, progress=progress)
-    out = {"config": cfg.name, "preset": cfg.preset, "coupling": cfg.plant.coupling,
-           "omega": list(cfg.plant.omega),
-           "settings": {"trajectories": trajectories, "steps": steps, "dt": cfg.plant.dt,
-                        "batch": batch, "test_seed": cfg.eval.seed, "tune_seed": TUNE_SEED,
-                        "record_every": cfg.eval.record_every, "fmu": str(fmu),
-                        "policy_run": str(policy_run) if policy_run is not None else None,
-                        "report_times": list(REPORT_TIMES)},
-           "limits": limits_or_reason(cfg), "tasks": []}
+    tune_kw = dict(
+        trajectories=tune_trajectories,
+        steps=tune_steps if tune_steps else steps,
+        batch=batch,
+        seed=TUNE_SEED,
+        fmu_path=fmu,
+        progress=progress,
+    )
+    out = {
+        "config": cfg.name,
+        "preset": cfg.preset,
+        "coupling": cfg.plant.coupling,
+        "omega": list(cfg.plant.omega),
+        "settings": {
+            "trajectories": trajectories,
+            "steps": steps,
+            "dt": cfg.plant.dt,
+            "batch": batch,
+            "test_seed": cfg.eval.seed,
+            "tune_seed": TUNE_SEED,
+            "record_every": cfg.eval.record_every,
+            "fmu": str(fmu),
+            "policy_run": str(policy_run) if policy_run is not None else None,
+            "report_times": list(REPORT_TIMES),
+        },
+        "limits": limits_or_reason(cfg),
+        "tasks": [],
+    }
     t_start = time.perf_counter()
     for tag, task in tasks:
         t0 = time.perf_counter()
         gain, gain_table = _choose(gains, tune_cold_damping, task, **tune_kw)
         rule = model_based_rule(task)
         rho, rho_table = _choose(rhos, functools.partial(tune_model_based, rule=rule), task, **tune_kw)
-        controllers = [NoFeedback(task), BangBang(task), ColdDamping(task, gain),
-                       ModelBased(task, rho=rho, rule=rule), Oracle(task, rho=rho, rule=rule)]
-        if not extended:   # the main job's short list: no feedback, cold damping, Kalman + LQR
+        controllers = [
+            NoFeedback(task),
+            BangBang(task),
+            ColdDamping(task, gain),
+            ModelBased(task, rho=rho, rule=rule),
+            Oracle(task, rho=rho, rule=rule),
+        ]
+        if not extended:  # the main job's short list: no feedback, cold damping, Kalman + LQR
             controllers = [controllers[0], controllers[2], controllers[3]]
         lq_tuning = {}
         if task.plant.coupling == "linear" and extended:
@@ -143,32 +182,55 @@ def compare(cfg: ExperimentConfig, policy_run=None, out_dir=None, trajectories: 
                     lq_tuning[key]["names"] = [controllers[-2].name, controllers[-1].name]
         use_learned = learned is not None and task is cfg
         jobs = controllers + ([learned[0]] if use_learned else [])
-        entry = {"tag": tag, "scale": task.action.scale, "drive_max": task.plant.drive_max,
-                 "tuning": {"cold_damping": {"best": gain, "table": gain_table},
-                            "model_based": {"rule": rule, "best": rho, "table": rho_table}, **lq_tuning},
-                 "tuning_wall_time_s": round(time.perf_counter() - t0, 1), "controllers": {}}
+        entry = {
+            "tag": tag,
+            "scale": task.action.scale,
+            "drive_max": task.plant.drive_max,
+            "tuning": {
+                "cold_damping": {"best": gain, "table": gain_table},
+                "model_based": {"rule": rule, "best": rho, "table": rho_table},
+                **lq_tuning,
+            },
+            "tuning_wall_time_s": round(time.perf_counter() - t0, 1),
+            "controllers": {},
+        }
         env = CoolingEnv(task, batch, seed=0, fmu_path=fmu, instance_name=f"compare-{tag}")
         try:
             bar = tqdm(jobs, desc=f"compare {cfg.name} {tag}", unit="controller", disable=not progress)
             for c in bar:
                 t1 = time.perf_counter()
                 is_learned = use_learned and c is learned[0]
-                r = rollout(learned[1] if is_learned else task, c, trajectories, steps, batch,
-                            seed=cfg.eval.seed, record_every=cfg.eval.record_every,
-                            env=None if is_learned else env, fmu_path=fmu, progress=progress)
+                r = rollout(
+                    learned[1] if is_learned else task,
+                    c,
+                    trajectories,
+                    steps,
+                    batch,
+                    seed=cfg.eval.seed,
+                    record_every=cfg.eval.record_every,
+                    env=None if is_learned else env,
+                    fmu_path=fmu,
+                    progress=progress,
+                )
                 wall = time.perf_counter() - t1
                 m = compute_metrics(r, task, {"wall_time_s": round(wall, 1), "seed": cfg.eval.seed})
                 m["information"] = "full state" if getattr(c, "oracle", False) else "observation"
                 entry["controllers"][c.name] = m
                 if progress:
-                    tqdm.write(f"  {tag} {c.name}: E(0) = {m['initial']['total']:.4g}, "
-                               f"E(T) = {pm(m['final']['total'], m['final']['total_se'])} quanta "
-                               f"({wall:.0f} s)")
+                    tqdm.write(
+                        f"  {tag} {c.name}: E(0) = {m['initial']['total']:.4g}, "
+                        f"E(T) = {pm(m['final']['total'], m['final']['total_se'])} quanta "
+                        f"({wall:.0f} s)"
+                    )
         finally:
             env.close()
         if figures:
-            entry["figures"] = [p.name for p in _figures(entry, task.plant.n_modes, task.plant.omega,
-                                                         _title(out, entry), out_dir, out["limits"])]
+            entry["figures"] = [
+                p.name
+                for p in _figures(
+                    entry, task.plant.n_modes, task.plant.omega, _title(out, entry), out_dir, out["limits"]
+                )
+            ]
         out["tasks"].append(entry)
     out["settings"]["wall_time_s"] = round(time.perf_counter() - t_start, 1)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -194,31 +256,44 @@ def _time(x) -> str:
 def markdown(out: dict) -> str:
     """The comparison tables (Markdown) from the dict :func:`compare` returns."""
     s = out["settings"]
-    lines = [f"# Controller comparison: {out['config']}", "",
-             f"{s['trajectories']} thermal trajectories x {s['steps']} steps of dt = {s['dt']:g} "
-             f"(t_final = {s['steps'] * s['dt']:g} / omega_1), test seed {s['test_seed']} (the same "
-             f"initial states and noise for every controller), tuning on seed {s['tune_seed']}. "
-             "Energies in quanta, mean ± standard error; cooling factor = E(0)/E(t_final) with its "
-             "paired standard error; times in 1/omega_1 (first recorded time with mean total energy "
-             "below E(0)/10 or E(0)/100).", ""]
+    lines = [
+        f"# Controller comparison: {out['config']}",
+        "",
+        f"{s['trajectories']} thermal trajectories x {s['steps']} steps of dt = {s['dt']:g} "
+        f"(t_final = {s['steps'] * s['dt']:g} / omega_1), test seed {s['test_seed']} (the same "
+        f"initial states and noise for every controller), tuning on seed {s['tune_seed']}. "
+        "Energies in quanta, mean ± standard error; cooling factor = E(0)/E(t_final) with its "
+        "paired standard error; times in 1/omega_1 (first recorded time with mean total energy "
+        "below E(0)/10 or E(0)/100).",
+        "",
+    ]
     T = list(s["report_times"])
     lim = out.get("limits") or {}
     ref = reference_bound(lim)
     lines += _limits_markdown(lim)
     for task in out["tasks"]:
         tu = task["tuning"]
-        head = (f"## kick scale s = {task['scale']:g} (F_j = -g_j s a, drive_max = {task['drive_max']:g})"
-                if out["coupling"] == "linear" else
-                f"## parametric task (D = 2 g2 I, levels I = {task['scale']:g} a)")
-        lines += [head, "",
-                  f"Tuned on the training seed: cold-damping gain G = {tu['cold_damping']['best']:.4g}; "
-                  f"model-based rule '{tu['model_based']['rule']}', rho = {tu['model_based']['best']:.4g}.",
-                  ""]
+        head = (
+            f"## kick scale s = {task['scale']:g} (F_j = -g_j s a, drive_max = {task['drive_max']:g})"
+            if out["coupling"] == "linear"
+            else f"## parametric task (D = 2 g2 I, levels I = {task['scale']:g} a)"
+        )
+        lines += [
+            head,
+            "",
+            f"Tuned on the training seed: cold-damping gain G = {tu['cold_damping']['best']:.4g}; "
+            f"model-based rule '{tu['model_based']['rule']}', rho = {tu['model_based']['best']:.4g}.",
+            "",
+        ]
         tf = s["steps"] * s["dt"]
         extra = not any(math.isclose(t, tf) for t in T)  # final time not among the report times
-        cols = (["controller"] + [f"E(t={t:g})" for t in T] + ([f"E(t_final={tf:g})"] if extra else [])
-                + ["cooling factor", "t 10x", "t 100x"]
-                + ([f"E(t_final) vs {ref[0]}"] if ref else []))
+        cols = (
+            ["controller"]
+            + [f"E(t={t:g})" for t in T]
+            + ([f"E(t_final={tf:g})"] if extra else [])
+            + ["cooling factor", "t 10x", "t 100x"]
+            + ([f"E(t_final) vs {ref[0]}"] if ref else [])
+        )
         lines += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
         for name, m in task["controllers"].items():
             cells = [name]
@@ -227,11 +302,15 @@ def markdown(out: dict) -> str:
                 cells.append(pm(a[0], a[1]) if a else "beyond T")
             if extra:
                 cells.append(pm(m["final"]["total"], m["final"]["total_se"]))
-            cells += [pm(m["cooling_factor"], m["cooling_factor_se"]),
-                      _time(m["time_to_cool"]["10x"]), _time(m["time_to_cool"]["100x"])]
+            cells += [
+                pm(m["cooling_factor"], m["cooling_factor_se"]),
+                _time(m["time_to_cool"]["10x"]),
+                _time(m["time_to_cool"]["100x"]),
+            ]
             if ref:
-                info = m.get("information") or ("full state" if name.startswith(("oracle", "LQR (full state)"))
-                                                else "observation")  # (comparisons written before it was stored)
+                info = m.get("information") or (
+                    "full state" if name.startswith(("oracle", "LQR (full state)")) else "observation"
+                )  # (comparisons written before it was stored)
                 full = info == "full state" and "full_state" in lim
                 b = lim["full_state"]["total"] if full else ref[1]
                 cells.append(above(m["final"]["total"], b) + (" (full-state bound)" if full else ""))
@@ -252,10 +331,16 @@ def markdown(out: dict) -> str:
             tab = tu[key]["table"]
             if tab:
                 label = "gain" if key == "cold_damping" else "rho"
-                lines += ["", f"Tuning, {title} ({tab[0]['time_final']:g} / omega_1, lowest final energy wins):", "",
-                          f"| {label} | E(t_final/2) | E(t_final) |", "|---|---|---|"]
-                lines += [f"| {r[label]:.4g} | {pm(r['mid'], r['mid_se'])} | {pm(r['final'], r['final_se'])} |"
-                          for r in tab]
+                lines += [
+                    "",
+                    f"Tuning, {title} ({tab[0]['time_final']:g} / omega_1, lowest final energy wins):",
+                    "",
+                    f"| {label} | E(t_final/2) | E(t_final) |",
+                    "|---|---|---|",
+                ]
+                lines += [
+                    f"| {r[label]:.4g} | {pm(r['mid'], r['mid_se'])} | {pm(r['final'], r['final_se'])} |" for r in tab
+                ]
         lines += _constraint_markdown(task, lim)
         for key, title in (("lqr", "LQR (full state)"), ("lqg", "LQG (Kalman + LQR)")):
             if key in tu:
@@ -275,24 +360,31 @@ def _limits_markdown(lim: dict) -> list[str]:
     L = ["## Physical limits (`optocool limits`, docs/theory.md section 6)", ""]
     if "full_state" in lim:
         n = len(lim["thermal_per_mode"])
-        L += ["Lowest mean steady-state energy any controller can reach with a free (unbounded, two-sided, "
-              "continuous) drive held over each step, from the Riccati and Lyapunov equations of the "
-              "exact discretisation [quanta]. The observation-limited bound splits into the Kalman "
-              "filter's error (estimation) and the control of the estimate.", "",
-              "| bound | total | " + " | ".join(f"mode {j + 1}" for j in range(n)) + " |",
-              "|---|---|" + "---|" * n]
+        L += [
+            "Lowest mean steady-state energy any controller can reach with a free (unbounded, two-sided, "
+            "continuous) drive held over each step, from the Riccati and Lyapunov equations of the "
+            "exact discretisation [quanta]. The observation-limited bound splits into the Kalman "
+            "filter's error (estimation) and the control of the estimate.",
+            "",
+            "| bound | total | " + " | ".join(f"mode {j + 1}" for j in range(n)) + " |",
+            "|---|---|" + "---|" * n,
+        ]
         rows = [("full state (LQR, rho -> 0)", lim["full_state"]["total"], lim["full_state"]["per_mode"])]
         for key in ("observation", "collective"):
             if key in lim:
                 o = lim[key]
-                rows += [(f"{o['observation']} observation (LQG)", o["total"], o["per_mode"]),
-                         ("  of which estimation", o["estimation"], o["per_mode_estimation"]),
-                         ("  of which control", o["control"], o["per_mode_control"])]
+                rows += [
+                    (f"{o['observation']} observation (LQG)", o["total"], o["per_mode"]),
+                    ("  of which estimation", o["estimation"], o["per_mode_estimation"]),
+                    ("  of which control", o["control"], o["per_mode_control"]),
+                ]
         L += [f"| {a} | {b:.4g} | " + " | ".join(f"{x:.4g}" for x in c) + " |" for a, b, c in rows]
     if "parametric" in lim:
-        L += ["Quadratic coupling: the LQ bounds do not apply (the drive multiplies the state). Energy-balance "
-              f"bound for any policy, <E_j> >= gamma_j (nbar_j + 1/2) / (D_max,j + 2 gamma_j): "
-              f"{lim['parametric']['total']:.4g} quanta (loose: it assumes |q p| = E at all times)."]
+        L += [
+            "Quadratic coupling: the LQ bounds do not apply (the drive multiplies the state). Energy-balance "
+            f"bound for any policy, <E_j> >= gamma_j (nbar_j + 1/2) / (D_max,j + 2 gamma_j): "
+            f"{lim['parametric']['total']:.4g} quanta (loose: it assumes |q p| = E at all times)."
+        ]
     L.append("")
     return L
 
@@ -309,14 +401,21 @@ def _constraint_markdown(task: dict, lim: dict) -> list[str]:
             continue
         b = lim[bkey]["total"]
         fin = [task["controllers"][n]["final"] for n in names]
-        rows.append(f"| {title} | {b:.4g} | {pm(fin[1]['total'], fin[1]['total_se'])} ({above(fin[1]['total'], b)}) "
-                    f"| {pm(fin[0]['total'], fin[0]['total_se'])} ({above(fin[0]['total'], b)}) |")
+        rows.append(
+            f"| {title} | {b:.4g} | {pm(fin[1]['total'], fin[1]['total_se'])} ({above(fin[1]['total'], b)}) "
+            f"| {pm(fin[0]['total'], fin[0]['total_se'])} ({above(fin[0]['total'], b)}) |"
+        )
     if not rows:
         return []
-    return ["", "Cost of the actuator's constraints (E(t_final), the tuned law of each row; the bound is its "
-            "free-drive limit, attained by the same law with rho = 0, two-sided and unbounded):", "",
-            "| law | bound (free drive) | one-sided, saturating, continuous | + quantised levels |",
-            "|---|---|---|---|", *rows]
+    return [
+        "",
+        "Cost of the actuator's constraints (E(t_final), the tuned law of each row; the bound is its "
+        "free-drive limit, attained by the same law with rho = 0, two-sided and unbounded):",
+        "",
+        "| law | bound (free drive) | one-sided, saturating, continuous | + quantised levels |",
+        "|---|---|---|---|",
+        *rows,
+    ]
 
 
 def _lq_tuning_markdown(t: dict, title: str) -> list[str]:
@@ -324,12 +423,19 @@ def _lq_tuning_markdown(t: dict, title: str) -> list[str]:
     if not rows:
         return []
     edge = ("; optimum at the grid edge in " + ", ".join(t["edge"])) if t["edge"] else "; optimum inside both grids"
-    L = ["", f"Tuning, {title} (coordinate search: rho at u0 = {rows[0]['offset']:.4g} if swept, then u0 "
-         f"at the best rho; rho grid {', '.join(f'{x:.3g}' for x in t['rho_grid'])}, u0 grid "
-         f"{', '.join(f'{x:.3g}' for x in t['offset_grid'])}; chosen rho = {t['best'][0]:.4g}, u0 = {t['best'][1]:.4g}{edge}):", "",
-         "| rho | u0 | E(t_final/2) | E(t_final) |", "|---|---|---|---|"]
-    L += [f"| {r['rho']:.4g} | {r['offset']:.4g} | {pm(r['mid'], r['mid_se'])} | {pm(r['final'], r['final_se'])} |"
-          for r in rows]
+    L = [
+        "",
+        f"Tuning, {title} (coordinate search: rho at u0 = {rows[0]['offset']:.4g} if swept, then u0 "
+        f"at the best rho; rho grid {', '.join(f'{x:.3g}' for x in t['rho_grid'])}, u0 grid "
+        f"{', '.join(f'{x:.3g}' for x in t['offset_grid'])}; chosen rho = {t['best'][0]:.4g}, u0 = {t['best'][1]:.4g}{edge}):",
+        "",
+        "| rho | u0 | E(t_final/2) | E(t_final) |",
+        "|---|---|---|---|",
+    ]
+    L += [
+        f"| {r['rho']:.4g} | {r['offset']:.4g} | {pm(r['mid'], r['mid_se'])} | {pm(r['final'], r['final_se'])} |"
+        for r in rows
+    ]
     return L
 
 
@@ -337,6 +443,7 @@ def _lq_tuning_markdown(t: dict, title: str) -> list[str]:
 def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: dict | None = None) -> list[Path]:
     """The two PNGs of one task from its metrics dicts (so they can be redrawn from the JSON)."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -350,7 +457,7 @@ def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: di
     for name, m in ctrls.items():
         t = np.asarray(m["curve"]["times"])
         e, se = np.asarray(m["curve"]["mean_total"]), np.asarray(m["curve"]["se_total"])
-        line, = ax.plot(t, e, lw=1.3, label=name)
+        (line,) = ax.plot(t, e, lw=1.3, label=name)
         ax.fill_between(t, np.maximum(e - se, e * 1e-3), e + se, color=line.get_color(), alpha=0.2, lw=0)
         thermal = sum(m["thermal_energy"])
     if thermal is not None:
@@ -375,8 +482,9 @@ def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: di
     x = np.arange(n_modes)
     for k, name in enumerate(names):
         f = ctrls[name]["final"]
-        ax.bar(x + (k - (len(names) - 1) / 2) * width, f["per_mode"], width, yerr=f["per_mode_se"],
-               capsize=2, label=name)
+        ax.bar(
+            x + (k - (len(names) - 1) / 2) * width, f["per_mode"], width, yerr=f["per_mode_se"], capsize=2, label=name
+        )
     ax.set_yscale("log")
     ref = (lim or {}).get("observation")
     if ref:  # per-mode observation-limited bound: a short black bar over each group
@@ -401,8 +509,7 @@ def _title(out: dict, task: dict) -> str:
     return str(out["config"])
 
 
-def add_learned(cfg: ExperimentConfig, policy_run, out_dir=None, progress: bool = True,
-                fmu_path=None) -> dict:
+def add_learned(cfg: ExperimentConfig, policy_run, out_dir=None, progress: bool = True, fmu_path=None) -> dict:
     """Add the learned-policy column to an existing comparison without rerunning the baselines.
 
     Runs the policy of ``policy_run`` on the comparison's own test set (same trajectories, steps,
@@ -425,11 +532,21 @@ def add_learned(cfg: ExperimentConfig, policy_run, out_dir=None, progress: bool 
         raise CheckpointError(f"{path} has no task with kick scale {pcfg.action.scale} (the policy's)")
     fmu = fmu_for(cfg, st["batch"], fmu_path)
     t1 = time.perf_counter()
-    r = rollout(pcfg, learned, st["trajectories"], st["steps"], st["batch"], seed=st["test_seed"],
-                record_every=st["record_every"], fmu_path=fmu, progress=progress)
+    r = rollout(
+        pcfg,
+        learned,
+        st["trajectories"],
+        st["steps"],
+        st["batch"],
+        seed=st["test_seed"],
+        record_every=st["record_every"],
+        fmu_path=fmu,
+        progress=progress,
+    )
     wall = time.perf_counter() - t1
-    entry["controllers"][learned.name] = compute_metrics(r, pcfg, {"wall_time_s": round(wall, 1),
-                                                                  "seed": st["test_seed"]})
+    entry["controllers"][learned.name] = compute_metrics(
+        r, pcfg, {"wall_time_s": round(wall, 1), "seed": st["test_seed"]}
+    )
     st["policy_run"] = str(policy_run)
     tmp = out_dir / (JSON + ".tmp")
     tmp.write_text(json.dumps(out, indent=1))
@@ -453,8 +570,10 @@ def replot(out_dir) -> list[Path]:
     for task in out["tasks"]:
         first = next(iter(task["controllers"].values()))
         n = first["n_modes"]
-        task["figures"] = [p.name for p in _figures(task, n, out.get("omega", [1.0] * n), _title(out, task), out_dir,
-                                                    out.get("limits"))]
+        task["figures"] = [
+            p.name
+            for p in _figures(task, n, out.get("omega", [1.0] * n), _title(out, task), out_dir, out.get("limits"))
+        ]
         paths += [out_dir / f for f in task["figures"]]
     (out_dir / MARKDOWN).write_text(markdown(out))
     return paths

@@ -22,6 +22,7 @@ Statistics (M trajectories, per-trajectory energies E_i [quanta], E_j = (q_j^2 +
     paired samples' covariance (initial and final energies come from the same trajectories):
     (SE_C / C)^2 = (SE_0/m_0)^2 + (SE_f/m_f)^2 - 2 cov(E_0, E_f) / (M m_0 m_f)
 """
+
 from __future__ import annotations
 
 import json
@@ -72,7 +73,7 @@ def ratio_with_error(x0: np.ndarray, xf: np.ndarray) -> tuple[float, float]:
 
 def energy_summary(qp: np.ndarray) -> dict:
     """Mean energy per mode and total [quanta], with SEs, from (q, p) arrays shaped (M, N, 2)."""
-    e = mode_energy(qp[..., 0], qp[..., 1])             # (M, N)
+    e = mode_energy(qp[..., 0], qp[..., 1])  # (M, N)
     m, se = mean_se(e)
     mt, set_ = mean_se(e.sum(1))
     return {"per_mode": m.tolist(), "per_mode_se": se.tolist(), "total": float(mt), "total_se": float(set_)}
@@ -80,7 +81,7 @@ def energy_summary(qp: np.ndarray) -> dict:
 
 def compute_metrics(result: RolloutResult, cfg: ExperimentConfig, settings: dict) -> dict:
     """Every number of metrics.json from a rollout (see the module docstring for the formulas)."""
-    e0 = mode_energy(result.initial[..., 0], result.initial[..., 1])    # (M, N)
+    e0 = mode_energy(result.initial[..., 0], result.initial[..., 1])  # (M, N)
     ef = mode_energy(result.final[..., 0], result.final[..., 1])
     c, c_se = ratio_with_error(e0.sum(1), ef.sum(1))
     per_mode = [ratio_with_error(e0[:, j], ef[:, j]) for j in range(e0.shape[1])]
@@ -90,20 +91,27 @@ def compute_metrics(result: RolloutResult, cfg: ExperimentConfig, settings: dict
             at[f"{t:g}"] = None
             continue
         tot, tot_se, mode, mode_se = result.energy_at(t)
-        at[f"{t:g}"] = {"time": float(result.times[np.argmin(np.abs(result.times - t))]),
-                        "total": tot, "total_se": tot_se,
-                        "per_mode": mode.tolist(), "per_mode_se": mode_se.tolist()}
+        at[f"{t:g}"] = {
+            "time": float(result.times[np.argmin(np.abs(result.times - t))]),
+            "total": tot,
+            "total_se": tot_se,
+            "per_mode": mode.tolist(),
+            "per_mode_se": mode_se.tolist(),
+        }
     ttc = {f"{k}x": result.time_to_cool(k) for k in (2, 10, 100)}
     actions = None
     if result.action_counts.size:
         levels = cfg.drive_levels()
         n = result.action_counts.sum()
         ns = max(1, result.steady_action_counts.sum())
-        actions = {"levels": levels.tolist(), "counts": result.action_counts.tolist(),
-                   "steady_counts": result.steady_action_counts.tolist(),
-                   "mean_action": float(result.action_counts @ np.arange(levels.size) / max(n, 1)),
-                   "steady_mean_action": float(result.steady_action_counts @ np.arange(levels.size) / ns),
-                   "steady_mean_drive": float(result.steady_action_counts @ levels / ns)}
+        actions = {
+            "levels": levels.tolist(),
+            "counts": result.action_counts.tolist(),
+            "steady_counts": result.steady_action_counts.tolist(),
+            "mean_action": float(result.action_counts @ np.arange(levels.size) / max(n, 1)),
+            "steady_mean_action": float(result.steady_action_counts @ np.arange(levels.size) / ns),
+            "steady_mean_drive": float(result.steady_action_counts @ levels / ns),
+        }
     return {
         "config": cfg.name,
         "preset": cfg.preset,
@@ -162,21 +170,34 @@ def resolve_settings(cfg: ExperimentConfig, trajectories, steps, greedy, batch) 
         # the configured FMU batch, or one instance holding all trajectories when there are fewer
         batch = e.batch if trajectories % e.batch == 0 else trajectories if trajectories < e.batch else None
         if batch is None:
-            raise ConfigError(f"trajectories = {trajectories}: must be a multiple of eval.batch = "
-                              f"{e.batch} (or pass batch)")
+            raise ConfigError(
+                f"trajectories = {trajectories}: must be a multiple of eval.batch = {e.batch} (or pass batch)"
+            )
     batch = int(batch)
     if batch < 1 or trajectories % batch:
         raise ConfigError(f"batch = {batch}: must be >= 1 and divide trajectories = {trajectories}")
-    check_memory(evaluation_buffer_bytes(cfg, trajectories, steps, batch),
-                 f"steps = {steps}, trajectories = {trajectories}: the evaluation's arrays",
-                 "lower --steps or --trajectories")
+    check_memory(
+        evaluation_buffer_bytes(cfg, trajectories, steps, batch),
+        f"steps = {steps}, trajectories = {trajectories}: the evaluation's arrays",
+        "lower --steps or --trajectories",
+    )
     return trajectories, steps, greedy, batch
 
 
-def evaluate(run_dir: str | Path, trajectories: int | None = None, steps: int | None = None,
-             greedy: bool | None = None, batch: int | None = None, progress: bool = True, *,
-             readout: str | None = None, out_name: str | None = None,
-             fmu_path: str | Path | None = None, figures: bool = True, workers: int | None = None) -> dict:
+def evaluate(
+    run_dir: str | Path,
+    trajectories: int | None = None,
+    steps: int | None = None,
+    greedy: bool | None = None,
+    batch: int | None = None,
+    progress: bool = True,
+    *,
+    readout: str | None = None,
+    out_name: str | None = None,
+    fmu_path: str | Path | None = None,
+    figures: bool = True,
+    workers: int | None = None,
+) -> dict:
     """Evaluate ``run_dir/checkpoint.pt``; write metrics.json, eval_trajectories.npz, figures, report.
 
     Arguments left ``None`` come from the run's ``[eval]`` section (``readout``: 'argmax', 'mean';
@@ -188,30 +209,52 @@ def evaluate(run_dir: str | Path, trajectories: int | None = None, steps: int | 
     """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
-        raise CheckpointError(f"run folder not found: {run_dir} (train first with `optocool train CONFIG "
-                              f"--run-dir {run_dir}`)")
+        raise CheckpointError(
+            f"run folder not found: {run_dir} (train first with `optocool train CONFIG --run-dir {run_dir}`)"
+        )
     cfg, policy, ck = load_policy(run_dir)
     trajectories, steps, greedy, batch = resolve_settings(cfg, trajectories, steps, greedy, batch)
     fmu = fmu_for(cfg, batch, fmu_path)
     readout = (readout or cfg.eval.readout) if greedy else "sample"
-    controller = PolicyController(policy, seed=cfg.eval.seed, readout=readout,
-                                  name="learned policy" if readout == "argmax" else f"learned policy ({readout})")
+    controller = PolicyController(
+        policy,
+        seed=cfg.eval.seed,
+        readout=readout,
+        name="learned policy" if readout == "argmax" else f"learned policy ({readout})",
+    )
     # The policy's matmuls are tiny (B x 100): torch's intra-op threads only add spin-waiting,
     # which costs ~40x on a loaded 2-core machine. One thread for the rollout, restored after.
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     try:
-        result = rollout(cfg, controller, trajectories, steps, batch, seed=cfg.eval.seed,
-                         record_every=cfg.eval.record_every, fmu_path=fmu, progress=progress,
-                         workers=(cfg.eval.workers if workers is None else int(workers)) if greedy else 1)
+        result = rollout(
+            cfg,
+            controller,
+            trajectories,
+            steps,
+            batch,
+            seed=cfg.eval.seed,
+            record_every=cfg.eval.record_every,
+            fmu_path=fmu,
+            progress=progress,
+            workers=(cfg.eval.workers if workers is None else int(workers)) if greedy else 1,
+        )
     finally:
         torch.set_num_threads(threads)
     wall = time.perf_counter() - t0
     settings = {
-        "trajectories": trajectories, "steps": steps, "dt": cfg.plant.dt, "greedy": greedy, "readout": readout,
-        "seed": cfg.eval.seed, "batch": batch, "record_every": cfg.eval.record_every,
-        "wall_time_s": round(wall, 3), "fmu": str(fmu), "checkpoint_epoch": int(ck.get("epoch", -1)),
+        "trajectories": trajectories,
+        "steps": steps,
+        "dt": cfg.plant.dt,
+        "greedy": greedy,
+        "readout": readout,
+        "seed": cfg.eval.seed,
+        "batch": batch,
+        "record_every": cfg.eval.record_every,
+        "wall_time_s": round(wall, 3),
+        "fmu": str(fmu),
+        "checkpoint_epoch": int(ck.get("epoch", -1)),
         "integrator": cfg.plant.integrator,
     }
     metrics = compute_metrics(result, cfg, settings)
@@ -225,11 +268,14 @@ def evaluate(run_dir: str | Path, trajectories: int | None = None, steps: int | 
     if figures and out_name is None:
         from optocool.studies.plots import plot_run
         from optocool.studies.report import write_report
+
         plot_run(cfg, result, run_dir)
         write_report(run_dir)
     if progress:
         c, s = metrics["cooling_factor"], metrics["cooling_factor_se"]
-        print(f"{cfg.name}: mean energy {metrics['initial']['total']:.4g} -> {metrics['final']['total']:.4g}"
-              f" quanta, cooling factor {c:.4g} +- {s:.2g} ({trajectories} x {steps} steps, {wall:.0f} s);"
-              f" written to {run_dir}")
+        print(
+            f"{cfg.name}: mean energy {metrics['initial']['total']:.4g} -> {metrics['final']['total']:.4g}"
+            f" quanta, cooling factor {c:.4g} +- {s:.2g} ({trajectories} x {steps} steps, {wall:.0f} s);"
+            f" written to {run_dir}"
+        )
     return metrics

@@ -21,6 +21,7 @@ the zoom in (d), the phase-space clouds in (e) and the mean energy in (f)):
 :func:`plot_fig_a1` draws paper Fig. A1 (a)-(d) for :mod:`optocool.studies.thermalization`.
 Units: time in 1/omega_1, energies in quanta, q and p dimensionless (E = (q^2 + p^2)/2).
 """
+
 from __future__ import annotations
 
 import csv
@@ -36,8 +37,8 @@ import numpy as np  # noqa: E402
 from optocool.config import ExperimentConfig  # noqa: E402
 from optocool.controllers.rollout import RolloutResult  # noqa: E402
 
-INITIAL = "#ff7f0e"    # orange, as in the paper
-FINAL = "#1f77b4"      # blue
+INITIAL = "#ff7f0e"  # orange, as in the paper
+FINAL = "#1f77b4"  # blue
 MODE_COLORS = ("#1b9e77", "#d95f02", "#7570b3", "#e7298a", "#66a61e", "#e6ab02", "#a6761d", "#666666")
 TRAJ_COLORS = ("#6a3d9a", "#33a02c")
 T_LABEL = r"time $t$ [$1/\omega_1$]"
@@ -58,8 +59,7 @@ def _mode_color(j: int) -> str:
 
 
 def _letter(ax, letter: str):
-    ax.text(-0.02, 1.02, f"({letter})", transform=ax.transAxes, ha="right", va="bottom",
-            fontsize=12, fontweight="bold")
+    ax.text(-0.02, 1.02, f"({letter})", transform=ax.transAxes, ha="right", va="bottom", fontsize=12, fontweight="bold")
 
 
 def _mode_label(j: int, cfg: ExperimentConfig) -> str:
@@ -134,8 +134,7 @@ def panel_phase_paths(fig, spec, cfg, r, letter="b"):
         ax = fig.add_subplot(gs[j // cols, j % cols])
         for k in range(K):
             q, p = r.example_q[:, k, j], r.example_p[:, k, j]
-            ax.plot(q, p, lw=0.25 if q.size > 5000 else 0.5, color=TRAJ_COLORS[k % 2],
-                    label=f"trajectory {k + 1}")
+            ax.plot(q, p, lw=0.25 if q.size > 5000 else 0.5, color=TRAJ_COLORS[k % 2], label=f"trajectory {k + 1}")
             ax.plot(q[:1], p[:1], "o", ms=4, color=TRAJ_COLORS[k % 2])
         _square(ax, r.example_q[:, :, j], r.example_p[:, :, j])
         ax.set_xlabel(f"$q_{j + 1}$" if N > 1 else "$q$", labelpad=1)
@@ -170,11 +169,18 @@ def panel_actions(fig, spec, cfg, r, letter="c", quantised=True):
         ax = fig.add_subplot(gs[k], sharex=axes[0] if axes else None)
         y, label = action_signal(cfg, r.example_actions[:, k], quantised)
         ax.plot(t, y, lw=0.2 if t.size > 5000 else 0.6, color=TRAJ_COLORS[k % 2], alpha=0.7)
-        ax.plot(t, _running_mean(y, period), lw=1.2, color="k",
-                label=f"running mean over {period * cfg.plant.dt:.3g}")
+        ax.plot(t, _running_mean(y, period), lw=1.2, color="k", label=f"running mean over {period * cfg.plant.dt:.3g}")
         ax.set_ylabel(label, fontsize=8)
-        ax.text(0.01, 0.97, f"trajectory {k + 1}", transform=ax.transAxes, fontsize=8, va="top",
-                color=TRAJ_COLORS[k % 2], bbox=dict(facecolor="white", alpha=0.7, lw=0))
+        ax.text(
+            0.01,
+            0.97,
+            f"trajectory {k + 1}",
+            transform=ax.transAxes,
+            fontsize=8,
+            va="top",
+            color=TRAJ_COLORS[k % 2],
+            bbox=dict(facecolor="white", alpha=0.7, lw=0),
+        )
         if k < K - 1:
             ax.tick_params(labelbottom=False)
         axes.append(ax)
@@ -199,16 +205,18 @@ def panel_zoom(fig, spec, cfg, r, letter="e", quantised=True, start: float = 0.0
     axa = fig.add_subplot(gs[0])
     axq = fig.add_subplot(gs[1], sharex=axa)
     axp = fig.add_subplot(gs[2], sharex=axa)
-    series = [(k, 0, TRAJ_COLORS[k % 2], f"trajectory {k + 1}") for k in range(K)] if N == 1 else \
-        [(0, j, _mode_color(j), f"mode {j + 1}") for j in range(N)]
-    for k in (range(K) if N == 1 else [0]):
-        y, label = action_signal(cfg, r.example_actions[i0:i0 + n, k], quantised)
-        axa.stairs(y, edges, color=TRAJ_COLORS[k % 2] if N == 1 else "k", lw=1.0,
-                   label=f"trajectory {k + 1}")
+    series = (
+        [(k, 0, TRAJ_COLORS[k % 2], f"trajectory {k + 1}") for k in range(K)]
+        if N == 1
+        else [(0, j, _mode_color(j), f"mode {j + 1}") for j in range(N)]
+    )
+    for k in range(K) if N == 1 else [0]:
+        y, label = action_signal(cfg, r.example_actions[i0 : i0 + n, k], quantised)
+        axa.stairs(y, edges, color=TRAJ_COLORS[k % 2] if N == 1 else "k", lw=1.0, label=f"trajectory {k + 1}")
     axa.set_ylabel(label, fontsize=8)
     for k, j, col, lab in series:
-        axq.plot(edges, r.example_q[i0:i0 + n + 1, k, j], color=col, lw=1.0, label=lab)
-        axp.plot(edges, r.example_p[i0:i0 + n + 1, k, j], color=col, lw=1.0, label=lab)
+        axq.plot(edges, r.example_q[i0 : i0 + n + 1, k, j], color=col, lw=1.0, label=lab)
+        axp.plot(edges, r.example_p[i0 : i0 + n + 1, k, j], color=col, lw=1.0, label=lab)
     axq.set_ylabel("$q$" if N == 1 else "$q_j$ (traj. 1)")
     axp.set_ylabel("$p$" if N == 1 else "$p_j$ (traj. 1)")
     for ax in (axq, axp):
@@ -232,8 +240,9 @@ def panel_mean_energy(fig, spec, cfg, r, letter="d"):
             m, s = r.mean_energy[:, j], r.se_energy[:, j]
             ax.fill_between(t, np.maximum(m - s, 1e-12), m + s, color=_mode_color(j), alpha=0.25, lw=0)
             ax.plot(t, m, color=_mode_color(j), lw=1.0, label=f"mode {j + 1}")
-    ax.fill_between(t, np.maximum(r.mean_total - r.se_total, 1e-12), r.mean_total + r.se_total,
-                    color="k", alpha=0.2, lw=0)
+    ax.fill_between(
+        t, np.maximum(r.mean_total - r.se_total, 1e-12), r.mean_total + r.se_total, color="k", alpha=0.2, lw=0
+    )
     ax.plot(t, r.mean_total, color="k", lw=1.6, label="total" if N > 1 else "mean energy")
     thermal = float(np.sum(np.asarray(cfg.plant.nbar) + 0.5))
     ax.axhline(thermal, color="0.5", ls="--", lw=0.8, label=rf"thermal $\sum_j(\bar n_j + 1/2)$ = {thermal:g}")
@@ -287,8 +296,8 @@ def _log_bins(*samples, n: int = 60) -> np.ndarray:
 def panel_energy_histogram(fig, spec, cfg, r, letter="g"):
     """Histograms of the initial and final total energies (log-spaced bins, counts per bin)."""
     ax = fig.add_subplot(spec)
-    e0 = 0.5 * (r.initial ** 2).sum(axis=(1, 2))
-    ef = 0.5 * (r.final ** 2).sum(axis=(1, 2))
+    e0 = 0.5 * (r.initial**2).sum(axis=(1, 2))
+    ef = 0.5 * (r.final**2).sum(axis=(1, 2))
     bins = _log_bins(e0, ef, n=int(np.clip(2 * np.sqrt(e0.size), 15, 60)))
     ax.hist(e0, bins=bins, color=INITIAL, alpha=0.6, label=f"initial (mean {e0.mean():.3g})")
     ax.hist(ef, bins=bins, color=FINAL, alpha=0.6, label=f"final (mean {ef.mean():.3g})")
@@ -306,16 +315,24 @@ def panel_energy_histogram(fig, spec, cfg, r, letter="g"):
 def _panels(cfg: ExperimentConfig, quantised: bool):
     """(letter, function, kwargs, individual figsize) in paper order for Fig. 2 (N = 1) or Fig. 3."""
     if cfg.plant.n_modes == 1:
-        return [("a", panel_trajectories, {}, (8, 3)), ("b", panel_phase_paths, {}, (4.5, 4.5)),
-                ("c", panel_actions, {"quantised": quantised}, (8, 4)),
-                ("d", panel_mean_energy, {}, (5.5, 4)),
-                ("e", panel_zoom, {"quantised": quantised}, (6, 5)),
-                ("f", panel_clouds, {}, (4.5, 4.5)), ("g", panel_energy_histogram, {}, (5.5, 4))]
-    return [("a", panel_trajectories, {}, (9, 5)), ("b", panel_phase_paths, {}, (6, 6)),
-            ("c", panel_actions, {"quantised": quantised}, (9, 4)),
-            ("d", panel_zoom, {"quantised": quantised}, (7, 6)),
-            ("e", panel_clouds, {}, (14, 4)), ("f", panel_mean_energy, {}, (7, 4.5)),
-            ("g", panel_energy_histogram, {}, (6, 4.5))]
+        return [
+            ("a", panel_trajectories, {}, (8, 3)),
+            ("b", panel_phase_paths, {}, (4.5, 4.5)),
+            ("c", panel_actions, {"quantised": quantised}, (8, 4)),
+            ("d", panel_mean_energy, {}, (5.5, 4)),
+            ("e", panel_zoom, {"quantised": quantised}, (6, 5)),
+            ("f", panel_clouds, {}, (4.5, 4.5)),
+            ("g", panel_energy_histogram, {}, (5.5, 4)),
+        ]
+    return [
+        ("a", panel_trajectories, {}, (9, 5)),
+        ("b", panel_phase_paths, {}, (6, 6)),
+        ("c", panel_actions, {"quantised": quantised}, (9, 4)),
+        ("d", panel_zoom, {"quantised": quantised}, (7, 6)),
+        ("e", panel_clouds, {}, (14, 4)),
+        ("f", panel_mean_energy, {}, (7, 4.5)),
+        ("g", panel_energy_histogram, {}, (6, 4.5)),
+    ]
 
 
 def task_figure(cfg: ExperimentConfig, r: RolloutResult, path: str | Path, quantised: bool = True) -> Path:
@@ -325,28 +342,66 @@ def task_figure(cfg: ExperimentConfig, r: RolloutResult, path: str | Path, quant
     # a fixed grid (not constrained layout, which shrinks the equal-aspect phase-space axes)
     if single:
         fig = plt.figure(figsize=(16, 13))
-        gs = fig.add_gridspec(3, 3, width_ratios=[1.1, 1.1, 1], height_ratios=[0.8, 1, 1.1],
-                              left=0.05, right=0.98, bottom=0.05, top=0.93, wspace=0.25, hspace=0.28)
-        where = {"a": gs[0, :2], "b": gs[0, 2], "c": gs[1, :2], "d": gs[1, 2],
-                 "e": gs[2, 0], "f": gs[2, 1], "g": gs[2, 2]}
+        gs = fig.add_gridspec(
+            3,
+            3,
+            width_ratios=[1.1, 1.1, 1],
+            height_ratios=[0.8, 1, 1.1],
+            left=0.05,
+            right=0.98,
+            bottom=0.05,
+            top=0.93,
+            wspace=0.25,
+            hspace=0.28,
+        )
+        where = {
+            "a": gs[0, :2],
+            "b": gs[0, 2],
+            "c": gs[1, :2],
+            "d": gs[1, 2],
+            "e": gs[2, 0],
+            "f": gs[2, 1],
+            "g": gs[2, 2],
+        }
         title = "Single-mode parametric cooling (paper Fig. 2)"
     else:
         fig = plt.figure(figsize=(17, 19))
-        gs = fig.add_gridspec(4, 3, height_ratios=[1.15, 1.1, 0.75, 0.9], width_ratios=[1, 1, 0.9],
-                              left=0.055, right=0.98, bottom=0.035, top=0.95, wspace=0.3, hspace=0.25)
-        where = {"a": gs[0, :2], "b": gs[0, 2], "c": gs[1, :2], "d": gs[1, 2],
-                 "e": gs[2, :], "f": gs[3, :2], "g": gs[3, 2]}
+        gs = fig.add_gridspec(
+            4,
+            3,
+            height_ratios=[1.15, 1.1, 0.75, 0.9],
+            width_ratios=[1, 1, 0.9],
+            left=0.055,
+            right=0.98,
+            bottom=0.035,
+            top=0.95,
+            wspace=0.3,
+            hspace=0.25,
+        )
+        where = {
+            "a": gs[0, :2],
+            "b": gs[0, 2],
+            "c": gs[1, :2],
+            "d": gs[1, 2],
+            "e": gs[2, :],
+            "f": gs[3, :2],
+            "g": gs[3, 2],
+        }
         title = f"Simultaneous cooling of {cfg.plant.n_modes} modes (paper Fig. 3)"
     for letter, (_, fn, kw, _) in panels.items():
         fn(fig, where[letter], cfg, r, letter=letter, **kw)
     M, T = r.initial.shape[0], r.times[-1]
-    fig.suptitle(f"{title}: {r.name}, {M} trajectories, T = {T:g} / $\\omega_1$ "
-                 f"({int(round(T / cfg.plant.dt))} steps of dt = {cfg.plant.dt:g})", fontsize=13)
+    fig.suptitle(
+        f"{title}: {r.name}, {M} trajectories, T = {T:g} / $\\omega_1$ "
+        f"({int(round(T / cfg.plant.dt))} steps of dt = {cfg.plant.dt:g})",
+        fontsize=13,
+    )
     return _save(fig, path)
 
 
-def panel_figures(cfg: ExperimentConfig, r: RolloutResult, out_dir: str | Path, prefix: str,
-                  quantised: bool = True) -> list[Path]:
+def panel_figures(
+    cfg: ExperimentConfig, r: RolloutResult, out_dir: str | Path, prefix: str, quantised: bool = True
+) -> list[Path]:
     """Each panel alone: ``<prefix><letter>.png``."""
     out = []
     for letter, fn, kw, size in _panels(cfg, quantised):
@@ -384,13 +439,21 @@ def plot_learning_curve(csv_path: str | Path, out_path: str | Path, label: str =
     if "epoch" not in c or "mean_return" not in c:
         return None
     has_e = "mean_final_energy" in c
-    fig, axes = plt.subplots(2 if has_e else 1, 1, figsize=(7, 6 if has_e else 3.5), sharex=True,
-                             layout="constrained", squeeze=False)
+    fig, axes = plt.subplots(
+        2 if has_e else 1, 1, figsize=(7, 6 if has_e else 3.5), sharex=True, layout="constrained", squeeze=False
+    )
     ax = axes[0, 0]
     ep, m = c["epoch"], c["mean_return"]
     if "std_return" in c:
-        ax.fill_between(ep, m - c["std_return"], m + c["std_return"], color="C0", alpha=0.2, lw=0,
-                        label=r"$\pm$1 std over the batch")
+        ax.fill_between(
+            ep,
+            m - c["std_return"],
+            m + c["std_return"],
+            color="C0",
+            alpha=0.2,
+            lw=0,
+            label=r"$\pm$1 std over the batch",
+        )
     ax.plot(ep, m, color="C0", lw=1.2, label=f"mean return {label}".strip())
     ax.set_ylabel("return $R$ [quanta]")
     ax.legend(loc="lower right", fontsize=8)
@@ -407,8 +470,9 @@ def plot_learning_curve(csv_path: str | Path, out_path: str | Path, label: str =
     return _save(fig, out_path)
 
 
-def plot_run(cfg: ExperimentConfig, r: RolloutResult, run_dir: str | Path, individual: bool = True,
-             quantised: bool = True) -> list[Path]:
+def plot_run(
+    cfg: ExperimentConfig, r: RolloutResult, run_dir: str | Path, individual: bool = True, quantised: bool = True
+) -> list[Path]:
     """Every figure of an evaluated run into ``run_dir/figures`` (see the module docstring)."""
     fig_dir = Path(run_dir) / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -430,15 +494,18 @@ def plot_fig_a1(d: dict, path: str | Path) -> Path:
     gs = fig.add_gridspec(2, 2)
     ebar = d["ebar"]
     cols = {"boltzmann": "k", "initial": "#1f5fd6", "final": "#d62728"}
-    names = {"boltzmann": rf"Boltzmann sample ($\bar n$ + 1/2 = {ebar:g})",
-             "initial": f"initial (t = 0, mean {d['e_initial_mean']:.3g})",
-             "final": f"evolved (t = {d['t_end']:.3g})"}
+    names = {
+        "boltzmann": rf"Boltzmann sample ($\bar n$ + 1/2 = {ebar:g})",
+        "initial": f"initial (t = 0, mean {d['e_initial_mean']:.3g})",
+        "final": f"evolved (t = {d['t_end']:.3g})",
+    }
     # (a) phase space
     ax = fig.add_subplot(gs[0, 0])
     for key in ("boltzmann", "final", "initial"):
         q, p = d[key][:, 0], d[key][:, 1]
-        ax.scatter(q, p, s=2, color=cols[key], alpha=0.45 if key != "initial" else 0.9, lw=0,
-                   label=names[key], rasterized=True)
+        ax.scatter(
+            q, p, s=2, color=cols[key], alpha=0.45 if key != "initial" else 0.9, lw=0, label=names[key], rasterized=True
+        )
     lim = 1.05 * np.abs(np.concatenate([d["boltzmann"], d["final"]])).max()
     ax.set_xlim(-lim, lim)
     ax.set_ylim(-lim, lim)
@@ -457,43 +524,72 @@ def plot_fig_a1(d: dict, path: str | Path) -> Path:
         w = np.full(es[key].size, 1.0 / (es[key].size * np.log(bins[1] / bins[0])))
         ax.hist(es[key], bins=bins, weights=w, histtype="step", lw=1.4, color=cols[key], label=names[key])
     x = np.logspace(np.log10(bins[0]), np.log10(bins[-1]), 400)
-    ax.plot(x, x / ebar * np.exp(-x / ebar), color="0.4", ls="--", lw=1.2,
-            label=r"Boltzmann: $(E/\bar E)\,e^{-E/\bar E}$, $\bar E = \bar n + 1/2$")
+    ax.plot(
+        x,
+        x / ebar * np.exp(-x / ebar),
+        color="0.4",
+        ls="--",
+        lw=1.2,
+        label=r"Boltzmann: $(E/\bar E)\,e^{-E/\bar E}$, $\bar E = \bar n + 1/2$",
+    )
     e0 = d["initial_energy"]
     if e0 > 0:
-        ax.plot(x, x / e0 * np.exp(-x / e0), color=cols["initial"], ls=":", lw=1.2,
-                label=rf"$(E/E_0)\,e^{{-E/E_0}}$, $E_0$ = {e0:.3g}")
+        ax.plot(
+            x,
+            x / e0 * np.exp(-x / e0),
+            color=cols["initial"],
+            ls=":",
+            lw=1.2,
+            label=rf"$(E/E_0)\,e^{{-E/E_0}}$, $E_0$ = {e0:.3g}",
+        )
     else:
-        ax.text(0.02, 0.95, "initial state: all at the origin (E = 0)", transform=ax.transAxes,
-                color=cols["initial"], fontsize=8, va="top")
+        ax.text(
+            0.02,
+            0.95,
+            "initial state: all at the origin (E = 0)",
+            transform=ax.transAxes,
+            color=cols["initial"],
+            fontsize=8,
+            va="top",
+        )
     ax.set_xscale("log")
     ax.set_xlim(bins[0], bins[-1])
     ax.set_ylim(0, 0.62)
     ax.set_xlabel(E_LABEL)
     ax.set_ylabel(r"probability density per unit $\ln E$")
     ax.legend(loc="upper center", fontsize=7, ncol=2)
-    ax.set_title(f"KS test of the evolved energies against the exponential law: p = {d['ks_pvalue']:.2f}",
-                 fontsize=8)
+    ax.set_title(f"KS test of the evolved energies against the exponential law: p = {d['ks_pvalue']:.2f}", fontsize=8)
     _letter(ax, "b")
     # (c) two example trajectories from near zero energy
     sub = gs[1, 0].subgridspec(2, 2, height_ratios=[1.6, 1], hspace=0.15)
     ax = fig.add_subplot(sub[0, :])
     for k in range(d["example_e"].shape[1]):
         amp = np.sqrt(2 * d["example_e"][:, k])
-        ax.fill_between(d["times"], -amp, amp, color=TRAJ_COLORS[k % 2], alpha=0.35, lw=0,
-                        label=f"trajectory {k + 1} ($E_0$ = {d['example_e0'][k]:.2g})")
+        ax.fill_between(
+            d["times"],
+            -amp,
+            amp,
+            color=TRAJ_COLORS[k % 2],
+            alpha=0.35,
+            lw=0,
+            label=f"trajectory {k + 1} ($E_0$ = {d['example_e0'][k]:.2g})",
+        )
     env = np.sqrt(2 * d["analytic"])
     ax.plot(d["times"], env, color="0.2", ls="--", lw=0.9, label=r"$\pm\sqrt{2\langle E\rangle}$ (analytic)")
     ax.plot(d["times"], -env, color="0.2", ls="--", lw=0.9)
     ax.set_xlim(0, d["t_end"])
     ax.set_xlabel(T_LABEL)
     ax.set_ylabel("$q$")
-    ax.set_title(r"$q(t)$ oscillates (period $2\pi$) within $\pm\sqrt{2E(t)}$, shaded; "
-                 f"E sampled every h = {d['h']:g}", fontsize=8)
+    ax.set_title(
+        r"$q(t)$ oscillates (period $2\pi$) within $\pm\sqrt{2E(t)}$, shaded; "
+        f"E sampled every h = {d['h']:g}",
+        fontsize=8,
+    )
     ax.legend(loc="upper left", fontsize=7)
     _letter(ax, "c")
-    for i, (tk, qk, title) in enumerate(((d["fine_start_t"], d["fine_start_q"], "start"),
-                                         (d["fine_end_t"], d["fine_end_q"], "end"))):
+    for i, (tk, qk, title) in enumerate(
+        ((d["fine_start_t"], d["fine_start_q"], "start"), (d["fine_end_t"], d["fine_end_q"], "end"))
+    ):
         a2 = fig.add_subplot(sub[1, i])
         for k in range(qk.shape[1]):
             a2.plot(tk, qk[:, k], lw=0.8, color=TRAJ_COLORS[k % 2])
@@ -510,8 +606,14 @@ def plot_fig_a1(d: dict, path: str | Path) -> Path:
     t, m, se = d["times"], d["mean"], d["se"]
     ax.fill_between(t, m - se, m + se, color="#d62728", alpha=0.25, lw=0)
     ax.plot(t, m, color="#d62728", lw=1.2, label=f"simulation (FMU, {d['trajectories']} trajectories, $\\pm$1 SE)")
-    ax.plot(t, d["analytic"], color="k", ls="--", lw=1.0,
-            label=r"$(\bar n+\frac{1}{2})(1-e^{-\gamma t}) + E_0 e^{-\gamma t}$")
+    ax.plot(
+        t,
+        d["analytic"],
+        color="k",
+        ls="--",
+        lw=1.0,
+        label=r"$(\bar n+\frac{1}{2})(1-e^{-\gamma t}) + E_0 e^{-\gamma t}$",
+    )
     ax.axhline(ebar, color="0.6", lw=0.6)
     ax.set_xlim(0, d["t_end"])
     ax.set_ylabel(f"mean {E_LABEL}")
@@ -529,6 +631,9 @@ def plot_fig_a1(d: dict, path: str | Path) -> Path:
     ax.set_ylim(-5, 5)
     ax.set_ylabel("(sim - analytic)/SE", fontsize=8)
     ax.set_xlabel(T_LABEL)
-    fig.suptitle(rf"Thermalisation of one mode without feedback (paper Fig. A1): $\gamma$ = {d['gamma']:g}, "
-                 rf"$\bar n$ = {ebar - 0.5:g}, exact FMU steps h = {d['h']:g}", fontsize=12)
+    fig.suptitle(
+        rf"Thermalisation of one mode without feedback (paper Fig. A1): $\gamma$ = {d['gamma']:g}, "
+        rf"$\bar n$ = {ebar - 0.5:g}, exact FMU steps h = {d['h']:g}",
+        fontsize=12,
+    )
     return _save(fig, path)

@@ -5,6 +5,7 @@
 ``python -m optocool.studies.report RUN_DIR``. ``write_thermalization_report(out_dir, summary)`` does the same
 for :mod:`optocool.studies.thermalization`.
 """
+
 from __future__ import annotations
 
 import json
@@ -39,15 +40,27 @@ def _energy_table(m: dict) -> list[str]:
         cells = [pm(v, s) for v, s in zip(d["per_mode"], d["per_mode_se"])] if n > 1 else []
         return [name] + cells + [pm(d["total"], d["total_se"])]
 
-    rows.append(row("thermal  n̄ + 1/2", {"per_mode": m["thermal_energy"], "per_mode_se": [None] * n,
-                                          "total": sum(m["thermal_energy"]), "total_se": None}))
+    rows.append(
+        row(
+            "thermal  n̄ + 1/2",
+            {
+                "per_mode": m["thermal_energy"],
+                "per_mode_se": [None] * n,
+                "total": sum(m["thermal_energy"]),
+                "total_se": None,
+            },
+        )
+    )
     rows.append(row("initial  (t = 0)", m["initial"]))
     for key, d in m["energy_at"].items():
         rows.append(row(f"t = {key}", d) if d else [f"t = {key}"] + ["beyond T"] * (len(head) - 1))
     rows.append(row(f"final  (t = {m['final_time']:g})", m["final"]))
     cf = m["cooling_factor_per_mode"], m["cooling_factor_per_mode_se"]
-    rows.append(["cooling factor E(0)/E(T)"] + ([pm(c, s) for c, s in zip(*cf)] if n > 1 else [])
-                + [pm(m["cooling_factor"], m["cooling_factor_se"])])
+    rows.append(
+        ["cooling factor E(0)/E(T)"]
+        + ([pm(c, s) for c, s in zip(*cf)] if n > 1 else [])
+        + [pm(m["cooling_factor"], m["cooling_factor_se"])]
+    )
     return ["| " + " | ".join(r) + " |" for r in rows]
 
 
@@ -63,8 +76,12 @@ def _limits_paragraph(m: dict) -> list[str]:
     parts = [f"{ref[0]} {ref[1]:.4g} quanta"]
     if "full_state" in lim:
         parts.insert(0, f"full-state bound {lim['full_state']['total']:.4g}")
-    return [f"Physical limits (`optocool limits {m['config']}`, docs/theory.md section 6): "
-            + ", ".join(parts) + f". The final energy {e:.4g} is {above(e, ref[1])} the {ref[0]}.", ""]
+    return [
+        f"Physical limits (`optocool limits {m['config']}`, docs/theory.md section 6): "
+        + ", ".join(parts)
+        + f". The final energy {e:.4g} is {above(e, ref[1])} the {ref[0]}.",
+        "",
+    ]
 
 
 def write_report(run_dir: str | Path) -> Path:
@@ -95,8 +112,11 @@ def write_report(run_dir: str | Path) -> Path:
     L += _limits_paragraph(m)
     ttc = m.get("time_to_cool", {})
     if ttc:
-        L += ["Time for the mean total energy to fall by a factor: "
-              + ", ".join(f"{k}: {'not reached' if v is None else f't = {v:g}'}" for k, v in ttc.items()), ""]
+        L += [
+            "Time for the mean total energy to fall by a factor: "
+            + ", ".join(f"{k}: {'not reached' if v is None else f't = {v:g}'}" for k, v in ttc.items()),
+            "",
+        ]
     L += ["## Figures", ""]
     for f in main:
         L += [f"![{f.stem}](figures/{f.name})", ""]
@@ -106,8 +126,10 @@ def write_report(run_dir: str | Path) -> Path:
     if lc.is_file():
         L += ["Learning curve (paper Fig. A1 (e)):", "", "![learning curve](figures/fig_a1e.png)", ""]
     elif not (run_dir / LEARNING_CURVE).is_file():
-        L += [f"No learning curve: `{LEARNING_CURVE}` is not in the run folder (it is written by "
-              "`optocool train`).", ""]
+        L += [
+            f"No learning curve: `{LEARNING_CURVE}` is not in the run folder (it is written by `optocool train`).",
+            "",
+        ]
     else:
         L += [f"No learning curve: `{LEARNING_CURVE}` has no `epoch`/`mean_return` columns.", ""]
     L += [
@@ -141,15 +163,15 @@ def write_thermalization_report(out_dir: str | Path, summary: dict) -> Path:
         f"h = {s['h']:g} (plus {s['fine_steps']} steps of dt = {s['fine_dt']:g} at the start and "
         f"the end for panel (c)). Seed {s['seed']}, wall time {s['wall_time_s']:.1f} s.",
         "",
-        "Analytic mean energy: ⟨E(t)⟩ = (n̄ + 1/2)(1 − e^(−γt)) + E₀ e^(−γt); "
-        "z = (simulation − analytic)/SE.",
+        "Analytic mean energy: ⟨E(t)⟩ = (n̄ + 1/2)(1 − e^(−γt)) + E₀ e^(−γt); z = (simulation − analytic)/SE.",
         "",
         "| t | γt | simulated ⟨E⟩ [quanta] | analytic | z |",
         "| --- | --- | --- | --- | --- |",
     ]
     for r in s["checkpoints"]:
-        L.append(f"| {r['time']:g} | {r['gamma_t']:.3g} | {pm(r['mean'], r['se'])} | "
-                 f"{r['analytic']:.4g} | {r['z']:+.2f} |")
+        L.append(
+            f"| {r['time']:g} | {r['gamma_t']:.3g} | {pm(r['mean'], r['se'])} | {r['analytic']:.4g} | {r['z']:+.2f} |"
+        )
     L += [
         "",
         f"Largest |z| over all {s['n_times']} recorded times: {s['max_abs_z']:.2f}. "

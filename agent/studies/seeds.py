@@ -20,6 +20,7 @@ evaluate``; ``metrics_argmax.json`` too when the run's readout is not argmax), m
 (mean energy at the end of the training episodes; median line and min-max band) and, per seed, how
 often the greedy policy uses each action level in the steady state (second half of the test).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,8 +38,7 @@ SEEDS_JSON = "learned_seeds.json"
 def _curve(run: Path) -> tuple[np.ndarray, np.ndarray]:
     with open(run / "learning_curve.csv") as f:
         rows = list(csv.DictReader(f))
-    return (np.array([float(r["epoch"]) for r in rows]),
-            np.array([float(r["mean_final_energy"]) for r in rows]))
+    return (np.array([float(r["epoch"]) for r in rows]), np.array([float(r["mean_final_energy"]) for r in rows]))
 
 
 #: second evaluations beside a run's main one (``optocool evaluate RUN --readout R`` -> metrics_R.json)
@@ -61,10 +61,18 @@ def run_record(run: str | Path, main: str | None = None) -> dict:
         raise FileNotFoundError(f"{path} not found (run `optocool evaluate {run}{how}` first)")
     m = json.loads(path.read_text())
     cfg = json.loads((run / "config.json").read_text())
-    rec = {"seed": int(cfg["train"]["seed"]), "E_final": m["final"]["total"], "E_final_se": m["final"]["total_se"],
-           "cooling_factor": m["cooling_factor"], "cooling_factor_se": m["cooling_factor_se"],
-           "t_final": m["final_time"], "run": str(run), "epochs": int(m["settings"].get("checkpoint_epoch", -1)),
-           "test_trajectories": m["settings"]["trajectories"], "test_seed": m["settings"]["seed"]}
+    rec = {
+        "seed": int(cfg["train"]["seed"]),
+        "E_final": m["final"]["total"],
+        "E_final_se": m["final"]["total_se"],
+        "cooling_factor": m["cooling_factor"],
+        "cooling_factor_se": m["cooling_factor_se"],
+        "t_final": m["final_time"],
+        "run": str(run),
+        "epochs": int(m["settings"].get("checkpoint_epoch", -1)),
+        "test_trajectories": m["settings"]["trajectories"],
+        "test_seed": m["settings"]["seed"],
+    }
     if (run / "learning_curve.csv").is_file():
         with open(run / "learning_curve.csv") as f:
             rows = list(csv.DictReader(f))
@@ -88,13 +96,24 @@ def summarise(name: str, config: str, runs, main: str | None = None) -> dict:
     """The learned_seeds.json entry of one config from its seeds' run folders."""
     seeds = sorted((run_record(r, main) for r in runs), key=lambda r: r["seed"])
     E = np.array([s["E_final"] for s in seeds])
-    out = {"config": config, "readout": seeds[0]["readout"], "seeds": seeds, "median_E_final": float(np.median(E)),
-           "min_E_final": float(E.min()), "max_E_final": float(E.max())}
+    out = {
+        "config": config,
+        "readout": seeds[0]["readout"],
+        "seeds": seeds,
+        "median_E_final": float(np.median(E)),
+        "min_E_final": float(E.min()),
+        "max_E_final": float(E.max()),
+    }
     for r in OTHER_READOUTS:
         if all(f"E_final_{r}" in s for s in seeds):
             Ea = np.array([s[f"E_final_{r}"] for s in seeds])
-            out.update({f"median_E_final_{r}": float(np.median(Ea)), f"min_E_final_{r}": float(Ea.min()),
-                        f"max_E_final_{r}": float(Ea.max())})
+            out.update(
+                {
+                    f"median_E_final_{r}": float(np.median(Ea)),
+                    f"min_E_final_{r}": float(Ea.min()),
+                    f"max_E_final_{r}": float(Ea.max()),
+                }
+            )
     return out
 
 
@@ -110,12 +129,20 @@ def write_entry(out_dir: str | Path, name: str, entry: dict) -> Path:
     return path
 
 
-def plot_seeds(name: str, runs, out_png: str | Path, baselines: dict | None = None,
-               comparison: str | Path | None = None, scale: float | None = None, main: str | None = None) -> Path:
+def plot_seeds(
+    name: str,
+    runs,
+    out_png: str | Path,
+    baselines: dict | None = None,
+    comparison: str | Path | None = None,
+    scale: float | None = None,
+    main: str | None = None,
+) -> Path:
     """Learning curves over seeds (median, min-max band, every seed thin), action statistics and,
     with ``comparison`` (a comparison.json on the same test set), energy against time for every
     seed's policy beside the baseline controllers of the task with kick scale ``scale``."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -147,8 +174,12 @@ def plot_seeds(name: str, runs, out_png: str | Path, baselines: dict | None = No
             continue
         c = np.asarray(a["steady_counts"], float)
         seed = json.loads((r / "config.json").read_text())["train"]["seed"]
-        bx.bar(np.arange(c.size) + (k - (len(runs) - 1) / 2) * width, c / c.sum(), width,
-               label=f"seed {seed}: mean a = {a['steady_mean_action']:.2f}")
+        bx.bar(
+            np.arange(c.size) + (k - (len(runs) - 1) / 2) * width,
+            c / c.sum(),
+            width,
+            label=f"seed {seed}: mean a = {a['steady_mean_action']:.2f}",
+        )
     bx.set_yscale("log")
     bx.set_xlabel("action level a")
     bx.set_ylabel("share of steps (second half of the test)")
@@ -167,8 +198,14 @@ def plot_seeds(name: str, runs, out_png: str | Path, baselines: dict | None = No
             cx.plot(m["curve"]["times"], m["curve"]["mean_total"], lw=1.2, ls="--", label=cname)
     for k, r in enumerate(runs):
         m = json.loads(_metrics_file(r, main).read_text())
-        cx.plot(m["curve"]["times"], m["curve"]["mean_total"], lw=1.0, color="k",
-                alpha=0.6, label="learned, every seed" if k == 0 else None)
+        cx.plot(
+            m["curve"]["times"],
+            m["curve"]["mean_total"],
+            lw=1.0,
+            color="k",
+            alpha=0.6,
+            label="learned, every seed" if k == 0 else None,
+        )
     if True:
         cx.set_yscale("log")
         cx.set_xlabel(r"time $t$ [$1/\omega_1$]")
@@ -192,12 +229,21 @@ def main(argv=None) -> None:
     ap.add_argument("config", help="the config file the runs were trained from (recorded as given)")
     ap.add_argument("runs", nargs="+", help="run folders, one per seed, each trained and evaluated")
     ap.add_argument("--out", default="docs/results", help="folder of learned_seeds.json and the figure")
-    ap.add_argument("--metrics", default=None, metavar="READOUT",
-                    help="take each run's metrics_READOUT.json (optocool evaluate --readout READOUT) as its result")
+    ap.add_argument(
+        "--metrics",
+        default=None,
+        metavar="READOUT",
+        help="take each run's metrics_READOUT.json (optocool evaluate --readout READOUT) as its result",
+    )
     ap.add_argument("--comparison", default=None, help="comparison.json on the same test set (baseline curves)")
     ap.add_argument("--scale", type=float, default=None, help="kick scale of the comparison's task")
-    ap.add_argument("--baseline", action="append", default=[], metavar="LABEL=E",
-                    help="a baseline's E(t=1000) to draw as a line, e.g. 'cold damping=0.2414'")
+    ap.add_argument(
+        "--baseline",
+        action="append",
+        default=[],
+        metavar="LABEL=E",
+        help="a baseline's E(t=1000) to draw as a line, e.g. 'cold damping=0.2414'",
+    )
     a = top.parse_args(argv)
     try:
         entry = summarise(a.name, a.config, a.runs, a.metrics)
@@ -205,11 +251,20 @@ def main(argv=None) -> None:
         raise SystemExit(f"error: {e}") from None
     path = write_entry(a.out, a.name, entry)
     base = dict(b.split("=", 1) for b in a.baseline)
-    png = plot_seeds(a.name, a.runs, Path(a.out) / f"{a.name}_seeds.png", {k: float(v) for k, v in base.items()},
-                     comparison=a.comparison, scale=a.scale, main=a.metrics)
+    png = plot_seeds(
+        a.name,
+        a.runs,
+        Path(a.out) / f"{a.name}_seeds.png",
+        {k: float(v) for k, v in base.items()},
+        comparison=a.comparison,
+        scale=a.scale,
+        main=a.metrics,
+    )
     E = [s["E_final"] for s in entry["seeds"]]
-    print(f"{a.name}: E_final median {entry['median_E_final']:.4g}, min {min(E):.4g}, max {max(E):.4g} "
-          f"quanta over seeds {[s['seed'] for s in entry['seeds']]}; written to {path}, {png}")
+    print(
+        f"{a.name}: E_final median {entry['median_E_final']:.4g}, min {min(E):.4g}, max {max(E):.4g} "
+        f"quanta over seeds {[s['seed'] for s in entry['seeds']]}; written to {path}, {png}"
+    )
 
 
 if __name__ == "__main__":

@@ -46,6 +46,7 @@ seed a dot, the median a line) and ``DIR/figures/sweep_curves.png`` (learning cu
 energy of the training batch per epoch, every trial). sweep.json is rewritten as trials finish,
 so an interrupted sweep still leaves the finished trials' records.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -152,8 +153,15 @@ def plan(config: str | Path, seeds, grid=(), overrides=()) -> list[dict]:
         extra = [f"{k}={_toml(v)}" for k, v in point.items()]
         for seed in seeds:
             cfg = load_config(config, [*overrides, *extra, f"train.seed={seed}"])
-            trials.append({"name": trial_name(point, seed), "seed": seed, "grid": point,
-                           "overrides": [*overrides, *extra, f"train.seed={seed}"], "config": cfg.to_dict()})
+            trials.append(
+                {
+                    "name": trial_name(point, seed),
+                    "seed": seed,
+                    "grid": point,
+                    "overrides": [*overrides, *extra, f"train.seed={seed}"],
+                    "config": cfg.to_dict(),
+                }
+            )
     names = [t["name"] for t in trials]
     if len(set(names)) != len(names):
         raise ConfigError("--grid: two grid points give the same run folder name (repeated values?)")
@@ -176,27 +184,40 @@ def read_trial(run_dir: Path) -> dict | None:
 
 
 def _base_record(spec: dict, status: str, attempts: int = 0, error: str | None = None) -> dict:
-    return {"name": spec["name"], "grid": spec["grid"], "seed": spec["seed"], "run_dir": spec["name"],
-            "status": status, "attempts": attempts, "error": error}
+    return {
+        "name": spec["name"],
+        "grid": spec["grid"],
+        "seed": spec["seed"],
+        "run_dir": spec["name"],
+        "status": status,
+        "attempts": attempts,
+        "error": error,
+    }
 
 
 def trial_record(spec: dict, run_dir: Path, attempts: int) -> dict:
     """The sweep.json record of a finished trial, from its metrics.json and learning_curve.csv."""
     from optocool.studies.plots import read_learning_curve
+
     m = json.loads((run_dir / "metrics.json").read_text())
     curve = read_learning_curve(run_dir / "learning_curve.csv")
     wall = curve.get("wall_time")
     rec = _base_record(spec, "done", attempts)
-    rec.update({
-        "final_time": m["final_time"],
-        "E_final": m["final"]["total"], "E_final_se": m["final"]["total_se"],
-        "E_initial": m["initial"]["total"], "E_initial_se": m["initial"]["total_se"],
-        "cooling_factor": m["cooling_factor"], "cooling_factor_se": m["cooling_factor_se"],
-        "train_wall_time_s": float(wall[-1]) if wall is not None and len(wall) else None,
-        "eval_wall_time_s": m["settings"].get("wall_time_s"),   # the evaluation rollout (no figures)
-        "epochs": int(curve["epoch"][-1]) if "epoch" in curve and len(curve["epoch"]) else 0,
-        "readout": m["settings"].get("readout", "argmax"),
-    })
+    rec.update(
+        {
+            "final_time": m["final_time"],
+            "E_final": m["final"]["total"],
+            "E_final_se": m["final"]["total_se"],
+            "E_initial": m["initial"]["total"],
+            "E_initial_se": m["initial"]["total_se"],
+            "cooling_factor": m["cooling_factor"],
+            "cooling_factor_se": m["cooling_factor_se"],
+            "train_wall_time_s": float(wall[-1]) if wall is not None and len(wall) else None,
+            "eval_wall_time_s": m["settings"].get("wall_time_s"),  # the evaluation rollout (no figures)
+            "epochs": int(curve["epoch"][-1]) if "epoch" in curve and len(curve["epoch"]) else 0,
+            "readout": m["settings"].get("readout", "argmax"),
+        }
+    )
     if (run_dir / "metrics_argmax.json").is_file():
         a = json.loads((run_dir / "metrics_argmax.json").read_text())
         rec.update({"E_final_argmax": a["final"]["total"], "E_final_argmax_se": a["final"]["total_se"]})
@@ -208,12 +229,13 @@ def _ray_address() -> str | None:
     ray = sys.modules.get("ray")
     try:
         return ray.get_runtime_context().gcs_address if ray is not None and ray.is_initialized() else None
-    except Exception:   # an older Ray without the field: the record just lacks it
+    except Exception:  # an older Ray without the field: the record just lacks it
         return None
 
 
-def run_trial(spec: dict, out: str, fmu_dir: str | None = None, fail_once_at_epoch: int | None = None,
-              run_figures: bool = True) -> dict:
+def run_trial(
+    spec: dict, out: str, fmu_dir: str | None = None, fail_once_at_epoch: int | None = None, run_figures: bool = True
+) -> dict:
     """Train (resuming from the trial's checkpoint if there is one), evaluate greedy, return the record.
 
     Runs inside a Ray worker (or directly). ``fmu_dir``: where the FMUs are found or built (default
@@ -231,9 +253,17 @@ def run_trial(spec: dict, out: str, fmu_dir: str | None = None, fail_once_at_epo
     run_dir.mkdir(parents=True, exist_ok=True)
     old = read_trial(run_dir) or {}
     attempts = int(old.get("attempts", 0)) + 1
-    state = {"status": "running", "attempts": attempts, "config": spec["config"], "grid": spec["grid"],
-             "seed": spec["seed"], "host": socket.gethostname(), "pid": os.getpid(),
-             "ray_address": _ray_address(), "started": time.time()}
+    state = {
+        "status": "running",
+        "attempts": attempts,
+        "config": spec["config"],
+        "grid": spec["grid"],
+        "seed": spec["seed"],
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "ray_address": _ray_address(),
+        "started": time.time(),
+    }
     _write_json(run_dir / TRIAL_FILE, state)
     try:
         cfg: ExperimentConfig = config_from_full_dict(spec["config"])
@@ -247,18 +277,25 @@ def run_trial(spec: dict, out: str, fmu_dir: str | None = None, fail_once_at_epo
             short = replace(cfg, train=replace(cfg.train, epochs=int(fail_once_at_epoch)))
             train(short, run_dir, resume=ck.is_file(), progress=False, fmu_path=train_fmu)
             (run_dir / FAULT_MARKER).touch()
-            os._exit(17)   # the worker dies: Ray retries the task
+            os._exit(17)  # the worker dies: Ray retries the task
         train(cfg, run_dir, resume=ck.is_file(), progress=False, fmu_path=train_fmu)
         evaluate(run_dir, greedy=True, progress=False, fmu_path=eval_fmu, figures=run_figures)
-        if cfg.eval.readout != "argmax":     # the paper's greedy (argmax) test beside the readout
-            evaluate(run_dir, greedy=True, progress=False, fmu_path=eval_fmu, figures=False,
-                     readout="argmax", out_name="argmax")
+        if cfg.eval.readout != "argmax":  # the paper's greedy (argmax) test beside the readout
+            evaluate(
+                run_dir,
+                greedy=True,
+                progress=False,
+                fmu_path=eval_fmu,
+                figures=False,
+                readout="argmax",
+                out_name="argmax",
+            )
         rec = trial_record(spec, run_dir, attempts)
         state.update(status="done", finished=time.time(), record=rec)
     except (ConfigError, FMUError, CheckpointError) as e:
         rec = _base_record(spec, "failed", attempts, error=str(e))
         state.update(status="failed", finished=time.time(), record=rec)
-    except Exception as e:   # a crash in one trial must not stop the others
+    except Exception as e:  # a crash in one trial must not stop the others
         rec = _base_record(spec, "failed", attempts, error=f"{type(e).__name__}: {e}".splitlines()[0])
         state.update(status="failed", finished=time.time(), record=rec)
     _write_json(run_dir / TRIAL_FILE, state)
@@ -281,8 +318,7 @@ def summarize(records: list[dict], grid_keys: list[str]) -> list[dict]:
         recs = p.pop("_recs")
         for m in SUMMARY_METRICS:
             v = np.array([r[m] for r in recs if r.get(m) is not None], float)
-            p[m] = ({"median": float(np.median(v)), "min": float(v.min()), "max": float(v.max())}
-                    if v.size else None)
+            p[m] = {"median": float(np.median(v)), "min": float(v.min()), "max": float(v.max())} if v.size else None
         out.append(p)
     return out
 
@@ -304,11 +340,13 @@ def _xy(records: list[dict], key: str | None):
 def plot_sweep(records: list[dict], grid_keys: list[str], out: Path) -> list[Path]:
     """figures/sweep_metric.png and figures/sweep_curves.png (see the module docstring)."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import matplotlib.ticker
 
     from optocool.studies.plots import read_learning_curve
+
     done = [r for r in records if r["status"] == "done"]
     figdir = out / "figures"
     figdir.mkdir(exist_ok=True)
@@ -320,8 +358,10 @@ def plot_sweep(records: list[dict], grid_keys: list[str], out: Path) -> list[Pat
         for r in done:
             series.setdefault(", ".join(f"{k}={_fmt(r['grid'][k])}" for k in rest), []).append(r)
         fig, axes = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
-        for ax, (m, label, log) in zip(axes, (("E_final", "E at t_final [quanta]", True),
-                                              ("cooling_factor", "cooling factor E(0)/E(t_final)", True))):
+        for ax, (m, label, log) in zip(
+            axes,
+            (("E_final", "E at t_final [quanta]", True), ("cooling_factor", "cooling factor E(0)/E(t_final)", True)),
+        ):
             for i, (lab, rs) in enumerate(series.items()):
                 x, ticks = _xy(rs, key)
                 y = np.array([r[m] for r in rs], float)
@@ -329,8 +369,7 @@ def plot_sweep(records: list[dict], grid_keys: list[str], out: Path) -> list[Pat
                 col = f"C{i}"
                 ax.errorbar(x, y, yerr=se, fmt="o", ms=4, alpha=0.6, color=col, label=lab or "trials (seeds)")
                 xs = np.unique(x)
-                ax.plot(xs, [np.median(y[x == v]) for v in xs], "-", color=col, lw=2,
-                        label=f"median {lab}".strip())
+                ax.plot(xs, [np.median(y[x == v]) for v in xs], "-", color=col, lw=2, label=f"median {lab}".strip())
                 if ticks:
                     ax.set_xticks(range(len(ticks)), ticks)
             ax.set_xlabel(key or "all trials")
@@ -373,36 +412,69 @@ def plot_sweep(records: list[dict], grid_keys: list[str], out: Path) -> list[Pat
 def write_report(result: dict, out: Path, figures: bool = True) -> Path:
     """DIR/sweep.md: per-trial table, per-grid-point summary, figures."""
     from optocool.studies.report import pm
+
     keys = list(result["grid"])
     recs = result["trials"]
     paths = plot_sweep(recs, keys, out) if figures else []
     c = result["counts"]
-    lines = [f"# Sweep: {result['config']}", "",
-             f"{c['total']} trials ({len(result['seeds'])} seeds x {len(result['summary'])} grid points): "
-             f"{c['done']} done, {c['failed']} failed, {c['unfinished']} unfinished.",
-             f"Overrides: {', '.join(result['overrides']) or 'none'}. Grid: "
-             + (", ".join(f"{k} = {', '.join(_fmt(v) for v in vs)}" for k, vs in result["grid"].items()) or "none")
-             + ".", "",
-             "E = mean total energy [quanta] at the evaluation's last time (± standard error), "
-             "cooling factor C = E(0)/E(t_final); train wall time summed over resumes.", "",
-             "## Per grid point (median [min, max] over the finished seeds)", "",
-             "| " + " | ".join(keys + ["seeds done", "E(t_final)", "cooling factor", "train wall [s]"]) + " |",
-             "|" + "---|" * (len(keys) + 4)]
+    lines = [
+        f"# Sweep: {result['config']}",
+        "",
+        f"{c['total']} trials ({len(result['seeds'])} seeds x {len(result['summary'])} grid points): "
+        f"{c['done']} done, {c['failed']} failed, {c['unfinished']} unfinished.",
+        f"Overrides: {', '.join(result['overrides']) or 'none'}. Grid: "
+        + (", ".join(f"{k} = {', '.join(_fmt(v) for v in vs)}" for k, vs in result["grid"].items()) or "none")
+        + ".",
+        "",
+        "E = mean total energy [quanta] at the evaluation's last time (± standard error), "
+        "cooling factor C = E(0)/E(t_final); train wall time summed over resumes.",
+        "",
+        "## Per grid point (median [min, max] over the finished seeds)",
+        "",
+        "| " + " | ".join(keys + ["seeds done", "E(t_final)", "cooling factor", "train wall [s]"]) + " |",
+        "|" + "---|" * (len(keys) + 4),
+    ]
     for p in result["summary"]:
-        lines.append("| " + " | ".join([_fmt(p["grid"][k]) for k in keys]
-                                       + [f"{p['done']}/{len(p['seeds'])}", _mmm(p["E_final"]),
-                                          _mmm(p["cooling_factor"]), _mmm(p["train_wall_time_s"])]) + " |")
-    lines += ["", "## Trials", "",
-              "| " + " | ".join(keys + ["seed", "status", "E(t_final)", "cooling factor", "train wall [s]",
-                                        "run folder"]) + " |",
-              "|" + "---|" * (len(keys) + 6)]
+        lines.append(
+            "| "
+            + " | ".join(
+                [_fmt(p["grid"][k]) for k in keys]
+                + [
+                    f"{p['done']}/{len(p['seeds'])}",
+                    _mmm(p["E_final"]),
+                    _mmm(p["cooling_factor"]),
+                    _mmm(p["train_wall_time_s"]),
+                ]
+            )
+            + " |"
+        )
+    lines += [
+        "",
+        "## Trials",
+        "",
+        "| "
+        + " | ".join(keys + ["seed", "status", "E(t_final)", "cooling factor", "train wall [s]", "run folder"])
+        + " |",
+        "|" + "---|" * (len(keys) + 6),
+    ]
     for r in recs:
         wall = r.get("train_wall_time_s")
         status = r["status"] + (f" ({r['error']})" if r.get("error") else "")
-        lines.append("| " + " | ".join([_fmt(r["grid"][k]) for k in keys] + [
-            str(r["seed"]), status.replace("|", "/"), pm(r.get("E_final"), r.get("E_final_se")),
-            pm(r.get("cooling_factor"), r.get("cooling_factor_se")),
-            "n/a" if wall is None else f"{wall:.1f}", f"[{r['run_dir']}]({r['run_dir']}/)"]) + " |")
+        lines.append(
+            "| "
+            + " | ".join(
+                [_fmt(r["grid"][k]) for k in keys]
+                + [
+                    str(r["seed"]),
+                    status.replace("|", "/"),
+                    pm(r.get("E_final"), r.get("E_final_se")),
+                    pm(r.get("cooling_factor"), r.get("cooling_factor_se")),
+                    "n/a" if wall is None else f"{wall:.1f}",
+                    f"[{r['run_dir']}]({r['run_dir']}/)",
+                ]
+            )
+            + " |"
+        )
     for p in paths:
         lines += ["", f"![{p.stem}](figures/{p.name})"]
     path = out / SWEEP_MD
@@ -413,17 +485,27 @@ def write_report(result: dict, out: Path, figures: bool = True) -> Path:
 # ----------------------------------------------------------------------------- the sweep
 def _result(config, trials, records, overrides, grid) -> dict:
     recs = [records[t["name"]] for t in trials]
-    counts = {"total": len(recs), "done": sum(r["status"] == "done" for r in recs),
-              "failed": sum(r["status"] == "failed" for r in recs)}
+    counts = {
+        "total": len(recs),
+        "done": sum(r["status"] == "done" for r in recs),
+        "failed": sum(r["status"] == "failed" for r in recs),
+    }
     counts["unfinished"] = counts["total"] - counts["done"] - counts["failed"]
-    return {"config": str(config), "seeds": sorted({t["seed"] for t in trials}),
-            "grid": {k: v for k, v in grid}, "overrides": list(overrides), "counts": counts,
-            "trials": recs, "summary": summarize(recs, [k for k, _ in grid])}
+    return {
+        "config": str(config),
+        "seeds": sorted({t["seed"] for t in trials}),
+        "grid": {k: v for k, v in grid},
+        "overrides": list(overrides),
+        "counts": counts,
+        "trials": recs,
+        "summary": summarize(recs, [k for k, _ in grid]),
+    }
 
 
 def _previous(trials: list[dict], out: Path) -> dict[str, dict]:
     """Records of the trials already done with the same config; error for a foreign run folder."""
     from optocool.training.engine import RESUMABLE_CHANGES, config_differences
+
     done = {}
     for t in trials:
         run_dir = out / t["name"]
@@ -436,13 +518,14 @@ def _previous(trials: list[dict], out: Path) -> dict[str, dict]:
         planned = config_from_full_dict(t["config"])
         diff = config_differences(config_from_full_dict(stored), planned, ignore=RESUMABLE_CHANGES)
         if diff:
-            raise ConfigError(f"{run_dir} holds a trial with another config (differs in {', '.join(diff)}): "
-                              "re-run the sweep's own command or use another --out")
+            raise ConfigError(
+                f"{run_dir} holds a trial with another config (differs in {', '.join(diff)}): "
+                "re-run the sweep's own command or use another --out"
+            )
         # done = the same config, keys added since with their defaults and eval.workers aside (it
         # does not change the results)
         same = not config_differences(config_from_full_dict(stored), planned, ignore=("eval.workers",))
-        if (st and st.get("status") == "done" and same and st.get("record")
-                and (run_dir / "metrics.json").is_file()):
+        if st and st.get("status") == "done" and same and st.get("record") and (run_dir / "metrics.json").is_file():
             done[t["name"]] = st["record"]
     return done
 
@@ -469,22 +552,23 @@ def start_ray(address: str | None = None, num_cpus: int | None = None, attempts:
     try:
         import ray
     except ImportError:
-        raise ConfigError("optocool sweep needs Ray: pip install 'optocool[sweep]' "
-                          "(in a checkout: pip install -e '.[sweep]')") from None
+        raise ConfigError(
+            "optocool sweep needs Ray: pip install 'optocool[sweep]' (in a checkout: pip install -e '.[sweep]')"
+        ) from None
     if ray.is_initialized():
         return ray, False
     if num_cpus is not None and num_cpus < 1:
         raise ConfigError(f"--num-cpus = {num_cpus}: must be >= 1")
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")   # no reporting to the internet
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no reporting to the internet
     opts = dict(include_dashboard=False, log_to_driver=False, logging_level="ERROR", **kw)
     for attempt in range(1, attempts + 1):
         try:
             if address:
                 ray.init(address=address, **opts)
-            else:   # "local": a new Ray of this process, never a cluster someone else started here
+            else:  # "local": a new Ray of this process, never a cluster someone else started here
                 ray.init(address="local", num_cpus=num_cpus, **opts)
             return ray, True
-        except Exception as e:   # Ray raises a plain Exception for a node that does not start
+        except Exception as e:  # Ray raises a plain Exception for a node that does not start
             ray.shutdown()
             msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             if address or attempt == attempts or "timed out" not in msg:
@@ -493,10 +577,22 @@ def start_ray(address: str | None = None, num_cpus: int | None = None, attempts:
     raise AssertionError("unreachable")
 
 
-def sweep(config: str | Path, seeds, grid=(), overrides=(), out: str | Path = "sweeps/sweep",
-          address: str | None = None, num_cpus: int | None = None, cpus_per_trial: float | None = None,
-          max_retries: int = 3, progress: bool = True, fmu_dir: str | Path | None = None,
-          fail_once_at_epoch: int | None = None, figures: bool = True, run_figures: bool = True) -> dict:
+def sweep(
+    config: str | Path,
+    seeds,
+    grid=(),
+    overrides=(),
+    out: str | Path = "sweeps/sweep",
+    address: str | None = None,
+    num_cpus: int | None = None,
+    cpus_per_trial: float | None = None,
+    max_retries: int = 3,
+    progress: bool = True,
+    fmu_dir: str | Path | None = None,
+    fail_once_at_epoch: int | None = None,
+    figures: bool = True,
+    run_figures: bool = True,
+) -> dict:
     """Run (or resume) a sweep; returns the sweep.json dict (plus ``launched``: trials run now).
 
     Uses the Ray this process is already connected to, if any (it is then left running); otherwise
@@ -504,6 +600,7 @@ def sweep(config: str | Path, seeds, grid=(), overrides=(), out: str | Path = "s
     ``figures``: DIR/figures; ``run_figures``: each run folder's figures and report.md.
     """
     from optocool.studies.report import pm
+
     overrides = list(overrides)
     out = Path(out).resolve()
     trials = plan(config, seeds, grid, overrides)
@@ -521,21 +618,36 @@ def sweep(config: str | Path, seeds, grid=(), overrides=(), out: str | Path = "s
     launched = 0
     if todo:
         from tqdm.auto import tqdm
+
         ray, started = start_ray(address, num_cpus)
         try:
             refs = {}
             remote_trial = ray.remote(run_trial)
             for t in todo:
                 cpus = cpus_per_trial or float(t["config"]["train"]["workers"])
-                task = remote_trial.options(num_cpus=cpus, max_retries=max_retries,
-                                                     retry_exceptions=False, name=f"trial {t['name']}")
-                refs[task.remote(t, str(out), None if fmu_dir is None else str(Path(fmu_dir).resolve()),
-                                 fail_once_at_epoch, run_figures)] = t
+                task = remote_trial.options(
+                    num_cpus=cpus, max_retries=max_retries, retry_exceptions=False, name=f"trial {t['name']}"
+                )
+                refs[
+                    task.remote(
+                        t,
+                        str(out),
+                        None if fmu_dir is None else str(Path(fmu_dir).resolve()),
+                        fail_once_at_epoch,
+                        run_figures,
+                    )
+                ] = t
             launched = len(refs)
             n_done = len(trials) - len(todo)
             tty = sys.stderr.isatty()
-            bar = tqdm(total=len(trials), initial=n_done, desc="sweep", unit="trial", disable=not progress,
-                       mininterval=1 if tty else 60)
+            bar = tqdm(
+                total=len(trials),
+                initial=n_done,
+                desc="sweep",
+                unit="trial",
+                disable=not progress,
+                mininterval=1 if tty else 60,
+            )
             t_start = last_shown = time.time()
             try:
                 while refs:
@@ -544,27 +656,32 @@ def sweep(config: str | Path, seeds, grid=(), overrides=(), out: str | Path = "s
                         t = refs.pop(ref)
                         try:
                             rec = ray.get(ref)
-                        except ray.exceptions.RayError as e:   # the worker died more than max_retries times
+                        except ray.exceptions.RayError as e:  # the worker died more than max_retries times
                             st = read_trial(out / t["name"]) or {}
                             msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-                            rec = _base_record(t, "failed", int(st.get("attempts", 0)),
-                                               error=f"{type(e).__name__}: {msg}")
+                            rec = _base_record(
+                                t, "failed", int(st.get("attempts", 0)), error=f"{type(e).__name__}: {msg}"
+                            )
                         records[t["name"]] = rec
                         if progress:
-                            what = (f"E(t_final) = {pm(rec['E_final'], rec['E_final_se'])}, cooling factor "
-                                    f"{pm(rec['cooling_factor'], rec['cooling_factor_se'])}"
-                                    if rec["status"] == "done" else f"error: {rec['error']}")
+                            what = (
+                                f"E(t_final) = {pm(rec['E_final'], rec['E_final_se'])}, cooling factor "
+                                f"{pm(rec['cooling_factor'], rec['cooling_factor_se'])}"
+                                if rec["status"] == "done"
+                                else f"error: {rec['error']}"
+                            )
                             bar.write(f"trial {t['name']}: {rec['status']} ({what})")
                         bar.update(1)
                         result = _result(config, trials, records, overrides, g)
                         _write_json(out / SWEEP_JSON, result)
-                    running = sum((read_trial(out / t["name"]) or {}).get("status") == "running"
-                                  for t in refs.values())
+                    running = sum((read_trial(out / t["name"]) or {}).get("status") == "running" for t in refs.values())
                     c = result["counts"]
-                    bar.set_postfix_str(f"done {c['done']}, running {running}, failed {c['failed']}, "
-                                        f"queued {len(refs) - running}, {time.time() - t_start:.0f} s",
-                                        refresh=False)
-                    if tty or time.time() - last_shown >= 60:   # a log file gets a line a minute
+                    bar.set_postfix_str(
+                        f"done {c['done']}, running {running}, failed {c['failed']}, "
+                        f"queued {len(refs) - running}, {time.time() - t_start:.0f} s",
+                        refresh=False,
+                    )
+                    if tty or time.time() - last_shown >= 60:  # a log file gets a line a minute
                         bar.refresh()
                         last_shown = time.time()
             except KeyboardInterrupt:
@@ -583,6 +700,7 @@ def sweep(config: str | Path, seeds, grid=(), overrides=(), out: str | Path = "s
     write_report(result, out, figures=figures)
     if progress:
         c = result["counts"]
-        print(f"sweep: {c['done']}/{c['total']} trials done ({launched} run now), {c['failed']} failed; "
-              f"{out / SWEEP_MD}")
+        print(
+            f"sweep: {c['done']}/{c['total']} trials done ({launched} run now), {c['failed']} failed; {out / SWEEP_MD}"
+        )
     return {**result, "launched": launched}

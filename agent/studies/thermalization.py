@@ -20,6 +20,7 @@ moments of the SDE from :func:`optocool_plant.core.exact_coefficients`.
 Outputs in ``out_dir``: ``fig_a1.png`` (panels (a)-(d)), ``thermalization.json`` (the comparison at
 a few times, the whole curve and the settings), ``report.md``.
 """
+
 from __future__ import annotations
 
 import json
@@ -56,10 +57,18 @@ def exact_mean_energy(t, omega: float, gamma: float, nbar: float, e0: float = 0.
     return np.array(out)
 
 
-def thermalization(cfg: ExperimentConfig, out_dir: str | Path, trajectories: int = 2000,
-                   t_end: float | None = None, h: float = 50.0, initial_energy: float = 0.5,
-                   seed: int = 0, progress: bool = True, fmu_path: str | Path | None = None,
-                   figure: bool = True) -> dict:
+def thermalization(
+    cfg: ExperimentConfig,
+    out_dir: str | Path,
+    trajectories: int = 2000,
+    t_end: float | None = None,
+    h: float = 50.0,
+    initial_energy: float = 0.5,
+    seed: int = 0,
+    progress: bool = True,
+    fmu_path: str | Path | None = None,
+    figure: bool = True,
+) -> dict:
     """Run the thermalisation demo and write fig_a1.png, thermalization.json and report.md.
 
     trajectories
@@ -74,8 +83,10 @@ def thermalization(cfg: ExperimentConfig, out_dir: str | Path, trajectories: int
     """
     p = cfg.plant
     if p.n_modes != 1:
-        raise ConfigError(f"thermalization: needs a one-mode plant, {cfg.name} has {p.n_modes} modes "
-                          "(use configs/thermalization.toml)")
+        raise ConfigError(
+            f"thermalization: needs a one-mode plant, {cfg.name} has {p.n_modes} modes "
+            "(use configs/thermalization.toml)"
+        )
     gamma, nbar, omega = p.gamma[0], p.nbar[0], p.omega[0]
     if gamma <= 0:
         raise ConfigError(f"thermalization: plant.gamma = {gamma}: must be > 0")
@@ -99,7 +110,7 @@ def thermalization(cfg: ExperimentConfig, out_dir: str | Path, trajectories: int
     rng = np.random.Generator(np.random.PCG64(seed))
     B, K = trajectories, 2
     ebar = nbar + 0.5
-    boltz = np.stack(thermal_state(rng.standard_normal((B, 1, 2)), [ebar]), -1)[:, 0]      # (B, 2)
+    boltz = np.stack(thermal_state(rng.standard_normal((B, 1, 2)), [ebar]), -1)[:, 0]  # (B, 2)
     q0, p0 = thermal_state(rng.standard_normal((B, 1, 2)), [initial_energy])
     # the examples: the two coldest starts (paper: "starting energies close to zero")
     order = np.argsort(energy(q0[:, 0], p0[:, 0]))
@@ -145,43 +156,89 @@ def thermalization(cfg: ExperimentConfig, out_dir: str | Path, trajectories: int
     wall = time.perf_counter() - t0
 
     from scipy import stats
+
     analytic = analytic_mean_energy(times, gamma, nbar, initial_energy)
     exact = exact_mean_energy(times, omega, gamma, nbar, initial_energy)
     z = np.where(se > 0, (mean - analytic) / np.where(se > 0, se, 1.0), 0.0)  # t = 0 with E_0 = 0: se = 0
     e_final = energy(final[:, 0], final[:, 1])
     ks = stats.kstest(e_final, "expon", args=(0.0, float(analytic[-1])))
     marks = sorted({0, *(int(round(x / gamma / h)) for x in (0.1, 0.5, 1.0, 2.0, 3.0)), n})
-    checkpoints = [{"time": float(times[k]), "gamma_t": float(gamma * times[k]), "mean": float(mean[k]),
-                    "se": float(se[k]), "analytic": float(analytic[k]), "exact": float(exact[k]),
-                    "z": float(z[k])} for k in marks if k <= n]
+    checkpoints = [
+        {
+            "time": float(times[k]),
+            "gamma_t": float(gamma * times[k]),
+            "mean": float(mean[k]),
+            "se": float(se[k]),
+            "analytic": float(analytic[k]),
+            "exact": float(exact[k]),
+            "z": float(z[k]),
+        }
+        for k in marks
+        if k <= n
+    ]
     summary = {
-        "gamma": gamma, "nbar": nbar, "omega": omega, "trajectories": B, "t_end": t_end, "h": h,
-        "fine_dt": p.dt, "fine_steps": fine_steps, "initial_energy": initial_energy, "seed": seed,
-        "fmu": str(fmu), "wall_time_s": round(wall, 3), "n_times": n + 1,
-        "checkpoints": checkpoints, "max_abs_z": float(np.max(np.abs(z))),
+        "gamma": gamma,
+        "nbar": nbar,
+        "omega": omega,
+        "trajectories": B,
+        "t_end": t_end,
+        "h": h,
+        "fine_dt": p.dt,
+        "fine_steps": fine_steps,
+        "initial_energy": initial_energy,
+        "seed": seed,
+        "fmu": str(fmu),
+        "wall_time_s": round(wall, 3),
+        "n_times": n + 1,
+        "checkpoints": checkpoints,
+        "max_abs_z": float(np.max(np.abs(z))),
         "max_abs_analytic_minus_exact": float(np.max(np.abs(analytic - exact))),
-        "final_mean": float(e_final.mean()), "final_se": float(e_final.std(ddof=1) / math.sqrt(B)),
-        "ks_statistic": float(ks.statistic), "ks_pvalue": float(ks.pvalue),
-        "curve": {"times": times.tolist(), "mean": mean.tolist(), "se": se.tolist(),
-                  "analytic": analytic.tolist()},
+        "final_mean": float(e_final.mean()),
+        "final_se": float(e_final.std(ddof=1) / math.sqrt(B)),
+        "ks_statistic": float(ks.statistic),
+        "ks_pvalue": float(ks.pvalue),
+        "curve": {"times": times.tolist(), "mean": mean.tolist(), "se": se.tolist(), "analytic": analytic.tolist()},
     }
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "thermalization.json").write_text(json.dumps(summary, indent=1))
     if figure:
         from optocool.studies.plots import plot_fig_a1
         from optocool.studies.report import write_thermalization_report
+
         e0_ex = energy(q0[ex, 0], p0[ex, 0])
-        plot_fig_a1(dict(boltzmann=boltz, initial=np.stack([q0[:, 0], p0[:, 0]], -1), final=final,
-                         ebar=ebar, gamma=gamma, e_initial_mean=float(energy(q0, p0).mean()),
-                         initial_energy=initial_energy, t_end=t_end, h=h, times=times, mean=mean, se=se,
-                         analytic=analytic, example_e=ex_e, example_e0=e0_ex,
-                         fine_start_t=fine_t[0], fine_start_q=fine_q[0], fine_end_t=fine_t[1],
-                         fine_end_q=fine_q[1], fine_dt=p.dt, trajectories=B, ks_pvalue=float(ks.pvalue)),
-                    out_dir / "fig_a1.png")
+        plot_fig_a1(
+            dict(
+                boltzmann=boltz,
+                initial=np.stack([q0[:, 0], p0[:, 0]], -1),
+                final=final,
+                ebar=ebar,
+                gamma=gamma,
+                e_initial_mean=float(energy(q0, p0).mean()),
+                initial_energy=initial_energy,
+                t_end=t_end,
+                h=h,
+                times=times,
+                mean=mean,
+                se=se,
+                analytic=analytic,
+                example_e=ex_e,
+                example_e0=e0_ex,
+                fine_start_t=fine_t[0],
+                fine_start_q=fine_q[0],
+                fine_end_t=fine_t[1],
+                fine_end_q=fine_q[1],
+                fine_dt=p.dt,
+                trajectories=B,
+                ks_pvalue=float(ks.pvalue),
+            ),
+            out_dir / "fig_a1.png",
+        )
         write_thermalization_report(out_dir, summary)
     if progress:
         last = checkpoints[-1]
-        print(f"thermalization: <E>(t = {last['time']:g}) = {last['mean']:.4g} +- {last['se']:.2g} "
-              f"(analytic {last['analytic']:.4g}), max |z| = {summary['max_abs_z']:.2f} over {n + 1} times,"
-              f" {wall:.1f} s; written to {out_dir}")
+        print(
+            f"thermalization: <E>(t = {last['time']:g}) = {last['mean']:.4g} +- {last['se']:.2g} "
+            f"(analytic {last['analytic']:.4g}), max |z| = {summary['max_abs_z']:.2f} over {n + 1} times,"
+            f" {wall:.1f} s; written to {out_dir}"
+        )
     return summary

@@ -23,6 +23,7 @@ type, and a file holding anything other than tensors and plain data is refused u
 A checkpoint is written to ``<file>.tmp`` then renamed over ``<file>``, so a crash never leaves a
 torn file; if the write fails (e.g. a full disk) the ``.tmp`` is removed and the old file is kept.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -132,31 +133,40 @@ def load_checkpoint(path: str | Path, policy_only: bool = False) -> dict:
     except pickle.UnpicklingError as e:
         if "weights only" in str(e).lower():
             # weights_only refused an object: not something optocool writes; never load it otherwise
-            raise CheckpointError(f"{not_ours}: it holds Python objects other than tensors and plain "
-                                  "data, and was not loaded") from None
-        raise CheckpointError(f"cannot read checkpoint {path}: corrupt or truncated "
-                              f"({' '.join(str(e).split())[:200]}); delete it and retrain") from None
+            raise CheckpointError(
+                f"{not_ours}: it holds Python objects other than tensors and plain data, and was not loaded"
+            ) from None
+        raise CheckpointError(
+            f"cannot read checkpoint {path}: corrupt or truncated "
+            f"({' '.join(str(e).split())[:200]}); delete it and retrain"
+        ) from None
     except OSError as e:
         raise CheckpointError(f"cannot read checkpoint {path}: {e.strerror or e}") from None
     except Exception as e:
         msg = " ".join(str(e).split())[:200]
-        raise CheckpointError(f"cannot read checkpoint {path}: corrupt or truncated ({type(e).__name__}: "
-                              f"{msg}); delete it and retrain") from None
+        raise CheckpointError(
+            f"cannot read checkpoint {path}: corrupt or truncated ({type(e).__name__}: {msg}); delete it and retrain"
+        ) from None
     if not isinstance(ck, dict) or ck.get("format") not in (FORMAT, *LEGACY_FORMATS):
         raise CheckpointError(not_ours)
     for key, typ in SCHEMA.items():
         if key not in ck and policy_only and key not in POLICY_KEYS:
             continue
         if key not in ck:
-            raise CheckpointError(f"{path}: key {key!r} is missing (a damaged checkpoint or not "
-                                  "optocool's; delete it and retrain)")
+            raise CheckpointError(
+                f"{path}: key {key!r} is missing (a damaged checkpoint or not optocool's; delete it and retrain)"
+            )
         if not isinstance(ck[key], typ) or (typ is int and isinstance(ck[key], bool)):
-            raise CheckpointError(f"{path}: key {key!r} is a {type(ck[key]).__name__}, expected "
-                                  f"{typ.__name__} (a damaged checkpoint or not optocool's)")
+            raise CheckpointError(
+                f"{path}: key {key!r} is a {type(ck[key]).__name__}, expected "
+                f"{typ.__name__} (a damaged checkpoint or not optocool's)"
+            )
     for key, typ in OPTIONAL.items():
         if key in ck and not isinstance(ck[key], typ):
-            raise CheckpointError(f"{path}: key {key!r} is a {type(ck[key]).__name__}, expected "
-                                  f"{typ.__name__} (a damaged checkpoint or not optocool's)")
+            raise CheckpointError(
+                f"{path}: key {key!r} is a {type(ck[key]).__name__}, expected "
+                f"{typ.__name__} (a damaged checkpoint or not optocool's)"
+            )
     if ck["epoch"] < 0:
         raise CheckpointError(f"{path}: epoch = {ck['epoch']} must be >= 0 (a damaged checkpoint)")
     if not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in ck["policy"].items()):
@@ -170,8 +180,10 @@ def load_checkpoint(path: str | Path, policy_only: bool = False) -> dict:
         except TypeError:
             ok = False
         if not ok:
-            raise CheckpointError(f"{path}: checksum mismatch: the file was modified or corrupted after "
-                                  "it was written (delete it and retrain, or restore a copy)")
+            raise CheckpointError(
+                f"{path}: checksum mismatch: the file was modified or corrupted after "
+                "it was written (delete it and retrain, or restore a copy)"
+            )
     return _renamed(ck)
 
 
@@ -181,8 +193,7 @@ def _renamed(ck: dict) -> dict:
         if old in ck and new not in ck:
             ck[new] = ck.pop(old)
         if "history" in ck:
-            ck["history"] = [{new if k == old and new not in h else k: v for k, v in h.items()}
-                             for h in ck["history"]]
+            ck["history"] = [{new if k == old and new not in h else k: v for k, v in h.items()} for h in ck["history"]]
     return ck
 
 
@@ -206,8 +217,7 @@ def load_policy(run: str | Path) -> tuple[ExperimentConfig, Policy, dict]:
     training) with :class:`CheckpointError` too.
     """
     run = Path(run)
-    path = ((run / "best.pt" if (run / "best.pt").is_file() else run / "checkpoint.pt")
-            if run.is_dir() else run)
+    path = (run / "best.pt" if (run / "best.pt").is_file() else run / "checkpoint.pt") if run.is_dir() else run
     ck = load_checkpoint(path, policy_only=True)
     cfg = checkpoint_config(ck)
     pol = make_policy(cfg, obs_dim(cfg))

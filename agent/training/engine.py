@@ -36,6 +36,7 @@ Run folder ``run_dir``::
                          mean V(s_0)), wall_time [s since the start of training], entropy [nats]
     tb/                  TensorBoard event files (the same scalars, plus loss and timings)
 """
+
 from __future__ import annotations
 
 import csv
@@ -52,13 +53,20 @@ from tqdm.auto import tqdm
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.env import CoolingEnv, fmu_for
 from optocool.policy import Readout, make_policy
-from optocool.training.checkpoint import (CheckpointError, checkpoint_config, load_checkpoint, obs_dim,
-                                          save_checkpoint)
+from optocool.training.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, obs_dim, save_checkpoint
 from optocool.training.guard import check_finite
 from optocool.training.runfolder import RunLock
 
-CURVE_COLUMNS = ("epoch", "mean_return", "std_return", "mean_final_energy", "mean_initial_energy",
-                 "return_baseline", "wall_time", "entropy")
+CURVE_COLUMNS = (
+    "epoch",
+    "mean_return",
+    "std_return",
+    "mean_final_energy",
+    "mean_initial_energy",
+    "return_baseline",
+    "wall_time",
+    "entropy",
+)
 #: Config keys that may differ between a checkpoint and the config it is resumed with (workers do
 #: not change the results; another thread count changes them in the last bits).
 RESUMABLE_CHANGES = ("train.epochs", "train.checkpoint_every", "train.threads", "train.workers", "eval.workers")
@@ -113,10 +121,13 @@ class RolloutBuffers:
     state: np.ndarray | None
 
     @classmethod
-    def allocate(cls, T: int, B: int, D: int, n_modes: int, with_state: bool) -> "RolloutBuffers":
-        return cls(np.empty((T, B, D), np.float32), np.empty((T, B), np.int64),
-                   np.empty((T + 1, B), np.float64),
-                   np.empty((T + 1, B, 2 * n_modes), np.float32) if with_state else None)
+    def allocate(cls, T: int, B: int, D: int, n_modes: int, with_state: bool) -> RolloutBuffers:
+        return cls(
+            np.empty((T, B, D), np.float32),
+            np.empty((T, B), np.int64),
+            np.empty((T + 1, B), np.float64),
+            np.empty((T + 1, B, 2 * n_modes), np.float32) if with_state else None,
+        )
 
     @property
     def obs_t(self) -> torch.Tensor:
@@ -127,8 +138,15 @@ class RolloutBuffers:
         return torch.from_numpy(self.act)
 
 
-def collect(env: CoolingEnv, stepper, buf: RolloutBuffers, gen: torch.Generator,
-            device: torch.device, gumbel: torch.Tensor, displaced: int = 0) -> None:
+def collect(
+    env: CoolingEnv,
+    stepper,
+    buf: RolloutBuffers,
+    gen: torch.Generator,
+    device: torch.device,
+    gumbel: torch.Tensor,
+    displaced: int = 0,
+) -> None:
     """Fill ``buf`` with one batched rollout of the policy behind ``stepper`` (sampled actions).
 
     Thermal initial states; with ``displaced`` > 0 that many start in a displaced state
@@ -140,7 +158,7 @@ def collect(env: CoolingEnv, stepper, buf: RolloutBuffers, gen: torch.Generator,
         buf.state[0] = np.concatenate([q, p], axis=1)
     stepper.reset()
     torch.rand(gumbel.shape, generator=gen, out=gumbel)
-    gumbel.log_().neg_().log_().neg_()          # G = -log(-log U) ~ Gumbel(0, 1)
+    gumbel.log_().neg_().log_().neg_()  # G = -log(-log U) ~ Gumbel(0, 1)
     g_dev = gumbel.to(device)
     obs_t, act_t = buf.obs_t, buf.act_t
     with torch.no_grad():
@@ -156,11 +174,10 @@ def collect(env: CoolingEnv, stepper, buf: RolloutBuffers, gen: torch.Generator,
             if buf.state is not None:
                 q, p = env.state()
                 buf.state[t + 1, :, : q.shape[1]] = q
-                buf.state[t + 1, :, q.shape[1]:] = p
+                buf.state[t + 1, :, q.shape[1] :] = p
 
 
-def validate(env: CoolingEnv, stepper, seed: int, steps: int, device: torch.device,
-             readout: str = "argmax") -> float:
+def validate(env: CoolingEnv, stepper, seed: int, steps: int, device: torch.device, readout: str = "argmax") -> float:
     """Deterministic rollout (``readout``) on the fixed validation set: mean total energy over the
     second half [quanta]."""
     env.rng = np.random.Generator(np.random.PCG64(seed))
@@ -193,8 +210,10 @@ def _open_checkpoint(ck_path: Path, run_dir: Path, cfg: ExperimentConfig, resume
     """The resume rules: the checkpoint to continue from, or None for a new run."""
     if not resume:
         if ck_path.exists():
-            raise CheckpointError(f"{run_dir} already holds a run ({ck_path.name}): continue it with "
-                                  "--resume or train into another --run-dir")
+            raise CheckpointError(
+                f"{run_dir} already holds a run ({ck_path.name}): continue it with "
+                "--resume or train into another --run-dir"
+            )
         return None
     if not ck_path.is_file():
         raise CheckpointError(f"--resume: no checkpoint in {run_dir} (start a new run without --resume)")
@@ -203,26 +222,37 @@ def _open_checkpoint(ck_path: Path, run_dir: Path, cfg: ExperimentConfig, resume
     if diff:
         old, new = _flat(ck["config"]), _flat(cfg.to_dict())
         parts = ", ".join(f"{k} ({old.get(k)!r} in the checkpoint, {new.get(k)!r} now)" for k in diff)
-        raise CheckpointError(f"cannot resume {ck_path}: the config differs in {parts}; resume "
-                              f"with the run's own config ({run_dir / 'config.json'}) or train "
-                              "into another --run-dir")
+        raise CheckpointError(
+            f"cannot resume {ck_path}: the config differs in {parts}; resume "
+            f"with the run's own config ({run_dir / 'config.json'}) or train "
+            "into another --run-dir"
+        )
     if ck["epoch"] > cfg.train.epochs:
-        raise CheckpointError(f"cannot resume {ck_path}: it has {ck['epoch']} epochs, more than "
-                              f"train.epochs = {cfg.train.epochs} (raise train.epochs)")
+        raise CheckpointError(
+            f"cannot resume {ck_path}: it has {ck['epoch']} epochs, more than "
+            f"train.epochs = {cfg.train.epochs} (raise train.epochs)"
+        )
     return ck
 
 
 def algorithm_class(name: str):
     from optocool.training.ppo import PPO
     from optocool.training.reinforce import Reinforce
+
     algos = {"reinforce": Reinforce, "ppo": PPO}
     if name not in algos:
         raise ConfigError(f"train.algorithm = {name!r}: must be one of {sorted(algos)}")
     return algos[name]
 
 
-def train(cfg: ExperimentConfig, run_dir: Path, resume: bool = False, progress: bool = True,
-          fmu_path=None, epochs: int | None = None) -> dict:
+def train(
+    cfg: ExperimentConfig,
+    run_dir: Path,
+    resume: bool = False,
+    progress: bool = True,
+    fmu_path=None,
+    epochs: int | None = None,
+) -> dict:
     """Train a policy through the FMU with ``cfg.train.algorithm``; returns a summary dict.
 
     ``epochs`` overrides ``cfg.train.epochs`` (the run's total). ``resume`` continues the run in
@@ -275,21 +305,24 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
                 env.rng.bit_generator.state = ck["rng"]["numpy"]
                 gen.set_state(ck["rng"]["torch"])
             except (KeyError, RuntimeError, ValueError, TypeError) as e:
-                raise CheckpointError(f"cannot resume {ck_path}: {type(e).__name__}: {e} "
-                                      "(delete the run folder and retrain)") from None
+                raise CheckpointError(
+                    f"cannot resume {ck_path}: {type(e).__name__}: {e} (delete the run folder and retrain)"
+                ) from None
             history = list(ck["history"])
             start = int(ck["epoch"])
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
         curve_path = run_dir / "learning_curve.csv"
-        _write_curve(curve_path, history)   # drops rows of epochs a killed run did after its checkpoint
+        _write_curve(curve_path, history)  # drops rows of epochs a killed run did after its checkpoint
         from torch.utils.tensorboard import SummaryWriter
+
         writer = SummaryWriter(str(run_dir / "tb"), purge_step=start + 1)
 
         best = dict(ck.get("best", {})) if ck is not None else {}
         if tc.validate_every:
-            val_env = CoolingEnv(cfg, B, seed=tc.validate_seed, fmu_path=fmu, instance_name="validate",
-                                 workers=tc.workers)
+            val_env = CoolingEnv(
+                cfg, B, seed=tc.validate_seed, fmu_path=fmu, instance_name="validate", workers=tc.workers
+            )
             val_stepper = policy.stepper(B, device)
 
         buf = RolloutBuffers.allocate(T, B, D, cfg.plant.n_modes, algo.needs_state)
@@ -297,29 +330,37 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
         stepper = policy.stepper(B, device)
 
         def save(epoch: int):
-            save_checkpoint(ck_path, {
-                "config": cfg.to_dict(), "epoch": epoch,
-                "policy": {k: v.detach().cpu() for k, v in policy.state_dict().items()},
-                **algo.state_dict(),
-                "rng": {"numpy": env.rng.bit_generator.state, "torch": gen.get_state()},
-                "history": history, "best": best,
-            })
+            save_checkpoint(
+                ck_path,
+                {
+                    "config": cfg.to_dict(),
+                    "epoch": epoch,
+                    "policy": {k: v.detach().cpu() for k, v in policy.state_dict().items()},
+                    **algo.state_dict(),
+                    "rng": {"numpy": env.rng.bit_generator.state, "torch": gen.get_state()},
+                    "history": history,
+                    "best": best,
+                },
+            )
 
         wall0 = history[-1]["wall_time"] if history else 0.0
         last_saved = start
         t_start = time.perf_counter()
-        bar = tqdm(total=tc.epochs, initial=start, desc=f"train {cfg.name} ({tc.algorithm})", unit="epoch",
-                   disable=not progress)
+        bar = tqdm(
+            total=tc.epochs,
+            initial=start,
+            desc=f"train {cfg.name} ({tc.algorithm})",
+            unit="epoch",
+            disable=not progress,
+        )
         with open(curve_path, "a", newline="") as curve_f:
             curve = csv.writer(curve_f)
             for epoch in range(start + 1, tc.epochs + 1):
                 t0 = time.perf_counter()
                 torch.set_num_threads(1)
-                collect(env, stepper, buf, gen, device, gumbel,
-                        displaced=int(round(tc.displaced_starts * B)))
+                collect(env, stepper, buf, gen, device, gumbel, displaced=int(round(tc.displaced_starts * B)))
                 t1 = time.perf_counter()
-                torch.set_num_threads(tc.threads or (max(1, min(4, os.cpu_count() or 1))
-                                                     if T * B >= CHUNK else 1))
+                torch.set_num_threads(tc.threads or (max(1, min(4, os.cpu_count() or 1)) if T * B >= CHUNK else 1))
                 stats = algo.update(buf, gen)
                 # stop at the first non-finite loss, gradient, weight or optimizer state, before
                 # anything of this epoch is recorded or saved (the last checkpoint stays good)
@@ -328,19 +369,33 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
 
                 if val_env is not None and epoch % tc.validate_every == 0:
                     torch.set_num_threads(1)
-                    score = validate(val_env, val_stepper, tc.validate_seed, tc.validate_steps or T, device,
-                                     cfg.eval.readout)
+                    score = validate(
+                        val_env, val_stepper, tc.validate_seed, tc.validate_steps or T, device, cfg.eval.readout
+                    )
                     stats["validation_energy"] = score
                     if not best or score < best["energy"]:
                         best = {"epoch": epoch, "energy": score}
-                        save_checkpoint(run_dir / BEST, {
-                            "config": cfg.to_dict(), "epoch": epoch, "validation": dict(best),
-                            "policy": {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()}})
+                        save_checkpoint(
+                            run_dir / BEST,
+                            {
+                                "config": cfg.to_dict(),
+                                "epoch": epoch,
+                                "validation": dict(best),
+                                "policy": {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()},
+                            },
+                        )
                 t3 = time.perf_counter()
                 E = buf.E
-                rec = {"epoch": epoch, "mean_final_energy": float(E[T].mean()),
-                       "mean_initial_energy": float(E[0].mean()), "wall_time": wall0 + (t3 - t_start),
-                       **stats, "rollout_s": t1 - t0, "update_s": t2 - t1, "validate_s": t3 - t2}
+                rec = {
+                    "epoch": epoch,
+                    "mean_final_energy": float(E[T].mean()),
+                    "mean_initial_energy": float(E[0].mean()),
+                    "wall_time": wall0 + (t3 - t_start),
+                    **stats,
+                    "rollout_s": t1 - t0,
+                    "update_s": t2 - t1,
+                    "validate_s": t3 - t2,
+                }
                 history.append(rec)
                 curve.writerow([rec[c] for c in CURVE_COLUMNS])
                 curve_f.flush()
@@ -353,7 +408,7 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
                     save(epoch)
                     last_saved = epoch
         bar.close()
-        if start == tc.epochs:   # nothing left to do: still leave a consistent folder
+        if start == tc.epochs:  # nothing left to do: still leave a consistent folder
             save(start)
     finally:
         torch.set_num_threads(threads_before)
@@ -365,11 +420,18 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
 
     done = history[start:]
     return {
-        "run_dir": str(run_dir), "checkpoint": str(ck_path), "epochs": tc.epochs,
-        "history": history, "final": history[-1] if history else None, "best": best,
-        "seconds_per_epoch": (float(np.mean([h["rollout_s"] + h["update_s"] + h.get("validate_s", 0.0)
-                                              for h in done])) if done else None),
-        "rollout_share": (float(sum(h["rollout_s"] for h in done)
-                                / max(1e-12, sum(h["rollout_s"] + h["update_s"] for h in done)))
-                          if done else None),
+        "run_dir": str(run_dir),
+        "checkpoint": str(ck_path),
+        "epochs": tc.epochs,
+        "history": history,
+        "final": history[-1] if history else None,
+        "best": best,
+        "seconds_per_epoch": (
+            float(np.mean([h["rollout_s"] + h["update_s"] + h.get("validate_s", 0.0) for h in done])) if done else None
+        ),
+        "rollout_share": (
+            float(sum(h["rollout_s"] for h in done) / max(1e-12, sum(h["rollout_s"] + h["update_s"] for h in done)))
+            if done
+            else None
+        ),
     }

@@ -9,6 +9,7 @@ loss, every parameter's gradient, every parameter, and the optimizer's tensor st
 and raises :class:`NonFiniteError` with a one-line message naming the first non-finite item.
 :func:`check_finite_policy` is the check of a loaded policy (evaluation, comparison).
 """
+
 from __future__ import annotations
 
 import math
@@ -55,8 +56,13 @@ def first_nonfinite(loss, model: torch.nn.Module, optimizer: torch.optim.Optimiz
     return None
 
 
-def check_finite(loss, model: torch.nn.Module, optimizer: torch.optim.Optimizer | None = None,
-                 epoch: int | None = None, last_good: int | None = None) -> None:
+def check_finite(
+    loss,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer | None = None,
+    epoch: int | None = None,
+    last_good: int | None = None,
+) -> None:
     """Raise :class:`NonFiniteError` if the loss, a gradient, a weight or the optimizer state is not finite.
 
     ``epoch`` (the update just made) and ``last_good`` (the epoch of the checkpoint on disk) only go
@@ -67,8 +73,7 @@ def check_finite(loss, model: torch.nn.Module, optimizer: torch.optim.Optimizer 
         return
     what, detail = bad
     at = f"epoch {epoch}: " if epoch is not None else ""
-    kept = (f"; the last good checkpoint (epoch {last_good}) is kept" if last_good
-            else "; no checkpoint was written")
+    kept = f"; the last good checkpoint (epoch {last_good}) is kept" if last_good else "; no checkpoint was written"
     raise NonFiniteError(f"{at}{what} became non-finite ({detail}); training stopped{kept}; {_ADVICE}")
 
 
@@ -76,5 +81,6 @@ def check_finite_policy(model: torch.nn.Module, where: str) -> None:
     """Raise :class:`NonFiniteError` if a loaded policy has a non-finite weight (``where``: its file)."""
     for name, p in model.named_parameters():
         if d := _bad(p.detach()):
-            raise NonFiniteError(f"{where}: the policy weight {name} is not finite ({d}): the training "
-                                 f"diverged; retrain ({_ADVICE})")
+            raise NonFiniteError(
+                f"{where}: the policy weight {name} is not finite ({d}): the training diverged; retrain ({_ADVICE})"
+            )

@@ -17,6 +17,7 @@ the true state, which is legitimate in simulation and makes the value of the log
 simple function (roughly ln E minus its floor). Checkpoint state: ``optimizer`` (actor and critic
 parameters in one Adam) and ``critic`` (its weights).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -29,9 +30,17 @@ from optocool.training.engine import CHUNK
 from optocool.training.returns import gae, step_rewards
 
 
-def ppo_loss(logits: torch.Tensor, actions: torch.Tensor, old_logp: torch.Tensor, adv: torch.Tensor,
-             values: torch.Tensor, targets: torch.Tensor, clip: float, value_coef: float,
-             entropy_coef: float) -> tuple[torch.Tensor, dict]:
+def ppo_loss(
+    logits: torch.Tensor,
+    actions: torch.Tensor,
+    old_logp: torch.Tensor,
+    adv: torch.Tensor,
+    values: torch.Tensor,
+    targets: torch.Tensor,
+    clip: float,
+    value_coef: float,
+    entropy_coef: float,
+) -> tuple[torch.Tensor, dict]:
     """The clipped-surrogate PPO loss of one minibatch (advantages used as given) and its parts."""
     logp_all = torch.log_softmax(logits, dim=-1)
     logp = logp_all.gather(-1, actions[:, None]).squeeze(-1)
@@ -41,9 +50,13 @@ def ppo_loss(logits: torch.Tensor, actions: torch.Tensor, old_logp: torch.Tensor
     entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
     loss = pg + value_coef * vloss - entropy_coef * entropy
     with torch.no_grad():
-        parts = {"policy_loss": float(pg), "value_loss": float(vloss), "entropy": float(entropy),
-                 "clipfrac": float(((ratio - 1).abs() > clip).float().mean()),
-                 "approx_kl": float(((ratio - 1) - torch.log(ratio)).mean())}
+        parts = {
+            "policy_loss": float(pg),
+            "value_loss": float(vloss),
+            "entropy": float(entropy),
+            "clipfrac": float(((ratio - 1).abs() > clip).float().mean()),
+            "approx_kl": float(((ratio - 1) - torch.log(ratio)).mean()),
+        }
     return loss, parts
 
 
@@ -69,8 +82,10 @@ class PPO:
         self.optimizer = torch.optim.Adam(self.params, lr=cfg.train.lr, eps=1e-5)
 
     def state_dict(self) -> dict:
-        return {"optimizer": self.optimizer.state_dict(),
-                "critic": {k: v.detach().cpu() for k, v in self.critic.state_dict().items()}}
+        return {
+            "optimizer": self.optimizer.state_dict(),
+            "critic": {k: v.detach().cpu() for k, v in self.critic.state_dict().items()},
+        }
 
     def load_state_dict(self, ck: dict) -> None:
         self.critic.load_state_dict(ck["critic"])
@@ -78,25 +93,25 @@ class PPO:
 
     @torch.no_grad()
     def _chunked(self, fn, x: torch.Tensor) -> torch.Tensor:
-        return torch.cat([fn(x[c:c + CHUNK].to(self.device)).cpu() for c in range(0, x.shape[0], CHUNK)])
+        return torch.cat([fn(x[c : c + CHUNK].to(self.device)).cpu() for c in range(0, x.shape[0], CHUNK)])
 
     def update(self, buf, gen: torch.Generator) -> dict:
         tc, pc, policy, critic = self.cfg.train, self.cfg.ppo, self.policy, self.critic
         T, B = buf.act.shape
-        r = step_rewards(buf.E, tc.reward, tc.reward_scale)                 # (T, B) float64
+        r = step_rewards(buf.E, tc.reward, tc.reward_scale)  # (T, B) float64
         act = buf.act_t.reshape(T * B)
         with torch.no_grad():
             X = policy.features_sequence(buf.obs_t, buf.act_t)
             X = X.reshape(T * B, X.shape[-1]).contiguous()
             old_logp = self._chunked(lambda x: torch.log_softmax(policy(x), dim=-1), X)
             old_logp = old_logp.gather(1, act[:, None]).squeeze(1)
-            C = critic_features(torch.from_numpy(buf.state), self.N)          # (T+1, B, 3N+1)
+            C = critic_features(torch.from_numpy(buf.state), self.N)  # (T+1, B, 3N+1)
             C = C.reshape((T + 1) * B, C.shape[-1])
             V = self._chunked(lambda x: critic(x).squeeze(-1), C).reshape(T + 1, B).double().numpy()
         adv, target = gae(r, V, tc.gamma, pc.gae_lambda)
         adv_t = torch.from_numpy(adv.astype(np.float32)).reshape(T * B)
         tgt_t = torch.from_numpy(target.astype(np.float32)).reshape(T * B)
-        C = C[: T * B]                                                        # states s_0..s_{T-1}
+        C = C[: T * B]  # states s_0..s_{T-1}
 
         n = max(1, int(round(pc.sample_fraction * T * B)))
         chosen = torch.randperm(T * B, generator=gen)[:n]
@@ -105,13 +120,21 @@ class PPO:
         for _ in range(pc.update_epochs):
             order = chosen[torch.randperm(n, generator=gen)]
             for c in range(0, n, pc.minibatch):
-                mb = order[c:c + pc.minibatch]
+                mb = order[c : c + pc.minibatch]
                 a = adv_t[mb]
                 a = (a - a.mean()) / (a.std() + 1e-8) if a.numel() > 1 else a
                 d = self.device
-                loss, parts = ppo_loss(policy(X[mb].to(d)), act[mb].to(d), old_logp[mb].to(d), a.to(d),
-                                       critic(C[mb].to(d)).squeeze(-1), tgt_t[mb].to(d),
-                                       pc.clip, pc.value_coef, pc.entropy_coef)
+                loss, parts = ppo_loss(
+                    policy(X[mb].to(d)),
+                    act[mb].to(d),
+                    old_logp[mb].to(d),
+                    a.to(d),
+                    critic(C[mb].to(d)).squeeze(-1),
+                    tgt_t[mb].to(d),
+                    pc.clip,
+                    pc.value_coef,
+                    pc.entropy_coef,
+                )
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 nn.utils.clip_grad_norm_(self.params, pc.max_grad_norm)
@@ -122,7 +145,12 @@ class PPO:
                 steps += 1
         stats = {k: v / steps for k, v in sums.items()}
         R = r.sum(axis=0)
-        stats.update({"mean_return": float(R.mean()), "std_return": float(R.std(ddof=1)) if B > 1 else 0.0,
-                      "return_baseline": float(V[0].mean()), "explained_variance":
-                      float(1 - np.var(target - V[:-1]) / max(np.var(target), 1e-12))})
+        stats.update(
+            {
+                "mean_return": float(R.mean()),
+                "std_return": float(R.std(ddof=1)) if B > 1 else 0.0,
+                "return_baseline": float(V[0].mean()),
+                "explained_variance": float(1 - np.var(target - V[:-1]) / max(np.var(target), 1e-12)),
+            }
+        )
         return stats

@@ -10,6 +10,7 @@ The gradient comes from one batched recomputation of log pi for all T*B (feature
 chunks of ``CHUNK`` rows. Checkpoint state: ``optimizer`` (Adam) and ``return_baseline`` (the
 paper's running mean: {"sum", "count"}).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -40,11 +41,11 @@ class Reinforce:
     def update(self, buf, gen: torch.Generator) -> dict:
         tc, device, policy = self.cfg.train, self.device, self.policy
         T, B = buf.act.shape
-        r = step_rewards(buf.E, tc.reward, tc.reward_scale)      # (T, B)
+        r = step_rewards(buf.E, tc.reward, tc.reward_scale)  # (T, B)
         if tc.gamma != 1.0:
-            r = r * tc.gamma ** np.arange(T)[:, None]            # discounted from t = 0
-        R = r.sum(axis=0)                                         # (B,)
-        g = reward_to_go(r) if tc.reward_to_go else R             # (T, B) or (B,)
+            r = r * tc.gamma ** np.arange(T)[:, None]  # discounted from t = 0
+        R = r.sum(axis=0)  # (B,)
+        g = reward_to_go(r) if tc.reward_to_go else R  # (T, B) or (B,)
         if tc.return_baseline == "paper":
             b = self.paper_b.value()
         elif tc.return_baseline == "batch":
@@ -72,6 +73,10 @@ class Reinforce:
             with torch.no_grad():
                 ent_sum += float(-(logp.exp() * logp).sum())
         self.optimizer.step()
-        return {"mean_return": float(R.mean()), "std_return": float(R.std(ddof=1)) if B > 1 else 0.0,
-                "return_baseline": float(np.ravel(b)[0]) if np.ndim(b) else float(b),
-                "entropy": ent_sum / (T * B), "loss": loss_sum}
+        return {
+            "mean_return": float(R.mean()),
+            "std_return": float(R.std(ddof=1)) if B > 1 else 0.0,
+            "return_baseline": float(np.ravel(b)[0]) if np.ndim(b) else float(b),
+            "entropy": ent_sum / (T * B),
+            "loss": loss_sum,
+        }

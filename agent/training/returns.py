@@ -33,6 +33,7 @@ Advantages
     A <- A / (std(A) + eps).  The REINFORCE loss is then  L = -(1/B) sum_b sum_t A_{b,t} log pi(a_t|s_t)
     (paper Eq. 4 with the expectation replaced by the batch mean).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -55,7 +56,7 @@ def step_rewards(E, kind: str = "paper", scale: float = 1.0) -> np.ndarray:
     'log_energy':  R_t = ln E_t - ln E_{t+1}  (energies floored at 1e-300).
     """
     E = _energies(E)
-    drop = E[:-1] - E[1:]                       # E_t - E_{t+dt}
+    drop = E[:-1] - E[1:]  # E_t - E_{t+dt}
     if kind == "paper":
         r = (E[0] - E[1:]) * (drop > 0)
     elif kind == "energy_drop":

@@ -15,6 +15,7 @@ into it (a run that fails before writing anything leaves no trace). Usage::
     with RunLock(run_dir):
         ...  # read the checkpoint, train, write the checkpoint, curve, config.json
 """
+
 from __future__ import annotations
 
 import errno
@@ -42,8 +43,10 @@ def check_run_name(name) -> str:
     if not isinstance(name, str):
         raise RunFolderError(f"name = {name!r}: must be a string (the run folder's name)")
     if not _NAME.fullmatch(name):
-        raise RunFolderError(f"name = {name!r}: must be one plain folder name of 1-128 characters, "
-                             "without '/', '\\' or control characters and not starting with '.'")
+        raise RunFolderError(
+            f"name = {name!r}: must be one plain folder name of 1-128 characters, "
+            "without '/', '\\' or control characters and not starting with '.'"
+        )
     return name
 
 
@@ -51,7 +54,7 @@ def run_dir_for(name: str, parent: str | Path | None = None) -> Path:
     """``parent/name`` (``parent`` defaults to :func:`runs_root`); never a folder outside ``parent``."""
     parent = Path(parent) if parent is not None else runs_root()
     path = parent / check_run_name(name)
-    if not path.resolve().is_relative_to(parent.resolve()):   # e.g. runs/<name> a symlink elsewhere
+    if not path.resolve().is_relative_to(parent.resolve()):  # e.g. runs/<name> a symlink elsewhere
         raise RunFolderError(f"name = {name!r}: {path} resolves outside {parent}")
     return path
 
@@ -61,7 +64,7 @@ def _pid_alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:   # exists, owned by someone else
+    except PermissionError:  # exists, owned by someone else
         return True
     return True
 
@@ -86,8 +89,7 @@ class RunLock:
         self._created_dir = False
 
     def _fail(self, e: OSError, what: str) -> RunFolderError:
-        return RunFolderError(f"cannot {what} run folder {self.run_dir}: {e.strerror or e} "
-                              "(use a writable --run-dir)")
+        return RunFolderError(f"cannot {what} run folder {self.run_dir}: {e.strerror or e} (use a writable --run-dir)")
 
     def acquire(self) -> RunLock:
         if self._fd is not None:
@@ -112,9 +114,11 @@ class RunLock:
                 if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN):
                     pid = _read_pid(self.path)
                     who = f"pid {pid}" if pid is not None else "another process"
-                    raise RunFolderError(f"run folder {self.run_dir} is in use by another optocool run "
-                                         f"({who}, lock {self.path}); wait for it to finish or train "
-                                         "into another --run-dir") from None
+                    raise RunFolderError(
+                        f"run folder {self.run_dir} is in use by another optocool run "
+                        f"({who}, lock {self.path}); wait for it to finish or train "
+                        "into another --run-dir"
+                    ) from None
                 self._cleanup_dir()
                 raise self._fail(e, "lock") from None
             # the holder before us may have removed the file between our open and flock: retry
@@ -140,7 +144,7 @@ class RunLock:
     def _cleanup_dir(self) -> None:
         if self._created_dir:
             try:
-                self.run_dir.rmdir()   # only if empty
+                self.run_dir.rmdir()  # only if empty
             except OSError:
                 pass
 
@@ -148,7 +152,7 @@ class RunLock:
         if self._fd is None:
             return
         try:
-            self.path.unlink()   # while still locked, so no other run locks the old file
+            self.path.unlink()  # while still locked, so no other run locks the old file
         except OSError:
             pass
         fcntl.flock(self._fd, fcntl.LOCK_UN)
