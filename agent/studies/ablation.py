@@ -52,6 +52,9 @@ VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
 def variant_overrides(name: str, epochs: int, trajectories: int) -> list[str]:
     """The --set overrides of a variant at the reduced budget (its own, then the budget's)."""
     base, own = VARIANTS[name]
+    if base == RECIPE and not any(o.startswith("eval.readout=") for o in own):
+        # one readout for every variant of the recipe: the nearest-level mean (argmax beside it)
+        own = ("eval.readout=mean", *own)
     budget = [
         f"train.epochs={epochs}",
         "train.threads=1",
