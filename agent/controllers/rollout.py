@@ -16,7 +16,7 @@ import torch
 from tqdm.auto import tqdm
 
 from optocool.config import ExperimentConfig
-from optocool.env import CoolingEnv
+from optocool.env import CoolingEnv, fmu_for
 from optocool.policy import Readout
 
 
@@ -252,6 +252,9 @@ def rollout(
             # plain pickle (tensors by value): torch's own reducers would pass them through shared
             # memory file descriptors, which a sandbox may not allow
             blob = pickle.dumps(controller)
+            # the FMU is found here: a spawned child may import optocool_plant from an FMU's
+            # resources folder (on sys.path once an FMU is loaded) and look in another FMU folder
+            fmu_path = fmu_for(cfg, batch, fmu_path)
             with ProcessPoolExecutor(
                 workers,
                 mp_context=multiprocessing.get_context("spawn"),
