@@ -138,14 +138,17 @@ def _run_chunk(
     out["initial"][:, :, 0], out["initial"][:, :, 1] = q, p
     if K:
         out["ex_q"][0], out["ex_p"][0] = q[:K], p[:K]
-    r = 0
-    e = env.energies()
-    s1[r] += e.sum(0)
-    s2[r] += (e * e).sum(0)
-    et = e.sum(1)
-    st[r] += et.sum()
-    st2[r] += (et * et).sum()
-    r += 1
+
+    def record(r: int) -> None:  # the batch's sums of the energies and their squares at rec[r]
+        e = env.energies()
+        s1[r] += e.sum(0)
+        s2[r] += (e * e).sum(0)
+        et = e.sum(1)
+        st[r] += et.sum()
+        st2[r] += (et * et).sum()
+
+    record(0)
+    r = 1
     for k in range(1, steps + 1):
         a = controller.act(obs, env)
         obs, _ = env.step(a) if controller.quantised else env.step_drive(a)
@@ -160,12 +163,7 @@ def _run_chunk(
             q, p = env.state()
             out["ex_q"][k], out["ex_p"][k] = q[:K], p[:K]
         if r < R and k == rec[r]:
-            e = env.energies()
-            s1[r] += e.sum(0)
-            s2[r] += (e * e).sum(0)
-            et = e.sum(1)
-            st[r] += et.sum()
-            st2[r] += (et * et).sum()
+            record(r)
             r += 1
         if tick is not None and k % 200 == 0:
             tick(200)
