@@ -82,13 +82,15 @@ def run_record(run: str | Path, main: str | None = None) -> dict:
     rec["readout"] = m["settings"].get("readout", "argmax" if m["settings"].get("greedy", True) else "sample")
     if m.get("actions"):
         rec["steady_mean_action"] = m["actions"]["steady_mean_action"]
-    for r in OTHER_READOUTS:
-        other = [p for p in (run / f"metrics_{r}.json", run / METRICS) if p.is_file() and p != path]
-        for p in other:
-            mo = json.loads(p.read_text())
-            if mo["settings"].get("readout") == r and r != rec["readout"]:
-                rec[f"E_final_{r}"], rec[f"E_final_{r}_se"] = mo["final"]["total"], mo["final"]["total_se"]
-                break
+    seen = {rec["readout"]}
+    for p in [run / f"metrics_{r}.json" for r in OTHER_READOUTS] + [run / METRICS]:  # each file read once
+        if p == path or not p.is_file():
+            continue
+        mo = json.loads(p.read_text())
+        r = mo["settings"].get("readout")
+        if r in OTHER_READOUTS and r not in seen:
+            seen.add(r)
+            rec[f"E_final_{r}"], rec[f"E_final_{r}_se"] = mo["final"]["total"], mo["final"]["total_se"]
     return rec
 
 
