@@ -130,6 +130,9 @@ def test_policy_kinds_from_the_config_and_their_errors():
         ({"train": {"gamma": 1.5}}, "train.gamma"),
         ({"ppo": {"clip": 0}}, "ppo.clip"),
         ({"ppo": {"sample_fraction": 2.0}}, "ppo.sample_fraction"),
+        ({"eval": {"workers": 0}}, r"eval.workers = 0: must be >= 1"),
+        ({"eval": {"workers": 10**4}}, r"eval.workers = 10000: must be in \[1, "),
+        ({"eval": {"readout": "sample"}}, "eval.readout = 'sample': must be 'argmax', 'mean' or 'dither'"),
     ]:
         with pytest.raises(ConfigError, match=msg):
             config_from_dict(bad)
