@@ -92,6 +92,7 @@ class CoolingEnv:
             )
         if self.plant.batch != self.batch:
             raise FMUError(f"{fmu_path}: built for batch {self.plant.batch}, asked for {self.batch}")
+        self._inputs = self.plant.inputs  # (drive, normals) views, filled in place each step
         self.levels = cfg.drive_levels()
         self.scale = cfg.obs_scale()
         self.full = cfg.policy.observation == "full"
@@ -144,8 +145,10 @@ class CoolingEnv:
 
     def step_drive(self, drive) -> tuple[np.ndarray, np.ndarray]:
         """Like ``step`` but with real drive values (B,) (baselines that are not quantised)."""
-        normals = self.rng.standard_normal((self.batch, self.n_modes, 2))
-        Q, Qd, e = self.plant.step(np.asarray(drive, float), normals, with_energy=True)
+        d, normals = self._inputs
+        self.rng.standard_normal(out=normals)  # straight into the FMU's input buffer
+        d[...] = drive
+        Q, Qd, e = self.plant.step_inputs(with_energy=True)
         self.t += 1
         return self._obs(Q, Qd), e.copy()
 

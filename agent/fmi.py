@@ -401,9 +401,17 @@ class FMUPlant:
         self.time = 0.0
         return self.observe()
 
+    @property
+    def inputs(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """Views (drive (B,), normals (B, N, 2) or None) of the input buffer that
+        :meth:`step_inputs` sends: fill them in place (e.g. ``rng.standard_normal(out=normals)``)
+        to save a copy per step."""
+        B = self.batch
+        xi = self._in[B:].reshape(B, self.n_modes, 2) if self.noise_source == "input" else None
+        return self._in[:B], xi
+
     def step(self, drive, normals=None, h: float | None = None, with_energy: bool = False):
         """Advance all trajectories by h (default cfg.dt). Returns (Q, Qdot) [and E_total]."""
-        h = self.cfg.dt if h is None else h
         B = self.batch
         buf = self._in
         buf[:B] = drive
@@ -411,6 +419,13 @@ class FMUPlant:
             if normals is None:
                 raise ValueError("normals: required with noise_source='input' (shape (B, N, 2))")
             buf[B:] = normals.reshape(-1)
+        return self.step_inputs(h, with_energy)
+
+    def step_inputs(self, h: float | None = None, with_energy: bool = False):
+        """:meth:`step` with the inputs already in :attr:`inputs`. Returns views of the output
+        buffer, valid until the next step."""
+        h = self.cfg.dt if h is None else h
+        B = self.batch
         self._set_inputs()
         self.fmu.do_step(self.time, h)
         self.time += h

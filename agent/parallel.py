@@ -89,7 +89,7 @@ class ParallelFMUPlant:
     """B trajectories over W worker processes, each with an FMU instance of batch B/W.
 
     ``fmu_path`` is the FMU built for batch B/W. API as FMUPlant: reset(q0, p0), step(drive,
-    normals, h, with_energy), energy(), state(), close().
+    normals, h, with_energy), inputs and step_inputs(h, with_energy), energy(), state(), close().
     """
 
     def __init__(
@@ -161,11 +161,19 @@ class ParallelFMUPlant:
         self.time = 0.0
         return self._a["Q"].copy(), self._a["Qd"].copy()
 
+    @property
+    def inputs(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """Views (drive (B,), normals (B, N, 2) or None) of the shared inputs (as FMUPlant.inputs)."""
+        return self._a["drive"], self._a["normals"] if self.noise_source == "input" else None
+
     def step(self, drive, normals=None, h: float | None = None, with_energy: bool = False):
-        h = self.cfg.dt if h is None else h
         self._a["drive"][...] = drive
         if self.noise_source == "input":
             self._a["normals"][...] = normals
+        return self.step_inputs(h, with_energy)
+
+    def step_inputs(self, h: float | None = None, with_energy: bool = False):
+        h = self.cfg.dt if h is None else h
         self._all("step", (h, with_energy))
         self.time += h
         if with_energy:

@@ -1,7 +1,7 @@
 """Throughput: the FMU path against per-instance stepping and in-process simulation.
 
-    python benchmarks/throughput.py [--steps 400] [--repeats 5] [--batch 80 1000]
-                                    [--epoch] [--eval] [--workers 2]
+    python benchmarks/throughput.py [--steps 400] [--repeats 11] [--per-instance-repeats 3]
+                                    [--batch 80 1000] [--epoch] [--eval] [--workers 2]
 
 Trajectory-steps per second (one trajectory advanced by dt = 0.05 with the policy's action applied)
 on the four-mode task, exact integrator, noise fed as inputs, the paper's (2, 100, 100, 11) policy
@@ -15,8 +15,10 @@ choosing actions (sampled by Gumbel-max, as in training), measured side by side 
    processes;
 3. in-process: the same physics core called directly (no FMI), same policy, same generator use.
 
-Medians of ``--repeats`` repeats (modes interleaved within each repeat), the ratios 2/1 and 2/3, and
-the targets. ``--epoch`` also times one paper training epoch (80 x 4000, rollout + update) with
+Medians of ``--repeats`` repeats (modes interleaved within each repeat; per-instance in the first
+``--per-instance-repeats`` only), the ratios 2/1 and 2/3, and the targets. The ratio 2/3 is the
+median over repeats of the ratio within each repeat (the two modes run back to back, so a drift of
+the machine's speed over seconds hits both), with its quartiles. ``--epoch`` also times one paper training epoch (80 x 4000, rollout + update) with
 ``optocool.training.engine.train``; ``--eval`` times the full evaluation (4000 x 20000, greedy, batch 1000)
 through ``optocool.controllers.rollout``, serially and over ``--eval-workers`` processes (``eval.workers``;
 ``--eval-steps`` to shorten it, printed as such). Peak memory is the
@@ -70,7 +72,7 @@ class InProcessEnv:
         normals = self.rng.standard_normal((self.batch, self.n_modes, 2))
         self.plant.step(self.levels[actions], normals)
         Q, Qd = self.plant.observe()
-        return (np.stack([Q, Qd], 1) / self.scale).astype(np.float32), self.plant.energy().sum(1)
+        return (np.stack([Q, Qd], 1) / self.scale).astype(np.float32), self.plant.energy_total()
 
     def close(self):
         pass
@@ -178,7 +180,8 @@ def peak_mb() -> float:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--steps", type=int, default=400)
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=11)
+    ap.add_argument("--per-instance-repeats", type=int, default=3)
     ap.add_argument("--batch", type=int, nargs="+", default=[80, 1000])
     ap.add_argument("--workers", type=int, default=2, help="also measure the batched path over W workers (1: skip)")
     ap.add_argument(
@@ -202,18 +205,21 @@ def main(argv=None):
     for B in a.batch:
         envs = {
             "per-instance": PerInstanceEnv(cfg, B),
-            "optocool native": CoolingEnv(cfg, B, seed=0, fmu_path=ensure(B, "native")),
             "optocool stock": CoolingEnv(cfg, B, seed=0, fmu_path=ensure(B, "stock")),
+            "optocool native": CoolingEnv(cfg, B, seed=0, fmu_path=ensure(B, "native")),  # next to in-process
             "in-process": InProcessEnv(cfg, B),
         }
         if a.workers > 1:
             ensure(B // a.workers)
             envs[f"optocool {a.workers} workers"] = CoolingEnv(cfg, B, seed=0, workers=a.workers)
         rates = {k: [] for k in envs}
-        for _ in range(a.repeats):
+        for k in range(a.repeats):
             for name, env in envs.items():
-                steps = (a.per_instance_steps or min(a.steps, 100)) if name == "per-instance" else a.steps
-                rates[name].append(rollout_rate(env, cfg, max(steps, 10)))
+                if name == "per-instance":  # slow and far from its target: fewer repeats
+                    if k < a.per_instance_repeats:
+                        rates[name].append(rollout_rate(env, cfg, max(a.per_instance_steps or min(a.steps, 100), 10)))
+                    continue
+                rates[name].append(rollout_rate(env, cfg, max(a.steps, 10)))
         for env in envs.values():
             env.close()
         med = {k: float(np.median(v)) for k, v in rates.items()}
@@ -224,9 +230,15 @@ def main(argv=None):
         t_pi, t_ip = targets.get(B, (None, None))
         for binary in ("native", "stock"):
             r_pi = med[f"optocool {binary}"] / med["per-instance"]
-            r_ip = med[f"optocool {binary}"] / med["in-process"]
+            # the machine's speed drifts over seconds: the ratio is taken within each repeat (the
+            # two modes run back to back) and its median and quartiles over the repeats printed
+            paired = np.array(rates[f"optocool {binary}"]) / np.array(rates["in-process"])
+            q1, r_ip, q3 = np.percentile(paired, [25, 50, 75])
             print(f"  optocool {binary:<6s} / per-instance = {r_pi:6.2f}" + (f"   (target >= {t_pi})" if t_pi else ""))
-            print(f"  optocool {binary:<6s} / in-process   = {r_ip:6.2f}" + (f"   (target >= {t_ip})" if t_ip else ""))
+            print(
+                f"  optocool {binary:<6s} / in-process   = {r_ip:6.2f}   (quartiles {q1:.2f}-{q3:.2f} over "
+                f"{paired.size} paired repeats)" + (f"   (target >= {t_ip})" if t_ip else "")
+            )
         if a.workers > 1:
             k = f"optocool {a.workers} workers"
             print(f"  {k} / in-process = {med[k] / med['in-process']:6.2f}")

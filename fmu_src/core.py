@@ -43,14 +43,50 @@ from .params import PlantConfig
 
 
 # ---------------------------------------------------------------------------- observables
-def energy(q: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Per-mode energy E_j = (q_j^2 + p_j^2)/2 in quanta, shape like q."""
-    return 0.5 * (q * q + p * p)
+def mode_sum(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Sum over the last (mode) axis of a (batch, modes) array, bit for bit ``np.add.reduce(x, axis=1)``.
+
+    Below 8 modes NumPy adds the terms in sequence, ((x_1 + x_2) + x_3) + ..., and so does this, one
+    column at a time (at B = 1000, four modes: 8 us against NumPy's 28 us, whose per-row loop is
+    slow for short rows); from 8 terms on NumPy sums pairwise and is used as it is. ``out``: a
+    (batch,) array to write into.
+    """
+    n = x.shape[-1]
+    if x.ndim != 2 or n >= 8 or n == 0:
+        return np.add.reduce(x, axis=-1, out=out)
+    if out is None:
+        out = x[:, 0].copy()
+    else:
+        np.copyto(out, x[:, 0])
+    for j in range(1, n):
+        out += x[:, j]
+    return out
 
 
-def observe(q: np.ndarray, p: np.ndarray, omega) -> tuple[np.ndarray, np.ndarray]:
-    """Collective observation: Q = sum_j q_j and Qdot = sum_j w_j p_j, each shaped (batch,)."""
-    return q.sum(axis=-1), p @ np.asarray(omega, dtype=float)
+def energy(q: np.ndarray, p: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Per-mode energy E_j = (q_j^2 + p_j^2)/2 in quanta, shape like q (written into ``out`` if given)."""
+    if out is None:
+        return 0.5 * (q * q + p * p)
+    pp = p * p
+    np.multiply(q, q, out=out)
+    out += pp
+    out *= 0.5
+    return out
+
+
+def total_energy(e: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """E = sum_j E_j (batch,) from the per-mode energies (batch, modes)."""
+    return mode_sum(e, out)
+
+
+def observe(q: np.ndarray, p: np.ndarray, omega, out=None) -> tuple[np.ndarray, np.ndarray]:
+    """Collective observation: Q = sum_j q_j and Qdot = sum_j w_j p_j, each shaped (batch,).
+
+    ``out``: a pair of (batch,) arrays to write (Q, Qdot) into."""
+    w = np.asarray(omega, dtype=float)
+    if out is None:
+        return mode_sum(q), p @ w
+    return mode_sum(q, out[0]), np.matmul(p, w, out=out[1])
 
 
 def stationary_energy(cfg: PlantConfig) -> np.ndarray:
@@ -300,6 +336,9 @@ class Plant:
 
     def energy(self):
         return energy(self.q, self.p)
+
+    def energy_total(self):
+        return total_energy(energy(self.q, self.p))
 
 
 def core_source_hash(folder: str | Path | None = None) -> str:

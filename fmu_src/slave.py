@@ -272,6 +272,17 @@ class MembraneCavityBase(Fmi2Slave):
         self.alpha = self._r[s["alpha"]]
         self.drive = self._r[s["drive"]]
         self.xi = self._r[s["xi"]].reshape(B, N, 2)
+        # the calculated outputs, written in place by _write_outputs; two sums tell whether all
+        # are finite:
+        self._out = {k: self._r[s[k]] for k in ("Q", "Qdot", "energy_total", "intensity")}
+        self._out["energy"] = self._r[s["energy"]].reshape(B, N)
+        # Q, Qdot | energy | energy_total, intensity: energy_total finite means every energy is
+        if not (s["Q"].stop == s["Qdot"].start and s["energy_total"].stop == s["intensity"].start):
+            raise RuntimeError("the calculated outputs are not laid out as do_step expects")
+        self._out_blocks = (
+            self._r[s["Q"].start : s["Qdot"].stop],
+            self._r[s["energy_total"].start : s["intensity"].stop],
+        )
         # settable masks: before initialisation / during stepping
         self._settable_init = np.zeros(self._n_real, bool)
         self._settable_step = np.zeros(self._n_real, bool)
@@ -352,8 +363,13 @@ class MembraneCavityBase(Fmi2Slave):
 
         self._mode = "instantiated"
         self._time = 0.0
-        self._dirty = True
-        self._bad: dict[int, str] = {}  # vr -> message for non-finite / out-of-range values
+        #: False when every calculated output in the Real buffer belongs to the current state and
+        #: inputs; True (or "observation": only Q and Qdot are) after a set or a refused step. The
+        #: native library reads and sets it (docs/native_fmi.md, the direct path).
+        self.outputs_stale = True
+        # True once do_step found every noise input finite and only paths that refuse non-finite
+        # values (set_real_buffer's fast path, the native library's direct path) wrote since
+        self._xi_checked = False
         self._plant_cfg: PlantConfig | None = None
         self._solver = None
         self._rng = None
@@ -400,7 +416,7 @@ class MembraneCavityBase(Fmi2Slave):
         if bad:
             self._refuse(f"the start state gives {bad}: the start state's outputs must be finite")
         self._mode = "step"
-        self._dirty = True
+        self.outputs_stale = True
 
     def terminate(self):
         self._mode = "terminated"
@@ -452,19 +468,13 @@ class MembraneCavityBase(Fmi2Slave):
         return out, (None if out else PlantConfig(**vals))
 
     def do_step(self, current_time, step_size):
-        if self._mode != "step":
-            when = "after fmi2Terminate" if self._mode == "terminated" else "before fmi2ExitInitializationMode"
-            self.log(f"doStep called {when}", Fmi2Status.error)
-            return False
-        if not (np.isfinite(step_size) and step_size > 0):
-            self.log(f"communication step size = {step_size!r}: must be finite and > 0", Fmi2Status.error)
-            return False
-        if abs(current_time - self._time) > 1e-9 * max(1.0, abs(self._time)):
-            self.log(
-                f"doStep at t = {current_time!r}, but the FMU is at t = {self._time!r} "
-                "(mismatched communication point)",
-                Fmi2Status.error,
-            )
+        # one chained comparison per condition on the hot path; the reasons are written out below
+        if (
+            self._mode != "step"
+            or not 0.0 < step_size < math.inf
+            or not abs(current_time - self._time) <= 1e-9 * max(1.0, abs(self._time))  # NaN: refused
+        ):
+            self.log(self._step_refusal(current_time, step_size), Fmi2Status.error)
             return False
         msg = self._input_problem()
         if msg:
@@ -478,22 +488,37 @@ class MembraneCavityBase(Fmi2Slave):
             normals = None
         qn, pn, an = self._solver.step(self.q, self.p, self.alpha, self.drive, normals, float(step_size))
         cavity = self._plant_cfg.cavity
-        outs = self._outputs(qn, pn, an, self._r, cavity)
-        bad = self._nonfinite_outputs(outs, cavity)
-        if bad:
-            self.log(
-                f"the step from t = {current_time!r} by {step_size!r} gave {bad} (state or "
-                "outputs overflow: a drive or parameter too large, or an unstable rk4 step); "
-                "state left unchanged",
-                Fmi2Status.error,
-            )
-            return False
+        # the outputs go straight into the Real buffer; a refused step marks them stale (they are
+        # recomputed from the unchanged state when next read)
+        self._write_outputs(qn, pn, an, self._r, cavity, self._out)
+        b1, b2 = self._out_blocks
+        if not math.isfinite(np.add.reduce(b1) + np.add.reduce(b2)):  # fast path: every output finite
+            bad = self._nonfinite_outputs(self._out, cavity)
+            if bad:
+                self.outputs_stale = True
+                self.log(
+                    f"the step from t = {current_time!r} by {step_size!r} gave {bad} (state or "
+                    "outputs overflow: a drive or parameter too large, or an unstable rk4 step); "
+                    "state left unchanged",
+                    Fmi2Status.error,
+                )
+                return False
         self.q[...] = qn
         self.p[...] = pn
-        self.alpha[...] = an
-        self._store_outputs(outs)
+        if an is not self.alpha:
+            self.alpha[...] = an
+        self.outputs_stale = False
         self._time = current_time + step_size
         return True
+
+    def _step_refusal(self, current_time, step_size) -> str:
+        """Why do_step refuses a call before looking at the inputs."""
+        if self._mode != "step":
+            when = "after fmi2Terminate" if self._mode == "terminated" else "before fmi2ExitInitializationMode"
+            return f"doStep called {when}"
+        if not (np.isfinite(step_size) and step_size > 0):
+            return f"communication step size = {step_size!r}: must be finite and > 0"
+        return f"doStep at t = {current_time!r}, but the FMU is at t = {self._time!r} (mismatched communication point)"
 
     def _input_problem(self) -> str | None:
         s, r = self._slices, self._r
@@ -505,8 +530,9 @@ class MembraneCavityBase(Fmi2Slave):
         if (
             cfg.drive_min <= np.minimum.reduce(d)
             and np.maximum.reduce(d) <= cfg.drive_max
-            and (x is None or math.isfinite(np.add.reduce(x)))
+            and (x is None or self._xi_checked or math.isfinite(np.add.reduce(x)))
         ):
+            self._xi_checked = x is not None
             return None
         ok = np.isfinite(d) & (d >= cfg.drive_min) & (d <= cfg.drive_max)
         if not ok.all():
@@ -523,19 +549,25 @@ class MembraneCavityBase(Fmi2Slave):
         return None
 
     # ------------------------------------------------------------------ outputs
-    def _outputs(self, q, p, alpha, r, cavity: bool) -> dict[str, np.ndarray]:
-        """The calculated outputs of state (q, p, alpha) with the parameters and drive in ``r``."""
+    def _write_outputs(self, q, p, alpha, r, cavity: bool, out: dict[str, np.ndarray]) -> None:
+        """The calculated outputs of state (q, p, alpha) with the parameters and drive in ``r``,
+        written into ``out`` (name -> array: Q, Qdot, energy_total, intensity (B,), energy (B, N))."""
         s = self._slices
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is checked by the callers
-            Q, Qd = core.observe(q, p, r[s["omega"]])
-            e = core.energy(q, p)
-            return {
-                "Q": Q,
-                "Qdot": Qd,
-                "energy": e.ravel(),
-                "energy_total": np.add.reduce(e, axis=1),
-                "intensity": alpha**2 if cavity else r[s["drive"]].copy(),
-            }
+            core.observe(q, p, r[s["omega"]], out=(out["Q"], out["Qdot"]))
+            core.total_energy(core.energy(q, p, out=out["energy"]), out=out["energy_total"])
+            if cavity:
+                np.multiply(alpha, alpha, out=out["intensity"])
+            else:
+                np.copyto(out["intensity"], r[s["drive"]])
+
+    def _outputs(self, q, p, alpha, r, cavity: bool) -> dict[str, np.ndarray]:
+        """The calculated outputs of state (q, p, alpha) as new arrays (see :meth:`_write_outputs`)."""
+        B, N = self.b, self.n
+        out = {k: np.empty(B) for k in ("Q", "Qdot", "energy_total", "intensity")}
+        out["energy"] = np.empty((B, N))
+        self._write_outputs(q, p, alpha, r, cavity, out)
+        return out
 
     def _nonfinite_outputs(self, outs, cavity: bool) -> str | None:
         """'name = value' of the first non-finite state-derived output, None when all are finite.
@@ -553,14 +585,9 @@ class MembraneCavityBase(Fmi2Slave):
                 return f"{self.vars[self._slices[k].start + i].name} = {float(v[i])!r}"
         return None
 
-    def _store_outputs(self, outs):
-        s, r = self._slices, self._r
-        for k, v in outs.items():
-            r[s[k]] = v
-        self._dirty = False
-
     def _update_outputs(self):
-        self._store_outputs(self._outputs(self.q, self.p, self.alpha, self._r, bool(self.cavity)))
+        self._write_outputs(self.q, self.p, self.alpha, self._r, bool(self.cavity), self._out)
+        self.outputs_stale = False
 
     # ------------------------------------------------------------------ vectorised get/set
     def _real_index(self, vrs) -> np.ndarray:
@@ -574,7 +601,7 @@ class MembraneCavityBase(Fmi2Slave):
 
     def get_real(self, vrs):
         idx = self._real_index(vrs)
-        if self._dirty:
+        if self.outputs_stale:
             self._update_outputs()
         return self._r[idx].tolist()
 
@@ -599,7 +626,8 @@ class MembraneCavityBase(Fmi2Slave):
                 Fmi2Status.error,
             )
         self._r[idx] = vals
-        self._dirty = True
+        self.outputs_stale = True
+        self._xi_checked = False
 
     def _check_settable(self, vrs):
         """Integer/Boolean/String variables: parameters only, and only before initialisation."""
@@ -632,11 +660,18 @@ class MembraneCavityBase(Fmi2Slave):
     # views and refuses the instance if an export survives). Hosts pass the same reference arrays
     # step after step, so the checked index of the last array per direction is kept (a copy) and
     # reused when the next array is equal; a contiguous run of references becomes a slice.
+    def real_buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(every Real by value reference (float64), settable before/while stepping (bool, each)).
+
+        For the native library's direct path (docs/native_fmi.md): it copies values between the
+        host's arrays and the first array itself when a call needs nothing else (a set of
+        settable, finite values, after which it sets ``outputs_stale = True``; a get while
+        ``outputs_stale is False``) and calls the buffer methods below otherwise. The three arrays
+        are this instance's own, never replaced (only written in place), for its whole life."""
+        return self._r, self._settable_init, self._settable_step
+
     def _update_observation(self):
-        s, r = self._slices, self._r
-        Q, Qd = core.observe(self.q, self.p, r[s["omega"]])
-        r[s["Q"]] = Q
-        r[s["Qdot"]] = Qd
+        core.observe(self.q, self.p, self._r[self._slices["omega"]], out=(self._out["Q"], self._out["Qdot"]))
 
     def _buffer_plan(self, kind: str, v: np.ndarray):
         """(index or slice, only Q/Qdot?) for the reference array v, cached per direction."""
@@ -668,22 +703,22 @@ class MembraneCavityBase(Fmi2Slave):
         # a finite sum means finite values (an overflowing sum of finite ones takes the full path)
         if settable.get(self._mode) and math.isfinite(np.add.reduce(vals)):
             self._r[plan[1]] = vals
-            self._dirty = True
+            self.outputs_stale = True
             return
         self.set_real(v, vals)  # first use in this mode, or non-finite values: the full checks
         settable[self._mode] = True
 
     def get_real_buffer(self, vrs, out):
         """fmi2GetReal into a writable buffer: one gather (or slice copy) from the flat Real buffer.
-        Only Q/Qdot asked for after a step: only those are computed (``_dirty`` then holds the
+        Only Q/Qdot asked for after a step: only those are computed (``outputs_stale`` then holds the
         truthy marker "observation", so any other read still updates every output)."""
         plan = self._buffer_plan("get", np.frombuffer(vrs, dtype=np.uint32))
-        if self._dirty:
+        if self.outputs_stale:
             if not plan[2]:
                 self._update_outputs()
-            elif self._dirty is True:
+            elif self.outputs_stale is True:
                 self._update_observation()
-                self._dirty = "observation"
+                self.outputs_stale = "observation"
         dest = np.frombuffer(out, dtype=np.float64)
         if isinstance(plan[1], slice):
             dest[:] = self._r[plan[1]]
@@ -743,6 +778,7 @@ class MembraneCavityBase(Fmi2Slave):
         except (KeyError, TypeError, ValueError) as e:
             self._refuse(f"FMU state rejected: {e}")
         self._r[...] = r
+        self._xi_checked = False
         for k, v in meta["attrs"].items():
             setattr(self, k, v)
         self._mode = meta["mode"]
@@ -759,7 +795,7 @@ class MembraneCavityBase(Fmi2Slave):
                 "has_uint32": meta["rng"]["has_uint32"],
                 "uinteger": meta["rng"]["uinteger"],
             }
-        self._dirty = True
+        self.outputs_stale = True
 
     @classmethod
     def _fmu_state_to_bytes(cls, state) -> bytes:

@@ -215,3 +215,26 @@ def test_plant_config_reports_every_problem():
     msg = str(e.value)
     for name in ("gamma[1]", "nbar[1]", "dt"):
         assert name in msg
+
+
+@pytest.mark.parametrize("n_modes", [1, 2, 4, 7, 8, 11])
+def test_mode_sums_are_numpys_reduction_bit_for_bit(n_modes):
+    """core.mode_sum (column by column below 8 modes) equals np.add.reduce(x, axis=1) exactly, and
+    observe/energy/total_energy give the same bits with and without ``out`` arrays."""
+    rng = np.random.default_rng(n_modes)
+    B = 1000
+    q = rng.standard_normal((B, n_modes)) * 10.0 ** rng.uniform(-8, 8, (B, n_modes))
+    p = rng.standard_normal((B, n_modes))
+    w = rng.uniform(0.5, 2.0, n_modes)
+    assert np.array_equal(core.mode_sum(q), np.add.reduce(q, axis=1))
+    Q, Qd = core.observe(q, p, w)
+    assert np.array_equal(Q, np.add.reduce(q, axis=1)) and np.array_equal(Qd, p @ w)
+    out = (np.empty(B), np.empty(B))
+    core.observe(q, p, w, out=out)
+    assert np.array_equal(out[0], Q) and np.array_equal(out[1], Qd)
+    e = np.empty((B, n_modes))
+    core.energy(q, p, out=e)
+    assert np.array_equal(e, 0.5 * (q * q + p * p))
+    t = np.empty(B)
+    core.total_energy(e, out=t)
+    assert np.array_equal(t, np.add.reduce(e, axis=1))

@@ -468,3 +468,32 @@ def test_calculated_output_cannot_be_set_before_initialisation(fmu_b1, open_fmu)
     inst.initialise(0.0)
     with pytest.raises(FMUError, match=r"energy_total\[1\] cannot be set \(it is calculated\)"):
         put(inst, "energy_total", 1.0)
+
+
+def test_outputs_follow_a_set_before_the_next_step(stepping):
+    """A get after a set sees calculated outputs of the new inputs (intensity = drive without a
+    cavity), and a get after a step those of the new state: the native library copies values
+    directly only while the slave's outputs are current (docs/native_fmi.md, the direct path)."""
+    inst = stepping
+    d = np.linspace(0.5, 9.5, B_BATCH)
+    put(inst, "drive", d)
+    np.testing.assert_array_equal(get(inst, "intensity"), d)
+    q, p = get(inst, "q").reshape(B_BATCH, 4), get(inst, "p").reshape(B_BATCH, 4)
+    np.testing.assert_array_equal(get(inst, "energy"), (0.5 * (q * q + p * p)).ravel())
+    put(inst, "xi", inst.rng.standard_normal(B_BATCH * 8))
+    inst.do_step(inst.t, 0.05)
+    q, p = get(inst, "q").reshape(B_BATCH, 4), get(inst, "p").reshape(B_BATCH, 4)
+    np.testing.assert_array_equal(get(inst, "Q"), np.add.reduce(q, axis=1))
+    np.testing.assert_array_equal(get(inst, "energy_total"), np.add.reduce(0.5 * (q * q + p * p), axis=1))
+
+
+def test_a_refused_set_changes_nothing(stepping, binary):
+    """One non-settable reference among settable ones: the whole fmi2SetReal is refused and no value
+    of it is stored (the direct path checks every reference before it writes)."""
+    inst = stepping
+    vr = np.concatenate([inst.vrs("drive")[:3], inst.vrs("gamma")[:1]])
+    before = get(inst, "drive")
+    with pytest.raises(FMUError, match=f"returned {EXC_STATUS[binary]}: .*gamma\\[1\\] cannot be set after initialisation"):
+        inst.set_real(vr, np.array([7.0, 7.0, 7.0, 1.0]))
+    if binary == "native":  # values stay readable in the error state (the stock binary's fmi2Fatal ends it)
+        np.testing.assert_array_equal(get(inst, "drive"), before)

@@ -25,6 +25,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
+#include <math.h>
 #include <pthread.h>
 #include <stdarg.h>
 #include <stdint.h>
@@ -72,6 +73,10 @@ typedef struct {
     PyObject *cls;    /* the slave class */
     PyObject *slave;  /* its instance */
     PyObject *set_buf, *get_buf; /* bound buffer methods, or NULL (list fallback) */
+    PyObject *do_step;           /* bound slave.do_step */
+    /* the direct path (docs/native_fmi.md): the slave's Real buffer and settable masks */
+    int direct;
+    Py_buffer reals, settable_init, settable_step;
     PyObject *strings; /* list of bytes kept alive for fmi2GetString results */
     FmuState *states;
 } Component;
@@ -82,6 +87,7 @@ static pthread_mutex_t g_lock = PTHREAD_MUTEX_INITIALIZER;
 static Component **g_live = NULL;
 static size_t g_n_live = 0, g_cap_live = 0;
 static PyObject *g_boot = NULL; /* namespace of the bootstrap code below */
+static PyObject *g_name_stale = NULL, *g_name_queue = NULL; /* interned attribute names */
 
 static int registry_add(Component *c) {
     int ok = 1;
@@ -295,6 +301,13 @@ done:
 /* Forward the slave's queued log messages to the host (call with the GIL held). */
 static void drain_log(Component *c) {
     if (!c->slave || !g_boot) return;
+    if (g_name_queue) { /* an empty list: nothing to forward, no Python call */
+        PyObject *q = PyObject_GetAttr(c->slave, g_name_queue);
+        int empty = q && PyList_CheckExact(q) && PyList_GET_SIZE(q) == 0;
+        Py_XDECREF(q);
+        if (!q) PyErr_Clear();
+        if (empty) return;
+    }
     PyObject *fn = PyDict_GetItemString(g_boot, "drain");
     PyObject *msgs = fn ? PyObject_CallOneArg(fn, c->slave) : NULL;
     if (!msgs) {
@@ -413,10 +426,53 @@ static char *read_resource(const char *resources, const char *name) {
     return buf;
 }
 
-/* Create c->slave (a fresh instance of c->cls) and look up its buffer methods. GIL held. */
+static void release_direct(Component *c) {
+    if (!c->direct) return;
+    PyBuffer_Release(&c->reals);
+    PyBuffer_Release(&c->settable_init);
+    PyBuffer_Release(&c->settable_step);
+    c->direct = 0;
+}
+
+/* Take the slave's real_buffers() = (reals, settable_init, settable_step) for the direct path:
+ * one C-contiguous float64 array of every Real by value reference and two bool masks of the same
+ * length. Returns 1 if the direct path is on. GIL held; a slave without it just has no direct path. */
+static int take_direct(Component *c) {
+    release_direct(c);
+    if (!g_name_stale && !(g_name_stale = PyUnicode_InternFromString("outputs_stale"))) return 0;
+    if (!g_name_queue && !(g_name_queue = PyUnicode_InternFromString("log_queue"))) return 0;
+    PyObject *t = PyObject_HasAttrString(c->slave, "real_buffers") ? PyObject_CallMethod(c->slave, "real_buffers", NULL)
+                                                                    : NULL;
+    if (!t || !PyTuple_Check(t) || PyTuple_GET_SIZE(t) != 3) {
+        Py_XDECREF(t);
+        PyErr_Clear();
+        return 0;
+    }
+    Py_buffer *bufs[3] = {&c->reals, &c->settable_init, &c->settable_step};
+    const int flags[3] = {PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE | PyBUF_FORMAT, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT,
+                          PyBUF_C_CONTIGUOUS | PyBUF_FORMAT};
+    int got = 0;
+    while (got < 3 && PyObject_GetBuffer(PyTuple_GET_ITEM(t, got), bufs[got], flags[got]) == 0) got++;
+    Py_DECREF(t);
+    int ok = got == 3 && c->reals.itemsize == 8 && c->reals.format && strcmp(c->reals.format, "d") == 0;
+    for (int i = 1; ok && i < 3; i++)
+        ok = bufs[i]->itemsize == 1 && bufs[i]->len == c->reals.len / 8 && bufs[i]->format &&
+             strcmp(bufs[i]->format, "?") == 0;
+    if (!ok) {
+        for (int i = 0; i < got; i++) PyBuffer_Release(bufs[i]);
+        PyErr_Clear();
+        return 0;
+    }
+    c->direct = 1;
+    return 1;
+}
+
+/* Create c->slave (a fresh instance of c->cls) and look up its methods and buffers. GIL held. */
 static int make_slave(Component *c) {
+    release_direct(c);
     Py_CLEAR(c->set_buf);
     Py_CLEAR(c->get_buf);
+    Py_CLEAR(c->do_step);
     Py_CLEAR(c->slave);
     PyObject *args = PyTuple_New(0);
     PyObject *kw = Py_BuildValue("{s:s,s:s,s:O}", "instance_name", c->name, "resources", c->resources,
@@ -425,10 +481,13 @@ static int make_slave(Component *c) {
     Py_XDECREF(args);
     Py_XDECREF(kw);
     if (!c->slave) return 0;
+    c->do_step = PyObject_GetAttrString(c->slave, "do_step");
+    if (!c->do_step) return 0;
     c->set_buf = PyObject_GetAttrString(c->slave, "set_real_buffer");
     if (!c->set_buf) PyErr_Clear();
     c->get_buf = PyObject_GetAttrString(c->slave, "get_real_buffer");
     if (!c->get_buf) PyErr_Clear();
+    take_direct(c);
     return 1;
 }
 
@@ -454,6 +513,8 @@ static void free_categories(Component *c) {
 static void free_component(Component *c, int with_python) {
     if (with_python) {
         free_states(c);
+        release_direct(c);
+        Py_CLEAR(c->do_step);
         Py_CLEAR(c->set_buf);
         Py_CLEAR(c->get_buf);
         Py_CLEAR(c->strings);
@@ -539,6 +600,8 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, 
         drain_log(c);
         logf_(c, fmi2Error, "fmi2Instantiate: the Python slave could not be created: %s", msg);
         free_states(c);
+        release_direct(c);
+        Py_CLEAR(c->do_step);
         Py_CLEAR(c->set_buf);
         Py_CLEAR(c->get_buf);
         Py_CLEAR(c->slave);
@@ -713,6 +776,81 @@ static PyObject *vr_list(const fmi2ValueReference vr[], size_t nvr) {
     return l;
 }
 
+/* 1 if vr[i] = vr[0] + i for all i (a run of consecutive references: hosts usually send one). */
+static int is_run(const fmi2ValueReference vr[], size_t n) {
+    const fmi2ValueReference v0 = vr[0];
+    fmi2ValueReference d = 0;
+    for (size_t i = 0; i < n; i++) d |= vr[i] ^ (v0 + (fmi2ValueReference)i);
+    return d == 0;
+}
+
+/* 1 if no x[i] is NaN or infinite; *run as is_run(vr, n). One branch-free pass over both arrays:
+ * (bits & exponent mask) + 2^52 carries into bit 63 only when the exponent field is all ones. */
+static int finite_run(const fmi2ValueReference vr[], const double *x, size_t n, int *run) {
+    const uint64_t exp = 0x7ff0000000000000ULL, one = 0x0010000000000000ULL;
+    const fmi2ValueReference v0 = vr[0];
+    uint64_t bad = 0;
+    fmi2ValueReference d = 0;
+    size_t i = 0;
+    for (; i + 4 <= n; i += 4) {
+        uint64_t b[4];
+        memcpy(b, x + i, sizeof b);
+        bad |= ((b[0] & exp) + one) | ((b[1] & exp) + one) | ((b[2] & exp) + one) | ((b[3] & exp) + one);
+        const fmi2ValueReference w = v0 + (fmi2ValueReference)i;
+        d |= (vr[i] ^ w) | (vr[i + 1] ^ (w + 1)) | (vr[i + 2] ^ (w + 2)) | (vr[i + 3] ^ (w + 3));
+    }
+    for (; i < n; i++) {
+        uint64_t b;
+        memcpy(&b, x + i, sizeof b);
+        bad |= (b & exp) + one;
+        d |= vr[i] ^ (v0 + (fmi2ValueReference)i);
+    }
+    *run = d == 0;
+    return !(bad >> 63);
+}
+
+/* The direct path (docs/native_fmi.md): copy between the caller's array and the slave's Real
+ * buffer here, when that is all the slave would do. Set: every reference settable in this state
+ * and every value finite; then the slave's outputs_stale becomes True. Get: outputs_stale is
+ * False (every calculated output current) and every reference valid. Otherwise returns 0 and the
+ * call goes to the slave's buffer methods, which check and report. GIL held. */
+static int direct_io(Component *c, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[], int set) {
+    double *r = (double *)c->reals.buf;
+    const size_t n = (size_t)(c->reals.len / 8);
+    const size_t v0 = vr[0];
+    if (set) {
+        const char *ok = (const char *)(c->state == ST_STEP ? c->settable_step.buf : c->settable_init.buf);
+        int run;
+        if (!finite_run(vr, value, nvr, &run)) return 0;
+        if (run && v0 + nvr <= n) {
+            if (memchr(ok + v0, 0, nvr)) return 0;
+            memcpy(r + v0, value, nvr * sizeof *value);
+        } else {
+            for (size_t i = 0; i < nvr; i++)
+                if (vr[i] >= n || !ok[vr[i]]) return 0;
+            for (size_t i = 0; i < nvr; i++) r[vr[i]] = value[i];
+        }
+        if (PyObject_SetAttr(c->slave, g_name_stale, Py_True) < 0) {
+            PyErr_Clear(); /* cannot happen for a plain attribute; the Python path would say why */
+            return 0;
+        }
+        return 1;
+    }
+    PyObject *stale = PyObject_GetAttr(c->slave, g_name_stale);
+    int current = stale == Py_False;
+    Py_XDECREF(stale);
+    if (!stale) PyErr_Clear();
+    if (!current) return 0;
+    if (v0 + nvr <= n && is_run(vr, nvr)) {
+        memcpy(value, r + v0, nvr * sizeof *value);
+        return 1;
+    }
+    for (size_t i = 0; i < nvr; i++)
+        if (vr[i] >= n) return 0;
+    for (size_t i = 0; i < nvr; i++) value[i] = r[vr[i]];
+    return 1;
+}
+
 static fmi2Status real_io(fmi2Component h, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[],
                           int set) {
     const char *fn = set ? "fmi2SetReal" : "fmi2GetReal";
@@ -721,6 +859,10 @@ static fmi2Status real_io(fmi2Component h, const fmi2ValueReference vr[], size_t
     NEED(vr, "vr", fn);
     NEED(value, "value", fn);
     PY_ENTER(c, fn);
+    if (c->direct && direct_io(c, vr, nvr, value, set)) {
+        PY_LEAVE();
+        return fmi2OK;
+    }
     fmi2Status st = fmi2OK;
     PyObject *method = set ? c->set_buf : c->get_buf;
     if (method) {
@@ -1090,7 +1232,10 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component h, fmi2Real currentCommunicationPoint
     CHECK("fmi2DoStep", ST_STEP);
     PY_ENTER(c, "fmi2DoStep");
     fmi2Status st;
-    PyObject *r = PyObject_CallMethod(c->slave, "do_step", "dd", currentCommunicationPoint, communicationStepSize);
+    PyObject *args[2] = {PyFloat_FromDouble(currentCommunicationPoint), PyFloat_FromDouble(communicationStepSize)};
+    PyObject *r = (args[0] && args[1]) ? PyObject_Vectorcall(c->do_step, args, 2, NULL) : NULL;
+    Py_XDECREF(args[0]);
+    Py_XDECREF(args[1]);
     if (!r) {
         st = py_failed(c, "fmi2DoStep");
     } else {
