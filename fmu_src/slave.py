@@ -283,6 +283,9 @@ class MembraneCavityBase(Fmi2Slave):
             self._r[s["Q"].start : s["Qdot"].stop],
             self._r[s["energy_total"].start : s["intensity"].stop],
         )
+        # value ranges of the inputs for the native library's direct path (real_buffers): rows
+        # [first vr, stop vr, lo, hi]; the drive's range is known from exit_initialization_mode on
+        self._input_ranges = np.array([[s["drive"].start, s["drive"].stop, -math.inf, math.inf]])
         # settable masks: before initialisation / during stepping
         self._settable_init = np.zeros(self._n_real, bool)
         self._settable_step = np.zeros(self._n_real, bool)
@@ -367,9 +370,10 @@ class MembraneCavityBase(Fmi2Slave):
         #: inputs; True (or "observation": only Q and Qdot are) after a set or a refused step. The
         #: native library reads and sets it (docs/native_fmi.md, the direct path).
         self.outputs_stale = True
-        # True once do_step found every noise input finite and only paths that refuse non-finite
-        # values (set_real_buffer's fast path, the native library's direct path) wrote since
-        self._xi_checked = False
+        # True once do_step found every input valid (drive finite and in range, noise finite) and
+        # only the native library's direct path, which writes only values valid by real_buffers()'s
+        # ranges, wrote inputs since; every other write clears it
+        self._inputs_checked = False
         self._plant_cfg: PlantConfig | None = None
         self._solver = None
         self._rng = None
@@ -406,6 +410,7 @@ class MembraneCavityBase(Fmi2Slave):
                 self.log(msg, Fmi2Status.error)
             raise ValueError("invalid parameters: " + "; ".join(problems))
         self._plant_cfg = cfg
+        self._set_input_ranges(cfg)
         self._solver = core.make_solver(cfg)
         self._rng = noise_generator(int(self.seed), float(self._r[self._slices["noise_seed"]][0]))
         if self.initial_state == "thermal":
@@ -476,10 +481,12 @@ class MembraneCavityBase(Fmi2Slave):
         ):
             self.log(self._step_refusal(current_time, step_size), Fmi2Status.error)
             return False
-        msg = self._input_problem()
-        if msg:
-            self.log(msg, Fmi2Status.error)
-            return False
+        if not self._inputs_checked:
+            msg = self._input_problem()
+            if msg:
+                self.log(msg, Fmi2Status.error)
+                return False
+            self._inputs_checked = True
         if self.noise_source == "input":
             normals = self.xi
         elif self.noise_source == "internal":
@@ -530,9 +537,8 @@ class MembraneCavityBase(Fmi2Slave):
         if (
             cfg.drive_min <= np.minimum.reduce(d)
             and np.maximum.reduce(d) <= cfg.drive_max
-            and (x is None or self._xi_checked or math.isfinite(np.add.reduce(x)))
+            and (x is None or math.isfinite(np.add.reduce(x)))
         ):
-            self._xi_checked = x is not None
             return None
         ok = np.isfinite(d) & (d >= cfg.drive_min) & (d <= cfg.drive_max)
         if not ok.all():
@@ -553,20 +559,20 @@ class MembraneCavityBase(Fmi2Slave):
         """The calculated outputs of state (q, p, alpha) with the parameters and drive in ``r``,
         written into ``out`` (name -> array: Q, Qdot, energy_total, intensity (B,), energy (B, N))."""
         s = self._slices
-        with np.errstate(over="ignore", invalid="ignore"):  # overflow is checked by the callers
-            core.observe(q, p, r[s["omega"]], out=(out["Q"], out["Qdot"]))
-            core.total_energy(core.energy(q, p, out=out["energy"]), out=out["energy_total"])
-            if cavity:
-                np.multiply(alpha, alpha, out=out["intensity"])
-            else:
-                np.copyto(out["intensity"], r[s["drive"]])
+        core.observe(q, p, r[s["omega"]], out=(out["Q"], out["Qdot"]))
+        core.total_energy(core.energy(q, p, out=out["energy"]), out=out["energy_total"])
+        if cavity:
+            np.multiply(alpha, alpha, out=out["intensity"])
+        else:
+            np.copyto(out["intensity"], r[s["drive"]])
 
     def _outputs(self, q, p, alpha, r, cavity: bool) -> dict[str, np.ndarray]:
         """The calculated outputs of state (q, p, alpha) as new arrays (see :meth:`_write_outputs`)."""
         B, N = self.b, self.n
         out = {k: np.empty(B) for k in ("Q", "Qdot", "energy_total", "intensity")}
         out["energy"] = np.empty((B, N))
-        self._write_outputs(q, p, alpha, r, cavity, out)
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow is checked by the callers
+            self._write_outputs(q, p, alpha, r, cavity, out)
         return out
 
     def _nonfinite_outputs(self, outs, cavity: bool) -> str | None:
@@ -627,7 +633,7 @@ class MembraneCavityBase(Fmi2Slave):
             )
         self._r[idx] = vals
         self.outputs_stale = True
-        self._xi_checked = False
+        self._inputs_checked = False
 
     def _check_settable(self, vrs):
         """Integer/Boolean/String variables: parameters only, and only before initialisation."""
@@ -660,15 +666,23 @@ class MembraneCavityBase(Fmi2Slave):
     # views and refuses the instance if an export survives). Hosts pass the same reference arrays
     # step after step, so the checked index of the last array per direction is kept (a copy) and
     # reused when the next array is equal; a contiguous run of references becomes a slice.
-    def real_buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(every Real by value reference (float64), settable before/while stepping (bool, each)).
+    def real_buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(every Real by value reference (float64), settable before/while stepping (bool, each),
+        input ranges (k, 4) float64 rows [first vr, stop vr, lo, hi]).
 
         For the native library's direct path (docs/native_fmi.md): it copies values between the
         host's arrays and the first array itself when a call needs nothing else (a set of
-        settable, finite values, after which it sets ``outputs_stale = True``; a get while
-        ``outputs_stale is False``) and calls the buffer methods below otherwise. The three arrays
-        are this instance's own, never replaced (only written in place), for its whole life."""
-        return self._r, self._settable_init, self._settable_step
+        settable, finite values within their ranges, after which it sets ``outputs_stale =
+        True``; a get while ``outputs_stale is False``) and calls the buffer methods below
+        otherwise. The four arrays are this instance's own, never replaced (only written in
+        place), for its whole life."""
+        return self._r, self._settable_init, self._settable_step, self._input_ranges
+
+    def _set_input_ranges(self, cfg: PlantConfig | None):
+        """The drive's allowed range for the direct path (any value before the parameters are
+        known); the inputs are re-checked at the next step."""
+        self._input_ranges[0, 2:] = (cfg.drive_min, cfg.drive_max) if cfg is not None else (-math.inf, math.inf)
+        self._inputs_checked = False
 
     def _update_observation(self):
         core.observe(self.q, self.p, self._r[self._slices["omega"]], out=(self._out["Q"], self._out["Qdot"]))
@@ -704,6 +718,7 @@ class MembraneCavityBase(Fmi2Slave):
         if settable.get(self._mode) and math.isfinite(np.add.reduce(vals)):
             self._r[plan[1]] = vals
             self.outputs_stale = True
+            self._inputs_checked = False  # finite, but the drive range is do_step's to check
             return
         self.set_real(v, vals)  # first use in this mode, or non-finite values: the full checks
         settable[self._mode] = True
@@ -778,12 +793,13 @@ class MembraneCavityBase(Fmi2Slave):
         except (KeyError, TypeError, ValueError) as e:
             self._refuse(f"FMU state rejected: {e}")
         self._r[...] = r
-        self._xi_checked = False
+        self._inputs_checked = False
         for k, v in meta["attrs"].items():
             setattr(self, k, v)
         self._mode = meta["mode"]
         self._time = float(meta["time"])
         self._plant_cfg = cfg
+        self._set_input_ranges(cfg)
         self._solver = None if cfg is None else core.make_solver(cfg)
         if meta["rng"] is None:
             self._rng = None

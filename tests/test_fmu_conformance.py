@@ -493,7 +493,9 @@ def test_a_refused_set_changes_nothing(stepping, binary):
     inst = stepping
     vr = np.concatenate([inst.vrs("drive")[:3], inst.vrs("gamma")[:1]])
     before = get(inst, "drive")
-    with pytest.raises(FMUError, match=f"returned {EXC_STATUS[binary]}: .*gamma\\[1\\] cannot be set after initialisation"):
+    with pytest.raises(
+        FMUError, match=f"returned {EXC_STATUS[binary]}: .*gamma\\[1\\] cannot be set after initialisation"
+    ):
         inst.set_real(vr, np.array([7.0, 7.0, 7.0, 1.0]))
     if binary == "native":  # values stay readable in the error state (the stock binary's fmi2Fatal ends it)
         np.testing.assert_array_equal(get(inst, "drive"), before)

@@ -247,6 +247,7 @@ def test_constant_cannot_be_set(fmu_b1, open_fmu):
         inst._call("setInteger", [int(inst.vrs("n_modes")[0])], [7])
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # numpy says so too; the FMU reports it
 def test_step_that_overflows_is_discarded(fmu_b1, open_fmu):
     """A drive of 1e300 (drive_max = 1e300 is a legal parameter) drives q to ~1e299, finite, but
     energy_total = q^2/2 to inf: the step is refused with the output named, state unchanged, and a

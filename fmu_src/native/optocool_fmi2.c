@@ -76,7 +76,7 @@ typedef struct {
     PyObject *do_step;           /* bound slave.do_step */
     /* the direct path (docs/native_fmi.md): the slave's Real buffer and settable masks */
     int direct;
-    Py_buffer reals, settable_init, settable_step;
+    Py_buffer reals, settable_init, settable_step, ranges;
     PyObject *strings; /* list of bytes kept alive for fmi2GetString results */
     FmuState *states;
 } Component;
@@ -431,39 +431,64 @@ static void release_direct(Component *c) {
     PyBuffer_Release(&c->reals);
     PyBuffer_Release(&c->settable_init);
     PyBuffer_Release(&c->settable_step);
+    PyBuffer_Release(&c->ranges);
     c->direct = 0;
 }
 
-/* Take the slave's real_buffers() = (reals, settable_init, settable_step) for the direct path:
- * one C-contiguous float64 array of every Real by value reference and two bool masks of the same
- * length. Returns 1 if the direct path is on. GIL held; a slave without it just has no direct path. */
+/* Take the slave's real_buffers() = (reals, settable_init, settable_step, ranges) for the direct
+ * path: one C-contiguous float64 array of every Real by value reference, two bool masks of the same
+ * length, and float64 rows [first vr, stop vr, lo, hi] of value ranges. Returns 1 if the direct
+ * path is on. GIL held; a slave without real_buffers just has no direct path. */
 static int take_direct(Component *c) {
     release_direct(c);
     if (!g_name_stale && !(g_name_stale = PyUnicode_InternFromString("outputs_stale"))) return 0;
     if (!g_name_queue && !(g_name_queue = PyUnicode_InternFromString("log_queue"))) return 0;
     PyObject *t = PyObject_HasAttrString(c->slave, "real_buffers") ? PyObject_CallMethod(c->slave, "real_buffers", NULL)
                                                                     : NULL;
-    if (!t || !PyTuple_Check(t) || PyTuple_GET_SIZE(t) != 3) {
+    if (!t || !PyTuple_Check(t) || PyTuple_GET_SIZE(t) != 4) {
         Py_XDECREF(t);
         PyErr_Clear();
         return 0;
     }
-    Py_buffer *bufs[3] = {&c->reals, &c->settable_init, &c->settable_step};
-    const int flags[3] = {PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE | PyBUF_FORMAT, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT,
-                          PyBUF_C_CONTIGUOUS | PyBUF_FORMAT};
+    Py_buffer *bufs[4] = {&c->reals, &c->settable_init, &c->settable_step, &c->ranges};
+    const int flags[4] = {PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE | PyBUF_FORMAT, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT,
+                          PyBUF_C_CONTIGUOUS | PyBUF_FORMAT, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT};
     int got = 0;
-    while (got < 3 && PyObject_GetBuffer(PyTuple_GET_ITEM(t, got), bufs[got], flags[got]) == 0) got++;
+    while (got < 4 && PyObject_GetBuffer(PyTuple_GET_ITEM(t, got), bufs[got], flags[got]) == 0) got++;
     Py_DECREF(t);
-    int ok = got == 3 && c->reals.itemsize == 8 && c->reals.format && strcmp(c->reals.format, "d") == 0;
+    int ok = got == 4 && c->reals.itemsize == 8 && c->reals.format && strcmp(c->reals.format, "d") == 0;
     for (int i = 1; ok && i < 3; i++)
         ok = bufs[i]->itemsize == 1 && bufs[i]->len == c->reals.len / 8 && bufs[i]->format &&
              strcmp(bufs[i]->format, "?") == 0;
+    ok = ok && c->ranges.itemsize == 8 && c->ranges.format && strcmp(c->ranges.format, "d") == 0 &&
+         c->ranges.len % 32 == 0;
     if (!ok) {
         for (int i = 0; i < got; i++) PyBuffer_Release(bufs[i]);
         PyErr_Clear();
         return 0;
     }
     c->direct = 1;
+    return 1;
+}
+
+/* 1 if every value set to a reference inside a range row [first, stop, lo, hi] lies in [lo, hi]
+ * (NaN does not). The rows are read at every call: the slave updates them in place. */
+static int in_ranges(const Component *c, const fmi2ValueReference vr[], size_t nvr, const double *x, int run) {
+    const double *rows = (const double *)c->ranges.buf;
+    const size_t k = (size_t)(c->ranges.len / 32);
+    for (size_t j = 0; j < k; j++) {
+        const double a = rows[4 * j], b = rows[4 * j + 1], lo = rows[4 * j + 2], hi = rows[4 * j + 3];
+        if (!(a >= 0 && b >= a && b <= 4294967296.0)) return 0; /* not a row of references */
+        const size_t first = (size_t)a, stop = (size_t)b;
+        if (run) { /* the overlap of [vr[0], vr[0] + nvr) with [first, stop) */
+            const size_t v0 = vr[0], v1 = v0 + nvr;
+            for (size_t i = (first > v0 ? first : v0); i < (stop < v1 ? stop : v1); i++)
+                if (!(x[i - v0] >= lo && x[i - v0] <= hi)) return 0;
+        } else {
+            for (size_t i = 0; i < nvr; i++)
+                if (vr[i] >= first && vr[i] < stop && !(x[i] >= lo && x[i] <= hi)) return 0;
+        }
+    }
     return 1;
 }
 
@@ -784,28 +809,31 @@ static int is_run(const fmi2ValueReference vr[], size_t n) {
     return d == 0;
 }
 
-/* 1 if no x[i] is NaN or infinite; *run as is_run(vr, n). One branch-free pass over both arrays:
- * (bits & exponent mask) + 2^52 carries into bit 63 only when the exponent field is all ones. */
-static int finite_run(const fmi2ValueReference vr[], const double *x, size_t n, int *run) {
-    const uint64_t exp = 0x7ff0000000000000ULL, one = 0x0010000000000000ULL;
-    const fmi2ValueReference v0 = vr[0];
+/* (bits & exponent mask) + 2^52 carries into bit 63 only when the exponent field is all ones
+ * (NaN or infinity): OR-ing that over the values tests them all without a branch. */
+#define EXP_MASK 0x7ff0000000000000ULL
+#define EXP_ONE 0x0010000000000000ULL
+
+/* 1 if no x[i] is NaN or infinite. */
+static int all_finite(const double *x, size_t n) {
     uint64_t bad = 0;
-    fmi2ValueReference d = 0;
-    size_t i = 0;
-    for (; i + 4 <= n; i += 4) {
-        uint64_t b[4];
-        memcpy(b, x + i, sizeof b);
-        bad |= ((b[0] & exp) + one) | ((b[1] & exp) + one) | ((b[2] & exp) + one) | ((b[3] & exp) + one);
-        const fmi2ValueReference w = v0 + (fmi2ValueReference)i;
-        d |= (vr[i] ^ w) | (vr[i + 1] ^ (w + 1)) | (vr[i + 2] ^ (w + 2)) | (vr[i + 3] ^ (w + 3));
-    }
-    for (; i < n; i++) {
+    for (size_t i = 0; i < n; i++) {
         uint64_t b;
         memcpy(&b, x + i, sizeof b);
-        bad |= (b & exp) + one;
-        d |= vr[i] ^ (v0 + (fmi2ValueReference)i);
+        bad |= (b & EXP_MASK) + EXP_ONE;
     }
-    *run = d == 0;
+    return !(bad >> 63);
+}
+
+/* dst[i] = src[i] for all i, in one pass with the test of all_finite; 1 if every value is finite. */
+static int copy_finite(double *dst, const double *src, size_t n) {
+    uint64_t bad = 0;
+    for (size_t i = 0; i < n; i++) {
+        uint64_t b;
+        memcpy(&b, src + i, sizeof b);
+        bad |= (b & EXP_MASK) + EXP_ONE;
+        memcpy(dst + i, &b, sizeof b);
+    }
     return !(bad >> 63);
 }
 
@@ -820,12 +848,15 @@ static int direct_io(Component *c, const fmi2ValueReference vr[], size_t nvr, fm
     const size_t v0 = vr[0];
     if (set) {
         const char *ok = (const char *)(c->state == ST_STEP ? c->settable_step.buf : c->settable_init.buf);
-        int run;
-        if (!finite_run(vr, value, nvr, &run)) return 0;
-        if (run && v0 + nvr <= n) {
+        const int run = v0 + nvr <= n && is_run(vr, nvr);
+        if (!in_ranges(c, vr, nvr, value, run)) return 0;
+        if (run) {
             if (memchr(ok + v0, 0, nvr)) return 0;
-            memcpy(r + v0, value, nvr * sizeof *value);
+            /* copy and check in one pass; a non-finite value goes to the slave's set_real_buffer,
+             * which stores the same values and reports (it stores non-finite ones too) */
+            if (!copy_finite(r + v0, value, nvr)) return 0;
         } else {
+            if (!all_finite(value, nvr)) return 0;
             for (size_t i = 0; i < nvr; i++)
                 if (vr[i] >= n || !ok[vr[i]]) return 0;
             for (size_t i = 0; i < nvr; i++) r[vr[i]] = value[i];
