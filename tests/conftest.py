@@ -128,8 +128,8 @@ def host_env(preload: bool = True) -> dict[str, str]:
     it embeds (that interpreter is libpython's own installation, not this venv: PYTHONPATH adds
     the site-packages holding this process's numpy)."""
     env = dict(os.environ)
-    if preload:
-        env["LD_PRELOAD"] = str(libpython_path())
+    if preload:  # after anything already preloaded (e.g. ASan's runtime, which must come first)
+        env["LD_PRELOAD"] = " ".join(filter(None, [os.environ.get("LD_PRELOAD"), str(libpython_path())]))
     site = str(Path(np.__file__).resolve().parents[1])
     env["PYTHONPATH"] = os.pathsep.join([site] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
     return env
