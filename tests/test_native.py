@@ -27,6 +27,7 @@ import pytest
 from optocool_plant import build
 
 from conftest import B_BATCH, four_mode, host_env
+from optocool.fmi import FMUError
 
 FMI = {"OK": 0, "Warning": 1, "Discard": 2, "Error": 3, "Fatal": 4}
 
@@ -39,6 +40,39 @@ def _is_native(path: Path) -> bool:
 @pytest.fixture(scope="module")
 def fmu_stock64(build_fmu):
     return build_fmu("four_mode_linear", B_BATCH, "stock")
+
+
+# ---------------------------------------------------------------------------- the direct path
+def test_steady_stepping_takes_the_direct_path(fmu_b64, open_fmu, monkeypatch):
+    """After the first step, set (drive + noise), step and get (Q, Qdot, E) call none of the
+    slave's buffer methods and do_step re-checks no inputs (docs/native_fmi.md, the direct path);
+    an out-of-range drive goes back to the slave's checks and is refused. The FMU's slave runs in
+    this interpreter on these modules, so counting calls on the class counts the FMU's calls."""
+    from optocool_plant import slave as slave_mod
+
+    calls = {"set_real_buffer": 0, "get_real_buffer": 0, "_input_problem": 0}
+    for name in calls:
+        orig = getattr(slave_mod.MembraneCavityBase, name)
+
+        def counted(self, *a, _orig=orig, _name=name):
+            calls[_name] += 1
+            return _orig(self, *a)
+
+        monkeypatch.setattr(slave_mod.MembraneCavityBase, name, counted)
+    cfg = four_mode()
+    plant = open_fmu(fmu_b64, cfg)
+    plant.reset(np.ones((B_BATCH, 4)), np.zeros((B_BATCH, 4)))
+    rng = np.random.default_rng(3)
+    plant.step(np.full(B_BATCH, 2.0), rng.standard_normal((B_BATCH, 4, 2)), with_energy=True)
+    first = dict(calls)
+    assert first["_input_problem"] == 1
+    for _ in range(5):
+        plant.step(rng.uniform(0, cfg.drive_max, B_BATCH), rng.standard_normal((B_BATCH, 4, 2)), with_energy=True)
+    assert calls == first, (first, calls)
+    with pytest.raises(FMUError, match=r"drive\[3\] = 10.5: must be finite and in \[0.0, 10.0\]"):
+        plant.step(np.where(np.arange(B_BATCH) == 2, 10.5, 1.0), rng.standard_normal((B_BATCH, 4, 2)))
+    assert calls["set_real_buffer"] == first["set_real_buffer"] + 1
+    assert calls["_input_problem"] == first["_input_problem"] + 1
 
 
 # ---------------------------------------------------------------------------- same numbers
