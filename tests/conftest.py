@@ -26,6 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 #: batch sizes of the shared builds
 B_BATCH = 64  # four_mode_linear, batched
 B_PARAM = 500  # single_mode_parametric (one mode): the ensemble tests
+B_ENV = 16  # four_mode_linear, the batched Gymnasium / SB3 environments
+THERMAL4 = sum(n + 0.5 for n in PRESETS["four_mode_linear"].nbar)  # 402 quanta: four modes in equilibrium
 
 
 #: FMI libraries an FMU can carry (optocool_plant.build)
@@ -58,6 +60,12 @@ def fmu_b1(build_fmu) -> Path:
 
 
 @pytest.fixture(scope="session")
+def fmu_b16(build_fmu) -> Path:
+    """four_mode_linear, B = B_ENV (the batched environments)."""
+    return build_fmu("four_mode_linear", B_ENV)
+
+
+@pytest.fixture(scope="session")
 def fmu_b64(build_fmu) -> Path:
     """four_mode_linear, B = 64."""
     return build_fmu("four_mode_linear", B_BATCH)
@@ -82,6 +90,18 @@ def open_fmu():
     yield _open
     for obj in reversed(opened):
         obj.close()
+
+
+def get(inst, name) -> np.ndarray:
+    """All values of a (structured) Real variable of an FMUInstance, by name."""
+    vr = inst.vrs(name)
+    return inst.get_real(vr, np.empty(vr.size))
+
+
+def put(inst, name, values):
+    """Set all values of a (structured) Real variable of an FMUInstance (values broadcast)."""
+    vr = inst.vrs(name)
+    inst.set_real(vr, np.ascontiguousarray(np.broadcast_to(np.asarray(values, float), vr.shape)))
 
 
 def four_mode(**changes) -> PlantConfig:

@@ -18,7 +18,7 @@ from fmpy import extract, read_model_description, simulate_fmu
 from fmpy.fmi2 import FMU2Slave
 from fmpy.validation import validate_fmu
 
-from conftest import B_BATCH, B_PARAM, BINARIES, four_mode, one_mode, run_plant
+from conftest import B_BATCH, B_PARAM, BINARIES, four_mode, get, one_mode, put, run_plant
 from optocool.fmi import FMUError
 
 FMI_DISCARD = 2
@@ -47,16 +47,6 @@ def fmu_b64(build_fmu, binary):
 @pytest.fixture(scope="module")
 def fmu_param(build_fmu, binary):
     return build_fmu("single_mode_parametric", B_PARAM, binary)
-
-
-def get(inst, name) -> np.ndarray:
-    vr = inst.vrs(name)
-    return inst.get_real(vr, np.empty(vr.size))
-
-
-def put(inst, name, values):
-    vr = inst.vrs(name)
-    inst.set_real(vr, np.ascontiguousarray(np.broadcast_to(np.asarray(values, float), vr.shape)))
 
 
 def raw_status(inst, fname, *args) -> int:

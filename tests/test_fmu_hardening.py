@@ -20,21 +20,11 @@ from fmpy import read_model_description
 
 from optocool_plant.slave import RUNNING_CORE_HASH, STATE_MAGIC, parse_state_bytes
 
-from conftest import ROOT, four_mode
+from conftest import ROOT, four_mode, get, put
 from optocool import noise_file
 from optocool.fmi import FMUError, FMUInstance
 
 HEAD = struct.Struct("<II")
-
-
-def get(inst, name) -> np.ndarray:
-    vr = inst.vrs(name)
-    return inst.get_real(vr, np.empty(vr.size))
-
-
-def put(inst, name, values):
-    vr = inst.vrs(name)
-    inst.set_real(vr, np.ascontiguousarray(np.broadcast_to(np.asarray(values, float), vr.shape)))
 
 
 def started(inst, cfg=None, **options):

@@ -14,24 +14,13 @@ from gymnasium.vector import AutoresetMode
 
 from optocool_plant.params import PRESETS
 
+from conftest import B_ENV, THERMAL4  # noqa: E402
 from optocool.config import ConfigError, config_from_dict
 from optocool.envs import gym_env
 from optocool.envs.gym_env import CoolingGymEnv, CoolingVectorEnv
 
 FOUR = "optocool/FourModeCooling-v0"
-NB = 16  # trajectories of the batched FMU used here
 NE = 64  # evaluation trajectories of the PPO test
-THERMAL4 = sum(n + 0.5 for n in PRESETS["four_mode_linear"].nbar)  # 402 quanta
-
-
-@pytest.fixture(scope="session")
-def fmu1(build_fmu):
-    return build_fmu("four_mode_linear", 1)
-
-
-@pytest.fixture(scope="session")
-def fmu_nb(build_fmu):
-    return build_fmu("four_mode_linear", NB)
 
 
 @pytest.fixture(scope="session")
@@ -64,39 +53,39 @@ def rollout(env, actions, seed):
 
 
 # --------------------------------------------------------------------------- registration, API
-def test_registered_ids_make_and_make_vec(fmu1, fmu_nb, fmu_param1, closing):
+def test_registered_ids_make_and_make_vec(fmu_b1, fmu_b16, fmu_param1, closing):
     for env_id in gym_env.ENV_IDS:
         assert gymnasium.spec(env_id).max_episode_steps == 4000  # the paper's episode
-    env = closing(gymnasium.make(FOUR, fmu_path=fmu1))
+    env = closing(gymnasium.make(FOUR, fmu_path=fmu_b1))
     assert isinstance(env.unwrapped, CoolingGymEnv)
     assert env.action_space == gymnasium.spaces.Discrete(11)
     assert env.observation_space.shape == (2,) and env.observation_space.dtype == np.float32
-    full = closing(gymnasium.make("optocool/FourModeCoolingFullState-v0", fmu_path=fmu1))
+    full = closing(gymnasium.make("optocool/FourModeCoolingFullState-v0", fmu_path=fmu_b1))
     assert full.observation_space.shape == (8,)
     par = closing(gymnasium.make("optocool/ParametricCooling-v0", fmu_path=fmu_param1))
     assert par.unwrapped.cfg.plant.coupling == "quadratic" and par.observation_space.shape == (2,)
 
-    envs = closing(gymnasium.make_vec(FOUR, num_envs=NB, fmu_path=fmu_nb, max_episode_steps=7))
-    assert isinstance(envs, CoolingVectorEnv) and envs.num_envs == NB
+    envs = closing(gymnasium.make_vec(FOUR, num_envs=B_ENV, fmu_path=fmu_b16, max_episode_steps=7))
+    assert isinstance(envs, CoolingVectorEnv) and envs.num_envs == B_ENV
     assert envs.max_episode_steps == 7
     assert envs.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
     assert envs.single_action_space == gymnasium.spaces.Discrete(11)
-    assert envs.observation_space.shape == (NB, 2)
-    sync = closing(gymnasium.make_vec(FOUR, num_envs=2, vectorization_mode="sync", fmu_path=fmu1))
+    assert envs.observation_space.shape == (B_ENV, 2)
+    sync = closing(gymnasium.make_vec(FOUR, num_envs=2, vectorization_mode="sync", fmu_path=fmu_b1))
     obs, _ = sync.reset(seed=0)
     assert obs.shape == (2, 2)
 
 
-def test_time_limit_truncates(fmu1, closing):
-    env = closing(gymnasium.make(FOUR, fmu_path=fmu1, max_episode_steps=5))
+def test_time_limit_truncates(fmu_b1, closing):
+    env = closing(gymnasium.make(FOUR, fmu_path=fmu_b1, max_episode_steps=5))
     env.reset(seed=0)
     flags = [env.step(0)[3] for _ in range(5)]
     assert flags == [False] * 4 + [True]
 
 
 @pytest.mark.parametrize("env_id", [FOUR, "optocool/FourModeCoolingFullState-v0", "optocool/ParametricCooling-v0"])
-def test_check_env_passes(env_id, fmu1, fmu_param1, closing):
-    fmu = fmu_param1 if "Parametric" in env_id else fmu1
+def test_check_env_passes(env_id, fmu_b1, fmu_param1, closing):
+    fmu = fmu_param1 if "Parametric" in env_id else fmu_b1
     env = closing(gymnasium.make(env_id, fmu_path=fmu, max_episode_steps=50))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -106,8 +95,8 @@ def test_check_env_passes(env_id, fmu1, fmu_param1, closing):
     assert other == []
 
 
-def test_bad_inputs_have_clear_errors(fmu1, fmu_nb, closing):
-    env = closing(gymnasium.make(FOUR, fmu_path=fmu1))
+def test_bad_inputs_have_clear_errors(fmu_b1, fmu_b16, closing):
+    env = closing(gymnasium.make(FOUR, fmu_path=fmu_b1))
     with pytest.raises(RuntimeError, match="before reset"):
         env.unwrapped.step(0)
     env.reset(seed=0)
@@ -118,21 +107,21 @@ def test_bad_inputs_have_clear_errors(fmu1, fmu_nb, closing):
     with pytest.raises(ValueError, match="q0, p0: must be arrays of 4 values"):
         env.reset(options={"q0": [1.0, 2.0]})
     with pytest.raises(ConfigError, match="observation = 'partial'"):
-        gymnasium.make(FOUR, fmu_path=fmu1, observation="partial")
+        gymnasium.make(FOUR, fmu_path=fmu_b1, observation="partial")
     with pytest.raises(ConfigError, match="action_scale"):
-        gymnasium.make(FOUR, fmu_path=fmu1, action_scale=-1.0)
+        gymnasium.make(FOUR, fmu_path=fmu_b1, action_scale=-1.0)
     with pytest.raises(ConfigError, match="reward = 'fast'"):
-        gymnasium.make(FOUR, fmu_path=fmu1, reward="fast")
-    envs = closing(CoolingVectorEnv(num_envs=NB, fmu_path=fmu_nb))
+        gymnasium.make(FOUR, fmu_path=fmu_b1, reward="fast")
+    envs = closing(CoolingVectorEnv(num_envs=B_ENV, fmu_path=fmu_b16))
     envs.reset(seed=0)
-    with pytest.raises(ValueError, match=f"expected {NB} integers"):
-        envs.step(np.zeros(NB - 1, int))
+    with pytest.raises(ValueError, match=f"expected {B_ENV} integers"):
+        envs.step(np.zeros(B_ENV - 1, int))
     with pytest.raises(ValueError, match="action = -1"):
-        envs.step(np.full(NB, -1))
+        envs.step(np.full(B_ENV, -1))
     with pytest.raises(ValueError, match="reset_mask"):
-        envs.reset(options={"reset_mask": np.zeros(NB, bool)})
+        envs.reset(options={"reset_mask": np.zeros(B_ENV, bool)})
     with pytest.raises(ValueError, match="autoreset_mode = 'later'"):
-        CoolingVectorEnv(num_envs=NB, fmu_path=fmu_nb, autoreset_mode="later")
+        CoolingVectorEnv(num_envs=B_ENV, fmu_path=fmu_b16, autoreset_mode="later")
 
 
 def test_fmu_built_on_first_use(monkeypatch, tmp_path, closing):
@@ -151,9 +140,9 @@ def test_fmu_built_on_first_use(monkeypatch, tmp_path, closing):
 
 # ----------------------------------------------------------------- closed forms and seeding
 @pytest.mark.parametrize("reward,scale", [("paper", 1.0), ("energy_drop", 1.0), ("paper", 1 / THERMAL4)])
-def test_reward_is_the_papers(reward, scale, fmu1, closing):
+def test_reward_is_the_papers(reward, scale, fmu_b1, closing):
     """R_t = c (E_0 - E_{t+dt}) theta(E_t - E_{t+dt}) (or c (E_t - E_{t+dt})) from the FMU's energies."""
-    env = closing(gymnasium.make(FOUR, fmu_path=fmu1, reward=reward, reward_scale=scale))
+    env = closing(gymnasium.make(FOUR, fmu_path=fmu_b1, reward=reward, reward_scale=scale))
     actions = np.random.default_rng(1).integers(0, 11, 300)
     _, r, E = rollout(env, actions, seed=4)
     drop = E[:-1] - E[1:]
@@ -162,25 +151,25 @@ def test_reward_is_the_papers(reward, scale, fmu1, closing):
     assert (drop > 0).any() and (drop < 0).any()
 
 
-def test_observation_and_energy_from_given_state(fmu1, closing):
+def test_observation_and_energy_from_given_state(fmu_b1, closing):
     """reset(options={q0, p0}): obs = (sum q, sum w p)/sigma (collective) or (q, w p)/sigma (full),
     E_0 = sum (q^2 + p^2)/2, sigma = sqrt(sum_j (nbar_j + 1/2))."""
     q0, p0 = np.array([3.0, -1.0, 0.5, 2.0]), np.array([1.0, 4.0, -2.0, 0.25])
     w = np.array(PRESETS["four_mode_linear"].omega)
     sigma = np.sqrt(THERMAL4)
-    env = closing(gymnasium.make(FOUR, fmu_path=fmu1))
+    env = closing(gymnasium.make(FOUR, fmu_path=fmu_b1))
     obs, info = env.reset(seed=0, options={"q0": q0, "p0": p0})
     assert env.unwrapped.obs_scale == pytest.approx(sigma)
     np.testing.assert_allclose(obs, np.array([q0.sum(), w @ p0]) / sigma, rtol=1e-6)
     np.testing.assert_allclose(info["energies"], 0.5 * (q0**2 + p0**2), rtol=1e-12)
     assert info["E0"] == pytest.approx(0.5 * (q0 @ q0 + p0 @ p0), rel=1e-12)
-    full = closing(gymnasium.make("optocool/FourModeCoolingFullState-v0", fmu_path=fmu1))
+    full = closing(gymnasium.make("optocool/FourModeCoolingFullState-v0", fmu_path=fmu_b1))
     obs, _ = full.reset(seed=0, options={"q0": q0, "p0": p0})
     np.testing.assert_allclose(obs, np.concatenate([q0, w * p0]) / sigma, rtol=1e-6)
 
 
-def test_seed_reproduces_initial_state_and_noise(fmu1, closing):
-    env = closing(gymnasium.make(FOUR, fmu_path=fmu1))
+def test_seed_reproduces_initial_state_and_noise(fmu_b1, closing):
+    env = closing(gymnasium.make(FOUR, fmu_path=fmu_b1))
     actions = np.random.default_rng(0).integers(0, 11, 200)
     a = rollout(env, actions, seed=11)
     b = rollout(env, actions, seed=11)
@@ -197,9 +186,9 @@ def test_seed_reproduces_initial_state_and_noise(fmu1, closing):
     assert np.abs(np.array(x1) - np.array(x2)).max() > 1e-3
 
 
-def test_thermal_start_statistics(fmu_nb, closing):
+def test_thermal_start_statistics(fmu_b16, closing):
     """Initial mode energies are exponential with mean nbar + 1/2 (checked within 4 standard errors)."""
-    envs = closing(CoolingVectorEnv(num_envs=NB, fmu_path=fmu_nb))
+    envs = closing(CoolingVectorEnv(num_envs=B_ENV, fmu_path=fmu_b16))
     e = np.concatenate([envs.reset(seed=s)[1]["energies"] for s in range(40)])  # (640, 4)
     mean, se = e.mean(axis=0), e.std(axis=0, ddof=1) / np.sqrt(len(e))
     ebar = np.array(PRESETS["four_mode_linear"].nbar) + 0.5
@@ -210,63 +199,63 @@ def test_thermal_start_statistics(fmu_nb, closing):
 
 
 # -------------------------------------------------------------------------------- vector env
-def test_vector_next_step_autoreset(fmu_nb, closing):
+def test_vector_next_step_autoreset(fmu_b16, closing):
     T = 6
-    envs = closing(CoolingVectorEnv(num_envs=NB, fmu_path=fmu_nb, max_episode_steps=T, reward="energy_drop"))
+    envs = closing(CoolingVectorEnv(num_envs=B_ENV, fmu_path=fmu_b16, max_episode_steps=T, reward="energy_drop"))
     envs.reset(seed=3)
     rng = np.random.default_rng(0)
     for k in range(T):
-        obs, r, term, trunc, info = envs.step(rng.integers(0, 11, NB))
+        obs, r, term, trunc, info = envs.step(rng.integers(0, 11, B_ENV))
         assert not term.any() and trunc.all() == (k == T - 1) and not (trunc.any() and k < T - 1)
     final_obs, final_e = obs.copy(), info["energy_total"].copy()
     np.testing.assert_allclose(info["time"], T * 0.05)
-    obs, r, term, trunc, info = envs.step(np.full(NB, 10))  # the autoreset step
+    obs, r, term, trunc, info = envs.step(np.full(B_ENV, 10))  # the autoreset step
     assert (r == 0).all() and not trunc.any() and (info["time"] == 0).all()
     np.testing.assert_array_equal(info["E0"], info["energy_total"])  # fresh thermal starts
     assert not np.allclose(info["energy_total"], final_e) and not np.allclose(obs, final_obs)
     assert info["_energies"].all()
-    obs, r, term, trunc, info = envs.step(np.zeros(NB, int))  # stepping again
+    obs, r, term, trunc, info = envs.step(np.zeros(B_ENV, int))  # stepping again
     assert (info["time"] == 0.05).all() and (r != 0).all()
 
 
-def test_vector_same_step_and_disabled_autoreset(fmu_nb, closing):
+def test_vector_same_step_and_disabled_autoreset(fmu_b16, closing):
     T = 4
-    same = closing(CoolingVectorEnv(num_envs=NB, fmu_path=fmu_nb, max_episode_steps=T, autoreset_mode="SameStep"))
+    same = closing(CoolingVectorEnv(num_envs=B_ENV, fmu_path=fmu_b16, max_episode_steps=T, autoreset_mode="SameStep"))
     same.reset(seed=5)
     for _ in range(T):
-        obs, r, term, trunc, info = same.step(np.zeros(NB, int))
+        obs, r, term, trunc, info = same.step(np.zeros(B_ENV, int))
     assert trunc.all() and info["_final_obs"].all()
     assert (info["final_info"]["time"] == T * 0.05).all() and (info["time"] == 0).all()
     assert not np.allclose(np.stack(info["final_obs"]), obs)
     np.testing.assert_array_equal(info["E0"], info["energy_total"])
 
     off = closing(
-        CoolingVectorEnv(num_envs=NB, fmu_path=fmu_nb, max_episode_steps=T, autoreset_mode=AutoresetMode.DISABLED)
+        CoolingVectorEnv(num_envs=B_ENV, fmu_path=fmu_b16, max_episode_steps=T, autoreset_mode=AutoresetMode.DISABLED)
     )
     off.reset(seed=5)
     for _ in range(T):
-        off.step(np.zeros(NB, int))
+        off.step(np.zeros(B_ENV, int))
     with pytest.raises(RuntimeError, match="reset_mask"):
-        off.step(np.zeros(NB, int))
-    off.reset(options={"reset_mask": np.ones(NB, bool)})
-    off.step(np.zeros(NB, int))
+        off.step(np.zeros(B_ENV, int))
+    off.reset(options={"reset_mask": np.ones(B_ENV, bool)})
+    off.step(np.zeros(B_ENV, int))
 
 
 @pytest.mark.parametrize("cavity", [False, True])
-def test_partial_reset_carries_the_other_trajectories(cavity, fmu_nb, closing):
+def test_partial_reset_carries_the_other_trajectories(cavity, fmu_b16, closing):
     """reset_mask restarts only the masked rows; the others keep their exact state (cavity field
     included) and their episode clock."""
     cfg = config_from_dict({"plant": {"preset": "four_mode_linear", "cavity": cavity}})
-    envs = closing(CoolingVectorEnv(num_envs=NB, config=cfg, fmu_path=fmu_nb, autoreset_mode="Disabled"))
+    envs = closing(CoolingVectorEnv(num_envs=B_ENV, config=cfg, fmu_path=fmu_b16, autoreset_mode="Disabled"))
     envs.reset(seed=8)
     for _ in range(10):
-        _, _, _, _, info = envs.step(np.full(NB, 3))
+        _, _, _, _, info = envs.step(np.full(B_ENV, 3))
     fmu = envs._ep.env.plant.fmu
 
     def alpha():
-        return fmu.get_real(fmu.vrs("alpha"), np.zeros(NB)).copy()
+        return fmu.get_real(fmu.vrs("alpha"), np.zeros(B_ENV)).copy()
 
-    mask = np.zeros(NB, bool)
+    mask = np.zeros(B_ENV, bool)
     mask[[1, 4]] = True
     before, alpha_before = info["energies"].copy(), alpha()
     assert (alpha_before != 0).all() == cavity
@@ -280,7 +269,7 @@ def test_partial_reset_carries_the_other_trajectories(cavity, fmu_nb, closing):
 
 
 # ------------------------------------------------------------------------------------- learning
-def test_ppo_learns_to_cool(fmu1, fmu_eval, closing):
+def test_ppo_learns_to_cool(fmu_b1, fmu_eval, closing):
     """Stable-Baselines3 PPO, 8192 steps on the FMU-backed env, must cool far beyond the noise.
 
     Settings, chosen for a fast and robust test (the paper's own setting is 4000-step episodes
@@ -301,7 +290,7 @@ def test_ppo_learns_to_cool(fmu1, fmu_eval, closing):
     from stable_baselines3 import PPO
 
     T, scale, kw = 500, 2.0, dict(action_scale=2.0, reward="energy_drop", reward_scale=1 / THERMAL4)
-    env = closing(gymnasium.make(FOUR, fmu_path=fmu1, max_episode_steps=T, **kw))
+    env = closing(gymnasium.make(FOUR, fmu_path=fmu_b1, max_episode_steps=T, **kw))
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny networks: threads only contend on shared cores
     try:

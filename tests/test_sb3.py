@@ -26,22 +26,11 @@ from optocool.training.returns import step_rewards
 sb3 = pytest.importorskip("stable_baselines3")
 from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, VecNormalize  # noqa: E402
 
+from conftest import B_ENV, THERMAL4  # noqa: E402
 from optocool.envs.sb3 import CoolingSB3VecEnv, make_vec_env  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 FOUR = "optocool/FourModeCooling-v0"
-NB = 16
-THERMAL4 = sum(n + 0.5 for n in PRESETS["four_mode_linear"].nbar)  # 402 quanta
-
-
-@pytest.fixture(scope="session")
-def fmu1(build_fmu):
-    return build_fmu("four_mode_linear", 1)
-
-
-@pytest.fixture(scope="session")
-def fmu_nb(build_fmu):
-    return build_fmu("four_mode_linear", NB)
 
 
 @pytest.fixture
@@ -74,8 +63,8 @@ def dot_centre(frame: np.ndarray, renderer: FrameRenderer, j: int) -> tuple[floa
 
 
 # ------------------------------------------------------------------------------------ rendering
-def test_check_env_with_render_modes(fmu1, closing):
-    env = closing(gymnasium.make(FOUR, fmu_path=fmu1, max_episode_steps=50, render_mode="rgb_array"))
+def test_check_env_with_render_modes(fmu_b1, closing):
+    env = closing(gymnasium.make(FOUR, fmu_path=fmu_b1, max_episode_steps=50, render_mode="rgb_array"))
     assert env.metadata["render_modes"] == ["rgb_array"] and env.metadata["render_fps"] > 0
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -84,9 +73,9 @@ def test_check_env_with_render_modes(fmu1, closing):
     assert other == []
 
 
-def test_frame_shows_the_state_and_costs_nothing_when_off(fmu1, closing):
-    env = closing(gymnasium.make(FOUR, fmu_path=fmu1, render_mode="rgb_array"))
-    off = closing(gymnasium.make(FOUR, fmu_path=fmu1))
+def test_frame_shows_the_state_and_costs_nothing_when_off(fmu_b1, closing):
+    env = closing(gymnasium.make(FOUR, fmu_path=fmu_b1, render_mode="rgb_array"))
+    off = closing(gymnasium.make(FOUR, fmu_path=fmu_b1))
     off.reset(seed=4)
     assert off.unwrapped._ep.frames is None and off.render() is None  # nothing recorded when off
     env.reset(seed=4)
@@ -109,26 +98,26 @@ def test_frame_shows_the_state_and_costs_nothing_when_off(fmu1, closing):
     assert h == round(0.7 * (r.height - 4))
 
 
-def test_vector_frames_one_per_trajectory(fmu1, fmu_nb, closing):
-    envs = closing(CoolingVectorEnv(NB, fmu_path=fmu_nb, max_episode_steps=5, render_mode="rgb_array"))
+def test_vector_frames_one_per_trajectory(fmu_b1, fmu_b16, closing):
+    envs = closing(CoolingVectorEnv(B_ENV, fmu_path=fmu_b16, max_episode_steps=5, render_mode="rgb_array"))
     envs.reset(seed=1)
-    envs.step(np.arange(NB) % 11)
+    envs.step(np.arange(B_ENV) % 11)
     frames = envs.render()
     r = envs._ep.frames
-    assert len(frames) == NB and not np.array_equal(frames[0], frames[1])
+    assert len(frames) == B_ENV and not np.array_equal(frames[0], frames[1])
     q, p = envs._ep.env.state()
-    for i in (0, NB - 1):  # frame i shows trajectory i (mode 1's disk)
+    for i in (0, B_ENV - 1):  # frame i shows trajectory i (mode 1's disk)
         x, _ = dot_centre(frames[i], r, 0)
         assert x == np.clip(round(r.panel / 2 + q[i, 0] / math.sqrt(100.5) / 3 * (r.panel / 2 - 2)), 2, r.panel - 3)
     with pytest.raises(ValueError, match="render_mode = 'human': must be None or 'rgb_array'"):
-        CoolingGymEnv(fmu_path=fmu1, render_mode="human")
+        CoolingGymEnv(fmu_path=fmu_b1, render_mode="human")
 
 
-def test_record_video(fmu1, tmp_path):
+def test_record_video(fmu_b1, tmp_path):
     pytest.importorskip("moviepy")
     T = 20
     env = gymnasium.wrappers.RecordVideo(
-        gymnasium.make(FOUR, fmu_path=fmu1, max_episode_steps=T, render_mode="rgb_array"), str(tmp_path / "videos")
+        gymnasium.make(FOUR, fmu_path=fmu_b1, max_episode_steps=T, render_mode="rgb_array"), str(tmp_path / "videos")
     )
     env.reset(seed=0)
     for _ in range(T):
@@ -139,11 +128,11 @@ def test_record_video(fmu1, tmp_path):
 
 
 # ------------------------------------------------------------------------------- SB3 defaults
-def test_sb3_make_vec_env_with_its_defaults(fmu1):
+def test_sb3_make_vec_env_with_its_defaults(fmu_b1):
     """The issue's failing call: SB3's own make_vec_env asks every env for rgb_array frames."""
     from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
 
-    venv = sb3_make_vec_env(FOUR, n_envs=2, seed=0, env_kwargs=dict(fmu_path=fmu1))
+    venv = sb3_make_vec_env(FOUR, n_envs=2, seed=0, env_kwargs=dict(fmu_path=fmu_b1))
     try:
         assert isinstance(venv, DummyVecEnv) and venv.render_mode == "rgb_array"
         obs = venv.reset()
@@ -157,20 +146,20 @@ def test_sb3_make_vec_env_with_its_defaults(fmu1):
 
 
 # ----------------------------------------------------------------------------- the VecEnv adapter
-def test_vec_video_recorder_on_the_adapter(fmu_nb, tmp_path):
+def test_vec_video_recorder_on_the_adapter(fmu_b16, tmp_path):
     """SB3's VecVideoRecorder: get_images() gives one frame per trajectory, SB3 tiles them."""
     pytest.importorskip("moviepy")
     from stable_baselines3.common.vec_env import VecVideoRecorder
 
-    venv = make_vec_env(FOUR, n_envs=NB, seed=0, render_mode="rgb_array", env_kwargs=dict(fmu_path=fmu_nb))
+    venv = make_vec_env(FOUR, n_envs=B_ENV, seed=0, render_mode="rgb_array", env_kwargs=dict(fmu_path=fmu_b16))
     frames = venv.get_images()
     r = venv.unwrapped.venv._ep.frames
-    assert len(frames) == NB and frames[0].shape == (r.height, r.width, 3)
+    assert len(frames) == B_ENV and frames[0].shape == (r.height, r.width, 3)
     rec = VecVideoRecorder(venv, str(tmp_path / "v"), record_video_trigger=lambda k: k == 0, video_length=10)
     try:
         rec.reset()
         for _ in range(12):
-            rec.step(np.zeros(NB, dtype=np.int64))
+            rec.step(np.zeros(B_ENV, dtype=np.int64))
         big = rec.render()
         assert big.shape == (4 * r.height, 4 * r.width, 3)  # 16 frames tiled 4 x 4
     finally:
@@ -178,37 +167,39 @@ def test_vec_video_recorder_on_the_adapter(fmu_nb, tmp_path):
     assert len(list((tmp_path / "v").glob("*.mp4"))) == 1
 
 
-def test_adapter_follows_sb3_vecenv_conventions(fmu_nb):
+def test_adapter_follows_sb3_vecenv_conventions(fmu_b16):
     T = 5
-    venv = make_vec_env(FOUR, n_envs=NB, seed=3, monitor=False, env_kwargs=dict(fmu_path=fmu_nb, max_episode_steps=T))
+    venv = make_vec_env(
+        FOUR, n_envs=B_ENV, seed=3, monitor=False, env_kwargs=dict(fmu_path=fmu_b16, max_episode_steps=T)
+    )
     try:
-        assert isinstance(venv, CoolingSB3VecEnv) and venv.num_envs == NB
+        assert isinstance(venv, CoolingSB3VecEnv) and venv.num_envs == B_ENV
         assert venv.observation_space == gymnasium.spaces.Box(-np.inf, np.inf, (2,), np.float32)
         assert venv.action_space == gymnasium.spaces.Discrete(11)
         obs = venv.reset()
-        assert obs.shape == (NB, 2) and obs.dtype == np.float32
+        assert obs.shape == (B_ENV, 2) and obs.dtype == np.float32
         rng = np.random.default_rng(0)
         for k in range(2 * T + 1):
-            obs, rew, dones, infos = venv.step(rng.integers(0, 11, NB))
-            assert obs.shape == (NB, 2) and rew.shape == (NB,) and rew.dtype == np.float32
-            assert dones.dtype == np.bool_ and isinstance(infos, list) and len(infos) == NB
+            obs, rew, dones, infos = venv.step(rng.integers(0, 11, B_ENV))
+            assert obs.shape == (B_ENV, 2) and rew.shape == (B_ENV,) and rew.dtype == np.float32
+            assert dones.dtype == np.bool_ and isinstance(infos, list) and len(infos) == B_ENV
             assert dones.all() == ((k + 1) % T == 0) and dones.any() == dones.all()
-            for i in range(NB):
+            for i in range(B_ENV):
                 if dones[i]:
                     assert infos[i]["TimeLimit.truncated"] is True
                     assert venv.observation_space.contains(infos[i]["terminal_observation"])
                     assert not np.array_equal(infos[i]["terminal_observation"], obs[i])  # auto-reset
                 else:
                     assert infos[i] == {}
-        assert venv.get_attr("max_episode_steps") == [T] * NB
+        assert venv.get_attr("max_episode_steps") == [T] * B_ENV
         assert venv.get_attr("thermal_energy", indices=[2, 3]) == [THERMAL4] * 2
-        assert venv.env_is_wrapped(gymnasium.Wrapper) == [False] * NB
+        assert venv.env_is_wrapped(gymnasium.Wrapper) == [False] * B_ENV
         with pytest.raises(ValueError, match="needs indices=None"):
             venv.set_attr("max_episode_steps", 9, indices=[0])
         venv.set_attr("max_episode_steps", 9)
-        assert venv.get_attr("max_episode_steps") == [9] * NB
-        assert venv.env_method("render") == [None] * NB  # render_mode None
-        assert venv.seed(11) == list(range(11, 11 + NB))
+        assert venv.get_attr("max_episode_steps") == [9] * B_ENV
+        assert venv.env_method("render") == [None] * B_ENV  # render_mode None
+        assert venv.seed(11) == list(range(11, 11 + B_ENV))
     finally:
         venv.close()
     for bad, msg in [
@@ -217,17 +208,19 @@ def test_adapter_follows_sb3_vecenv_conventions(fmu_nb):
         (dict(env_kwargs=dict(autoreset_mode="NextStep")), "autoreset_mode"),
     ]:
         with pytest.raises(ValueError, match=msg):
-            make_vec_env(**{"env_id": FOUR, "n_envs": NB, **bad})
+            make_vec_env(**{"env_id": FOUR, "n_envs": B_ENV, **bad})
 
 
-def test_adapter_trajectories_equal_cooling_vector_env(fmu_nb, closing):
+def test_adapter_trajectories_equal_cooling_vector_env(fmu_b16, closing):
     """Same seed and actions: the adapter's observations, rewards and ends equal CoolingVectorEnv's
     (SAME_STEP, bit for bit, over 2.5 episodes), and NEXT_STEP's within the first episode."""
     T, steps, seed = 6, 15, 21
-    acts = np.random.default_rng(5).integers(0, 11, (steps, NB))
-    venv = make_vec_env(FOUR, n_envs=NB, seed=seed, env_kwargs=dict(fmu_path=fmu_nb, max_episode_steps=T))
-    ref = closing(CoolingVectorEnv(NB, fmu_path=fmu_nb, max_episode_steps=T, autoreset_mode=AutoresetMode.SAME_STEP))
-    nxt = closing(CoolingVectorEnv(NB, fmu_path=fmu_nb, max_episode_steps=T))
+    acts = np.random.default_rng(5).integers(0, 11, (steps, B_ENV))
+    venv = make_vec_env(FOUR, n_envs=B_ENV, seed=seed, env_kwargs=dict(fmu_path=fmu_b16, max_episode_steps=T))
+    ref = closing(
+        CoolingVectorEnv(B_ENV, fmu_path=fmu_b16, max_episode_steps=T, autoreset_mode=AutoresetMode.SAME_STEP)
+    )
+    nxt = closing(CoolingVectorEnv(B_ENV, fmu_path=fmu_b16, max_episode_steps=T))
     try:
         o = venv.reset()
         o_ref, _ = ref.reset(seed=seed)
@@ -245,31 +238,33 @@ def test_adapter_trajectories_equal_cooling_vector_env(fmu_nb, closing):
                 o_n, r_n, _, trunc_n, _ = nxt.step(acts[k])
                 assert np.array_equal(o_n, o_ref if k < T - 1 else np.stack(info["final_obs"]))
                 assert np.array_equal(r_n, r_ref) and np.array_equal(trunc_n, trunc)
-        assert venv.episode_count == 2 * NB  # VecMonitor on top counted both episodes
+        assert venv.episode_count == 2 * B_ENV  # VecMonitor on top counted both episodes
     finally:
         venv.close()
 
 
-def test_vecnormalize_and_vecmonitor_on_the_adapter(fmu_nb):
+def test_vecnormalize_and_vecmonitor_on_the_adapter(fmu_b16):
     T = 4
-    venv = VecNormalize(make_vec_env(FOUR, n_envs=NB, seed=0, env_kwargs=dict(fmu_path=fmu_nb, max_episode_steps=T)))
+    venv = VecNormalize(
+        make_vec_env(FOUR, n_envs=B_ENV, seed=0, env_kwargs=dict(fmu_path=fmu_b16, max_episode_steps=T))
+    )
     try:
         venv.reset()
-        rets = np.zeros(NB)
+        rets = np.zeros(B_ENV)
         raw = venv.venv  # the VecMonitor
         for k in range(T):
-            _, _, d, infos = venv.step(np.full(NB, k % 11))
+            _, _, d, infos = venv.step(np.full(B_ENV, k % 11))
             rets += venv.get_original_reward()
         assert d.all()
         ep = [i["episode"] for i in infos]
-        assert [e["l"] for e in ep] == [T] * NB
+        assert [e["l"] for e in ep] == [T] * B_ENV
         np.testing.assert_allclose([e["r"] for e in ep], rets, rtol=1e-5)
-        assert venv.obs_rms.count > NB and isinstance(raw, VecMonitor)
+        assert venv.obs_rms.count > B_ENV and isinstance(raw, VecMonitor)
     finally:
         venv.close()
 
 
-def test_ppo_on_the_adapter_cools(fmu_nb, closing, one_thread):
+def test_ppo_on_the_adapter_cools(fmu_b16, closing, one_thread):
     """SB3 PPO, 16 trajectories in one FMU, 8192 env-steps: the trained greedy policy must beat the
     untrained one by more than 5 standard errors of the paired difference of mean episode energies
     (same thermal starts and noise), and cool below the no-feedback mean by > 20 %.
@@ -277,8 +272,8 @@ def test_ppo_on_the_adapter_cools(fmu_nb, closing, one_thread):
     from stable_baselines3 import PPO
 
     T, kw = 500, dict(action_scale=2.0, reward="energy_drop", reward_scale=1 / THERMAL4)
-    venv = make_vec_env(FOUR, n_envs=NB, seed=0, env_kwargs=dict(fmu_path=fmu_nb, max_episode_steps=T, **kw))
-    evalenv = closing(CoolingVectorEnv(NB, fmu_path=fmu_nb, max_episode_steps=T, **kw))
+    venv = make_vec_env(FOUR, n_envs=B_ENV, seed=0, env_kwargs=dict(fmu_path=fmu_b16, max_episode_steps=T, **kw))
+    evalenv = closing(CoolingVectorEnv(B_ENV, fmu_path=fmu_b16, max_episode_steps=T, **kw))
 
     def mean_episode_energy(policy, seeds=(101, 102, 103, 104)):
         out = []
@@ -310,7 +305,7 @@ def test_ppo_on_the_adapter_cools(fmu_nb, closing, one_thread):
         e_after = mean_episode_energy(greedy)
     finally:
         venv.close()
-    e_off = mean_episode_energy(lambda o: np.zeros(NB, dtype=np.int64))
+    e_off = mean_episode_energy(lambda o: np.zeros(B_ENV, dtype=np.int64))
     d = e_before - e_after
     se = d.std(ddof=1) / np.sqrt(d.size)
     print(f"untrained {e_before.mean():.1f}, trained {e_after.mean():.1f}, off {e_off.mean():.1f} quanta")
@@ -319,13 +314,13 @@ def test_ppo_on_the_adapter_cools(fmu_nb, closing, one_thread):
     assert d_off.mean() > 5 * d_off.std(ddof=1) / np.sqrt(d.size) and d_off.mean() > 0.2 * e_off.mean()
 
 
-def test_recurrent_ppo_runs_on_the_adapter(fmu_nb, one_thread):
+def test_recurrent_ppo_runs_on_the_adapter(fmu_b16, one_thread):
     """sb3-contrib RecurrentPPO (the partial-observation case): episode boundaries reach its LSTM
     resets and VecMonitor (every finished episode has the configured length), and the recurrent
     state has one row per trajectory."""
     sb3_contrib = pytest.importorskip("sb3_contrib")
     T = 32
-    venv = make_vec_env(FOUR, n_envs=NB, seed=0, env_kwargs=dict(fmu_path=fmu_nb, max_episode_steps=T))
+    venv = make_vec_env(FOUR, n_envs=B_ENV, seed=0, env_kwargs=dict(fmu_path=fmu_b16, max_episode_steps=T))
     try:
         model = sb3_contrib.RecurrentPPO(
             "MlpLstmPolicy",
@@ -337,13 +332,13 @@ def test_recurrent_ppo_runs_on_the_adapter(fmu_nb, one_thread):
             seed=0,
             device="cpu",
         )
-        model.learn(4 * T * NB)
-        assert model.num_timesteps == 4 * T * NB
+        model.learn(4 * T * B_ENV)
+        assert model.num_timesteps == 4 * T * B_ENV
         lengths = [ep["l"] for ep in model.ep_info_buffer]
-        assert len(lengths) == min(4 * NB, model.ep_info_buffer.maxlen) and set(lengths) == {T}
+        assert len(lengths) == min(4 * B_ENV, model.ep_info_buffer.maxlen) and set(lengths) == {T}
         obs = venv.reset()
-        a, state = model.predict(obs, episode_start=np.ones(NB, bool), deterministic=True)
-        assert a.shape == (NB,) and state[0].shape == (1, NB, 16)
+        a, state = model.predict(obs, episode_start=np.ones(B_ENV, bool), deterministic=True)
+        assert a.shape == (B_ENV,) and state[0].shape == (1, B_ENV, 16)
     finally:
         venv.close()
 
@@ -365,16 +360,16 @@ def run_reals_only(inst: FMUInstance, noise_seed: float, steps: int = 20) -> np.
     return np.array(qs)
 
 
-def test_noise_seed_gives_fresh_reproducible_noise(fmu1, open_fmu):
+def test_noise_seed_gives_fresh_reproducible_noise(fmu_b1, open_fmu):
     """The Real parameter noise_seed: same value -> same noise (across fmi2Reset), another value ->
     other noise, and the stream is exactly noise_generator(seed, noise_seed)'s normals (checked by
     feeding those as input noise to a second instance); 0 keeps PCG64(seed)."""
     cfg, steps = PRESETS["four_mode_linear"], 20
-    inst = open_fmu(fmu1)
+    inst = open_fmu(fmu_b1)
     a, b = run_reals_only(inst, 0.0, steps), run_reals_only(inst, 0.0, steps)
     c, d = run_reals_only(inst, 123.75, steps), run_reals_only(inst, 123.75, steps)
     assert np.array_equal(a, b) and np.array_equal(c, d) and not np.allclose(a, c)
-    plant = open_fmu(fmu1, cfg, noise_source="input")
+    plant = open_fmu(fmu_b1, cfg, noise_source="input")
     for x, got in ((0.0, a), (123.75, c), (-1e-300, run_reals_only(inst, -1e-300, steps))):
         gen = noise_generator(0, x)
         plant.reset(np.zeros((1, 4)), np.zeros((1, 4)))
@@ -388,8 +383,8 @@ def test_noise_seed_gives_fresh_reproducible_noise(fmu1, open_fmu):
     )
 
 
-def test_noise_seed_must_be_finite(fmu1, open_fmu):
-    inst = open_fmu(fmu1)
+def test_noise_seed_must_be_finite(fmu_b1, open_fmu):
+    inst = open_fmu(fmu_b1)
     inst.initialise(0.0)
     inst.set_real(inst.vrs("noise_seed"), np.array([math.inf]))
     with pytest.raises(FMUError, match="noise_seed = inf: must be finite"):
@@ -397,14 +392,14 @@ def test_noise_seed_must_be_finite(fmu1, open_fmu):
 
 
 # ---------------------------------------------------------------------------------- fmugym recipe
-def test_fmugym_recipe(fmu1):
+def test_fmugym_recipe(fmu_b1):
     """examples/fmugym_recipe.py in fmugym's own venv (fmugym pins gymnasium < 0.30, optocool 1.4),
     named by OPTOCOOL_FMUGYM_PYTHON; its rewards must be optocool's paper reward of its energies."""
     py = os.environ.get("OPTOCOOL_FMUGYM_PYTHON")
     if not py:
         pytest.skip("OPTOCOOL_FMUGYM_PYTHON not set (a Python with fmugym==0.2.0; see examples/fmugym_recipe.py)")
     out = subprocess.run(
-        [py, str(ROOT / "examples" / "fmugym_recipe.py"), str(fmu1), "--steps", "60", "--json"],
+        [py, str(ROOT / "examples" / "fmugym_recipe.py"), str(fmu_b1), "--steps", "60", "--json"],
         capture_output=True,
         text=True,
         timeout=300,
