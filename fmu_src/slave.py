@@ -495,14 +495,14 @@ class MembraneCavityBase(Fmi2Slave):
             normals = None
         qn, pn, an = self._solver.step(self.q, self.p, self.alpha, self.drive, normals, float(step_size))
         cavity = self._plant_cfg.cavity
-        # the outputs go straight into the Real buffer; a refused step marks them stale (they are
-        # recomputed from the unchanged state when next read)
+        # the outputs go straight into the Real buffer, marked stale until the step is accepted (a
+        # refused or failed step leaves them to be recomputed from the unchanged state when read)
+        self.outputs_stale = True
         self._write_outputs(qn, pn, an, self._r, cavity, self._out)
         b1, b2 = self._out_blocks
         if not math.isfinite(np.add.reduce(b1) + np.add.reduce(b2)):  # fast path: every output finite
             bad = self._nonfinite_outputs(self._out, cavity)
             if bad:
-                self.outputs_stale = True
                 self.log(
                     f"the step from t = {current_time!r} by {step_size!r} gave {bad} (state or "
                     "outputs overflow: a drive or parameter too large, or an unstable rk4 step); "
