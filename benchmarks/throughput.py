@@ -18,7 +18,8 @@ choosing actions (sampled by Gumbel-max, as in training), measured side by side 
 Medians of ``--repeats`` repeats (modes interleaved within each repeat; per-instance in the first
 ``--per-instance-repeats`` only), the ratios 2/1 and 2/3, and the targets. The ratio 2/3 is the
 median over repeats of the ratio within each repeat (the two modes run back to back, so a drift of
-the machine's speed over seconds hits both), with its quartiles. ``--epoch`` also times one paper training epoch (80 x 4000, rollout + update) with
+the machine's speed over seconds hits both), with its quartiles; the ratio 2/1 likewise over the
+repeats that ran per-instance. ``--epoch`` also times one paper training epoch (80 x 4000, rollout + update) with
 ``optocool.training.engine.train``; ``--eval`` times the full evaluation (4000 x 20000, greedy, batch 1000)
 through ``optocool.controllers.rollout``, serially and over ``--eval-workers`` processes (``eval.workers``;
 ``--eval-steps`` to shorten it, printed as such). Peak memory is the
@@ -229,7 +230,9 @@ def main(argv=None):
             print(f"  {k:<22s} {v:12,.0f} trajectory-steps/s   ({1e6 * B / v:8.1f} us per batched step)")
         t_pi, t_ip = targets.get(B, (None, None))
         for binary in ("native", "stock"):
-            r_pi = med[f"optocool {binary}"] / med["per-instance"]
+            # per-instance ran in the first repeats only: paired with the same repeats
+            n_pi = len(rates["per-instance"])
+            r_pi = float(np.median(np.array(rates[f"optocool {binary}"][:n_pi]) / np.array(rates["per-instance"])))
             # the machine's speed drifts over seconds: the ratio is taken within each repeat (the
             # two modes run back to back) and its median and quartiles over the repeats printed
             paired = np.array(rates[f"optocool {binary}"]) / np.array(rates["in-process"])
