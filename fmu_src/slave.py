@@ -158,135 +158,10 @@ class MembraneCavityBase(Fmi2Slave):
         # registers them (pythonfmu sets each value reference, to its index, once); later ones
         # enter the same objects into their own ``vars``. The objects hold no reference to an
         # instance (getter _NOGET, no setter).
-        P, I, O = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
-        fixed, cont = Fmi2Variability.fixed, Fmi2Variability.continuous
-        ex, calc = Fmi2Initial.exact, Fmi2Initial.calculated
         table = type(self).__dict__.get("_REAL_TABLE")
         fresh = table is None
         if fresh:
-            slices: dict[str, slice] = {}
-            reals: list[tuple] = []  # (name, start, causality, variability, initial, unit, description)
-
-            def block(key, names, start, caus, var, init, unit, desc):
-                a = len(reals)
-                for nm, st in zip(names, np.broadcast_to(np.asarray(start, float), (len(names),))):
-                    reals.append((nm, float(st), caus, var, init, unit, desc))
-                slices[key] = slice(a, len(reals))
-
-            block("omega", _names("omega", N), cfg.omega, P, fixed, ex, "omega_1", "mode frequency w_j")
-            block(
-                "gamma",
-                _names("gamma", N),
-                cfg.gamma,
-                P,
-                fixed,
-                ex,
-                "omega_1",
-                "mechanical damping rate gamma_j (>= 0, < 2 w_j)",
-            )
-            block("nbar", _names("nbar", N), cfg.nbar, P, fixed, ex, "quanta", "bath occupancy nbar_j (>= 0)")
-            block(
-                "g",
-                _names("g", N),
-                cfg.g,
-                P,
-                fixed,
-                ex,
-                "omega_1",
-                "linear coupling: force F_j = -g_j I per unit intensity",
-            )
-            block(
-                "g2",
-                _names("g2", N),
-                cfg.g2,
-                P,
-                fixed,
-                ex,
-                "omega_1",
-                "quadratic coupling: spring shift D_j = 2 g2_j I",
-            )
-            block("kappa", ["kappa"], cfg.kappa, P, fixed, ex, "omega_1", "cavity amplitude decay rate (> 0)")
-            block("drive_max", ["drive_max"], cfg.drive_max, P, fixed, ex, "intensity", "largest allowed |drive| (> 0)")
-            block(
-                "dt",
-                ["dt"],
-                cfg.dt,
-                P,
-                fixed,
-                ex,
-                "1/omega_1",
-                "largest RK4 drift step (rk4 integrator only; exact is exact for any step)",
-            )
-            block(
-                "drive",
-                _names("drive", B),
-                0.0,
-                I,
-                cont,
-                None,
-                "intensity",
-                "drive held over the step: intensity (free space) or cavity input amplitude",
-            )
-            block(
-                "xi",
-                _names("xi", B, N, 2),
-                0.0,
-                I,
-                cont,
-                None,
-                "1",
-                "standard-normal noise input for the step (used when noise_source = 'input')",
-            )
-            block("q", _names("q", B, N), 0.0, O, cont, ex, "1", "mode position quadrature q_j (settable start)")
-            block("p", _names("p", B, N), 0.0, O, cont, ex, "1", "mode momentum quadrature p_j (settable start)")
-            block("alpha", _names("alpha", B), 0.0, O, cont, ex, "1", "cavity amplitude alpha (settable start)")
-            block("Q", _names("Q", B), 0.0, O, cont, calc, "1", "collective position Q = sum_j q_j")
-            block("Qdot", _names("Qdot", B), 0.0, O, cont, calc, "omega_1", "collective velocity Qdot = sum_j w_j p_j")
-            block("energy", _names("energy", B, N), 0.0, O, cont, calc, "quanta", "mode energy E_j = (q_j^2 + p_j^2)/2")
-            block("energy_total", _names("energy_total", B), 0.0, O, cont, calc, "quanta", "sum_j E_j")
-            block(
-                "intensity",
-                _names("intensity", B),
-                0.0,
-                O,
-                cont,
-                calc,
-                "intensity",
-                "intensity I acting on the membrane at the end of the step",
-            )
-            # last, so that the value references above stay as they were before it existed
-            block(
-                "noise_seed",
-                ["noise_seed"],
-                0.0,
-                P,
-                fixed,
-                ex,
-                "1",
-                "Real-valued seed of the internal source for hosts that set only Reals: 0 = PCG64(seed); "
-                "any other finite value x: PCG64(SeedSequence([seed, float64 bits of x]))",
-            )
-
-            objs = [
-                Real(
-                    name,
-                    start=start if init != calc else None,
-                    causality=caus,
-                    variability=var,
-                    initial=init,
-                    description=desc,
-                    getter=_NOGET,
-                    setter=None,
-                )
-                for name, start, caus, var, init, unit, desc in reals
-            ]
-            table = (
-                np.array([r[1] for r in reals], dtype=float),
-                slices,
-                objs,
-                {i: r[5] for i, r in enumerate(reals)},  # vr -> unit
-            )
-            type(self)._REAL_TABLE = table
+            table = type(self)._REAL_TABLE = self._real_table(cfg, N, B)
         starts, slices, objs, units = table
         self._slices = dict(slices)
         self._meta = units  # vr -> unit (read only)
@@ -332,6 +207,7 @@ class MembraneCavityBase(Fmi2Slave):
             self._settable_step[s[k]] = True
 
         # non-Real variables (pythonfmu's attribute mechanism)
+        P, fixed = Fmi2Causality.parameter, Fmi2Variability.fixed
         self.coupling = cfg.coupling
         self.integrator = cfg.integrator
         self.noise_source = "internal"
@@ -413,6 +289,134 @@ class MembraneCavityBase(Fmi2Slave):
         self._plant_cfg: PlantConfig | None = None
         self._solver = None
         self._rng = None
+
+    def _real_table(self, cfg: PlantConfig, N: int, B: int) -> tuple:
+        """(start values, slices by block name, pythonfmu Real objects, vr -> unit) of the Reals."""
+        P, I, O = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
+        fixed, cont = Fmi2Variability.fixed, Fmi2Variability.continuous
+        ex, calc = Fmi2Initial.exact, Fmi2Initial.calculated
+        slices: dict[str, slice] = {}
+        reals: list[tuple] = []  # (name, start, causality, variability, initial, unit, description)
+
+        def block(key, names, start, caus, var, init, unit, desc):
+            a = len(reals)
+            for nm, st in zip(names, np.broadcast_to(np.asarray(start, float), (len(names),))):
+                reals.append((nm, float(st), caus, var, init, unit, desc))
+            slices[key] = slice(a, len(reals))
+
+        block("omega", _names("omega", N), cfg.omega, P, fixed, ex, "omega_1", "mode frequency w_j")
+        block(
+            "gamma",
+            _names("gamma", N),
+            cfg.gamma,
+            P,
+            fixed,
+            ex,
+            "omega_1",
+            "mechanical damping rate gamma_j (>= 0, < 2 w_j)",
+        )
+        block("nbar", _names("nbar", N), cfg.nbar, P, fixed, ex, "quanta", "bath occupancy nbar_j (>= 0)")
+        block(
+            "g",
+            _names("g", N),
+            cfg.g,
+            P,
+            fixed,
+            ex,
+            "omega_1",
+            "linear coupling: force F_j = -g_j I per unit intensity",
+        )
+        block(
+            "g2",
+            _names("g2", N),
+            cfg.g2,
+            P,
+            fixed,
+            ex,
+            "omega_1",
+            "quadratic coupling: spring shift D_j = 2 g2_j I",
+        )
+        block("kappa", ["kappa"], cfg.kappa, P, fixed, ex, "omega_1", "cavity amplitude decay rate (> 0)")
+        block("drive_max", ["drive_max"], cfg.drive_max, P, fixed, ex, "intensity", "largest allowed |drive| (> 0)")
+        block(
+            "dt",
+            ["dt"],
+            cfg.dt,
+            P,
+            fixed,
+            ex,
+            "1/omega_1",
+            "largest RK4 drift step (rk4 integrator only; exact is exact for any step)",
+        )
+        block(
+            "drive",
+            _names("drive", B),
+            0.0,
+            I,
+            cont,
+            None,
+            "intensity",
+            "drive held over the step: intensity (free space) or cavity input amplitude",
+        )
+        block(
+            "xi",
+            _names("xi", B, N, 2),
+            0.0,
+            I,
+            cont,
+            None,
+            "1",
+            "standard-normal noise input for the step (used when noise_source = 'input')",
+        )
+        block("q", _names("q", B, N), 0.0, O, cont, ex, "1", "mode position quadrature q_j (settable start)")
+        block("p", _names("p", B, N), 0.0, O, cont, ex, "1", "mode momentum quadrature p_j (settable start)")
+        block("alpha", _names("alpha", B), 0.0, O, cont, ex, "1", "cavity amplitude alpha (settable start)")
+        block("Q", _names("Q", B), 0.0, O, cont, calc, "1", "collective position Q = sum_j q_j")
+        block("Qdot", _names("Qdot", B), 0.0, O, cont, calc, "omega_1", "collective velocity Qdot = sum_j w_j p_j")
+        block("energy", _names("energy", B, N), 0.0, O, cont, calc, "quanta", "mode energy E_j = (q_j^2 + p_j^2)/2")
+        block("energy_total", _names("energy_total", B), 0.0, O, cont, calc, "quanta", "sum_j E_j")
+        block(
+            "intensity",
+            _names("intensity", B),
+            0.0,
+            O,
+            cont,
+            calc,
+            "intensity",
+            "intensity I acting on the membrane at the end of the step",
+        )
+        # last, so that the value references above stay as they were before it existed
+        block(
+            "noise_seed",
+            ["noise_seed"],
+            0.0,
+            P,
+            fixed,
+            ex,
+            "1",
+            "Real-valued seed of the internal source for hosts that set only Reals: 0 = PCG64(seed); "
+            "any other finite value x: PCG64(SeedSequence([seed, float64 bits of x]))",
+        )
+
+        objs = [
+            Real(
+                name,
+                start=start if init != calc else None,
+                causality=caus,
+                variability=var,
+                initial=init,
+                description=desc,
+                getter=_NOGET,
+                setter=None,
+            )
+            for name, start, caus, var, init, unit, desc in reals
+        ]
+        return (
+            np.array([r[1] for r in reals], dtype=float),
+            slices,
+            objs,
+            {i: r[5] for i, r in enumerate(reals)},  # vr -> unit
+        )
 
     # ------------------------------------------------------------------ FMI life cycle
     def _refuse(self, msg: str, exc=ValueError):
