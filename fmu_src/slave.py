@@ -833,7 +833,6 @@ class MembraneCavityBase(Fmi2Slave):
         except (KeyError, TypeError, ValueError) as e:
             self._refuse(f"FMU state rejected: {e}")
         self._r[...] = r
-        self._inputs_checked = False
         for k, v in meta["attrs"].items():
             setattr(self, k, v)
         self._mode = meta["mode"]

@@ -25,7 +25,6 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
-#include <math.h>
 #include <pthread.h>
 #include <stdarg.h>
 #include <stdint.h>
@@ -74,7 +73,7 @@ typedef struct {
     PyObject *slave;  /* its instance */
     PyObject *set_buf, *get_buf; /* bound buffer methods, or NULL (list fallback) */
     PyObject *do_step;           /* bound slave.do_step */
-    /* the direct path (docs/native_fmi.md): the slave's Real buffer and settable masks */
+    /* the direct path (docs/native_fmi.md): the slave's Real buffer, settable masks, input ranges */
     int direct;
     Py_buffer reals, settable_init, settable_step, ranges;
     PyObject *strings; /* list of bytes kept alive for fmi2GetString results */
@@ -839,16 +838,16 @@ static int copy_finite(double *dst, const double *src, size_t n) {
 
 /* The direct path (docs/native_fmi.md): copy between the caller's array and the slave's Real
  * buffer here, when that is all the slave would do. Set: every reference settable in this state
- * and every value finite; then the slave's outputs_stale becomes True. Get: outputs_stale is
+ * and every value finite and within its range; then the slave's outputs_stale becomes True. Get: outputs_stale is
  * False (every calculated output current) and every reference valid. Otherwise returns 0 and the
  * call goes to the slave's buffer methods, which check and report. GIL held. */
 static int direct_io(Component *c, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[], int set) {
     double *r = (double *)c->reals.buf;
     const size_t n = (size_t)(c->reals.len / 8);
     const size_t v0 = vr[0];
+    const int run = v0 + nvr <= n && is_run(vr, nvr);
     if (set) {
         const char *ok = (const char *)(c->state == ST_STEP ? c->settable_step.buf : c->settable_init.buf);
-        const int run = v0 + nvr <= n && is_run(vr, nvr);
         if (!in_ranges(c, vr, nvr, value, run)) return 0;
         if (run) {
             if (memchr(ok + v0, 0, nvr)) return 0;
@@ -872,7 +871,7 @@ static int direct_io(Component *c, const fmi2ValueReference vr[], size_t nvr, fm
     Py_XDECREF(stale);
     if (!stale) PyErr_Clear();
     if (!current) return 0;
-    if (v0 + nvr <= n && is_run(vr, nvr)) {
+    if (run) {
         memcpy(value, r + v0, nvr * sizeof *value);
         return 1;
     }
