@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from optocool_plant.core import exact_coefficients, stationary_energy, thermal_state
+from optocool_plant.core import energy, exact_coefficients, stationary_energy, thermal_state, total_energy
 
 from optocool.config import ExperimentConfig
 from optocool.fmi import FMUError, FMUPlant
@@ -118,7 +118,7 @@ class CoolingEnv:
             q0, p0 = thermal_state(self.rng.standard_normal((self.batch, self.n_modes, 2)), self._ebar)
         Q, Qd = self.plant.reset(q0, p0, alpha0)
         self.t = 0
-        e0 = 0.5 * (np.square(q0) + np.square(p0)).sum(axis=1)
+        e0 = total_energy(energy(q0, p0))
         return self._obs(Q, Qd), e0
 
     def displaced_states(self, k: int) -> tuple[np.ndarray, np.ndarray]:

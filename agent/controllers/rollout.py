@@ -15,6 +15,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from optocool_plant.core import total_energy
+
 from optocool.config import ExperimentConfig
 from optocool.env import CoolingEnv, fmu_for
 from optocool.policy import Readout
@@ -143,7 +145,7 @@ def _run_chunk(
         e = env.energies()
         s1[r] += e.sum(0)
         s2[r] += (e * e).sum(0)
-        et = e.sum(1)
+        et = total_energy(e)
         st[r] += et.sum()
         st2[r] += (et * et).sum()
 

@@ -36,7 +36,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from optocool_plant.core import energy as core_energy
-from optocool_plant.core import stationary_energy, thermal_state
+from optocool_plant.core import stationary_energy, thermal_state, total_energy
 
 from optocool.config import ConfigError, ExperimentConfig, config_from_full_dict, load_config
 from optocool.training.returns import REWARDS, step_rewards
@@ -248,7 +248,7 @@ class FrameRenderer:
         m = np.ones(self.batch, bool) if rows is None else np.asarray(rows, bool)
         self._n[m] = 0
         self._action[m] = 0
-        self._e0[m] = np.maximum(core_energy(q[m], p[m]).sum(axis=1), 1e-12)
+        self._e0[m] = np.maximum(total_energy(core_energy(q[m], p[m])), 1e-12)
         self._push(m, q, p)
 
     def record(self, q: np.ndarray, p: np.ndarray, actions: np.ndarray) -> None:

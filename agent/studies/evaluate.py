@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from optocool_plant.core import energy as mode_energy
+from optocool_plant.core import total_energy
 
 from optocool.config import ConfigError, ExperimentConfig, check_memory, evaluation_buffer_bytes
 from optocool.controllers.limits import limits_or_reason
@@ -75,7 +76,7 @@ def energy_summary(qp: np.ndarray) -> dict:
     """Mean energy per mode and total [quanta], with SEs, from (q, p) arrays shaped (M, N, 2)."""
     e = mode_energy(qp[..., 0], qp[..., 1])  # (M, N)
     m, se = mean_se(e)
-    mt, set_ = mean_se(e.sum(1))
+    mt, set_ = mean_se(total_energy(e))
     return {"per_mode": m.tolist(), "per_mode_se": se.tolist(), "total": float(mt), "total_se": float(set_)}
 
 
@@ -83,7 +84,7 @@ def compute_metrics(result: RolloutResult, cfg: ExperimentConfig, settings: dict
     """Every number of metrics.json from a rollout (see the module docstring for the formulas)."""
     e0 = mode_energy(result.initial[..., 0], result.initial[..., 1])  # (M, N)
     ef = mode_energy(result.final[..., 0], result.final[..., 1])
-    c, c_se = ratio_with_error(e0.sum(1), ef.sum(1))
+    c, c_se = ratio_with_error(total_energy(e0), total_energy(ef))
     per_mode = [ratio_with_error(e0[:, j], ef[:, j]) for j in range(e0.shape[1])]
     at = {}
     for t in REPORT_TIMES:
