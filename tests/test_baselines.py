@@ -1,7 +1,7 @@
 """Baselines against closed-form theory, the Kalman filter's consistency, and the comparison tool.
 
 Theory checks run through the FMU with the rollout engine (dt = 0.05 control steps) and compare with
-the closed forms of optocool.controllers.baselines (derived in docs/theory.md). Tolerances are k standard
+the closed forms of optocool.controllers.theory (derived in docs/theory.md). Tolerances are k standard
 errors from independent trajectories (fixed seeds) plus a stated bound on the neglected theory terms.
 """
 
@@ -20,17 +20,20 @@ from optocool.controllers.baselines import (
     ModelBased,
     NoFeedback,
     Oracle,
+    learned_controller,
+    scaled_config,
+)
+from optocool.controllers.registry import CONTROLLERS
+from optocool.controllers.rollout import Controller, rollout
+from optocool.controllers.theory import (
     cold_damping_energy,
     cold_damping_energy_discrete,
-    learned_controller,
     parametric_floor,
     parametric_rate,
     parametric_rate_sampled,
     parametric_rate_switching,
-    scaled_config,
-    tune_cold_damping,
 )
-from optocool.controllers.rollout import Controller, rollout
+from optocool.controllers.tuning import Param, tune
 from optocool.env import CoolingEnv
 from optocool.policy import make_policy
 from optocool.studies.compare import compare
@@ -261,13 +264,18 @@ def test_cold_damping_quantisation_and_clip(fmu_b64):
 
 def test_tune_cold_damping_picks_best_on_training_seed(fmu_b64):
     cfg = load_config("four_mode_linear")
+    make = CONTROLLERS["cold_damping"].make
     with pytest.raises(ConfigError, match="eval.seed"):
-        tune_cold_damping(cfg, (0.1, 1.0), trajectories=64, steps=10, batch=64, seed=cfg.eval.seed, fmu_path=fmu_b64)
-    best, table = tune_cold_damping(
-        cfg, (0.01, 1.0), trajectories=64, steps=600, batch=64, fmu_path=fmu_b64, progress=False
-    )
-    assert best == 1.0 and [r["gain"] for r in table] == [0.01, 1.0]
-    assert table[1]["final"] < table[0]["final"] - 3 * (table[0]["final_se"] + table[1]["final_se"])
+        tune(cfg, lambda **p: make(cfg, **p), (Param("gain", (0.1, 1.0)),), trajectories=64, time=1.0, batch=64,
+             seed=cfg.eval.seed, fmu_path=fmu_b64)  # fmt: skip
+    res = tune(
+        cfg, lambda **p: make(cfg, **p), (Param("gain", (0.01, 1.0), hi=1.0),), trajectories=64, time=30.0,
+        window=5.0, batch=64, fmu_path=fmu_b64, rounds=1,
+    )  # fmt: skip
+    rows = {r["gain"]: r for r in res.table}
+    assert res.best == {"gain": 1.0} and set(rows) == {0.01, 1.0}  # the start: the grid's middle, 1.0
+    assert rows[1.0]["score"] < rows[0.01]["score"] - 3 * (rows[0.01]["se"] + rows[1.0]["se"])
+    assert res.edges == {"gain": "physical upper end"}
 
 
 # ----------------------------------------------------------------------------- compare
@@ -296,6 +304,15 @@ def test_compare_outputs_and_policy_check(fmu_b64, tmp_path):
         tmp_path / "mine" / "checkpoint.pt",
         {"config": cfg.to_dict(), "epoch": 0, "policy": make_policy(cfg, 2).state_dict()},
     )
+    fixed = {
+        "bang_bang": {"threshold": 0.0},
+        "cold_damping": {"gain": 1.0},
+        "kalman_lookahead": {"rho": 0.1},
+        "lqr": {"rho": 0.01, "offset": 0.5, "gain": 1.0},
+        "lqg": {"rho": 0.01, "offset": 0.5, "gain": 1.0},
+        "lqr_switching": {"rho": 0.01, "offset": 0.5, "gain": 1.0, "e_switch": 3.0},
+        "lqg_switching": {"rho": 0.01, "offset": 0.5, "gain": 1.0, "e_switch": 3.0},
+    }
     out = compare(
         cfg,
         policy_run=tmp_path / "mine",
@@ -304,17 +321,26 @@ def test_compare_outputs_and_policy_check(fmu_b64, tmp_path):
         steps=200,
         fmu_path=fmu_b64,
         batch=64,
-        gains=1.0,
-        rhos=0.1,
+        scales=(0.1, 1.0),
+        fixed=fixed,
         progress=False,
-        lqr_rhos=0.01,
-        lqr_offsets=0.5,
+        workers=1,
     )
     assert [t["scale"] for t in out["tasks"]] == [0.1, 1.0]
     names = [list(t["controllers"]) for t in out["tasks"]]
     assert "learned policy" in names[1] and "learned policy" not in names[0]
-    assert len(names[0]) == 9 and "LQG (Kalman + LQR) rho = 0.01, u0 = 0.5" in names[0]
+    assert len(names[0]) == 11 and "LQG (Kalman + LQR) rho = 0.01, u0 = 0.5" in names[0]
     assert "LQR (full state) rho = 0.01, u0 = 0.5, continuous drive" in names[0]
+    # the learned policy is set against the best baseline that sees what it sees
+    v = out["tasks"][1]["verdicts"]["learned policy"]
+    best = out["tasks"][1]["best"]["observation"]
+    assert v["against"] == best["name"] and v["verdict"] in ("win", "tie", "loss")
+    obs = {
+        k: m
+        for k, m in out["tasks"][1]["controllers"].items()
+        if m["information"] == "observation" and not m.get("learned")
+    }
+    assert best["E"] == min(m["final"]["total"] for m in obs.values())
     for t in out["tasks"]:
         m = t["controllers"]["no feedback"]
         e0 = [mm["initial"]["total"] for mm in t["controllers"].values()]

@@ -17,12 +17,7 @@ import pytest
 
 from optocool import cli
 from optocool.config import ConfigError, config_from_dict, load_config
-from optocool.controllers.baselines import (
-    LinearFeedback,
-    parametric_floor,
-    parametric_rate_sampled,
-    tune_linear_feedback,
-)
+from optocool.controllers.baselines import LinearFeedback
 from optocool.controllers.limits import (
     equilibrium,
     full_state_bound,
@@ -32,6 +27,7 @@ from optocool.controllers.limits import (
     state_space,
 )
 from optocool.controllers.rollout import rollout
+from optocool.controllers.theory import parametric_floor, parametric_rate_sampled
 from optocool.studies.evaluate import mean_se
 from test_baselines import TimeAveraged
 
@@ -203,25 +199,3 @@ def test_linear_feedback_acts_around_its_offset(fmu_b64):
         assert u.min() >= 0 and u.max() <= cfg.plant.drive_max and ((u == 0).any() or (u == 10).any())
     finally:
         env.close()
-
-
-def test_tune_linear_feedback_reports_grid_and_edges(fmu_b64):
-    cfg = load_config("four_mode_linear")
-    (rho, u0), info = tune_linear_feedback(
-        cfg,
-        True,
-        rhos=(1e3, 0.1),
-        offsets=(0.2, 1.0, 5.0),
-        trajectories=64,
-        steps=600,
-        batch=64,
-        fmu_path=fmu_b64,
-        progress=False,
-    )
-    t_rho, t_off = info["rho_table"], info["offset_table"]
-    assert [r["rho"] for r in t_rho] == [1e3, 0.1] and all(r["offset"] == 1.0 for r in t_rho)
-    assert [r["offset"] for r in t_off] == [0.2, 1.0, 5.0] and all(r["rho"] == rho for r in t_off)
-    # the weak law (rho = 1e3) cools far less by t = 30: the strong one wins
-    assert rho == 0.1 and t_rho[1]["final"] < t_rho[0]["final"] - 3 * (t_rho[0]["final_se"] + t_rho[1]["final_se"])
-    assert u0 == min(t_off, key=lambda r: r["final"])["offset"]
-    assert ("rho" in info["edge"]) and (("offset" in info["edge"]) == (u0 in (0.2, 5.0)))

@@ -1,4 +1,5 @@
-r"""Baseline controllers, their tuning sweeps, and the closed-form theory they are checked against.
+r"""Baseline controllers: the physicist's feedback laws (tuned in optocool.controllers.tuning, listed in
+optocool.controllers.registry; their closed-form theory is optocool.controllers.theory).
 
 Every controller here is a :class:`optocool.controllers.rollout.Controller`: it is stepped through the same FMU
 by the same :func:`optocool.controllers.rollout.rollout` engine as the learned policy, and (unless stated) acts
@@ -9,19 +10,26 @@ the controllers multiply by ``env.scale`` to get the measurement in physical uni
 
 Controllers
     :class:`NoFeedback`     a = 0 always (the thermal reference).
-    :class:`BangBang`       linear: the largest level when Qdot > 0 (then F_j = -g_j I opposes the
-                            collective velocity), else the smallest (0 one-sided); quadratic: the
-                            largest level (stiffest spring) when q qdot > 0, else the smallest.
+    :class:`BangBang`       linear: the largest level when Qdot > threshold (then F_j = -g_j I opposes
+                            the collective velocity), else the smallest (0 one-sided); quadratic: the
+                            largest level (stiffest spring) when q qdot > threshold, else the smallest.
     :class:`ColdDamping`    linear: I = G Qdot; quadratic (parametric feedback): I = G Q Qdot;
                             clipped to the actuator range, quantised to the nearest level (or a real
-                            drive with ``quantised=False``). G from :func:`tune_cold_damping`.
+                            drive with ``quantised=False``). G tuned (registry).
     :class:`ModelBased`     a Kalman filter on (Q, Qdot) over the full state (all q_j, p_j), built from
                             the physics core's exact discretisation
                             (:func:`optocool_plant.core.exact_coefficients`), and a per-step optimal
                             choice among the levels (one-step lookahead, below). rho from
-                            :func:`tune_model_based`.
+                            the registry's tuning.
     :class:`Oracle`         the same decision rule on the true state (``env.state()``): the limit of
                             what perfect information gives with this rule.
+    :class:`LinearFeedback` the LQR law around a drive offset u0, u = u0 - k K (x - x_eq), on the
+                            true state (LQR) or the Kalman estimate (LQG); rho, u0, k tuned.
+    :class:`SwitchingFeedback`  cold damping until the estimated energy is below e_switch, then
+                            :class:`LinearFeedback` (hysteresis 2x): the high-gain law without
+                            its saturation during the cool-down.
+    :class:`PhaseSwitch`    quadratic: the stiffest spring while q p > threshold E, from the state
+                            advanced by a phase lead (bang-bang with lead 0, threshold 0).
     :func:`learned_controller`  a trained run's greedy policy (``PolicyController``).
 
 Kalman filter (:class:`ModelBased`). State x = (q_1..q_N, p_1..p_N). Over one step with the level
@@ -48,14 +56,6 @@ saturating, quantised) looks beyond the next step; rho [quanta per (intensity un
 the linear case J is quadratic in I and the best level is the one nearest to the clipped
 unconstrained minimiser. In the quadratic case each level has its own Phi and Sigma and J is
 evaluated for each. The comparison uses 'lqr' (linear) and 'energy' with rho = 0 (quadratic).
-
-Theory (checked in ``tests/test_baselines.py``, derived in ``docs/theory.md``)
-    :func:`cold_damping_energy`           (nbar + 1/2) gamma / (gamma + G), F = -G p continuous;
-    :func:`cold_damping_energy_discrete`  the same with the drive held over dt (exact, Lyapunov);
-    :func:`parametric_rate`               Gamma = eps w / pi (averaged, leading order);
-    :func:`parametric_rate_switching`     exact per-cycle rate of ideal quadrant switching;
-    :func:`parametric_rate_sampled`       the same with the switch decided once per control step;
-    :func:`parametric_floor`              E_inf = gamma (nbar + 1/2) / (gamma + Gamma).
 """
 
 from __future__ import annotations
@@ -65,40 +65,13 @@ from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
-from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
-
-from optocool_plant.core import exact_coefficients
+from scipy.linalg import solve_discrete_are
 
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.controllers.limits import equilibrium, lqr, observation_matrix, state_space
-from optocool.controllers.rollout import Controller, PolicyController, rollout
+from optocool.controllers.rollout import Controller, PolicyController
 from optocool.env import CoolingEnv
 from optocool.training.checkpoint import CheckpointError, load_policy
-
-#: Seed of the tuning sweeps' trajectories ("training seeds"). The comparison's test set uses
-#: ``cfg.eval.seed`` (12345 by default); tuning refuses to run on that seed.
-TUNE_SEED = 2024
-
-#: Default cold-damping gains of the linear sweep, G [intensity per unit Qdot]. On mode j the
-#: collective feedback I = G Qdot gives a damping rate ~ g_j G w_j (halved by the one-sided clip).
-COLD_GAINS_LINEAR = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 4.0)
-
-#: Default cold-damping gains of the quadratic sweep, in units of I_max / (w_1 (nbar_1 + 1/2)) (the
-#: gain that asks for the top level at the thermal scale of Q Qdot).
-COLD_GAINS_QUADRATIC = (1.0, 10.0, 100.0, 1e3, 1e4)
-
-#: Default LQR control costs of the linear model-based sweep, in units of 1/s^2 (s = action.scale)
-#: [quanta per (intensity unit)^2 per step]. The quadratic task has rho = 0 only (energy descent).
-LQR_RHOS = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0)
-
-#: Default control weights of the LQR/LQG-with-offset sweep (:func:`tune_linear_feedback`), in units
-#: of 1/s^2; 0 is the cheap-control gain of the bounds (optocool.controllers.limits).
-LQR_LAW_RHOS = (0.0, 0.01, 0.1, 1.0, 10.0)
-
-#: Default drive offsets u0 of that sweep, as fractions of drive_max (one-sided drive). 0 is the
-#: physical end (no bias); the reduced-size comparison at s = 1 put the optimum at the old lower edge
-#: 0.02, so the grid reaches down to it.
-LQR_OFFSETS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.4)
 
 
 # ============================================================================ helpers
@@ -149,20 +122,55 @@ class BangBang(Controller):
     """Bang-bang on the observed signal (quantised to the extreme levels).
 
     linear: s = Qdot; quadratic: s = Q Qdot (= q qdot for one mode). Action: the largest level when
-    s > 0, else the smallest (0 one-sided, -max two-sided). Linear: F_j = -g_j I_max opposes Qdot > 0.
-    Quadratic: dE/dt = -D q p, so stiffening while q p > 0 takes energy out (docs/theory.md).
+    s > ``threshold``, else the smallest (0 one-sided, -max two-sided). Linear: F_j = -g_j I_max
+    opposes Qdot > 0. Quadratic: dE/dt = -D q p, so stiffening while q p > 0 takes energy out
+    (docs/theory.md). ``threshold`` (>= 0, units of s: Qdot, or Q Qdot) makes a dead band that
+    leaves small signals alone; 0 is the plain rule.
     """
 
-    name = "bang-bang"
-
-    def __init__(self, cfg: ExperimentConfig):
+    def __init__(self, cfg: ExperimentConfig, threshold: float = 0.0):
+        if not (math.isfinite(threshold) and threshold >= 0):
+            raise ConfigError(f"bang-bang threshold = {threshold!r}: must be finite and >= 0")
         self.quadratic = cfg.plant.coupling == "quadratic"
         self.top = cfg.action.n_actions - 1
+        self.threshold = float(threshold)
+        self.name = "bang-bang" if self.threshold == 0 else f"bang-bang (threshold {self.threshold:.3g})"
 
     def act(self, obs, env):
         Q, Qd = measurement(obs, env)
         s = Q * Qd if self.quadratic else Qd
-        return np.where(s > 0, self.top, 0).astype(np.int64)
+        return np.where(s > self.threshold, self.top, 0).astype(np.int64)
+
+
+class PhaseSwitch(Controller):
+    r"""Parametric (quadratic) cooling by the phase of the motion, with a phase lead and a dead band.
+
+    From the collective signal, x = Q and p = Qdot / omega_1 (one mode: its (q, p)); the state is
+    advanced by the phase ``lead`` [rad] of free motion, (x', p') = (x cos phi + p sin phi,
+    -x sin phi + p cos phi), to compensate for the drive being held over the step; the largest
+    level (stiffest spring) is sent when x' p' > ``threshold`` (x'^2 + p'^2)/2, else the smallest.
+    dE/dt = -D q p (docs/theory.md): stiffening while q p > 0 takes energy out, so lead = 0,
+    threshold = 0 is :class:`BangBang`; threshold in [-1, 1] (x'p'/E' = sin 2 theta).
+    """
+
+    def __init__(self, cfg: ExperimentConfig, lead: float = 0.0, threshold: float = 0.0):
+        if cfg.plant.coupling != "quadratic":
+            raise ConfigError("phase switching: needs plant.coupling = 'quadratic'")
+        if not (math.isfinite(lead) and abs(lead) <= math.pi / 2):
+            raise ConfigError(f"phase lead = {lead!r}: must be in [-pi/2, pi/2]")
+        if not (math.isfinite(threshold) and -1 <= threshold <= 1):
+            raise ConfigError(f"phase threshold = {threshold!r}: must be in [-1, 1]")
+        self.lead, self.threshold = float(lead), float(threshold)
+        self.w1 = float(cfg.plant.omega[0])
+        self.top = cfg.action.n_actions - 1
+        self.name = f"phase switching (lead {self.lead:.3g} rad, threshold {self.threshold:.3g})"
+
+    def act(self, obs, env):
+        Q, Qd = measurement(obs, env)
+        x, p = Q, Qd / self.w1
+        c, s = math.cos(self.lead), math.sin(self.lead)
+        x, p = x * c + p * s, -x * s + p * c
+        return np.where(x * p > self.threshold * 0.5 * (x * x + p * p), self.top, 0).astype(np.int64)
 
 
 class ColdDamping(Controller):
@@ -336,7 +344,7 @@ class Oracle(ModelBased):
 class LinearFeedback(ModelBased):
     r"""Infinite-horizon LQR law around a constant drive offset, on the true state or the Kalman estimate.
 
-    u = u0 - K (x - x_eq(u0)), K the discrete LQR gain for the stage cost x^T x/2 + rho u^2
+    u = u0 - k K (x - x_eq(u0)), k = ``gain`` (a factor on the gain, default 1), K the discrete LQR gain for the stage cost x^T x/2 + rho u^2
     (:func:`optocool.controllers.limits.lqr`, rho = 0: the cheap-control limit law) and x_eq the
     fixed point of the held drive u0 (q_j = -g_j u0 / w_j, p_j = 0; the one-sided drive needs the
     bias u0 > 0 to push both ways). x is ``env.state()`` (``oracle=True``, "LQR") or the Kalman
@@ -356,23 +364,29 @@ class LinearFeedback(ModelBased):
         quantised: bool = True,
         meas_sd: float = 1e-5,
         name: str | None = None,
+        gain: float = 1.0,
     ):
         if cfg.plant.coupling != "linear":
             raise ConfigError("LQR/LQG controller: needs plant.coupling = 'linear'")
+        if not (math.isfinite(gain) and gain >= 0):
+            raise ConfigError(f"gain factor = {gain!r}: must be finite and >= 0")
         if not (math.isfinite(offset) and cfg.plant.drive_min <= offset <= cfg.plant.drive_max):
             raise ConfigError(
                 f"offset = {offset!r}: must be in the drive range [{cfg.plant.drive_min:g}, {cfg.plant.drive_max:g}]"
             )
         super().__init__(cfg, rho=0.0, meas_sd=meas_sd, oracle=oracle, name="")
-        self.rho = float(rho)
-        _, self.K = lqr(cfg.plant, self.rho)
+        self.rho, self.gain = float(rho), float(gain)
+        _, K = lqr(cfg.plant, self.rho)
+        self.K = self.gain * K
         self.offset = float(offset)
         self.x_eq = equilibrium(cfg.plant, self.offset)
         self.quantised = bool(quantised)
         self.lo, self.hi = cfg.plant.drive_min, cfg.plant.drive_max
         kind = "LQR (full state)" if oracle else "LQG (Kalman + LQR)"
         self.name = name or (
-            f"{kind} rho = {self.rho:.3g}, u0 = {self.offset:.3g}" + ("" if self.quantised else ", continuous drive")
+            f"{kind} rho = {self.rho:.3g}, u0 = {self.offset:.3g}"
+            + ("" if self.gain == 1 else f", K x {self.gain:.3g}")
+            + ("" if self.quantised else ", continuous drive")
         )
 
     def drive(self, env) -> np.ndarray:
@@ -382,6 +396,58 @@ class LinearFeedback(ModelBased):
 
     def act(self, obs, env):
         u = self.drive(env)
+        return nearest_level(self.levels, u) if self.quantised else u
+
+
+class SwitchingFeedback(LinearFeedback):
+    r"""Cool down with cold damping, then hand over to the LQR/LQG law near the floor.
+
+    A high-gain LQ law saturates the one-sided drive far from its offset and can heat a thermal
+    start; cold damping (I = G Qdot, clipped and quantised) cools from any energy. Per trajectory,
+    the law acts once the posterior mean energy E_est = |m|^2/2 + tr(P)/2 (Kalman mean m and
+    covariance P; the true energy for the oracle) falls below ``e_switch`` [quanta], and cold
+    damping again if E_est rises above ``2 e_switch`` (hysteresis). The filter runs throughout on
+    the applied levels. Parameters: those of :class:`LinearFeedback` plus ``cool_gain`` G
+    (:class:`ColdDamping`'s units) and ``e_switch``.
+    """
+
+    def __init__(
+        self,
+        cfg: ExperimentConfig,
+        rho: float = 0.0,
+        offset: float = 0.0,
+        oracle: bool = False,
+        quantised: bool = True,
+        meas_sd: float = 1e-5,
+        name: str | None = None,
+        gain: float = 1.0,
+        cool_gain: float = 1.0,
+        e_switch: float = 5.0,
+    ):
+        super().__init__(cfg, rho, offset, oracle, quantised, meas_sd, name="", gain=gain)
+        if not (math.isfinite(e_switch) and e_switch > 0):
+            raise ConfigError(f"switching energy = {e_switch!r}: must be finite and > 0 [quanta]")
+        self.cool = ColdDamping(cfg, cool_gain, quantised=quantised)
+        self.e_switch = float(e_switch)
+        self.near = None
+        law = "LQR (full state)" if oracle else "LQG (Kalman + LQR)"
+        self.name = name or (
+            f"cold damping -> {law} below {self.e_switch:.3g} quanta (G = {self.cool.gain:.3g}, "
+            f"rho = {self.rho:.3g}, u0 = {self.offset:.3g}, K x {self.gain:.3g})"
+            + ("" if quantised else ", continuous drive")
+        )
+
+    def reset(self, env, obs):
+        super().reset(env, obs)
+        self.near = np.zeros(env.batch, dtype=bool)
+
+    def act(self, obs, env):
+        if self.near is None or len(self.near) != len(obs):
+            self.near = np.zeros(len(obs), dtype=bool)
+        m, P = self.estimate(env)
+        e = 0.5 * np.einsum("bi,bi->b", m, m) + (0.5 * np.trace(P) if np.ndim(P) else 0.0)
+        self.near = np.where(self.near, e < 2 * self.e_switch, e < self.e_switch)
+        u = np.where(self.near, LinearFeedback.drive(self, env), self.cool.drive(obs, env))
         return nearest_level(self.levels, u) if self.quantised else u
 
 
@@ -410,204 +476,6 @@ def learned_controller(run: str | Path, cfg: ExperimentConfig) -> tuple[PolicyCo
     return PolicyController(policy, seed=cfg.eval.seed, readout=readout, name=name), pcfg
 
 
-# ============================================================================ tuning sweeps
-def _tuning_sizes(cfg, trajectories, steps, batch, seed):
-    batch = cfg.eval.batch if batch is None else int(batch)
-    trajectories = batch if trajectories is None else int(trajectories)
-    steps = cfg.eval.steps if steps is None else int(steps)
-    if seed == cfg.eval.seed:
-        raise ConfigError(
-            f"tuning seed = {seed}: equals eval.seed, the comparison's test set; tune on other (training) seeds"
-        )
-    if steps < 1 or trajectories < 1 or trajectories % batch:
-        raise ConfigError(
-            f"tuning: trajectories = {trajectories} must be a positive multiple of "
-            f"batch = {batch}, steps = {steps} >= 1"
-        )
-    return trajectories, steps, batch
-
-
-def sweep(
-    cfg: ExperimentConfig,
-    make,
-    values,
-    trajectories: int | None = None,
-    steps: int | None = None,
-    batch: int | None = None,
-    seed: int = TUNE_SEED,
-    fmu_path=None,
-    progress: bool = True,
-    label: str = "value",
-) -> tuple[float, list[dict]]:
-    """Roll out ``make(v)`` for each v on the tuning seed; pick the lowest final mean total energy.
-
-    Returns (best v, table); each table row has the value, the mean total energy at the end of the
-    run and at its midpoint with standard errors [quanta]. Ties keep the first. A single value is
-    returned as is with an empty table (no rollout).
-    """
-    trajectories, steps, batch = _tuning_sizes(cfg, trajectories, steps, batch, seed)
-    values = list(values)
-    if len(values) == 1:  # nothing to choose
-        return float(values[0]), []
-    env = CoolingEnv(cfg, batch, seed=0, fmu_path=fmu_path, instance_name="tune")
-    table = []
-    try:
-        for v in values:
-            r = rollout(
-                cfg,
-                make(v),
-                trajectories,
-                steps,
-                batch,
-                seed,
-                record_every=max(1, steps // 100),
-                env=env,
-                progress=progress,
-                examples=0,
-            )
-            mid = r.energy_at(r.times[-1] / 2)
-            table.append(
-                {
-                    label: float(v),
-                    "final": float(r.mean_total[-1]),
-                    "final_se": float(r.se_total[-1]),
-                    "mid": mid[0],
-                    "mid_se": mid[1],
-                    "time_final": float(r.times[-1]),
-                }
-            )
-    finally:
-        env.close()
-    best = min(range(len(table)), key=lambda i: table[i]["final"])
-    return table[best][label], table
-
-
-def tune_cold_damping(
-    cfg: ExperimentConfig,
-    gains=None,
-    trajectories: int | None = None,
-    steps: int | None = None,
-    batch: int | None = None,
-    seed: int = TUNE_SEED,
-    fmu_path=None,
-    progress: bool = True,
-) -> tuple[float, list[dict]]:
-    """Sweep the cold-damping gain G on training seeds; return (best G, sweep table).
-
-    ``gains`` default: :data:`COLD_GAINS_LINEAR` (linear), or :data:`COLD_GAINS_QUADRATIC` times
-    I_max / (w_1 (nbar_1 + 1/2)) (quadratic). Sizes default to one FMU batch (``eval.batch``
-    trajectories) of ``eval.steps`` steps; the score is the mean total energy at the end of the run
-    (lowest wins). ``seed`` must differ from ``cfg.eval.seed`` (the comparison's test set).
-    """
-    if gains is None:
-        if cfg.plant.coupling == "quadratic":
-            ref = cfg.plant.drive_max / (cfg.plant.omega[0] * (cfg.plant.nbar[0] + 0.5))
-            gains = [x * ref for x in COLD_GAINS_QUADRATIC]
-        else:
-            gains = COLD_GAINS_LINEAR
-    return sweep(
-        cfg, lambda G: ColdDamping(cfg, G), gains, trajectories, steps, batch, seed, fmu_path, progress, label="gain"
-    )
-
-
-def model_based_rule(cfg: ExperimentConfig) -> str:
-    """The decision rule the comparison uses: 'lqr' for linear coupling, 'energy' for quadratic."""
-    return "lqr" if cfg.plant.coupling == "linear" else "energy"
-
-
-def tune_model_based(
-    cfg: ExperimentConfig,
-    rhos=None,
-    trajectories: int | None = None,
-    steps: int | None = None,
-    batch: int | None = None,
-    seed: int = TUNE_SEED,
-    fmu_path=None,
-    progress: bool = True,
-    rule: str | None = None,
-) -> tuple[float, list[dict]]:
-    """Sweep the Kalman controller's control cost rho on training seeds; return (best rho, table).
-
-    ``rule`` default :func:`model_based_rule`; ``rhos`` default :data:`LQR_RHOS` / s^2 for 'lqr',
-    (0,) for 'energy' on the quadratic task. Sizes and score as :func:`tune_cold_damping`.
-    """
-    rule = rule or model_based_rule(cfg)
-    if rhos is None:
-        if rule == "lqr":
-            rhos = [x / cfg.action.scale**2 for x in LQR_RHOS]
-        else:
-            rhos = (0.0,) if cfg.plant.coupling == "quadratic" else (0.0, 1e-3, 3e-3, 1e-2)
-    return sweep(
-        cfg,
-        lambda r: ModelBased(cfg, rho=r, rule=rule),
-        rhos,
-        trajectories,
-        steps,
-        batch,
-        seed,
-        fmu_path,
-        progress,
-        label="rho",
-    )
-
-
-def lqr_grids(cfg: ExperimentConfig) -> tuple[list[float], list[float]]:
-    """Default (rho, u0) grids of :func:`tune_linear_feedback`.
-
-    rho in :data:`LQR_LAW_RHOS` / s^2 (s = action.scale; 0 = the cheap-control gain of the bounds);
-    u0 in :data:`LQR_OFFSETS` times drive_max (one-sided), or 0 only (two-sided: no bias needed)."""
-    s = cfg.action.scale
-    rhos = [x / s**2 for x in LQR_LAW_RHOS]
-    offsets = [0.0] if cfg.plant.two_sided else [x * cfg.plant.drive_max for x in LQR_OFFSETS]
-    return rhos, offsets
-
-
-def tune_linear_feedback(
-    cfg: ExperimentConfig,
-    oracle: bool,
-    rhos=None,
-    offsets=None,
-    trajectories: int | None = None,
-    steps: int | None = None,
-    batch: int | None = None,
-    seed: int = TUNE_SEED,
-    fmu_path=None,
-    progress: bool = True,
-    quantised: bool = True,
-) -> tuple[tuple[float, float], dict]:
-    """Tune :class:`LinearFeedback` (LQR ``oracle=True`` / LQG) over the control weight and the offset.
-
-    Coordinate search on the training seed: rho over ``rhos`` at the middle offset, then u0 over
-    ``offsets`` at the best rho (grids default :func:`lqr_grids`). Returns ((rho, u0), info) with the
-    two sweep tables and ``edge``: which chosen values sit at an end of their grid (an optimum at an
-    edge may lie outside the grid; rho = 0 and u0 = drive_min are physical ends and do not count). Sizes and score as :func:`tune_cold_damping`.
-    """
-    d_rhos, d_offsets = lqr_grids(cfg)
-    rhos = list(d_rhos if rhos is None else np.atleast_1d(rhos))
-    offsets = list(d_offsets if offsets is None else np.atleast_1d(offsets))
-    kw = dict(trajectories=trajectories, steps=steps, batch=batch, seed=seed, fmu_path=fmu_path, progress=progress)
-    u_mid = offsets[len(offsets) // 2]
-    rho, t_rho = sweep(cfg, lambda r: LinearFeedback(cfg, r, u_mid, oracle, quantised), rhos, label="rho", **kw)
-    u0, t_off = sweep(cfg, lambda u: LinearFeedback(cfg, rho, u, oracle, quantised), offsets, label="offset", **kw)
-    for r in t_rho:
-        r["offset"] = u_mid
-    for r in t_off:
-        r["rho"] = rho
-    # an optimum at a grid end may lie outside the grid, except at the physical ends rho = 0, u0 = drive_min
-    edge = [
-        name
-        for name, v, grid, end in (("rho", rho, rhos, 0.0), ("offset", u0, offsets, cfg.plant.drive_min))
-        if len(grid) > 1 and v in (min(grid), max(grid)) and v != end
-    ]
-    return (float(rho), float(u0)), {
-        "rho_grid": [float(x) for x in rhos],
-        "offset_grid": [float(x) for x in offsets],
-        "rho_table": t_rho,
-        "offset_table": t_off,
-        "edge": edge,
-    }
-
-
 def scaled_config(cfg: ExperimentConfig, scale: float) -> ExperimentConfig:
     """The config with kick scale s = ``scale`` (F_j = -g_j s a); plant.drive_max follows."""
     if not (math.isfinite(scale) and scale > 0):
@@ -618,51 +486,3 @@ def scaled_config(cfg: ExperimentConfig, scale: float) -> ExperimentConfig:
         return replace(cfg, action=a, plant=replace(cfg.plant, drive_max=top))
     except ValueError as e:
         raise ConfigError(f"scale = {scale}: {e}") from None
-
-
-# ============================================================================ theory
-def cold_damping_energy(nbar: float, gamma: float, G: float) -> float:
-    """Stationary mean energy under F = -G p (continuous, ideal): (nbar + 1/2) gamma / (gamma + G)."""
-    return (nbar + 0.5) * gamma / (gamma + G)
-
-
-def cold_damping_energy_discrete(w: float, gamma: float, nbar: float, G: float, dt: float) -> float:
-    """Stationary mean energy of one mode when F = -G p(t_k) is held over [t_k, t_k + dt).
-
-    With the core's exact coefficients the step is x' = (Phi - G u e_p^T) x + noise(Sigma); the
-    stationary covariance C solves C = A C A^T + Sigma (discrete Lyapunov) and <E> = tr(C)/2.
-    """
-    c = exact_coefficients(w, gamma, 0.0, nbar, dt)
-    A = np.array([[c["phi11"], c["phi12"]], [c["phi21"], c["phi22"]]], dtype=float)
-    A[:, 1] -= G * np.array([c["uq"][0], c["up"][0]], dtype=float)
-    Sig = np.array([[c["Sqq"], c["Sqp"]], [c["Sqp"], c["Spp"]]], dtype=float)
-    return float(np.trace(solve_discrete_lyapunov(A, Sig)) / 2)
-
-
-def parametric_rate(eps: float, w: float = 1.0) -> float:
-    """Averaged energy cooling rate of parametric bang-bang (D = eps w when q qdot > 0): eps w / pi."""
-    return eps * w / math.pi
-
-
-def parametric_rate_switching(eps: float, w: float = 1.0) -> float:
-    """Exact rate of ideal (continuous-time) quadrant switching, no noise, no damping.
-
-    Each stiff quadrant maps the turning amplitude A^2 -> A^2 / (1 + eps) (conservation of
-    (w + D) q^2 + w p^2 inside it, of q^2 + p^2 outside); a cycle takes pi/w (1 + (1 + eps)^-1/2).
-    Rate = 2 ln(1 + eps) / period = (eps w / pi) (1 - eps/4 + O(eps^2)).
-    """
-    return 2 * w * math.log1p(eps) / (math.pi * (1 + 1 / math.sqrt(1 + eps)))
-
-
-def parametric_rate_sampled(eps: float, w: float = 1.0, dt: float = 0.05) -> float:
-    """:func:`parametric_rate_switching` with the switching decided from the state at the start of
-    each control step and held over dt: each switch lags the quadrant boundary by tau uniform in
-    [0, dt), which multiplies the energy taken per quadrant by <cos 2 w tau> = sin(2 w dt)/(2 w dt)
-    (to leading order in eps; docs/theory.md)."""
-    x = 2 * w * dt
-    return parametric_rate_switching(eps, w) * (math.sin(x) / x if x > 0 else 1.0)
-
-
-def parametric_floor(gamma: float, nbar: float, rate: float) -> float:
-    """Stationary mean energy with cooling rate Gamma and bath (gamma, nbar): gamma (nbar+1/2)/(gamma+Gamma)."""
-    return gamma * (nbar + 0.5) / (gamma + rate)

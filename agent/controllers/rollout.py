@@ -176,21 +176,75 @@ def _run_chunk(
     return out
 
 
-# worker processes of a parallel rollout: one environment and controller each, made once
-_WORKER: dict = {}
+# ============================================================================ worker processes
+# Each worker keeps one environment per (config, batch, FMU) and one copy of each controller it was
+# sent, made on first use: a pool serves every rollout of a comparison or a tuning sweep, so the
+# processes (and their FMU instances) start once.
+_WORKER: dict = {"envs": {}, "controllers": {}}
 
 
-def _init_worker(cfg: ExperimentConfig, controller_bytes: bytes, batch: int, fmu_path) -> None:
+def _init_worker() -> None:
+    torch.set_num_threads(1)
+
+
+def _worker_chunk(cfg: ExperimentConfig, key: str, blob: bytes, batch: int, fmu_path, child, steps, rec, K, A) -> dict:
     import pickle
 
-    torch.set_num_threads(1)
-    controller = pickle.loads(controller_bytes)
-    _WORKER["env"] = CoolingEnv(cfg, batch, seed=0, fmu_path=fmu_path, instance_name=f"eval-{controller.name}")
-    _WORKER["controller"] = controller
+    ekey = (repr(cfg), batch, str(fmu_path))
+    env = _WORKER["envs"].get(ekey)
+    if env is None:
+        env = _WORKER["envs"][ekey] = CoolingEnv(cfg, batch, seed=0, fmu_path=fmu_path, instance_name="eval-worker")
+    controller = _WORKER["controllers"].get(key)
+    if controller is None:
+        if len(_WORKER["controllers"]) > 64:  # a long tuning sweep: keep the cache small
+            _WORKER["controllers"].clear()
+        controller = _WORKER["controllers"][key] = pickle.loads(blob)
+    return _run_chunk(env, controller, child, steps, rec, K, A)
 
 
-def _worker_chunk(child, steps: int, rec: np.ndarray, K: int, A: int) -> dict:
-    return _run_chunk(_WORKER["env"], _WORKER["controller"], child, steps, rec, K, A)
+class ChunkPool:
+    """``workers`` processes that run rollout chunks (:func:`rollouts` with ``pool=``).
+
+    A context manager; the processes are spawned (not forked) so they start with one torch thread
+    and their own FMU instances. Controllers are sent by value (plain pickle) and must be
+    deterministic (no readout 'sample'). The results do not depend on which worker ran a chunk:
+    every chunk starts from its own seed, and the sums are added in chunk order.
+    """
+
+    def __init__(self, workers: int):
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.workers = int(workers)
+        self._ex = ProcessPoolExecutor(
+            self.workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker
+        )
+        self._n = 0
+
+    def submit_controller(self, controller: Controller) -> tuple[str, bytes]:
+        """(key, bytes) of a controller to send with its chunks: one key per submitted controller."""
+        import pickle
+
+        if getattr(controller, "readout", None) == "sample":
+            raise ValueError(
+                "workers > 1 needs a deterministic controller (sampled actions draw from one generator in chunk order)"
+            )
+        self._n += 1
+        # plain pickle (tensors by value): torch's own reducers would pass them through shared
+        # memory file descriptors, which a sandbox may not allow
+        return f"{id(self)}-{self._n}", pickle.dumps(controller)
+
+    def submit(self, *args):
+        return self._ex.submit(_worker_chunk, *args)
+
+    def close(self) -> None:
+        self._ex.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 
 def rollout(
@@ -206,32 +260,69 @@ def rollout(
     env: CoolingEnv | None = None,
     progress: bool = True,
     workers: int = 1,
+    pool: ChunkPool | None = None,
 ) -> RolloutResult:
     """Run ``controller`` on ``trajectories`` thermal trajectories for ``steps`` steps of dt.
 
     ``workers > 1`` runs the chunks of ``batch`` trajectories in that many processes (each with its
     own FMU instance and a copy of the controller, which must then be deterministic: no readout
-    'sample'); the chunks' sums are added in chunk order, so the result is bit-identical to
-    ``workers = 1``. The progress bar then advances per finished chunk.
+    'sample'); ``pool`` runs them in an existing :class:`ChunkPool` instead. The chunks' sums are
+    added in chunk order, so the result is bit-identical to ``workers = 1``. The progress bar then
+    advances per finished chunk.
+    """
+    return rollouts(
+        [(cfg, controller)],
+        trajectories,
+        steps,
+        batch,
+        seed,
+        record_every=record_every,
+        examples=examples,
+        fmu_path=fmu_path,
+        env=env,
+        progress=progress,
+        workers=workers,
+        pool=pool,
+    )[0]
+
+
+def rollouts(
+    jobs: list[tuple[ExperimentConfig, Controller]],
+    trajectories: int,
+    steps: int,
+    batch: int,
+    seed: int,
+    record_every: int = 20,
+    examples: int = 2,
+    fmu_path=None,
+    env: CoolingEnv | None = None,
+    progress: bool = True,
+    workers: int = 1,
+    pool: ChunkPool | None = None,
+) -> list[RolloutResult]:
+    """:func:`rollout` of several (config, controller) pairs on the same test set, one result each.
+
+    With a pool (or ``workers > 1``) the chunks of every pair are queued at once, so the workers stay
+    busy across controllers (a tuning sweep's candidates run side by side). ``env`` (serial only) is
+    used for a single pair, or for every pair whose config is the env's.
     """
     if trajectories % batch:
         raise ValueError(f"trajectories = {trajectories}: must be a multiple of batch = {batch}")
-    N = cfg.plant.n_modes
     chunks = trajectories // batch
-    workers = max(1, min(int(workers), chunks))
-    if workers > 1 and getattr(controller, "readout", None) == "sample":
-        raise ValueError(
-            "workers > 1 needs a deterministic controller (sampled actions draw from one generator in chunk order)"
-        )
     rec = np.arange(0, steps + 1, record_every)
     if rec[-1] != steps:
         rec = np.append(rec, steps)
     K = min(examples, batch)
-    A = cfg.action.n_actions
     children = np.random.SeedSequence(seed).spawn(chunks)
+    if pool is None and workers > 1 and len(jobs) * chunks > 1:
+        with ChunkPool(min(int(workers), len(jobs) * chunks)) as own_pool:
+            return rollouts(
+                jobs, trajectories, steps, batch, seed, record_every, examples, fmu_path, None, progress, 1, own_pool
+            )
+    name = jobs[0][1].name if len(jobs) == 1 else f"{len(jobs)} controllers"
     bar = tqdm(
-        total=chunks * steps,
-        desc=f"evaluate {controller.name}",
+        total=len(jobs) * chunks * steps,
+        desc=f"evaluate {name}",
         unit="step",
         unit_scale=batch,
         disable=not progress,
@@ -241,40 +332,53 @@ def rollout(
     # (up to 40x slower on a loaded 2-core machine), so the rollout runs on one thread
     threads_before = torch.get_num_threads()
     torch.set_num_threads(1)
-    parts: list[dict] = []
-    own = False
+    results = []
     try:
-        if workers > 1:
-            import multiprocessing
-            import pickle
-            from concurrent.futures import ProcessPoolExecutor
-
-            # plain pickle (tensors by value): torch's own reducers would pass them through shared
-            # memory file descriptors, which a sandbox may not allow
-            blob = pickle.dumps(controller)
+        if pool is not None:
             # the FMU is found here: a spawned child may import optocool_plant from an FMU's
             # resources folder (on sys.path once an FMU is loaded) and look in another FMU folder
-            fmu_path = fmu_for(cfg, batch, fmu_path)
-            with ProcessPoolExecutor(
-                workers,
-                mp_context=multiprocessing.get_context("spawn"),
-                initializer=_init_worker,
-                initargs=(cfg, blob, batch, fmu_path),
-            ) as ex:
-                futs = [ex.submit(_worker_chunk, children[c], steps, rec, K if c == 0 else 0, A) for c in range(chunks)]
+            futures = []
+            for cfg, controller in jobs:
+                fmu = fmu_for(cfg, batch, fmu_path)
+                key, blob = pool.submit_controller(controller)
+                A = cfg.action.n_actions
+                futures.append(
+                    [
+                        pool.submit(cfg, key, blob, batch, fmu, children[c], steps, rec, K if c == 0 else 0, A)
+                        for c in range(chunks)
+                    ]
+                )
+            for (cfg, controller), futs in zip(jobs, futures):
+                parts = []
                 for f in futs:
                     parts.append(f.result())
                     bar.update(steps)
+                results.append(_assemble(cfg, controller, parts, rec, steps, batch, seed, record_every))
         else:
-            own = env is None
-            env = env or CoolingEnv(cfg, batch, seed=0, fmu_path=fmu_path, instance_name=f"eval-{controller.name}")
-            for c in range(chunks):
-                parts.append(_run_chunk(env, controller, children[c], steps, rec, K if c == 0 else 0, A, bar.update))
+            for cfg, controller in jobs:
+                mine = env is not None and (len(jobs) == 1 or env.cfg is cfg)
+                e = env if mine else None
+                try:
+                    if e is None:
+                        e = CoolingEnv(cfg, batch, seed=0, fmu_path=fmu_path, instance_name=f"eval-{controller.name}")
+                    A = cfg.action.n_actions
+                    parts = [
+                        _run_chunk(e, controller, children[c], steps, rec, K if c == 0 else 0, A, bar.update)
+                        for c in range(chunks)
+                    ]
+                finally:
+                    if e is not None and not mine:
+                        e.close()
+                results.append(_assemble(cfg, controller, parts, rec, steps, batch, seed, record_every))
     finally:
         torch.set_num_threads(threads_before)
         bar.close()
-        if own:
-            env.close()
+    return results
+
+
+def _assemble(cfg, controller, parts, rec, steps, batch, seed, record_every) -> RolloutResult:
+    """One RolloutResult from the chunks' partial sums (added in chunk order)."""
+    N, A = cfg.plant.n_modes, cfg.action.n_actions
     s1, s2 = np.zeros((len(rec), N)), np.zeros((len(rec), N))
     st, st2 = np.zeros(len(rec)), np.zeros(len(rec))
     counts, steady = np.zeros(A, np.int64), np.zeros(A, np.int64)
@@ -290,7 +394,7 @@ def rollout(
     ex_q = parts[0].get("ex_q", np.zeros((steps + 1, 0, N)))
     ex_p = parts[0].get("ex_p", np.zeros((steps + 1, 0, N)))
     ex_a = parts[0].get("ex_a", np.zeros((steps, 0)))
-    M = trajectories
+    M = len(parts) * batch
     mean = s1 / M
     var = np.maximum(s2 / M - mean**2, 0.0) * M / max(M - 1, 1)
     mt = st / M

@@ -1,30 +1,42 @@
-"""Side-by-side comparison: every baseline (and a trained policy) on the same test set.
+"""Side-by-side comparison: every baseline (and trained policies) on the same test set.
 
-``compare(cfg)`` runs, for the task of ``cfg`` and (linear coupling) each kick scale s in ``scales``
-(F_j = -g_j s a, ``action.scale = s``, ``plant.drive_max = 10 s``),
+``compare(cfg)`` tunes and runs, for the task of ``cfg`` (and, for linear coupling, each further kick
+scale s in ``scales``: F_j = -g_j s a, ``action.scale = s``, ``plant.drive_max = 10 s``), every
+controller of the registry (:mod:`optocool.controllers.registry`) that applies to the task:
 
-    no feedback, bang-bang, cold damping (gain tuned), Kalman + lookahead (rho tuned),
-    oracle (same rule on the true state), LQR on the true state and LQG (the same law on the Kalman
-    estimate) around a drive offset, clipped and quantised (rho and offset tuned; linear only),
-    learned policy (only for cfg's own scale, if given)
+    linear:    no feedback, bang-bang (threshold), cold damping (gain), Kalman + LQR lookahead (rho)
+               and the same rule on the true state, LQR (full state) and LQG (Kalman) around a drive
+               offset (rho, u0, gain factor; quantised, and the same law with a continuous drive),
+               and the switching laws: cold damping until the estimated energy is below a tuned
+               e_switch, then the LQR / LQG law (rho, u0, gain factor, e_switch);
+    quadratic: no feedback, bang-bang, cold damping (I = G Q Qdot), Kalman + energy descent and the
+               same on the true state, phase switching (lead, threshold), and for one mode the
+               optimal policy of the discretised problem (dynamic programming, optocool.controllers.dp);
 
-through the FMU with :func:`optocool.controllers.rollout.rollout`. Common random numbers: every controller of
-every scale uses ``cfg.eval.seed`` and the same batch, hence the same thermal initial states and the
-same noise. The tuning sweeps (:func:`optocool.controllers.baselines.tune_cold_damping`,
-:func:`~optocool.controllers.baselines.tune_model_based`) run first, on the training seed
-:data:`~optocool.controllers.baselines.TUNE_SEED`, never on the test set.
+plus trained policies (``policy_run``: run folders, evaluated here) and the committed seed
+results of ``learned`` entries (docs/results/learned_seeds.json: each seed's E(t_final) on the same
+test set, measured by ``optocool evaluate``). Common random numbers: every controller uses
+``cfg.eval.seed`` and the same batch, hence the same thermal initial states and noise. Tuning
+(:func:`optocool.controllers.tuning.tune`) runs first, on the training seed
+:data:`~optocool.controllers.tuning.TUNE_SEED`, never on the test set, with a budget of
+``tune_trajectories`` x ``tune_time`` (default 1000 x 250 / omega_1, the score the mean energy over
+the last 100 / omega_1; the budget's reasoning is in optocool.controllers.tuning).
+
+The verdicts: every learned row is set against the best baseline that sees the same information
+(observation or full state), on the same test trajectories: win / tie / loss, a tie being a
+difference within 2 combined standard errors (sqrt(SE_1^2 + SE_2^2)).
 
 Outputs in ``out_dir`` (default ``runs/compare_<cfg.name>``):
 
-``comparison.json``   settings, the physical limits (:func:`optocool.controllers.limits.limits`:
-                      full-state and observation-limited bounds, drawn as horizontal lines and
-                      quoted as "x % above" in the tables), tuning tables, and per controller the metrics of
-                      :func:`optocool.studies.evaluate.compute_metrics` (energies at t = 200 and 1000 with
-                      standard errors, total and per mode; cooling factor E(0)/E(T) with its paired
-                      standard error; times to cool 2x, 10x, 100x; the mean-energy curves);
+``comparison.json``   settings, the physical limits (:func:`optocool.controllers.limits.limits`),
+                      per task the tuning (search tables, chosen values, parameters at an edge),
+                      per controller the metrics of :func:`optocool.studies.evaluate.compute_metrics`,
+                      the best baselines and the verdicts;
 ``comparison.md``     the Markdown tables;
 ``energy_vs_time_<tag>.png``, ``final_modes_<tag>.png``   per scale: mean total energy vs time for all
-                      controllers (log y, band +-1 SE) and final per-mode occupancies (bars +- SE).
+                      controllers (log y, band +-1 SE) and final per-mode occupancies (bars +- SE);
+``partial.json``      what is finished so far (tuned values, each controller's metrics), written as
+                      each finishes: a stopped comparison resumes from it with the same settings.
 
 ``python -m optocool.studies.compare OUT_DIR`` (:func:`replot`) redraws the figures and the Markdown from
 ``comparison.json`` alone.
@@ -32,9 +44,9 @@ Outputs in ``out_dir`` (default ``runs/compare_<cfg.name>``):
 
 from __future__ import annotations
 
-import functools
 import json
 import math
+import statistics
 import time
 from pathlib import Path
 
@@ -42,24 +54,12 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from optocool.config import ConfigError, ExperimentConfig, load_config
-from optocool.controllers.baselines import (
-    TUNE_SEED,
-    BangBang,
-    ColdDamping,
-    LinearFeedback,
-    ModelBased,
-    NoFeedback,
-    Oracle,
-    learned_controller,
-    model_based_rule,
-    scaled_config,
-    tune_cold_damping,
-    tune_linear_feedback,
-    tune_model_based,
-)
+from optocool.controllers.baselines import learned_controller, scaled_config
 from optocool.controllers.limits import above, bound_lines, limits_or_reason, reference_bound
-from optocool.controllers.rollout import rollout
-from optocool.env import CoolingEnv, fmu_for
+from optocool.controllers.registry import CONTROLLERS, specs_for
+from optocool.controllers.rollout import ChunkPool, rollout, rollouts
+from optocool.controllers.tuning import TUNE_SEED, tune, tuning_sizes
+from optocool.env import fmu_for
 from optocool.studies.evaluate import REPORT_TIMES, compute_metrics, resolve_settings
 from optocool.studies.report import pm
 from optocool.training.checkpoint import CheckpointError
@@ -67,6 +67,9 @@ from optocool.training.runfolder import runs_root
 
 JSON = "comparison.json"
 MARKDOWN = "comparison.md"
+PARTIAL = "partial.json"
+#: The committed learned results (per seed, on the test set) that ``learned=`` entries name.
+LEARNED_SEEDS = Path(__file__).resolve().parents[2] / "docs" / "results" / "learned_seeds.json"
 
 
 def _tasks(cfg: ExperimentConfig, scales) -> list[tuple[str, ExperimentConfig]]:
@@ -80,11 +83,83 @@ def _tasks(cfg: ExperimentConfig, scales) -> list[tuple[str, ExperimentConfig]]:
     return [(f"s{s:g}", out[s]) for s in sorted(out)]
 
 
-def _choose(values, tuner, task, **kw):
-    """A given single value is used as is; a sequence (or None = default grid) is swept."""
-    if values is not None and np.ndim(values) == 0:
-        values = [float(values)]
-    return tuner(task, values, **kw)
+def verdict(e: float, se: float, best: float, best_se: float) -> str:
+    """'win' / 'tie' / 'loss' of energy e against best: a tie is within 2 combined SE."""
+    d = e - best
+    c = 2 * math.hypot(se, best_se)
+    return "win" if d < -c else "loss" if d > c else "tie"
+
+
+def best_baselines(controllers: dict) -> dict:
+    """Per information class, the baseline with the lowest final total energy: {info: (name, E, SE)}."""
+    best = {}
+    for name, m in controllers.items():
+        if m.get("learned"):
+            continue
+        info = m.get("information", "observation")
+        e = m["final"]["total"]
+        if info not in best or e < best[info][1]:
+            best[info] = (name, e, m["final"]["total_se"])
+    return best
+
+
+def _verdicts(task: dict) -> dict:
+    best = best_baselines(task["controllers"])
+    out = {}
+    for name, m in task["controllers"].items():
+        if not m.get("learned"):
+            continue
+        b = best.get(m.get("information", "observation"))
+        if b is None:
+            continue
+        e, se = m["final"]["total"], m["final"]["total_se"]
+        v = {"against": b[0], "best": b[1], "best_se": b[2], "verdict": verdict(e, se, b[1], b[2])}
+        if m.get("seeds"):
+            v["per_seed"] = [verdict(x["E_final"], x["E_final_se"], b[1], b[2]) for x in m["seeds"]]
+        out[name] = v
+    return out
+
+
+def learned_rows(entries, cfg: ExperimentConfig, trajectories: int, steps: int, path: Path = LEARNED_SEEDS) -> dict:
+    """Rows of committed learned results: {row name: metrics-like dict} from learned_seeds.json.
+
+    Each entry's seeds were evaluated by ``optocool evaluate`` on this task's test set (its
+    test_seed and trajectories must be the comparison's, checked here); the row's energy is the
+    median seed, with min and max and every seed kept."""
+    if not entries:
+        return {}
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"learned results {path}: cannot be read ({e})") from None
+    out = {}
+    for key in entries:
+        if key not in data:
+            raise ConfigError(f"learned entry {key!r}: not in {path} (entries: {', '.join(data)})")
+        d = data[key]
+        seeds = d["seeds"]
+        for x in seeds:
+            got = (x.get("test_seed"), x.get("test_trajectories"), x.get("t_final"))
+            want = (cfg.eval.seed, trajectories, steps * cfg.plant.dt)
+            if got[:2] != want[:2] or not math.isclose(got[2] or 0.0, want[2]):
+                raise ConfigError(
+                    f"learned entry {key!r}: seed {x['seed']} was tested on (test seed, trajectories, t_final) = "
+                    f"{got}, this comparison's test set is {want}"
+                )
+        es = sorted(x["E_final"] for x in seeds)
+        med = statistics.median(es)
+        mid = min(seeds, key=lambda x: abs(x["E_final"] - med))
+        full = "full" in key
+        out[f"learned: {key} ({len(seeds)} seeds, {d.get('readout', 'argmax')} readout)"] = {
+            "learned": True,
+            "entry": key,
+            "information": "full state" if full else "observation",
+            "final": {"total": med, "total_se": mid["E_final_se"], "min": es[0], "max": es[-1]},
+            "final_time": seeds[0].get("t_final", 1000.0),
+            "seeds": [{k: x[k] for k in ("seed", "E_final", "E_final_se")} for x in seeds],
+            "source": str(path.name),
+        }
+    return out
 
 
 def compare(
@@ -93,164 +168,260 @@ def compare(
     out_dir=None,
     trajectories: int | None = None,
     steps: int | None = None,
-    scales=(0.1, 1.0),
+    scales=None,
     progress: bool = True,
     fmu_path=None,
     *,
     batch: int | None = None,
-    gains=None,
-    rhos=None,
     tune_trajectories: int | None = None,
-    tune_steps: int | None = None,
+    tune_time: float | None = None,
     figures: bool = True,
-    lqr_rhos=None,
-    lqr_offsets=None,
     extended: bool = True,
+    only=None,
+    fixed: dict | None = None,
+    learned=None,
+    workers: int | None = None,
+    resume: bool = True,
 ) -> dict:
-    """Run every controller on the same test set; write comparison.json/.md and figures.
+    """Tune and run every applicable controller on the same test set; write comparison.json/.md, figures.
 
     ``trajectories``, ``steps``, ``batch`` default to ``cfg.eval`` (4000 x 20000, batch 1000).
-    ``gains`` / ``rhos``: a single value fixes the cold-damping gain / the Kalman controller's rho
-    (no sweep); a sequence or None (default grids) is swept on the training seed with
-    ``tune_trajectories`` (default one batch) x ``tune_steps`` (default ``steps``). ``fmu_path``: the
-    FMU for ``batch`` (default build/fmus/MembraneCavity_<preset>_b<batch>.fmu). ``lqr_rhos`` /
-    ``lqr_offsets``: the LQR/LQG control weights and drive offsets (``extended = False``: only no
-    feedback, tuned cold damping and Kalman + LQR, the main job's comparison; ``True``: also
-    bang-bang, the oracle and the tuned LQR/LQG laws); the weights and offsets (default grids
-    :func:`~optocool.controllers.baselines.lqr_grids`; single values fix them). Returns the
-    comparison dict (also written to ``out_dir/comparison.json``). Raises CheckpointError if
-    ``policy_run`` was trained on another task, FMUError if the FMU is missing or stale.
+    ``scales``: further kick scales (linear coupling; default: only the config's own). ``extended =
+    False``: the main job's short list (no feedback, tuned cold damping, the tuned switching LQG);
+    ``only``: these registry keys. ``fixed``: {key: {param: value}} sets a controller's parameters
+    (no tuning). ``policy_run``: one run folder or several, evaluated here (the config's own scale);
+    ``learned``: entry names of docs/results/learned_seeds.json. ``workers`` (default
+    ``cfg.eval.workers``) processes run tuning candidates and test chunks side by side. ``resume``:
+    reuse ``out_dir/partial.json`` when its settings are these. Returns the comparison dict. Raises
+    CheckpointError if a policy was trained on another task, FMUError if the FMU is missing.
     """
     trajectories, steps, _, batch = resolve_settings(cfg, trajectories, steps, True, batch)
     fmu = fmu_for(cfg, batch, fmu_path)
     out_dir = Path(out_dir) if out_dir else runs_root() / f"compare_{cfg.name}"
-    learned = learned_controller(policy_run, cfg) if policy_run is not None else None  # fail early
+    runs = [] if policy_run is None else [policy_run] if isinstance(policy_run, (str, Path)) else list(policy_run)
+    learned_policies = [learned_controller(r, cfg) for r in runs]  # fail early
+    for (c, _), r in zip(learned_policies, runs):
+        if len(runs) > 1:
+            c.name = f"learned policy ({Path(r).name})"
+    seed_rows = learned_rows(learned, cfg, trajectories, steps)
     tasks = _tasks(cfg, scales)
-    tune_kw = dict(
-        trajectories=tune_trajectories,
-        steps=tune_steps if tune_steps else steps,
-        batch=batch,
-        seed=TUNE_SEED,
-        fmu_path=fmu,
-        progress=progress,
+    workers = cfg.eval.workers if workers is None else int(workers)
+    tune_n, tune_steps, _ = tuning_sizes(cfg, tune_trajectories, tune_time, batch)
+    fixed = dict(fixed or {})
+    settings = {
+        "trajectories": trajectories,
+        "steps": steps,
+        "dt": cfg.plant.dt,
+        "batch": batch,
+        "test_seed": cfg.eval.seed,
+        "tune_seed": TUNE_SEED,
+        "tune_trajectories": tune_n,
+        "tune_steps": tune_steps,
+        "record_every": cfg.eval.record_every,
+        "fmu": str(fmu),
+        "policy_run": [str(r) for r in runs] or None,
+        "report_times": list(REPORT_TIMES),
+        "workers": workers,
+    }
+    key = json.dumps(
+        {k: v for k, v in settings.items() if k not in ("fmu", "policy_run", "workers")}
+        | {"config": cfg.to_dict(), "fixed": fixed, "scales": [t for t, _ in tasks]},
+        sort_keys=True,
+        default=str,
     )
+    partial = _load_partial(out_dir, key) if resume else {}
     out = {
         "config": cfg.name,
         "preset": cfg.preset,
         "coupling": cfg.plant.coupling,
         "omega": list(cfg.plant.omega),
-        "settings": {
-            "trajectories": trajectories,
-            "steps": steps,
-            "dt": cfg.plant.dt,
-            "batch": batch,
-            "test_seed": cfg.eval.seed,
-            "tune_seed": TUNE_SEED,
-            "record_every": cfg.eval.record_every,
-            "fmu": str(fmu),
-            "policy_run": str(policy_run) if policy_run is not None else None,
-            "report_times": list(REPORT_TIMES),
-        },
+        "settings": settings,
         "limits": limits_or_reason(cfg),
         "tasks": [],
     }
     t_start = time.perf_counter()
-    for tag, task in tasks:
-        t0 = time.perf_counter()
-        gain, gain_table = _choose(gains, tune_cold_damping, task, **tune_kw)
-        rule = model_based_rule(task)
-        rho, rho_table = _choose(rhos, functools.partial(tune_model_based, rule=rule), task, **tune_kw)
-        controllers = [
-            NoFeedback(task),
-            BangBang(task),
-            ColdDamping(task, gain),
-            ModelBased(task, rho=rho, rule=rule),
-            Oracle(task, rho=rho, rule=rule),
-        ]
-        if not extended:  # the main job's short list: no feedback, cold damping, Kalman + LQR
-            controllers = [controllers[0], controllers[2], controllers[3]]
-        lq_tuning = {}
-        if task.plant.coupling == "linear" and extended:
-            for key, oracle in (("lqr", True), ("lqg", False)):
-                best, info = tune_linear_feedback(task, oracle, lqr_rhos, lqr_offsets, **tune_kw)
-                lq_tuning[key] = {"best": list(best), **info}
-                controllers.append(LinearFeedback(task, best[0], best[1], oracle=oracle))
-                # the same law with the clipped real drive: separates the one-sided/saturation cost
-                # from the quantisation cost (free space only)
-                if not task.plant.cavity:
-                    controllers.append(LinearFeedback(task, best[0], best[1], oracle=oracle, quantised=False))
-                    lq_tuning[key]["names"] = [controllers[-2].name, controllers[-1].name]
-        use_learned = learned is not None and task is cfg
-        jobs = controllers + ([learned[0]] if use_learned else [])
-        entry = {
-            "tag": tag,
-            "scale": task.action.scale,
-            "drive_max": task.plant.drive_max,
-            "tuning": {
-                "cold_damping": {"best": gain, "table": gain_table},
-                "model_based": {"rule": rule, "best": rho, "table": rho_table},
-                **lq_tuning,
-            },
-            "tuning_wall_time_s": round(time.perf_counter() - t0, 1),
-            "controllers": {},
-        }
-        env = CoolingEnv(task, batch, seed=0, fmu_path=fmu, instance_name=f"compare-{tag}")
-        try:
-            bar = tqdm(jobs, desc=f"compare {cfg.name} {tag}", unit="controller", disable=not progress)
-            for c in bar:
-                t1 = time.perf_counter()
-                is_learned = use_learned and c is learned[0]
-                r = rollout(
-                    learned[1] if is_learned else task,
-                    c,
-                    trajectories,
-                    steps,
-                    batch,
-                    seed=cfg.eval.seed,
-                    record_every=cfg.eval.record_every,
-                    env=None if is_learned else env,
-                    fmu_path=fmu,
-                    progress=progress,
-                )
-                wall = time.perf_counter() - t1
-                m = compute_metrics(r, task, {"wall_time_s": round(wall, 1), "seed": cfg.eval.seed})
-                m["information"] = "full state" if getattr(c, "oracle", False) else "observation"
-                entry["controllers"][c.name] = m
-                if progress:
-                    tqdm.write(
-                        f"  {tag} {c.name}: E(0) = {m['initial']['total']:.4g}, "
-                        f"E(T) = {pm(m['final']['total'], m['final']['total_se'])} quanta "
-                        f"({wall:.0f} s)"
+    pool = ChunkPool(workers) if workers > 1 else None
+    try:
+        for tag, task in tasks:
+            done = partial.setdefault(tag, {"tuning": {}, "controllers": {}})
+            specs = specs_for(task, short=not extended, only=only)
+            t0 = time.perf_counter()
+            tuned: dict = {}
+            for spec in specs:
+                if spec.key in done["tuning"]:
+                    tuned[spec.key] = done["tuning"][spec.key]["best"]
+                    continue
+                info = _tune_spec(spec, task, tuned, fixed, tune_n, tune_steps, batch, fmu, pool, progress)
+                if info is not None:
+                    tuned[spec.key] = info["best"]
+                    done["tuning"][spec.key] = info
+                    _save_partial(out_dir, key, partial)
+            tuning_wall = time.perf_counter() - t0 + done.get("tuning_wall_time_s", 0.0)
+            done["tuning_wall_time_s"] = round(tuning_wall, 1)
+            jobs = []
+            for spec in specs:
+                params = tuned.get(spec.key, tuned.get(spec.copy_from, {}) if spec.copy_from else {})
+                params = {**params, **(spec.fixed(task, tuned) if spec.fixed else {})}
+                ctrl = spec.make(task, **params)
+                jobs.append((spec.key, task, ctrl, params, CONTROLLERS[spec.key].information))
+            if task is cfg:
+                for (ctrl, pcfg), r in zip(learned_policies, runs):
+                    jobs.append(
+                        (
+                            f"policy:{r}",
+                            pcfg,
+                            ctrl,
+                            {},
+                            "full state" if pcfg.policy.observation == "full" else "observation",
+                        )
                     )
-        finally:
-            env.close()
-        if figures:
-            entry["figures"] = [
-                p.name
-                for p in _figures(
-                    entry, task.plant.n_modes, task.plant.omega, _title(out, entry), out_dir, out["limits"]
-                )
-            ]
-        out["tasks"].append(entry)
+            todo = [j for j in jobs if j[0] not in done["controllers"]]
+            t1 = time.perf_counter()
+            if todo:
+                bar = tqdm(total=len(todo), desc=f"compare {cfg.name} {tag}", unit="controller", disable=not progress)
+                # one controller at a time through the pool (its chunks side by side), saved as it finishes
+                for jkey, jcfg, ctrl, params, info in todo:
+                    t2 = time.perf_counter()
+                    (r,) = rollouts(
+                        [(jcfg, ctrl)],
+                        trajectories,
+                        steps,
+                        batch,
+                        seed=cfg.eval.seed,
+                        record_every=cfg.eval.record_every,
+                        fmu_path=fmu,
+                        progress=progress,
+                        pool=pool,
+                    )
+                    wall = time.perf_counter() - t2
+                    m = compute_metrics(r, task, {"wall_time_s": round(wall, 1), "seed": cfg.eval.seed})
+                    m["information"] = info
+                    m["key"] = jkey
+                    m["params"] = params
+                    if jkey.startswith("policy:"):
+                        m["learned"] = True
+                    done["controllers"][jkey] = m
+                    _save_partial(out_dir, key, partial)
+                    bar.update(1)
+                    if progress:
+                        tqdm.write(
+                            f"  {tag} {ctrl.name}: E(T) = {pm(m['final']['total'], m['final']['total_se'])} quanta "
+                            f"({wall:.0f} s)"
+                        )
+                bar.close()
+            controllers = {done["controllers"][j[0]]["controller"]: done["controllers"][j[0]] for j in jobs}
+            if task is cfg:
+                controllers.update(seed_rows)
+            entry = {
+                "tag": tag,
+                "scale": task.action.scale,
+                "drive_max": task.plant.drive_max,
+                "tuning": done["tuning"],
+                "tuning_wall_time_s": done["tuning_wall_time_s"],
+                "evaluation_wall_time_s": round(time.perf_counter() - t1, 1),
+                "controllers": controllers,
+            }
+            entry["best"] = {k: {"name": v[0], "E": v[1], "se": v[2]} for k, v in best_baselines(controllers).items()}
+            entry["verdicts"] = _verdicts(entry)
+            if figures:
+                entry["figures"] = [
+                    p.name
+                    for p in _figures(
+                        entry, task.plant.n_modes, task.plant.omega, _title(out, entry), out_dir, out["limits"]
+                    )
+                ]
+            out["tasks"].append(entry)
+    finally:
+        if pool is not None:
+            pool.close()
     out["settings"]["wall_time_s"] = round(time.perf_counter() - t_start, 1)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir / (JSON + ".tmp")
-    tmp.write_text(json.dumps(out, indent=1))
-    tmp.replace(out_dir / JSON)
-    (out_dir / MARKDOWN).write_text(markdown(out))
+    _write(out_dir, out)
     if progress:
         print(f"comparison written to {out_dir}/{MARKDOWN}")
     return out
 
 
+def _tune_spec(spec, task, tuned, fixed, n, steps, batch, fmu, pool, progress) -> dict | None:
+    """Tune one registry entry on the training seed; None when it has nothing to tune."""
+    if spec.key in fixed:
+        return {"best": dict(fixed[spec.key]), "fixed": True, "table": [], "edges": {}}
+    if spec.params is None or spec.copy_from:
+        return None
+    params = spec.params(task)
+    if not params:
+        return None
+    extra = spec.fixed(task, tuned) if spec.fixed else {}
+    start = spec.start(task, tuned) if spec.start else None
+    t0 = time.perf_counter()
+    res = tune(
+        task,
+        lambda **pt: spec.make(task, **pt, **extra),
+        params,
+        start=start,
+        trajectories=n,
+        time=steps * task.plant.dt,
+        batch=batch,
+        fmu_path=fmu,
+        pool=pool,
+    )
+    if progress:
+        tqdm.write(
+            f"  tuned {spec.key}: {', '.join(f'{k} = {v:.4g}' for k, v in res.best.items())} "
+            f"(score {res.score:.4g}, {len(res.table)} rollouts, {time.perf_counter() - t0:.0f} s"
+            + (f"; at an edge: {res.edges}" if res.edges else "")
+            + ")"
+        )
+    return {
+        "best": res.best,
+        "score": res.score,
+        "table": res.table,
+        "edges": res.edges,
+        "grids": {p.name: list(p.grid) for p in params},
+        "fixed_params": extra,
+        "wall_time_s": round(time.perf_counter() - t0, 1),
+    }
+
+
+def _load_partial(out_dir: Path, key: str) -> dict:
+    try:
+        d = json.loads((out_dir / PARTIAL).read_text())
+    except (OSError, ValueError):
+        return {}
+    return d.get("tasks", {}) if d.get("key") == key else {}
+
+
+def _save_partial(out_dir: Path, key: str, tasks: dict) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir / (PARTIAL + ".tmp")
+    tmp.write_text(json.dumps({"key": key, "tasks": tasks}))
+    tmp.replace(out_dir / PARTIAL)
+
+
+def _write(out_dir: Path, out: dict) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir / (JSON + ".tmp")
+    tmp.write_text(json.dumps(out, indent=1))
+    tmp.replace(out_dir / JSON)
+    tmp = out_dir / (MARKDOWN + ".tmp")
+    tmp.write_text(markdown(out))
+    tmp.replace(out_dir / MARKDOWN)
+
+
 # ----------------------------------------------------------------------------- Markdown
 def _at(m: dict, t: float):
-    d = m["energy_at"].get(f"{t:g}")
+    d = (m.get("energy_at") or {}).get(f"{t:g}")
     return (d["total"], d["total_se"], d["per_mode"], d["per_mode_se"]) if d else None
 
 
 def _time(x) -> str:
     return "never" if x is None else f"{x:g}"
+
+
+def _final_cell(m: dict) -> str:
+    f = m["final"]
+    if "min" in f:  # a seeds row: median [min, max], the median seed's SE
+        return f"{f['total']:.4g} [{f['min']:.4g}, {f['max']:.4g}] (median seed ± {f['total_se']:.2g})"
+    return pm(f["total"], f["total_se"])
 
 
 def markdown(out: dict) -> str:
@@ -261,12 +432,15 @@ def markdown(out: dict) -> str:
         "",
         f"{s['trajectories']} thermal trajectories x {s['steps']} steps of dt = {s['dt']:g} "
         f"(t_final = {s['steps'] * s['dt']:g} / omega_1), test seed {s['test_seed']} (the same "
-        f"initial states and noise for every controller), tuning on seed {s['tune_seed']}. "
-        "Energies in quanta, mean ± standard error; cooling factor = E(0)/E(t_final) with its "
+        f"initial states and noise for every controller); tuning on seed {s['tune_seed']}"
+        + (f" with {s['tune_trajectories']} trajectories x {s['tune_steps']} steps" if "tune_trajectories" in s else "")
+        + ". Energies in quanta, mean ± standard error; cooling factor = E(0)/E(t_final) with its "
         "paired standard error; times in 1/omega_1 (first recorded time with mean total energy "
-        "below E(0)/10 or E(0)/100).",
+        "below E(0)/10 or E(0)/100). Learned rows from several seeds: median [min, max] over the seeds.",
         "",
     ]
+    if "wall_time_s" in s:
+        lines += [f"Wall time: {s['wall_time_s']:.0f} s ({s.get('workers', 1)} worker processes).", ""]
     T = list(s["report_times"])
     lim = out.get("limits") or {}
     ref = reference_bound(lim)
@@ -278,77 +452,100 @@ def markdown(out: dict) -> str:
             if out["coupling"] == "linear"
             else f"## parametric task (D = 2 g2 I, levels I = {task['scale']:g} a)"
         )
-        lines += [
-            head,
-            "",
-            f"Tuned on the training seed: cold-damping gain G = {tu['cold_damping']['best']:.4g}; "
-            f"model-based rule '{tu['model_based']['rule']}', rho = {tu['model_based']['best']:.4g}.",
-            "",
-        ]
+        lines += [head, ""]
+        lines += _verdict_markdown(task)
         tf = s["steps"] * s["dt"]
         extra = not any(math.isclose(t, tf) for t in T)  # final time not among the report times
         cols = (
-            ["controller"]
-            + [f"E(t={t:g})" for t in T]
-            + ([f"E(t_final={tf:g})"] if extra else [])
+            ["controller", "sees"]
+            + [f"E(t={t:g})" for t in T if not (math.isclose(t, tf))]
+            + [f"E(t_final={tf:g})"]
             + ["cooling factor", "t 10x", "t 100x"]
             + ([f"E(t_final) vs {ref[0]}"] if ref else [])
         )
         lines += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
         for name, m in task["controllers"].items():
-            cells = [name]
+            info = m.get("information") or (
+                "full state" if name.startswith(("oracle", "LQR (full state)")) else "observation"
+            )  # (comparisons written before it was stored)
+            cells = [name, info]
             for t in T:
+                if math.isclose(t, tf):
+                    continue
                 a = _at(m, t)
-                cells.append(pm(a[0], a[1]) if a else "beyond T")
-            if extra:
-                cells.append(pm(m["final"]["total"], m["final"]["total_se"]))
-            cells += [
-                pm(m["cooling_factor"], m["cooling_factor_se"]),
-                _time(m["time_to_cool"]["10x"]),
-                _time(m["time_to_cool"]["100x"]),
-            ]
+                cells.append(pm(a[0], a[1]) if a else ("beyond T" if "energy_at" in m else "-"))
+            cells.append(_final_cell(m))
+            cells += (
+                [
+                    pm(m["cooling_factor"], m["cooling_factor_se"]),
+                    _time(m["time_to_cool"]["10x"]),
+                    _time(m["time_to_cool"]["100x"]),
+                ]
+                if "cooling_factor" in m
+                else ["-", "-", "-"]
+            )
             if ref:
-                info = m.get("information") or (
-                    "full state" if name.startswith(("oracle", "LQR (full state)")) else "observation"
-                )  # (comparisons written before it was stored)
                 full = info == "full state" and "full_state" in lim
                 b = lim["full_state"]["total"] if full else ref[1]
                 cells.append(above(m["final"]["total"], b) + (" (full-state bound)" if full else ""))
             lines.append("| " + " | ".join(cells) + " |")
-        n = len(next(iter(task["controllers"].values()))["initial"]["per_mode"])
+        n = len(next(iter(task["controllers"].values()))["final"].get("per_mode", []))
         if n > 1:
             lines += ["", "Per-mode mean energies:", ""]
             cols = ["controller", "t"] + [f"mode {j + 1}" for j in range(n)]
             lines += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
             for name, m in task["controllers"].items():
+                if "per_mode" not in m["final"]:
+                    continue
                 rows = [(f"{t:g}", _at(m, t)) for t in T if t < tf - 1e-9 or not extra]
                 if extra:
                     rows.append((f"{tf:g}", (None, None, m["final"]["per_mode"], m["final"]["per_mode_se"])))
                 for t, a in rows:
                     if a:
                         lines.append("| " + " | ".join([name, t] + [pm(v, e, 3) for v, e in zip(a[2], a[3])]) + " |")
-        for key, title in (("cold_damping", "cold-damping gain sweep"), ("model_based", "model-based rho sweep")):
-            tab = tu[key]["table"]
-            if tab:
-                label = "gain" if key == "cold_damping" else "rho"
-                lines += [
-                    "",
-                    f"Tuning, {title} ({tab[0]['time_final']:g} / omega_1, lowest final energy wins):",
-                    "",
-                    f"| {label} | E(t_final/2) | E(t_final) |",
-                    "|---|---|---|",
-                ]
-                lines += [
-                    f"| {r[label]:.4g} | {pm(r['mid'], r['mid_se'])} | {pm(r['final'], r['final_se'])} |" for r in tab
-                ]
         lines += _constraint_markdown(task, lim)
-        for key, title in (("lqr", "LQR (full state)"), ("lqg", "LQG (Kalman + LQR)")):
-            if key in tu:
-                lines += _lq_tuning_markdown(tu[key], title)
+        lines += _tuning_markdown(tu, task.get("tuning_wall_time_s"))
         if task.get("figures"):
             lines += [""] + [f"![{f}]({f})" for f in task["figures"]]
         lines.append("")
     return "\n".join(lines)
+
+
+def _verdict_markdown(task: dict) -> list[str]:
+    best = task.get("best") or {}
+    L = []
+    for info, b in best.items():
+        L.append(f"Best baseline seeing the {info}: **{b['name']}**, {pm(b['E'], b['se'])} quanta.")
+    for name, v in (task.get("verdicts") or {}).items():
+        per = ""
+        if v.get("per_seed"):
+            counts = {k: v["per_seed"].count(k) for k in ("win", "tie", "loss") if k in v["per_seed"]}
+            per = " (per seed: " + ", ".join(f"{n} {k}" for k, n in counts.items()) + ")"
+        L.append(f"**{name}** against {v['against']}: **{v['verdict']}**{per} (tie = within 2 combined SE).")
+    return L + [""] if L else []
+
+
+def _tuning_markdown(tu: dict, wall) -> list[str]:
+    if not tu:
+        return []
+    L = [
+        "",
+        "Tuning on the training seed (coordinate search: each parameter over its grid, past a grid end "
+        "when the optimum is there, then finer passes around the best; score = mean total energy over "
+        "the last 100 / omega_1 of the tuning rollouts)" + (f", {wall:.0f} s in all" if wall is not None else "") + ":",
+        "",
+        "| controller | chosen | score | rollouts | at an edge |",
+        "|---|---|---|---|---|",
+    ]
+    for key, t in tu.items():
+        best = ", ".join(f"{k} = {v:.4g}" for k, v in t["best"].items())
+        fixed = t.get("fixed_params") or {}
+        if fixed:
+            best += " (" + ", ".join(f"{k} = {v:.4g} from its tuning" for k, v in fixed.items()) + ")"
+        edges = ", ".join(f"{k} ({why})" for k, why in (t.get("edges") or {}).items()) or "none"
+        score = f"{t['score']:.4g}" if "score" in t else "given"
+        L.append(f"| {key} | {best} | {score} | {len(t.get('table', []))} | {edges} |")
+    return L
 
 
 def _limits_markdown(lim: dict) -> list[str]:
@@ -395,12 +592,12 @@ def _constraint_markdown(task: dict, lim: dict) -> list[str]:
     if "full_state" not in lim:
         return []
     rows = []
+    by_key = {m.get("key"): m for m in task["controllers"].values()}
     for key, bkey, title in (("lqr", "full_state", "LQR, full state"), ("lqg", "observation", "LQG, observation")):
-        names = task["tuning"].get(key, {}).get("names")
-        if not names or not all(n in task["controllers"] for n in names):
+        if key not in by_key or f"{key}_continuous" not in by_key or bkey not in lim:
             continue
         b = lim[bkey]["total"]
-        fin = [task["controllers"][n]["final"] for n in names]
+        fin = [by_key[key]["final"], by_key[f"{key}_continuous"]["final"]]
         rows.append(
             f"| {title} | {b:.4g} | {pm(fin[1]['total'], fin[1]['total_se'])} ({above(fin[1]['total'], b)}) "
             f"| {pm(fin[0]['total'], fin[0]['total_se'])} ({above(fin[0]['total'], b)}) |"
@@ -416,27 +613,6 @@ def _constraint_markdown(task: dict, lim: dict) -> list[str]:
         "|---|---|---|---|",
         *rows,
     ]
-
-
-def _lq_tuning_markdown(t: dict, title: str) -> list[str]:
-    rows = t["rho_table"] + t["offset_table"]
-    if not rows:
-        return []
-    edge = ("; optimum at the grid edge in " + ", ".join(t["edge"])) if t["edge"] else "; optimum inside both grids"
-    L = [
-        "",
-        f"Tuning, {title} (coordinate search: rho at u0 = {rows[0]['offset']:.4g} if swept, then u0 "
-        f"at the best rho; rho grid {', '.join(f'{x:.3g}' for x in t['rho_grid'])}, u0 grid "
-        f"{', '.join(f'{x:.3g}' for x in t['offset_grid'])}; chosen rho = {t['best'][0]:.4g}, u0 = {t['best'][1]:.4g}{edge}):",
-        "",
-        "| rho | u0 | E(t_final/2) | E(t_final) |",
-        "|---|---|---|---|",
-    ]
-    L += [
-        f"| {r['rho']:.4g} | {r['offset']:.4g} | {pm(r['mid'], r['mid_se'])} | {pm(r['final'], r['final_se'])} |"
-        for r in rows
-    ]
-    return L
 
 
 # ----------------------------------------------------------------------------- figures
@@ -455,6 +631,12 @@ def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: di
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
     thermal = None
     for name, m in ctrls.items():
+        if "curve" not in m:  # a committed seeds row: its median (and range) at t_final only
+            f = m["final"]
+            line = ax.axhline(f["total"], lw=1.3, ls=(0, (4, 2)), label=f"{name}: median {f['total']:.4g}")
+            if "min" in f:
+                ax.axhspan(f["min"], f["max"], color=line.get_color(), alpha=0.15, lw=0)
+            continue
         t = np.asarray(m["curve"]["times"])
         e, se = np.asarray(m["curve"]["mean_total"]), np.asarray(m["curve"]["se_total"])
         (line,) = ax.plot(t, e, lw=1.3, label=name)
@@ -476,7 +658,7 @@ def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: di
     fig.savefig(paths[-1], dpi=DPI)
     plt.close(fig)
 
-    names = list(ctrls)
+    names = [n for n in ctrls if "per_mode" in ctrls[n]["final"]]
     fig, ax = plt.subplots(figsize=(7.5, 5.2))
     width = 0.8 / len(names)
     x = np.arange(n_modes)
@@ -544,10 +726,14 @@ def add_learned(cfg: ExperimentConfig, policy_run, out_dir=None, progress: bool 
         progress=progress,
     )
     wall = time.perf_counter() - t1
-    entry["controllers"][learned.name] = compute_metrics(
-        r, pcfg, {"wall_time_s": round(wall, 1), "seed": st["test_seed"]}
-    )
-    st["policy_run"] = str(policy_run)
+    m = compute_metrics(r, pcfg, {"wall_time_s": round(wall, 1), "seed": st["test_seed"]})
+    m.update(learned=True, key=f"policy:{policy_run}")
+    m["information"] = "full state" if pcfg.policy.observation == "full" else "observation"
+    entry["controllers"][learned.name] = m
+    entry["best"] = {k: {"name": v[0], "E": v[1], "se": v[2]} for k, v in best_baselines(entry["controllers"]).items()}
+    entry["verdicts"] = _verdicts(entry)
+    runs = st.get("policy_run") or []
+    st["policy_run"] = (runs if isinstance(runs, list) else [runs]) + [str(policy_run)]
     tmp = out_dir / (JSON + ".tmp")
     tmp.write_text(json.dumps(out, indent=1))
     tmp.replace(path)
