@@ -23,6 +23,7 @@ import importlib.resources
 import json
 import math
 import os
+import re
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -31,6 +32,8 @@ import numpy as np
 
 from optocool_plant.build import fmu_path as plant_fmu_path
 from optocool_plant.params import PRESETS, PlantConfig
+
+from optocool.training.algorithms import ALGORITHMS
 
 #: the shipped experiment files, as installed package data (agent/configs -> ../configs in a checkout)
 CONFIG_DIR = Path(str(importlib.resources.files("optocool") / "configs"))
@@ -44,10 +47,25 @@ NBAR_MAX = 1e12
 LR_MAX = 1.0
 #: |train.reward_scale| at most this
 REWARD_SCALE_MAX = 1e6
+#: a run name: one plain folder name (see :func:`run_name_problem`)
+RUN_NAME = re.compile(r"[^/\\\x00-\x1f.][^/\\\x00-\x1f]{0,127}")
 
 
 class ConfigError(ValueError):
     """A bad configuration file or value (one-line message naming the key and the fix)."""
+
+
+def run_name_problem(name) -> str | None:
+    """Why ``name`` is not a run name, or None if it is one plain folder name (1-128 characters, no
+    '/', '\\' or control characters, not starting with '.', so neither '..' nor a hidden folder)."""
+    if not isinstance(name, str):
+        return f"name = {name!r}: must be a string (the run folder's name)"
+    if not RUN_NAME.fullmatch(name):
+        return (
+            f"name = {name!r}: must be one plain folder name of 1-128 characters, "
+            "without '/', '\\' or control characters and not starting with '.'"
+        )
+    return None
 
 
 @dataclass(frozen=True)
@@ -303,6 +321,12 @@ def _coerce(where: str, cls, key: str, value, current):
     return value
 
 
+def _one_of(names) -> str:
+    """``'a', 'b' or 'c'``"""
+    names = [repr(n) for n in names]
+    return ", ".join(names[:-1]) + " or " + names[-1] if len(names) > 1 else names[0]
+
+
 def _finite_in(x, lo: float, hi: float, lo_open: bool = False) -> bool:
     """x is a finite number in [lo, hi] (or (lo, hi] with lo_open)."""
     if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
@@ -322,13 +346,10 @@ def _check_action(a: ActionConfig) -> None:
 
 
 def _check(cfg: ExperimentConfig) -> ExperimentConfig:
-    from optocool.training.runfolder import RunFolderError, check_run_name
-
     t, e, a, p, o = cfg.train, cfg.eval, cfg.action, cfg.policy, cfg.ppo
-    try:
-        check_run_name(cfg.name)
-    except RunFolderError as err:
-        raise ConfigError(str(err)) from None
+    problem = run_name_problem(cfg.name)
+    if problem:
+        raise ConfigError(problem)
     _check_action(a)
     rules = [
         (t.epochs >= 1, "train.epochs must be >= 1"),
@@ -359,7 +380,7 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
             e.readout in ("argmax", "mean", "dither"),
             f"eval.readout = {e.readout!r}: must be 'argmax', 'mean' or 'dither'",
         ),
-        (t.algorithm in ("reinforce", "ppo"), f"train.algorithm = {t.algorithm!r}: must be 'reinforce' or 'ppo'"),
+        (t.algorithm in ALGORITHMS, f"train.algorithm = {t.algorithm!r}: must be {_one_of(ALGORITHMS)}"),
         (
             t.reward in ("paper", "energy_drop", "log_energy"),
             f"train.reward = {t.reward!r}: must be 'paper', 'energy_drop' or 'log_energy'",

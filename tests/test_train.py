@@ -214,3 +214,24 @@ def test_a_checkpoint_without_the_algorithms_state_cannot_resume(straight_run, f
     save_checkpoint(tmp_path / "checkpoint.pt", {k: v for k, v in ck.items() if k != "return_baseline"})
     with pytest.raises(CheckpointError, match=r"cannot resume .*KeyError: 'return_baseline' \(delete the run"):
         train(small_cfg(**{**RESUME_KW, "epochs": 7}), tmp_path, resume=True, progress=False, fmu_path=fmu16)
+
+
+def test_the_algorithm_table_is_what_the_config_accepts_and_the_engine_builds(monkeypatch):
+    """One table (optocool.training.algorithms.ALGORITHMS): a row added there is a valid
+    train.algorithm and the engine's class; every row's class implements the Algorithm protocol."""
+    from optocool.config import ConfigError, config_from_dict
+    from optocool.policy import make_policy
+    from optocool.training import algorithms
+    from optocool.training.engine import algorithm_class
+    from optocool.training.ppo import PPO
+
+    assert {n: algorithm_class(n) for n in algorithms.ALGORITHMS} == {"reinforce": reinforce_mod.Reinforce, "ppo": PPO}
+    for name in algorithms.ALGORITHMS:
+        cfg = config_from_dict({"train": {"algorithm": name, "batch": 4, "steps": 8}})
+        algo = algorithm_class(name)(cfg, make_policy(cfg, 2), torch.device("cpu"))
+        assert isinstance(algo, algorithms.Algorithm) and isinstance(algo.needs_state, bool)
+    with pytest.raises(ConfigError, match=r"train.algorithm = 'twin': must be 'reinforce' or 'ppo'"):
+        config_from_dict({"train": {"algorithm": "twin"}})
+    monkeypatch.setitem(algorithms.ALGORITHMS, "twin", "optocool.training.reinforce:Reinforce")
+    assert config_from_dict({"train": {"algorithm": "twin"}}).train.algorithm == "twin"
+    assert algorithm_class("twin") is reinforce_mod.Reinforce

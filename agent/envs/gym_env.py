@@ -1,7 +1,7 @@
 """Gymnasium environments over the plant FMU: one trajectory (``gymnasium.Env``) or a whole batch in
 one batched FMU instance (``gymnasium.vector.VectorEnv``).
 
-Registered ids (on ``import optocool.envs.gym_env``; see :func:`register_envs`)::
+Registered ids (on ``import optocool.envs``, which imports this module; see :func:`register_envs`)::
 
     optocool/FourModeCooling-v0            four modes, linear one-sided kicks, observes (Q, Qdot)
     optocool/FourModeCoolingFullState-v0   the same plant, observes every (q_j, w_j p_j)
@@ -89,7 +89,7 @@ def _open_cooling_env(cfg: ExperimentConfig, batch: int, fmu_path: str | Path | 
 
     if fmu_path is not None:
         return CoolingEnv(cfg, batch, fmu_path=fmu_path)
-    from optocool.cli import build_fmu
+    from optocool.fmus import build_fmu
 
     path = cfg.fmu_path(batch)
     if not path.is_file():

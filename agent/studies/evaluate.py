@@ -41,12 +41,10 @@ from optocool.controllers.limits import limits_or_reason
 from optocool.controllers.rollout import PolicyController, RolloutResult, rollout
 from optocool.env import fmu_for
 from optocool.training.checkpoint import CheckpointError, load_policy
+from optocool.training.runfolder import METRICS, TRAJECTORIES
 
 #: Times [1/omega_1] at which metrics.json reports the mean energies (paper: t = 200 and 1000).
 REPORT_TIMES = (200.0, 1000.0)
-
-METRICS = "metrics.json"
-TRAJECTORIES = "eval_trajectories.npz"
 
 
 # ----------------------------------------------------------------------------- statistics

@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from optocool.controllers.limits import above, reference_bound
-from optocool.studies.evaluate import METRICS, TRAJECTORIES
+from optocool.training.runfolder import METRICS, TRAJECTORIES
 
 LEARNING_CURVE = "learning_curve.csv"
 

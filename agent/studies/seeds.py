@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from optocool.studies.evaluate import METRICS
+from optocool.training.runfolder import METRICS
 
 SEEDS_JSON = "learned_seeds.json"
 

@@ -10,7 +10,9 @@ Shared here: the run folder and its resume rules, seeding, batched rollout colle
 preallocated buffers (:class:`RolloutBuffers`, :func:`collect`), checkpoints, the learning-curve CSV
 and TensorBoard, the progress bar. An algorithm is a class with ``update(buffers, gen)``,
 ``state_dict()`` / ``load_state_dict()`` (merged into the checkpoint) and ``needs_state`` (whether
-the rollout also records the full plant state, for a critic); see :data:`ALGORITHMS`.
+the rollout also records the full plant state, for a critic): the protocol
+:class:`optocool.training.algorithms.Algorithm`, one row per algorithm in
+:data:`optocool.training.algorithms.ALGORITHMS`.
 
 Actions are *sampled* from the softmax during training (the policy gradient is a gradient of E[R]
 only for actions drawn from pi_theta; the paper's argmax is the greedy test, ``optocool evaluate``).
@@ -40,6 +42,7 @@ Run folder ``run_dir``::
 from __future__ import annotations
 
 import csv
+import importlib
 import json
 import os
 import time
@@ -53,6 +56,7 @@ from tqdm.auto import tqdm
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.env import CoolingEnv, fmu_for
 from optocool.policy import Readout, make_policy
+from optocool.training.algorithms import ALGORITHMS, CHUNK, Algorithm
 from optocool.training.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, obs_dim, save_checkpoint
 from optocool.training.guard import check_finite
 from optocool.training.runfolder import RunLock
@@ -72,8 +76,6 @@ CURVE_COLUMNS = (
 RESUMABLE_CHANGES = ("train.epochs", "train.checkpoint_every", "train.threads", "train.workers", "eval.workers")
 #: The greedy-validation checkpoint (RUN/best.pt): format, config, epoch, policy, validation.
 BEST = "best.pt"
-#: Rows per chunk of a batched recomputation (bounds memory to ~100 MB).
-CHUNK = 65536
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
@@ -235,14 +237,12 @@ def _open_checkpoint(ck_path: Path, run_dir: Path, cfg: ExperimentConfig, resume
     return ck
 
 
-def algorithm_class(name: str):
-    from optocool.training.ppo import PPO
-    from optocool.training.reinforce import Reinforce
-
-    algos = {"reinforce": Reinforce, "ppo": PPO}
-    if name not in algos:
-        raise ConfigError(f"train.algorithm = {name!r}: must be one of {sorted(algos)}")
-    return algos[name]
+def algorithm_class(name: str) -> type[Algorithm]:
+    """The class of ``train.algorithm = name`` (:data:`~optocool.training.algorithms.ALGORITHMS`)."""
+    if name not in ALGORITHMS:
+        raise ConfigError(f"train.algorithm = {name!r}: must be one of {sorted(ALGORITHMS)}")
+    module, _, cls = ALGORITHMS[name].partition(":")
+    return getattr(importlib.import_module(module), cls)
 
 
 def train(

@@ -26,7 +26,7 @@ from torch import nn
 
 from optocool.config import ExperimentConfig
 from optocool.policy import mlp
-from optocool.training.engine import CHUNK
+from optocool.training.algorithms import CHUNK
 from optocool.training.returns import gae, step_rewards
 
 

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from optocool.config import ExperimentConfig
-from optocool.training.engine import CHUNK
+from optocool.training.algorithms import CHUNK
 from optocool.training.returns import PaperReturnBaseline, advantages, batch_return_baseline, reward_to_go, step_rewards
 
 

@@ -21,11 +21,14 @@ from __future__ import annotations
 import errno
 import fcntl
 import os
-import re
 from pathlib import Path
 
+from optocool.config import run_name_problem
+
 LOCK_NAME = ".lock"
-_NAME = re.compile(r"[^/\\\x00-\x1f.][^/\\\x00-\x1f]{0,127}")
+#: the evaluation's files in a run folder (optocool.studies.evaluate writes them, .report and .seeds read them)
+METRICS = "metrics.json"
+TRAJECTORIES = "eval_trajectories.npz"
 
 
 class RunFolderError(RuntimeError):
@@ -38,15 +41,11 @@ def runs_root() -> Path:
 
 
 def check_run_name(name) -> str:
-    """``name`` if it is one plain folder name (1-128 characters, no '/', '\\' or control
-    characters, not starting with '.', so neither '..' nor a hidden folder), else :class:`RunFolderError`."""
-    if not isinstance(name, str):
-        raise RunFolderError(f"name = {name!r}: must be a string (the run folder's name)")
-    if not _NAME.fullmatch(name):
-        raise RunFolderError(
-            f"name = {name!r}: must be one plain folder name of 1-128 characters, "
-            "without '/', '\\' or control characters and not starting with '.'"
-        )
+    """``name`` if it is one plain folder name (:func:`optocool.config.run_name_problem`), else
+    :class:`RunFolderError`."""
+    problem = run_name_problem(name)
+    if problem:
+        raise RunFolderError(problem)
     return name
 
 
