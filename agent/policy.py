@@ -154,8 +154,8 @@ class Stepper:
 class Policy(nn.Module):
     """pi_theta(a|o): obs (B, obs_dim) float32 -> logits (B, n_actions) (the paper's network).
 
-    Layers (obs_dim, *hidden, n_actions); e.g. (2, 100, 100, 11) for four modes. ``probs`` applies
-    the softmax; ``act`` samples (training) or takes the argmax (greedy evaluation, as the paper).
+    Layers (obs_dim, *hidden, n_actions); e.g. (2, 100, 100, 11) for four modes. The logits' softmax is
+    pi_theta; actions are drawn or read out from the logits (:func:`readout_actions`, :class:`Readout`).
     """
 
     kind = "mlp"
@@ -175,10 +175,6 @@ class Policy(nn.Module):
 
     def stepper(self, batch: int, device: torch.device | str = "cpu") -> Stepper:
         return Stepper(self, batch, torch.device(device))
-
-    @torch.no_grad()
-    def act(self, obs: torch.Tensor, greedy: bool = False, generator: torch.Generator | None = None):
-        return sample_actions(self.net(obs), greedy, generator)
 
 
 READOUTS = ("argmax", "mean", "dither", "sample")

@@ -162,10 +162,6 @@ class Solver:
     """Base: advance (q, p, alpha) by one communication step h with the drive held."""
 
     name = "base"
-    #: deterministic order of accuracy in h (None = exact)
-    drift_order: int | None = None
-    #: strong order of the stochastic scheme (None = exact in distribution and pathwise)
-    strong_order: float | None = None
 
     def __init__(self, cfg: PlantConfig):
         self.cfg = cfg
@@ -189,8 +185,6 @@ class ExactSolver(Solver):
     """Exact discretisation of the linear SDE over the step (any h, drive held)."""
 
     name = "exact"
-    drift_order = None
-    strong_order = None
 
     def __init__(self, cfg: PlantConfig):
         super().__init__(cfg)
@@ -256,11 +250,10 @@ class ExactSolver(Solver):
 
 
 class RK4Solver(Solver):
-    """The paper's RK4 on the drift plus an additive Wiener increment on p (operator splitting)."""
+    """The paper's RK4 on the drift plus an additive Wiener increment on p (operator splitting):
+    order 4 in h for the drift, strong order 1 for the noise."""
 
     name = "rk4"
-    drift_order = 4
-    strong_order = 1.0
 
     def _drift(self, q, p, a, drive):
         if self.cfg.cavity:

@@ -13,7 +13,6 @@ from optocool.training.returns import (
     batch_return_baseline,
     reward_to_go,
     step_rewards,
-    total_return,
 )
 
 # Energies E (T+1 = 4, B = 3); column b is one trajectory, row 0 is E_0.
@@ -33,13 +32,13 @@ DROP = np.array([[2.0, 1.0, -3.0], [-1.0, 0.0, 1.0], [4.0, 1.0, 3.0]])
 
 def test_paper_reward_by_hand():
     np.testing.assert_array_equal(step_rewards(E, "paper"), PAPER)
-    np.testing.assert_array_equal(total_return(PAPER), [7.0, 3.0, -1.0])
+    np.testing.assert_array_equal(PAPER.sum(axis=0), [7.0, 3.0, -1.0])
 
 
 def test_energy_drop_reward_telescopes():
     r = step_rewards(E, "energy_drop")
     np.testing.assert_array_equal(r, DROP)
-    np.testing.assert_array_equal(total_return(r), E[0] - E[-1])  # 5, 2, 1
+    np.testing.assert_array_equal(r.sum(axis=0), E[0] - E[-1])  # 5, 2, 1
 
 
 def test_reward_scale_multiplies():
@@ -50,7 +49,7 @@ def test_reward_to_go_by_hand():
     # G_t = sum_{t' >= t} R_t'.  b=0: 2+0+5, 0+5, 5;  b=1: 3, 2, 2;  b=2: -1, -1, 1
     G = reward_to_go(PAPER)
     np.testing.assert_array_equal(G, [[7.0, 3.0, -1.0], [5.0, 2.0, -1.0], [5.0, 2.0, 1.0]])
-    np.testing.assert_array_equal(G[0], total_return(PAPER))
+    np.testing.assert_array_equal(G[0], PAPER.sum(axis=0))
 
 
 def test_paper_return_baseline_is_mean_of_earlier_epochs():

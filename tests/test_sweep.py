@@ -259,6 +259,35 @@ def _energies(run_dir: Path) -> np.ndarray:
     return (0.5 * (q**2 + p**2)).sum(axis=1)
 
 
+#: the marker a trial's first attempt leaves before its worker dies (the retry then lives)
+FAULT_MARKER = ".fault_injected"
+
+
+def trial_dying_once_after_epoch_1(spec, out, fmu_dir=None, run_figures=True):
+    """The sweep's own trial (sweep_mod.run_trial), except that its first attempt trains to epoch 1
+    and then its Ray worker process dies, as on a killed node. Runs in the worker: the training it
+    replaces is this process's only."""
+    import os
+
+    import optocool.training.engine as engine
+
+    marker = Path(out) / spec["name"] / FAULT_MARKER
+    real_train = engine.train
+
+    def train_then_die(cfg, run_dir, **kw):
+        if marker.exists():
+            return real_train(cfg, run_dir, **kw)
+        real_train(cfg, run_dir, **{**kw, "epochs": 1})
+        marker.touch()
+        os._exit(17)  # the worker dies: Ray retries the task
+
+    engine.train = train_then_die
+    try:
+        return sweep_mod.run_trial(spec, out, fmu_dir, run_figures)
+    finally:
+        engine.train = real_train
+
+
 def test_sweep_on_local_ray_retries_a_dead_worker_and_skips_finished_trials(local_ray, build_fmu, tmp_path):
     import torch
 
@@ -301,9 +330,14 @@ def test_sweep_on_local_ray_retries_a_dead_worker_and_skips_finished_trials(loca
 
     # a trial whose worker dies after epoch 1 is retried, resumes, and ends where the uninterrupted one did
     b = tmp_path / "b"
-    res_b = sweep_mod.sweep("four_mode_linear", [0], out=b, fail_once_at_epoch=1, figures=False, **kw)
+    import sys
+
+    import ray.cloudpickle
+
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this file
+    res_b = sweep_mod.sweep("four_mode_linear", [0], out=b, trial=trial_dying_once_after_epoch_1, figures=False, **kw)
     (rec,) = res_b["trials"]
-    assert rec["status"] == "done" and rec["attempts"] == 2 and (b / "seed=0" / sweep_mod.FAULT_MARKER).exists()
+    assert rec["status"] == "done" and rec["attempts"] == 2 and (b / "seed=0" / FAULT_MARKER).exists()
     ref = res["trials"][0]
     for k in ("E_final", "E_final_se", "E_initial", "cooling_factor", "cooling_factor_se", "epochs"):
         assert rec[k] == ref[k], k

@@ -55,7 +55,6 @@ import os
 import socket
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -67,8 +66,6 @@ SWEEP_JSON = "sweep.json"
 SWEEP_MD = "sweep.md"
 #: the metrics of a trial record that the per-grid-point summary reduces over seeds
 SUMMARY_METRICS = ("E_final", "cooling_factor", "train_wall_time_s")
-#: marker a trial writes before the injected worker death (tests): the retry does not die again
-FAULT_MARKER = ".fault_injected"
 
 
 # ----------------------------------------------------------------------------- planning
@@ -233,15 +230,11 @@ def _ray_address() -> str | None:
         return None
 
 
-def run_trial(
-    spec: dict, out: str, fmu_dir: str | None = None, fail_once_at_epoch: int | None = None, run_figures: bool = True
-) -> dict:
+def run_trial(spec: dict, out: str, fmu_dir: str | None = None, run_figures: bool = True) -> dict:
     """Train (resuming from the trial's checkpoint if there is one), evaluate greedy, return the record.
 
     Runs inside a Ray worker (or directly). ``fmu_dir``: where the FMUs are found or built (default
     build/fmus). ``run_figures``: the run folder's figures and report.md (evaluate's).
-    ``fail_once_at_epoch`` (fault injection for tests): train to that epoch, then kill this worker
-    process once; Ray's retry then resumes from the checkpoint.
     """
     from optocool.fmi import FMUError
     from optocool.fmus import ensure_fmu
@@ -273,11 +266,6 @@ def run_trial(
         train_fmu = fmus[cfg.train.batch // cfg.train.workers] if fmu_dir else None
         eval_fmu = fmus[cfg.eval.batch] if fmu_dir else None
         ck = run_dir / "checkpoint.pt"
-        if fail_once_at_epoch and not (run_dir / FAULT_MARKER).exists():
-            short = replace(cfg, train=replace(cfg.train, epochs=int(fail_once_at_epoch)))
-            train(short, run_dir, resume=ck.is_file(), progress=False, fmu_path=train_fmu)
-            (run_dir / FAULT_MARKER).touch()
-            os._exit(17)  # the worker dies: Ray retries the task
         train(cfg, run_dir, resume=ck.is_file(), progress=False, fmu_path=train_fmu)
         evaluate(run_dir, greedy=True, progress=False, fmu_path=eval_fmu, figures=run_figures)
         if cfg.eval.readout != "argmax":  # the paper's greedy (argmax) test beside the readout
@@ -589,15 +577,17 @@ def sweep(
     max_retries: int = 3,
     progress: bool = True,
     fmu_dir: str | Path | None = None,
-    fail_once_at_epoch: int | None = None,
     figures: bool = True,
     run_figures: bool = True,
+    trial=run_trial,
 ) -> dict:
     """Run (or resume) a sweep; returns the sweep.json dict (plus ``launched``: trials run now).
 
     Uses the Ray this process is already connected to, if any (it is then left running); otherwise
     starts a local Ray (``num_cpus``) or connects to ``address``, and shuts it down at the end.
-    ``figures``: DIR/figures; ``run_figures``: each run folder's figures and report.md.
+    ``figures``: DIR/figures; ``run_figures``: each run folder's figures and report.md. ``trial``: the
+    function each Ray task runs, with the arguments of :func:`run_trial` (default; a wrapper of it
+    must be picklable by Ray).
     """
     from optocool.studies.report import pm
 
@@ -622,7 +612,7 @@ def sweep(
         ray, started = start_ray(address, num_cpus)
         try:
             refs = {}
-            remote_trial = ray.remote(run_trial)
+            remote_trial = ray.remote(trial)
             for t in todo:
                 cpus = cpus_per_trial or float(t["config"]["train"]["workers"])
                 task = remote_trial.options(
@@ -633,7 +623,6 @@ def sweep(
                         t,
                         str(out),
                         None if fmu_dir is None else str(Path(fmu_dir).resolve()),
-                        fail_once_at_epoch,
                         run_figures,
                     )
                 ] = t

@@ -69,11 +69,6 @@ def step_rewards(E, kind: str = "paper", scale: float = 1.0) -> np.ndarray:
     return r * scale if scale != 1.0 else r
 
 
-def total_return(rewards) -> np.ndarray:
-    """R = sum_t R_t for each trajectory: rewards (T, B) -> (B,)."""
-    return np.asarray(rewards, dtype=np.float64).sum(axis=0)
-
-
 def reward_to_go(rewards) -> np.ndarray:
     """G_t = sum_{t' >= t} R_t' for each trajectory: rewards (T, B) -> (T, B), G_0 = R."""
     r = np.asarray(rewards, dtype=np.float64)
