@@ -141,7 +141,7 @@ def _cmd_run(a):
     from optocool.training.engine import train
 
     cfg = load_config(a.config, a.set)
-    ensure_fmu(cfg, cfg.train.batch // cfg.train.workers)
+    ensure_fmu(cfg, cfg.train.worker_batch)
     ensure_fmu(cfg, cfg.eval.batch)
     run_dir = Path(a.run_dir) if a.run_dir else run_dir_for(cfg.name)
     _print_training(train(cfg, run_dir, resume=(run_dir / "checkpoint.pt").exists()))

@@ -114,6 +114,11 @@ class PolicyConfig:
 class TrainConfig:
     """Training through the FMU: the shared part (REINFORCE: paper Methods C, Table A1)."""
 
+    @property
+    def worker_batch(self) -> int:
+        """Trajectories each FMU worker process steps: batch / workers (the size of its FMU)."""
+        return self.batch // self.workers
+
     algorithm: str = "reinforce"
     """'reinforce': the paper's policy gradient; 'ppo': PPO with GAE and a critic ([ppo])."""
     epochs: int = 400
@@ -239,6 +244,16 @@ class ExperimentConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
 
     # ----------------------------------------------------------------- derived
+    @property
+    def obs_dim(self) -> int:
+        """Entries of one observation: 2N with ``policy.observation = 'full'``, else 2 (Q, Qdot)."""
+        return 2 * self.plant.n_modes if self.policy.observation == "full" else 2
+
+    @property
+    def max_drive(self) -> float:
+        """The largest |drive| of the action set (:meth:`drive_levels`)."""
+        return float(np.max(np.abs(self.drive_levels())))
+
     def drive_levels(self) -> np.ndarray:
         """The drive value of each action, shape (n_actions,)."""
         a = np.arange(self.action.n_actions, dtype=float)
@@ -270,6 +285,17 @@ class ExperimentConfig:
 
 
 _SECTIONS = {"action": ActionConfig, "policy": PolicyConfig, "train": TrainConfig, "ppo": PPOConfig, "eval": EvalConfig}
+
+#: the paper's agent settings per plant preset where they differ from the fields' defaults (which
+#: are the four-mode task's), section -> key -> value (paper Table A1: one mode (60, 60) and 8e-5)
+PRESET_DEFAULTS: dict[str, dict[str, dict]] = {
+    "single_mode_parametric": {
+        "action": {"scale": PRESETS["single_mode_parametric"].drive_max / 10},  # I_max / (n_actions - 1)
+        "policy": {"hidden": (60, 60)},
+        "train": {"lr": 8e-5},
+    },
+    "thermalization": {"policy": {"hidden": (60, 60)}, "train": {"lr": 8e-5}},
+}
 
 #: keys renamed since runs were written, per section: old name -> new name. The old name is still
 #: read (TOML files, --set, a run's config.json, checkpoints); giving both is an error.
@@ -442,7 +468,7 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
     for ok, msg in rules:
         if not ok:
             raise ConfigError(msg)
-    top = float(np.max(np.abs(cfg.drive_levels()))) if not cfg.plant.cavity else float(np.max(cfg.drive_levels()))
+    top = cfg.max_drive
     if top > cfg.plant.drive_max * (1 + 1e-12):
         raise ConfigError(
             f"action.scale = {a.scale}: the largest drive {top} exceeds plant.drive_max = "
@@ -480,8 +506,7 @@ def training_buffer_bytes(cfg: ExperimentConfig) -> int:
 
     (the chunked log-prob recomputation adds a bounded ~100 MB, not counted).
     """
-    d = 2 * cfg.plant.n_modes if cfg.policy.observation == "full" else 2
-    per = 4 * d + 8 + 4 * cfg.action.n_actions + 8 + 3 * 8 + 4
+    per = 4 * cfg.obs_dim + 8 + 4 * cfg.action.n_actions + 8 + 3 * 8 + 4
     return int(cfg.train.steps) * int(cfg.train.batch) * per
 
 
@@ -547,32 +572,13 @@ def check_machine_limits(cfg: ExperimentConfig, memory: int | None = None, cpus:
 
 
 def default_config(preset: str = "four_mode_linear") -> ExperimentConfig:
-    """The paper's settings for a preset (used when a TOML file leaves keys out)."""
+    """The paper's settings for a preset (used when a TOML file leaves keys out): the plant preset
+    (:data:`optocool_plant.params.PRESETS`) with the agent keys of :data:`PRESET_DEFAULTS`."""
     if preset not in PRESETS:
         raise ConfigError(f"plant.preset = {preset!r}: must be one of {sorted(PRESETS)}")
-    plant = PRESETS[preset]
-    if preset == "single_mode_parametric":
-        return _check(
-            ExperimentConfig(
-                name=preset,
-                preset=preset,
-                plant=plant,
-                action=ActionConfig(scale=plant.drive_max / 10),
-                policy=PolicyConfig(hidden=(60, 60)),
-                train=TrainConfig(lr=8e-5),
-            )
-        )
-    if preset == "thermalization":
-        return _check(
-            ExperimentConfig(
-                name=preset,
-                preset=preset,
-                plant=plant,
-                policy=PolicyConfig(hidden=(60, 60)),
-                train=TrainConfig(lr=8e-5),
-            )
-        )
-    return _check(ExperimentConfig(name=preset, preset=preset, plant=plant))
+    own = PRESET_DEFAULTS.get(preset, {})
+    parts = {sec: cls(**own.get(sec, {})) for sec, cls in _SECTIONS.items()}
+    return _check(ExperimentConfig(name=preset, preset=preset, plant=PRESETS[preset], **parts))
 
 
 def config_from_dict(data: dict, where: str = "config", name: str | None = None) -> ExperimentConfig:
@@ -615,9 +621,8 @@ def config_from_dict(data: dict, where: str = "config", name: str | None = None)
     cfg = ExperimentConfig(name=data.get("name", name or preset), preset=preset, plant=plant, **parts)
     _check_action(cfg.action)
     if "drive_max" not in plant_d:  # follow the action set unless given explicitly
-        top = float(np.max(np.abs(cfg.drive_levels())))
         try:
-            cfg = replace(cfg, plant=replace(plant, drive_max=top))
+            cfg = replace(cfg, plant=replace(plant, drive_max=cfg.max_drive))
         except ValueError as e:
             raise ConfigError(f"{where} [plant]: {e}") from None
     cfg = _check(cfg)

@@ -96,7 +96,7 @@ class CoolingEnv:
         self.levels = cfg.drive_levels()
         self.scale = cfg.obs_scale()
         self.full = cfg.policy.observation == "full"
-        self.obs_dim = 2 * self.n_modes if self.full else 2
+        self.obs_dim = cfg.obs_dim
         self.omega = np.asarray(cfg.plant.omega)
         self.rng = np.random.Generator(np.random.PCG64(seed))
         self._ebar = stationary_energy(cfg.plant)

@@ -249,7 +249,7 @@ def main(argv=None):
     if a.epoch:
         from optocool.training.engine import train
 
-        ensure(cfg.train.batch // cfg.train.workers)
+        ensure(cfg.train.worker_batch)
         with tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()
             s = train(cfg, Path(d) / "run", epochs=1, progress=False)
@@ -263,11 +263,10 @@ def main(argv=None):
         )
     if a.eval:
         from optocool.controllers.rollout import PolicyController, rollout
-        from optocool.training.checkpoint import obs_dim
 
         ensure(cfg.eval.batch)
         torch.manual_seed(0)
-        pol = make_policy(cfg, obs_dim(cfg))
+        pol = make_policy(cfg, cfg.obs_dim)
         torch.set_num_threads(1)
         label = "full evaluation" if a.eval_steps == cfg.eval.steps else f"evaluation with {a.eval_steps} steps"
         for w in sorted({1, a.eval_workers}):

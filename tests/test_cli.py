@@ -75,6 +75,24 @@ def test_shipped_configs_load_and_match_the_paper():
     assert c4.obs_scale() == pytest.approx((4 * 100.5) ** 0.5)
 
 
+def test_preset_defaults_and_derived_values_each_come_from_one_place(monkeypatch):
+    """The agent's per-preset defaults are the rows of config.PRESET_DEFAULTS (a row changed there is
+    what a TOML file that leaves the keys out gets); the derived values are the config's properties."""
+    from optocool import config as config_mod
+    from optocool.config import default_config
+
+    one = default_config("single_mode_parametric")
+    assert (one.policy.hidden, one.train.lr) == ((60, 60), 8e-5)
+    assert one.action.scale == one.plant.drive_max / 10 and one.max_drive == one.plant.drive_max
+    assert default_config("thermalization").policy.hidden == (60, 60)
+    monkeypatch.setitem(config_mod.PRESET_DEFAULTS, "four_mode_linear", {"train": {"lr": 1e-3, "workers": 4}})
+    c = config_from_dict({"train": {"batch": 12}})
+    assert (c.train.lr, c.train.workers, c.train.worker_batch, c.obs_dim) == (1e-3, 4, 3, 2)
+    full = config_from_dict({"policy": {"observation": "full"}, "train": {"workers": 1}})
+    assert full.obs_dim == 2 * full.plant.n_modes == 8
+    assert config_from_dict({"action": {"scale": 0.5}}).max_drive == 5.0
+
+
 def test_drive_max_follows_the_kick_scale_unless_given():
     assert config_from_dict({"action": {"scale": 0.1}}).plant.drive_max == pytest.approx(1.0)
     with pytest.raises(ConfigError, match="exceeds plant.drive_max"):

@@ -21,7 +21,7 @@ from optocool.fmi import FMUError
 from optocool.policy import make_policy
 from optocool.studies.evaluate import evaluate
 from optocool.studies.thermalization import analytic_mean_energy, thermalization
-from optocool.training.checkpoint import CheckpointError, obs_dim, save_checkpoint
+from optocool.training.checkpoint import CheckpointError, save_checkpoint
 
 B = 20  # FMU batch of the evaluation tests
 M = 40  # trajectories (two chunks)
@@ -30,7 +30,7 @@ STEPS = 4100  # T = 205 > 200, so the t = 200 metric exists and t = 1000 does no
 
 def zeroed_policy(cfg):
     """A policy of the config's shape with every weight and bias zero, and its Linear layers."""
-    pol = make_policy(cfg, obs_dim(cfg))
+    pol = make_policy(cfg, cfg.obs_dim)
     lin = [m for m in pol.net if isinstance(m, torch.nn.Linear)]
     with torch.no_grad():
         for layer in lin:

@@ -77,8 +77,7 @@ def resolve_config(
         if not (isinstance(action_scale, (int, float)) and np.isfinite(action_scale) and action_scale > 0):
             raise ConfigError(f"action_scale = {action_scale!r}: must be a finite number > 0")
         d["action"]["scale"] = float(action_scale)
-        levels = replace(cfg, action=replace(cfg.action, scale=float(action_scale))).drive_levels()
-        d["plant"]["drive_max"] = float(np.max(np.abs(levels)))
+        d["plant"]["drive_max"] = replace(cfg, action=replace(cfg.action, scale=float(action_scale))).max_drive
     return config_from_full_dict(d)
 
 

@@ -261,9 +261,9 @@ def run_trial(spec: dict, out: str, fmu_dir: str | None = None, run_figures: boo
     try:
         cfg: ExperimentConfig = config_from_full_dict(spec["config"])
         fmus = {}
-        for b in (cfg.train.batch // cfg.train.workers, cfg.eval.batch):
+        for b in (cfg.train.worker_batch, cfg.eval.batch):
             fmus[b] = ensure_fmu(cfg, b, out=fmu_dir, quiet=True)
-        train_fmu = fmus[cfg.train.batch // cfg.train.workers] if fmu_dir else None
+        train_fmu = fmus[cfg.train.worker_batch] if fmu_dir else None
         eval_fmu = fmus[cfg.eval.batch] if fmu_dir else None
         ck = run_dir / "checkpoint.pt"
         train(cfg, run_dir, resume=ck.is_file(), progress=False, fmu_path=train_fmu)

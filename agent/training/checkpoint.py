@@ -204,10 +204,6 @@ def checkpoint_config(ck: dict) -> ExperimentConfig:
         raise CheckpointError(str(e)) from None
 
 
-def obs_dim(cfg: ExperimentConfig) -> int:
-    return 2 * cfg.plant.n_modes if cfg.policy.observation == "full" else 2
-
-
 def load_policy(run: str | Path) -> tuple[ExperimentConfig, Policy, dict]:
     """(config, policy, checkpoint) of a run folder (or a checkpoint file).
 
@@ -220,7 +216,7 @@ def load_policy(run: str | Path) -> tuple[ExperimentConfig, Policy, dict]:
     path = (run / "best.pt" if (run / "best.pt").is_file() else run / "checkpoint.pt") if run.is_dir() else run
     ck = load_checkpoint(path, policy_only=True)
     cfg = checkpoint_config(ck)
-    pol = make_policy(cfg, obs_dim(cfg))
+    pol = make_policy(cfg, cfg.obs_dim)
     try:
         pol.load_state_dict(ck["policy"])
     except RuntimeError as e:

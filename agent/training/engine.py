@@ -57,7 +57,7 @@ from optocool.config import ConfigError, ExperimentConfig
 from optocool.env import CoolingEnv, fmu_for
 from optocool.policy import Readout, make_policy
 from optocool.training.algorithms import ALGORITHMS, CHUNK, Algorithm
-from optocool.training.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, obs_dim, save_checkpoint
+from optocool.training.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, save_checkpoint
 from optocool.training.guard import check_finite
 from optocool.training.runfolder import RunLock
 
@@ -258,7 +258,7 @@ def train(
     ``epochs`` overrides ``cfg.train.epochs`` (the run's total). ``resume`` continues the run in
     ``run_dir`` from its checkpoint (same config except the keys in ``RESUMABLE_CHANGES``); without
     it ``run_dir`` must not hold a checkpoint. ``fmu_path`` defaults to
-    ``cfg.fmu_path(train.batch // train.workers)`` (the FMU each worker process steps).
+    ``cfg.fmu_path(train.worker_batch)`` (the FMU each worker process steps).
     """
     if epochs is not None:
         cfg = replace(cfg, train=replace(cfg.train, epochs=int(epochs)))
@@ -278,12 +278,12 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
     ck = _open_checkpoint(ck_path, run_dir, cfg, resume)
     Algo = algorithm_class(tc.algorithm)
     # FMUError with the build command if missing; with W workers each steps batch/W trajectories
-    fmu = fmu_for(cfg, tc.batch // tc.workers, fmu_path)
+    fmu = fmu_for(cfg, tc.worker_batch, fmu_path)
 
     # ------------------------------------------------------------------ seeding
     # env rng (NumPy PCG64): initial states + noise; torch generator: action sampling (and
     # minibatches); forked global torch RNG: weight initialisation (caller's global RNG untouched).
-    D = obs_dim(cfg)
+    D = cfg.obs_dim
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(tc.seed)
         policy = make_policy(cfg, D)
