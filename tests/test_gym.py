@@ -53,6 +53,28 @@ def rollout(env, actions, seed):
 
 
 # --------------------------------------------------------------------------- registration, API
+def test_the_ids_register_on_import_of_optocool_envs_not_of_optocool(fmu_b1):
+    """``import optocool`` loads no Gymnasium; ``import optocool.envs`` (or the id's module prefix
+    ``optocool.envs:``) registers every id."""
+    import json
+    import subprocess
+    import sys
+
+    code = (
+        "import json, sys, optocool\n"
+        "light = 'gymnasium' not in sys.modules\n"
+        "import gymnasium\n"
+        "from gymnasium.envs.registration import registry\n"
+        "before = sorted(i for i in registry if i.startswith('optocool/'))\n"
+        "env = gymnasium.make('optocool.envs:optocool/FourModeCooling-v0', fmu_path=sys.argv[1])\n"
+        "after = sorted(i for i in registry if i.startswith('optocool/'))\n"
+        "print(json.dumps([light, before, after, env.spec.id]))\n"
+        "env.close()\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code, str(fmu_b1)], capture_output=True, text=True, check=True).stdout
+    assert json.loads(out.splitlines()[-1]) == [True, [], sorted(gym_env.ENV_IDS), FOUR]
+
+
 def test_registered_ids_make_and_make_vec(fmu_b1, fmu_b16, fmu_param1, closing):
     for env_id in gym_env.ENV_IDS:
         assert gymnasium.spec(env_id).max_episode_steps == 4000  # the paper's episode
