@@ -1,7 +1,7 @@
 """Gymnasium environments over the plant FMU: one trajectory (``gymnasium.Env``) or a whole batch in
 one batched FMU instance (``gymnasium.vector.VectorEnv``).
 
-Registered ids (on ``import optocool.envs.gym_env``; see :func:`register_envs`)::
+Registered ids (on ``import optocool.envs``, which imports this module; see :func:`register_envs`)::
 
     optocool/FourModeCooling-v0            four modes, linear one-sided kicks, observes (Q, Qdot)
     optocool/FourModeCoolingFullState-v0   the same plant, observes every (q_j, w_j p_j)
@@ -77,8 +77,7 @@ def resolve_config(
         if not (isinstance(action_scale, (int, float)) and np.isfinite(action_scale) and action_scale > 0):
             raise ConfigError(f"action_scale = {action_scale!r}: must be a finite number > 0")
         d["action"]["scale"] = float(action_scale)
-        levels = replace(cfg, action=replace(cfg.action, scale=float(action_scale))).drive_levels()
-        d["plant"]["drive_max"] = float(np.max(np.abs(levels)))
+        d["plant"]["drive_max"] = replace(cfg, action=replace(cfg.action, scale=float(action_scale))).max_drive
     return config_from_full_dict(d)
 
 
@@ -89,7 +88,7 @@ def _open_cooling_env(cfg: ExperimentConfig, batch: int, fmu_path: str | Path | 
 
     if fmu_path is not None:
         return CoolingEnv(cfg, batch, fmu_path=fmu_path)
-    from optocool.cli import build_fmu
+    from optocool.fmus import build_fmu
 
     path = cfg.fmu_path(batch)
     if not path.is_file():
