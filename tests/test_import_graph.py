@@ -61,7 +61,11 @@ LAYERS: dict[str, tuple[str, ...]] = {
     ),
     "agents": (
         "optocool.controllers.limits",
+        "optocool.controllers.theory",
         "optocool.controllers.baselines",
+        "optocool.controllers.tuning",
+        "optocool.controllers.dp",
+        "optocool.controllers.registry",
         "optocool.training.guard",
         "optocool.training.runfolder",
         "optocool.training.checkpoint",
