@@ -1,6 +1,6 @@
 """The ``optocool`` command line.
 
-    optocool build-fmu [--preset P] [--batch B] [--binary native|stock]
+    optocool build-fmu [--preset P] [--modes N] [--batch B] [--binary native|stock]
                                                       build the plant FMU (folder: see build-fmu -h)
     optocool run [CONFIG]                             main job: build FMUs, train, evaluate, compare
     optocool train CONFIG [--run-dir D] [--resume]    REINFORCE or PPO through the FMU
@@ -32,14 +32,19 @@ from optocool.training.runfolder import RunFolderError, run_dir_for, runs_root
 
 
 def build_fmu(
-    preset: str = "four_mode_linear", batch: int = 1, out=None, quiet: bool = False, binary: str = "native"
+    preset: str = "four_mode_linear",
+    batch: int = 1,
+    out=None,
+    quiet: bool = False,
+    binary: str = "native",
+    modes: int | None = None,
 ) -> Path:
     """:func:`optocool_plant.build.build_fmu` with its errors as ConfigError (one line, exit 2)."""
     from optocool_plant.build import BuildError
     from optocool_plant.build import build_fmu as _build
 
     try:
-        return _build(preset, batch, out, quiet=quiet, binary=binary)
+        return _build(preset, batch, out, quiet=quiet, binary=binary, modes=modes)
     except BuildError as e:
         raise ConfigError(str(e)) from None
 
@@ -65,7 +70,7 @@ def ensure_fmu(cfg, batch: int, out=None, quiet: bool = False) -> Path:
                 return path
             except FMUError:
                 pass  # stale: rebuild
-        return build_fmu(cfg.preset, batch, out=path.parent, quiet=quiet)
+        return build_fmu(cfg.preset, batch, out=path.parent, quiet=quiet, modes=cfg.plant.n_modes)
 
 
 def _cmd_build(a):
@@ -73,7 +78,7 @@ def _cmd_build(a):
 
     if a.out is None:
         print(f"FMU folder: {fmu_dir()} ({fmu_dir_kind()})")
-    build_fmu(a.preset, a.batch, a.out, binary=a.binary)
+    build_fmu(a.preset, a.batch, a.out, binary=a.binary, modes=a.modes)
 
 
 def _cmd_train(a):
@@ -226,7 +231,10 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--preset",
         default="four_mode_linear",
-        help="plant preset: four_mode_linear, single_mode_parametric, thermalization",
+        help="plant preset: four_mode_linear, single_mode_parametric, thermalization, membrane",
+    )
+    b.add_argument(
+        "--modes", type=int, default=None, help="number of modes N (default: the preset's; membrane: 1..1024)"
     )
     b.add_argument("--batch", type=int, default=1, help="trajectories per FMU instance")
     b.add_argument(

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from optocool_plant.build import fmu_path as plant_fmu_path
-from optocool_plant.params import PRESETS, PlantConfig
+from optocool_plant.params import PRESET_MODES, PRESETS, MembraneSpec, PlantConfig, preset_plant
 
 #: the shipped experiment files, as installed package data (agent/configs -> ../configs in a checkout)
 CONFIG_DIR = Path(str(importlib.resources.files("optocool") / "configs"))
@@ -238,7 +238,7 @@ class ExperimentConfig:
     def fmu_path(self, batch: int) -> Path:
         """The default (native-binary) FMU of this config's preset for ``batch`` trajectories
         (:func:`optocool_plant.build.fmu_path`)."""
-        return plant_fmu_path(self.preset, batch)
+        return plant_fmu_path(self.preset, batch, modes=self.plant.n_modes)
 
     def to_dict(self) -> dict:
         def conv(x):
@@ -525,11 +525,21 @@ def check_machine_limits(cfg: ExperimentConfig, memory: int | None = None, cpus:
     )
 
 
-def default_config(preset: str = "four_mode_linear") -> ExperimentConfig:
-    """The paper's settings for a preset (used when a TOML file leaves keys out)."""
+def default_config(
+    preset: str = "four_mode_linear", modes: int | None = None, membrane: MembraneSpec | None = None
+) -> ExperimentConfig:
+    """The paper's settings for a preset (used when a TOML file leaves keys out); ``modes`` and
+    ``membrane``: :func:`optocool_plant.params.preset_plant`."""
     if preset not in PRESETS:
         raise ConfigError(f"plant.preset = {preset!r}: must be one of {sorted(PRESETS)}")
-    plant = PRESETS[preset]
+    try:
+        plant = preset_plant(preset, modes, membrane)
+    except ValueError as e:
+        raise ConfigError(f"plant.{e}") from None
+    if preset == "membrane" and plant.coupling == "quadratic":
+        return _check(
+            ExperimentConfig(name=preset, preset=preset, plant=plant, action=ActionConfig(scale=plant.drive_max / 10))
+        )
     if preset == "single_mode_parametric":
         return _check(
             ExperimentConfig(
@@ -573,7 +583,20 @@ def config_from_dict(data: dict, where: str = "config", name: str | None = None)
     preset = plant_d.pop("preset", "four_mode_linear")
     if not isinstance(preset, str):
         raise ConfigError(f"{where}: plant.preset = {preset!r}: must be a string, one of {sorted(PRESETS)}")
-    base = default_config(preset)
+    modes = plant_d.pop("modes", None)
+    membrane = plant_d.pop("membrane", None)
+    if membrane is not None:
+        if not isinstance(membrane, dict):
+            raise ConfigError(f"{where}: plant.membrane = {membrane!r}: must be a table ([plant.membrane])")
+        cur = MembraneSpec()
+        membrane = replace(
+            cur,
+            **{
+                k: _coerce(f"{where} [plant.membrane]", MembraneSpec, k, v, getattr(cur, k, None))
+                for k, v in membrane.items()
+            },
+        )
+    base = default_config(preset, modes, membrane)
     plant_kw = {
         k: _coerce(f"{where} [plant]", PlantConfig, k, v, getattr(base.plant, k, None)) for k, v in plant_d.items()
     }
@@ -581,6 +604,12 @@ def config_from_dict(data: dict, where: str = "config", name: str | None = None)
         plant = replace(base.plant, **plant_kw)
     except ValueError as e:
         raise ConfigError(f"{where} [plant]: {e}") from None
+    if preset != "membrane" and plant.n_modes > PRESET_MODES[preset]:
+        raise ConfigError(
+            f"{where} [plant]: {plant.n_modes} modes with preset {preset!r} ({PRESET_MODES[preset]} modes); "
+            f"for more modes use preset = 'membrane' with modes = {plant.n_modes} (its FMU serves any "
+            f"{plant.n_modes}-mode plant: every per-mode list you give overrides the membrane's)"
+        )
     parts = {}
     for sec, cls in _SECTIONS.items():
         cur = getattr(base, sec)

@@ -1,14 +1,16 @@
 """Build the optocool plant FMU (FMI 2.0 co-simulation): pythonfmu's model description and resources,
 with optocool's own native FMI library as the binary (or pythonfmu's stock one).
 
-    optocool build-fmu [--preset four_mode_linear] [--batch 1] [--binary native|stock] [--out DIR]
+    optocool build-fmu [--preset four_mode_linear] [--modes N] [--batch 1] [--binary native|stock] [--out DIR]
     python build/build_fmu.py [same options]
 
-The number of modes comes from the preset (its parameters are the FMU's start values; every
-parameter stays settable). ``--batch B`` puts B independent trajectories in one instance so a whole
-RL batch costs one doStep. Output: ``<out>/MembraneCavity_<preset>_b<B>.fmu`` (``_stock`` before
-``.fmu`` for the stock binary); ``<out>`` defaults to :func:`fmu_dir`. The slave script is generated
-with a module name unique to (preset, B): pythonfmu imports slave scripts by module name, so two
+The number of modes N is the preset's own unless ``--modes N`` is given (1..MODES_MAX for the
+``membrane`` preset, at most the preset's count for the paper's; the preset's N-mode parameters
+are the FMU's start values; every parameter stays settable). ``--batch B`` puts B independent trajectories in one instance so a whole
+RL batch costs one doStep. Output: ``<out>/MembraneCavity_<preset>_b<B>.fmu`` for the preset's
+own N, ``MembraneCavity_<preset>_n<N>_b<B>.fmu`` for another (``_stock`` before ``.fmu`` for the
+stock binary); ``<out>`` defaults to :func:`fmu_dir`. The slave script is generated
+with a module name unique to (preset, N, B): pythonfmu imports slave scripts by module name, so two
 FMUs whose scripts shared a name would collide in one process.
 
 Binaries (``binaries/linux64/MembraneCavity.so``):
@@ -100,16 +102,28 @@ def fmu_dir_kind() -> str:
     return "per-user cache, $XDG_CACHE_HOME" if os.environ.get("XDG_CACHE_HOME") else "per-user cache"
 
 
+#: the largest batch x modes of one FMU (it has about 5 B N Real variables, each a pythonfmu object
+#: and a model-description entry)
+BATCH_MODES_MAX = 10**6
+
+
 def fmu_path(
-    preset: str = "four_mode_linear", batch: int = 1, binary: str = "native", out: Path | str | None = None
+    preset: str = "four_mode_linear",
+    batch: int = 1,
+    binary: str = "native",
+    out: Path | str | None = None,
+    modes: int | None = None,
 ) -> Path:
-    """Where the FMU for (preset, batch, binary) lives: ``<out or fmu_dir()>/MembraneCavity_<preset>_b<B>.fmu``
+    """Where the FMU for (preset, batch, binary, modes) lives: ``<out or fmu_dir()>/MembraneCavity_<preset>_b<B>.fmu``
     (native; also what a native build that fell back to the stock binary writes) or
-    ``..._b<B>_stock.fmu``."""
+    ``..._b<B>_stock.fmu``; ``_n<N>`` before ``_b<B>`` when ``modes`` is not the preset's own count."""
+    from optocool_plant.params import PRESET_MODES
+
     if binary not in BINARIES:
         raise BuildError(f"binary = {binary!r}: must be one of {', '.join(BINARIES)}")
     suffix = "" if binary == "native" else "_stock"
-    return Path(out or fmu_dir()) / f"MembraneCavity_{preset}_b{batch}{suffix}.fmu"
+    n = "" if modes is None or modes == PRESET_MODES.get(preset) else f"_n{modes}"
+    return Path(out or fmu_dir()) / f"MembraneCavity_{preset}{n}_b{batch}{suffix}.fmu"
 
 
 def _atomic_copy(src: Path, dest: Path):
@@ -212,6 +226,7 @@ def build_fmu(
     out: Path | str | None = None,
     quiet: bool = False,
     binary: str = "native",
+    modes: int | None = None,
 ) -> Path:
     """Build the FMU and return its path (:func:`fmu_path`). Prints one line unless ``quiet``; a
     native build without compiler or headers prints why and uses the stock binary."""
@@ -226,13 +241,22 @@ def build_fmu(
             "FMU in a fresh process (or import pythonfmu before loading any FMU)"
         )
 
-    from optocool_plant import PRESETS
+    from optocool_plant.params import PRESET_MODES, PRESETS, preset_plant
 
     if preset not in PRESETS:
         raise BuildError(f"preset = {preset!r}: must be one of {sorted(PRESETS)}")
     if not (isinstance(batch, int) and not isinstance(batch, bool) and 1 <= batch <= 100000):
         raise BuildError(f"batch = {batch!r}: must be an integer in [1, 100000]")
-    dest = fmu_path(preset, batch, binary, out)
+    try:
+        n = preset_plant(preset, modes).n_modes
+    except ValueError as e:
+        raise BuildError(str(e)) from None
+    if batch * n > BATCH_MODES_MAX:
+        raise BuildError(
+            f"batch x modes = {batch} x {n} = {batch * n}: must be at most {BATCH_MODES_MAX} "
+            "(the FMU holds about 5 B N variables)"
+        )
+    dest = fmu_path(preset, batch, binary, out, n)
     dest.parent.mkdir(parents=True, exist_ok=True)
     lib, used = None, binary
     if binary == "native":
@@ -241,13 +265,13 @@ def build_fmu(
         except BuildError as e:
             print(f"native FMI library unavailable: {e}; using pythonfmu's stock binary", file=sys.stderr)
             used = "stock"
-    n = PRESETS[preset].n_modes
     src = Path(__file__).resolve().parent
     with tempfile.TemporaryDirectory(prefix="optocool_build_") as tmp:
         tmp = Path(tmp)
         pkg = tmp / "optocool_plant"
         shutil.copytree(src, pkg, ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "native"))
-        script = tmp / "script" / f"optocool_{preset}_b{batch}.py"
+        tag = "" if n == PRESET_MODES[preset] else f"_n{n}"
+        script = tmp / "script" / f"optocool_{preset}{tag}_b{batch}.py"
         script.parent.mkdir()
         from optocool_plant.core import core_source_hash
 
@@ -273,11 +297,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--preset", default="four_mode_linear")
     ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--modes", type=int, default=None, help="number of modes N (default: the preset's)")
     ap.add_argument("--binary", default="native", help="native (default) or stock (pythonfmu's)")
     ap.add_argument("--out", default=None, help=f"output folder (default {fmu_dir()})")
     a = ap.parse_args(argv)
     try:
-        build_fmu(a.preset, a.batch, a.out, binary=a.binary)
+        build_fmu(a.preset, a.batch, a.out, binary=a.binary, modes=a.modes)
     except BuildError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

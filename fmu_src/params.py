@@ -20,6 +20,10 @@ COUPLINGS = ("linear", "quadratic")
 INTEGRATORS = ("exact", "rk4")
 NOISE_SOURCES = ("input", "internal", "off")
 INITIAL_STATES = ("start", "thermal")
+#: the per-mode parameters (one entry per mode each)
+PER_MODE = ("omega", "gamma", "nbar", "g", "g2", "detect")
+#: the largest number of modes N of a plant (and of an FMU: ``optocool build-fmu --modes``)
+MODES_MAX = 1024
 
 
 def _tuple(x) -> tuple[float, ...]:
@@ -67,10 +71,22 @@ class PlantConfig:
     """'exact' (closed-form discretisation, default) or 'rk4' (the paper's RK4 + Wiener increment)."""
     rk4_substeps: int = 1
     """RK4 drift sub-steps per dt, 1 to 10000 (a step h > dt takes ceil(h/dt) times as many)."""
+    detect: tuple[float, ...] = ()
+    """Detection weights c_j [1]: Q = sum_j c_j q_j, Qdot = sum_j c_j w_j p_j; default all 1 (a list
+    of ones of any length is resized to the number of modes)."""
+    imprecision: float = 0.0
+    """Imprecision noise S of the detector [Q^2 per unit 1/omega_1] (>= 0): the sampled signal is
+    y_k = Q(t_k) + sqrt(S/dt) xi_k (docs/theory.md, section 8)."""
+    backaction: float = 0.0
+    """Backaction force noise S_F of the detector [omega_1] (>= 0): dp_j gains c_j sqrt(S_F) dW_F, one
+    Wiener process per trajectory, common to all modes."""
 
     def __post_init__(self):
-        for name in ("omega", "gamma", "nbar", "g", "g2"):
+        for name in PER_MODE:
             object.__setattr__(self, name, _tuple(getattr(self, name)))
+        n = len(self.omega)
+        if len(self.detect) != n and all(c == 1.0 for c in self.detect):  # "all 1", any length
+            object.__setattr__(self, "detect", (1.0,) * n)
         problems = self.problems()
         if problems:
             raise ValueError("; ".join(problems))
@@ -101,11 +117,24 @@ class PlantConfig:
             drive_max=self.drive_max,
             dt=self.dt,
             rk4_substeps=self.rk4_substeps,
+            detect=self.detect,
+            imprecision=self.imprecision,
+            backaction=self.backaction,
         )
+
+    @property
+    def detect_ones(self) -> bool:
+        """All detection weights are 1 (the collective observation of the paper)."""
+        return all(c == 1.0 for c in self.detect)
+
+    @property
+    def detector_noise(self) -> bool:
+        """The detector adds noise (imprecision or backaction > 0): extra normals per step."""
+        return self.imprecision > 0 or self.backaction > 0
 
     def with_modes(self, n: int) -> PlantConfig:
         """The first n modes of this configuration."""
-        return replace(self, **{k: getattr(self, k)[:n] for k in ("omega", "gamma", "nbar", "g", "g2")})
+        return replace(self, **{k: getattr(self, k)[:n] for k in PER_MODE})
 
     def to_dict(self) -> dict:
         return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v) for f in fields(self)}
@@ -116,17 +145,36 @@ def _finite(x) -> bool:
 
 
 def check_plant_values(
-    *, omega, gamma, nbar, g, g2, coupling, integrator, two_sided, cavity, kappa, drive_max, dt, rk4_substeps
+    *,
+    omega,
+    gamma,
+    nbar,
+    g,
+    g2,
+    coupling,
+    integrator,
+    two_sided,
+    cavity,
+    kappa,
+    drive_max,
+    dt,
+    rk4_substeps,
+    detect=None,
+    imprecision=0.0,
+    backaction=0.0,
 ) -> list[str]:
     """Validate raw plant values (shared by PlantConfig and the FMU slave).
 
-    Returns a list of messages, empty when everything is in range.
+    Returns a list of messages, empty when everything is in range. ``detect`` None: all 1.
     """
     out: list[str] = []
     n = len(omega)
     if n < 1:
         out.append("omega: need at least one mode")
-    for name, vals in (("gamma", gamma), ("nbar", nbar), ("g", g), ("g2", g2)):
+    if n > MODES_MAX:
+        out.append(f"omega: {n} modes, at most {MODES_MAX}")
+    detect = (1.0,) * n if detect is None else detect
+    for name, vals in (("gamma", gamma), ("nbar", nbar), ("g", g), ("g2", g2), ("detect", detect)):
         if len(vals) != n:
             out.append(f"{name}: has {len(vals)} entries, expected {n} (one per mode, like omega)")
     if coupling not in COUPLINGS:
@@ -139,6 +187,9 @@ def check_plant_values(
         out.append(f"dt = {dt!r}: must be finite and > 0")
     if not (isinstance(rk4_substeps, int) and 1 <= rk4_substeps <= 10000):
         out.append(f"rk4_substeps = {rk4_substeps!r}: must be an integer in [1, 10000]")
+    for name, v in (("imprecision", imprecision), ("backaction", backaction)):
+        if not (_finite(v) and v >= 0):
+            out.append(f"{name} = {v!r}: must be finite and >= 0")
     if cavity:
         if not (_finite(kappa) and kappa > 0):
             out.append(f"kappa = {kappa!r}: must be finite and > 0 when cavity is on")
@@ -172,6 +223,8 @@ def check_plant_values(
             out.append(f"g[{j + 1}] = {g[j]!r}: must be finite")
         if j < len(g2) and not _finite(g2[j]):
             out.append(f"g2[{j + 1}] = {g2[j]!r}: must be finite")
+        if j < len(detect) and not _finite(detect[j]):
+            out.append(f"detect[{j + 1}] = {detect[j]!r}: must be finite")
         # the softest spring reachable must stay underdamped: w (w + D) > gamma^2 / 4
         if (
             coupling == "quadratic"
@@ -217,3 +270,159 @@ PRESETS = {
     "single_mode_parametric": SINGLE_MODE_PARAMETRIC,
     "thermalization": THERMALIZATION,
 }
+
+
+# ---------------------------------------------------------------------------- the membrane
+@dataclass(frozen=True)
+class MembraneSpec:
+    """A rectangular membrane (sides Lx, Ly; uniform tension), the N lowest drum modes (m, n).
+
+    Mode shapes phi_mn(x, y) = sin(m pi x) sin(n pi y) (x, y in units of Lx, Ly), frequencies
+    omega_mn = sqrt(m^2 + (n a)^2) / sqrt(1 + a^2) [omega_1] with a = Lx / Ly, so the fundamental
+    (1, 1) is 1. docs/theory.md, section 7, derives every formula; the fields' units are given here.
+    """
+
+    aspect: float = 1.0
+    """a = Lx / Ly [1], > 0. 1 = square: the pairs (m, n), (n, m) are degenerate (dark modes)."""
+    quality: float = 25000.0
+    """Mechanical quality factor Q [1] (> 0.5): gamma_j = omega_j / Q (gamma_1 = 4e-5 by default)."""
+    nbar1: float = 100.0
+    """Thermal occupancy of the fundamental [quanta] (>= 0); one bath temperature: nbar_j = nbar1 / omega_j."""
+    coupling: str = "linear"
+    """'linear' (g_j = g0 phi_j(drive spot)) or 'quadratic' (g2_j = g2_0 phi_j(drive spot)^2)."""
+    g0: float = 0.5
+    """Linear coupling at an antinode [omega_1 per intensity unit]."""
+    g2_0: float = 1e-8
+    """Quadratic coupling at an antinode [omega_1 per intensity unit]."""
+    drive_x: float = 0.37
+    """Drive spot x0 [Lx], in (0, 1)."""
+    drive_y: float = 0.23
+    """Drive spot y0 [Ly], in (0, 1)."""
+    detect_x: float = -1.0
+    """Detection spot [Lx] in (0, 1); -1: the drive spot (co-located detection)."""
+    detect_y: float = -1.0
+    """Detection spot [Ly] in (0, 1); -1: the drive spot."""
+    disorder: float = 0.0
+    """Relative rms frequency disorder epsilon [1], in [0, 0.1]: omega_j -> omega_j (1 + epsilon r_j),
+    r_j standard normals of Python's random.Random(disorder_seed), then renormalised to omega_1 = 1.
+    Splits degenerate pairs (mode shapes kept)."""
+    disorder_seed: int = 0
+    """Seed of the disorder draws (>= 0)."""
+
+    def problems(self) -> list[str]:
+        out = []
+        if not (_finite(self.aspect) and self.aspect > 0):
+            out.append(f"membrane.aspect = {self.aspect!r}: must be finite and > 0")
+        if not (_finite(self.quality) and self.quality > 0.5):
+            out.append(f"membrane.quality = {self.quality!r}: must be finite and > 0.5 (underdamped)")
+        if not (_finite(self.nbar1) and self.nbar1 >= 0):
+            out.append(f"membrane.nbar1 = {self.nbar1!r}: must be finite and >= 0")
+        if self.coupling not in COUPLINGS:
+            out.append(f"membrane.coupling = {self.coupling!r}: must be one of {COUPLINGS}")
+        for k in ("g0", "g2_0"):
+            if not _finite(getattr(self, k)):
+                out.append(f"membrane.{k} = {getattr(self, k)!r}: must be finite")
+        for k in ("drive_x", "drive_y"):
+            v = getattr(self, k)
+            if not (_finite(v) and 0 < v < 1):
+                out.append(f"membrane.{k} = {v!r}: must be in (0, 1)")
+        for k in ("detect_x", "detect_y"):
+            v = getattr(self, k)
+            if not (_finite(v) and (0 < v < 1 or v == -1)):
+                out.append(f"membrane.{k} = {v!r}: must be in (0, 1), or -1 (the drive spot)")
+        if not (_finite(self.disorder) and 0 <= self.disorder <= 0.1):
+            out.append(f"membrane.disorder = {self.disorder!r}: must be in [0, 0.1]")
+        if not (isinstance(self.disorder_seed, int) and self.disorder_seed >= 0):
+            out.append(f"membrane.disorder_seed = {self.disorder_seed!r}: must be an integer >= 0")
+        return out
+
+
+def check_modes(modes, what: str = "modes") -> int:
+    """``modes`` as an int in [1, MODES_MAX]; ValueError naming the limit otherwise."""
+    if isinstance(modes, bool) or not isinstance(modes, int) or not 1 <= modes <= MODES_MAX:
+        raise ValueError(f"{what} = {modes!r}: must be an integer in [1, {MODES_MAX}]")
+    return modes
+
+
+def membrane_modes(n: int, aspect: float = 1.0) -> list[tuple[int, int, float]]:
+    """The n lowest modes (m, n_y, omega) of a membrane of aspect ratio a, omega_11 = 1, sorted by
+    (omega, m, n_y) (the order of a degenerate pair: the smaller m first)."""
+    check_modes(n)
+    a = float(aspect)
+    r = 2.0
+    while True:  # radius holding at least n modes: m^2 + (k a)^2 <= r^2
+        cand = [(m, k) for m in range(1, int(r) + 1) for k in range(1, int(r / a) + 1) if m * m + (k * a) ** 2 <= r * r]
+        if len(cand) >= n:
+            break
+        r *= 1.5
+    norm = math.sqrt(1 + a * a)
+    out = sorted((math.sqrt(m * m + (k * a) ** 2) / norm, m, k) for m, k in cand)[:n]
+    return [(m, k, w) for w, m, k in out]
+
+
+def mode_shape(m: int, k: int, x: float, y: float) -> float:
+    """phi_mk(x, y) = sin(m pi x) sin(k pi y) [1]."""
+    return math.sin(m * math.pi * x) * math.sin(k * math.pi * y)
+
+
+def membrane_plant(modes: int = 8, spec: MembraneSpec | None = None, **plant) -> PlantConfig:
+    """The PlantConfig of ``modes`` membrane modes (:class:`MembraneSpec`; other PlantConfig keys
+    in ``plant``). ValueError naming the key when a value is out of range."""
+    import random
+
+    spec = MembraneSpec() if spec is None else spec
+    bad = spec.problems()
+    if bad:
+        raise ValueError("; ".join(bad))
+    labels = membrane_modes(check_modes(modes), spec.aspect)
+    w = [om for _, _, om in labels]
+    if spec.disorder > 0:
+        rnd = random.Random(spec.disorder_seed)
+        w = [om * (1 + spec.disorder * rnd.gauss(0.0, 1.0)) for om in w]
+        w = [om / w[0] for om in w]
+    x0, y0 = spec.drive_x, spec.drive_y
+    xd = x0 if spec.detect_x == -1 else spec.detect_x
+    yd = y0 if spec.detect_y == -1 else spec.detect_y
+    phi = [mode_shape(m, k, x0, y0) for m, k, _ in labels]
+    kw = dict(
+        omega=tuple(w),
+        gamma=tuple(om / spec.quality for om in w),
+        nbar=tuple(spec.nbar1 / om for om in w),
+        coupling=spec.coupling,
+        g=tuple(spec.g0 * f for f in phi) if spec.coupling == "linear" else (0.0,) * modes,
+        g2=tuple(spec.g2_0 * f * f for f in phi) if spec.coupling == "quadratic" else (0.0,) * modes,
+        detect=tuple(mode_shape(m, k, xd, yd) for m, k, _ in labels),
+    )
+    if spec.coupling == "quadratic":
+        kw["drive_max"] = 0.05 / spec.g2_0 if spec.g2_0 else 10.0  # 2 g2_0 I_max = 0.1 at an antinode
+    kw.update(plant)
+    return PlantConfig(**kw)
+
+
+#: number of modes of each preset's default (the FMU built without --modes)
+PRESET_MODES = {name: cfg.n_modes for name, cfg in PRESETS.items()}
+PRESET_MODES["membrane"] = 8
+PRESETS["membrane"] = membrane_plant(PRESET_MODES["membrane"])
+
+
+def preset_plant(name: str, modes: int | None = None, membrane: MembraneSpec | None = None) -> PlantConfig:
+    """The plant of preset ``name`` with ``modes`` modes (None: the preset's own count).
+
+    The membrane has any number of modes (1..MODES_MAX); the paper's presets have their own (fewer
+    give their first modes). ValueError naming the limit otherwise."""
+    if name not in PRESETS:
+        raise ValueError(f"preset = {name!r}: must be one of {sorted(PRESETS)}")
+    if modes is None:
+        modes = PRESET_MODES[name]
+    check_modes(modes)
+    if name == "membrane":
+        return membrane_plant(modes, membrane)
+    if membrane is not None:
+        raise ValueError(f"membrane parameters given with preset = {name!r}: use preset = 'membrane'")
+    top = PRESET_MODES[name]
+    if modes > top:
+        raise ValueError(
+            f"modes = {modes}: preset {name!r} has {top} mode(s), so modes must be in [1, {top}] "
+            f"(preset 'membrane' has up to {MODES_MAX})"
+        )
+    return PRESETS[name].with_modes(modes)

@@ -58,7 +58,7 @@ from pythonfmu.enums import Fmi2Causality, Fmi2Initial, Fmi2Status, Fmi2Variabil
 from pythonfmu.variables import Boolean, Integer, Real, String
 
 from . import core
-from .params import COUPLINGS, INITIAL_STATES, INTEGRATORS, NOISE_SOURCES, PRESETS, PlantConfig, check_plant_values
+from .params import COUPLINGS, INITIAL_STATES, INTEGRATORS, NOISE_SOURCES, PlantConfig, check_plant_values, preset_plant
 
 #: the hash of the optocool_plant sources this process runs (read once, when the slave is imported)
 RUNNING_CORE_HASH = core.core_source_hash()
@@ -139,10 +139,7 @@ class MembraneCavityBase(Fmi2Slave):
             )
         N, B = int(self.N_MODES), int(self.BATCH_SIZE)
         self.n, self.b = N, B
-        preset = PRESETS[self.PRESET]
-        if preset.n_modes < N:
-            raise ValueError(f"preset {self.PRESET!r} has {preset.n_modes} modes, build asked for {N}")
-        cfg = preset.with_modes(N)
+        cfg = preset_plant(self.PRESET, N)
         self.description = (
             f"optocool membrane-plus-cavity plant: {N} mode(s), batch {B} "
             f"(start values: preset {self.PRESET}). Dimensionless units: time "

@@ -35,16 +35,16 @@ BINARIES = ("native", "stock")
 
 
 class FMUBuilder:
-    """build(preset, batch, binary='native') -> path, each built at most once per session."""
+    """build(preset, batch, binary='native', modes=None) -> path, each built at most once per session."""
 
     def __init__(self, out: Path):
         self.out = out
-        self._built: dict[tuple[str, int, str], Path] = {}
+        self._built: dict[tuple, Path] = {}
 
-    def __call__(self, preset: str, batch: int, binary: str = "native") -> Path:
-        key = (preset, batch, binary)
+    def __call__(self, preset: str, batch: int, binary: str = "native", modes: int | None = None) -> Path:
+        key = (preset, batch, binary, modes)
         if key not in self._built:
-            self._built[key] = _build(preset, batch, out=self.out, quiet=True, binary=binary)
+            self._built[key] = _build(preset, batch, out=self.out, quiet=True, binary=binary, modes=modes)
         return self._built[key]
 
 

@@ -93,11 +93,13 @@ def _open_cooling_env(cfg: ExperimentConfig, batch: int, fmu_path: str | Path | 
 
     path = cfg.fmu_path(batch)
     if not path.is_file():
-        build_fmu(cfg.preset, batch, out=path.parent, quiet=True)
+        build_fmu(cfg.preset, batch, out=path.parent, quiet=True, modes=cfg.plant.n_modes)
     try:
         return CoolingEnv(cfg, batch, fmu_path=path)
     except Exception:  # stale core (FMUError), truncated or foreign file (zip/XML errors)
-        build_fmu(cfg.preset, batch, out=path.parent, quiet=True)  # rebuild once, then let it raise
+        build_fmu(
+            cfg.preset, batch, out=path.parent, quiet=True, modes=cfg.plant.n_modes
+        )  # rebuild once, then let it raise
         return CoolingEnv(cfg, batch, fmu_path=path)
 
 

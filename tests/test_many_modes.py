@@ -1,0 +1,171 @@
+"""Many modes (issue 24): N as a build and config option, the membrane preset, and the defaults'
+trajectories unchanged bit for bit."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from optocool_plant import core
+from optocool_plant.build import BuildError, fmu_path
+from optocool_plant.build import build_fmu as plant_build
+from optocool_plant.params import MODES_MAX, PRESETS, MembraneSpec, membrane_modes, membrane_plant, preset_plant
+
+from optocool.config import ConfigError, config_from_dict
+
+
+def _trajectory_hash(cfg, steps=300, B=3) -> str:
+    """SHA-256 of q, p, Q, Qdot after every step of a seeded core run (thermal start, random levels)."""
+    rng = np.random.Generator(np.random.PCG64(7))
+    pl = core.Plant(cfg, B)
+    q, p = core.thermal_state(rng.standard_normal((B, cfg.n_modes, 2)), core.stationary_energy(cfg))
+    pl.set_state(q, p)
+    h = hashlib.sha256()
+    for _ in range(steps):
+        d = rng.integers(0, 11, B) * cfg.drive_max / 10
+        pl.step(d, rng.standard_normal((B, cfg.n_modes, 2)))
+        Q, Qd = pl.observe()
+        for a in (pl.q, pl.p, Q, Qd):
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:32]
+
+
+#: the hashes of _trajectory_hash written by the code before issue 24 (commit e5a5862): the default
+#: four-mode and one-mode plants must keep these trajectories bit for bit
+GOLDEN = {
+    "four_mode_linear": "3fe4d2436334b144a343640e16ad008a",
+    "single_mode_parametric": "cd8e3d7636b5491b451c5edb8301a586",
+}
+
+
+@pytest.mark.parametrize("preset", list(GOLDEN))
+def test_default_plants_keep_their_trajectories_bit_for_bit(preset):
+    assert _trajectory_hash(PRESETS[preset]) == GOLDEN[preset]
+
+
+# ---------------------------------------------------------------------------- the membrane
+def test_membrane_spectrum_against_hand_values():
+    """omega_mn = sqrt(m^2 + (n a)^2) / sqrt(1 + a^2): square (1,1) 1, (1,2) = (2,1) sqrt(5/2),
+    (2,2) 2, (1,3) = (3,1) sqrt(5); a = 2: (1,1) 1, (2,1) sqrt(8/5), (3,1) sqrt(13/5), (1,2) sqrt(17/5)."""
+    sq = membrane_modes(6)
+    assert [(m, n) for m, n, _ in sq] == [(1, 1), (1, 2), (2, 1), (2, 2), (1, 3), (3, 1)]
+    np.testing.assert_allclose([w for *_, w in sq], [1, math.sqrt(2.5), math.sqrt(2.5), 2, math.sqrt(5), math.sqrt(5)])
+    assert sq[1][2] == sq[2][2]  # exactly degenerate
+    r = membrane_modes(4, aspect=2.0)
+    assert [(m, n) for m, n, _ in r] == [(1, 1), (2, 1), (3, 1), (1, 2)]
+    np.testing.assert_allclose([w for *_, w in r], np.sqrt([1, 8 / 5, 13 / 5, 17 / 5]))
+    # the N lowest: no mode below the last one is left out
+    big = membrane_modes(64, aspect=1.3)
+    w = [x for *_, x in big]
+    assert w == sorted(w) and len({(m, n) for m, n, _ in big}) == 64
+    assert all(
+        math.sqrt(m * m + (n * 1.3) ** 2) / math.sqrt(1 + 1.69) > w[-1] - 1e-12
+        for m in range(1, 30)
+        for n in range(1, 30)
+        if (m, n) not in {(a, b) for a, b, _ in big}
+    )
+
+
+def test_membrane_couplings_against_hand_values():
+    """g_j = g0 sin(m pi x0) sin(n pi y0) (linear), g2_j = g2_0 (...)^2 (quadratic), detect at the
+    detection spot, gamma_j = omega_j / Q, nbar_j = nbar1 / omega_j."""
+    s = MembraneSpec(drive_x=0.3, drive_y=0.2, detect_x=0.6, detect_y=0.7, quality=1000.0, nbar1=50.0, g0=2.0)
+    p = membrane_plant(3, s)
+    phi = [math.sin(math.pi * 0.3) * math.sin(math.pi * 0.2), math.sin(math.pi * 0.3) * math.sin(2 * math.pi * 0.2)]
+    phi.append(math.sin(2 * math.pi * 0.3) * math.sin(math.pi * 0.2))
+    np.testing.assert_allclose(p.g, 2.0 * np.array(phi), rtol=1e-14)
+    det = [
+        math.sin(math.pi * 0.6) * math.sin(math.pi * 0.7),
+        math.sin(math.pi * 0.6) * math.sin(2 * math.pi * 0.7),
+        math.sin(2 * math.pi * 0.6) * math.sin(math.pi * 0.7),
+    ]
+    np.testing.assert_allclose(p.detect, det, rtol=1e-14)
+    np.testing.assert_allclose(p.gamma, np.array(p.omega) / 1000.0)
+    np.testing.assert_allclose(p.nbar, 50.0 / np.array(p.omega))
+    q = membrane_plant(3, MembraneSpec(drive_x=0.3, drive_y=0.2, coupling="quadratic", g2_0=1e-6))
+    np.testing.assert_allclose(q.g2, 1e-6 * np.array(phi) ** 2, rtol=1e-14)
+    assert q.g == (0.0, 0.0, 0.0) and q.coupling == "quadratic"
+    # a disorder splits the degenerate pair, reproducibly, and keeps omega_1 = 1
+    d = membrane_plant(3, MembraneSpec(disorder=0.01))
+    assert d.omega[0] == 1.0 and d.omega[1] != d.omega[2]
+    assert d == membrane_plant(3, MembraneSpec(disorder=0.01))
+    assert (
+        membrane_plant(3, MembraneSpec(aspect=1.01)).omega[1] != membrane_plant(3, MembraneSpec(aspect=1.01)).omega[2]
+    )
+
+
+# ---------------------------------------------------------------------------- N as an option
+def test_bad_mode_counts_give_one_line_errors(tmp_path):
+    for bad in (0, -3, MODES_MAX + 1):
+        with pytest.raises(ValueError, match=rf"modes = {bad}: must be an integer in \[1, {MODES_MAX}\]"):
+            preset_plant("membrane", bad)
+        with pytest.raises(BuildError, match=rf"\[1, {MODES_MAX}\]"):
+            plant_build("membrane", 1, out=tmp_path, quiet=True, modes=bad)
+    with pytest.raises(ValueError, match=r"preset 'four_mode_linear' has 4 mode\(s\), so modes must be in \[1, 4\]"):
+        preset_plant("four_mode_linear", 5)
+    with pytest.raises(BuildError, match="batch x modes = 100000 x 64"):
+        plant_build("membrane", 100000, out=tmp_path, quiet=True, modes=64)
+    with pytest.raises(ConfigError, match=r"plant.modes = 0: must be an integer in \[1, 1024\]"):
+        config_from_dict({"plant": {"preset": "membrane", "modes": 0}})
+    with pytest.raises(ConfigError, match="use preset = 'membrane' with modes = 5"):
+        config_from_dict(
+            {"plant": {"omega": [1, 2, 3, 4, 5], "gamma": [1e-4] * 5, "nbar": [1] * 5, "g": [1] * 5, "g2": [0] * 5}}
+        )
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "optocool.cli",
+            "build-fmu",
+            "--preset",
+            "membrane",
+            "--modes",
+            "0",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "[1, 1024]" in r.stderr
+    assert not list(tmp_path.glob("*.fmu"))
+
+
+def test_config_modes_and_membrane_table():
+    cfg = config_from_dict({"plant": {"preset": "membrane", "modes": 12, "membrane": {"aspect": 1.05, "quality": 5e4}}})
+    assert cfg.plant == membrane_plant(12, MembraneSpec(aspect=1.05, quality=5e4))
+    assert cfg.fmu_path(8).name == "MembraneCavity_membrane_n12_b8.fmu"
+    assert config_from_dict({}).fmu_path(8) == fmu_path("four_mode_linear", 8)  # the default name is kept
+    assert fmu_path("four_mode_linear", 8).name == "MembraneCavity_four_mode_linear_b8.fmu"
+    with pytest.raises(ConfigError, match=r"plant.membrane.*unknown key 'aspekt'"):
+        config_from_dict({"plant": {"preset": "membrane", "membrane": {"aspekt": 1.0}}})
+    with pytest.raises(ConfigError, match=r"membrane.aspect = -1.0: must be finite and > 0"):
+        config_from_dict({"plant": {"preset": "membrane", "membrane": {"aspect": -1.0}}})
+
+
+@pytest.mark.parametrize("modes", [1, 16])
+def test_n_mode_fmu_equals_core_bit_for_bit(build_fmu, open_fmu, modes):
+    """A membrane FMU built with --modes N steps exactly like the core (q, p, Q, Qdot)."""
+    cfg = preset_plant("membrane", modes)
+    plant = open_fmu(build_fmu("membrane", 3, modes=modes), cfg)
+    assert plant.n_modes == modes
+    B = plant.batch
+    rng = np.random.default_rng(5)
+    q0, p0 = core.thermal_state(rng.standard_normal((B, modes, 2)), core.stationary_energy(cfg))
+    ref = core.Plant(cfg, B)
+    ref.set_state(q0, p0)
+    plant.reset(q0, p0)
+    for k in range(20):
+        d = rng.uniform(0, cfg.drive_max, B)
+        xi = rng.standard_normal((B, modes, 2))
+        Q, Qd = plant.step(d, xi)
+        ref.step(d, xi)
+        q, p = plant.state()
+        assert np.array_equal(q, ref.q) and np.array_equal(p, ref.p), k
+        Qr, Qdr = ref.observe()
+        assert np.array_equal(Q, Qr) and np.array_equal(Qd, Qdr), k
