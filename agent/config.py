@@ -3,7 +3,10 @@
 An experiment file (``configs/*.toml``) has the sections ``[plant]``, ``[action]``, ``[policy]``,
 ``[train]``, ``[eval]``; every key is optional and defaults to the values below (the paper's).
 ``[plant] preset = "..."`` picks the plant defaults (``four_mode_linear``,
-``single_mode_parametric``, ``thermalization``) that the other ``[plant]`` keys then override.
+``single_mode_parametric``, ``thermalization``, ``membrane``) that the other ``[plant]`` keys then
+override; ``modes = N`` its number of modes, ``[plant.membrane]`` the membrane's parameters
+(:class:`optocool_plant.params.MembraneSpec`) and ``measurement_strength = k`` a quantum-limited
+detector (imprecision 1/(8k), backaction 2k).
 Unknown sections or keys, and values of the wrong type or range, raise :class:`ConfigError` with a
 one-line message naming the key. Every float must be finite (TOML's ``inf``/``nan`` are refused) and
 within the range its field documents. The shipped files are package data (``optocool/configs``, a
@@ -30,7 +33,14 @@ from pathlib import Path
 import numpy as np
 
 from optocool_plant.build import fmu_path as plant_fmu_path
-from optocool_plant.params import PRESET_MODES, PRESETS, MembraneSpec, PlantConfig, preset_plant
+from optocool_plant.params import (
+    PRESET_MODES,
+    PRESETS,
+    MembraneSpec,
+    PlantConfig,
+    preset_plant,
+    quantum_limited_detector,
+)
 
 #: the shipped experiment files, as installed package data (agent/configs -> ../configs in a checkout)
 CONFIG_DIR = Path(str(importlib.resources.files("optocool") / "configs"))
@@ -74,7 +84,8 @@ class PolicyConfig:
     hidden: tuple[int, ...] = (100, 100)
     """Hidden layer widths: (60, 60) for one mode, (100, 100) for four in the paper."""
     observation: str = "collective"
-    """'collective': (Q, Qdot) (paper); 'full': every (q_j, w_j p_j), for comparison."""
+    """'collective': (Q, Qdot) (paper); 'full': every (q_j, w_j p_j), for comparison; 'signal': the
+    detector's noisy y_k = Q + sqrt(S/dt) xi_k only (plant.imprecision S; Qdot not measured)."""
     obs_scale: float = 0.0
     """Divide observations by this fixed scale; 0 means the thermal rms sqrt(sum_j (nbar_j+1/2))."""
     kind: str = "mlp"
@@ -399,8 +410,8 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         (e.steps >= 1 and e.record_every >= 1, "eval.steps and eval.record_every must be >= 1"),
         (e.workers >= 1, f"eval.workers = {e.workers}: must be >= 1"),
         (
-            p.observation in ("collective", "full"),
-            f"policy.observation = {p.observation!r}: must be 'collective' or 'full'",
+            p.observation in ("collective", "full", "signal"),
+            f"policy.observation = {p.observation!r}: must be 'collective', 'full' or 'signal'",
         ),
         (
             len(p.hidden) >= 1 and all(isinstance(h, int) and 1 <= h <= 65536 for h in p.hidden),
@@ -459,7 +470,7 @@ def training_buffer_bytes(cfg: ExperimentConfig) -> int:
 
     (the chunked log-prob recomputation adds a bounded ~100 MB, not counted).
     """
-    d = 2 * cfg.plant.n_modes if cfg.policy.observation == "full" else 2
+    d = {"full": 2 * cfg.plant.n_modes, "signal": 1}.get(cfg.policy.observation, 2)
     per = 4 * d + 8 + 4 * cfg.action.n_actions + 8 + 3 * 8 + 4
     return int(cfg.train.steps) * int(cfg.train.batch) * per
 
@@ -585,6 +596,15 @@ def config_from_dict(data: dict, where: str = "config", name: str | None = None)
         raise ConfigError(f"{where}: plant.preset = {preset!r}: must be a string, one of {sorted(PRESETS)}")
     modes = plant_d.pop("modes", None)
     membrane = plant_d.pop("membrane", None)
+    if "measurement_strength" in plant_d:  # a quantum-limited detector: sets imprecision and backaction
+        k = plant_d.pop("measurement_strength")
+        both = [x for x in ("imprecision", "backaction") if x in plant_d]
+        if both:
+            raise ConfigError(f"{where} [plant]: measurement_strength sets imprecision and backaction; drop {both[0]}")
+        try:
+            plant_d["imprecision"], plant_d["backaction"] = quantum_limited_detector(k)
+        except ValueError as e:
+            raise ConfigError(f"{where} [plant]: {e}") from None
     if membrane is not None:
         if not isinstance(membrane, dict):
             raise ConfigError(f"{where}: plant.membrane = {membrane!r}: must be a table ([plant.membrane])")

@@ -8,12 +8,18 @@ reproducible from its seed, bit for bit.
 Spaces
     observation: float32 array (B, 2) = (Q, Qdot) / scale with Q = sum_j q_j, Qdot = sum_j w_j p_j
     (paper, ``policy.observation = 'collective'``; for one mode this is (q, qdot)), or (B, 2N) =
-    (q_1..q_N, w_1 p_1..w_N p_N) / scale with ``'full'``. ``scale`` is fixed (``obs_scale()``:
+    (q_1..q_N, w_1 p_1..w_N p_N) / scale with ``'full'``, or (B, 1) = y / scale with ``'signal'``:
+    the detector's signal y_k = Q(t_k) + sqrt(S/dt) xi_k only (Qdot is not measured; the plant's
+    ``detect``, ``imprecision`` and ``backaction``, docs/theory.md section 8). ``scale`` is fixed (``obs_scale()``:
     the thermal rms sqrt(sum_j (nbar_j + 1/2)) unless configured).
     action: integers in [0, n_actions), mapped to drive levels by ``ExperimentConfig.drive_levels``.
 Start state
     Thermal: q_j, p_j independent Gaussians with variance nbar_j + 1/2 (the stationary state of the
     undriven plant), i.e. E_j exponential with mean nbar_j + 1/2 and uniform phase (paper Methods A).
+Noise
+    Per step, from the env's generator in this order: the thermal normals (B, N, 2), then, only when
+    the detector adds noise (imprecision or backaction > 0), the imprecision normals xi_y (B,) and
+    the backaction normals xi_F (B, K); at reset after the thermal start, xi_y of y(0) (imprecision > 0).
 Energies
     ``step`` returns the total energy E_t = sum_j (q_j^2 + p_j^2)/2 after the step [quanta]; the
     reward is computed from these by :mod:`optocool.training.returns`.
@@ -81,6 +87,11 @@ class CoolingEnv:
         if self.workers > 1:
             from optocool.parallel import ParallelFMUPlant
 
+            if cfg.plant.detector_noise:
+                raise FMUError(
+                    "workers > 1 with detector noise (imprecision or backaction > 0): not supported; use workers = 1"
+                )
+
             if self.batch % self.workers:
                 raise FMUError(f"workers = {workers}: must divide the batch {batch}")
             self.plant = ParallelFMUPlant(
@@ -96,7 +107,10 @@ class CoolingEnv:
         self.levels = cfg.drive_levels()
         self.scale = cfg.obs_scale()
         self.full = cfg.policy.observation == "full"
-        self.obs_dim = 2 * self.n_modes if self.full else 2
+        self.signal = cfg.policy.observation == "signal"
+        self.obs_dim = 2 * self.n_modes if self.full else 1 if self.signal else 2
+        self._det = self.plant.detector_inputs if hasattr(self.plant, "detector_inputs") else None
+        self._imprecise = cfg.plant.imprecision > 0
         self.omega = np.asarray(cfg.plant.omega)
         self.rng = np.random.Generator(np.random.PCG64(seed))
         self._ebar = stationary_energy(cfg.plant)
@@ -106,6 +120,8 @@ class CoolingEnv:
         self.rng = np.random.Generator(np.random.PCG64(seed))
 
     def _obs(self, Q, Qd) -> np.ndarray:
+        if self.signal:
+            return (self.plant.y[:, None] / self.scale).astype(np.float32)
         if self.full:
             q, p = self.plant.state()
             return (np.concatenate([q, p * self.omega], axis=1) / self.scale).astype(np.float32)
@@ -116,7 +132,8 @@ class CoolingEnv:
         with a cavity; default empty), at t = 0. Returns (obs, E_0 total energy (B,))."""
         if q0 is None:
             q0, p0 = thermal_state(self.rng.standard_normal((self.batch, self.n_modes, 2)), self._ebar)
-        Q, Qd = self.plant.reset(q0, p0, alpha0)
+        xi_y0 = self.rng.standard_normal(self.batch) if self._det is not None and self._imprecise else None
+        Q, Qd = self.plant.reset(q0, p0, alpha0, xi_y0)
         self.t = 0
         e0 = total_energy(energy(q0, p0))
         return self._obs(Q, Qd), e0
@@ -147,6 +164,9 @@ class CoolingEnv:
         """Like ``step`` but with real drive values (B,) (baselines that are not quantised)."""
         d, normals = self._inputs
         self.rng.standard_normal(out=normals)  # straight into the FMU's input buffer
+        if self._det is not None:
+            self.rng.standard_normal(out=self._det[0])
+            self.rng.standard_normal(out=self._det[1])
         d[...] = drive
         Q, Qd, e = self.plant.step_inputs(with_energy=True)
         self.t += 1

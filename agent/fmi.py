@@ -252,10 +252,10 @@ class FMUInstance:
                 f"(build one with `optocool build-fmu --preset ...`)"
             )
         reals, vals = [], []
-        for name in ("omega", "gamma", "nbar", "g", "g2"):
+        for name in ("omega", "gamma", "nbar", "g", "g2", "detect"):
             reals.append(self.vrs(name))
             vals.append(np.asarray(getattr(cfg, name), float))
-        for name in ("kappa", "drive_max", "dt"):
+        for name in ("kappa", "drive_max", "dt", "imprecision", "backaction"):
             reals.append(self.vrs(name))
             vals.append(np.array([getattr(cfg, name)], float))
         self.set_real(np.concatenate(reals), np.concatenate(vals))
@@ -339,7 +339,9 @@ class FMUPlant:
     >>> E = plant.energy()                        # (B, N) quanta
 
     ``noise_source='input'`` (default) feeds the caller's normals, so runs are reproducible from the
-    caller's seed; ``'internal'`` uses the FMU's PCG64(seed); ``'off'`` runs noise-free.
+    caller's seed; ``'internal'`` uses the FMU's PCG64(seed); ``'off'`` runs noise-free. With
+    detector noise (``cfg.imprecision`` or ``cfg.backaction`` > 0) and ``'input'`` the detector's
+    normals are inputs too (:attr:`detector_inputs`); the signal y of the last step is :attr:`y`.
     """
 
     def __init__(
@@ -359,27 +361,34 @@ class FMUPlant:
         B, N = self.batch, self.n_modes
         v = self.fmu.vrs
         # inputs: drive then noise, one setReal per step
-        self._in_vr = np.ascontiguousarray(
-            np.concatenate([v("drive"), v("xi")]) if noise_source == "input" else v("drive")
-        )
+        self._detector = noise_source == "input" and cfg.detector_noise
+        ins = [v("drive"), v("xi")] if noise_source == "input" else [v("drive")]
+        if self._detector:  # xi_y (B,) then xi_F (B, K)
+            ins += [v("xi_y"), v("xi_F")]
+        self._in_vr = np.ascontiguousarray(np.concatenate(ins))
         self._in = np.zeros(self._in_vr.size)
-        self._obs_vr = np.ascontiguousarray(np.concatenate([v("Q"), v("Qdot")]))
-        self._obs = np.zeros(2 * B)
+        # (Q, Qdot) and, with a detector that adds noise, its signal y
+        obs = [v("Q"), v("Qdot")] + ([v("y")] if cfg.detector_noise else [])
+        self._obs_vr = np.ascontiguousarray(np.concatenate(obs))
+        self._obs = np.zeros(self._obs_vr.size)
         self._etot_vr = v("energy_total")
         self._state_vr = np.ascontiguousarray(np.concatenate([v("q"), v("p")]))
         self._state = np.zeros(2 * B * N)
         self._energy_vr = v("energy")
         self._energy = np.zeros(B * N)
         self._obs_e_vr = np.ascontiguousarray(np.concatenate([self._obs_vr, self._etot_vr]))
-        self._obs_e = np.zeros(3 * B)
+        self._obs_e = np.zeros(self._obs_e_vr.size)
+        self._y_vr = v("y")
+        self._yb = np.zeros(B)
         self._set_inputs = self.fmu.bind_set_real(self._in_vr, self._in)
         self._get_obs = self.fmu.bind_get_real(self._obs_vr, self._obs)
         self._get_obs_e = self.fmu.bind_get_real(self._obs_e_vr, self._obs_e)
         self.time = 0.0
         self._fresh = True
 
-    def reset(self, q0=None, p0=None, alpha0=None):
-        """Start a new episode at t = 0 from (q0, p0) (B, N) (default: the FMU's start values)."""
+    def reset(self, q0=None, p0=None, alpha0=None, xi_y0=None):
+        """Start a new episode at t = 0 from (q0, p0) (B, N) (default: the FMU's start values);
+        ``xi_y0`` (B,): the imprecision normals of the first signal y(0) (noise_source 'input')."""
         f = self.fmu
         if not self._fresh:
             f.reset()
@@ -397,6 +406,8 @@ class FMUPlant:
             f.set_real(self._state_vr, np.ascontiguousarray(x))
         if alpha0 is not None:
             f.set_real(f.vrs("alpha"), np.ascontiguousarray(np.broadcast_to(alpha0, (self.batch,)), float))
+        if xi_y0 is not None:
+            f.set_real(f.vrs("xi_y"), np.ascontiguousarray(np.broadcast_to(xi_y0, (self.batch,)), float))
         f.exit_initialisation()
         self.time = 0.0
         return self.observe()
@@ -407,8 +418,19 @@ class FMUPlant:
         :meth:`step_inputs` sends: fill them in place (e.g. ``rng.standard_normal(out=normals)``)
         to save a copy per step."""
         B = self.batch
-        xi = self._in[B:].reshape(B, self.n_modes, 2) if self.noise_source == "input" else None
+        xi = (
+            self._in[B : B + 2 * B * self.n_modes].reshape(B, self.n_modes, 2) if self.noise_source == "input" else None
+        )
         return self._in[:B], xi
+
+    @property
+    def detector_inputs(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Views (xi_y (B,), xi_F (B, K)) of the detector's normals in the input buffer (noise_source
+        'input' with detector noise), else None."""
+        if not self._detector:
+            return None
+        B, a = self.batch, self.batch * (1 + 2 * self.n_modes)
+        return self._in[a : a + B], self._in[a + B :].reshape(B, -1)
 
     def step(self, drive, normals=None, h: float | None = None, with_energy: bool = False):
         """Advance all trajectories by h (default cfg.dt). Returns (Q, Qdot) [and E_total]."""
@@ -418,7 +440,7 @@ class FMUPlant:
         if self.noise_source == "input":
             if normals is None:
                 raise ValueError("normals: required with noise_source='input' (shape (B, N, 2))")
-            buf[B:] = normals.reshape(-1)
+            buf[B : B + normals.size] = normals.reshape(-1)
         return self.step_inputs(h, with_energy)
 
     def step_inputs(self, h: float | None = None, with_energy: bool = False):
@@ -431,12 +453,17 @@ class FMUPlant:
         self.time += h
         if with_energy:
             o = self._get_obs_e()
-            return o[:B], o[B : 2 * B], o[2 * B :]
+            n = self._obs.size
+            self.y = o[2 * B : 3 * B] if n > 2 * B else o[:B]
+            return o[:B], o[B : 2 * B], o[n:]
         return self.observe()
 
     def observe(self):
+        """(Q, Qdot) now (views, valid until the next step); :attr:`y` the signal (Q without detector noise)."""
         o = self._get_obs()
-        return o[: self.batch], o[self.batch :]
+        B = self.batch
+        self.y = o[2 * B : 3 * B] if o.size > 2 * B else o[:B]
+        return o[:B], o[B : 2 * B]
 
     def energy(self) -> np.ndarray:
         """Per-mode energies (B, N) in quanta (a copy)."""

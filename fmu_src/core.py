@@ -79,14 +79,70 @@ def total_energy(e: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     return mode_sum(e, out)
 
 
-def observe(q: np.ndarray, p: np.ndarray, omega, out=None) -> tuple[np.ndarray, np.ndarray]:
-    """Collective observation: Q = sum_j q_j and Qdot = sum_j w_j p_j, each shaped (batch,).
+def observe(q: np.ndarray, p: np.ndarray, omega, out=None, detect=None) -> tuple[np.ndarray, np.ndarray]:
+    """Collective observation: Q = sum_j c_j q_j and Qdot = sum_j c_j w_j p_j, each shaped (batch,).
 
-    ``out``: a pair of (batch,) arrays to write (Q, Qdot) into."""
+    ``detect``: the detection weights c_j (None or all 1: Q = sum_j q_j, summed as :func:`mode_sum`,
+    the paper's observation). ``out``: a pair of (batch,) arrays to write (Q, Qdot) into."""
     w = np.asarray(omega, dtype=float)
+    if detect is not None and not np.all(np.asarray(detect) == 1.0):
+        c = np.asarray(detect, dtype=float)
+        if out is None:
+            return q @ c, p @ (c * w)
+        return np.matmul(q, c, out=out[0]), np.matmul(p, c * w, out=out[1])
     if out is None:
         return mode_sum(q), p @ w
     return mode_sum(q, out[0]), np.matmul(p, w, out=out[1])
+
+
+def signal(Q: np.ndarray, xi_y, imprecision: float, dt: float, out: np.ndarray | None = None) -> np.ndarray:
+    """The detector's sampled signal y_k = Q(t_k) + sqrt(S/dt) xi_k (S = ``imprecision``, dt the
+    sampling interval = the control step), (batch,); S = 0: y = Q exactly."""
+    if out is None:
+        out = np.empty_like(Q)
+    if imprecision > 0:
+        np.multiply(xi_y, math.sqrt(imprecision / dt), out=out)
+        out += Q
+    else:
+        np.copyto(out, Q)
+    return out
+
+
+#: standard normals per trajectory and step that carry the backaction force noise (exact solver)
+BACKACTION_NORMALS = 4
+#: the largest share of the backaction noise covariance (trace) the BACKACTION_NORMALS may leave
+#: out before a step is refused as too long
+BACKACTION_TOL = 1e-9
+
+
+def backaction_factor(cfg: PlantConfig, h: float, D=None) -> tuple[np.ndarray, float]:
+    """(U (2N, K), residual share): the backaction noise of one step h as U xi_F, xi_F ~ N(0, 1_K).
+
+    The detector's force noise c_j sqrt(S_F) dW_F(s) (one Wiener process, all modes) adds to x =
+    (q, p) after a step the Gaussian vector v = int_0^h Phi(h - s) e_p c sqrt(S_F) dW_F(s), whose
+    covariance C = S_F int_0^h f(u) f(u)^T du with f_j(u) = c_j Phi_j(u) e_p couples the modes.
+    C is computed by Gauss-Legendre quadrature (exact to rounding for the smooth integrand) and
+    factored by an SVD; the K = BACKACTION_NORMALS leading directions carry it, the residual share
+    (neglected trace / trace) is returned (< 1e-12 at dt = 0.05 for omega h <~ 1). Mode ordering
+    (q_1..q_N, p_1..p_N)."""
+    w = np.asarray(cfg.omega, dtype=float)
+    N = len(w)
+    c = np.asarray(cfg.detect, dtype=float)
+    M = 24 + int(2 * float(np.max(w)) * h)
+    x, wt = np.polynomial.legendre.leggauss(M)
+    u = 0.5 * h * (x + 1.0)
+    co = exact_coefficients(w[None, :], np.asarray(cfg.gamma)[None, :], 0.0 if D is None else D, 0.0, u[:, None])
+    F = np.empty((2 * N, M))
+    sw = np.sqrt(0.5 * h * wt) * math.sqrt(cfg.backaction)
+    F[:N] = (c[None, :] * co["phi12"] * sw[:, None]).T
+    F[N:] = (c[None, :] * co["phi22"] * sw[:, None]).T
+    U, sv, _ = np.linalg.svd(F, full_matrices=False)
+    K = min(BACKACTION_NORMALS, len(sv))
+    tot = float(np.sum(sv * sv))
+    resid = float(np.sum(sv[K:] ** 2) / tot) if tot > 0 else 0.0
+    out = np.zeros((2 * N, BACKACTION_NORMALS))
+    out[:, :K] = U[:, :K] * sv[:K]
+    return out, resid
 
 
 def stationary_energy(cfg: PlantConfig) -> np.ndarray:
@@ -176,10 +232,17 @@ class Solver:
         self.g2 = np.asarray(cfg.g2, dtype=float)
         self.sigma = np.sqrt((2 * self.nbar + 1) * self.gamma)
         self.linear = cfg.coupling == "linear"
+        self.detect = np.asarray(cfg.detect, dtype=float)
 
-    def step(self, q, p, alpha, drive, normals, h: float):
-        """Return (q, p, alpha) after a step h. ``normals`` (batch, modes, 2) or None (no noise)."""
+    def step(self, q, p, alpha, drive, normals, h: float, backaction=None):
+        """Return (q, p, alpha) after a step h. ``normals`` (batch, modes, 2) or None (no noise);
+        ``backaction`` (batch, BACKACTION_NORMALS) standard normals of the detector's force noise
+        (used when cfg.backaction > 0; None: none)."""
         raise NotImplementedError
+
+    def backaction_problem(self, h: float) -> str | None:
+        """Why a step h cannot carry the backaction noise (None: it can)."""
+        return None
 
 
 _QUAD_KEYS = ("phi11", "phi12", "phi21", "phi22", "lpp", "lqp", "lqq")
@@ -220,7 +283,27 @@ class ExactSolver(Solver):
             self._cache[key] = row
         return row
 
-    def step(self, q, p, alpha, drive, normals, h: float):
+    def _backaction(self, h: float) -> tuple[np.ndarray, float]:
+        key = ("ba", h)
+        f = self._cache.get(key)
+        if f is None:
+            f = backaction_factor(self.cfg, h)
+            self._cache[key] = f
+        return f
+
+    def backaction_problem(self, h: float) -> str | None:
+        if self.cfg.backaction <= 0:
+            return None
+        resid = self._backaction(h)[1]
+        if resid > BACKACTION_TOL:
+            return (
+                f"backaction: a step of {h!r} is too long for its {BACKACTION_NORMALS}-normal representation "
+                f"(it leaves out {resid:.3g} of the noise, at most {BACKACTION_TOL:g}); use shorter "
+                "communication steps (e.g. plant dt) or integrator = 'rk4'"
+            )
+        return None
+
+    def step(self, q, p, alpha, drive, normals, h: float, backaction=None):
         cfg = self.cfg
         drive = np.asarray(drive, dtype=float)
         if self.linear:
@@ -252,6 +335,11 @@ class ExactSolver(Solver):
             x1 = normals[..., 0]
             pn += c["lpp"] * x1
             qn += c["lqp"] * x1 + c["lqq"] * normals[..., 1]
+        if backaction is not None and cfg.backaction > 0:
+            U = self._backaction(h)[0]
+            n = q.shape[-1]
+            qn += backaction @ U[:n].T
+            pn += backaction @ U[n:].T
         return qn, pn, alpha
 
 
@@ -275,7 +363,7 @@ class RK4Solver(Solver):
             dp = -(self.omega + 2 * self.g2 * inten[:, None]) * q - self.gamma * p
         return self.omega * p, dp, da
 
-    def step(self, q, p, alpha, drive, normals, h: float):
+    def step(self, q, p, alpha, drive, normals, h: float, backaction=None):
         drive = np.asarray(drive, dtype=float)
         # rk4_substeps per dt: a step longer than dt is cut so that no drift sub-step exceeds
         # dt / rk4_substeps (the FMU's dt is documented as the largest RK4 drift step)
@@ -292,6 +380,8 @@ class RK4Solver(Solver):
             a = a + hs / 6 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
         if normals is not None:
             p = p + self.sigma * np.sqrt(h) * normals[..., 0]
+        if backaction is not None and self.cfg.backaction > 0:  # the first normal: dW_F / sqrt(h)
+            p = p + self.detect * (math.sqrt(self.cfg.backaction * h) * backaction[:, :1])
         return q, p, a
 
 
@@ -325,14 +415,21 @@ class Plant:
         self.p = np.array(p, dtype=float).reshape(self.batch, self.cfg.n_modes)
         self.alpha = np.zeros(self.batch) if alpha is None else np.array(alpha, dtype=float)
 
-    def step(self, drive, normals=None, h: float | None = None):
+    def step(self, drive, normals=None, h: float | None = None, backaction=None):
+        """``backaction``: (B, BACKACTION_NORMALS) normals of the detector's force noise (or None)."""
         h = self.cfg.dt if h is None else h
         drive = np.broadcast_to(np.asarray(drive, dtype=float), (self.batch,))
-        self.q, self.p, self.alpha = self.solver.step(self.q, self.p, self.alpha, drive, normals, h)
+        self.q, self.p, self.alpha = self.solver.step(self.q, self.p, self.alpha, drive, normals, h, backaction)
         self.time += h
 
     def observe(self):
-        return observe(self.q, self.p, self.cfg.omega)
+        """(Q, Qdot) with the detection weights."""
+        return observe(self.q, self.p, self.cfg.omega, detect=self.cfg.detect)
+
+    def signal(self, xi_y=None) -> np.ndarray:
+        """The detector signal y = Q + sqrt(S/dt) xi_y of the current state (xi_y (B,) or None: y = Q)."""
+        Q = self.observe()[0]
+        return Q if xi_y is None else signal(Q, xi_y, self.cfg.imprecision, self.cfg.dt)
 
     def energy(self):
         return energy(self.q, self.p)

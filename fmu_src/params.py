@@ -190,6 +190,11 @@ def check_plant_values(
     for name, v in (("imprecision", imprecision), ("backaction", backaction)):
         if not (_finite(v) and v >= 0):
             out.append(f"{name} = {v!r}: must be finite and >= 0")
+    if coupling == "quadratic" and integrator == "exact" and _finite(backaction) and backaction > 0:
+        out.append(
+            "backaction > 0 with coupling = 'quadratic' and integrator = 'exact': the backaction's "
+            "response depends on the held spring; use integrator = 'rk4'"
+        )
     if cavity:
         if not (_finite(kappa) and kappa > 0):
             out.append(f"kappa = {kappa!r}: must be finite and > 0 when cavity is on")
@@ -426,3 +431,12 @@ def preset_plant(name: str, modes: int | None = None, membrane: MembraneSpec | N
             f"(preset 'membrane' has up to {MODES_MAX})"
         )
     return PRESETS[name].with_modes(modes)
+
+
+def quantum_limited_detector(strength: float) -> tuple[float, float]:
+    """(imprecision S, backaction S_F) of an ideal (efficiency 1) continuous measurement of Q at
+    measurement strength k [omega_1]: S = 1 / (8 k), S_F = 2 k, so S S_F = 1/4, the quantum limit in
+    these units ([q_j, p_j] = i, time 1/omega_1; docs/theory.md, section 8). ValueError unless k > 0."""
+    if isinstance(strength, bool) or not (_finite(strength) and strength > 0):
+        raise ValueError(f"measurement_strength = {strength!r}: must be finite and > 0")
+    return 1.0 / (8.0 * strength), 2.0 * strength

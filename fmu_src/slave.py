@@ -180,9 +180,13 @@ class MembraneCavityBase(Fmi2Slave):
         self.alpha = self._r[s["alpha"]]
         self.drive = self._r[s["drive"]]
         self.xi = self._r[s["xi"]].reshape(B, N, 2)
+        self.xi_F = self._r[s["xi_F"]].reshape(B, core.BACKACTION_NORMALS)
+        self.xi_y = self._r[s["xi_y"]]
+        # the imprecision normals the signal uses: xi_y (input) or the internal source's last draw
+        self._xi_y_int = np.zeros(B)
         # the calculated outputs, written in place by _write_outputs; two sums tell whether all
         # are finite:
-        self._out = {k: self._r[s[k]] for k in ("Q", "Qdot", "energy_total", "intensity")}
+        self._out = {k: self._r[s[k]] for k in ("Q", "Qdot", "energy_total", "intensity", "y")}
         self._out["energy"] = self._r[s["energy"]].reshape(B, N)
         # Q, Qdot | energy | energy_total, intensity: energy_total finite means every energy is
         if not (s["Q"].stop == s["Qdot"].start and s["energy_total"].stop == s["intensity"].start):
@@ -199,7 +203,9 @@ class MembraneCavityBase(Fmi2Slave):
         self._settable_step = np.zeros(self._n_real, bool)
         for k in ("omega", "gamma", "nbar", "g", "g2", "kappa", "drive_max", "dt", "q", "p", "alpha", "noise_seed"):
             self._settable_init[s[k]] = True
-        for k in ("drive", "xi"):
+        for k in ("detect", "imprecision", "backaction"):
+            self._settable_init[s[k]] = True
+        for k in ("drive", "xi", "xi_y", "xi_F"):
             self._settable_init[s[k]] = True
             self._settable_step[s[k]] = True
 
@@ -394,6 +400,58 @@ class MembraneCavityBase(Fmi2Slave):
             "Real-valued seed of the internal source for hosts that set only Reals: 0 = PCG64(seed); "
             "any other finite value x: PCG64(SeedSequence([seed, float64 bits of x]))",
         )
+        # the detector (issue 24), after everything above so the older value references stay
+        block("detect", _names("detect", N), cfg.detect, P, fixed, ex, "1", "detection weight c_j of the signal")
+        block(
+            "imprecision",
+            ["imprecision"],
+            cfg.imprecision,
+            P,
+            fixed,
+            ex,
+            "1/omega_1",
+            "detector imprecision noise S [Q^2 per unit 1/omega_1]: y = Q + sqrt(S/dt) xi_y (>= 0)",
+        )
+        block(
+            "backaction",
+            ["backaction"],
+            cfg.backaction,
+            P,
+            fixed,
+            ex,
+            "omega_1",
+            "detector backaction force noise S_F: dp_j += c_j sqrt(S_F) dW_F (>= 0)",
+        )
+        block(
+            "xi_y",
+            _names("xi_y", B),
+            0.0,
+            I,
+            cont,
+            None,
+            "1",
+            "standard normal of the detector's imprecision noise in the signal y after the step (noise_source = 'input')",
+        )
+        block(
+            "xi_F",
+            _names("xi_F", B, core.BACKACTION_NORMALS),
+            0.0,
+            I,
+            cont,
+            None,
+            "1",
+            "standard normals of the detector's backaction noise over the step (noise_source = 'input')",
+        )
+        block(
+            "y",
+            _names("y", B),
+            0.0,
+            O,
+            cont,
+            calc,
+            "1",
+            "detector signal y = Q + sqrt(imprecision/dt) xi_y, Q = sum_j c_j q_j",
+        )
 
         objs = [
             Real(
@@ -454,6 +512,8 @@ class MembraneCavityBase(Fmi2Slave):
             qq, pp = core.thermal_state(self._rng.standard_normal((self.b, self.n, 2)), core.stationary_energy(cfg))
             self.q[...] = qq
             self.p[...] = pp
+        if self.noise_source == "internal" and cfg.imprecision > 0:
+            self._xi_y_int[...] = self._rng.standard_normal(self.b)  # the signal's noise at the start
         bad = self._nonfinite_outputs(self._outputs(self.q, self.p, self.alpha, self._r, cfg.cavity), cfg.cavity)
         if bad:
             self._refuse(f"the start state gives {bad}: the start state's outputs must be finite")
@@ -493,6 +553,9 @@ class MembraneCavityBase(Fmi2Slave):
             drive_max=float(r[s["drive_max"]][0]),
             dt=float(r[s["dt"]][0]),
             rk4_substeps=int(attrs["rk4_substeps"]),
+            detect=tuple(r[s["detect"]].tolist()),
+            imprecision=float(r[s["imprecision"]][0]),
+            backaction=float(r[s["backaction"]][0]),
         )
         out = check_plant_values(**vals)
         seed = attrs["seed"]
@@ -524,14 +587,29 @@ class MembraneCavityBase(Fmi2Slave):
                 self.log(msg, Fmi2Status.error)
                 return False
             self._inputs_checked = True
+        cfg = self._plant_cfg
+        backaction = None
+        if cfg.backaction > 0:
+            msg = self._solver.backaction_problem(float(step_size))
+            if msg:
+                self.log(msg, Fmi2Status.error)
+                return False
         if self.noise_source == "input":
             normals = self.xi
+            backaction = self.xi_F
         elif self.noise_source == "internal":
             normals = self._rng.standard_normal((self.b, self.n, 2))
+            # the detector's normals after the thermal ones, drawn only when used (so a plant without
+            # detector noise draws exactly the stream it always did)
+            if cfg.backaction > 0:
+                backaction = self._rng.standard_normal((self.b, core.BACKACTION_NORMALS))
+            if cfg.imprecision > 0:
+                xi_y_before = self._xi_y_int.copy()
+                self._xi_y_int[...] = self._rng.standard_normal(self.b)
         else:
             normals = None
-        qn, pn, an = self._solver.step(self.q, self.p, self.alpha, self.drive, normals, float(step_size))
-        cavity = self._plant_cfg.cavity
+        qn, pn, an = self._solver.step(self.q, self.p, self.alpha, self.drive, normals, float(step_size), backaction)
+        cavity = cfg.cavity
         # the outputs go straight into the Real buffer, marked stale until the step is accepted (a
         # refused or failed step leaves them to be recomputed from the unchanged state when read)
         self.outputs_stale = True
@@ -546,6 +624,8 @@ class MembraneCavityBase(Fmi2Slave):
                     "state left unchanged",
                     Fmi2Status.error,
                 )
+                if self.noise_source == "internal" and cfg.imprecision > 0:
+                    self._xi_y_int[...] = xi_y_before
                 return False
         self.q[...] = qn
         self.p[...] = pn
@@ -568,13 +648,16 @@ class MembraneCavityBase(Fmi2Slave):
         s, r = self._slices, self._r
         d = r[s["drive"]]
         cfg = self._plant_cfg
-        x = r[s["xi"]] if self.noise_source == "input" else None
+        # the noise inputs in use: xi, and the detector's xi_y, xi_F (one block: adjacent)
+        noise = ()
+        if self.noise_source == "input":
+            noise = (r[s["xi"]], r[s["xi_y"].start : s["xi_F"].stop]) if cfg.detector_noise else (r[s["xi"]],)
         # fast path: min/max propagate NaN (a comparison with NaN is False), a finite sum means
         # finite values; anything else is located exactly below
         if (
             cfg.drive_min <= np.minimum.reduce(d)
             and np.maximum.reduce(d) <= cfg.drive_max
-            and (x is None or math.isfinite(np.add.reduce(x)))
+            and all(math.isfinite(np.add.reduce(x)) for x in noise)
         ):
             return None
         ok = np.isfinite(d) & (d >= cfg.drive_min) & (d <= cfg.drive_max)
@@ -584,11 +667,11 @@ class MembraneCavityBase(Fmi2Slave):
                 f"{self.vars[s['drive'].start + i].name} = {float(d[i])!r}: must be finite and in "
                 f"[{cfg.drive_min!r}, {cfg.drive_max!r}]"
             )
-        if x is not None:
+        for x, start in zip(noise, (s["xi"].start, s["xi_y"].start)):
             fin = np.isfinite(x)
             if not fin.all():
                 i = int(np.flatnonzero(~fin)[0])
-                return f"{self.vars[s['xi'].start + i].name} = {float(x[i])!r}: noise input must be finite"
+                return f"{self.vars[start + i].name} = {float(x[i])!r}: noise input must be finite"
         return None
 
     # ------------------------------------------------------------------ outputs
@@ -596,7 +679,8 @@ class MembraneCavityBase(Fmi2Slave):
         """The calculated outputs of state (q, p, alpha) with the parameters and drive in ``r``,
         written into ``out`` (name -> array: Q, Qdot, energy_total, intensity (B,), energy (B, N))."""
         s = self._slices
-        core.observe(q, p, r[s["omega"]], out=(out["Q"], out["Qdot"]))
+        core.observe(q, p, r[s["omega"]], out=(out["Q"], out["Qdot"]), detect=r[s["detect"]])
+        self._write_signal(r, out)
         core.total_energy(core.energy(q, p, out=out["energy"]), out=out["energy_total"])
         if cavity:
             np.multiply(alpha, alpha, out=out["intensity"])
@@ -606,7 +690,7 @@ class MembraneCavityBase(Fmi2Slave):
     def _outputs(self, q, p, alpha, r, cavity: bool) -> dict[str, np.ndarray]:
         """The calculated outputs of state (q, p, alpha) as new arrays (see :meth:`_write_outputs`)."""
         B, N = self.b, self.n
-        out = {k: np.empty(B) for k in ("Q", "Qdot", "energy_total", "intensity")}
+        out = {k: np.empty(B) for k in ("Q", "Qdot", "energy_total", "intensity", "y")}
         out["energy"] = np.empty((B, N))
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is checked by the callers
             self._write_outputs(q, p, alpha, r, cavity, out)
@@ -722,7 +806,17 @@ class MembraneCavityBase(Fmi2Slave):
         self._inputs_checked = False
 
     def _update_observation(self):
-        core.observe(self.q, self.p, self._r[self._slices["omega"]], out=(self._out["Q"], self._out["Qdot"]))
+        s, r = self._slices, self._r
+        core.observe(self.q, self.p, r[s["omega"]], out=(self._out["Q"], self._out["Qdot"]), detect=r[s["detect"]])
+        self._write_signal(r, self._out)
+
+    def _write_signal(self, r, out):
+        """y from out["Q"] and the imprecision normals in use (input xi_y, or the internal draw)."""
+        s = self._slices
+        xi_y = r[s["xi_y"]] if self.noise_source == "input" else self._xi_y_int
+        dt = float(r[s["dt"]][0])
+        imp = float(r[s["imprecision"]][0])
+        core.signal(out["Q"], xi_y, imp if self.noise_source != "off" else 0.0, dt, out=out["y"])
 
     def _buffer_plan(self, kind: str, v: np.ndarray):
         """(index or slice, only Q/Qdot?) for the reference array v, cached per direction."""
@@ -739,7 +833,11 @@ class MembraneCavityBase(Fmi2Slave):
         )
         s = self._slices
         obs_only = bool(idx.size) and bool(
-            np.all(((idx >= s["Q"].start) & (idx < s["Q"].stop)) | ((idx >= s["Qdot"].start) & (idx < s["Qdot"].stop)))
+            np.all(
+                ((idx >= s["Q"].start) & (idx < s["Q"].stop))
+                | ((idx >= s["Qdot"].start) & (idx < s["Qdot"].stop))
+                | ((idx >= s["y"].start) & (idx < s["y"].stop))
+            )
         )
         plan = (key, where, obs_only, {})  # {} : mode -> settable (filled by set_real_buffer)
         self.__dict__.setdefault("_plans", {})[kind] = plan

@@ -84,7 +84,7 @@ def test_default_experiment(request, fixture):
     expected = (
         {"time"}
         | {f"{v}{i}" for v in ("q", "p", "energy") for i in bj}
-        | {f"{v}{i}" for v in ("alpha", "Q", "Qdot", "energy_total", "intensity") for i in b_}
+        | {f"{v}{i}" for v in ("alpha", "Q", "Qdot", "energy_total", "intensity", "y") for i in b_}
     )
     assert set(res.dtype.names) == expected
     assert res["time"][0] == float(ex.startTime) and res["time"][-1] == pytest.approx(float(ex.stopTime))

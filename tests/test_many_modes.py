@@ -169,3 +169,147 @@ def test_n_mode_fmu_equals_core_bit_for_bit(build_fmu, open_fmu, modes):
         assert np.array_equal(q, ref.q) and np.array_equal(p, ref.p), k
         Qr, Qdr = ref.observe()
         assert np.array_equal(Q, Qr) and np.array_equal(Qd, Qdr), k
+
+
+# ---------------------------------------------------------------------------- the detector
+def _detector_plant(modes=16, **kw):
+    from dataclasses import replace
+
+    return replace(preset_plant("membrane", modes), imprecision=0.02, backaction=3e-3, **kw)
+
+
+def test_detector_fmu_equals_core_bit_for_bit(build_fmu, open_fmu):
+    """Detection weights, imprecision and backaction as FMU inputs: q, p, Q, Qdot and y equal the
+    core's with the same normals."""
+    from conftest import get, put
+
+    cfg = _detector_plant()
+    inst = open_fmu(build_fmu("membrane", 3, modes=16))
+    B, N, K = 3, 16, core.BACKACTION_NORMALS
+    rng = np.random.default_rng(8)
+    q0, p0 = core.thermal_state(rng.standard_normal((B, N, 2)), core.stationary_energy(cfg))
+    inst.set_parameters(cfg, noise_source="input")
+    inst.initialise(0.0)
+    put(inst, "q", q0.ravel())
+    put(inst, "p", p0.ravel())
+    xy = rng.standard_normal(B)
+    put(inst, "xi_y", xy)
+    inst.exit_initialisation()
+    ref = core.Plant(cfg, B)
+    ref.set_state(q0, p0)
+    assert np.array_equal(get(inst, "y"), ref.signal(xy))
+    for k in range(15):
+        d = rng.uniform(0, cfg.drive_max, B)
+        xi, xf, xy = rng.standard_normal((B, N, 2)), rng.standard_normal((B, K)), rng.standard_normal(B)
+        for name, v in (("drive", d), ("xi", xi), ("xi_F", xf), ("xi_y", xy)):
+            put(inst, name, v.ravel())
+        inst.do_step(0.05 * k, 0.05)
+        ref.step(d, xi, backaction=xf)
+        assert np.array_equal(get(inst, "q"), ref.q.ravel()) and np.array_equal(get(inst, "p"), ref.p.ravel())
+        Q, Qd = ref.observe()
+        assert np.array_equal(get(inst, "Q"), Q) and np.array_equal(get(inst, "Qdot"), Qd)
+        assert np.array_equal(get(inst, "y"), ref.signal(xy))
+    # the weights enter: Q = sum_j c_j q_j, Qdot = sum_j c_j w_j p_j (not the plain sums)
+    c, w = np.array(cfg.detect), np.array(cfg.omega)
+    np.testing.assert_allclose(Q, ref.q @ c, rtol=1e-13)
+    np.testing.assert_allclose(Qd, ref.p @ (c * w), rtol=1e-13)
+    assert not np.allclose(Q, ref.q.sum(1))
+
+
+def test_internal_source_draws_detector_noise_in_the_documented_order(build_fmu, open_fmu):
+    """noise_source = 'internal': thermal start, y(0)'s xi_y, then per step the thermal normals,
+    xi_F, xi_y from PCG64(seed)."""
+    from conftest import get
+
+    cfg = _detector_plant(4)
+    inst = open_fmu(build_fmu("membrane", 2, modes=4))
+    B, N, K = 2, 4, core.BACKACTION_NORMALS
+    inst.set_parameters(cfg, noise_source="internal", initial_state="thermal", seed=77)
+    inst.initialise(0.0)
+    inst.exit_initialisation()
+    rng = np.random.Generator(np.random.PCG64(77))
+    ref = core.Plant(cfg, B)
+    ref.set_state(*core.thermal_state(rng.standard_normal((B, N, 2)), core.stationary_energy(cfg)))
+    assert np.array_equal(get(inst, "y"), ref.signal(rng.standard_normal(B)))
+    for k in range(5):
+        inst.do_step(0.05 * k, 0.05)
+        xi = rng.standard_normal((B, N, 2))
+        ref.step(0.0, xi, backaction=rng.standard_normal((B, K)))
+        assert np.array_equal(get(inst, "q"), ref.q.ravel())
+        assert np.array_equal(get(inst, "y"), ref.signal(rng.standard_normal(B)))
+
+
+def test_backaction_correlates_the_modes_as_the_closed_form():
+    """Undamped, cold modes driven only by the backaction c_j sqrt(S_F) dW_F: after a time t,
+    <p_i p_j> = c_i c_j S_F int_0^t cos(w_i u) cos(w_j u) du (one common force), within SE."""
+    from dataclasses import replace
+
+    cfg = replace(preset_plant("membrane", 3), gamma=(0.0,) * 3, nbar=(0.0,) * 3, backaction=0.5, g=(0.0,) * 3)
+    B, steps = 4000, 40
+    rng = np.random.default_rng(3)
+    pl = core.Plant(cfg, B)
+    for _ in range(steps):
+        pl.step(0.0, None, backaction=rng.standard_normal((B, core.BACKACTION_NORMALS)))
+    t = steps * cfg.dt
+    w, c = np.array(cfg.omega), np.array(cfg.detect)
+    for i, j in ((0, 0), (0, 1), (1, 2), (2, 2)):
+        wi, wj = w[i], w[j]
+
+        def sinc_int(a):  # int_0^t cos(a u) du
+            return t if a == 0 else math.sin(a * t) / a
+
+        want = c[i] * c[j] * cfg.backaction * 0.5 * (sinc_int(wi - wj) + sinc_int(wi + wj))
+        x = pl.p[:, i] * pl.p[:, j]
+        assert abs(x.mean() - want) < 4 * x.std() / math.sqrt(B), (i, j, x.mean(), want)
+    # per step the K = 4 normals carry all but a negligible share of the noise
+    assert core.backaction_factor(replace(preset_plant("membrane", 64), backaction=1.0), 0.05)[1] < 1e-12
+
+
+def test_bad_detector_values_give_one_line_errors(build_fmu, open_fmu):
+    cases = {
+        "imprecision": (-1.0, r"imprecision = -1.0: must be finite and >= 0"),
+        "backaction": (-2.0, r"backaction = -2.0: must be finite and >= 0"),
+        "detect": ([1.0, 2.0], r"detect: has 2 entries, expected 4"),
+    }
+    for key, (v, msg) in cases.items():
+        with pytest.raises(ConfigError, match=msg) as e:
+            config_from_dict({"plant": {key: v}})
+        assert "\n" not in str(e.value)
+    with pytest.raises(ConfigError, match="backaction > 0 with coupling = 'quadratic' and integrator = 'exact'"):
+        config_from_dict({"plant": {"preset": "single_mode_parametric", "backaction": 1e-3}})
+    with pytest.raises(ConfigError, match="measurement_strength = -1: must be finite and > 0"):
+        config_from_dict({"plant": {"measurement_strength": -1}})
+    with pytest.raises(ConfigError, match="policy.observation = 'y'"):
+        config_from_dict({"policy": {"observation": "y"}})
+    cfg = config_from_dict({"plant": {"measurement_strength": 0.5}})
+    assert cfg.plant.imprecision == 0.25 and cfg.plant.backaction == 1.0  # S S_F = 1/4
+    # a step too long for the backaction's normals is refused (fmi2Discard), the state kept
+    from conftest import get
+
+    from optocool.fmi import FMUError
+
+    inst = open_fmu(build_fmu("membrane", 3, modes=16))
+    inst.set_parameters(_detector_plant(), noise_source="internal")
+    inst.initialise(0.0)
+    inst.exit_initialisation()
+    q = get(inst, "q")
+    with pytest.raises(FMUError, match="backaction: a step of 5.0 is too long"):
+        inst.do_step(0.0, 5.0)
+    assert np.array_equal(get(inst, "q"), q)
+
+
+def test_signal_observation_sees_only_the_noisy_signal(build_fmu):
+    from optocool.env import CoolingEnv
+
+    cfg = config_from_dict(
+        {"plant": {"preset": "membrane", "modes": 4, "imprecision": 0.5}, "policy": {"observation": "signal"}}
+    )
+    with CoolingEnv(cfg, 2, seed=1, fmu_path=build_fmu("membrane", 2, modes=4)) as env:
+        obs, _ = env.reset()
+        assert obs.shape == (2, 1) and env.obs_dim == 1
+        for _ in range(3):
+            obs, _ = env.step(np.zeros(2, np.int64))
+        q, p = env.state()
+        Q = q @ np.array(cfg.plant.detect)
+        noise = obs[:, 0].astype(float) * env.scale - Q
+        assert np.all(np.abs(noise) > 1e-3)  # the imprecision noise is there: sqrt(S/dt) ~ 3

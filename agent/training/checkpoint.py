@@ -205,7 +205,7 @@ def checkpoint_config(ck: dict) -> ExperimentConfig:
 
 
 def obs_dim(cfg: ExperimentConfig) -> int:
-    return 2 * cfg.plant.n_modes if cfg.policy.observation == "full" else 2
+    return {"full": 2 * cfg.plant.n_modes, "signal": 1}.get(cfg.policy.observation, 2)
 
 
 def load_policy(run: str | Path) -> tuple[ExperimentConfig, Policy, dict]:
