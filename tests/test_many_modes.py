@@ -285,7 +285,6 @@ def test_bad_detector_values_give_one_line_errors(build_fmu, open_fmu):
     assert cfg.plant.imprecision == 0.25 and cfg.plant.backaction == 1.0  # S S_F = 1/4
     # a step too long for the backaction's normals is refused (fmi2Discard), the state kept
     from conftest import get
-
     from optocool.fmi import FMUError
 
     inst = open_fmu(build_fmu("membrane", 3, modes=16))
