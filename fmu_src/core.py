@@ -125,6 +125,24 @@ def backaction_factor(cfg: PlantConfig, h: float, D=None) -> tuple[np.ndarray, f
     factored by an SVD; the K = BACKACTION_NORMALS leading directions carry it, the residual share
     (neglected trace / trace) is returned (< 1e-12 at dt = 0.05 for omega h <~ 1). Mode ordering
     (q_1..q_N, p_1..p_N)."""
+    F = _backaction_responses(cfg, h, D)
+    U, sv, _ = np.linalg.svd(F, full_matrices=False)
+    K = min(BACKACTION_NORMALS, len(sv))
+    tot = float(np.sum(sv * sv))
+    resid = float(np.sum(sv[K:] ** 2) / tot) if tot > 0 else 0.0
+    out = np.zeros((F.shape[0], BACKACTION_NORMALS))
+    out[:, :K] = U[:, :K] * sv[:K]
+    return out, resid
+
+
+def backaction_covariance(cfg: PlantConfig, h: float) -> np.ndarray:
+    """The full (2N, 2N) covariance of one step's backaction noise (:func:`backaction_factor`)."""
+    F = _backaction_responses(cfg, h)
+    return F @ F.T
+
+
+def _backaction_responses(cfg: PlantConfig, h: float, D=None) -> np.ndarray:
+    """F (2N, M) with C = F F^T: the responses sqrt(S_F wt_m) c_j Phi_j(u_m) e_p at the quadrature nodes."""
     w = np.asarray(cfg.omega, dtype=float)
     N = len(w)
     c = np.asarray(cfg.detect, dtype=float)
@@ -136,13 +154,7 @@ def backaction_factor(cfg: PlantConfig, h: float, D=None) -> tuple[np.ndarray, f
     sw = np.sqrt(0.5 * h * wt) * math.sqrt(cfg.backaction)
     F[:N] = (c[None, :] * co["phi12"] * sw[:, None]).T
     F[N:] = (c[None, :] * co["phi22"] * sw[:, None]).T
-    U, sv, _ = np.linalg.svd(F, full_matrices=False)
-    K = min(BACKACTION_NORMALS, len(sv))
-    tot = float(np.sum(sv * sv))
-    resid = float(np.sum(sv[K:] ** 2) / tot) if tot > 0 else 0.0
-    out = np.zeros((2 * N, BACKACTION_NORMALS))
-    out[:, :K] = U[:, :K] * sv[:K]
-    return out, resid
+    return F
 
 
 def stationary_energy(cfg: PlantConfig) -> np.ndarray:

@@ -312,3 +312,131 @@ def test_signal_observation_sees_only_the_noisy_signal(build_fmu):
         Q = q @ np.array(cfg.plant.detect)
         noise = obs[:, 0].astype(float) * env.scale - Q
         assert np.all(np.abs(noise) > 1e-3)  # the imprecision noise is there: sqrt(S/dt) ~ 3
+
+
+# ---------------------------------------------------------------------------- controllers and bounds
+def _rollout_energy(cfg, controller, fmu, B, warm, spaced, snaps, seed=4):
+    """Mean total energy over ``snaps`` recordings ``spaced`` steps apart after ``warm`` steps, and
+    its SE (the snapshots are further apart than the correlation time: independent)."""
+    from optocool.controllers.rollout import rollout
+
+    r = rollout(
+        cfg,
+        controller,
+        B,
+        warm + spaced * (snaps - 1),
+        B,
+        seed,
+        record_every=spaced,
+        examples=0,
+        fmu_path=fmu,
+        progress=False,
+    )
+    idx = [int(np.argmin(np.abs(r.times / cfg.plant.dt - (warm + spaced * i)))) for i in range(snaps)]
+    return float(np.mean(r.mean_total[idx])), float(np.sqrt(np.sum(r.se_total[idx] ** 2)) / snaps), r
+
+
+def test_imprecision_cold_damping_floor_against_its_closed_form(build_fmu):
+    """One mode, cold damping on the backward-difference velocity of the noisy signal, at the
+    closed form's optimal gain: the simulated floor equals the exact discrete value within SE, and
+    the high-Q closed form agrees with that to 1%."""
+    from optocool.controllers.baselines import (
+        ColdDamping,
+        cold_damping_energy_imprecision,
+        cold_damping_energy_signal_discrete,
+        cold_damping_optimal_rate,
+    )
+
+    S = 0.5
+    cfg = config_from_dict(
+        {
+            "plant": {"preset": "thermalization", "g": [1.0], "two_sided": True, "drive_max": 1e4, "imprecision": S},
+            "action": {"scale": 1e3},
+            "policy": {"observation": "signal"},
+        }
+    )
+    p = cfg.plant
+    rate, e_star = cold_damping_optimal_rate(p.nbar[0], p.gamma[0], S, w=1.0, dt=p.dt)
+    exact = cold_damping_energy_signal_discrete(1.0, p.gamma[0], p.nbar[0], 1.0, rate, p.dt, S)
+    assert abs(e_star / exact - 1) < 0.01
+    assert e_star < cold_damping_energy_imprecision(p.nbar[0], p.gamma[0], 1.3 * rate, S, w=1.0, dt=p.dt)
+    assert e_star < cold_damping_energy_imprecision(p.nbar[0], p.gamma[0], 0.7 * rate, S, w=1.0, dt=p.dt)
+    B = 200
+    ctl = ColdDamping(cfg, rate, quantised=False)  # Gamma = g G w with g = w = 1
+    mean, se, _ = _rollout_energy(cfg, ctl, build_fmu("thermalization", B), B, warm=2400, spaced=800, snaps=4)
+    assert abs(mean - exact) < 3.5 * se, (mean, se, exact)
+    assert se < 0.05 * exact  # the test can tell
+
+
+def test_lqg_bound_with_imprecision_against_kalman_lqr_simulation(build_fmu):
+    """The observation-limited bound for the noisy signal (imprecision and backaction) against a
+    brute-force rollout of the Kalman filter + cheap-control LQR law (two-sided, unclipped) within SE."""
+    from optocool.controllers.baselines import LinearFeedback
+    from optocool.controllers.limits import full_state_bound, observation_bound
+
+    cfg = config_from_dict(
+        {
+            "plant": {
+                "preset": "membrane",
+                "modes": 3,
+                "membrane": {"aspect": 1.1},
+                "two_sided": True,
+                "drive_max": 1e5,
+                "imprecision": 0.01,
+                "backaction": 2e-3,
+            },
+            "action": {"scale": 1e4},
+            "policy": {"observation": "signal"},
+        }
+    )
+    bound = observation_bound(cfg.plant, observation="signal")
+    full = full_state_bound(cfg.plant)
+    assert bound.total > 1.5 * full.total  # the imprecision costs: the bound can tell
+    B = 200
+    ctl = LinearFeedback(cfg, rho=0.0, offset=0.0, oracle=False, quantised=False)
+    mean, se, _ = _rollout_energy(cfg, ctl, build_fmu("membrane", B, modes=3), B, warm=3000, spaced=100, snaps=6)
+    assert abs(mean - bound.total) < 3.5 * se, (mean, se, bound.total)
+
+
+def test_dark_mode_of_a_square_membrane_stays_thermal(build_fmu):
+    """Square membrane, modes (1,2) and (2,1) degenerate: one combination is undriven and unobserved.
+    The bound keeps it thermal exactly; under cold damping, the Kalman controller and the LQR law on
+    the true state its energy stays nbar + 1/2 within SE, while a split pair (aspect 1.05) has none."""
+    from optocool.controllers.baselines import ColdDamping, LinearFeedback, ModelBased
+    from optocool.controllers.limits import dark_modes, full_state_bound, limits
+
+    cfg = config_from_dict({"plant": {"preset": "membrane", "modes": 3}})
+    p = cfg.plant
+    dm = dark_modes(p)
+    assert dm["dark"] == 1 and dm["undriven"] == 1
+    d = np.array(dm["directions"][0])
+    np.testing.assert_allclose(d @ np.array(p.g), 0.0, atol=1e-14)
+    np.testing.assert_allclose(d @ np.array(p.detect), 0.0, atol=1e-14)
+    thermal = p.nbar[1] + 0.5
+    assert dm["dark_thermal"] == pytest.approx(thermal) and dm["dark_share"] == pytest.approx(
+        thermal / sum(n + 0.5 for n in p.nbar)
+    )
+    C = full_state_bound(p).covariance
+    N = p.n_modes
+    e_dark = 0.5 * (d @ C[:N, :N] @ d + d @ C[N:, N:] @ d)
+    assert e_dark == pytest.approx(thermal, rel=1e-6)
+    assert limits(cfg)["full_state"]["total"] > thermal
+    assert (
+        dark_modes(config_from_dict({"plant": {"preset": "membrane", "modes": 3, "membrane": {"aspect": 1.05}}}).plant)[
+            "dark"
+        ]
+        == 0
+    )
+    B = 200
+    fmu = build_fmu("membrane", B, modes=3)
+    for ctl in (
+        ColdDamping(cfg, 1.0),
+        ModelBased(cfg, rho=1e-3, rule="lqr"),
+        LinearFeedback(cfg, 0.0, 5.0, oracle=True),
+    ):
+        _, _, r = _rollout_energy(cfg, ctl, fmu, B, warm=400, spaced=400, snaps=1)
+        q, pp = r.final[:, :, 0], r.final[:, :, 1]
+        e = 0.5 * ((q @ d) ** 2 + (pp @ d) ** 2)
+        assert abs(e.mean() - thermal) < 3.5 * e.std() / math.sqrt(B), (ctl.name, e.mean(), thermal)
+        bright = 0.5 * ((q @ np.array(p.g)) ** 2) / (np.array(p.g) @ np.array(p.g))
+        assert bright.mean() < 0.5 * thermal  # the controller does cool what it can reach

@@ -12,7 +12,8 @@ Controllers
     :class:`BangBang`       linear: the largest level when Qdot > 0 (then F_j = -g_j I opposes the
                             collective velocity), else the smallest (0 one-sided); quadratic: the
                             largest level (stiffest spring) when q qdot > 0, else the smallest.
-    :class:`ColdDamping`    linear: I = G Qdot; quadratic (parametric feedback): I = G Q Qdot;
+    :class:`ColdDamping`    linear: I = G Qdot; quadratic (parametric feedback): I = G Q Qdot (with
+                            ``policy.observation = 'signal'``: Qdot = (y_k - y_{k-1}) / dt);
                             clipped to the actuator range, quantised to the nearest level (or a real
                             drive with ``quantised=False``). G from :func:`tune_cold_damping`.
     :class:`ModelBased`     a Kalman filter on (Q, Qdot) over the full state (all q_j, p_j), built from
@@ -27,8 +28,11 @@ Controllers
 Kalman filter (:class:`ModelBased`). State x = (q_1..q_N, p_1..p_N). Over one step with the level
 I held, x' = Phi(D) x + b I + w with w ~ N(0, Sigma(D)), D = 0 (linear) or D_j = 2 g2_j I (quadratic),
 b_j = -g_j (uq_j, up_j) (linear) or 0 (quadratic); Phi, u, Sigma are the core's closed forms for the
-communication step dt. Measurement y = H x = (sum_j q_j, sum_j w_j p_j). The plant's measurement is
-noiseless; the filter uses R = r^2 1 with r = ``meas_sd`` = 1e-5 as a regulariser (it keeps the
+communication step dt; Sigma includes the detector's backaction noise S_F (``plant.backaction``).
+Measurement y = H x = (sum_j c_j q_j, sum_j c_j w_j p_j) (c_j = ``plant.detect``), or with
+``policy.observation = 'signal'`` the detector signal y = sum_j c_j q_j + noise of variance S/dt
+(``plant.imprecision``), which the filter adds to R. The collective measurement is noiseless;
+the filter uses R = r^2 1 with r = ``meas_sd`` = 1e-5 as a regulariser (it keeps the
 innovation covariance invertible; it is above the float32 rounding of the observation, <= 1.2e-6 at
 thermal amplitudes, and far below the per-step process noise in Qdot, ~0.04). Initial prior: the
 thermal state, mean 0 and covariance (nbar_j + 1/2) 1, which is exactly how the test set is drawn,
@@ -70,7 +74,7 @@ from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 from optocool_plant.core import exact_coefficients
 
 from optocool.config import ConfigError, ExperimentConfig
-from optocool.controllers.limits import equilibrium, lqr, observation_matrix, state_space
+from optocool.controllers.limits import equilibrium, lqr, measurement_noise, observation_matrix, state_space
 from optocool.controllers.rollout import Controller, PolicyController, rollout
 from optocool.env import CoolingEnv
 from optocool.training.checkpoint import CheckpointError, load_policy
@@ -103,12 +107,23 @@ LQR_OFFSETS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.4)
 
 # ============================================================================ helpers
 def measurement(obs: np.ndarray, env: CoolingEnv) -> tuple[np.ndarray, np.ndarray]:
-    """(Q, Qdot) in physical units (float64, (B,) each) from an observation as the policy sees it."""
+    """(Q, Qdot) in physical units (float64, (B,) each) from an observation as the policy sees it
+    (with ``policy.observation = 'signal'`` Qdot is not measured: use :func:`measured_vector`)."""
+    if getattr(env, "signal", False):
+        raise ConfigError("this controller needs (Q, Qdot); policy.observation = 'signal' gives only y")
     x = np.asarray(obs, dtype=float) * env.scale
     if env.full:  # (q_1..q_N, w_1 p_1..w_N p_N)
         n = env.n_modes
         return x[:, :n].sum(1), x[:, n:].sum(1)
     return x[:, 0], x[:, 1]
+
+
+def measured_vector(obs: np.ndarray, env: CoolingEnv) -> np.ndarray:
+    """The measurement y_k the Kalman filter sees, (B, m) float64: (Q, Qdot) (collective, full) or
+    the detector signal y (signal, (B, 1))."""
+    if getattr(env, "signal", False):
+        return np.asarray(obs, dtype=float) * env.scale
+    return np.stack(measurement(obs, env), axis=1)
 
 
 def intensity_levels(cfg: ExperimentConfig) -> np.ndarray:
@@ -185,10 +200,22 @@ class ColdDamping(Controller):
         self.quadratic = cfg.plant.coupling == "quadratic"
         self.levels = intensity_levels(cfg)
         self.lo, self.hi = cfg.plant.drive_min, cfg.plant.drive_max
+        self.dt = cfg.plant.dt
         self.name = name or f"cold damping (G = {self.gain:.3g})"
 
+    def reset(self, env, obs):
+        self._y_prev = None
+
     def drive(self, obs, env) -> np.ndarray:
-        Q, Qd = measurement(obs, env)
+        if getattr(env, "signal", False):
+            # only the noisy signal y_k: the velocity is its backward difference (y_k - y_{k-1}) / dt
+            # (0 at the first step); docs/theory.md section 8 gives the floor this leaves
+            Q = np.asarray(obs[:, 0], dtype=float) * env.scale
+            prev = getattr(self, "_y_prev", None)
+            Qd = np.zeros_like(Q) if prev is None else (Q - prev) / self.dt
+            self._y_prev = Q
+        else:
+            Q, Qd = measurement(obs, env)
         return np.clip(self.gain * (Q * Qd if self.quadratic else Qd), self.lo, self.hi)
 
     def act(self, obs, env):
@@ -245,8 +272,9 @@ class ModelBased(Controller):
             self.Phi, self.Sigma = Phi[0], Sig[0]
         else:
             self.Phi_tab, self.Sigma_tab = Phi, Sig
-        self.H = observation_matrix(p, "collective")
-        self.R = meas_sd**2 * np.eye(2)
+        obs_kind = "signal" if cfg.policy.observation == "signal" else "collective"
+        self.H = observation_matrix(p, obs_kind)
+        self.R = measurement_noise(p, obs_kind, meas_sd)  # + the imprecision S/dt for 'signal'
         self.P0 = np.diag(np.concatenate([np.asarray(p.nbar) + 0.5] * 2))
         # --- decision cost
         if rule == "lqr":
@@ -269,11 +297,10 @@ class ModelBased(Controller):
         self._update(obs, env)
 
     def _update(self, obs, env):
-        Q, Qd = measurement(obs, env)
-        y = np.stack([Q, Qd], axis=1)
+        y = measured_vector(obs, env)
         H, P = self.H, self.P
         PHt = P @ H.T  # (..., n, 2)
-        Sinn = H @ PHt + self.R  # (..., 2, 2)
+        Sinn = H @ PHt + self.R  # (..., m, m)
         K = np.linalg.solve(Sinn, np.swapaxes(PHt, -1, -2))  # S^-1 (P H^T)^T = K^T
         K = np.swapaxes(K, -1, -2)  # (..., n, 2)
         innov = y - self.m @ H.T
@@ -666,3 +693,66 @@ def parametric_rate_sampled(eps: float, w: float = 1.0, dt: float = 0.05) -> flo
 def parametric_floor(gamma: float, nbar: float, rate: float) -> float:
     """Stationary mean energy with cooling rate Gamma and bath (gamma, nbar): gamma (nbar+1/2)/(gamma+Gamma)."""
     return gamma * (nbar + 0.5) / (gamma + rate)
+
+
+def cold_damping_energy_imprecision(
+    nbar: float, gamma: float, rate: float, S: float, S_F: float = 0.0, w: float = 1.0, dt: float = 0.0
+) -> float:
+    """Stationary energy of one mode (detect 1) under cold damping of rate Gamma = g G w whose velocity
+    is the backward difference of a signal with imprecision S (and backaction S_F), high-Q limit:
+
+        E = [gamma (nbar + 1/2) + S_F / 2 + Gamma^2 S / 2] / (gamma + Gamma) + Gamma^2 S / (2 w^2 dt)
+
+    The first term is the resonant part (the force noise g G d(noise)/dt has density Gamma^2 S at
+    w); the second the out-of-band kick of the latest sample, seen at the sampling times (dt = 0:
+    a band-limited velocity estimate, no such term). docs/theory.md, section 8."""
+    out = (gamma * (nbar + 0.5) + 0.5 * S_F + 0.5 * rate * rate * S) / (gamma + rate)
+    return out + (rate * rate * S / (2 * w * w * dt) if dt > 0 else 0.0)
+
+
+def cold_damping_optimal_rate(
+    nbar: float, gamma: float, S: float, S_F: float = 0.0, w: float = 1.0, dt: float = 0.0
+) -> tuple[float, float]:
+    """(Gamma*, E*) minimising :func:`cold_damping_energy_imprecision` over Gamma > 0. dt = 0:
+    Gamma* = -gamma + sqrt(gamma^2 + (2 gamma (nbar + 1/2) + S_F) / S), E* = S Gamma*
+    (~ sqrt(2 gamma (nbar + 1/2) S) at small S); dt > 0: the root of the cubic dE/dGamma = 0."""
+    if not S > 0:
+        return math.inf, 0.0
+    if dt <= 0:
+        r = -gamma + math.sqrt(gamma * gamma + (2 * gamma * (nbar + 0.5) + S_F) / S)
+        return r, S * r
+    a, b, c = gamma * (nbar + 0.5) + 0.5 * S_F, 0.5 * S, S / (2 * w * w * dt)
+    # d/dG [(a + b G^2)/(gamma + G) + c G^2] = 0  <=>  b G^2 + 2 b gamma G - a + 2 c G (gamma + G)^2 = 0
+    roots = np.roots([2 * c, 4 * c * gamma + b, 2 * c * gamma * gamma + 2 * b * gamma, -a])
+    r = min((float(x.real) for x in roots if abs(x.imag) < 1e-12 and x.real > 0), default=math.inf)
+    return r, cold_damping_energy_imprecision(nbar, gamma, r, S, S_F, w, dt)
+
+
+def cold_damping_energy_signal_discrete(
+    w: float, gamma: float, nbar: float, g: float, G: float, dt: float, S: float, S_F: float = 0.0
+) -> float:
+    """Exact stationary mean energy at the sampling times of one mode (detect 1) under the
+    ``ColdDamping`` law on the signal: I_k = G (y_k - y_{k-1}) / dt, y_k = q_k + sqrt(S/dt) n_k,
+    force -g I_k held over the step (two-sided, unclipped). Augmented state z = (q_k, p_k, q_{k-1},
+    n_{k-1}); its covariance from the discrete Lyapunov equation with the core's exact coefficients."""
+    from dataclasses import replace as _replace
+
+    from optocool_plant.params import PlantConfig
+
+    plant = PlantConfig(omega=(w,), gamma=(gamma,), nbar=(nbar,), g=(g,), g2=(0.0,), dt=dt, backaction=S_F)
+    Phi, b, Sig = state_space(_replace(plant, dt=dt), dt)
+    Phi, Sig = Phi[0], Sig[0]
+    s = math.sqrt(S / dt)
+    k = G / dt
+    A = np.zeros((4, 4))
+    A[:2, :2] = Phi
+    A[:2, 0] += b * k
+    A[:2, 2] = -b * k
+    A[:2, 3] = -b * k * s
+    A[2, 0] = 1.0
+    v = np.array([b[0] * k * s, b[1] * k * s, 0.0, 1.0])
+    Qz = np.zeros((4, 4))
+    Qz[:2, :2] = Sig
+    Qz += np.outer(v, v)
+    C = solve_discrete_lyapunov(A, Qz)
+    return float(0.5 * (C[0, 0] + C[1, 1]))

@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 
-from optocool_plant.core import exact_coefficients
+from optocool_plant.core import backaction_covariance, exact_coefficients
 from optocool_plant.params import PlantConfig
 
 from optocool.config import ConfigError
@@ -58,7 +58,8 @@ def state_space(plant: PlantConfig, dt: float | None = None, D=None):
     """The core's exact one-step model in matrix form: (Phi (L, 2N, 2N), b (2N,), Sigma (L, 2N, 2N)).
 
     State ordering (q_1..q_N, p_1..p_N). ``D`` (L, N): spring shifts, one row per held level
-    (quadratic coupling); None = no shift (L = 1). b is the response to a unit held drive for linear
+    (quadratic coupling); None = no shift (L = 1). Sigma includes the detector's backaction noise
+    (``plant.backaction``; computed without spring shift). b is the response to a unit held drive for linear
     coupling (F_j = -g_j u), zero for quadratic coupling. Free space only (the drive is the intensity).
     """
     dt = plant.dt if dt is None else float(dt)
@@ -76,6 +77,8 @@ def state_space(plant: PlantConfig, dt: float | None = None, D=None):
     Sig[:, iq, iq] = np.broadcast_to(c["Sqq"], (L, N))
     Sig[:, iq, ip] = Sig[:, ip, iq] = np.broadcast_to(c["Sqp"], (L, N))
     Sig[:, ip, ip] = np.broadcast_to(c["Spp"], (L, N))
+    if plant.backaction > 0:  # the detector's force noise, common to the modes (linear coupling: D = 0)
+        Sig += backaction_covariance(plant, dt)[None]
     b = np.zeros(n)
     if plant.coupling == "linear":
         g = np.asarray(plant.g)
@@ -85,18 +88,77 @@ def state_space(plant: PlantConfig, dt: float | None = None, D=None):
 
 
 def observation_matrix(plant: PlantConfig, observation: str = "collective") -> np.ndarray:
-    """H with y = H x: 'collective' (Q, Qdot) = (sum_j q_j, sum_j w_j p_j), (2, 2N); 'full' every
-    (q_j, w_j p_j), (2N, 2N) (the state itself, up to scaling)."""
+    """H with y = H x: 'collective' (Q, Qdot) = (sum_j c_j q_j, sum_j c_j w_j p_j), (2, 2N); 'full'
+    every (q_j, w_j p_j), (2N, 2N) (the state itself, up to scaling); 'signal' Q only, (1, 2N)
+    (its imprecision noise: :func:`measurement_noise`). c_j = ``plant.detect``."""
     N = plant.n_modes
     w = np.asarray(plant.omega)
-    if observation == "collective":
-        H = np.zeros((2, 2 * N))
-        H[0, :N] = 1.0
-        H[1, N:] = w
+    c = np.asarray(plant.detect, dtype=float)
+    if observation in ("collective", "signal"):
+        H = np.zeros((2 if observation == "collective" else 1, 2 * N))
+        H[0, :N] = c
+        if observation == "collective":
+            H[1, N:] = c * w
         return H
     if observation == "full":
         return np.diag(np.concatenate([np.ones(N), w]))
-    raise ConfigError(f"observation = {observation!r}: must be 'collective' or 'full'")
+    raise ConfigError(f"observation = {observation!r}: must be 'collective', 'full' or 'signal'")
+
+
+def measurement_noise(plant: PlantConfig, observation: str, meas_sd: float = 0.0) -> np.ndarray:
+    """R, the covariance of the measurement noise of y_k: meas_sd^2 1 plus, for 'signal', the
+    detector's imprecision S / dt (y_k = Q(t_k) + sqrt(S/dt) xi_k)."""
+    m = observation_matrix(plant, observation).shape[0]
+    R = float(meas_sd) ** 2 * np.eye(m)
+    if observation == "signal":
+        R += plant.imprecision / plant.dt
+    return R
+
+
+def dark_modes(plant: PlantConfig, observation: str = "collective") -> dict:
+    """The mode combinations no controller can cool: ``undriven`` ones (orthogonal to the drive's
+    g within a group of exactly degenerate modes, equal (w, gamma, nbar), or a lone mode with
+    g_j = 0) keep their thermal energy under any policy; ``dark`` ones are also unobserved
+    (orthogonal to the detection weights c too; with 'full' observation nothing is unobserved).
+    A square membrane's pairs (m, n), (n, m) give one dark combination each (docs/theory.md).
+
+    Returns counts, their thermal energy [quanta], its share of the thermal total and the unit
+    directions (N,) of the dark combinations."""
+    w, gm, nb = plant.omega, plant.gamma, plant.nbar
+    g, c = np.asarray(plant.g, float), np.asarray(plant.detect, float)
+    if plant.coupling != "linear":
+        g = np.asarray(plant.g2, float)
+    groups: dict = {}
+    for j in range(plant.n_modes):
+        groups.setdefault((w[j], gm[j], nb[j]), []).append(j)
+    und = dark = 0
+    e_und = e_dark = 0.0
+    dirs = []
+    for (_, _, n), idx in groups.items():
+        k = len(idx)
+        gv = g[idx][:, None]
+        r_g = int(np.linalg.matrix_rank(gv, tol=1e-12 * max(1.0, float(np.abs(g).max()))))
+        both = np.concatenate([gv, c[idx][:, None]], axis=1) if observation != "full" else np.eye(k)
+        r_b = int(np.linalg.matrix_rank(both, tol=1e-12 * max(1.0, float(np.abs(both).max()))))
+        und += k - r_g
+        e_und += (k - r_g) * (n + 0.5)
+        if r_b < k:
+            dark += k - r_b
+            e_dark += (k - r_b) * (n + 0.5)
+            _, _, vt = np.linalg.svd(both.T)
+            for v in vt[r_b:]:
+                d = np.zeros(plant.n_modes)
+                d[idx] = v
+                dirs.append(d)
+    thermal = float(sum(n + 0.5 for n in nb))
+    return {
+        "undriven": und,
+        "undriven_thermal": e_und,
+        "dark": dark,
+        "dark_thermal": e_dark,
+        "dark_share": e_dark / thermal if thermal else 0.0,
+        "directions": [list(map(float, d)) for d in dirs],
+    }
 
 
 def equilibrium(plant: PlantConfig, u0: float, dt: float | None = None) -> np.ndarray:
@@ -161,7 +223,8 @@ def lqr(plant: PlantConfig, rho: float = 0.0, dt: float | None = None) -> tuple[
 def kalman(
     plant: PlantConfig, observation: str = "collective", meas_sd: float = 0.0, dt: float | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Steady-state Kalman covariances (M prior, P posterior), each (2N, 2N), for y = H x + N(0, meas_sd^2).
+    """Steady-state Kalman covariances (M prior, P posterior), each (2N, 2N), for y = H x + N(0, R)
+    (R = :func:`measurement_noise`: meas_sd^2, plus the detector's imprecision S/dt for 'signal').
 
     meas_sd = 0: the plant's noiseless measurement (the innovation covariance H M H^T is positive
     definite because the step noise Sigma is, so the filter is regular). A full-rank H gives P = 0.
@@ -171,8 +234,8 @@ def kalman(
     Phi, _, Sig = state_space(plant, dt)
     Phi, Sig = Phi[0], Sig[0]
     H = observation_matrix(plant, observation)
-    R = float(meas_sd) ** 2 * np.eye(H.shape[0])
-    if np.linalg.matrix_rank(H) == H.shape[1] and meas_sd == 0:
+    R = measurement_noise(plant, observation, meas_sd)
+    if np.linalg.matrix_rank(H) == H.shape[1] and not R.any():
         return Sig.copy(), np.zeros_like(Sig)
     try:
         M = solve_discrete_are(Phi.T, H.T, Sig, R)
@@ -214,9 +277,15 @@ class Bound:
     drive_rms: float = 0.0
     observation: str = "full state"
     gain: tuple[float, ...] = field(default=(), repr=False)
+    covariance: np.ndarray | None = field(default=None, repr=False, compare=False)
+    """The stationary covariance (2N, 2N) of the state x = (q, p) under the law reaching the bound."""
 
     def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items() if k != "gain"}
+        return {
+            k: (list(v) if isinstance(v, tuple) else v)
+            for k, v in self.__dict__.items()
+            if k not in ("gain", "covariance")
+        }
 
 
 def full_state_bound(plant: PlantConfig, dt: float | None = None, rho: float = 0.0) -> Bound:
@@ -244,6 +313,7 @@ def full_state_bound(plant: PlantConfig, dt: float | None = None, rho: float = 0
         drive_rms=float(np.sqrt(max(K @ C @ K, 0.0))),
         observation="full state",
         gain=tuple(map(float, K)),
+        covariance=C,
     )
 
 
@@ -278,6 +348,7 @@ def observation_bound(
         drive_rms=float(np.sqrt(max(K @ Ch @ K, 0.0))),
         observation=observation,
         gain=tuple(map(float, K)),
+        covariance=P + Ch,
     )
 
 
@@ -324,6 +395,7 @@ def limits(cfg) -> dict:
         out["parametric"] = parametric_bound(p)
         return out
     _linear_only(p, "limits")
+    out["dark_modes"] = dark_modes(p, cfg.policy.observation)
     out["full_state"] = full_state_bound(p).to_dict()
     out["observation"] = observation_bound(p, observation=cfg.policy.observation).to_dict()
     if cfg.policy.observation != "collective":
@@ -377,6 +449,13 @@ def format_limits(lim: dict) -> str:
         "mean steady-state energy at the control steps [quanta]",
         f"  thermal (no feedback): {lim['thermal']:.6g}",
     ]
+    if lim.get("dark_modes", {}).get("undriven"):
+        d = lim["dark_modes"]
+        L.append(
+            f"  uncoolable: {d['undriven']} undriven mode combination(s) (thermal {d['undriven_thermal']:.5g}), "
+            f"{d['dark']} of them dark (undriven and unobserved; thermal {d['dark_thermal']:.5g}, "
+            f"{100 * d['dark_share']:.3g}% of the thermal energy); every bound below includes them"
+        )
     head = "  " + " " * 44 + "".join(f"{'mode ' + str(j + 1):>11}" for j in range(n))
     if "full_state" in lim:
         L.append(head)
