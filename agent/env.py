@@ -133,7 +133,8 @@ class CoolingEnv:
         if q0 is None:
             q0, p0 = thermal_state(self.rng.standard_normal((self.batch, self.n_modes, 2)), self._ebar)
         xi_y0 = self.rng.standard_normal(self.batch) if self._det is not None and self._imprecise else None
-        Q, Qd = self.plant.reset(q0, p0, alpha0, xi_y0)
+        # (the parallel plant has no detector inputs: refused above with detector noise)
+        Q, Qd = self.plant.reset(q0, p0, alpha0) if xi_y0 is None else self.plant.reset(q0, p0, alpha0, xi_y0)
         self.t = 0
         e0 = total_energy(energy(q0, p0))
         return self._obs(Q, Qd), e0
