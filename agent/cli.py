@@ -1,6 +1,6 @@
 """The ``optocool`` command line.
 
-    optocool build-fmu [--preset P] [--batch B] [--binary native|stock]
+    optocool build-fmu [--preset P] [--modes N] [--batch B] [--binary native|stock]
                                                       build the plant FMU (folder: see build-fmu -h)
     optocool run [CONFIG]                             main job: build FMUs, train, evaluate, compare
     optocool train CONFIG [--run-dir D] [--resume]    REINFORCE or PPO through the FMU
@@ -37,7 +37,7 @@ def _cmd_build(a):
 
     if a.out is None:
         print(f"FMU folder: {fmu_dir()} ({fmu_dir_kind()})")
-    build_fmu(a.preset, a.batch, a.out, binary=a.binary)
+    build_fmu(a.preset, a.batch, a.out, binary=a.binary, modes=a.modes)
 
 
 def _cmd_train(a):
@@ -190,7 +190,10 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--preset",
         default="four_mode_linear",
-        help="plant preset: four_mode_linear, single_mode_parametric, thermalization",
+        help="plant preset: four_mode_linear, single_mode_parametric, thermalization, membrane",
+    )
+    b.add_argument(
+        "--modes", type=int, default=None, help="number of modes N (default: the preset's; membrane: 1..1024)"
     )
     b.add_argument("--batch", type=int, default=1, help="trajectories per FMU instance")
     b.add_argument(

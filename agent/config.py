@@ -3,7 +3,10 @@
 An experiment file (``configs/*.toml``) has the sections ``[plant]``, ``[action]``, ``[policy]``,
 ``[train]``, ``[eval]``; every key is optional and defaults to the values below (the paper's).
 ``[plant] preset = "..."`` picks the plant defaults (``four_mode_linear``,
-``single_mode_parametric``, ``thermalization``) that the other ``[plant]`` keys then override.
+``single_mode_parametric``, ``thermalization``, ``membrane``) that the other ``[plant]`` keys then
+override; ``modes = N`` its number of modes, ``[plant.membrane]`` the membrane's parameters
+(:class:`optocool_plant.params.MembraneSpec`) and ``measurement_strength = k`` a quantum-limited
+detector (imprecision 1/(8k), backaction 2k).
 Unknown sections or keys, and values of the wrong type or range, raise :class:`ConfigError` with a
 one-line message naming the key. Every float must be finite (TOML's ``inf``/``nan`` are refused) and
 within the range its field documents. The shipped files are package data (``optocool/configs``, a
@@ -31,7 +34,14 @@ from pathlib import Path
 import numpy as np
 
 from optocool_plant.build import fmu_path as plant_fmu_path
-from optocool_plant.params import PRESETS, PlantConfig
+from optocool_plant.params import (
+    PRESET_MODES,
+    PRESETS,
+    MembraneSpec,
+    PlantConfig,
+    preset_plant,
+    quantum_limited_detector,
+)
 
 from optocool.training.algorithms import ALGORITHMS
 
@@ -92,7 +102,8 @@ class PolicyConfig:
     hidden: tuple[int, ...] = (100, 100)
     """Hidden layer widths: (60, 60) for one mode, (100, 100) for four in the paper."""
     observation: str = "collective"
-    """'collective': (Q, Qdot) (paper); 'full': every (q_j, w_j p_j), for comparison."""
+    """'collective': (Q, Qdot) (paper); 'full': every (q_j, w_j p_j), for comparison; 'signal': the
+    detector's noisy y_k = Q + sqrt(S/dt) xi_k only (plant.imprecision S; Qdot not measured)."""
     obs_scale: float = 0.0
     """Divide observations by this fixed scale; 0 means the thermal rms sqrt(sum_j (nbar_j+1/2))."""
     kind: str = "mlp"
@@ -246,8 +257,8 @@ class ExperimentConfig:
     # ----------------------------------------------------------------- derived
     @property
     def obs_dim(self) -> int:
-        """Entries of one observation: 2N with ``policy.observation = 'full'``, else 2 (Q, Qdot)."""
-        return 2 * self.plant.n_modes if self.policy.observation == "full" else 2
+        """Entries of one observation: 2N with ``policy.observation = 'full'``, 1 with 'signal' (y), else 2 (Q, Qdot)."""
+        return {"full": 2 * self.plant.n_modes, "signal": 1}.get(self.policy.observation, 2)
 
     @property
     def max_drive(self) -> float:
@@ -271,7 +282,7 @@ class ExperimentConfig:
     def fmu_path(self, batch: int) -> Path:
         """The default (native-binary) FMU of this config's preset for ``batch`` trajectories
         (:func:`optocool_plant.build.fmu_path`)."""
-        return plant_fmu_path(self.preset, batch)
+        return plant_fmu_path(self.preset, batch, modes=self.plant.n_modes)
 
     def to_dict(self) -> dict:
         def conv(x):
@@ -446,8 +457,8 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         (e.steps >= 1 and e.record_every >= 1, "eval.steps and eval.record_every must be >= 1"),
         (e.workers >= 1, f"eval.workers = {e.workers}: must be >= 1"),
         (
-            p.observation in ("collective", "full"),
-            f"policy.observation = {p.observation!r}: must be 'collective' or 'full'",
+            p.observation in ("collective", "full", "signal"),
+            f"policy.observation = {p.observation!r}: must be 'collective', 'full' or 'signal'",
         ),
         (
             len(p.hidden) >= 1 and all(isinstance(h, int) and 1 <= h <= 65536 for h in p.hidden),
@@ -571,14 +582,23 @@ def check_machine_limits(cfg: ExperimentConfig, memory: int | None = None, cpus:
     )
 
 
-def default_config(preset: str = "four_mode_linear") -> ExperimentConfig:
+def default_config(
+    preset: str = "four_mode_linear", modes: int | None = None, membrane: MembraneSpec | None = None
+) -> ExperimentConfig:
     """The paper's settings for a preset (used when a TOML file leaves keys out): the plant preset
-    (:data:`optocool_plant.params.PRESETS`) with the agent keys of :data:`PRESET_DEFAULTS`."""
+    (:func:`optocool_plant.params.preset_plant` with ``modes`` and ``membrane``) with the agent
+    keys of :data:`PRESET_DEFAULTS` (a quadratic membrane: its levels span its drive_max)."""
     if preset not in PRESETS:
         raise ConfigError(f"plant.preset = {preset!r}: must be one of {sorted(PRESETS)}")
+    try:
+        plant = preset_plant(preset, modes, membrane)
+    except ValueError as e:
+        raise ConfigError(f"plant.{e}") from None
     own = PRESET_DEFAULTS.get(preset, {})
+    if preset == "membrane" and plant.coupling == "quadratic":
+        own = {**own, "action": {"scale": plant.drive_max / 10}}
     parts = {sec: cls(**own.get(sec, {})) for sec, cls in _SECTIONS.items()}
-    return _check(ExperimentConfig(name=preset, preset=preset, plant=PRESETS[preset], **parts))
+    return _check(ExperimentConfig(name=preset, preset=preset, plant=plant, **parts))
 
 
 def config_from_dict(data: dict, where: str = "config", name: str | None = None) -> ExperimentConfig:
@@ -600,7 +620,29 @@ def config_from_dict(data: dict, where: str = "config", name: str | None = None)
     preset = plant_d.pop("preset", "four_mode_linear")
     if not isinstance(preset, str):
         raise ConfigError(f"{where}: plant.preset = {preset!r}: must be a string, one of {sorted(PRESETS)}")
-    base = default_config(preset)
+    modes = plant_d.pop("modes", None)
+    membrane = plant_d.pop("membrane", None)
+    if "measurement_strength" in plant_d:  # a quantum-limited detector: sets imprecision and backaction
+        k = plant_d.pop("measurement_strength")
+        both = [x for x in ("imprecision", "backaction") if x in plant_d]
+        if both:
+            raise ConfigError(f"{where} [plant]: measurement_strength sets imprecision and backaction; drop {both[0]}")
+        try:
+            plant_d["imprecision"], plant_d["backaction"] = quantum_limited_detector(k)
+        except ValueError as e:
+            raise ConfigError(f"{where} [plant]: {e}") from None
+    if membrane is not None:
+        if not isinstance(membrane, dict):
+            raise ConfigError(f"{where}: plant.membrane = {membrane!r}: must be a table ([plant.membrane])")
+        cur = MembraneSpec()
+        membrane = replace(
+            cur,
+            **{
+                k: _coerce(f"{where} [plant.membrane]", MembraneSpec, k, v, getattr(cur, k, None))
+                for k, v in membrane.items()
+            },
+        )
+    base = default_config(preset, modes, membrane)
     plant_kw = {
         k: _coerce(f"{where} [plant]", PlantConfig, k, v, getattr(base.plant, k, None)) for k, v in plant_d.items()
     }
@@ -608,6 +650,12 @@ def config_from_dict(data: dict, where: str = "config", name: str | None = None)
         plant = replace(base.plant, **plant_kw)
     except ValueError as e:
         raise ConfigError(f"{where} [plant]: {e}") from None
+    if preset != "membrane" and plant.n_modes > PRESET_MODES[preset]:
+        raise ConfigError(
+            f"{where} [plant]: {plant.n_modes} modes with preset {preset!r} ({PRESET_MODES[preset]} modes); "
+            f"for more modes use preset = 'membrane' with modes = {plant.n_modes} (its FMU serves any "
+            f"{plant.n_modes}-mode plant: every per-mode list you give overrides the membrane's)"
+        )
     parts = {}
     for sec, cls in _SECTIONS.items():
         cur = getattr(base, sec)

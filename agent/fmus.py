@@ -14,14 +14,19 @@ from optocool.config import ConfigError
 
 
 def build_fmu(
-    preset: str = "four_mode_linear", batch: int = 1, out=None, quiet: bool = False, binary: str = "native"
+    preset: str = "four_mode_linear",
+    batch: int = 1,
+    out=None,
+    quiet: bool = False,
+    binary: str = "native",
+    modes: int | None = None,
 ) -> Path:
     """:func:`optocool_plant.build.build_fmu` with its errors as ConfigError (one line, exit 2)."""
     from optocool_plant.build import BuildError
     from optocool_plant.build import build_fmu as plant_build_fmu
 
     try:
-        return plant_build_fmu(preset, batch, out, quiet=quiet, binary=binary)
+        return plant_build_fmu(preset, batch, out, quiet=quiet, binary=binary, modes=modes)
     except BuildError as e:
         raise ConfigError(str(e)) from None
 
@@ -47,4 +52,4 @@ def ensure_fmu(cfg, batch: int, out=None, quiet: bool = False) -> Path:
                 return path
             except FMUError:
                 pass  # stale: rebuild
-        return build_fmu(cfg.preset, batch, out=path.parent, quiet=quiet)
+        return build_fmu(cfg.preset, batch, out=path.parent, quiet=quiet, modes=cfg.plant.n_modes)

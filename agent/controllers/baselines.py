@@ -13,7 +13,8 @@ Controllers
     :class:`BangBang`       linear: the largest level when Qdot > threshold (then F_j = -g_j I opposes
                             the collective velocity), else the smallest (0 one-sided); quadratic: the
                             largest level (stiffest spring) when q qdot > threshold, else the smallest.
-    :class:`ColdDamping`    linear: I = G Qdot; quadratic (parametric feedback): I = G Q Qdot;
+    :class:`ColdDamping`    linear: I = G Qdot; quadratic (parametric feedback): I = G Q Qdot (with
+                            ``policy.observation = 'signal'``: Qdot = (y_k - y_{k-1}) / dt);
                             clipped to the actuator range, quantised to the nearest level (or a real
                             drive with ``quantised=False``). G tuned (registry).
     :class:`ModelBased`     a Kalman filter on (Q, Qdot) over the full state (all q_j, p_j), built from
@@ -35,8 +36,11 @@ Controllers
 Kalman filter (:class:`ModelBased`). State x = (q_1..q_N, p_1..p_N). Over one step with the level
 I held, x' = Phi(D) x + b I + w with w ~ N(0, Sigma(D)), D = 0 (linear) or D_j = 2 g2_j I (quadratic),
 b_j = -g_j (uq_j, up_j) (linear) or 0 (quadratic); Phi, u, Sigma are the core's closed forms for the
-communication step dt. Measurement y = H x = (sum_j q_j, sum_j w_j p_j). The plant's measurement is
-noiseless; the filter uses R = r^2 1 with r = ``meas_sd`` = 1e-5 as a regulariser (it keeps the
+communication step dt; Sigma includes the detector's backaction noise S_F (``plant.backaction``).
+Measurement y = H x = (sum_j c_j q_j, sum_j c_j w_j p_j) (c_j = ``plant.detect``), or with
+``policy.observation = 'signal'`` the detector signal y = sum_j c_j q_j + noise of variance S/dt
+(``plant.imprecision``), which the filter adds to R. The collective measurement is noiseless;
+the filter uses R = r^2 1 with r = ``meas_sd`` = 1e-5 as a regulariser (it keeps the
 innovation covariance invertible; it is above the float32 rounding of the observation, <= 1.2e-6 at
 thermal amplitudes, and far below the per-step process noise in Qdot, ~0.04). Initial prior: the
 thermal state, mean 0 and covariance (nbar_j + 1/2) 1, which is exactly how the test set is drawn,
@@ -68,7 +72,7 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from optocool.config import ConfigError, ExperimentConfig
-from optocool.controllers.limits import equilibrium, lqr, observation_matrix, state_space
+from optocool.controllers.limits import equilibrium, lqr, measurement_noise, observation_matrix, state_space
 from optocool.controllers.rollout import Controller, PolicyController
 from optocool.env import CoolingEnv
 from optocool.training.checkpoint import CheckpointError, load_policy
@@ -76,12 +80,23 @@ from optocool.training.checkpoint import CheckpointError, load_policy
 
 # ============================================================================ helpers
 def measurement(obs: np.ndarray, env: CoolingEnv) -> tuple[np.ndarray, np.ndarray]:
-    """(Q, Qdot) in physical units (float64, (B,) each) from an observation as the policy sees it."""
+    """(Q, Qdot) in physical units (float64, (B,) each) from an observation as the policy sees it
+    (with ``policy.observation = 'signal'`` Qdot is not measured: use :func:`measured_vector`)."""
+    if getattr(env, "signal", False):
+        raise ConfigError("this controller needs (Q, Qdot); policy.observation = 'signal' gives only y")
     x = np.asarray(obs, dtype=float) * env.scale
     if env.full:  # (q_1..q_N, w_1 p_1..w_N p_N)
         n = env.n_modes
         return x[:, :n].sum(1), x[:, n:].sum(1)
     return x[:, 0], x[:, 1]
+
+
+def measured_vector(obs: np.ndarray, env: CoolingEnv) -> np.ndarray:
+    """The measurement y_k the Kalman filter sees, (B, m) float64: (Q, Qdot) (collective, full) or
+    the detector signal y (signal, (B, 1))."""
+    if getattr(env, "signal", False):
+        return np.asarray(obs, dtype=float) * env.scale
+    return np.stack(measurement(obs, env), axis=1)
 
 
 def intensity_levels(cfg: ExperimentConfig) -> np.ndarray:
@@ -193,10 +208,22 @@ class ColdDamping(Controller):
         self.quadratic = cfg.plant.coupling == "quadratic"
         self.levels = intensity_levels(cfg)
         self.lo, self.hi = cfg.plant.drive_min, cfg.plant.drive_max
+        self.dt = cfg.plant.dt
         self.name = name or f"cold damping (G = {self.gain:.3g})"
 
+    def reset(self, env, obs):
+        self._y_prev = None
+
     def drive(self, obs, env) -> np.ndarray:
-        Q, Qd = measurement(obs, env)
+        if getattr(env, "signal", False):
+            # only the noisy signal y_k: the velocity is its backward difference (y_k - y_{k-1}) / dt
+            # (0 at the first step); docs/theory.md section 8 gives the floor this leaves
+            Q = np.asarray(obs[:, 0], dtype=float) * env.scale
+            prev = getattr(self, "_y_prev", None)
+            Qd = np.zeros_like(Q) if prev is None else (Q - prev) / self.dt
+            self._y_prev = Q
+        else:
+            Q, Qd = measurement(obs, env)
         return np.clip(self.gain * (Q * Qd if self.quadratic else Qd), self.lo, self.hi)
 
     def act(self, obs, env):
@@ -253,8 +280,9 @@ class ModelBased(Controller):
             self.Phi, self.Sigma = Phi[0], Sig[0]
         else:
             self.Phi_tab, self.Sigma_tab = Phi, Sig
-        self.H = observation_matrix(p, "collective")
-        self.R = meas_sd**2 * np.eye(2)
+        obs_kind = "signal" if cfg.policy.observation == "signal" else "collective"
+        self.H = observation_matrix(p, obs_kind)
+        self.R = measurement_noise(p, obs_kind, meas_sd)  # + the imprecision S/dt for 'signal'
         self.P0 = np.diag(np.concatenate([np.asarray(p.nbar) + 0.5] * 2))
         # --- decision cost
         if rule == "lqr":
@@ -277,11 +305,10 @@ class ModelBased(Controller):
         self._update(obs, env)
 
     def _update(self, obs, env):
-        Q, Qd = measurement(obs, env)
-        y = np.stack([Q, Qd], axis=1)
+        y = measured_vector(obs, env)
         H, P = self.H, self.P
         PHt = P @ H.T  # (..., n, 2)
-        Sinn = H @ PHt + self.R  # (..., 2, 2)
+        Sinn = H @ PHt + self.R  # (..., m, m)
         K = np.linalg.solve(Sinn, np.swapaxes(PHt, -1, -2))  # S^-1 (P H^T)^T = K^T
         K = np.swapaxes(K, -1, -2)  # (..., n, 2)
         innov = y - self.m @ H.T

@@ -17,6 +17,8 @@ from scipy.linalg import solve_discrete_lyapunov
 
 from optocool_plant.core import exact_coefficients
 
+from optocool.controllers.limits import state_space
+
 
 def cold_damping_energy(nbar: float, gamma: float, G: float) -> float:
     """Stationary mean energy under F = -G p (continuous, ideal): (nbar + 1/2) gamma / (gamma + G)."""
@@ -63,3 +65,66 @@ def parametric_rate_sampled(eps: float, w: float = 1.0, dt: float = 0.05) -> flo
 def parametric_floor(gamma: float, nbar: float, rate: float) -> float:
     """Stationary mean energy with cooling rate Gamma and bath (gamma, nbar): gamma (nbar+1/2)/(gamma+Gamma)."""
     return gamma * (nbar + 0.5) / (gamma + rate)
+
+
+def cold_damping_energy_imprecision(
+    nbar: float, gamma: float, rate: float, S: float, S_F: float = 0.0, w: float = 1.0, dt: float = 0.0
+) -> float:
+    """Stationary energy of one mode (detect 1) under cold damping of rate Gamma = g G w whose velocity
+    is the backward difference of a signal with imprecision S (and backaction S_F), high-Q limit:
+
+        E = [gamma (nbar + 1/2) + S_F / 2 + Gamma^2 S / 2] / (gamma + Gamma) + Gamma^2 S / (2 w^2 dt)
+
+    The first term is the resonant part (the force noise g G d(noise)/dt has density Gamma^2 S at
+    w); the second the out-of-band kick of the latest sample, seen at the sampling times (dt = 0:
+    a band-limited velocity estimate, no such term). docs/theory.md, section 8."""
+    out = (gamma * (nbar + 0.5) + 0.5 * S_F + 0.5 * rate * rate * S) / (gamma + rate)
+    return out + (rate * rate * S / (2 * w * w * dt) if dt > 0 else 0.0)
+
+
+def cold_damping_optimal_rate(
+    nbar: float, gamma: float, S: float, S_F: float = 0.0, w: float = 1.0, dt: float = 0.0
+) -> tuple[float, float]:
+    """(Gamma*, E*) minimising :func:`cold_damping_energy_imprecision` over Gamma > 0. dt = 0:
+    Gamma* = -gamma + sqrt(gamma^2 + (2 gamma (nbar + 1/2) + S_F) / S), E* = S Gamma*
+    (~ sqrt(2 gamma (nbar + 1/2) S) at small S); dt > 0: the root of the cubic dE/dGamma = 0."""
+    if not S > 0:
+        return math.inf, 0.0
+    if dt <= 0:
+        r = -gamma + math.sqrt(gamma * gamma + (2 * gamma * (nbar + 0.5) + S_F) / S)
+        return r, S * r
+    a, b, c = gamma * (nbar + 0.5) + 0.5 * S_F, 0.5 * S, S / (2 * w * w * dt)
+    # d/dG [(a + b G^2)/(gamma + G) + c G^2] = 0  <=>  b G^2 + 2 b gamma G - a + 2 c G (gamma + G)^2 = 0
+    roots = np.roots([2 * c, 4 * c * gamma + b, 2 * c * gamma * gamma + 2 * b * gamma, -a])
+    r = min((float(x.real) for x in roots if abs(x.imag) < 1e-12 and x.real > 0), default=math.inf)
+    return r, cold_damping_energy_imprecision(nbar, gamma, r, S, S_F, w, dt)
+
+
+def cold_damping_energy_signal_discrete(
+    w: float, gamma: float, nbar: float, g: float, G: float, dt: float, S: float, S_F: float = 0.0
+) -> float:
+    """Exact stationary mean energy at the sampling times of one mode (detect 1) under the
+    ``ColdDamping`` law on the signal: I_k = G (y_k - y_{k-1}) / dt, y_k = q_k + sqrt(S/dt) n_k,
+    force -g I_k held over the step (two-sided, unclipped). Augmented state z = (q_k, p_k, q_{k-1},
+    n_{k-1}); its covariance from the discrete Lyapunov equation with the core's exact coefficients."""
+    from dataclasses import replace as _replace
+
+    from optocool_plant.params import PlantConfig
+
+    plant = PlantConfig(omega=(w,), gamma=(gamma,), nbar=(nbar,), g=(g,), g2=(0.0,), dt=dt, backaction=S_F)
+    Phi, b, Sig = state_space(_replace(plant, dt=dt), dt)
+    Phi, Sig = Phi[0], Sig[0]
+    s = math.sqrt(S / dt)
+    k = G / dt
+    A = np.zeros((4, 4))
+    A[:2, :2] = Phi
+    A[:2, 0] += b * k
+    A[:2, 2] = -b * k
+    A[:2, 3] = -b * k * s
+    A[2, 0] = 1.0
+    v = np.array([b[0] * k * s, b[1] * k * s, 0.0, 1.0])
+    Qz = np.zeros((4, 4))
+    Qz[:2, :2] = Sig
+    Qz += np.outer(v, v)
+    C = solve_discrete_lyapunov(A, Qz)
+    return float(0.5 * (C[0, 0] + C[1, 1]))

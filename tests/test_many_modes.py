@@ -1,0 +1,442 @@
+"""Many modes (issue 24): N as a build and config option, the membrane preset, and the defaults'
+trajectories unchanged bit for bit."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from optocool_plant import core
+from optocool_plant.build import BuildError, fmu_path
+from optocool_plant.build import build_fmu as plant_build
+from optocool_plant.params import MODES_MAX, PRESETS, MembraneSpec, membrane_modes, membrane_plant, preset_plant
+
+from optocool.config import ConfigError, config_from_dict
+
+
+def _trajectory_hash(cfg, steps=300, B=3) -> str:
+    """SHA-256 of q, p, Q, Qdot after every step of a seeded core run (thermal start, random levels)."""
+    rng = np.random.Generator(np.random.PCG64(7))
+    pl = core.Plant(cfg, B)
+    q, p = core.thermal_state(rng.standard_normal((B, cfg.n_modes, 2)), core.stationary_energy(cfg))
+    pl.set_state(q, p)
+    h = hashlib.sha256()
+    for _ in range(steps):
+        d = rng.integers(0, 11, B) * cfg.drive_max / 10
+        pl.step(d, rng.standard_normal((B, cfg.n_modes, 2)))
+        Q, Qd = pl.observe()
+        for a in (pl.q, pl.p, Q, Qd):
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:32]
+
+
+#: the hashes of _trajectory_hash written by the code before issue 24 (commit e5a5862): the default
+#: four-mode and one-mode plants must keep these trajectories bit for bit
+GOLDEN = {
+    "four_mode_linear": "3fe4d2436334b144a343640e16ad008a",
+    "single_mode_parametric": "cd8e3d7636b5491b451c5edb8301a586",
+}
+
+
+@pytest.mark.parametrize("preset", list(GOLDEN))
+def test_default_plants_keep_their_trajectories_bit_for_bit(preset):
+    assert _trajectory_hash(PRESETS[preset]) == GOLDEN[preset]
+
+
+# ---------------------------------------------------------------------------- the membrane
+def test_membrane_spectrum_against_hand_values():
+    """omega_mn = sqrt(m^2 + (n a)^2) / sqrt(1 + a^2): square (1,1) 1, (1,2) = (2,1) sqrt(5/2),
+    (2,2) 2, (1,3) = (3,1) sqrt(5); a = 2: (1,1) 1, (2,1) sqrt(8/5), (3,1) sqrt(13/5), (1,2) sqrt(17/5)."""
+    sq = membrane_modes(6)
+    assert [(m, n) for m, n, _ in sq] == [(1, 1), (1, 2), (2, 1), (2, 2), (1, 3), (3, 1)]
+    np.testing.assert_allclose([w for *_, w in sq], [1, math.sqrt(2.5), math.sqrt(2.5), 2, math.sqrt(5), math.sqrt(5)])
+    assert sq[1][2] == sq[2][2]  # exactly degenerate
+    r = membrane_modes(4, aspect=2.0)
+    assert [(m, n) for m, n, _ in r] == [(1, 1), (2, 1), (3, 1), (1, 2)]
+    np.testing.assert_allclose([w for *_, w in r], np.sqrt([1, 8 / 5, 13 / 5, 17 / 5]))
+    # the N lowest: no mode below the last one is left out
+    big = membrane_modes(64, aspect=1.3)
+    w = [x for *_, x in big]
+    assert w == sorted(w) and len({(m, n) for m, n, _ in big}) == 64
+    assert all(
+        math.sqrt(m * m + (n * 1.3) ** 2) / math.sqrt(1 + 1.69) > w[-1] - 1e-12
+        for m in range(1, 30)
+        for n in range(1, 30)
+        if (m, n) not in {(a, b) for a, b, _ in big}
+    )
+
+
+def test_membrane_couplings_against_hand_values():
+    """g_j = g0 sin(m pi x0) sin(n pi y0) (linear), g2_j = g2_0 (...)^2 (quadratic), detect at the
+    detection spot, gamma_j = omega_j / Q, nbar_j = nbar1 / omega_j."""
+    s = MembraneSpec(drive_x=0.3, drive_y=0.2, detect_x=0.6, detect_y=0.7, quality=1000.0, nbar1=50.0, g0=2.0)
+    p = membrane_plant(3, s)
+    phi = [math.sin(math.pi * 0.3) * math.sin(math.pi * 0.2), math.sin(math.pi * 0.3) * math.sin(2 * math.pi * 0.2)]
+    phi.append(math.sin(2 * math.pi * 0.3) * math.sin(math.pi * 0.2))
+    np.testing.assert_allclose(p.g, 2.0 * np.array(phi), rtol=1e-14)
+    det = [
+        math.sin(math.pi * 0.6) * math.sin(math.pi * 0.7),
+        math.sin(math.pi * 0.6) * math.sin(2 * math.pi * 0.7),
+        math.sin(2 * math.pi * 0.6) * math.sin(math.pi * 0.7),
+    ]
+    np.testing.assert_allclose(p.detect, det, rtol=1e-14)
+    np.testing.assert_allclose(p.gamma, np.array(p.omega) / 1000.0)
+    np.testing.assert_allclose(p.nbar, 50.0 / np.array(p.omega))
+    q = membrane_plant(3, MembraneSpec(drive_x=0.3, drive_y=0.2, coupling="quadratic", g2_0=1e-6))
+    np.testing.assert_allclose(q.g2, 1e-6 * np.array(phi) ** 2, rtol=1e-14)
+    assert q.g == (0.0, 0.0, 0.0) and q.coupling == "quadratic"
+    # a disorder splits the degenerate pair, reproducibly, and keeps omega_1 = 1
+    d = membrane_plant(3, MembraneSpec(disorder=0.01))
+    assert d.omega[0] == 1.0 and d.omega[1] != d.omega[2]
+    assert d == membrane_plant(3, MembraneSpec(disorder=0.01))
+    assert (
+        membrane_plant(3, MembraneSpec(aspect=1.01)).omega[1] != membrane_plant(3, MembraneSpec(aspect=1.01)).omega[2]
+    )
+
+
+# ---------------------------------------------------------------------------- N as an option
+def test_bad_mode_counts_give_one_line_errors(tmp_path):
+    for bad in (0, -3, MODES_MAX + 1):
+        with pytest.raises(ValueError, match=rf"modes = {bad}: must be an integer in \[1, {MODES_MAX}\]"):
+            preset_plant("membrane", bad)
+        with pytest.raises(BuildError, match=rf"\[1, {MODES_MAX}\]"):
+            plant_build("membrane", 1, out=tmp_path, quiet=True, modes=bad)
+    with pytest.raises(ValueError, match=r"preset 'four_mode_linear' has 4 mode\(s\), so modes must be in \[1, 4\]"):
+        preset_plant("four_mode_linear", 5)
+    with pytest.raises(BuildError, match="batch x modes = 100000 x 64"):
+        plant_build("membrane", 100000, out=tmp_path, quiet=True, modes=64)
+    with pytest.raises(ConfigError, match=r"plant.modes = 0: must be an integer in \[1, 1024\]"):
+        config_from_dict({"plant": {"preset": "membrane", "modes": 0}})
+    with pytest.raises(ConfigError, match="use preset = 'membrane' with modes = 5"):
+        config_from_dict(
+            {"plant": {"omega": [1, 2, 3, 4, 5], "gamma": [1e-4] * 5, "nbar": [1] * 5, "g": [1] * 5, "g2": [0] * 5}}
+        )
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "optocool.cli",
+            "build-fmu",
+            "--preset",
+            "membrane",
+            "--modes",
+            "0",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "[1, 1024]" in r.stderr
+    assert not list(tmp_path.glob("*.fmu"))
+
+
+def test_config_modes_and_membrane_table():
+    cfg = config_from_dict({"plant": {"preset": "membrane", "modes": 12, "membrane": {"aspect": 1.05, "quality": 5e4}}})
+    assert cfg.plant == membrane_plant(12, MembraneSpec(aspect=1.05, quality=5e4))
+    assert cfg.fmu_path(8).name == "MembraneCavity_membrane_n12_b8.fmu"
+    assert config_from_dict({}).fmu_path(8) == fmu_path("four_mode_linear", 8)  # the default name is kept
+    assert fmu_path("four_mode_linear", 8).name == "MembraneCavity_four_mode_linear_b8.fmu"
+    with pytest.raises(ConfigError, match=r"plant.membrane.*unknown key 'aspekt'"):
+        config_from_dict({"plant": {"preset": "membrane", "membrane": {"aspekt": 1.0}}})
+    with pytest.raises(ConfigError, match=r"membrane.aspect = -1.0: must be finite and > 0"):
+        config_from_dict({"plant": {"preset": "membrane", "membrane": {"aspect": -1.0}}})
+
+
+@pytest.mark.parametrize("modes", [1, 16])
+def test_n_mode_fmu_equals_core_bit_for_bit(build_fmu, open_fmu, modes):
+    """A membrane FMU built with --modes N steps exactly like the core (q, p, Q, Qdot)."""
+    cfg = preset_plant("membrane", modes)
+    plant = open_fmu(build_fmu("membrane", 3, modes=modes), cfg)
+    assert plant.n_modes == modes
+    B = plant.batch
+    rng = np.random.default_rng(5)
+    q0, p0 = core.thermal_state(rng.standard_normal((B, modes, 2)), core.stationary_energy(cfg))
+    ref = core.Plant(cfg, B)
+    ref.set_state(q0, p0)
+    plant.reset(q0, p0)
+    for k in range(20):
+        d = rng.uniform(0, cfg.drive_max, B)
+        xi = rng.standard_normal((B, modes, 2))
+        Q, Qd = plant.step(d, xi)
+        ref.step(d, xi)
+        q, p = plant.state()
+        assert np.array_equal(q, ref.q) and np.array_equal(p, ref.p), k
+        Qr, Qdr = ref.observe()
+        assert np.array_equal(Q, Qr) and np.array_equal(Qd, Qdr), k
+
+
+# ---------------------------------------------------------------------------- the detector
+def _detector_plant(modes=16, **kw):
+    from dataclasses import replace
+
+    return replace(preset_plant("membrane", modes), imprecision=0.02, backaction=3e-3, **kw)
+
+
+def test_detector_fmu_equals_core_bit_for_bit(build_fmu, open_fmu):
+    """Detection weights, imprecision and backaction as FMU inputs: q, p, Q, Qdot and y equal the
+    core's with the same normals."""
+    from conftest import get, put
+
+    cfg = _detector_plant()
+    inst = open_fmu(build_fmu("membrane", 3, modes=16))
+    B, N, K = 3, 16, core.BACKACTION_NORMALS
+    rng = np.random.default_rng(8)
+    q0, p0 = core.thermal_state(rng.standard_normal((B, N, 2)), core.stationary_energy(cfg))
+    inst.set_parameters(cfg, noise_source="input")
+    inst.initialise(0.0)
+    put(inst, "q", q0.ravel())
+    put(inst, "p", p0.ravel())
+    xy = rng.standard_normal(B)
+    put(inst, "xi_y", xy)
+    inst.exit_initialisation()
+    ref = core.Plant(cfg, B)
+    ref.set_state(q0, p0)
+    assert np.array_equal(get(inst, "y"), ref.signal(xy))
+    for k in range(15):
+        d = rng.uniform(0, cfg.drive_max, B)
+        xi, xf, xy = rng.standard_normal((B, N, 2)), rng.standard_normal((B, K)), rng.standard_normal(B)
+        for name, v in (("drive", d), ("xi", xi), ("xi_F", xf), ("xi_y", xy)):
+            put(inst, name, v.ravel())
+        inst.do_step(0.05 * k, 0.05)
+        ref.step(d, xi, backaction=xf)
+        assert np.array_equal(get(inst, "q"), ref.q.ravel()) and np.array_equal(get(inst, "p"), ref.p.ravel())
+        Q, Qd = ref.observe()
+        assert np.array_equal(get(inst, "Q"), Q) and np.array_equal(get(inst, "Qdot"), Qd)
+        assert np.array_equal(get(inst, "y"), ref.signal(xy))
+    # the weights enter: Q = sum_j c_j q_j, Qdot = sum_j c_j w_j p_j (not the plain sums)
+    c, w = np.array(cfg.detect), np.array(cfg.omega)
+    np.testing.assert_allclose(Q, ref.q @ c, rtol=1e-13)
+    np.testing.assert_allclose(Qd, ref.p @ (c * w), rtol=1e-13)
+    assert not np.allclose(Q, ref.q.sum(1))
+
+
+def test_internal_source_draws_detector_noise_in_the_documented_order(build_fmu, open_fmu):
+    """noise_source = 'internal': thermal start, y(0)'s xi_y, then per step the thermal normals,
+    xi_F, xi_y from PCG64(seed)."""
+    from conftest import get
+
+    cfg = _detector_plant(4)
+    inst = open_fmu(build_fmu("membrane", 2, modes=4))
+    B, N, K = 2, 4, core.BACKACTION_NORMALS
+    inst.set_parameters(cfg, noise_source="internal", initial_state="thermal", seed=77)
+    inst.initialise(0.0)
+    inst.exit_initialisation()
+    rng = np.random.Generator(np.random.PCG64(77))
+    ref = core.Plant(cfg, B)
+    ref.set_state(*core.thermal_state(rng.standard_normal((B, N, 2)), core.stationary_energy(cfg)))
+    assert np.array_equal(get(inst, "y"), ref.signal(rng.standard_normal(B)))
+    for k in range(5):
+        inst.do_step(0.05 * k, 0.05)
+        xi = rng.standard_normal((B, N, 2))
+        ref.step(0.0, xi, backaction=rng.standard_normal((B, K)))
+        assert np.array_equal(get(inst, "q"), ref.q.ravel())
+        assert np.array_equal(get(inst, "y"), ref.signal(rng.standard_normal(B)))
+
+
+def test_backaction_correlates_the_modes_as_the_closed_form():
+    """Undamped, cold modes driven only by the backaction c_j sqrt(S_F) dW_F: after a time t,
+    <p_i p_j> = c_i c_j S_F int_0^t cos(w_i u) cos(w_j u) du (one common force), within SE."""
+    from dataclasses import replace
+
+    cfg = replace(preset_plant("membrane", 3), gamma=(0.0,) * 3, nbar=(0.0,) * 3, backaction=0.5, g=(0.0,) * 3)
+    B, steps = 4000, 40
+    rng = np.random.default_rng(3)
+    pl = core.Plant(cfg, B)
+    for _ in range(steps):
+        pl.step(0.0, None, backaction=rng.standard_normal((B, core.BACKACTION_NORMALS)))
+    t = steps * cfg.dt
+    w, c = np.array(cfg.omega), np.array(cfg.detect)
+    for i, j in ((0, 0), (0, 1), (1, 2), (2, 2)):
+        wi, wj = w[i], w[j]
+
+        def sinc_int(a):  # int_0^t cos(a u) du
+            return t if a == 0 else math.sin(a * t) / a
+
+        want = c[i] * c[j] * cfg.backaction * 0.5 * (sinc_int(wi - wj) + sinc_int(wi + wj))
+        x = pl.p[:, i] * pl.p[:, j]
+        assert abs(x.mean() - want) < 4 * x.std() / math.sqrt(B), (i, j, x.mean(), want)
+    # per step the K = 4 normals carry all but a negligible share of the noise
+    assert core.backaction_factor(replace(preset_plant("membrane", 64), backaction=1.0), 0.05)[1] < 1e-12
+
+
+def test_bad_detector_values_give_one_line_errors(build_fmu, open_fmu):
+    cases = {
+        "imprecision": (-1.0, r"imprecision = -1.0: must be finite and >= 0"),
+        "backaction": (-2.0, r"backaction = -2.0: must be finite and >= 0"),
+        "detect": ([1.0, 2.0], r"detect: has 2 entries, expected 4"),
+    }
+    for key, (v, msg) in cases.items():
+        with pytest.raises(ConfigError, match=msg) as e:
+            config_from_dict({"plant": {key: v}})
+        assert "\n" not in str(e.value)
+    with pytest.raises(ConfigError, match="backaction > 0 with coupling = 'quadratic' and integrator = 'exact'"):
+        config_from_dict({"plant": {"preset": "single_mode_parametric", "backaction": 1e-3}})
+    with pytest.raises(ConfigError, match="measurement_strength = -1: must be finite and > 0"):
+        config_from_dict({"plant": {"measurement_strength": -1}})
+    with pytest.raises(ConfigError, match="policy.observation = 'y'"):
+        config_from_dict({"policy": {"observation": "y"}})
+    cfg = config_from_dict({"plant": {"measurement_strength": 0.5}})
+    assert cfg.plant.imprecision == 0.25 and cfg.plant.backaction == 1.0  # S S_F = 1/4
+    # a step too long for the backaction's normals is refused (fmi2Discard), the state kept
+    from conftest import get
+    from optocool.fmi import FMUError
+
+    inst = open_fmu(build_fmu("membrane", 3, modes=16))
+    inst.set_parameters(_detector_plant(), noise_source="internal")
+    inst.initialise(0.0)
+    inst.exit_initialisation()
+    q = get(inst, "q")
+    with pytest.raises(FMUError, match="backaction: a step of 5.0 is too long"):
+        inst.do_step(0.0, 5.0)
+    assert np.array_equal(get(inst, "q"), q)
+
+
+def test_signal_observation_sees_only_the_noisy_signal(build_fmu):
+    from optocool.env import CoolingEnv
+
+    cfg = config_from_dict(
+        {"plant": {"preset": "membrane", "modes": 4, "imprecision": 0.5}, "policy": {"observation": "signal"}}
+    )
+    with CoolingEnv(cfg, 2, seed=1, fmu_path=build_fmu("membrane", 2, modes=4)) as env:
+        obs, _ = env.reset()
+        assert obs.shape == (2, 1) and env.obs_dim == 1
+        for _ in range(3):
+            obs, _ = env.step(np.zeros(2, np.int64))
+        q, p = env.state()
+        Q = q @ np.array(cfg.plant.detect)
+        noise = obs[:, 0].astype(float) * env.scale - Q
+        assert np.all(np.abs(noise) > 1e-3)  # the imprecision noise is there: sqrt(S/dt) ~ 3
+
+
+# ---------------------------------------------------------------------------- controllers and bounds
+def _rollout_energy(cfg, controller, fmu, B, warm, spaced, snaps, seed=4):
+    """Mean total energy over ``snaps`` recordings ``spaced`` steps apart after ``warm`` steps, and
+    its SE (the snapshots are further apart than the correlation time: independent)."""
+    from optocool.controllers.rollout import rollout
+
+    r = rollout(
+        cfg,
+        controller,
+        B,
+        warm + spaced * (snaps - 1),
+        B,
+        seed,
+        record_every=spaced,
+        examples=0,
+        fmu_path=fmu,
+        progress=False,
+    )
+    idx = [int(np.argmin(np.abs(r.times / cfg.plant.dt - (warm + spaced * i)))) for i in range(snaps)]
+    return float(np.mean(r.mean_total[idx])), float(np.sqrt(np.sum(r.se_total[idx] ** 2)) / snaps), r
+
+
+def test_imprecision_cold_damping_floor_against_its_closed_form(build_fmu):
+    """One mode, cold damping on the backward-difference velocity of the noisy signal, at the
+    closed form's optimal gain: the simulated floor equals the exact discrete value within SE, and
+    the high-Q closed form agrees with that to 1%."""
+    from optocool.controllers.baselines import ColdDamping
+    from optocool.controllers.theory import (
+        cold_damping_energy_imprecision,
+        cold_damping_energy_signal_discrete,
+        cold_damping_optimal_rate,
+    )
+
+    S = 0.5
+    cfg = config_from_dict(
+        {
+            "plant": {"preset": "thermalization", "g": [1.0], "two_sided": True, "drive_max": 1e4, "imprecision": S},
+            "action": {"scale": 1e3},
+            "policy": {"observation": "signal"},
+        }
+    )
+    p = cfg.plant
+    rate, e_star = cold_damping_optimal_rate(p.nbar[0], p.gamma[0], S, w=1.0, dt=p.dt)
+    exact = cold_damping_energy_signal_discrete(1.0, p.gamma[0], p.nbar[0], 1.0, rate, p.dt, S)
+    assert abs(e_star / exact - 1) < 0.01
+    assert e_star < cold_damping_energy_imprecision(p.nbar[0], p.gamma[0], 1.3 * rate, S, w=1.0, dt=p.dt)
+    assert e_star < cold_damping_energy_imprecision(p.nbar[0], p.gamma[0], 0.7 * rate, S, w=1.0, dt=p.dt)
+    B = 200
+    ctl = ColdDamping(cfg, rate, quantised=False)  # Gamma = g G w with g = w = 1
+    mean, se, _ = _rollout_energy(cfg, ctl, build_fmu("thermalization", B), B, warm=2400, spaced=800, snaps=4)
+    assert abs(mean - exact) < 3.5 * se, (mean, se, exact)
+    assert se < 0.05 * exact  # the test can tell
+
+
+def test_lqg_bound_with_imprecision_against_kalman_lqr_simulation(build_fmu):
+    """The observation-limited bound for the noisy signal (imprecision and backaction) against a
+    brute-force rollout of the Kalman filter + cheap-control LQR law (two-sided, unclipped) within SE."""
+    from optocool.controllers.baselines import LinearFeedback
+    from optocool.controllers.limits import full_state_bound, observation_bound
+
+    cfg = config_from_dict(
+        {
+            "plant": {
+                "preset": "membrane",
+                "modes": 3,
+                "membrane": {"aspect": 1.1},
+                "two_sided": True,
+                "drive_max": 1e5,
+                "imprecision": 0.01,
+                "backaction": 2e-3,
+            },
+            "action": {"scale": 1e4},
+            "policy": {"observation": "signal"},
+        }
+    )
+    bound = observation_bound(cfg.plant, observation="signal")
+    full = full_state_bound(cfg.plant)
+    assert bound.total > 1.5 * full.total  # the imprecision costs: the bound can tell
+    B = 200
+    ctl = LinearFeedback(cfg, rho=0.0, offset=0.0, oracle=False, quantised=False)
+    mean, se, _ = _rollout_energy(cfg, ctl, build_fmu("membrane", B, modes=3), B, warm=3000, spaced=100, snaps=6)
+    assert abs(mean - bound.total) < 3.5 * se, (mean, se, bound.total)
+
+
+def test_dark_mode_of_a_square_membrane_stays_thermal(build_fmu):
+    """Square membrane, modes (1,2) and (2,1) degenerate: one combination is undriven and unobserved.
+    The bound keeps it thermal exactly; under cold damping, the Kalman controller and the LQR law on
+    the true state its energy stays nbar + 1/2 within SE, while a split pair (aspect 1.05) has none."""
+    from optocool.controllers.baselines import ColdDamping, LinearFeedback, ModelBased
+    from optocool.controllers.limits import dark_modes, full_state_bound, limits
+
+    cfg = config_from_dict({"plant": {"preset": "membrane", "modes": 3}})
+    p = cfg.plant
+    dm = dark_modes(p)
+    assert dm["dark"] == 1 and dm["undriven"] == 1
+    d = np.array(dm["directions"][0])
+    np.testing.assert_allclose(d @ np.array(p.g), 0.0, atol=1e-14)
+    np.testing.assert_allclose(d @ np.array(p.detect), 0.0, atol=1e-14)
+    thermal = p.nbar[1] + 0.5
+    assert dm["dark_thermal"] == pytest.approx(thermal) and dm["dark_share"] == pytest.approx(
+        thermal / sum(n + 0.5 for n in p.nbar)
+    )
+    C = full_state_bound(p).covariance
+    N = p.n_modes
+    e_dark = 0.5 * (d @ C[:N, :N] @ d + d @ C[N:, N:] @ d)
+    assert e_dark == pytest.approx(thermal, rel=1e-6)
+    assert limits(cfg)["full_state"]["total"] > thermal
+    assert (
+        dark_modes(config_from_dict({"plant": {"preset": "membrane", "modes": 3, "membrane": {"aspect": 1.05}}}).plant)[
+            "dark"
+        ]
+        == 0
+    )
+    B = 200
+    fmu = build_fmu("membrane", B, modes=3)
+    for ctl in (
+        ColdDamping(cfg, 1.0),
+        ModelBased(cfg, rho=1e-3, rule="lqr"),
+        LinearFeedback(cfg, 0.0, 5.0, oracle=True),
+    ):
+        _, _, r = _rollout_energy(cfg, ctl, fmu, B, warm=400, spaced=400, snaps=1)
+        q, pp = r.final[:, :, 0], r.final[:, :, 1]
+        e = 0.5 * ((q @ d) ** 2 + (pp @ d) ** 2)
+        assert abs(e.mean() - thermal) < 3.5 * e.std() / math.sqrt(B), (ctl.name, e.mean(), thermal)
+        bright = 0.5 * ((q @ np.array(p.g)) ** 2) / (np.array(p.g) @ np.array(p.g))
+        assert bright.mean() < 0.5 * thermal  # the controller does cool what it can reach
