@@ -133,6 +133,11 @@ class TrainConfig:
     10^U(-3, 0) in energy (CoolingEnv.displaced_states). Teaches the policy to leave the states a
     greedy policy gets stuck in (a held maximal kick); 0: all thermal (paper). Evaluation always
     starts thermal."""
+    cooled_starts: float = 0.0
+    """Share of each epoch's training trajectories that start already cooled: the thermal state with
+    every mode's energy scaled by one factor 10^U(-4, 0) per trajectory (CoolingEnv.displaced_states),
+    so short episodes train the floor and every stage of the cool-down. 0: all thermal (paper).
+    With displaced_starts, the two shares together are at most 1. Evaluation always starts thermal."""
     validate_every: int = 0
     """Every this many epochs (0: never), run the *greedy* policy on a fixed validation set of
     train.batch thermal trajectories x train.steps steps (seed train.validate_seed, distinct from
@@ -351,6 +356,10 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
             f"{t.validate_seed}: must be in [0, 1e6], [0, 1e7] and >= 0",
         ),
         (0 <= t.displaced_starts <= 1, f"train.displaced_starts = {t.displaced_starts}: must be in [0, 1]"),
+        (
+            0 <= t.cooled_starts <= 1 and t.displaced_starts + t.cooled_starts <= 1,
+            f"train.cooled_starts = {t.cooled_starts}: must be in [0, 1 - train.displaced_starts]",
+        ),
         (
             t.displaced_starts == 0 or (cfg.plant.coupling == "linear" and not cfg.plant.cavity),
             "train.displaced_starts needs plant.coupling = 'linear' and cavity = false (set it to 0)",

@@ -30,6 +30,9 @@ from optocool_plant.core import energy, exact_coefficients, stationary_energy, t
 from optocool.config import ExperimentConfig
 from optocool.fmi import FMUError, FMUPlant
 
+#: cooled training starts (``train.cooled_starts``): energy factor 10^U(COOLED_LOG10_MIN, 0) on the thermal state
+COOLED_LOG10_MIN = -4.0
+
 
 def fmu_for(cfg: ExperimentConfig, batch: int, fmu_path: str | Path | None = None) -> Path:
     """The FMU file for this config and batch size, with a one-line error naming the fix."""
@@ -121,14 +124,20 @@ class CoolingEnv:
         e0 = total_energy(energy(q0, p0))
         return self._obs(Q, Qd), e0
 
-    def displaced_states(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Initial states for training: thermal, with the first ``k`` rows moved to a stuck state.
+    def displaced_states(self, k: int, cooled: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Initial states for training: thermal, with the first ``k`` rows moved to a stuck state
+        and the next ``cooled`` rows already cooled.
 
         Each of those rows sits at the equilibrium of a random held action level (1..n_actions-1:
         a one-sided kick held for a long time displaces mode j by -g_j s a / omega_j) plus thermal
         fluctuations scaled by 10^U(-3, 0) in energy. These are states a greedy policy can get stuck
         in (holding a kick) and the sampled training rollouts from thermal starts rarely visit.
-        Draws from ``self.rng``.
+        A cooled row is the thermal draw scaled by sqrt(f) with ``f = 10^U(COOLED_LOG10_MIN, 0)``
+        (one f per row): q_j, p_j Gaussian with variance f (nbar_j + 1/2) given f, the energy of
+        every mode lowered by the same factor f, log-uniform from 1 down to COOLED_LOG10_MIN
+        decades (four modes: 402 quanta down to 0.04, below the cooling floor ~0.2), so short
+        training episodes cover every stage of the cool-down and the floor. Draws from
+        ``self.rng`` (the displaced rows' numbers first: ``cooled = 0`` draws exactly as before).
         """
         q, p = thermal_state(self.rng.standard_normal((self.batch, self.n_modes, 2)), self._ebar)
         if k:
@@ -137,6 +146,12 @@ class CoolingEnv:
             eq = np.array([equilibrium_state(self.cfg, self.levels[i]) for i in lv])  # (k, 2, N)
             q[:k] = f * q[:k] + eq[:, 0]
             p[:k] = f * p[:k] + eq[:, 1]
+        if cooled:
+            if k + cooled > self.batch:
+                raise ValueError(f"displaced + cooled = {k} + {cooled}: must be at most the batch {self.batch}")
+            f = np.sqrt(10.0 ** self.rng.uniform(COOLED_LOG10_MIN, 0.0, size=(cooled, 1)))
+            q[k : k + cooled] *= f
+            p[k : k + cooled] *= f
         return q, p
 
     def step(self, actions) -> tuple[np.ndarray, np.ndarray]:

@@ -366,3 +366,45 @@ def test_dither_readout_follows_the_mean_action_with_a_bounded_residual():
         from optocool.policy import readout_actions
 
         readout_actions(logits, "dither")
+
+
+def test_cooled_training_starts_draw_from_the_documented_distribution(fmu16):
+    # rows k..k+c-1 of displaced_states(k, c) are thermal states with every mode's energy scaled by
+    # one f = 10^U(L, 0) per row (L = COOLED_LOG10_MIN): given f, q_j and p_j are Gaussian with
+    # variance f (nbar_j + 1/2). Moments of x = q_j / sqrt(nbar_j + 1/2): E[x^2] = E[f],
+    # E[x^4] = 3 E[f^2], E[x] = 0, with E[f^m] = (1 - 10^(m L)) / (m |L| ln 10); the ratio of two
+    # modes' energies in a row does not depend on f. Each moment within 4 standard errors.
+    from optocool_plant.core import stationary_energy
+
+    from optocool.env import COOLED_LOG10_MIN, CoolingEnv
+
+    cfg = ppo_cfg()
+    L = COOLED_LOG10_MIN
+    Ef = [(1 - 10.0 ** (m * L)) / (m * -L * np.log(10)) for m in (1, 2)]
+    ebar = stationary_energy(cfg.plant)  # (N,) nbar_j + 1/2
+    k, c = 3, 10
+    with CoolingEnv(cfg, B, fmu_path=fmu16, seed=7) as env:
+        draws = [env.displaced_states(k, c) for _ in range(600)]
+        env.seed(7)
+        d0 = env.displaced_states(k)  # the displaced rows come first: the same as without cooled rows
+    q0, p0 = draws[0]
+    np.testing.assert_array_equal(q0[:k], d0[0][:k])
+    np.testing.assert_array_equal(p0[:k], d0[1][:k])
+    x = np.concatenate([np.concatenate([q[k : k + c], p[k : k + c]]) for q, p in draws]) / np.sqrt(ebar)
+    thermal = np.concatenate([np.concatenate([q[k + c :], p[k + c :]]) for q, p in draws]) / np.sqrt(ebar)
+
+    def within(sample, expect, what):
+        se = sample.std(ddof=1) / np.sqrt(sample.size)
+        assert abs(sample.mean() - expect) < 4 * se, f"{what}: {sample.mean():.4g} vs {expect:.4g} (SE {se:.2g})"
+
+    within(x.ravel(), 0.0, "E[x]")
+    within((x**2).ravel(), Ef[0], "E[x^2]")
+    within((x**4).ravel(), 3 * Ef[1], "E[x^4]")
+    within((thermal**2).ravel(), 1.0, "thermal rows E[x^2]")
+    # one factor per row: log energies of the rows are spread over |L| decades (variance L^2/12 of
+    # log10 f plus the chi-square's), far more than a thermal row's
+    e = np.array([0.5 * (q[k : k + c] ** 2 + p[k : k + c] ** 2).sum(1) for q, p in draws]).ravel()
+    et = np.array([0.5 * (q[k + c :] ** 2 + p[k + c :] ** 2).sum(1) for q, p in draws]).ravel()
+    assert np.var(np.log10(e)) - np.var(np.log10(et)) > 0.8 * L**2 / 12
+    with pytest.raises(ValueError, match="at most the batch"):
+        CoolingEnv.displaced_states(env, B, 1)

@@ -146,13 +146,15 @@ def collect(
     device: torch.device,
     gumbel: torch.Tensor,
     displaced: int = 0,
+    cooled: int = 0,
 ) -> None:
     """Fill ``buf`` with one batched rollout of the policy behind ``stepper`` (sampled actions).
 
-    Thermal initial states; with ``displaced`` > 0 that many start in a displaced state
-    (:meth:`CoolingEnv.displaced_states`)."""
+    Thermal initial states; with ``displaced`` > 0 that many start in a displaced state, with
+    ``cooled`` > 0 that many in an already-cooled one (:meth:`CoolingEnv.displaced_states`)."""
     T = buf.act.shape[0]
-    obs, buf.E[0] = env.reset(*env.displaced_states(displaced)) if displaced else env.reset()
+    special = displaced or cooled
+    obs, buf.E[0] = env.reset(*env.displaced_states(displaced, cooled)) if special else env.reset()
     if buf.state is not None:
         q, p = env.state()
         buf.state[0] = np.concatenate([q, p], axis=1)
@@ -252,6 +254,7 @@ def train(
     progress: bool = True,
     fmu_path=None,
     epochs: int | None = None,
+    on_epoch=None,
 ) -> dict:
     """Train a policy through the FMU with ``cfg.train.algorithm``; returns a summary dict.
 
@@ -259,6 +262,8 @@ def train(
     ``run_dir`` from its checkpoint (same config except the keys in ``RESUMABLE_CHANGES``); without
     it ``run_dir`` must not hold a checkpoint. ``fmu_path`` defaults to
     ``cfg.fmu_path(train.batch // train.workers)`` (the FMU each worker process steps).
+    ``on_epoch(epoch, policy, record)``, if given, is called after every epoch's record is written
+    (e.g. to snapshot the weights for a learning-curve benchmark); it must not change the policy.
     """
     if epochs is not None:
         cfg = replace(cfg, train=replace(cfg.train, epochs=int(epochs)))
@@ -268,10 +273,10 @@ def train(
     run_dir = Path(run_dir)
     # one training per run folder: a second one is refused while this one holds the lock
     with RunLock(run_dir):
-        return _train_locked(cfg, run_dir, resume, progress, fmu_path)
+        return _train_locked(cfg, run_dir, resume, progress, fmu_path, on_epoch)
 
 
-def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: bool, fmu_path) -> dict:
+def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: bool, fmu_path, on_epoch) -> dict:
     tc = cfg.train
     device = torch_device(tc.device)
     ck_path = run_dir / "checkpoint.pt"
@@ -358,7 +363,16 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
             for epoch in range(start + 1, tc.epochs + 1):
                 t0 = time.perf_counter()
                 torch.set_num_threads(1)
-                collect(env, stepper, buf, gen, device, gumbel, displaced=int(round(tc.displaced_starts * B)))
+                collect(
+                    env,
+                    stepper,
+                    buf,
+                    gen,
+                    device,
+                    gumbel,
+                    displaced=int(round(tc.displaced_starts * B)),
+                    cooled=int(round(tc.cooled_starts * B)),
+                )
                 t1 = time.perf_counter()
                 torch.set_num_threads(tc.threads or (max(1, min(4, os.cpu_count() or 1)) if T * B >= CHUNK else 1))
                 stats = algo.update(buf, gen)
@@ -402,6 +416,8 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
                 for k, v in rec.items():
                     if k not in ("epoch", "wall_time"):
                         writer.add_scalar(f"train/{k}", v, epoch)
+                if on_epoch is not None:
+                    on_epoch(epoch, policy, rec)
                 bar.update(1)
                 bar.set_postfix(R=f"{rec['mean_return']:.4g}", E_T=f"{rec['mean_final_energy']:.3g}")
                 if epoch % tc.checkpoint_every == 0 or epoch == tc.epochs:
