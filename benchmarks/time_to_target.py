@@ -277,7 +277,8 @@ def report(cfg_name: str, rows: list[dict], sb3: dict | None, args, load: tuple,
         + ", ".join(f"{x:.2f}" for x in load)
         + f"; {os.cpu_count()} cores)",
         f"validation: {args.val_trajectories} trajectories x {args.val_steps} steps, seed 99991, readout "
-        f"{args.readout}; E = mean energy over the second half (estimate of E(t = 1000)) [quanta]",
+        f"{args.readout}; E = mean energy over t = {args.val_steps * args.dt / 2:g}..{args.val_steps * args.dt:g} "
+        "(the steady state: the estimate of E(t = 1000)) [quanta]",
         f"targets: cold damping {COLD_DAMPING}, LQG with offset {args.lqg}, final {args.final_target}",
         f"snapshots: {'every epoch' if args.every_epoch else f'every {args.checkpoint_s:g} s of training'}",
         "",
@@ -298,16 +299,40 @@ def report(cfg_name: str, rows: list[dict], sb3: dict | None, args, load: tuple,
         f"{_fmt(res['median_t_final_s'])} | {res['median_E_final']:.4f} | | | | |"
     )
     if sb3 is not None:
-        L += [
-            "",
-            f"SB3 PPO (MlpPolicy, {SB3_ENVS} envs on one FMU, log-energy reward, {SB3_STACK} stacked frames, "
-            f"{SB3_PPO}): {sb3['wall_s']:.1f} s, {sb3['env_steps']:,} env steps -> E_final = "
-            f"{sb3['E_final']:.4f} (argmax readout, same validation set)",
-        ]
+        L += ["", sb3_line(sb3)]
     L += ["", "learning curves (wall s, epoch, E):"]
     for r in rows:
         L.append(f"  seed {r['seed']}: " + ", ".join(f"({w:.0f}, {ep}, {e:.4f})" for w, ep, e in r["_curve"]))
     return res, "\n".join(L) + "\n"
+
+
+def sb3_line(sb3: dict) -> str:
+    return (
+        f"SB3 PPO (MlpPolicy, {SB3_ENVS} envs on one FMU, log-energy reward, {SB3_STACK} stacked frames, "
+        f"{SB3_PPO}): {sb3['wall_s']:.1f} s, {sb3['env_steps']:,} env steps -> E_final = "
+        f"{sb3['E_final']:.4f} (argmax readout, same validation set)"
+    )
+
+
+def add_sb3(out: Path, args) -> int:
+    """--sb3-only: the SB3 side by side for the budget of an earlier run's OUT.json, merged into it."""
+    path = out.with_suffix(".json")
+    if not path.is_file():
+        print(f"error: --sb3-only: {path} not found (run the benchmark first)", file=sys.stderr)
+        return 2
+    res = json.loads(path.read_text())
+    if not args.sb3_budget_s:
+        print("error: --sb3-only needs --sb3-budget-s (the training wall time to match)", file=sys.stderr)
+        return 2
+    budget = args.sb3_budget_s
+    print(f"SB3 PPO for {budget:.0f} s", flush=True)
+    sb3 = sb3_side_by_side(budget, args.val_trajectories, args.val_steps)
+    res["sb3"] = {"wall_s": sb3["wall_s"], "E_final": sb3["E_final"]}
+    path.write_text(json.dumps(res, indent=1) + "\n")
+    txt = out.with_suffix(".txt")
+    txt.write_text(txt.read_text() + "\n" + sb3_line(sb3) + f" (added by --sb3-only; load {os.getloadavg()[0]:.2f})\n")
+    print(sb3_line(sb3))
+    return 0
 
 
 def main(argv=None) -> int:
@@ -323,6 +348,11 @@ def main(argv=None) -> int:
     ap.add_argument("--final-target", type=float, default=FINAL)
     ap.add_argument("--no-sb3", action="store_true")
     ap.add_argument("--sb3-budget-s", type=float, default=None)
+    ap.add_argument(
+        "--sb3-only",
+        action="store_true",
+        help="only the SB3 side by side for --sb3-budget-s, added to an existing OUT.json/OUT.txt",
+    )
     ap.add_argument("--runs", default="runs/time_to_target")
     ap.add_argument("--out", default="docs/results/bench_time_to_target")
     args = ap.parse_args(argv)
@@ -343,7 +373,10 @@ def main(argv=None) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    args.readout = cfg.eval.readout
+    args.readout, args.dt = cfg.eval.readout, cfg.plant.dt
+    out = Path(args.out)
+    if args.sb3_only:
+        return add_sb3(out, args)
     load = os.getloadavg()
     idle = load[0] < IDLE_LOAD
     rows = [one_seed(cfg, s, args, Path(args.runs) / cfg.name) for s in args.seeds]
@@ -353,7 +386,6 @@ def main(argv=None) -> int:
         print(f"SB3 PPO for {budget:.0f} s", flush=True)
         sb3 = sb3_side_by_side(budget, args.val_trajectories, args.val_steps)
     res, text = report(cfg.name, rows, sb3, args, load, idle)
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".txt").write_text(text)
     out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
