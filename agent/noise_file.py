@@ -143,26 +143,38 @@ def simulate(fmu, signals: np.ndarray, start_values: dict | None = None, output=
 
     h = step_size(signals)
     log: list[str] = []
+    errors: list[str] = []  # the messages of status fmi2Error or worse (the slave's reasons)
 
     def logger(component, instance_name, status, category, message):
         log.append(message.decode(errors="replace") if isinstance(message, bytes) else str(message))
+        if status >= 3:
+            errors.append(log[-1])
 
     t = signals["time"]
+    stop = float(t[-1])
+    # the slave refuses (and logs) a step that overflows: NumPy's overflow warnings add nothing
     try:
-        return simulate_fmu(
-            str(fmu),
-            start_time=float(t[0]),
-            stop_time=float(t[-1]),
-            output_interval=h,
-            input=signals,
-            start_values=dict(start_values or {}),
-            output=output,
-            debug_logging=True,
-            logger=logger,
-        )
+        with np.errstate(over="ignore", invalid="ignore"):
+            res = simulate_fmu(
+                str(fmu),
+                start_time=float(t[0]),
+                stop_time=stop,
+                output_interval=h,
+                input=signals,
+                start_values=dict(start_values or {}),
+                output=output,
+                debug_logging=True,
+                logger=logger,
+            )
     except Exception as e:
         why = " | ".join(m.replace("\n", " ") for m in log[-3:]) or "no log message"
         raise NoiseFileError(f"fmpy simulation of {fmu} failed: {e} ({why})") from None
+    # a refused step (fmi2Discard) with fmi2Terminated = true ends fmpy's run early, without error
+    end = float(res["time"][-1]) if len(res) else float(t[0])
+    if end < stop - 0.5 * h:
+        why = (errors or log or ["no log message"])[-1].replace("\n", " ")
+        raise NoiseFileError(f"{fmu} refused the step at t = {end!r} (stop time {stop!r}): {why}")
+    return res
 
 
 # ---------------------------------------------------------------------------- command line

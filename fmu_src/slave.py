@@ -286,6 +286,9 @@ class MembraneCavityBase(Fmi2Slave):
         # only the native library's direct path, which writes only values valid by real_buffers()'s
         # ranges, wrote inputs since; every other write clears it
         self._inputs_checked = False
+        #: why the last doStep was refused (fmi2Discard), None after an accepted step or a reset:
+        #: the native library reports fmi2Terminated = true while it is set (FMI 2.0, 4.2.3)
+        self.step_refused: str | None = None
         self._plant_cfg: PlantConfig | None = None
         self._solver = None
         self._rng = None
@@ -519,13 +522,11 @@ class MembraneCavityBase(Fmi2Slave):
             or not 0.0 < step_size < math.inf
             or not abs(current_time - self._time) <= 1e-9 * max(1.0, abs(self._time))  # NaN: refused
         ):
-            self.log(self._step_refusal(current_time, step_size), Fmi2Status.error)
-            return False
+            return self._refuse_step(self._step_refusal(current_time, step_size))
         if not self._inputs_checked:
             msg = self._input_problem()
             if msg:
-                self.log(msg, Fmi2Status.error)
-                return False
+                return self._refuse_step(msg)
             self._inputs_checked = True
         if self.noise_source == "input":
             normals = self.xi
@@ -543,20 +544,27 @@ class MembraneCavityBase(Fmi2Slave):
         if not math.isfinite(np.add.reduce(b1) + np.add.reduce(b2)):  # fast path: every output finite
             bad = self._nonfinite_outputs(self._out, cavity)
             if bad:
-                self.log(
+                return self._refuse_step(
                     f"the step from t = {current_time!r} by {step_size!r} gave {bad} (state or "
                     "outputs overflow: a drive or parameter too large, or an unstable rk4 step); "
-                    "state left unchanged",
-                    Fmi2Status.error,
+                    "state left unchanged"
                 )
-                return False
         self.q[...] = qn
         self.p[...] = pn
         if an is not self.alpha:
             self.alpha[...] = an
         self.outputs_stale = False
         self._time = current_time + step_size
+        self.step_refused = None
         return True
+
+    def _refuse_step(self, msg: str) -> bool:
+        """Log why a doStep is refused (fmi2Discard, state unchanged) and keep the reason: the
+        native library then reports fmi2Terminated = true (fmi2GetBooleanStatus) with it, so a
+        master that retries a discarded step (fmpy) stops instead of retrying forever."""
+        self.log(msg, Fmi2Status.error)
+        self.step_refused = msg
+        return False
 
     def _step_refusal(self, current_time, step_size) -> str:
         """Why do_step refuses a call before looking at the inputs."""
@@ -839,6 +847,7 @@ class MembraneCavityBase(Fmi2Slave):
         self._time = float(meta["time"])
         self._plant_cfg = cfg
         self._set_input_ranges(cfg)
+        self.step_refused = None
         self._solver = None if cfg is None else core.make_solver(cfg)
         if meta["rng"] is None:
             self._rng = None

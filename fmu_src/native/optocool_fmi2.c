@@ -1299,10 +1299,33 @@ EXPORT fmi2Status fmi2GetStatus(fmi2Component h, const fmi2StatusKind s, fmi2Sta
     (void)value;
     return no_status(h, "fmi2GetStatus");
 }
+/* The slave's attribute `name` as a new reference (NULL with no error set when it is missing). */
+static PyObject *slave_attr(Component *c, const char *name) {
+    PyObject *v = PyObject_GetAttrString(c->slave, name);
+    if (!v) PyErr_Clear();
+    return v;
+}
+
+/* fmi2LastSuccessfulTime: the slave's time (the end of the last accepted step; a refused step
+ * leaves it unchanged), as the Modelica Reference-FMUs report it. */
 EXPORT fmi2Status fmi2GetRealStatus(fmi2Component h, const fmi2StatusKind s, fmi2Real *value) {
-    (void)s;
-    (void)value;
-    return no_status(h, "fmi2GetRealStatus");
+    if (s != fmi2LastSuccessfulTime) return no_status(h, "fmi2GetRealStatus");
+    CHECK("fmi2GetRealStatus", ST_STEP | ST_TERMINATED);
+    NEED(value, "value", "fmi2GetRealStatus");
+    PY_ENTER(c, "fmi2GetRealStatus");
+    PyObject *t = slave_attr(c, "_time");
+    double v = t ? PyFloat_AsDouble(t) : -1.0;
+    fmi2Status st = fmi2OK;
+    if (!t || (v == -1.0 && PyErr_Occurred())) {
+        PyErr_Clear();
+        logf_(c, fmi2Discard, "fmi2GetRealStatus: the slave keeps no time (_time)");
+        st = fmi2Discard;
+    } else {
+        *value = v;
+    }
+    Py_XDECREF(t);
+    PY_LEAVE();
+    return st;
 }
 EXPORT fmi2Status fmi2GetIntegerStatus(fmi2Component h, const fmi2StatusKind s, fmi2Integer *value) {
     (void)s;
@@ -1314,14 +1337,28 @@ EXPORT fmi2Status fmi2GetStringStatus(fmi2Component h, const fmi2StatusKind s, f
     (void)value;
     return no_status(h, "fmi2GetStringStatus");
 }
+/* fmi2Terminated, asked by a master after fmi2DoStep returned fmi2Discard (FMI 2.0, 4.2.3): true
+ * while the slave's last step was refused (its step_refused holds the reason, logged again here).
+ * A refused step leaves the state unchanged and fails the same way when retried with the same
+ * inputs, so the slave cannot go on by itself: a master that retries discarded steps (fmpy's
+ * simulate_fmu) stops there instead of retrying forever. After an accepted step it is false. */
 EXPORT fmi2Status fmi2GetBooleanStatus(fmi2Component h, const fmi2StatusKind s, fmi2Boolean *value) {
-    if (s == fmi2Terminated) { /* after a discarded step: the slave never asks to terminate */
-        CHECK("fmi2GetBooleanStatus", ST_STEP);
-        NEED(value, "value", "fmi2GetBooleanStatus");
-        *value = fmi2False;
-        return fmi2OK;
+    if (s != fmi2Terminated) return no_status(h, "fmi2GetBooleanStatus");
+    CHECK("fmi2GetBooleanStatus", ST_STEP | ST_TERMINATED);
+    NEED(value, "value", "fmi2GetBooleanStatus");
+    PY_ENTER(c, "fmi2GetBooleanStatus");
+    PyObject *why = c->state == ST_STEP ? slave_attr(c, "step_refused") : NULL;
+    int refused = why && why != Py_None;
+    *value = (refused || c->state == ST_TERMINATED) ? fmi2True : fmi2False;
+    if (refused) {
+        const char *u = PyUnicode_Check(why) ? PyUnicode_AsUTF8(why) : NULL;
+        if (!u) PyErr_Clear();
+        logf_(c, fmi2Warning, "fmi2Terminated = true: the last fmi2DoStep was refused and would be refused "
+              "again with the same inputs: %s", u ? u : "(no reason recorded)");
     }
-    return no_status(h, "fmi2GetBooleanStatus");
+    Py_XDECREF(why);
+    PY_LEAVE();
+    return fmi2OK;
 }
 
 /* capabilities this FMU does not declare: fmi2Error with a message */

@@ -1,0 +1,152 @@
+"""Hostile input and faults (issue 23): every probe ends with one line and its exit code, never a
+hang or a traceback.
+
+The probes are a table: one row per probe, each the command (run in a subprocess, with a timeout,
+in a fresh folder), the exit code it must give and the first words of its one-line message. Rows
+that take more than a few seconds carry ``slow`` and run under ``-m slow``.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from optocool.noise_file import input_signals, write_input_csv
+
+PY = sys.executable
+
+
+@dataclass(frozen=True)
+class Probe:
+    """``make(folder, fmus) -> argv`` writes the probe's input files into ``folder`` and returns the
+    command after ``python``; the run must exit with ``rc`` and print one line starting with
+    ``start`` on stderr."""
+
+    name: str
+    make: Callable
+    rc: int
+    start: str
+    slow: bool = False
+    timeout: float = 120.0
+    env: dict = field(default_factory=dict)
+
+
+def _noise(folder: Path, fmu: Path, drive=0.0, xi_scale=1.0, steps=20, h=0.05) -> Path:
+    """A noise file for a B = 1, N = 4 FMU: seeded normals (times xi_scale) and a constant drive."""
+    xi = np.random.default_rng(1).standard_normal((steps, 1, 4, 2)) * xi_scale
+    return write_input_csv(folder / "noise.csv", input_signals(xi, h, np.full((steps, 1), drive)))
+
+
+def _simulate(binary: str, **noise):
+    def make(folder, fmus):
+        fmu = fmus("four_mode_linear", 1, binary)
+        f = _noise(folder, fmu, **noise)
+        return ["-m", "optocool.noise_file", "simulate", str(fmu), str(f), "--output-file", str(folder / "out.csv")] + [
+            "--start-values",
+            "noise_source",
+            "input",
+        ]
+
+    return make
+
+
+PROBES = [
+    # item 1: a refused step (fmi2Discard) must not make fmpy retry it forever
+    *(
+        Probe(f"drive above drive_max ({b})", _simulate(b, drive=1e9), 2, "error: ", timeout=60)
+        for b in ("native", "stock")
+    ),
+    *(
+        Probe(f"xi overflowing the state ({b})", _simulate(b, xi_scale=1e300), 2, "error: ", timeout=60)
+        for b in ("native", "stock")
+    ),
+    Probe("a valid noise file", _simulate("native"), 0, "", timeout=60),
+]
+
+
+def run_probe(p: Probe, folder: Path, fmus) -> tuple[int, str]:
+    argv = p.make(folder, fmus)
+    r = subprocess.run(
+        [PY, *argv], cwd=folder, capture_output=True, text=True, timeout=p.timeout, env={**_env(), **p.env}
+    )
+    return r.returncode, r.stderr
+
+
+def _env() -> dict:
+    return dict(os.environ)
+
+
+@pytest.mark.parametrize(
+    "probe", [pytest.param(p, id=p.name, marks=[pytest.mark.slow] if p.slow else []) for p in PROBES]
+)
+def test_probe(probe: Probe, tmp_path, build_fmu):
+    rc, err = run_probe(probe, tmp_path, build_fmu)
+    assert "Traceback" not in err, err
+    assert rc == probe.rc, err
+    if probe.rc:
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(probe.start), err
+
+
+# ----------------------------------------------------------------------------- item 1, FMI level
+_SIMULATE = textwrap.dedent(
+    """
+    import sys
+    import numpy as np
+    from fmpy import simulate_fmu
+    from optocool.noise_file import input_signals
+    fmu, drive, scale = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
+    xi = np.random.default_rng(1).standard_normal((20, 1, 4, 2)) * scale
+    log = []
+    res = simulate_fmu(fmu, stop_time=1.0, output_interval=0.05, input=input_signals(xi, 0.05, np.full((20, 1), drive)),
+                       start_values={"noise_source": "input"}, debug_logging=True,
+                       logger=lambda c, n, st, cat, msg: log.append((st, msg.decode())))
+    print(len(res), res["time"][-1])
+    print([m for st, m in log if st >= 3][-1] if any(st >= 3 for st, m in log) else "")
+    """
+)
+
+
+@pytest.mark.parametrize("binary", ["native", "stock"])
+@pytest.mark.parametrize(
+    "drive, scale, reason",
+    [(1e9, 1.0, "drive[1] = 1000000000.0: must be finite and in"), (0.0, 1e300, "the step from t = 0.0 by 0.05 gave")],
+)
+def test_fmpy_stops_at_a_refused_step(build_fmu, binary, drive, scale, reason):
+    """fmpy.simulate_fmu retries a discarded step while fmi2Terminated is false: the FMU reports
+    terminated = true and the last successful time (the Reference-FMUs' semantics), so the run
+    ends at t = 0 with the FMU's reason logged."""
+    fmu = build_fmu("four_mode_linear", 1, binary)
+    r = subprocess.run(
+        [PY, "-c", _SIMULATE, str(fmu), str(drive), str(scale)], capture_output=True, text=True, timeout=60
+    )
+    assert r.returncode == 0, r.stderr
+    rows, last = r.stdout.splitlines()[0].split()
+    assert float(last) == 0.0 and int(rows) <= 2, r.stdout
+    assert r.stdout.splitlines()[1].startswith(reason), r.stdout
+
+
+def test_terminated_is_false_again_after_an_accepted_step(fmu_b1, open_fmu):
+    """The native library's fmi2Terminated follows the last step: a retry with a valid input goes on."""
+    from fmpy.fmi2 import fmi2LastSuccessfulTime, fmi2Terminated
+
+    from optocool.fmi import FMUError
+    from tests.conftest import four_mode
+
+    plant = open_fmu(fmu_b1, four_mode())
+    plant.reset()
+    raw = plant.fmu._fmu
+    assert not raw.getBooleanStatus(fmi2Terminated)
+    with pytest.raises(FMUError, match="Discard"):
+        plant.step(np.array([1e9]), np.zeros((1, 4, 2)))
+    assert raw.getBooleanStatus(fmi2Terminated) and raw.getRealStatus(fmi2LastSuccessfulTime) == 0.0
+    plant.step(np.array([1.0]), np.zeros((1, 4, 2)))
+    assert not raw.getBooleanStatus(fmi2Terminated) and raw.getRealStatus(fmi2LastSuccessfulTime) == plant.cfg.dt
