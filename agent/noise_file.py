@@ -26,11 +26,14 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import math
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from optocool.training.runfolder import RunFolderError, write_file
 
 
 class NoiseFileError(ValueError):
@@ -68,14 +71,16 @@ def input_signals(xi, h: float, drive=None, start_time: float = 0.0) -> np.ndarr
 
 def write_input_csv(path, signals: np.ndarray) -> Path:
     """Write a structured array as CSV: quoted header, shortest round-trip values (exact)."""
-    path = Path(path)
-    with open(path, "w", newline="") as f:
-        csv.writer(f, quoting=csv.QUOTE_ALL, lineterminator="\n").writerow(signals.dtype.names)
-        w = csv.writer(f, quoting=csv.QUOTE_MINIMAL, lineterminator="\n")
-        cols = [signals[n].tolist() for n in signals.dtype.names]
-        for row in zip(*cols):
-            w.writerow([repr(v) for v in row])
-    return path
+    f = io.StringIO(newline="")
+    csv.writer(f, quoting=csv.QUOTE_ALL, lineterminator="\n").writerow(signals.dtype.names)
+    w = csv.writer(f, quoting=csv.QUOTE_MINIMAL, lineterminator="\n")
+    cols = [signals[n].tolist() for n in signals.dtype.names]
+    for row in zip(*cols):
+        w.writerow([repr(v) for v in row])
+    try:
+        return write_file(path, f.getvalue())
+    except RunFolderError as e:
+        raise NoiseFileError(str(e)) from None
 
 
 def read_input_csv(path) -> np.ndarray:

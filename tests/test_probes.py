@@ -150,3 +150,78 @@ def test_terminated_is_false_again_after_an_accepted_step(fmu_b1, open_fmu):
     assert raw.getBooleanStatus(fmi2Terminated) and raw.getRealStatus(fmi2LastSuccessfulTime) == 0.0
     plant.step(np.array([1.0]), np.zeros((1, 4, 2)))
     assert not raw.getBooleanStatus(fmi2Terminated) and raw.getRealStatus(fmi2LastSuccessfulTime) == plant.cfg.dt
+
+
+# ----------------------------------------------------------------------------- items 2 and 6: files
+def _tiny(**kw):
+    from dataclasses import replace
+
+    from optocool.config import default_config
+
+    cfg = default_config("four_mode_linear")
+    return replace(cfg, train=replace(cfg.train, **{**dict(batch=8, steps=40, epochs=1, checkpoint_every=1), **kw}))
+
+
+@pytest.fixture(scope="module")
+def fmu8(build_fmu):
+    return build_fmu("four_mode_linear", 8)
+
+
+def test_re_evaluating_on_a_full_disk_keeps_the_previous_evaluation(fmu8, tmp_path, monkeypatch):
+    """The trajectories and the metrics describing them are replaced together or not at all, and
+    the error names the file (issue 23 item 2)."""
+    import errno
+
+    import optocool.controllers.rollout as rollout_mod
+    from optocool.studies.evaluate import METRICS, TRAJECTORIES, evaluate
+    from optocool.training.engine import train
+    from optocool.training.runfolder import RunFolderError
+
+    run = tmp_path / "run"
+    train(_tiny(), run, progress=False, fmu_path=fmu8)
+    evaluate(run, 8, 20, batch=8, progress=False, fmu_path=fmu8, figures=False)
+    before = {n: (run / n).read_bytes() for n in (TRAJECTORIES, METRICS)}
+    real = rollout_mod.np.savez_compressed
+
+    def full(f, **arrays):
+        real(f, **arrays)  # most of the file made it
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(rollout_mod.np, "savez_compressed", full)
+    with pytest.raises(RunFolderError) as e:
+        evaluate(run, 16, 30, batch=8, progress=False, fmu_path=fmu8, figures=False)
+    assert str(e.value).startswith(f"cannot write {run / TRAJECTORIES}: No space left on device"), e.value
+    assert {n: (run / n).read_bytes() for n in before} == before
+    assert sorted(p.name for p in run.iterdir() if p.name.endswith(".tmp")) == []
+
+
+@pytest.mark.parametrize("name", ["checkpoint.pt.tmp"])
+def test_a_planted_link_at_a_temporary_name_is_never_written_through(fmu8, tmp_path, name):
+    """Item 6: the temporary files have fresh names (O_EXCL), so a link planted where an older
+    version put its temporary file does not redirect the write."""
+    from optocool.training.checkpoint import load_checkpoint
+    from optocool.training.engine import train
+
+    target = tmp_path / "shared.txt"
+    target.write_text("not yours\n")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / name).symlink_to(target)
+    train(_tiny(), run, progress=False, fmu_path=fmu8)
+    assert target.read_text() == "not yours\n" and load_checkpoint(run / "checkpoint.pt")["epoch"] == 1
+
+
+@pytest.mark.parametrize("name", ["config.json", "learning_curve.csv"])
+def test_a_planted_link_at_a_run_file_is_refused_naming_it(fmu8, tmp_path, name):
+    from optocool.training.engine import train
+    from optocool.training.runfolder import RunFolderError
+
+    target = tmp_path / "shared.txt"
+    target.write_text("not yours\n")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / name).symlink_to(target)
+    with pytest.raises(RunFolderError) as e:
+        train(_tiny(), run, progress=False, fmu_path=fmu8)
+    assert f"{run / name} is a symbolic link" in str(e.value), e.value
+    assert target.read_text() == "not yours\n"

@@ -108,8 +108,9 @@ class RolloutResult:
         below = np.flatnonzero(self.mean_total <= self.mean_total[0] / factor)
         return float(self.times[below[0]]) if below.size else None
 
-    def to_npz(self, path):
-        np.savez_compressed(path, **{k: v for k, v in self.__dict__.items() if isinstance(v, np.ndarray)})
+    def to_npz(self, f):
+        """Write the arrays as .npz into ``f`` (a path or an open binary file)."""
+        np.savez_compressed(f, **{k: v for k, v in self.__dict__.items() if isinstance(v, np.ndarray)})
 
 
 def _run_chunk(

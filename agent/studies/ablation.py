@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from optocool.training.runfolder import write_files
+
 RECIPE = "four_mode_linear_ppo"
 
 #: name -> (base config, --set overrides)
@@ -118,8 +120,9 @@ def run(
         if started:
             ray.shutdown()
     out.mkdir(parents=True, exist_ok=True)
-    (out / "ablation.json").write_text(json.dumps(results, indent=1) + "\n")
-    (out / "ablation_table.md").write_text(markdown(results))
+    write_files(
+        {out / "ablation.json": json.dumps(results, indent=1) + "\n", out / "ablation_table.md": markdown(results)}
+    )
     return results
 
 

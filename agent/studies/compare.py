@@ -63,7 +63,7 @@ from optocool.env import CoolingEnv, fmu_for
 from optocool.studies.evaluate import REPORT_TIMES, compute_metrics, resolve_settings
 from optocool.studies.report import pm
 from optocool.training.checkpoint import CheckpointError
-from optocool.training.runfolder import runs_root
+from optocool.training.runfolder import runs_root, write_file, write_files
 
 JSON = "comparison.json"
 MARKDOWN = "comparison.md"
@@ -234,10 +234,7 @@ def compare(
         out["tasks"].append(entry)
     out["settings"]["wall_time_s"] = round(time.perf_counter() - t_start, 1)
     out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir / (JSON + ".tmp")
-    tmp.write_text(json.dumps(out, indent=1))
-    tmp.replace(out_dir / JSON)
-    (out_dir / MARKDOWN).write_text(markdown(out))
+    write_files({out_dir / JSON: json.dumps(out, indent=1), out_dir / MARKDOWN: markdown(out)})
     if progress:
         print(f"comparison written to {out_dir}/{MARKDOWN}")
     return out
@@ -447,7 +444,7 @@ def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: di
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from optocool.studies.plots import DPI, E_LABEL, T_LABEL
+    from optocool.studies.plots import E_LABEL, T_LABEL, save_figure
 
     out_dir.mkdir(parents=True, exist_ok=True)
     tag, ctrls = task["tag"], task["controllers"]
@@ -473,8 +470,7 @@ def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: di
     ax.legend(fontsize=8)
     fig.tight_layout()
     paths.append(out_dir / f"energy_vs_time_{tag}.png")
-    fig.savefig(paths[-1], dpi=DPI)
-    plt.close(fig)
+    save_figure(fig, paths[-1])
 
     names = list(ctrls)
     fig, ax = plt.subplots(figsize=(7.5, 5.2))
@@ -498,8 +494,7 @@ def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: di
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3, frameon=False)
     fig.tight_layout()
     paths.append(out_dir / f"final_modes_{tag}.png")
-    fig.savefig(paths[-1], dpi=DPI)
-    plt.close(fig)
+    save_figure(fig, paths[-1])
     return paths
 
 
@@ -548,9 +543,7 @@ def add_learned(cfg: ExperimentConfig, policy_run, out_dir=None, progress: bool 
         r, pcfg, {"wall_time_s": round(wall, 1), "seed": st["test_seed"]}
     )
     st["policy_run"] = str(policy_run)
-    tmp = out_dir / (JSON + ".tmp")
-    tmp.write_text(json.dumps(out, indent=1))
-    tmp.replace(path)
+    write_file(path, json.dumps(out, indent=1))
     replot(out_dir)
     if progress:
         print(f"learned policy added to {out_dir}/{MARKDOWN}")
@@ -575,7 +568,7 @@ def replot(out_dir) -> list[Path]:
             for p in _figures(task, n, out.get("omega", [1.0] * n), _title(out, task), out_dir, out.get("limits"))
         ]
         paths += [out_dir / f for f in task["figures"]]
-    (out_dir / MARKDOWN).write_text(markdown(out))
+    write_file(out_dir / MARKDOWN, markdown(out))
     return paths
 
 

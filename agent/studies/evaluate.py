@@ -41,6 +41,7 @@ from optocool.controllers.limits import limits_or_reason
 from optocool.controllers.rollout import PolicyController, RolloutResult, rollout
 from optocool.env import fmu_for
 from optocool.training.checkpoint import CheckpointError, load_policy
+from optocool.training.runfolder import RunFolderError, write_files
 
 #: Times [1/omega_1] at which metrics.json reports the mean energies (paper: t = 200 and 1000).
 REPORT_TIMES = (200.0, 1000.0)
@@ -261,17 +262,23 @@ def evaluate(
     metrics = compute_metrics(result, cfg, settings)
     metrics["limits"] = limits_or_reason(cfg)
     name = METRICS if out_name is None else f"metrics_{out_name}.json"
-    if out_name is None:
-        result.to_npz(run_dir / TRAJECTORIES)
-    tmp = run_dir / (name + ".tmp")
-    tmp.write_text(json.dumps(metrics, indent=1))
-    tmp.replace(run_dir / name)
+    # the trajectories and the metrics that describe them replace the previous ones together, or
+    # (full disk, read-only folder) not at all
+    files = {run_dir / TRAJECTORIES: result.to_npz} if out_name is None else {}
+    files[run_dir / name] = json.dumps(metrics, indent=1)
+    write_files(files)
     if figures and out_name is None:
         from optocool.studies.plots import plot_run
         from optocool.studies.report import write_report
 
-        plot_run(cfg, result, run_dir)
-        write_report(run_dir)
+        try:
+            plot_run(cfg, result, run_dir)
+            write_report(run_dir)
+        except RunFolderError:
+            report = run_dir / "report.md"
+            if not report.is_symlink():
+                report.unlink(missing_ok=True)  # it would describe the previous evaluation
+            raise
     if progress:
         c, s = metrics["cooling_factor"], metrics["cooling_factor_se"]
         print(

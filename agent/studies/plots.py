@@ -36,6 +36,7 @@ import numpy as np  # noqa: E402
 
 from optocool.config import ExperimentConfig  # noqa: E402
 from optocool.controllers.rollout import RolloutResult  # noqa: E402
+from optocool.training.runfolder import write_file  # noqa: E402
 
 INITIAL = "#ff7f0e"  # orange, as in the paper
 FINAL = "#1f77b4"  # blue
@@ -46,11 +47,14 @@ E_LABEL = "energy [quanta]"
 DPI = 110
 
 
-def _save(fig, path) -> Path:
+def save_figure(fig, path, dpi: int = DPI) -> Path:
+    """Write ``fig`` to ``path`` atomically (its format from the suffix) and close it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    try:
+        write_file(path, lambda f: fig.savefig(f, format=path.suffix[1:] or "png", dpi=dpi))
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -396,7 +400,7 @@ def task_figure(cfg: ExperimentConfig, r: RolloutResult, path: str | Path, quant
         f"({int(round(T / cfg.plant.dt))} steps of dt = {cfg.plant.dt:g})",
         fontsize=13,
     )
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def panel_figures(
@@ -407,7 +411,7 @@ def panel_figures(
     for letter, fn, kw, size in _panels(cfg, quantised):
         fig = plt.figure(figsize=size, layout="constrained")
         fn(fig, fig.add_gridspec(1, 1)[0], cfg, r, letter=letter, **kw)
-        out.append(_save(fig, Path(out_dir) / f"{prefix}{letter}.png"))
+        out.append(save_figure(fig, Path(out_dir) / f"{prefix}{letter}.png"))
     return out
 
 
@@ -467,7 +471,7 @@ def plot_learning_curve(csv_path: str | Path, out_path: str | Path, label: str =
         ax2.grid(alpha=0.3, which="both")
     axes[-1, 0].set_xlabel("epoch")
     fig.suptitle("Learning curve (paper Fig. A1 (e))" + (f": {label}" if label else ""))
-    return _save(fig, out_path)
+    return save_figure(fig, out_path)
 
 
 def plot_run(
@@ -636,4 +640,4 @@ def plot_fig_a1(d: dict, path: str | Path) -> Path:
         rf"$\bar n$ = {ebar - 0.5:g}, exact FMU steps h = {d['h']:g}",
         fontsize=12,
     )
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from optocool.controllers.limits import above, reference_bound
 from optocool.studies.evaluate import METRICS, TRAJECTORIES
+from optocool.training.runfolder import write_file
 
 LEARNING_CURVE = "learning_curve.csv"
 
@@ -145,9 +146,7 @@ def write_report(run_dir: str | Path) -> Path:
         f"energies, example trajectories); all numbers: `{METRICS}`.",
         "",
     ]
-    out = run_dir / "report.md"
-    out.write_text("\n".join(L))
-    return out
+    return write_file(run_dir / "report.md", "\n".join(L))
 
 
 def write_thermalization_report(out_dir: str | Path, summary: dict) -> Path:
@@ -185,9 +184,7 @@ def write_thermalization_report(out_dir: str | Path, summary: dict) -> Path:
         f"t_end={s['t_end']:g}, h={s['h']:g}, initial_energy={s['initial_energy']:g}, seed={s['seed']})`.",
         "",
     ]
-    out = out_dir / "report.md"
-    out.write_text("\n".join(L))
-    return out
+    return write_file(out_dir / "report.md", "\n".join(L))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from optocool.studies.evaluate import METRICS
+from optocool.training.runfolder import write_file
 
 SEEDS_JSON = "learned_seeds.json"
 
@@ -125,10 +126,7 @@ def write_entry(out_dir: str | Path, name: str, entry: dict) -> Path:
     data = json.loads(path.read_text()) if path.is_file() else {}
     data[name] = entry
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    tmp.replace(path)
-    return path
+    return write_file(path, json.dumps(data, indent=1) + "\n")
 
 
 def plot_seeds(
@@ -148,7 +146,7 @@ def plot_seeds(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from optocool.studies.plots import DPI
+    from optocool.studies.plots import save_figure
 
     runs = [Path(r) for r in runs]
     fig, (ax, bx, cx) = plt.subplots(1, 3, figsize=(16, 4.6), gridspec_kw={"width_ratios": [1.3, 1, 1.3]})
@@ -218,9 +216,7 @@ def plot_seeds(
     fig.tight_layout()
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=DPI)
-    plt.close(fig)
-    return out_png
+    return save_figure(fig, out_png)
 
 
 def main(argv=None) -> None:

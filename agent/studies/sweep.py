@@ -61,6 +61,7 @@ from pathlib import Path
 import numpy as np
 
 from optocool.config import ConfigError, ExperimentConfig, config_from_full_dict, load_config, parse_override
+from optocool.training.runfolder import write_file
 
 TRIAL_FILE = "trial.json"
 SWEEP_JSON = "sweep.json"
@@ -170,9 +171,7 @@ def plan(config: str | Path, seeds, grid=(), overrides=()) -> list[dict]:
 
 # ----------------------------------------------------------------------------- one trial
 def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    os.replace(tmp, path)
+    write_file(path, json.dumps(data, indent=1) + "\n")
 
 
 def read_trial(run_dir: Path) -> dict | None:
@@ -345,7 +344,7 @@ def plot_sweep(records: list[dict], grid_keys: list[str], out: Path) -> list[Pat
     import matplotlib.pyplot as plt
     import matplotlib.ticker
 
-    from optocool.studies.plots import read_learning_curve
+    from optocool.studies.plots import read_learning_curve, save_figure
 
     done = [r for r in records if r["status"] == "done"]
     figdir = out / "figures"
@@ -386,8 +385,7 @@ def plot_sweep(records: list[dict], grid_keys: list[str], out: Path) -> list[Pat
         axes[0].legend(fontsize=7)
         fig.suptitle(f"sweep over {', '.join(grid_keys) or 'seeds'}: every seed, median line")
         paths.append(figdir / "sweep_metric.png")
-        fig.savefig(paths[-1], dpi=110)
-        plt.close(fig)
+        save_figure(fig, paths[-1], dpi=110)
 
         fig, ax = plt.subplots(figsize=(6.5, 4), constrained_layout=True)
         point = [", ".join(f"{k}={_fmt(r['grid'][k])}" for k in grid_keys) for r in done]
@@ -404,8 +402,7 @@ def plot_sweep(records: list[dict], grid_keys: list[str], out: Path) -> list[Pat
         ax.legend(fontsize=7)
         ax.set_title("learning curves over seeds")
         paths.append(figdir / "sweep_curves.png")
-        fig.savefig(paths[-1], dpi=110)
-        plt.close(fig)
+        save_figure(fig, paths[-1], dpi=110)
     return paths
 
 
@@ -477,9 +474,7 @@ def write_report(result: dict, out: Path, figures: bool = True) -> Path:
         )
     for p in paths:
         lines += ["", f"![{p.stem}](figures/{p.name})"]
-    path = out / SWEEP_MD
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return write_file(out / SWEEP_MD, "\n".join(lines) + "\n")
 
 
 # ----------------------------------------------------------------------------- the sweep

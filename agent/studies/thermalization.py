@@ -36,6 +36,7 @@ from optocool_plant.core import energy, exact_coefficients, thermal_state
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.env import fmu_for
 from optocool.fmi import FMUError, FMUPlant
+from optocool.training.runfolder import write_file
 
 
 def analytic_mean_energy(t, gamma: float, nbar: float, e0: float = 0.0) -> np.ndarray:
@@ -200,7 +201,7 @@ def thermalization(
         "curve": {"times": times.tolist(), "mean": mean.tolist(), "se": se.tolist(), "analytic": analytic.tolist()},
     }
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "thermalization.json").write_text(json.dumps(summary, indent=1))
+    write_file(out_dir / "thermalization.json", json.dumps(summary, indent=1))
     if figure:
         from optocool.studies.plots import plot_fig_a1
         from optocool.studies.report import write_thermalization_report

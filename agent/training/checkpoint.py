@@ -20,14 +20,14 @@ corruption, not against a forger (anyone can recompute it). Files of the earlier
 ``optocool-checkpoint-1`` (no checksum) are still read. On load every key is checked for its
 type, and a file holding anything other than tensors and plain data is refused unread.
 
-A checkpoint is written to ``<file>.tmp`` then renamed over ``<file>``, so a crash never leaves a
-torn file; if the write fails (e.g. a full disk) the ``.tmp`` is removed and the old file is kept.
+A checkpoint is written to a temporary file beside ``<file>`` then renamed over it
+(:func:`optocool.training.runfolder.write_file`), so a crash never leaves a torn file; if the write
+fails (e.g. a full disk) the temporary file is removed and the old file is kept.
 """
 
 from __future__ import annotations
 
 import hashlib
-import os
 import pickle
 import struct
 from pathlib import Path
@@ -37,6 +37,7 @@ import torch
 from optocool.config import ConfigError, ExperimentConfig, config_from_full_dict
 from optocool.policy import Policy, make_policy
 from optocool.training.guard import NonFiniteError, check_finite_policy
+from optocool.training.runfolder import RunFolderError, write_file
 
 FORMAT = "optocool-checkpoint-2"
 LEGACY_FORMATS = ("optocool-checkpoint-1",)
@@ -95,27 +96,19 @@ def payload_checksum(obj) -> str:
 def save_checkpoint(path: str | Path, payload: dict) -> Path:
     """Write ``payload`` (the keys of :data:`SCHEMA`) with format tag and checksum, atomically.
 
-    An ``OSError`` (full disk, read-only folder, no permission) removes the partial ``.tmp`` file
+    An ``OSError`` (full disk, read-only folder, no permission) removes the partial temporary file
     and raises :class:`CheckpointError` with the system's reason; the previous checkpoint is kept.
     """
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
     body = {k: v for k, v in payload.items() if k not in ("format", "checksum")}
+    full = {"format": FORMAT, "checksum": payload_checksum(body), **body}
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        with open(tmp, "wb") as f:
-            torch.save({"format": FORMAT, "checksum": payload_checksum(body), **body}, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        return write_file(path, lambda f: torch.save(full, f), "checkpoint")
     except OSError as e:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-        kept = " (the previous checkpoint is kept)" if path.is_file() else ""
-        raise CheckpointError(f"cannot write checkpoint {path}: {e.strerror or e}{kept}") from None
-    return path
+        raise CheckpointError(f"cannot write checkpoint {path}: {e.strerror or e}") from None
+    except RunFolderError as e:
+        raise CheckpointError(str(e)) from None
 
 
 def load_checkpoint(path: str | Path, policy_only: bool = False) -> dict:

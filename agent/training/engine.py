@@ -40,6 +40,7 @@ Run folder ``run_dir``::
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 import time
@@ -55,7 +56,7 @@ from optocool.env import CoolingEnv, fmu_for
 from optocool.policy import Readout, make_policy
 from optocool.training.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, obs_dim, save_checkpoint
 from optocool.training.guard import check_finite
-from optocool.training.runfolder import RunLock
+from optocool.training.runfolder import RunLock, write_file
 
 CURVE_COLUMNS = (
     "epoch",
@@ -199,11 +200,12 @@ def validate(env: CoolingEnv, stepper, seed: int, steps: int, device: torch.devi
 
 # ---------------------------------------------------------------------------------- run folder
 def _write_curve(path: Path, history: list[dict]) -> None:
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(CURVE_COLUMNS)
-        for h in history:
-            w.writerow([h[c] for c in CURVE_COLUMNS])
+    buf = io.StringIO(newline="")
+    w = csv.writer(buf)
+    w.writerow(CURVE_COLUMNS)
+    for h in history:
+        w.writerow([h[c] for c in CURVE_COLUMNS])
+    write_file(path, buf.getvalue())
 
 
 def _open_checkpoint(ck_path: Path, run_dir: Path, cfg: ExperimentConfig, resume: bool) -> dict | None:
@@ -311,7 +313,7 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
             history = list(ck["history"])
             start = int(ck["epoch"])
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+        write_file(run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
         curve_path = run_dir / "learning_curve.csv"
         _write_curve(curve_path, history)  # drops rows of epochs a killed run did after its checkpoint
         from torch.utils.tensorboard import SummaryWriter

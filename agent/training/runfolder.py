@@ -14,6 +14,14 @@ into it (a run that fails before writing anything leaves no trace). Usage::
 
     with RunLock(run_dir):
         ...  # read the checkpoint, train, write the checkpoint, curve, config.json
+
+Writing files: every file a command writes goes through :func:`write_files` (or :func:`write_file`):
+each file is written to a new temporary file in its own folder (``O_EXCL``: a name planted there,
+symlink or not, is never opened), flushed to disk, and only when *all* files of the group are
+written are they renamed into place, in the order given. A full disk or a read-only folder thus
+leaves the previous files whole and consistent with each other, and the error
+(:class:`RunFolderError`) names the file. A destination that is a symbolic link is refused: a link
+planted in a run folder (say ``config.json -> ~/.bashrc``) must not make optocool write elsewhere.
 """
 
 from __future__ import annotations
@@ -22,6 +30,8 @@ import errno
 import fcntl
 import os
 import re
+import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 LOCK_NAME = ".lock"
@@ -169,3 +179,73 @@ class RunLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+#: what :func:`write_files` writes into a file: bytes, text (UTF-8), or a function given the open
+#: binary file (``np.savez_compressed``, ``torch.save``, ``fig.savefig(f, format=...)``)
+Content = bytes | str | Callable
+
+
+def _reason(e: OSError) -> str:
+    name = errno.errorcode.get(e.errno, "") if e.errno else ""
+    return f"{e.strerror or e}" + (f" ({name})" if name else "")
+
+
+def write_files(files: dict[str | Path, Content], what: str = "") -> list[Path]:
+    """Write every file of ``files`` (path -> content) atomically and as one group.
+
+    Each goes to a fresh temporary file beside it (never through an existing name or link), is
+    flushed to disk, and only when all are written are they renamed into place, in dict order (so
+    put the file that describes the others last). On any error the temporary files are removed, the
+    previous files are untouched, and :class:`RunFolderError` names the file (``what``: e.g.
+    "checkpoint", put before the file name). A destination that is a symbolic link is refused."""
+    staged: list[tuple[str, Path]] = []
+    label = f"{what} " if what else ""
+    try:
+        for path, content in files.items():
+            path = Path(path)
+            if path.is_symlink():
+                raise RunFolderError(
+                    f"{label}{path} is a symbolic link (to {os.readlink(path)}): optocool does not write "
+                    "through links; remove it"
+                )
+            try:
+                fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+            except OSError as e:
+                raise RunFolderError(f"cannot write {label}{path}: {_reason(e)}") from None
+            staged.append((tmp, path))
+            try:
+                with os.fdopen(fd, "wb") as f:
+                    if isinstance(content, str):
+                        f.write(content.encode("utf-8"))
+                    elif isinstance(content, (bytes, bytearray, memoryview)):
+                        f.write(content)
+                    else:
+                        content(f)
+                    f.flush()
+                    os.fsync(f.fileno())
+                os.chmod(tmp, 0o644 & ~_umask())
+            except OSError as e:
+                kept = f" (the previous {what or 'file'} is kept)" if path.is_file() else ""
+                raise RunFolderError(f"cannot write {label}{path}: {_reason(e)}{kept}") from None
+        for tmp, path in staged:
+            os.replace(tmp, path)
+    except BaseException:
+        for tmp, _ in staged:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+        raise
+    return [path for _, path in staged]
+
+
+def write_file(path: str | Path, content: Content, what: str = "") -> Path:
+    """:func:`write_files` for one file."""
+    return write_files({path: content}, what)[0]
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
