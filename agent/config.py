@@ -668,8 +668,12 @@ def load_config(path: str | Path, overrides=()) -> ExperimentConfig:
         raise ConfigError(f"config file not found: {path} (shipped configs: {avail})")
     if p.is_dir():
         raise ConfigError(f"config {p} is a directory: give a TOML file (or a run's config.json)")
+    from optocool.training.runfolder import CONFIG_MAX_BYTES, FileTooLargeError, read_bounded
+
     try:
-        text = p.read_bytes().decode("utf-8")
+        text = read_bounded(p, CONFIG_MAX_BYTES, "config file").decode("utf-8")
+    except FileTooLargeError as e:
+        raise ConfigError(str(e)) from None
     except UnicodeDecodeError as e:
         raise ConfigError(f"{p}: not a UTF-8 text file (byte {e.start}: {e.reason}); TOML files are UTF-8") from None
     except OSError as e:

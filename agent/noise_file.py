@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from optocool.training.runfolder import RunFolderError, write_file
+from optocool.training.runfolder import NOISE_MAX_BYTES, FileTooLargeError, RunFolderError, read_bounded, write_file
 
 
 class NoiseFileError(ValueError):
@@ -88,10 +88,12 @@ def read_input_csv(path) -> np.ndarray:
     fmpy's input format. The first column must be ``time`` (non-decreasing), every value finite."""
     path = Path(path)
     try:
-        with open(path, newline="", encoding="utf-8") as f:
-            rows = list(csv.reader(f))
+        text = read_bounded(path, NOISE_MAX_BYTES, "noise file").decode("utf-8")
+        rows = list(csv.reader(io.StringIO(text, newline="")))
     except FileNotFoundError:
         raise NoiseFileError(f"{path}: no such file") from None
+    except FileTooLargeError as e:
+        raise NoiseFileError(str(e)) from None
     except (OSError, UnicodeDecodeError, csv.Error) as e:
         raise NoiseFileError(f"{path}: cannot be read as CSV ({e})") from None
     rows = [r for r in rows if r]  # blank lines

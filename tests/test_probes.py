@@ -28,7 +28,7 @@ PY = sys.executable
 class Probe:
     """``make(folder, fmus) -> argv`` writes the probe's input files into ``folder`` and returns the
     command after ``python``; the run must exit with ``rc`` and print one line starting with
-    ``start`` on stderr."""
+    ``start`` (``{d}``: the folder) on stderr."""
 
     name: str
     make: Callable
@@ -69,7 +69,37 @@ PROBES = [
         for b in ("native", "stock")
     ),
     Probe("a valid noise file", _simulate("native"), 0, "", timeout=60),
+    # item 7: bounded reads
+    Probe(
+        "train /dev/zero", lambda d, f: ["-m", "optocool.cli", "train", "/dev/zero"], 2, "error: /dev/zero: larger than"
+    ),
+    Probe(
+        "a 2 MB config",
+        lambda d, f: ["-m", "optocool.cli", "train", str(_big(d / "big.toml", 2 << 20))],
+        2,
+        "error: {d}/big.toml: larger than 1048576 bytes",
+    ),
+    Probe(
+        "noise file /dev/zero",
+        lambda d, f: ["-m", "optocool.noise_file", "simulate", str(f("four_mode_linear", 1)), "/dev/zero"],
+        2,
+        "error: /dev/zero: larger than",
+    ),
+    Probe(
+        "evaluate a run whose checkpoint is 1.1 GB (sparse)",
+        lambda d, f: ["-m", "optocool.cli", "evaluate", str(_big(d / "run" / "checkpoint.pt", 1100 << 20).parent)],
+        2,
+        "error: {d}/run/checkpoint.pt: 1153433600 bytes, larger than",
+    ),
 ]
+
+
+def _big(path: Path, size: int) -> Path:
+    """A sparse file of ``size`` zero bytes (no disk used)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as f:
+        f.truncate(size)
+    return path
 
 
 def run_probe(p: Probe, folder: Path, fmus) -> tuple[int, str]:
@@ -93,7 +123,7 @@ def test_probe(probe: Probe, tmp_path, build_fmu):
     assert rc == probe.rc, err
     if probe.rc:
         lines = err.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith(probe.start), err
+        assert len(lines) == 1 and lines[0].startswith(probe.start.format(d=tmp_path)), err
 
 
 # ----------------------------------------------------------------------------- item 1, FMI level

@@ -37,7 +37,7 @@ import torch
 from optocool.config import ConfigError, ExperimentConfig, config_from_full_dict
 from optocool.policy import Policy, make_policy
 from optocool.training.guard import NonFiniteError, check_finite_policy
-from optocool.training.runfolder import RunFolderError, write_file
+from optocool.training.runfolder import CHECKPOINT_MAX_BYTES, FileTooLargeError, RunFolderError, check_size, write_file
 
 FORMAT = "optocool-checkpoint-2"
 LEGACY_FORMATS = ("optocool-checkpoint-1",)
@@ -122,7 +122,10 @@ def load_checkpoint(path: str | Path, policy_only: bool = False) -> dict:
         raise CheckpointError(f"checkpoint not found: {path} (train first with `optocool train CONFIG`)")
     not_ours = f"{path} is not an optocool checkpoint (format {FORMAT})"
     try:
+        check_size(path, CHECKPOINT_MAX_BYTES, "checkpoint")
         ck = torch.load(path, map_location="cpu", weights_only=True)
+    except FileTooLargeError as e:
+        raise CheckpointError(str(e)) from None
     except pickle.UnpicklingError as e:
         if "weights only" in str(e).lower():
             # weights_only refused an object: not something optocool writes; never load it otherwise

@@ -249,3 +249,32 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+#: the largest config file (TOML, a run's config.json) optocool reads
+CONFIG_MAX_BYTES = 1 << 20
+#: the largest noise/input CSV file
+NOISE_MAX_BYTES = 1 << 28
+#: the largest checkpoint
+CHECKPOINT_MAX_BYTES = 1 << 30
+
+
+class FileTooLargeError(RunFolderError):
+    """A file larger than optocool reads for its kind (``/dev/zero`` given as a config, ...)."""
+
+
+def read_bounded(path: str | Path, limit: int, what: str) -> bytes:
+    """The bytes of ``path``, at most ``limit`` of them: a longer file (or an endless one such as
+    ``/dev/zero``) raises :class:`FileTooLargeError` naming the file and the limit. OSError passes."""
+    with open(path, "rb") as f:
+        data = f.read(limit + 1)
+    if len(data) > limit:
+        raise FileTooLargeError(f"{path}: larger than {limit} bytes, the limit for a {what}")
+    return data
+
+
+def check_size(path: str | Path, limit: int, what: str) -> None:
+    """:class:`FileTooLargeError` if the regular file ``path`` holds more than ``limit`` bytes."""
+    size = os.stat(path).st_size
+    if size > limit:
+        raise FileTooLargeError(f"{path}: {size} bytes, larger than {limit} bytes, the limit for a {what}")
