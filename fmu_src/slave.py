@@ -8,30 +8,39 @@ per-variable Python getters). The number of modes N and the batch size B are fix
 built (``optocool build-fmu``); variables are named with FMI structured names, 1-based:
 ``q[b,j]``, ``xi[b,j,k]``.
 
-Status of bad input (pythonfmu maps every Python exception to fmi2Fatal and ``do_step`` returning
-False to fmi2Discard; it has no fmi2Error path). Every reason goes to the FMI logger, which
-pythonfmu calls only when the host instantiated with ``loggingOn = fmi2True`` (fmpy:
-``--debug-logging``); with logging off a host sees the bare status:
+Status of bad input. ``do_step`` returning False is fmi2Discard under both binaries; a Python
+exception (a refusal below) is fmi2Error with optocool's native library (the default; the instance
+then enters the error state, docs/native_fmi.md) and fmi2Fatal with pythonfmu's stock binary
+(which has no fmi2Error path). After a refused step ``fmi2GetBooleanStatus(fmi2Terminated)`` is
+true until a step is accepted (a master that retries discarded steps stops). Every reason goes to
+the FMI logger; the stock binary calls it only when the host instantiated with ``loggingOn =
+fmi2True`` (fmpy: ``--debug-logging``), the native one passes error messages whatever loggingOn
+says. "Refuse" below is that exception:
 
 =====================================================  =============================================
 case                                                   result
 =====================================================  =============================================
-non-finite input (drive, xi) or drive out of range     logged (error) at setReal; next doStep
-                                                       returns fmi2Discard, state unchanged
+drive non-finite or out of range, or xi non-finite    next doStep returns fmi2Discard, logged,
+with noise_source = 'input'                            state unchanged (a non-finite value is also
+                                                       logged at setReal by the list path; a
+                                                       non-finite xi with another noise source is
+                                                       not used and not refused)
 doStep with step <= 0 or non-finite                    fmi2Discard, logged, state unchanged
 doStep at a time other than the FMU's current time     fmi2Discard, logged, state unchanged
-doStep before initialisation or after fmi2Terminate    fmi2Discard, logged, state unchanged
+doStep before initialisation or after fmi2Terminate    stock: fmi2Discard, logged; native: fmi2Error
+                                                       from its state machine, logged; state unchanged
 a step whose state or outputs would be non-finite      fmi2Discard, logged, state unchanged
 (e.g. energy_total overflowing to inf)
-out-of-range parameter, non-finite start state or      logged; fmi2ExitInitializationMode -> fmi2Fatal
+out-of-range parameter, non-finite start state or      logged; fmi2ExitInitializationMode refused
 a start state with non-finite outputs
-unknown string option (integrator, coupling, ...)      logged; fmi2ExitInitializationMode -> fmi2Fatal
-setting a parameter after initialisation (any type),  logged; fmi2SetXXX -> fmi2Fatal
+unknown string option (integrator, coupling, ...)      logged; fmi2ExitInitializationMode refused
+setting a parameter after initialisation (any type),  logged; fmi2SetXXX refused
 an output, a constant, anything after fmi2Terminate,
 or an unknown value reference
-FMU state bytes that are malformed, of another         fmi2DeSerializeFMUstate -> fmi2Fatal, reason
-build (core hash, N, B) or of another format           in the fatal log line; nothing is executed
-a state of another build given to fmi2SetFMUstate      logged; fmi2SetFMUstate -> fmi2Fatal
+FMU state bytes that are malformed, changed (digest),  fmi2DeSerializeFMUstate refused, reason
+of another build (core hash, N, B) or format           logged (native: the instance keeps its
+                                                       state); nothing is executed
+a state of another build given to fmi2SetFMUstate      logged; fmi2SetFMUstate refused
 this build's code not the code that runs (another     fmi2Instantiate returns NULL, reason logged
 build's optocool_plant already imported in the process)
 =====================================================  =============================================
@@ -39,13 +48,16 @@ build's optocool_plant already imported in the process)
 FMU state format (``fmi2SerializeFMUstate``): data only, never pickle. ``STATE_MAGIC``, then two
 little-endian uint32 (format version ``STATE_VERSION``, length L of the header), an L-byte UTF-8
 JSON header (core hash, N, B, number of Reals, life-cycle mode, time, the string/integer/boolean
-parameters, the PCG64 state as integers) and the flat float64 buffer of every Real variable
-('<f8', by value reference). Deserialising parses and checks every field; restoring a stepping
+parameters, the PCG64 state as integers), the flat float64 buffer of every Real variable
+('<f8', by value reference) and a 32-byte BLAKE2b digest of all the bytes before it (a changed
+bit anywhere is refused, as checkpoints' checksums do). Deserialising checks the digest, then
+parses and checks every field; restoring a stepping
 state re-validates its parameters and state like fmi2ExitInitializationMode does.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import struct
@@ -64,8 +76,10 @@ from .params import COUPLINGS, INITIAL_STATES, INTEGRATORS, NOISE_SOURCES, PRESE
 RUNNING_CORE_HASH = core.core_source_hash()
 
 STATE_MAGIC = b"optocool-fmu-state\n"
-STATE_VERSION = 1
+STATE_VERSION = 2
 _STATE_HEAD = struct.Struct("<II")
+#: bytes of the BLAKE2b digest that ends a serialised state (of every byte before it)
+_STATE_DIGEST = 32
 #: string / integer / boolean parameters held as attributes, with their Python types
 _ATTR_TYPES = {
     "coupling": str,
@@ -676,7 +690,7 @@ class MembraneCavityBase(Fmi2Slave):
         if not fin.all():
             i = int(np.flatnonzero(~fin)[0])
             self.log(
-                f"{self.vars[int(idx[i])].name} = {float(vals[i])!r}: must be finite (the next doStep will refuse)",
+                f"{self.vars[int(idx[i])].name} = {float(vals[i])!r} is not finite: a doStep that uses it is refused",
                 Fmi2Status.error,
             )
         self._r[idx] = vals
@@ -864,12 +878,13 @@ class MembraneCavityBase(Fmi2Slave):
     @classmethod
     def _fmu_state_to_bytes(cls, state) -> bytes:
         head = json.dumps(state["meta"], allow_nan=False, sort_keys=True).encode("utf-8")
-        return (
+        data = (
             STATE_MAGIC
             + _STATE_HEAD.pack(STATE_VERSION, len(head))
             + head
             + np.ascontiguousarray(state["r"], dtype="<f8").tobytes()
         )
+        return data + hashlib.blake2b(data, digest_size=_STATE_DIGEST).digest()
 
     @classmethod
     def _fmu_state_from_bytes(cls, data: bytes):
@@ -971,8 +986,11 @@ def parse_state_bytes(data: bytes, n_modes: int, batch: int, core_hash: str) -> 
     version, n_head = _STATE_HEAD.unpack_from(data, len(STATE_MAGIC))
     if version != STATE_VERSION:
         raise bad(f"format version {version}, this FMU reads version {STATE_VERSION}")
-    if n0 + n_head > len(data):
+    body_end = len(data) - _STATE_DIGEST
+    if n0 + n_head > body_end:
         raise bad(f"header length {n_head} exceeds the {len(data)} bytes given (truncated?)")
+    if hashlib.blake2b(data[:body_end], digest_size=_STATE_DIGEST).digest() != data[body_end:]:
+        raise bad("checksum mismatch: the bytes were changed or truncated after fmi2SerializeFMUstate")
 
     def no_constants(c):
         raise ValueError(f"non-finite number {c} in the header")
@@ -982,7 +1000,7 @@ def parse_state_bytes(data: bytes, n_modes: int, batch: int, core_hash: str) -> 
         check_state_meta(meta, n_modes, batch, core_hash)
     except (UnicodeDecodeError, ValueError, KeyError, TypeError, RecursionError) as e:
         raise bad(f"bad header: {e}") from None
-    body = data[n0 + n_head :]
+    body = data[n0 + n_head : body_end]
     if len(body) != 8 * meta["n_real"]:
         raise bad(
             f"{len(body)} bytes of Real values, the header announces {8 * meta['n_real']} "

@@ -4,6 +4,7 @@ of the plant in one process, and recorded noise fed from files through fmpy."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import pickle
@@ -43,14 +44,20 @@ def saved_bytes(inst) -> bytes:
 
 
 def split(data: bytes) -> tuple[dict, bytes]:
+    """(header, Real buffer) of serialised state bytes (the trailing digest dropped)."""
     n0 = len(STATE_MAGIC) + HEAD.size
     _, n = HEAD.unpack_from(data, len(STATE_MAGIC))
-    return json.loads(data[n0 : n0 + n]), data[n0 + n :]
+    return json.loads(data[n0 : n0 + n]), data[n0 + n : -32]
 
 
-def join(meta: dict, body: bytes, version: int = 1) -> bytes:
+def sign(data: bytes) -> bytes:
+    """``data`` with the digest a serialised state ends with (so the fields behind it are checked)."""
+    return data + hashlib.blake2b(data, digest_size=32).digest()
+
+
+def join(meta: dict, body: bytes, version: int = 2) -> bytes:
     head = json.dumps(meta).encode()
-    return STATE_MAGIC + HEAD.pack(version, len(head)) + head + body
+    return sign(STATE_MAGIC + HEAD.pack(version, len(head)) + head + body)
 
 
 # ---------------------------------------------------------------------------- item 1: FMU state
@@ -86,7 +93,7 @@ def test_state_bytes_are_data_only_and_deterministic(fmu_b64, open_fmu):
     data = saved_bytes(plant.fmu)
     assert data == saved_bytes(plant.fmu)
     meta, body = split(data)
-    assert data.startswith(STATE_MAGIC) and HEAD.unpack_from(data, len(STATE_MAGIC))[0] == 1
+    assert data.startswith(STATE_MAGIC) and HEAD.unpack_from(data, len(STATE_MAGIC))[0] == 2
     assert meta["core_hash"] == RUNNING_CORE_HASH and meta["batch_size"] == plant.batch
     assert meta["mode"] == "step" and meta["time"] == 0.75 and meta["attrs"]["seed"] == 5
     assert meta["rng"]["bit_generator"] == "PCG64"
@@ -111,14 +118,15 @@ def _edit(key, value):
 
 
 BAD_BYTES = {
-    "truncated": (lambda m, b: join(m, b)[:-5], r"announces .* truncated"),
+    "truncated": (lambda m, b: join(m, b[:-5]), r"announces .* truncated"),
+    "unsigned": (lambda m, b: join(m, b)[:-32], r"checksum mismatch"),
     "garbage": (lambda m, b: os.urandom(64), r"not an optocool FMU state"),
-    "version": (lambda m, b: join(m, b, version=7), r"format version 7, this FMU reads version 1"),
-    "json": (lambda m, b: STATE_MAGIC + HEAD.pack(1, 5) + b"{'a':" + b, r"bad header"),
+    "version": (lambda m, b: join(m, b, version=7), r"format version 7, this FMU reads version 2"),
+    "json": (lambda m, b: sign(STATE_MAGIC + HEAD.pack(2, 5) + b"{'a':" + b), r"bad header"),
     "batch": (_edit("batch_size", 64), r"batch_size = 64, this FMU has 1"),
     "core": (_edit("core_hash", "0123456789abcdef"), r"saved by an FMU built from optocool_plant '0123"),
     "mode": (_edit("mode", "running"), r"mode = 'running': must be one of"),
-    "nan_time": (lambda m, b: join(m, b).replace(b'"time": 1.0', b'"time": NaN'), r"non-finite number NaN"),
+    "nan_time": (lambda m, b: sign(join(m, b)[:-32].replace(b'"time": 1.0', b'"time": NaN')), r"non-finite number NaN"),
     "rng": (_edit("rng.state.inc", -1), r"rng.state.inc = -1: must be an integer in"),
     "attr_type": (_edit("attrs.rk4_substeps", "1; import os"), r"attrs.rk4_substeps = .*must be of type int"),
     "extra_key": (_edit("code", "print(1)"), r"header keys"),

@@ -255,3 +255,32 @@ def test_a_planted_link_at_a_run_file_is_refused_naming_it(fmu8, tmp_path, name)
         train(_tiny(), run, progress=False, fmu_path=fmu8)
     assert f"{run / name} is a symbolic link" in str(e.value), e.value
     assert target.read_text() == "not yours\n"
+
+
+# ----------------------------------------------------------------------------- item 8: FMU state
+def test_every_single_bit_flip_of_a_serialised_state_is_refused(fmu_b1, open_fmu):
+    """A changed bit anywhere (header, Real buffer, digest) fails fmi2DeSerializeFMUstate: 200
+    seeded positions over the whole byte string, the first and last byte included."""
+    from optocool.fmi import FMUError
+    from tests.conftest import four_mode
+
+    plant = open_fmu(fmu_b1, four_mode(), noise_source="internal", seed=3)
+    plant.reset()
+    plant.step(np.array([1.0]))
+    inst = plant.fmu
+    s = inst.get_state()
+    data = inst.serialize_state(s)
+    inst.free_state(s)
+    inst.free_state(inst.deserialize_state(data))  # the unchanged bytes load
+    rng = np.random.default_rng(23)
+    bits = np.concatenate([[0, 8 * len(data) - 1], rng.choice(8 * len(data), 198, replace=False)])
+    accepted = []
+    for bit in bits:
+        b = bytearray(data)
+        b[bit // 8] ^= 1 << (bit % 8)
+        try:
+            inst.free_state(inst.deserialize_state(bytes(b)))
+            accepted.append(int(bit))
+        except FMUError:
+            pass
+    assert accepted == [], f"{len(accepted)} of {len(bits)} flips accepted, e.g. bit {accepted[:5]}"
