@@ -332,12 +332,32 @@ def os_error_message(e: OSError) -> str:
     return " ".join(f"{where}{reason}{tail}".split())
 
 
+class Stopped(BaseException):
+    """SIGTERM or SIGHUP arrived (a job scheduler's stop, a closed terminal): unwinds like Ctrl-C."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _stop(signum, frame):
+    raise Stopped(signum)
+
+
 def main(argv=None) -> int:
+    import signal
+
     from optocool.fmi import FMUError
     from optocool.training.checkpoint import CheckpointError
     from optocool.training.guard import NonFiniteError
 
     a = parser().parse_args(argv)
+    hint = "re-run the same command" if a.cmd in ("sweep", "run") else "resume with --resume"
+    try:
+        for s in (signal.SIGTERM, signal.SIGHUP):
+            signal.signal(s, _stop)
+    except ValueError:  # not the main thread: leave the signals alone
+        pass
     try:
         rc = a.fn(a)
     except (ConfigError, FMUError, CheckpointError, RunFolderError, NonFiniteError) as e:
@@ -347,9 +367,12 @@ def main(argv=None) -> int:
         print(f"error: {os_error_message(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        hint = "re-run the same command" if a.cmd in ("sweep", "run") else "resume with --resume"
         print(f"interrupted (checkpoints written so far are kept; {hint})", file=sys.stderr)
         return 130
+    except Stopped as e:
+        name = signal.Signals(e.signum).name
+        print(f"stopped by {name} (checkpoints written so far are kept; {hint})", file=sys.stderr)
+        return 128 + e.signum
     return int(rc or 0)
 
 

@@ -284,3 +284,32 @@ def test_every_single_bit_flip_of_a_serialised_state_is_refused(fmu_b1, open_fmu
         except FMUError:
             pass
     assert accepted == [], f"{len(accepted)} of {len(bits)} flips accepted, e.g. bit {accepted[:5]}"
+
+
+# ----------------------------------------------------------------------------- item 5: signals
+_BUSY = (
+    "import sys, time\n"
+    "from optocool import cli\n"
+    "def busy(a):\n"
+    "    print('ready', flush=True)\n"
+    "    time.sleep(60)\n"
+    "cli._cmd_limits = busy\n"
+    "sys.exit(cli.main(['limits', 'four_mode_linear']))\n"
+)
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"])
+def test_a_stop_signal_gives_one_line_and_128_plus_its_number(sig):
+    import signal
+
+    p = subprocess.Popen([PY, "-c", _BUSY], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "ready"
+        p.send_signal(getattr(signal, sig))
+        _, err = p.communicate(timeout=30)
+    finally:
+        p.kill()
+        p.wait(timeout=30)
+    assert p.returncode == 128 + getattr(signal, sig), (p.returncode, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"stopped by {sig} (checkpoints written so far are kept"), err
