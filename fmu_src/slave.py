@@ -690,7 +690,7 @@ class MembraneCavityBase(Fmi2Slave):
         if not fin.all():
             i = int(np.flatnonzero(~fin)[0])
             self.log(
-                f"{self.vars[int(idx[i])].name} = {float(vals[i])!r} is not finite: a doStep that uses it is refused",
+                f"{self.vars[int(idx[i])].name} = {float(vals[i])!r}: must be finite (a doStep that uses it is refused)",
                 Fmi2Status.error,
             )
         self._r[idx] = vals
