@@ -26,11 +26,14 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import math
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from optocool.training.runfolder import NOISE_MAX_BYTES, FileTooLargeError, RunFolderError, read_bounded, write_file
 
 
 class NoiseFileError(ValueError):
@@ -68,14 +71,16 @@ def input_signals(xi, h: float, drive=None, start_time: float = 0.0) -> np.ndarr
 
 def write_input_csv(path, signals: np.ndarray) -> Path:
     """Write a structured array as CSV: quoted header, shortest round-trip values (exact)."""
-    path = Path(path)
-    with open(path, "w", newline="") as f:
-        csv.writer(f, quoting=csv.QUOTE_ALL, lineterminator="\n").writerow(signals.dtype.names)
-        w = csv.writer(f, quoting=csv.QUOTE_MINIMAL, lineterminator="\n")
-        cols = [signals[n].tolist() for n in signals.dtype.names]
-        for row in zip(*cols):
-            w.writerow([repr(v) for v in row])
-    return path
+    f = io.StringIO(newline="")
+    csv.writer(f, quoting=csv.QUOTE_ALL, lineterminator="\n").writerow(signals.dtype.names)
+    w = csv.writer(f, quoting=csv.QUOTE_MINIMAL, lineterminator="\n")
+    cols = [signals[n].tolist() for n in signals.dtype.names]
+    for row in zip(*cols):
+        w.writerow([repr(v) for v in row])
+    try:
+        return write_file(path, f.getvalue())
+    except RunFolderError as e:
+        raise NoiseFileError(str(e)) from None
 
 
 def read_input_csv(path) -> np.ndarray:
@@ -83,10 +88,12 @@ def read_input_csv(path) -> np.ndarray:
     fmpy's input format. The first column must be ``time`` (non-decreasing), every value finite."""
     path = Path(path)
     try:
-        with open(path, newline="", encoding="utf-8") as f:
-            rows = list(csv.reader(f))
+        text = read_bounded(path, NOISE_MAX_BYTES, "noise file").decode("utf-8")
+        rows = list(csv.reader(io.StringIO(text, newline="")))
     except FileNotFoundError:
         raise NoiseFileError(f"{path}: no such file") from None
+    except FileTooLargeError as e:
+        raise NoiseFileError(str(e)) from None
     except (OSError, UnicodeDecodeError, csv.Error) as e:
         raise NoiseFileError(f"{path}: cannot be read as CSV ({e})") from None
     rows = [r for r in rows if r]  # blank lines
@@ -143,26 +150,38 @@ def simulate(fmu, signals: np.ndarray, start_values: dict | None = None, output=
 
     h = step_size(signals)
     log: list[str] = []
+    errors: list[str] = []  # the messages of status fmi2Error or worse (the slave's reasons)
 
     def logger(component, instance_name, status, category, message):
         log.append(message.decode(errors="replace") if isinstance(message, bytes) else str(message))
+        if status >= 3:
+            errors.append(log[-1])
 
     t = signals["time"]
+    stop = float(t[-1])
+    # the slave refuses (and logs) a step that overflows: NumPy's overflow warnings add nothing
     try:
-        return simulate_fmu(
-            str(fmu),
-            start_time=float(t[0]),
-            stop_time=float(t[-1]),
-            output_interval=h,
-            input=signals,
-            start_values=dict(start_values or {}),
-            output=output,
-            debug_logging=True,
-            logger=logger,
-        )
+        with np.errstate(over="ignore", invalid="ignore"):
+            res = simulate_fmu(
+                str(fmu),
+                start_time=float(t[0]),
+                stop_time=stop,
+                output_interval=h,
+                input=signals,
+                start_values=dict(start_values or {}),
+                output=output,
+                debug_logging=True,
+                logger=logger,
+            )
     except Exception as e:
         why = " | ".join(m.replace("\n", " ") for m in log[-3:]) or "no log message"
         raise NoiseFileError(f"fmpy simulation of {fmu} failed: {e} ({why})") from None
+    # a refused step (fmi2Discard) with fmi2Terminated = true ends fmpy's run early, without error
+    end = float(res["time"][-1]) if len(res) else float(t[0])
+    if end < stop - 0.5 * h:
+        why = (errors or log or ["no log message"])[-1].replace("\n", " ")
+        raise NoiseFileError(f"{fmu} refused the step at t = {end!r} (stop time {stop!r}): {why}")
+    return res
 
 
 # ---------------------------------------------------------------------------- command line

@@ -63,7 +63,7 @@ from optocool.env import fmu_for
 from optocool.studies.evaluate import REPORT_TIMES, compute_metrics, resolve_settings
 from optocool.studies.report import pm
 from optocool.training.checkpoint import CheckpointError
-from optocool.training.runfolder import runs_root
+from optocool.training.runfolder import runs_root, write_file, write_files
 
 JSON = "comparison.json"
 MARKDOWN = "comparison.md"
@@ -392,19 +392,12 @@ def _load_partial(out_dir: Path, key: str) -> dict:
 
 def _save_partial(out_dir: Path, key: str, tasks: dict) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir / (PARTIAL + ".tmp")
-    tmp.write_text(json.dumps({"key": key, "tasks": tasks}))
-    tmp.replace(out_dir / PARTIAL)
+    write_file(out_dir / PARTIAL, json.dumps({"key": key, "tasks": tasks}))
 
 
 def _write(out_dir: Path, out: dict) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir / (JSON + ".tmp")
-    tmp.write_text(json.dumps(out, indent=1))
-    tmp.replace(out_dir / JSON)
-    tmp = out_dir / (MARKDOWN + ".tmp")
-    tmp.write_text(markdown(out))
-    tmp.replace(out_dir / MARKDOWN)
+    write_files({out_dir / JSON: json.dumps(out, indent=1), out_dir / MARKDOWN: markdown(out)})
 
 
 # ----------------------------------------------------------------------------- Markdown
@@ -623,7 +616,7 @@ def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: di
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from optocool.studies.plots import DPI, E_LABEL, T_LABEL
+    from optocool.studies.plots import E_LABEL, T_LABEL, save_figure
 
     out_dir.mkdir(parents=True, exist_ok=True)
     tag, ctrls = task["tag"], task["controllers"]
@@ -655,8 +648,7 @@ def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: di
     ax.legend(fontsize=8)
     fig.tight_layout()
     paths.append(out_dir / f"energy_vs_time_{tag}.png")
-    fig.savefig(paths[-1], dpi=DPI)
-    plt.close(fig)
+    save_figure(fig, paths[-1])
 
     names = [n for n in ctrls if "per_mode" in ctrls[n]["final"]]
     fig, ax = plt.subplots(figsize=(7.5, 5.2))
@@ -680,8 +672,7 @@ def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: di
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3, frameon=False)
     fig.tight_layout()
     paths.append(out_dir / f"final_modes_{tag}.png")
-    fig.savefig(paths[-1], dpi=DPI)
-    plt.close(fig)
+    save_figure(fig, paths[-1])
     return paths
 
 
@@ -734,9 +725,7 @@ def add_learned(cfg: ExperimentConfig, policy_run, out_dir=None, progress: bool 
     entry["verdicts"] = _verdicts(entry)
     runs = st.get("policy_run") or []
     st["policy_run"] = (runs if isinstance(runs, list) else [runs]) + [str(policy_run)]
-    tmp = out_dir / (JSON + ".tmp")
-    tmp.write_text(json.dumps(out, indent=1))
-    tmp.replace(path)
+    write_file(path, json.dumps(out, indent=1))
     replot(out_dir)
     if progress:
         print(f"learned policy added to {out_dir}/{MARKDOWN}")
@@ -761,7 +750,7 @@ def replot(out_dir) -> list[Path]:
             for p in _figures(task, n, out.get("omega", [1.0] * n), _title(out, task), out_dir, out.get("limits"))
         ]
         paths += [out_dir / f for f in task["figures"]]
-    (out_dir / MARKDOWN).write_text(markdown(out))
+    write_file(out_dir / MARKDOWN, markdown(out))
     return paths
 
 

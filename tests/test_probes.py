@@ -1,0 +1,315 @@
+"""Hostile input and faults (issue 23): every probe ends with one line and its exit code, never a
+hang or a traceback.
+
+The probes are a table: one row per probe, each the command (run in a subprocess, with a timeout,
+in a fresh folder), the exit code it must give and the first words of its one-line message. Rows
+that take more than a few seconds carry ``slow`` and run under ``-m slow``.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from optocool.noise_file import input_signals, write_input_csv
+
+PY = sys.executable
+
+
+@dataclass(frozen=True)
+class Probe:
+    """``make(folder, fmus) -> argv`` writes the probe's input files into ``folder`` and returns the
+    command after ``python``; the run must exit with ``rc`` and print one line starting with
+    ``start`` (``{d}``: the folder) on stderr."""
+
+    name: str
+    make: Callable
+    rc: int
+    start: str
+    slow: bool = False
+    timeout: float = 120.0
+    env: dict = field(default_factory=dict)
+
+
+def _noise(folder: Path, fmu: Path, drive=0.0, xi_scale=1.0, steps=20, h=0.05) -> Path:
+    """A noise file for a B = 1, N = 4 FMU: seeded normals (times xi_scale) and a constant drive."""
+    xi = np.random.default_rng(1).standard_normal((steps, 1, 4, 2)) * xi_scale
+    return write_input_csv(folder / "noise.csv", input_signals(xi, h, np.full((steps, 1), drive)))
+
+
+def _simulate(binary: str, **noise):
+    def make(folder, fmus):
+        fmu = fmus("four_mode_linear", 1, binary)
+        f = _noise(folder, fmu, **noise)
+        return ["-m", "optocool.noise_file", "simulate", str(fmu), str(f), "--output-file", str(folder / "out.csv")] + [
+            "--start-values",
+            "noise_source",
+            "input",
+        ]
+
+    return make
+
+
+PROBES = [
+    # item 1: a refused step (fmi2Discard) must not make fmpy retry it forever
+    *(
+        Probe(f"drive above drive_max ({b})", _simulate(b, drive=1e9), 2, "error: ", timeout=60)
+        for b in ("native", "stock")
+    ),
+    *(
+        Probe(f"xi overflowing the state ({b})", _simulate(b, xi_scale=1e300), 2, "error: ", timeout=60)
+        for b in ("native", "stock")
+    ),
+    Probe("a valid noise file", _simulate("native"), 0, "", timeout=60),
+    # item 7: bounded reads
+    Probe(
+        "train /dev/zero", lambda d, f: ["-m", "optocool.cli", "train", "/dev/zero"], 2, "error: /dev/zero: larger than"
+    ),
+    Probe(
+        "a 2 MB config",
+        lambda d, f: ["-m", "optocool.cli", "train", str(_big(d / "big.toml", 2 << 20))],
+        2,
+        "error: {d}/big.toml: larger than 1048576 bytes",
+    ),
+    Probe(
+        "noise file /dev/zero",
+        lambda d, f: ["-m", "optocool.noise_file", "simulate", str(f("four_mode_linear", 1)), "/dev/zero"],
+        2,
+        "error: /dev/zero: larger than",
+    ),
+    Probe(
+        "evaluate a run whose checkpoint is 1.1 GB (sparse)",
+        lambda d, f: ["-m", "optocool.cli", "evaluate", str(_big(d / "run" / "checkpoint.pt", 1100 << 20).parent)],
+        2,
+        "error: {d}/run/checkpoint.pt: 1153433600 bytes, larger than",
+    ),
+]
+
+
+def _big(path: Path, size: int) -> Path:
+    """A sparse file of ``size`` zero bytes (no disk used)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as f:
+        f.truncate(size)
+    return path
+
+
+def run_probe(p: Probe, folder: Path, fmus) -> tuple[int, str]:
+    argv = p.make(folder, fmus)
+    r = subprocess.run(
+        [PY, *argv], cwd=folder, capture_output=True, text=True, timeout=p.timeout, env={**_env(), **p.env}
+    )
+    return r.returncode, r.stderr
+
+
+def _env() -> dict:
+    return dict(os.environ)
+
+
+@pytest.mark.parametrize(
+    "probe", [pytest.param(p, id=p.name, marks=[pytest.mark.slow] if p.slow else []) for p in PROBES]
+)
+def test_probe(probe: Probe, tmp_path, build_fmu):
+    rc, err = run_probe(probe, tmp_path, build_fmu)
+    assert "Traceback" not in err, err
+    assert rc == probe.rc, err
+    if probe.rc:
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(probe.start.format(d=tmp_path)), err
+
+
+# ----------------------------------------------------------------------------- item 1, FMI level
+_SIMULATE = textwrap.dedent(
+    """
+    import sys
+    import numpy as np
+    from fmpy import simulate_fmu
+    from optocool.noise_file import input_signals
+    fmu, drive, scale = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
+    xi = np.random.default_rng(1).standard_normal((20, 1, 4, 2)) * scale
+    log = []
+    res = simulate_fmu(fmu, stop_time=1.0, output_interval=0.05, input=input_signals(xi, 0.05, np.full((20, 1), drive)),
+                       start_values={"noise_source": "input"}, debug_logging=True,
+                       logger=lambda c, n, st, cat, msg: log.append((st, msg.decode())))
+    print(len(res), res["time"][-1])
+    print([m for st, m in log if st >= 3][-1] if any(st >= 3 for st, m in log) else "")
+    """
+)
+
+
+@pytest.mark.parametrize("binary", ["native", "stock"])
+@pytest.mark.parametrize(
+    "drive, scale, reason",
+    [(1e9, 1.0, "drive[1] = 1000000000.0: must be finite and in"), (0.0, 1e300, "the step from t = 0.0 by 0.05 gave")],
+)
+def test_fmpy_stops_at_a_refused_step(build_fmu, binary, drive, scale, reason):
+    """fmpy.simulate_fmu retries a discarded step while fmi2Terminated is false: the FMU reports
+    terminated = true and the last successful time (the Reference-FMUs' semantics), so the run
+    ends at t = 0 with the FMU's reason logged."""
+    fmu = build_fmu("four_mode_linear", 1, binary)
+    r = subprocess.run(
+        [PY, "-c", _SIMULATE, str(fmu), str(drive), str(scale)], capture_output=True, text=True, timeout=60
+    )
+    assert r.returncode == 0, r.stderr
+    rows, last = r.stdout.splitlines()[0].split()
+    assert float(last) == 0.0 and int(rows) <= 2, r.stdout
+    assert r.stdout.splitlines()[1].startswith(reason), r.stdout
+
+
+def test_terminated_is_false_again_after_an_accepted_step(fmu_b1, open_fmu):
+    """The native library's fmi2Terminated follows the last step: a retry with a valid input goes on."""
+    from fmpy.fmi2 import fmi2LastSuccessfulTime, fmi2Terminated
+
+    from optocool.fmi import FMUError
+    from tests.conftest import four_mode
+
+    plant = open_fmu(fmu_b1, four_mode())
+    plant.reset()
+    raw = plant.fmu._fmu
+    assert not raw.getBooleanStatus(fmi2Terminated)
+    with pytest.raises(FMUError, match="Discard"):
+        plant.step(np.array([1e9]), np.zeros((1, 4, 2)))
+    assert raw.getBooleanStatus(fmi2Terminated) and raw.getRealStatus(fmi2LastSuccessfulTime) == 0.0
+    plant.step(np.array([1.0]), np.zeros((1, 4, 2)))
+    assert not raw.getBooleanStatus(fmi2Terminated) and raw.getRealStatus(fmi2LastSuccessfulTime) == plant.cfg.dt
+
+
+# ----------------------------------------------------------------------------- items 2 and 6: files
+def _tiny(**kw):
+    from dataclasses import replace
+
+    from optocool.config import default_config
+
+    cfg = default_config("four_mode_linear")
+    return replace(cfg, train=replace(cfg.train, **{**dict(batch=8, steps=40, epochs=1, checkpoint_every=1), **kw}))
+
+
+@pytest.fixture(scope="module")
+def fmu8(build_fmu):
+    return build_fmu("four_mode_linear", 8)
+
+
+def test_re_evaluating_on_a_full_disk_keeps_the_previous_evaluation(fmu8, tmp_path, monkeypatch):
+    """The trajectories and the metrics describing them are replaced together or not at all, and
+    the error names the file (issue 23 item 2)."""
+    import errno
+
+    import optocool.controllers.rollout as rollout_mod
+    from optocool.studies.evaluate import METRICS, TRAJECTORIES, evaluate
+    from optocool.training.engine import train
+    from optocool.training.runfolder import RunFolderError
+
+    run = tmp_path / "run"
+    train(_tiny(), run, progress=False, fmu_path=fmu8)
+    evaluate(run, 8, 20, batch=8, progress=False, fmu_path=fmu8, figures=False)
+    before = {n: (run / n).read_bytes() for n in (TRAJECTORIES, METRICS)}
+    real = rollout_mod.np.savez_compressed
+
+    def full(f, **arrays):
+        real(f, **arrays)  # most of the file made it
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(rollout_mod.np, "savez_compressed", full)
+    with pytest.raises(RunFolderError) as e:
+        evaluate(run, 16, 30, batch=8, progress=False, fmu_path=fmu8, figures=False)
+    assert str(e.value).startswith(f"cannot write {run / TRAJECTORIES}: No space left on device"), e.value
+    assert {n: (run / n).read_bytes() for n in before} == before
+    assert sorted(p.name for p in run.iterdir() if p.name.endswith(".tmp")) == []
+
+
+@pytest.mark.parametrize("name", ["checkpoint.pt.tmp"])
+def test_a_planted_link_at_a_temporary_name_is_never_written_through(fmu8, tmp_path, name):
+    """Item 6: the temporary files have fresh names (O_EXCL), so a link planted where an older
+    version put its temporary file does not redirect the write."""
+    from optocool.training.checkpoint import load_checkpoint
+    from optocool.training.engine import train
+
+    target = tmp_path / "shared.txt"
+    target.write_text("not yours\n")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / name).symlink_to(target)
+    train(_tiny(), run, progress=False, fmu_path=fmu8)
+    assert target.read_text() == "not yours\n" and load_checkpoint(run / "checkpoint.pt")["epoch"] == 1
+
+
+@pytest.mark.parametrize("name", ["config.json", "learning_curve.csv"])
+def test_a_planted_link_at_a_run_file_is_refused_naming_it(fmu8, tmp_path, name):
+    from optocool.training.engine import train
+    from optocool.training.runfolder import RunFolderError
+
+    target = tmp_path / "shared.txt"
+    target.write_text("not yours\n")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / name).symlink_to(target)
+    with pytest.raises(RunFolderError) as e:
+        train(_tiny(), run, progress=False, fmu_path=fmu8)
+    assert f"{run / name} is a symbolic link" in str(e.value), e.value
+    assert target.read_text() == "not yours\n"
+
+
+# ----------------------------------------------------------------------------- item 8: FMU state
+def test_every_single_bit_flip_of_a_serialised_state_is_refused(fmu_b1, open_fmu):
+    """A changed bit anywhere (header, Real buffer, digest) fails fmi2DeSerializeFMUstate: 200
+    seeded positions over the whole byte string, the first and last byte included."""
+    from optocool.fmi import FMUError
+    from tests.conftest import four_mode
+
+    plant = open_fmu(fmu_b1, four_mode(), noise_source="internal", seed=3)
+    plant.reset()
+    plant.step(np.array([1.0]))
+    inst = plant.fmu
+    s = inst.get_state()
+    data = inst.serialize_state(s)
+    inst.free_state(s)
+    inst.free_state(inst.deserialize_state(data))  # the unchanged bytes load
+    rng = np.random.default_rng(23)
+    bits = np.concatenate([[0, 8 * len(data) - 1], rng.choice(8 * len(data), 198, replace=False)])
+    accepted = []
+    for bit in bits:
+        b = bytearray(data)
+        b[bit // 8] ^= 1 << (bit % 8)
+        try:
+            inst.free_state(inst.deserialize_state(bytes(b)))
+            accepted.append(int(bit))
+        except FMUError:
+            pass
+    assert accepted == [], f"{len(accepted)} of {len(bits)} flips accepted, e.g. bit {accepted[:5]}"
+
+
+# ----------------------------------------------------------------------------- item 5: signals
+_BUSY = (
+    "import sys, time\n"
+    "from optocool import cli\n"
+    "def busy(a):\n"
+    "    print('ready', flush=True)\n"
+    "    time.sleep(60)\n"
+    "cli._cmd_limits = busy\n"
+    "sys.exit(cli.main(['limits', 'four_mode_linear']))\n"
+)
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"])
+def test_a_stop_signal_gives_one_line_and_128_plus_its_number(sig):
+    import signal
+
+    p = subprocess.Popen([PY, "-c", _BUSY], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "ready"
+        p.send_signal(getattr(signal, sig))
+        _, err = p.communicate(timeout=30)
+    finally:
+        p.kill()
+        p.wait(timeout=30)
+    assert p.returncode == 128 + getattr(signal, sig), (p.returncode, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"stopped by {sig} (checkpoints written so far are kept"), err
