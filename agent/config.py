@@ -751,7 +751,7 @@ def load_config(path: str | Path, overrides=()) -> ExperimentConfig:
         raise ConfigError(f"config file not found: {path} (shipped configs: {avail})")
     if p.is_dir():
         raise ConfigError(f"config {p} is a directory: give a TOML file (or a run's config.json)")
-    from optocool.training.runfolder import CONFIG_MAX_BYTES, FileTooLargeError, read_bounded
+    from optocool.files import CONFIG_MAX_BYTES, FileTooLargeError, read_bounded
 
     try:
         text = read_bounded(p, CONFIG_MAX_BYTES, "config file").decode("utf-8")

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from optocool.training.runfolder import NOISE_MAX_BYTES, FileTooLargeError, RunFolderError, read_bounded, write_file
+from optocool.files import NOISE_MAX_BYTES, FileTooLargeError, RunFolderError, read_bounded, write_file
 
 
 class NoiseFileError(ValueError):

@@ -38,6 +38,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
     "config": (
         "optocool",
         "optocool.config",
+        "optocool.files",
         # leaf modules (they import nothing from optocool) that the config validates against
         # (train.algorithm) or the environments use (the rewards); their folder is training/
         "optocool.training",
@@ -87,7 +88,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
     "cli": ("optocool.cli",),
 }
 #: leaf modules placed below their folder's layer: they may import nothing from the packages
-LEAVES = ("optocool.training", "optocool.training.algorithms", "optocool.training.returns")
+LEAVES = ("optocool.files", "optocool.training", "optocool.training.algorithms", "optocool.training.returns")
 
 RANK = {m: i for i, mods in enumerate(LAYERS.values()) for m in mods}
 LAYER_NAME = {m: name for name, mods in LAYERS.items() for m in mods}

@@ -1,0 +1,119 @@
+"""Safe file access for everything optocool writes or reads: atomic grouped writes, bounded reads.
+
+A leaf module (it imports nothing from optocool), so the config, the noise files and the run folder
+share it. :func:`write_files` writes each file to a fresh temporary file beside it, flushes it and
+renames it into place only when the whole group is written (never through an existing name or a
+symbolic link); :func:`read_bounded` refuses files above a size limit with one line.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+
+class RunFolderError(RuntimeError):
+    """A run folder that is in use, not writable, or a run name that is not a plain folder name;
+    a file that cannot be written or read safely."""
+
+
+#: what :func:`write_files` writes into a file: bytes, text (UTF-8), or a function given the open
+#: binary file (``np.savez_compressed``, ``torch.save``, ``fig.savefig(f, format=...)``)
+Content = bytes | str | Callable
+
+
+def _reason(e: OSError) -> str:
+    name = errno.errorcode.get(e.errno, "") if e.errno else ""
+    return f"{e.strerror or e}" + (f" ({name})" if name else "")
+
+
+def write_files(files: dict[str | Path, Content], what: str = "") -> list[Path]:
+    """Write every file of ``files`` (path -> content) atomically and as one group.
+
+    Each goes to a fresh temporary file beside it (never through an existing name or link), is
+    flushed to disk, and only when all are written are they renamed into place, in dict order (so
+    put the file that describes the others last). On any error the temporary files are removed, the
+    previous files are untouched, and :class:`RunFolderError` names the file (``what``: e.g.
+    "checkpoint", put before the file name). A destination that is a symbolic link is refused."""
+    staged: list[tuple[str, Path]] = []
+    label = f"{what} " if what else ""
+    try:
+        for path, content in files.items():
+            path = Path(path)
+            if path.is_symlink():
+                raise RunFolderError(
+                    f"{label}{path} is a symbolic link (to {os.readlink(path)}): optocool does not write "
+                    "through links; remove it"
+                )
+            try:
+                fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+            except OSError as e:
+                raise RunFolderError(f"cannot write {label}{path}: {_reason(e)}") from None
+            staged.append((tmp, path))
+            try:
+                with os.fdopen(fd, "wb") as f:
+                    if isinstance(content, str):
+                        f.write(content.encode("utf-8"))
+                    elif isinstance(content, (bytes, bytearray, memoryview)):
+                        f.write(content)
+                    else:
+                        content(f)
+                    f.flush()
+                    os.fsync(f.fileno())
+                os.chmod(tmp, 0o644 & ~_umask())
+            except OSError as e:
+                kept = f" (the previous {what or 'file'} is kept)" if path.is_file() else ""
+                raise RunFolderError(f"cannot write {label}{path}: {_reason(e)}{kept}") from None
+        for tmp, path in staged:
+            os.replace(tmp, path)
+    except BaseException:
+        for tmp, _ in staged:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+        raise
+    return [path for _, path in staged]
+
+
+def write_file(path: str | Path, content: Content, what: str = "") -> Path:
+    """:func:`write_files` for one file."""
+    return write_files({path: content}, what)[0]
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+#: the largest config file (TOML, a run's config.json) optocool reads
+CONFIG_MAX_BYTES = 1 << 20
+#: the largest noise/input CSV file
+NOISE_MAX_BYTES = 1 << 28
+#: the largest checkpoint
+CHECKPOINT_MAX_BYTES = 1 << 30
+
+
+class FileTooLargeError(RunFolderError):
+    """A file larger than optocool reads for its kind (``/dev/zero`` given as a config, ...)."""
+
+
+def read_bounded(path: str | Path, limit: int, what: str) -> bytes:
+    """The bytes of ``path``, at most ``limit`` of them: a longer file (or an endless one such as
+    ``/dev/zero``) raises :class:`FileTooLargeError` naming the file and the limit. OSError passes."""
+    with open(path, "rb") as f:
+        data = f.read(limit + 1)
+    if len(data) > limit:
+        raise FileTooLargeError(f"{path}: larger than {limit} bytes, the limit for a {what}")
+    return data
+
+
+def check_size(path: str | Path, limit: int, what: str) -> None:
+    """:class:`FileTooLargeError` if the regular file ``path`` holds more than ``limit`` bytes."""
+    size = os.stat(path).st_size
+    if size > limit:
+        raise FileTooLargeError(f"{path}: {size} bytes, larger than {limit} bytes, the limit for a {what}")
