@@ -98,19 +98,26 @@ def _cmd_compare(a):
 
     cfg = load_config(a.config, a.set)
     if a.add_policy:
-        if not a.policy:
-            raise ConfigError("--add-policy needs --policy RUN")
+        if not a.policy or len(a.policy) != 1:
+            raise ConfigError("--add-policy needs one --policy RUN")
         ensure_fmu(cfg, cfg.eval.batch)
-        add_learned(cfg, Path(a.policy), out_dir=Path(a.out) if a.out else None)
+        add_learned(cfg, Path(a.policy[0]), out_dir=Path(a.out) if a.out else None)
         return
     ensure_fmu(cfg, a.batch or cfg.eval.batch)
     compare(
         cfg,
-        policy_run=Path(a.policy) if a.policy else None,
+        policy_run=[Path(p) for p in a.policy] if a.policy else None,
         out_dir=Path(a.out) if a.out else None,
         trajectories=a.trajectories,
         steps=a.steps,
         batch=a.batch,
+        scales=a.scales,
+        only=a.only,
+        learned=a.learned,
+        workers=a.workers,
+        tune_trajectories=a.tune_trajectories,
+        tune_time=a.tune_time,
+        resume=not a.no_resume,
     )
 
 
@@ -129,7 +136,7 @@ def _cmd_limits(a):
 
     from optocool.controllers.limits import format_limits, limits
 
-    lim = limits(load_config(a.config))
+    lim = limits(load_config(a.config), dp=True, dp_check=a.dp_check)
     print(json.dumps(lim, indent=1) if a.json else format_limits(lim))
 
 
@@ -147,7 +154,16 @@ def _cmd_run(a):
     _print_training(train(cfg, run_dir, resume=(run_dir / "checkpoint.pt").exists()))
     evaluate(run_dir)
     if not a.no_compare:
-        compare(cfg, policy_run=run_dir, out_dir=run_dir / "compare", scales=None, extended=False)
+        import json
+
+        metrics = json.loads((run_dir / "metrics.json").read_text())  # evaluate once: the compare reuses it
+        compare(
+            cfg,
+            policy_run=run_dir,
+            out_dir=run_dir / "compare",
+            extended=False,
+            policy_metrics={run_dir: metrics},
+        )
     print(
         f"results: {run_dir}/report.md (metrics.json, figures/*.png)"
         + ("" if a.no_compare else f"; learned policy beside the baselines: {run_dir}/compare/comparison.md")
@@ -243,11 +259,26 @@ def parser() -> argparse.ArgumentParser:
     e.set_defaults(fn=_cmd_evaluate)
     c = sub.add_parser("compare", help="baselines and learned policy side by side")
     c.add_argument("config")
-    c.add_argument("--policy", default=None, help="run folder of a trained policy")
-    c.add_argument("--out", default=None)
-    c.add_argument("--trajectories", type=int, default=None)
-    c.add_argument("--steps", type=int, default=None)
-    c.add_argument("--batch", type=int, default=None, help="trajectories per FMU instance")
+    c.add_argument("--policy", nargs="+", default=None, help="run folder(s) of trained policies, evaluated here")
+    c.add_argument(
+        "--learned",
+        nargs="+",
+        default=None,
+        metavar="ENTRY",
+        help="rows from docs/results/learned_seeds.json (per-seed results on the same test set), e.g. four_mode_linear_ppo",
+    )
+    c.add_argument("--out", default=None, help="output folder (default runs/compare_<config>)")
+    c.add_argument("--trajectories", type=int, default=None, help="test trajectories (default eval.trajectories)")
+    c.add_argument("--steps", type=int, default=None, help="steps of dt per trajectory (default eval.steps)")
+    c.add_argument("--batch", type=int, default=None, help="trajectories per FMU instance (default eval.batch)")
+    c.add_argument("--scales", type=float, nargs="+", default=None, help="further kick scales s (linear coupling)")
+    c.add_argument("--only", nargs="+", default=None, metavar="KEY", help="only these controllers (registry keys)")
+    c.add_argument("--workers", type=int, default=None, help="worker processes (default eval.workers)")
+    c.add_argument(
+        "--tune-trajectories", type=int, default=None, help="tuning trajectories on the training seed (default 1000)"
+    )
+    c.add_argument("--tune-time", type=float, default=None, help="tuning rollouts' length [1/omega_1] (default 250)")
+    c.add_argument("--no-resume", action="store_true", help="start afresh (ignore OUT/partial.json)")
     c.add_argument(
         "--add-policy", action="store_true", help="add --policy to the existing comparison in --out (no baseline rerun)"
     )
@@ -260,6 +291,11 @@ def parser() -> argparse.ArgumentParser:
     li = sub.add_parser("limits", help="exact lower bounds on the mean energy (full state, observation)")
     li.add_argument("config", help="TOML file or a name in configs/")
     li.add_argument("--json", action="store_true", help="print the bounds as JSON")
+    li.add_argument(
+        "--dp-check",
+        action="store_true",
+        help="one parametric mode: also solve the DP optimum on the grid of half the spacing (its grid error; minutes)",
+    )
     li.set_defaults(fn=_cmd_limits)
     s = sub.add_parser("sweep", help="seeds x parameter grid of trainings + evaluations on Ray")
     s.add_argument("config", help="TOML file or a name in configs/")

@@ -110,3 +110,39 @@ def test_dp_refuses_other_tasks():
         dp.solve(load_config("four_mode_linear"))
     with pytest.raises(ConfigError, match="odd integer"):
         dp.solve(load_config("single_mode_parametric"), 100)
+
+
+# ----------------------------------------------------------------------------- the tuned LQG (slow)
+@pytest.mark.slow
+def test_tuned_switching_lqg_cools_to_the_floor_from_a_thermal_start(build_fmu):
+    """The tuning pipeline of optocool compare (cold damping, the LQG law, then the switching law,
+    each tuned on the training seed) gives a law that reaches <= 0.197 quanta at t = 1000 on 1000
+    training-seed trajectories (within 2 SE) and never heats: the mean energy stays below its
+    thermal start at every recorded time and falls through the cool-down."""
+    from optocool.controllers.rollout import ChunkPool, rollout
+    from optocool.controllers.tuning import TUNE_SEED, tune
+
+    cfg = load_config("four_mode_linear")
+    fmu = build_fmu("four_mode_linear", 1000)
+    tuned = {}
+    with ChunkPool(2) as pool:
+        for key in ("cold_damping", "lqg", "lqg_switching"):
+            spec = CONTROLLERS[key]
+            extra = spec.fixed(cfg, tuned) if spec.fixed else {}
+            res = tune(
+                cfg,
+                lambda **pt: spec.make(cfg, **pt, **extra),  # noqa: B023 (used within the iteration)
+                spec.params(cfg),
+                start=spec.start(cfg, tuned) if spec.start else None,
+                batch=1000,
+                fmu_path=fmu,
+                pool=pool,
+            )
+            tuned[key] = {**res.best, **extra}
+        r = rollout(
+            cfg, CONTROLLERS["lqg_switching"].make(cfg, **tuned["lqg_switching"]), 1000, 20000, 1000, TUNE_SEED,
+            record_every=200, examples=0, fmu_path=fmu, pool=pool,
+        )  # fmt: skip
+    assert r.mean_total[-1] <= 0.197 + 2 * r.se_total[-1]
+    assert np.all(r.mean_total[1:] < r.mean_total[0])
+    assert np.all(np.diff(r.mean_total[: np.searchsorted(r.times, 50.0)]) < 0)

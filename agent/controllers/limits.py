@@ -375,13 +375,16 @@ def parametric_bound(plant: PlantConfig) -> dict:
     }
 
 
-def limits(cfg) -> dict:
+def limits(cfg, dp: bool = False, dp_check: bool = False) -> dict:
     """All bounds that apply to an experiment config (JSON-ready dict).
 
     Linear coupling, free space: ``full_state`` and ``observation`` (the task's own observation,
     ``cfg.policy.observation``) and, if that is 'full', the two coincide; plus ``collective`` when the
-    task observes the full state, so both are always listed. Quadratic coupling: ``parametric``. A
-    finite cavity: ConfigError (no bound implemented).
+    task observes the full state, so both are always listed. Quadratic coupling: ``parametric`` and,
+    with ``dp`` for one mode, ``dp_optimum``: the optimal policy's steady-state energy of the
+    discretised problem (:mod:`optocool.controllers.dp`; tens of seconds), with ``dp_check`` also on
+    the grid of half the spacing (its grid error; minutes). A finite cavity: ConfigError (no bound
+    implemented).
     """
     p = cfg.plant
     out = {
@@ -393,6 +396,16 @@ def limits(cfg) -> dict:
     }
     if p.coupling == "quadratic":
         out["parametric"] = parametric_bound(p)
+        if dp and p.n_modes == 1 and not p.cavity:
+            from optocool.controllers import dp as dp_mod
+
+            sol = dp_mod.solve(cfg)
+            d = {"total": sol["lambda"], "points": sol["points"], "extent": sol["extent"]}
+            d["spacing"] = 2 * sol["extent"] / (sol["points"] - 1)
+            if dp_check:
+                g = dp_mod.grid_error(cfg)
+                d.update(total_fine=g["lambda_fine"], grid_change=g["change"], points_fine=g["points_fine"])
+            out["dp_optimum"] = d
         return out
     _linear_only(p, "limits")
     out["dark_modes"] = dark_modes(p, cfg.policy.observation)
@@ -438,6 +451,8 @@ def bound_lines(lim: dict) -> list[tuple[str, float]]:
             out.append(("observation-limited bound (LQG, collective)", lim["collective"]["total"]))
     if "parametric" in lim:
         out.append(("energy-balance bound (any policy)", lim["parametric"]["total"]))
+    if "dp_optimum" in lim:
+        out.append(("DP optimum (one mode, the 11 levels)", lim["dp_optimum"]["total"]))
     return out
 
 
@@ -486,5 +501,17 @@ def format_limits(lim: dict) -> str:
             f"  energy-balance bound (quadratic coupling, any policy): {pb['total']:.5g} "
             f"(per mode {', '.join(f'{x:.4g}' for x in pb['per_mode'])}; "
             f"D_max = {', '.join(f'{x:.4g}' for x in pb['D_max'])}); LQ bounds do not apply"
+        )
+    if "dp_optimum" in lim:
+        d = lim["dp_optimum"]
+        L.append(
+            f"  optimal policy of the discretised problem (dynamic programming, the action levels, full "
+            f"state): {d['total']:.5g} (grid {d['points']}^2, spacing {d['spacing']:.3g})"
+            + (
+                f"; on the grid of half the spacing ({d['points_fine']}^2): {d['total_fine']:.5g} "
+                f"(grid error {d['grid_change']:+.2g})"
+                if "total_fine" in d
+                else "; grid error: optocool limits CONFIG --dp-check"
+            )
         )
     return "\n".join(L)

@@ -10,7 +10,7 @@ start from the values tuned before it (the switching laws start from the tuned L
 tuned cold-damping gain).
 
 To add a controller: write its class (a :class:`~optocool.controllers.rollout.Controller`), add a
-``Spec`` to :data:`SPECS` (docs/extending.md). ``optocool compare`` then tunes it on the training
+``Spec`` to :data:`SPECS` or :func:`register` it (docs/extending.md). ``optocool compare`` then tunes it on the training
 seed and evaluates it on the test set beside the others.
 """
 
@@ -123,7 +123,7 @@ def _lookahead(oracle):
     return make
 
 
-SPECS: tuple[Spec, ...] = (
+SPECS: list[Spec] = [
     Spec("no_feedback", lambda cfg: NoFeedback(cfg), short=True),
     Spec("bang_bang", lambda cfg, threshold=0.0: BangBang(cfg, threshold), params=_bang_bang_params),
     Spec("cold_damping", lambda cfg, gain=1.0: ColdDamping(cfg, gain), params=_cold_params, short=True),
@@ -144,9 +144,23 @@ SPECS: tuple[Spec, ...] = (
          params=_switch_params, start=_switch_start("lqr"), fixed=_cool_gain, information="full state"),
     Spec("lqg_switching", lambda cfg, **kw: SwitchingFeedback(cfg, **kw), _linear, params=_switch_params,
          start=_switch_start("lqg"), fixed=_cool_gain, short=True),
-)  # fmt: skip
+]  # fmt: skip
 
 CONTROLLERS: dict[str, Spec] = {s.key: s for s in SPECS}
+
+
+def register(spec: Spec) -> Spec:
+    """Add a controller to the registry (after the ones it may start from); its key must be new."""
+    from optocool.config import ConfigError
+
+    if spec.key in CONTROLLERS:
+        raise ConfigError(f"controller {spec.key!r}: already registered")
+    for dep in (spec.copy_from,):
+        if dep is not None and dep not in CONTROLLERS:
+            raise ConfigError(f"controller {spec.key!r}: copies {dep!r}, which is not registered")
+    SPECS.append(spec)
+    CONTROLLERS[spec.key] = spec
+    return spec
 
 
 def specs_for(cfg: ExperimentConfig, short: bool = False, only=None) -> list[Spec]:

@@ -68,8 +68,19 @@ from optocool.training.runfolder import runs_root, write_file, write_files
 JSON = "comparison.json"
 MARKDOWN = "comparison.md"
 PARTIAL = "partial.json"
+
+
+def _learned_seeds_file() -> Path:
+    """docs/results/learned_seeds.json of the checkout this module runs from (else of the current folder)."""
+    rel = Path("docs") / "results" / "learned_seeds.json"
+    for parent in Path(__file__).resolve().parents:
+        if (parent / rel).is_file():
+            return parent / rel
+    return Path.cwd() / rel
+
+
 #: The committed learned results (per seed, on the test set) that ``learned=`` entries name.
-LEARNED_SEEDS = Path(__file__).resolve().parents[2] / "docs" / "results" / "learned_seeds.json"
+LEARNED_SEEDS = _learned_seeds_file()
 
 
 def _tasks(cfg: ExperimentConfig, scales) -> list[tuple[str, ExperimentConfig]]:
@@ -182,6 +193,7 @@ def compare(
     learned=None,
     workers: int | None = None,
     resume: bool = True,
+    policy_metrics: dict | None = None,
 ) -> dict:
     """Tune and run every applicable controller on the same test set; write comparison.json/.md, figures.
 
@@ -190,7 +202,9 @@ def compare(
     False``: the main job's short list (no feedback, tuned cold damping, the tuned switching LQG);
     ``only``: these registry keys. ``fixed``: {key: {param: value}} sets a controller's parameters
     (no tuning). ``policy_run``: one run folder or several, evaluated here (the config's own scale);
-    ``learned``: entry names of docs/results/learned_seeds.json. ``workers`` (default
+    ``learned``: entry names of docs/results/learned_seeds.json; ``policy_metrics``: {run: its
+    metrics.json dict} for runs just evaluated on this test set (``optocool run``: not rolled out
+    again; their settings are checked). ``workers`` (default
     ``cfg.eval.workers``) processes run tuning candidates and test chunks side by side. ``resume``:
     reuse ``out_dir/partial.json`` when its settings are these. Returns the comparison dict. Raises
     CheckpointError if a policy was trained on another task, FMUError if the FMU is missing.
@@ -275,6 +289,24 @@ def compare(
                             "full state" if pcfg.policy.observation == "full" else "observation",
                         )
                     )
+            for run, m in (policy_metrics or {}).items():  # evaluated already on this test set
+                st = m.get("settings", {})
+                same = (st.get("trajectories"), st.get("steps"), st.get("seed"), st.get("batch")) == (
+                    trajectories,
+                    steps,
+                    cfg.eval.seed,
+                    batch,
+                )
+                if same and task is cfg:
+                    pcfg = next(pc for (_, pc), r in zip(learned_policies, runs) if str(r) == str(run))
+                    info = "full state" if pcfg.policy.observation == "full" else "observation"
+                    done["controllers"][f"policy:{run}"] = {
+                        **m,
+                        "information": info,
+                        "key": f"policy:{run}",
+                        "params": {},
+                        "learned": True,
+                    }
             todo = [j for j in jobs if j[0] not in done["controllers"]]
             t1 = time.perf_counter()
             if todo:

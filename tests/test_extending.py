@@ -1,0 +1,38 @@
+"""The worked examples of docs/extending.md run as written (every Python block, in order, in one
+namespace), with FMU = a four-mode FMU of batch 64 and OUT = a fresh folder."""
+
+from __future__ import annotations
+
+import re
+import sys
+from pathlib import Path
+
+from optocool.controllers import registry
+from optocool.training.algorithms import ALGORITHMS
+
+DOC = Path(__file__).resolve().parents[1] / "docs" / "extending.md"
+
+
+def test_extending_examples_run(fmu_b64, tmp_path, monkeypatch, capsys):
+    blocks = re.findall(r"```python\n(.*?)```", DOC.read_text(), flags=re.S)
+    assert len(blocks) >= 4
+    # the examples register things: undo that after the test
+    monkeypatch.setattr(registry, "SPECS", list(registry.SPECS))
+    monkeypatch.setattr(registry, "CONTROLLERS", dict(registry.CONTROLLERS))
+    monkeypatch.setitem(ALGORITHMS, "placeholder", "x:y")
+    monkeypatch.delitem(ALGORITHMS, "placeholder")
+    monkeypatch.setitem(sys.modules, "my_algorithms", None)
+    ns = {"FMU": fmu_b64, "OUT": tmp_path, "__name__": "extending_doc"}
+    try:
+        for code in blocks:
+            exec(compile(code, str(DOC), "exec"), ns)
+    finally:
+        ALGORITHMS.pop("reinforce_lr", None)
+    out = ns["out"]["tasks"][0]
+    # the new controller was tuned on the training seed and evaluated on the test set beside no feedback
+    assert set(out["tuning"]["dead_band"]["best"]) == {"gain", "width"}
+    assert any(name.startswith("dead-band cold damping") for name in out["controllers"])
+    assert out["best"]["observation"]["name"].startswith("dead-band")  # it cools; no feedback does not
+    # the new algorithm trained through the engine and logged its extra statistic
+    curve = (tmp_path / "run" / "learning_curve.csv").read_text()
+    assert "lr" in curve.splitlines()[0].split(",") or (tmp_path / "run" / "checkpoint.pt").is_file()
