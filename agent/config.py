@@ -604,15 +604,16 @@ def config_from_dict(data: dict, where: str = "config", name: str | None = None)
     return cfg
 
 
-def _from_run_json(data, where: str) -> ExperimentConfig:
-    """A run's config.json (ExperimentConfig.to_dict()) through the same checks as a TOML file."""
+def _from_run_json(data, where: str, overrides=()) -> ExperimentConfig:
+    """A run's config.json (ExperimentConfig.to_dict()) through the same checks as a TOML file, with
+    ``overrides`` (``--set``) merged in like a TOML file's."""
     if not isinstance(data, dict) or not isinstance(data.get("plant"), dict):
         raise ConfigError(
             f"{where}: not a run's config.json (expected the sections name, preset, plant, {', '.join(_SECTIONS)})"
         )
     d = {k: v for k, v in data.items() if k != "preset"}
     d["plant"] = {"preset": data.get("preset", "four_mode_linear"), **data["plant"]}
-    return config_from_dict(d, where=where)
+    return config_from_dict(apply_overrides(d, overrides), where=where)
 
 
 def parse_override(item: str) -> tuple[list[str], object]:
@@ -674,18 +675,18 @@ def load_config(path: str | Path, overrides=()) -> ExperimentConfig:
         raise ConfigError(f"{p}: not a UTF-8 text file (byte {e.start}: {e.reason}); TOML files are UTF-8") from None
     except OSError as e:
         raise ConfigError(f"cannot read config {p}: {e.strerror or e}") from None
+    overrides = list(overrides or ())
+    where = f"{p} with --set" if overrides else str(p)
     if p.suffix == ".json":
         try:
             data = json.loads(text)
         except json.JSONDecodeError as e:
             raise ConfigError(f"{p}: malformed JSON: {e}") from None
-        return _from_run_json(data, str(p))
+        return _from_run_json(data, where, overrides)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: malformed TOML: {e}") from None
-    overrides = list(overrides or ())
-    where = f"{p} with --set" if overrides else str(p)
     return config_from_dict(apply_overrides(data, overrides), where=where, name=p.stem)
 
 

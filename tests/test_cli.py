@@ -101,3 +101,18 @@ def test_the_old_name_of_train_return_baseline_still_loads(tmp_path):
         load_config(f)
     with pytest.raises(ConfigError, match="train.return_baseline = 'mean': must be 'paper', 'batch' or 'none'"):
         config_from_dict({"train": {"baseline": "mean"}})
+
+
+def test_set_applies_to_a_runs_config_json(tmp_path, capsys):
+    # issue 22.1: the resume error points to a run's config.json, and --set on it was silently ignored
+    import json
+
+    f = tmp_path / "config.json"
+    f.write_text(json.dumps(load_config("four_mode_linear").to_dict()))
+    cfg = load_config(f, ["train.epochs=1", "eval.steps=7"])
+    assert (cfg.train.epochs, cfg.eval.steps) == (1, 7)
+    with pytest.raises(ConfigError, match="unknown key 'epoch'"):
+        load_config(f, ["train.epoch=1"])
+    rc, err = run(capsys, "train", str(f), "--run-dir", str(tmp_path / "run"), "--set", "train.epoch=1")
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "unknown key 'epoch'" in err, err
+    assert not (tmp_path / "run").exists()
