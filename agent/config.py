@@ -190,7 +190,8 @@ class EvalConfig:
     trajectories: int = 4000
     steps: int = 20000
     batch: int = 1000
-    """Trajectories per FMU instance (trajectories must be a multiple)."""
+    """Trajectories per FMU instance: trajectories must be a multiple, or fewer than batch (then one
+    instance holds them all and batch becomes trajectories, as with ``evaluate --trajectories``)."""
     greedy: bool = True
     """Act deterministically (readout); false samples from the policy."""
     readout: str = "argmax"
@@ -591,6 +592,9 @@ def config_from_dict(data: dict, where: str = "config", name: str | None = None)
         parts[sec] = replace(
             cur, **{k: _coerce(f"{where} [{sec}]", cls, k, v, getattr(cur, k, None)) for k, v in sec_d.items()}
         )
+    e = parts["eval"]
+    if 1 <= e.trajectories < e.batch:  # one FMU instance holds them all (the rule of `evaluate --trajectories`)
+        parts["eval"] = replace(e, batch=e.trajectories)
     cfg = ExperimentConfig(name=data.get("name", name or preset), preset=preset, plant=plant, **parts)
     _check_action(cfg.action)
     if "drive_max" not in plant_d:  # follow the action set unless given explicitly

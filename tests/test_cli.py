@@ -116,3 +116,14 @@ def test_set_applies_to_a_runs_config_json(tmp_path, capsys):
     rc, err = run(capsys, "train", str(f), "--run-dir", str(tmp_path / "run"), "--set", "train.epoch=1")
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "unknown key 'epoch'" in err, err
     assert not (tmp_path / "run").exists()
+
+
+def test_eval_trajectories_below_the_batch_adapt_it_as_evaluate_does():
+    # issue 22.3: `--set eval.trajectories=100` failed while `evaluate --trajectories 100` adapts the batch
+    from optocool.studies.evaluate import resolve_settings
+
+    cfg = load_config("four_mode_linear", ["eval.trajectories=100"])
+    assert (cfg.eval.trajectories, cfg.eval.batch) == (100, 100)
+    assert resolve_settings(load_config("four_mode_linear"), 100, None, None, None)[3] == cfg.eval.batch
+    with pytest.raises(ConfigError, match="eval.trajectories = 1500 must be a positive multiple of eval.batch = 1000"):
+        load_config("four_mode_linear", ["eval.trajectories=1500"])
