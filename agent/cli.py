@@ -27,57 +27,36 @@ import errno
 import sys
 from pathlib import Path
 
-from optocool.config import ConfigError, load_config, override_config
-from optocool.training.runfolder import RunFolderError, run_dir_for, runs_root
 
+def build_fmu(*args, **kw) -> Path:
+    """:func:`optocool.env.build_fmu` (imported when called: ``optocool --help`` stays fast)."""
+    from optocool.env import build_fmu as _build
 
-def build_fmu(
-    preset: str = "four_mode_linear", batch: int = 1, out=None, quiet: bool = False, binary: str = "native"
-) -> Path:
-    """:func:`optocool_plant.build.build_fmu` with its errors as ConfigError (one line, exit 2)."""
-    from optocool_plant.build import BuildError
-    from optocool_plant.build import build_fmu as _build
-
-    try:
-        return _build(preset, batch, out, quiet=quiet, binary=binary)
-    except BuildError as e:
-        raise ConfigError(str(e)) from None
+    return _build(*args, **kw)
 
 
 def ensure_fmu(cfg, batch: int, out=None, quiet: bool = False) -> Path:
-    """Build the FMU a config needs unless an up-to-date one exists; returns its path.
+    """:func:`optocool.env.ensure_fmu`: the FMU a config needs, built unless a usable one exists."""
+    from optocool.env import ensure_fmu as _ensure
 
-    ``out`` is the FMU folder (default :func:`optocool_plant.build.fmu_dir`, ``cfg.fmu_path``). Safe
-    when several processes (sweep trials) need the same FMU at once: an exclusive lock on
-    ``<fmu>.lock`` lets one build it while the others wait and then find it.
-    """
-    import fcntl
-
-    from optocool.fmi import FMUError, FMUInstance
-
-    path = cfg.fmu_path(batch) if out is None else Path(out) / cfg.fmu_path(batch).name
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path.with_name(path.name + ".lock"), "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if path.is_file():
-            try:
-                FMUInstance(path).close()
-                return path
-            except FMUError:
-                pass  # stale: rebuild
-        return build_fmu(cfg.preset, batch, out=path.parent, quiet=quiet)
+    return _ensure(cfg, batch, out=out, quiet=quiet)
 
 
 def _cmd_build(a):
     from optocool_plant.build import fmu_dir, fmu_dir_kind
 
+    if a.where:
+        print(a.out or fmu_dir())
+        return
     if a.out is None:
         print(f"FMU folder: {fmu_dir()} ({fmu_dir_kind()})")
     build_fmu(a.preset, a.batch, a.out, binary=a.binary)
 
 
 def _cmd_train(a):
+    from optocool.config import load_config
     from optocool.training.engine import train
+    from optocool.training.runfolder import run_dir_for
 
     cfg = load_config(a.config, a.set)
     run_dir = Path(a.run_dir) if a.run_dir else run_dir_for(cfg.name)
@@ -101,6 +80,7 @@ EVAL_OVERRIDES = ("eval.trajectories", "eval.steps", "eval.batch", "eval.greedy"
 
 
 def _cmd_evaluate(a):
+    from optocool.config import ConfigError, override_config
     from optocool.studies.evaluate import evaluate
     from optocool.training.checkpoint import load_policy
 
@@ -130,16 +110,15 @@ def _cmd_evaluate(a):
 
 
 def _cmd_compare(a):
+    from optocool.config import ConfigError, load_config
     from optocool.studies.compare import add_learned, compare
 
     cfg = load_config(a.config, a.set)
     if a.add_policy:
         if not a.policy:
             raise ConfigError("--add-policy needs --policy RUN")
-        ensure_fmu(cfg, cfg.eval.batch)
         add_learned(cfg, Path(a.policy), out_dir=Path(a.out) if a.out else None)
         return
-    ensure_fmu(cfg, a.batch or cfg.eval.batch)
     compare(
         cfg,
         policy_run=Path(a.policy) if a.policy else None,
@@ -151,10 +130,11 @@ def _cmd_compare(a):
 
 
 def _cmd_thermalization(a):
+    from optocool.config import load_config
     from optocool.studies.thermalization import thermalization
+    from optocool.training.runfolder import runs_root
 
     cfg = load_config("thermalization")
-    ensure_fmu(cfg, a.trajectories)
     out = Path(a.out) if a.out else runs_root() / "thermalization"
     thermalization(cfg, out, trajectories=a.trajectories)
     print(f"results: {out}/report.md (fig_a1.png, thermalization.json)")
@@ -163,6 +143,7 @@ def _cmd_thermalization(a):
 def _cmd_limits(a):
     import json
 
+    from optocool.config import load_config
     from optocool.controllers.limits import format_limits, limits
 
     lim = limits(load_config(a.config))
@@ -172,13 +153,13 @@ def _cmd_limits(a):
 def _cmd_run(a):
     """The main job: train, evaluate greedy at t = 1000, and compare with the baseline controllers
     (no feedback, bang-bang, tuned cold damping, Kalman + LQR, full-state oracle) on the same test set."""
+    from optocool.config import load_config
     from optocool.studies.compare import compare
     from optocool.studies.evaluate import evaluate
     from optocool.training.engine import train
+    from optocool.training.runfolder import run_dir_for
 
     cfg = load_config(a.config, a.set)
-    ensure_fmu(cfg, cfg.train.batch // cfg.train.workers)
-    ensure_fmu(cfg, cfg.eval.batch)
     run_dir = Path(a.run_dir) if a.run_dir else run_dir_for(cfg.name)
     _print_training(train(cfg, run_dir, resume=(run_dir / "checkpoint.pt").exists()))
     evaluate(run_dir)
@@ -188,6 +169,21 @@ def _cmd_run(a):
         f"results: {run_dir}/report.md (metrics.json, figures/*.png)"
         + ("" if a.no_compare else f"; learned policy beside the baselines: {run_dir}/compare/comparison.md")
     )
+
+
+def _cmd_configs(a):
+    from optocool.config import format_config, load_config, shipped_configs
+
+    if a.config is None:
+        if a.set:
+            from optocool.config import ConfigError
+
+            raise ConfigError("configs --set: give a CONFIG to apply it to")
+        for n, summary in shipped_configs().items():
+            print(f"{n:32s} {summary}")
+        print("keys and values of one: optocool configs CONFIG [--set section.key=value ...]")
+        return
+    print(format_config(load_config(a.config, a.set)))
 
 
 def _cmd_sweep(a):
@@ -219,16 +215,47 @@ def _add_set(p: argparse.ArgumentParser) -> None:
     )
 
 
+class _Formatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the epilog's line breaks (the config list)."""
+
+
+def _epilog() -> str:
+    """The shipped config names (a help epilog; ``optocool configs`` lists their keys)."""
+    from optocool_plant.params import PRESETS
+
+    from optocool.config import shipped_configs
+
+    names = "\n".join(f"  {n:32s} {summary}" for n, summary in shipped_configs().items())
+    return (
+        "CONFIG is a TOML file, a run's config.json, or one of the shipped configs:\n"
+        f"{names}\n"
+        f"Plant presets: {', '.join(sorted(PRESETS))}. Keys and defaults: optocool configs [CONFIG].\n"
+        "Units: time (dt, steps x dt) in 1/omega_1, frequencies in omega_1, energies in quanta."
+    )
+
+
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="optocool", description=__doc__.split("\n")[0])
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    b = sub.add_parser("build-fmu", help="build the plant FMU")
+    from optocool import __version__
+
+    ap = argparse.ArgumentParser(
+        prog="optocool", description=__doc__.split("\n")[0], epilog=_epilog(), formatter_class=_Formatter
+    )
+    ap.add_argument("--version", action="version", version=f"optocool {__version__}")
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+    b = sub.add_parser(
+        "build-fmu",
+        help="build the plant FMU (--where: print the FMU folder)",
+        description="Build the plant FMU MembraneCavity_<preset>_b<batch>.fmu into the FMU folder. "
+        "Every command builds the FMUs it needs there itself; this one is for other FMI hosts.",
+    )
     b.add_argument(
         "--preset",
         default="four_mode_linear",
-        help="plant preset: four_mode_linear, single_mode_parametric, thermalization",
+        help="plant preset: four_mode_linear, single_mode_parametric or thermalization (default: four_mode_linear)",
     )
-    b.add_argument("--batch", type=int, default=1, help="trajectories per FMU instance")
+    b.add_argument(
+        "--batch", type=int, default=1, help="independent trajectories in one FMU instance, 1..100000 (default: 1)"
+    )
     b.add_argument(
         "--binary",
         default="native",
@@ -239,32 +266,52 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--out",
         default=None,
-        help="output folder (default: build/fmus/ of the source checkout, else "
+        help="output folder (default: the FMU folder: build/fmus/ of a source checkout, else "
         "$OPTOCOOL_HOME/fmus, $XDG_CACHE_HOME/optocool/fmus or ~/.cache/optocool/fmus)",
     )
+    b.add_argument("--where", action="store_true", help="print the FMU folder (or --out) and exit; build nothing")
     b.set_defaults(fn=_cmd_build)
     r = sub.add_parser("run", help="main job: build, train, evaluate, report")
     r.add_argument(
         "config",
         nargs="?",
         default="four_mode_linear_ppo",
-        help="TOML file or a name in configs/ (default: the best four-mode recipe)",
+        help="TOML file, run's config.json or shipped config name (default: four_mode_linear_ppo, the best four-mode recipe)",
     )
-    r.add_argument("--run-dir", default=None)
+    r.add_argument(
+        "--run-dir",
+        default=None,
+        help="run folder (default: runs/<name> under the current directory); resumed if it has a checkpoint",
+    )
     r.add_argument("--no-compare", action="store_true", help="skip the baseline comparison")
     _add_set(r)
     r.set_defaults(fn=_cmd_run)
     t = sub.add_parser("train", help="train a policy through the FMU (REINFORCE or PPO: train.algorithm)")
-    t.add_argument("config", help="TOML file or a name in configs/")
-    t.add_argument("--run-dir", default=None, help="output folder (default runs/<name>)")
+    t.add_argument("config", help="TOML file, run's config.json or shipped config name")
+    t.add_argument("--run-dir", default=None, help="output folder (default: runs/<name> under the current directory)")
     t.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
     _add_set(t)
     t.set_defaults(fn=_cmd_train)
     e = sub.add_parser("evaluate", help="evaluate a trained run")
     e.add_argument("run", help="run folder written by `optocool train`")
-    e.add_argument("--trajectories", type=int, default=None)
-    e.add_argument("--steps", type=int, default=None)
-    e.add_argument("--batch", type=int, default=None)
+    e.add_argument(
+        "--trajectories",
+        type=int,
+        default=None,
+        help="fresh thermal test trajectories (default: the run's eval.trajectories)",
+    )
+    e.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="control steps of dt each per trajectory (default: the run's eval.steps)",
+    )
+    e.add_argument(
+        "--batch",
+        type=int,
+        default=None,
+        help="trajectories per FMU instance, must divide --trajectories (default: eval.batch, or all when fewer)",
+    )
     e.add_argument("--sampled", action="store_true", help="sample actions from the policy")
     e.add_argument(
         "--readout",
@@ -275,27 +322,45 @@ def parser() -> argparse.ArgumentParser:
     _add_set(e)
     e.set_defaults(fn=_cmd_evaluate)
     c = sub.add_parser("compare", help="baselines and learned policy side by side")
-    c.add_argument("config")
+    c.add_argument("config", help="TOML file, run's config.json or shipped config name (the task)")
     c.add_argument("--policy", default=None, help="run folder of a trained policy")
-    c.add_argument("--out", default=None)
-    c.add_argument("--trajectories", type=int, default=None)
-    c.add_argument("--steps", type=int, default=None)
-    c.add_argument("--batch", type=int, default=None, help="trajectories per FMU instance")
+    c.add_argument(
+        "--out", default=None, help="output folder (default: runs/compare_<name>); resumed if it has results"
+    )
+    c.add_argument(
+        "--trajectories", type=int, default=None, help="test trajectories per controller (default: eval.trajectories)"
+    )
+    c.add_argument("--steps", type=int, default=None, help="control steps of dt each (default: eval.steps)")
+    c.add_argument(
+        "--batch",
+        type=int,
+        default=None,
+        help="trajectories per FMU instance (default: eval.batch, or all when fewer)",
+    )
     c.add_argument(
         "--add-policy", action="store_true", help="add --policy to the existing comparison in --out (no baseline rerun)"
     )
     _add_set(c)
     c.set_defaults(fn=_cmd_compare)
     th = sub.add_parser("thermalization", help="paper Fig. A1 (a)-(d)")
-    th.add_argument("--out", default=None)
-    th.add_argument("--trajectories", type=int, default=2000, help="ensemble size (= FMU batch)")
+    th.add_argument("--out", default=None, help="output folder (default: runs/thermalization)")
+    th.add_argument("--trajectories", type=int, default=2000, help="ensemble size (= FMU batch; default: 2000)")
     th.set_defaults(fn=_cmd_thermalization)
     li = sub.add_parser("limits", help="exact lower bounds on the mean energy (full state, observation)")
-    li.add_argument("config", help="TOML file or a name in configs/")
+    li.add_argument("config", help="TOML file, run's config.json or shipped config name")
     li.add_argument("--json", action="store_true", help="print the bounds as JSON")
     li.set_defaults(fn=_cmd_limits)
+    cf = sub.add_parser("configs", help="list the shipped configs, or one config's keys and values")
+    cf.add_argument(
+        "config",
+        nargs="?",
+        default=None,
+        help="TOML file, run's config.json or shipped config name (default: list them)",
+    )
+    _add_set(cf)
+    cf.set_defaults(fn=_cmd_configs)
     s = sub.add_parser("sweep", help="seeds x parameter grid of trainings + evaluations on Ray")
-    s.add_argument("config", help="TOML file or a name in configs/")
+    s.add_argument("config", help="TOML file, run's config.json or shipped config name")
     s.add_argument("--seeds", type=int, nargs="+", required=True, help="training seeds (train.seed)")
     s.add_argument(
         "--grid",
@@ -313,7 +378,7 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--cpus-per-trial", type=float, default=None, help="CPUs Ray reserves per trial (default: train.workers)"
     )
-    s.add_argument("--max-retries", type=int, default=3, help="retries of a trial whose worker died")
+    s.add_argument("--max-retries", type=int, default=3, help="retries of a trial whose worker died (default: 3)")
     s.add_argument(
         "--no-run-figures",
         action="store_true",
@@ -333,11 +398,14 @@ def os_error_message(e: OSError) -> str:
 
 
 def main(argv=None) -> int:
+    a = parser().parse_args(argv)
+    # imported after parsing: `optocool --help` and `--version` do not load torch
+    from optocool.config import ConfigError
     from optocool.fmi import FMUError
     from optocool.training.checkpoint import CheckpointError
     from optocool.training.guard import NonFiniteError
+    from optocool.training.runfolder import RunFolderError
 
-    a = parser().parse_args(argv)
     try:
         rc = a.fn(a)
     except (ConfigError, FMUError, CheckpointError, RunFolderError, NonFiniteError) as e:

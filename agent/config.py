@@ -657,6 +657,37 @@ def apply_overrides(data: dict, overrides=()) -> dict:
     return out
 
 
+def shipped_configs() -> dict[str, str]:
+    """{name: one-line summary} of the shipped experiment files (:data:`CONFIG_DIR`), by name; the
+    summary is the first line of the file's leading comment."""
+    out = {}
+    for f in sorted(CONFIG_DIR.glob("*.toml")):
+        first = f.read_text(encoding="utf-8").splitlines()[:1]
+        line = first[0].lstrip("#").strip() if first and first[0].startswith("#") else ""
+        out[f.stem] = line if len(line) <= 90 else line[:89] + "…"
+    return out
+
+
+def format_config(cfg: ExperimentConfig) -> str:
+    """Every key of ``cfg`` and its value, as a TOML file would set them (``optocool configs NAME``)."""
+
+    def value(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        return repr(v)
+
+    d = cfg.to_dict()
+    lines = [f"name = {value(d.pop('name'))}", "", "[plant]", f"preset = {value(d.pop('preset'))}"]
+    lines += [f"{k} = {value(v)}" for k, v in d.pop("plant").items()]
+    for sec in _SECTIONS:
+        lines += ["", f"[{sec}]", *(f"{k} = {value(v)}" for k, v in d[sec].items())]
+    return "\n".join(lines)
+
+
 def load_config(path: str | Path, overrides=()) -> ExperimentConfig:
     """Load an experiment TOML file, or a run's ``config.json``; a bare name (``four_mode_linear``)
     is one of the shipped files (package data, :data:`CONFIG_DIR`).

@@ -21,19 +21,61 @@ Energies
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 
 from optocool_plant.core import energy, exact_coefficients, stationary_energy, thermal_state, total_energy
 
-from optocool.config import ExperimentConfig
-from optocool.fmi import FMUError, FMUPlant
+from optocool.config import ConfigError, ExperimentConfig
+from optocool.fmi import FMUError, FMUInstance, FMUPlant
 
 
-def fmu_for(cfg: ExperimentConfig, batch: int, fmu_path: str | Path | None = None) -> Path:
-    """The FMU file for this config and batch size, with a one-line error naming the fix."""
-    path = Path(fmu_path) if fmu_path else cfg.fmu_path(batch)
+def build_fmu(
+    preset: str = "four_mode_linear", batch: int = 1, out=None, quiet: bool = False, binary: str = "native"
+) -> Path:
+    """:func:`optocool_plant.build.build_fmu` with its errors as ConfigError (one line, exit 2)."""
+    from optocool_plant.build import BuildError
+    from optocool_plant.build import build_fmu as _build
+
+    try:
+        return _build(preset, batch, out, quiet=quiet, binary=binary)
+    except BuildError as e:
+        raise ConfigError(str(e)) from None
+
+
+def ensure_fmu(cfg: ExperimentConfig, batch: int, out=None, quiet: bool = False) -> Path:
+    """The FMU of this config's preset for ``batch`` trajectories in the FMU folder ``out`` (default
+    :func:`optocool_plant.build.fmu_dir`), built there unless a usable one exists (missing, stale or
+    damaged: rebuilt). Safe when several processes (sweep trials) need FMUs at once: an exclusive
+    lock on the folder itself (no lock file left behind) lets one build while the others wait and
+    then find it."""
+    import fcntl
+
+    path = cfg.fmu_path(batch) if out is None else Path(out) / cfg.fmu_path(batch).name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        if path.is_file():
+            try:
+                FMUInstance(path).close()
+                return path
+            except Exception:  # stale core (FMUError), truncated or foreign file (zip/XML errors): rebuild
+                pass
+        return build_fmu(cfg.preset, batch, out=path.parent, quiet=quiet)
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def fmu_for(cfg: ExperimentConfig, batch: int, fmu_path: str | Path | None = None, quiet: bool = False) -> Path:
+    """The FMU file for this config and batch size: ``fmu_path`` if given (a one-line error if it is
+    missing), else the FMU folder's, built there if missing or stale (:func:`ensure_fmu`): the one
+    rule by which every command finds or builds the FMU it needs."""
+    if fmu_path is None:
+        return ensure_fmu(cfg, batch, quiet=quiet)
+    path = Path(fmu_path)
     if not path.is_file():
         raise FMUError(
             f"FMU not found: {path} (build it with `optocool build-fmu --preset {cfg.preset} --batch {batch}`)"

@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from optocool.cli import ensure_fmu
 from optocool.config import load_config
+from optocool.env import ensure_fmu
 from optocool.envs.sb3 import make_vec_env
 
 ENV_ID = "optocool/FourModeCooling-v0"

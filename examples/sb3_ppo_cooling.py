@@ -28,10 +28,10 @@ import time
 import numpy as np
 import torch
 
-from optocool.cli import ensure_fmu
 from optocool.config import load_config
 from optocool.controllers.baselines import BangBang, ColdDamping, NoFeedback
 from optocool.controllers.rollout import Controller, rollout
+from optocool.env import ensure_fmu
 from optocool.envs.sb3 import make_vec_env
 
 CONFIG = "four_mode_linear_obs2"

@@ -51,15 +51,25 @@ def test_missing_checkpoint_for_evaluate(capsys, tmp_path):
     assert len(err.strip().splitlines()) == 1
 
 
-def test_missing_fmu_names_the_build_command(capsys, tmp_path, monkeypatch):
+def test_every_command_builds_the_fmu_it_needs(capsys, tmp_path, monkeypatch):
+    # issue 22.2: train, evaluate and compare with fewer trajectories than eval.batch stopped with
+    # "FMU not found" where run, thermalization, sweep and the Gym envs build it: one rule for all
     from optocool_plant import build
 
-    monkeypatch.setattr(build, "fmu_dir", lambda: tmp_path / "no_fmus")
+    fmus = tmp_path / "fmus"
+    monkeypatch.setattr(build, "fmu_dir", lambda: fmus)
     f = tmp_path / "small.toml"
     f.write_text("[train]\nepochs = 1\nbatch = 4\nsteps = 5\n")
     rc, err = run(capsys, "train", str(f), "--run-dir", str(tmp_path / "run"))
-    assert rc == 2
-    assert "FMU not found" in err and "optocool build-fmu --preset four_mode_linear --batch 4" in err
+    assert rc == 0, err
+    assert (fmus / "MembraneCavity_four_mode_linear_b4.fmu").is_file()
+    rc, err = run(capsys, "evaluate", str(tmp_path / "run"), "--trajectories", "6", "--steps", "5")
+    assert rc == 0, err
+    assert (fmus / "MembraneCavity_four_mode_linear_b6.fmu").is_file()
+    assert not list(fmus.glob("*.lock"))  # issue 22.12: no lock files left in the FMU folder
+    rc = cli.main(["build-fmu", "--where"])
+    out = capsys.readouterr().out
+    assert rc == 0 and out == f"{fmus}\n"
 
 
 def test_shipped_configs_load_and_match_the_paper():
@@ -127,3 +137,39 @@ def test_eval_trajectories_below_the_batch_adapt_it_as_evaluate_does():
     assert resolve_settings(load_config("four_mode_linear"), 100, None, None, None)[3] == cfg.eval.batch
     with pytest.raises(ConfigError, match="eval.trajectories = 1500 must be a positive multiple of eval.batch = 1000"):
         load_config("four_mode_linear", ["eval.trajectories=1500"])
+
+
+def test_cli_conventions_version_module_help_and_configs(capsys):
+    # issue 22.8: --version, python -m optocool, a help text on every option, the config list
+    import subprocess
+    import sys
+    import tomllib
+
+    from optocool import __version__
+    from optocool.config import CONFIG_DIR, format_config
+
+    r = subprocess.run([sys.executable, "-m", "optocool", "--version"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip() == f"optocool {__version__}", r.stderr
+    # --help loads no torch (it took 4 s): the heavy modules are imported inside the commands
+    code = (
+        "import sys\nfrom optocool import cli\ntry:\n    cli.main(['--help'])\nexcept SystemExit:\n    pass\n"
+        "print('torch' in sys.modules)"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip().splitlines()[-1] == "False", r.stdout + r.stderr
+    ap = cli.parser()
+    names = sorted(f.stem for f in CONFIG_DIR.glob("*.toml"))
+    assert all(n in ap.epilog for n in names)
+    sub = next(a for a in ap._actions if a.dest == "cmd")
+    for cmd, p in sub.choices.items():
+        for action in p._actions:
+            if action.dest != "help":
+                assert action.help, f"optocool {cmd} {action.option_strings or action.dest}: no help text"
+    assert cli.main(["configs"]) == 0
+    out = capsys.readouterr().out
+    assert [line.split()[0] for line in out.splitlines()[: len(names)]] == names
+    # `optocool configs NAME` prints every key: read back as TOML it is the same config
+    assert cli.main(["configs", "four_mode_linear_ppo", "--set", "train.epochs=3"]) == 0
+    text = capsys.readouterr().out
+    cfg = load_config("four_mode_linear_ppo", ["train.epochs=3"])
+    assert text.strip() == format_config(cfg) and config_from_dict(tomllib.loads(text)) == cfg

@@ -208,11 +208,9 @@ def test_concurrent_builds_of_one_fmu_build_it_once(tmp_path):
     from optocool.fmi import FMUInstance
 
     FMUInstance(res[0][0]).close()
-    # the FMU, its build lock, and the native library's compile cache (.native)
-    assert sorted(p.name for p in out.iterdir() if p.name != ".native") == [
-        "MembraneCavity_four_mode_linear_b3.fmu",
-        "MembraneCavity_four_mode_linear_b3.fmu.lock",
-    ]
+    # the FMU and the native library's compile cache (.native); no lock file left (issue 22.12: the
+    # builds lock the folder itself)
+    assert sorted(p.name for p in out.iterdir() if p.name != ".native") == ["MembraneCavity_four_mode_linear_b3.fmu"]
 
 
 def test_an_fmu_built_after_loading_another_has_its_binaries(tmp_path, fmu_b1):

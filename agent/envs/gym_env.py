@@ -84,21 +84,11 @@ def resolve_config(
 
 def _open_cooling_env(cfg: ExperimentConfig, batch: int, fmu_path: str | Path | None):
     """A CoolingEnv on ``fmu_path``, or on the FMU folder's FMU for (preset, batch), built if missing or
-    unusable (stale core, truncated file). An explicit ``fmu_path`` is never rebuilt."""
-    from optocool.env import CoolingEnv
+    unusable (stale core, truncated file; :func:`optocool.env.fmu_for`). An explicit ``fmu_path`` is
+    never rebuilt."""
+    from optocool.env import CoolingEnv, fmu_for
 
-    if fmu_path is not None:
-        return CoolingEnv(cfg, batch, fmu_path=fmu_path)
-    from optocool.cli import build_fmu
-
-    path = cfg.fmu_path(batch)
-    if not path.is_file():
-        build_fmu(cfg.preset, batch, out=path.parent, quiet=True)
-    try:
-        return CoolingEnv(cfg, batch, fmu_path=path)
-    except Exception:  # stale core (FMUError), truncated or foreign file (zip/XML errors)
-        build_fmu(cfg.preset, batch, out=path.parent, quiet=True)  # rebuild once, then let it raise
-        return CoolingEnv(cfg, batch, fmu_path=path)
+    return CoolingEnv(cfg, batch, fmu_path=fmu_for(cfg, batch, fmu_path, quiet=True))
 
 
 class _Episodes:

@@ -25,7 +25,7 @@ existing cluster (``ray start --head`` on one machine, ``ray start --address=HEA
 others). On a cluster DIR must be a shared folder (same absolute path on every node), so that a
 retry on another node finds the checkpoint. Each trial reserves ``train.workers`` CPUs
 (``--cpus-per-trial``). FMUs are built on first need by the trial itself; several trials building
-the same FMU at once serialise on a lock file (:func:`optocool.cli.ensure_fmu`).
+the same FMU at once serialise on a lock of the FMU folder (:func:`optocool.env.ensure_fmu`).
 
 Re-running the same command resumes: trials whose ``trial.json`` says ``done`` for the same
 config are not run again (nothing is recomputed), unfinished ones resume from their checkpoints,
@@ -243,7 +243,7 @@ def run_trial(
     ``fail_once_at_epoch`` (fault injection for tests): train to that epoch, then kill this worker
     process once; Ray's retry then resumes from the checkpoint.
     """
-    from optocool.cli import ensure_fmu
+    from optocool.env import ensure_fmu
     from optocool.fmi import FMUError
     from optocool.studies.evaluate import evaluate
     from optocool.training.checkpoint import CheckpointError
