@@ -145,6 +145,21 @@ def test_sb3_make_vec_env_with_its_defaults(fmu_b1):
         venv.close()
 
 
+def test_render_mode_in_env_kwargs_as_sb3_users_give_it(fmu_b16):
+    """issue 22.9: SB3's usual env_kwargs=dict(render_mode="rgb_array") raised make_vec's TypeError."""
+    venv = make_vec_env(FOUR, n_envs=B_ENV, seed=0, env_kwargs=dict(fmu_path=fmu_b16, render_mode="rgb_array"))
+    try:
+        assert venv.render_mode == "rgb_array" and len(venv.get_images()) == B_ENV
+    finally:
+        venv.close()
+    with pytest.raises(
+        ValueError, match="render_mode = 'rgb_array' and env_kwargs\\['render_mode'\\] = 'human': give it once"
+    ):
+        make_vec_env(
+            FOUR, n_envs=B_ENV, render_mode="rgb_array", env_kwargs=dict(fmu_path=fmu_b16, render_mode="human")
+        )
+
+
 # ----------------------------------------------------------------------------- the VecEnv adapter
 def test_vec_video_recorder_on_the_adapter(fmu_b16, tmp_path):
     """SB3's VecVideoRecorder: get_images() gives one frame per trajectory, SB3 tiles them."""

@@ -144,7 +144,8 @@ def make_vec_env(
     ``reward_scale``, ``max_episode_steps``, ``fmu_path`` (a batch-``n_envs`` build), ...).
     ``seed``: the next ``reset()`` seeds the batch's generator with it. ``monitor``: wrap in SB3's
     ``VecMonitor`` (episode returns and lengths for SB3's logger; ``monitor_file`` names its CSV),
-    as SB3's ``make_vec_env`` wraps each env in ``Monitor``.
+    as SB3's ``make_vec_env`` wraps each env in ``Monitor``. ``render_mode`` (``"rgb_array"``) may
+    also come in ``env_kwargs``, where SB3's ``make_vec_env`` takes it.
     """
     from optocool.envs.gym_env import ENV_IDS
 
@@ -155,6 +156,11 @@ def make_vec_env(
     kwargs = dict(env_kwargs or {})
     if "autoreset_mode" in kwargs:
         raise ValueError("env_kwargs['autoreset_mode']: fixed to SAME_STEP (SB3's auto-reset convention)")
+    if "render_mode" in kwargs:  # SB3's own make_vec_env takes it there: accept it, as make_vec_env(render_mode=)
+        given = kwargs.pop("render_mode")
+        if render_mode is not None and given != render_mode:
+            raise ValueError(f"render_mode = {render_mode!r} and env_kwargs['render_mode'] = {given!r}: give it once")
+        render_mode = given
     venv = gymnasium.make_vec(
         env_id,
         num_envs=int(n_envs),
