@@ -99,3 +99,32 @@ def test_libcosim_matches_fmpy(request, fixture, open_fmu):
     assert np.abs(fm_other_seed - fm).max() > 1e3 * RTOL * np.abs(fm).max()
     fm_shifted = run_fmpy(path, np.roll(drives, 1, axis=0), seed, q0, open_fmu)
     assert np.abs(fm_shifted - fm).max() > 1e3 * RTOL * np.abs(fm).max()
+
+
+MODULE_LEVEL_HOST = """
+import sys
+from libcosimpy.CosimExecution import CosimExecution
+from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+from libcosimpy.CosimSlave import CosimLocalSlave
+
+log_output_level(CosimLogLevel.FATAL)
+ex = CosimExecution.from_step_size(50_000_000)
+slave = CosimLocalSlave(fmu_path=sys.argv[1], instance_name="plant")
+assert ex.add_local_slave(slave) >= 0
+assert ex.step(3)
+print("stepped", flush=True)
+"""
+
+
+def test_libcosim_execution_at_module_level_exits_cleanly(fmu_b1, tmp_path):
+    """issue 22.4: with the execution a module global, libcosim frees the FMU from __del__ during
+    interpreter shutdown; the native library then started a second interpreter and aborted (rc 134,
+    "drop_gil: GIL is not locked"). It must skip Python then, and the process exit 0."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "host.py"
+    script.write_text(MODULE_LEVEL_HOST)
+    r = subprocess.run([sys.executable, str(script), str(fmu_b1)], capture_output=True, text=True, timeout=120)
+    assert r.stdout.strip() == "stepped", r.stderr
+    assert r.returncode == 0 and "Fatal Python error" not in r.stderr, (r.returncode, r.stderr)

@@ -226,24 +226,36 @@ static const char BOOT[] =
     "    return out\n";
 
 static int g_started_python = 0; /* this library called Py_InitializeEx */
+static int g_python_seen = 0;    /* an interpreter ran this library's Python code */
 
-/* Make sure an interpreter runs and this thread holds the GIL. */
+static int py_finalizing(void) {
+#if PY_VERSION_HEX >= 0x030D0000
+    return Py_IsFinalizing();
+#else
+    return _Py_IsFinalizing();
+#endif
+}
+
+/* Make sure an interpreter runs and this thread holds the GIL; 0 (no Python call allowed) while the
+ * interpreter shuts down or after it did. Py_FinalizeEx marks the runtime finalizing and not
+ * initialized *before* it clears the modules, so an FMU freed from a __del__ then (libcosimpy's
+ * CosimExecution at module level) must neither take the GIL nor start a second interpreter
+ * (which aborted with "drop_gil: GIL is not locked"): an interpreter that ran once and is no
+ * longer initialized is gone, not yet to be started. */
 static int py_enter(PyGILState_STATE *g) {
+    if (py_finalizing()) return 0;
     if (!Py_IsInitialized()) {
         pthread_mutex_lock(&g_lock);
-        if (!Py_IsInitialized()) {
+        if (!Py_IsInitialized() && !g_python_seen) {
             Py_InitializeEx(0); /* no signal handlers: the host owns them */
             g_started_python = 1;
             PyEval_SaveThread();
         }
         pthread_mutex_unlock(&g_lock);
+        if (!Py_IsInitialized() || py_finalizing()) return 0;
     }
-#if PY_VERSION_HEX >= 0x030D0000
-    if (Py_IsFinalizing()) return 0;
-#else
-    if (_Py_IsFinalizing()) return 0;
-#endif
     *g = PyGILState_Ensure();
+    g_python_seen = 1;
     return 1;
 }
 
