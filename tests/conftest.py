@@ -33,6 +33,27 @@ THERMAL4 = sum(n + 0.5 for n in PRESETS["four_mode_linear"].nbar)  # 402 quanta:
 #: FMI libraries an FMU can carry (optocool_plant.build)
 BINARIES = ("native", "stock")
 
+#: set in the child process that runs the tests of pythonfmu's stock binary (tests/test_stock_binary.py)
+STOCK_CHILD_ENV = "OPTOCOOL_STOCK_CHILD"
+
+
+def uses_stock_binary(item) -> bool:
+    """The test loads pythonfmu's stock binary (a ``binary`` = stock parametrisation, or a stock fixture)."""
+    params = getattr(getattr(item, "callspec", None), "params", {})
+    return params.get("binary") == "stock" or any("stock" in name for name in item.fixturenames)
+
+
+def pytest_collection_modifyitems(config, items):
+    """The stock binary corrupts the heap at the exit of a process that loaded it ("corrupted
+    double-linked list", pythonfmu 0.7.0), so its tests run in a child process of their own
+    (tests/test_stock_binary.py): deselected here, and there the only ones selected. The suite's
+    own processes then exit cleanly, and a heap error of anything else would show."""
+    child = bool(os.environ.get(STOCK_CHILD_ENV))
+    keep = [it for it in items if uses_stock_binary(it) == child]
+    if len(keep) != len(items):
+        config.hook.pytest_deselected(items=[it for it in items if uses_stock_binary(it) != child])
+        items[:] = keep
+
 
 class FMUBuilder:
     """build(preset, batch, binary='native') -> path, each built at most once per session."""
