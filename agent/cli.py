@@ -415,7 +415,7 @@ def main(argv=None) -> int:
         print(f"error: {os_error_message(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        hint = "re-run the same command" if a.cmd in ("sweep", "run") else "resume with --resume"
+        hint = "re-run the same command" if a.cmd in ("sweep", "run", "compare") else "resume with --resume"
         print(f"interrupted (checkpoints written so far are kept; {hint})", file=sys.stderr)
         return 130
     return int(rc or 0)

@@ -333,3 +333,41 @@ def test_compare_outputs_and_policy_check(fmu_b64, tmp_path):
     assert "E(t_final) vs observation-limited bound (collective)" in md
     assert "| LQG, observation | " in md and "Cost of the actuator's constraints" in md
     assert "(full-state bound) |" in md  # the oracle-type controllers are measured against the full-state bound
+
+
+def test_an_interrupted_compare_keeps_its_results_and_resumes(fmu_b64, tmp_path, monkeypatch):
+    """issue 22.10: a long compare wrote nothing until the end. Each controller's result is written as
+    it finishes; the same command then reruns only the rest, and ends with the uninterrupted result."""
+    from optocool.studies import compare as compare_mod
+
+    cfg = load_config("four_mode_linear")
+    kw = dict(trajectories=64, steps=40, fmu_path=fmu_b64, batch=64, progress=False, scales=None, figures=False)
+    full = compare(cfg, out_dir=tmp_path / "full", **kw)
+    calls = []
+
+    def stop_at_the_third(*a, **k):
+        calls.append(a[1].name)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return rollout(*a, **k)
+
+    monkeypatch.setattr(compare_mod, "rollout", stop_at_the_third)
+    with pytest.raises(KeyboardInterrupt):
+        compare(cfg, out_dir=tmp_path / "cut", **kw)
+    partial = json.loads((tmp_path / "cut" / compare_mod.PARTIAL).read_text())
+    assert list(partial["tasks"]["task"]["controllers"]) == calls[:2]
+    tuned = []
+    monkeypatch.setattr(compare_mod, "rollout", lambda *a, **k: calls.append(a[1].name) or rollout(*a, **k))
+    monkeypatch.setattr(compare_mod, "tune_cold_damping", lambda *a, **k: tuned.append(1))
+    resumed = compare(cfg, out_dir=tmp_path / "cut", **kw)
+    assert not tuned and calls[3:] == list(full["tasks"][0]["controllers"])[2:]  # only the rest ran
+    assert not (tmp_path / "cut" / compare_mod.PARTIAL).exists()
+
+    def strip(out):  # the results without their wall times
+        return [
+            {n: {**m, "settings": {**m["settings"], "wall_time_s": None}} for n, m in t["controllers"].items()}
+            for t in out["tasks"]
+        ]
+
+    assert strip(resumed) == strip(full)
+    assert resumed["tasks"][0]["tuning"] == json.loads(json.dumps(full["tasks"][0]["tuning"]))

@@ -26,6 +26,10 @@ Outputs in ``out_dir`` (default ``runs/compare_<cfg.name>``):
 ``energy_vs_time_<tag>.png``, ``final_modes_<tag>.png``   per scale: mean total energy vs time for all
                       controllers (log y, band +-1 SE) and final per-mode occupancies (bars +- SE).
 
+While it runs, ``comparison.partial.json`` holds each tuning and each controller's result as it
+finishes; the same comparison rerun (same config and settings) resumes from it and reruns only
+what is missing; it is removed when comparison.json is written.
+
 ``python -m optocool.studies.compare OUT_DIR`` (:func:`replot`) redraws the figures and the Markdown from
 ``comparison.json`` alone.
 """
@@ -67,6 +71,9 @@ from optocool.training.runfolder import runs_root
 
 JSON = "comparison.json"
 MARKDOWN = "comparison.md"
+#: each finished tuning and controller result of a running comparison (removed when it is complete);
+#: rerunning the same comparison resumes from it
+PARTIAL = "comparison.partial.json"
 
 
 def _tasks(cfg: ExperimentConfig, scales) -> list[tuple[str, ExperimentConfig]]:
@@ -155,11 +162,47 @@ def compare(
         "tasks": [],
     }
     t_start = time.perf_counter()
+    key = json.dumps(
+        {
+            "config": cfg.to_dict(),
+            "settings": {k: v for k, v in out["settings"].items() if k != "fmu"},
+            "grids": [scales, gains, rhos, lqr_rhos, lqr_offsets, tune_trajectories, tune_steps, extended],
+        },
+        sort_keys=True,
+        default=repr,
+    )
+    partial = _read_partial(out_dir, key)
+    if partial["tasks"] and progress:
+        done = sum(len(e["controllers"]) for e in partial["tasks"].values())
+        print(f"resuming the comparison in {out_dir}: {done} controller result(s) kept ({PARTIAL})")
     for tag, task in tasks:
         t0 = time.perf_counter()
-        gain, gain_table = _choose(gains, tune_cold_damping, task, **tune_kw)
         rule = model_based_rule(task)
-        rho, rho_table = _choose(rhos, functools.partial(tune_model_based, rule=rule), task, **tune_kw)
+        entry = partial["tasks"].get(tag)
+        if entry is None:  # tuning (on the training seed), then saved before any test rollout
+            gain, gain_table = _choose(gains, tune_cold_damping, task, **tune_kw)
+            rho, rho_table = _choose(rhos, functools.partial(tune_model_based, rule=rule), task, **tune_kw)
+            lq_tuning = {}
+            if task.plant.coupling == "linear" and extended:
+                for k, oracle in (("lqr", True), ("lqg", False)):
+                    best, info = tune_linear_feedback(task, oracle, lqr_rhos, lqr_offsets, **tune_kw)
+                    lq_tuning[k] = {"best": list(best), **info}
+            entry = {
+                "tag": tag,
+                "scale": task.action.scale,
+                "drive_max": task.plant.drive_max,
+                "tuning": {
+                    "cold_damping": {"best": gain, "table": gain_table},
+                    "model_based": {"rule": rule, "best": rho, "table": rho_table},
+                    **lq_tuning,
+                },
+                "tuning_wall_time_s": round(time.perf_counter() - t0, 1),
+                "controllers": {},
+            }
+            partial["tasks"][tag] = entry
+            _write_partial(out_dir, partial)
+        tu = entry["tuning"]
+        gain, rho = tu["cold_damping"]["best"], tu["model_based"]["best"]
         controllers = [
             NoFeedback(task),
             BangBang(task),
@@ -169,35 +212,24 @@ def compare(
         ]
         if not extended:  # the main job's short list: no feedback, cold damping, Kalman + LQR
             controllers = [controllers[0], controllers[2], controllers[3]]
-        lq_tuning = {}
-        if task.plant.coupling == "linear" and extended:
-            for key, oracle in (("lqr", True), ("lqg", False)):
-                best, info = tune_linear_feedback(task, oracle, lqr_rhos, lqr_offsets, **tune_kw)
-                lq_tuning[key] = {"best": list(best), **info}
-                controllers.append(LinearFeedback(task, best[0], best[1], oracle=oracle))
-                # the same law with the clipped real drive: separates the one-sided/saturation cost
-                # from the quantisation cost (free space only)
-                if not task.plant.cavity:
-                    controllers.append(LinearFeedback(task, best[0], best[1], oracle=oracle, quantised=False))
-                    lq_tuning[key]["names"] = [controllers[-2].name, controllers[-1].name]
+        for k, oracle in (("lqr", True), ("lqg", False)):
+            if k not in tu:
+                continue
+            best = tu[k]["best"]
+            controllers.append(LinearFeedback(task, best[0], best[1], oracle=oracle))
+            # the same law with the clipped real drive: separates the one-sided/saturation cost
+            # from the quantisation cost (free space only)
+            if not task.plant.cavity:
+                controllers.append(LinearFeedback(task, best[0], best[1], oracle=oracle, quantised=False))
+                tu[k]["names"] = [controllers[-2].name, controllers[-1].name]
         use_learned = learned is not None and task is cfg
         jobs = controllers + ([learned[0]] if use_learned else [])
-        entry = {
-            "tag": tag,
-            "scale": task.action.scale,
-            "drive_max": task.plant.drive_max,
-            "tuning": {
-                "cold_damping": {"best": gain, "table": gain_table},
-                "model_based": {"rule": rule, "best": rho, "table": rho_table},
-                **lq_tuning,
-            },
-            "tuning_wall_time_s": round(time.perf_counter() - t0, 1),
-            "controllers": {},
-        }
         env = CoolingEnv(task, batch, seed=0, fmu_path=fmu, instance_name=f"compare-{tag}")
         try:
             bar = tqdm(jobs, desc=f"compare {cfg.name} {tag}", unit="controller", disable=not progress)
             for c in bar:
+                if c.name in entry["controllers"]:  # its result from an interrupted run of the same comparison
+                    continue
                 t1 = time.perf_counter()
                 is_learned = use_learned and c is learned[0]
                 r = rollout(
@@ -216,6 +248,7 @@ def compare(
                 m = compute_metrics(r, task, {"wall_time_s": round(wall, 1), "seed": cfg.eval.seed})
                 m["information"] = "full state" if getattr(c, "oracle", False) else "observation"
                 entry["controllers"][c.name] = m
+                _write_partial(out_dir, partial)  # each controller's result as it finishes
                 if progress:
                     tqdm.write(
                         f"  {tag} {c.name}: E(0) = {m['initial']['total']:.4g}, "
@@ -238,9 +271,29 @@ def compare(
     tmp.write_text(json.dumps(out, indent=1))
     tmp.replace(out_dir / JSON)
     (out_dir / MARKDOWN).write_text(markdown(out))
+    (out_dir / PARTIAL).unlink(missing_ok=True)
     if progress:
         print(f"comparison written to {out_dir}/{MARKDOWN}")
     return out
+
+
+def _read_partial(out_dir: Path, key: str) -> dict:
+    """The results an interrupted :func:`compare` with the same settings (``key``) left in
+    ``out_dir/comparison.partial.json``; empty if none, or if they are of other settings."""
+    try:
+        d = json.loads((out_dir / PARTIAL).read_text())
+    except (OSError, ValueError):
+        return {"key": key, "tasks": {}}
+    if not isinstance(d, dict) or d.get("key") != key or not isinstance(d.get("tasks"), dict):
+        return {"key": key, "tasks": {}}
+    return d
+
+
+def _write_partial(out_dir: Path, partial: dict) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir / (PARTIAL + ".tmp")
+    tmp.write_text(json.dumps(partial))
+    tmp.replace(out_dir / PARTIAL)
 
 
 # ----------------------------------------------------------------------------- Markdown
