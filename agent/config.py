@@ -668,24 +668,37 @@ def shipped_configs() -> dict[str, str]:
     return out
 
 
+def toml_value(v) -> str:
+    """``v`` written as a TOML value (what a TOML file or ``--set`` reads back as ``v``)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
 def format_config(cfg: ExperimentConfig) -> str:
     """Every key of ``cfg`` and its value, as a TOML file would set them (``optocool configs NAME``)."""
-
-    def value(v) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, (list, tuple)):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        return repr(v)
-
     d = cfg.to_dict()
-    lines = [f"name = {value(d.pop('name'))}", "", "[plant]", f"preset = {value(d.pop('preset'))}"]
-    lines += [f"{k} = {value(v)}" for k, v in d.pop("plant").items()]
+    lines = [f"name = {toml_value(d.pop('name'))}", "", "[plant]", f"preset = {toml_value(d.pop('preset'))}"]
+    lines += [f"{k} = {toml_value(v)}" for k, v in d.pop("plant").items()]
     for sec in _SECTIONS:
-        lines += ["", f"[{sec}]", *(f"{k} = {value(v)}" for k, v in d[sec].items())]
+        lines += ["", f"[{sec}]", *(f"{k} = {toml_value(v)}" for k, v in d[sec].items())]
     return "\n".join(lines)
+
+
+def overrides_between(base: ExperimentConfig, cfg: ExperimentConfig) -> list[str] | None:
+    """The ``section.key=value`` overrides that turn ``base`` into ``cfg`` (``load_config(base_name,
+    overrides) == cfg``), or None when no overrides can (another plant preset)."""
+    if base.preset != cfg.preset:
+        return None
+    a, b = base.to_dict(), cfg.to_dict()
+    out = [f"name={toml_value(b['name'])}"] if a["name"] != b["name"] else []
+    for sec in ("plant", *_SECTIONS):
+        out += [f"{sec}.{k}={toml_value(v)}" for k, v in b[sec].items() if a[sec].get(k) != v]
+    return out
 
 
 def load_config(path: str | Path, overrides=()) -> ExperimentConfig:

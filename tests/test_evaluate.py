@@ -300,3 +300,22 @@ def test_parallel_evaluation_is_bit_identical_to_the_serial_one(build_fmu):
         assert one.mean_total[-1] < one.mean_total[0]  # it did control something
     with pytest.raises(ValueError, match="deterministic"):
         rollout(cfg, PolicyController(pol, readout="sample"), workers=2, **kw)
+
+
+def test_report_states_the_readout_and_the_runs_overrides(build_fmu, tmp_path):
+    """issue 22.5: report.md said "greedy (argmax)" for every readout, and its Reproduce command left
+    out the run's --set overrides. The command it prints now rebuilds the run's config exactly."""
+    import shlex
+
+    cfg = load_config("four_mode_linear", ["train.epochs=3", "eval.readout=mean", "policy.obs_scale=2.5"])
+    run = make_run(tmp_path / "run", cfg, bang_bang_policy(cfg))
+    (run / "config.json").write_text(json.dumps(cfg.to_dict()))
+    evaluate(run, trajectories=B, steps=10, batch=B, progress=False, fmu_path=build_fmu("four_mode_linear", B))
+    text = (run / "report.md").read_text()
+    assert "(mean readout)" in text and "argmax" not in text
+    train_line = next(line for line in text.splitlines() if line.startswith("optocool train"))
+    words = shlex.split(train_line.split("#")[0])
+    assert words[2] == "four_mode_linear"
+    sets = [words[i + 1] for i, w in enumerate(words) if w == "--set"]
+    assert len(sets) == 3 and load_config("four_mode_linear", sets) == cfg
+    assert f"optocool evaluate {run} --trajectories {B} --steps 10 --batch {B} --readout mean" in text

@@ -84,6 +84,34 @@ def _limits_paragraph(m: dict) -> list[str]:
     ]
 
 
+#: how the evaluation chose its actions, per readout (settings["readout"]; "sample": not greedy)
+READOUTS = {
+    "argmax": "greedy (argmax)",
+    "mean": "deterministic: the level nearest the policy's mean action (mean readout)",
+    "dither": "deterministic: error-diffusion quantisation of the policy's mean action (dither readout)",
+    "sample": "sampled from the policy",
+}
+
+
+def train_command(run_dir: Path, config: str) -> str:
+    """The ``optocool train`` command that trains this run's config (its config.json): the shipped
+    config ``config`` with the ``--set`` overrides that make it the run's, or the config.json itself."""
+    import shlex
+
+    from optocool.config import ConfigError, config_from_full_dict, load_config, overrides_between
+
+    try:
+        cfg = config_from_full_dict(json.loads((run_dir / "config.json").read_text()))
+        sets = overrides_between(load_config(config), cfg)
+    except (OSError, ValueError, ConfigError):  # no config.json (or unreadable), or not a shipped name
+        sets = None
+        if not (run_dir / "config.json").is_file():
+            return f"optocool train {config} --run-dir {run_dir}"
+    if sets is None:
+        return f"optocool train {run_dir / 'config.json'} --run-dir {run_dir}"
+    return " ".join(["optocool train", config, *(f"--set {shlex.quote(x)}" for x in sets), f"--run-dir {run_dir}"])
+
+
 def write_report(run_dir: str | Path) -> Path:
     """run_dir/report.md from metrics.json and figures/*.png (returns its path)."""
     run_dir = Path(run_dir)
@@ -92,8 +120,9 @@ def write_report(run_dir: str | Path) -> Path:
     figs = sorted((run_dir / "figures").glob("*.png")) if (run_dir / "figures").is_dir() else []
     main = [f for f in figs if f.stem in ("fig2", "fig3")]
     panels = [f for f in figs if f not in main and f.stem != "fig_a1e"]
-    mode = "greedy (argmax)" if s["greedy"] else "sampled from the policy"
-    sampled = "" if s["greedy"] else " --sampled"
+    readout = s.get("readout", "argmax") if s["greedy"] else "sample"
+    mode = READOUTS.get(readout, f"read out by {readout!r}")
+    how = f" --readout {readout}" if s["greedy"] else " --sampled"
     L = [
         f"# Evaluation of `{run_dir.name}` ({m['config']}, preset `{m['preset']}`)",
         "",
@@ -136,9 +165,9 @@ def write_report(run_dir: str | Path) -> Path:
         "## Reproduce",
         "",
         "```",
-        f"optocool train {m['config']} --run-dir {run_dir}    # training (config stored in the checkpoint)",
+        f"{train_command(run_dir, m['config'])}    # training (config stored in the checkpoint)",
         f"optocool evaluate {run_dir} --trajectories {s['trajectories']} --steps {s['steps']} "
-        f"--batch {s['batch']}{sampled}",
+        f"--batch {s['batch']}{how}",
         "```",
         "",
         f"Raw arrays: `{TRAJECTORIES}` (initial/final (q, p) of every trajectory, recorded mean "
