@@ -117,8 +117,8 @@ def test_set_is_recorded_in_config_json_and_evaluate_takes_eval_keys(tmp_path, c
     # the checkpoint fixes everything else; eval values are validated like the TOML's
     one_line_error(*run(capsys, "evaluate", run_dir, "--set", "train.lr=1e-3"), "only eval.trajectories")
     one_line_error(
-        *run(capsys, "evaluate", run_dir, "--set", "eval.trajectories=12"),
-        "eval.trajectories = 12 must be a positive multiple of eval.batch = 1000",
+        *run(capsys, "evaluate", run_dir, "--set", "eval.trajectories=1500"),
+        "eval.trajectories = 1500 must be a positive multiple of eval.batch = 1000",
     )
 
 

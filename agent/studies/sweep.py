@@ -60,7 +60,14 @@ from pathlib import Path
 
 import numpy as np
 
-from optocool.config import ConfigError, ExperimentConfig, config_from_full_dict, load_config, parse_override
+from optocool.config import (
+    ConfigError,
+    ExperimentConfig,
+    config_from_full_dict,
+    load_config,
+    parse_override,
+    toml_value,
+)
 
 TRIAL_FILE = "trial.json"
 SWEEP_JSON = "sweep.json"
@@ -118,17 +125,6 @@ def _fmt(v) -> str:
     return str(v)
 
 
-def _toml(v) -> str:
-    """A value as TOML text (for the override string that rebuilds it)."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml(x) for x in v) + "]"
-    return repr(v)
-
-
 def trial_name(point: dict, seed: int) -> str:
     """Run folder name of a trial: ``key1=v1__key2=v2__seed=S`` (filesystem-safe characters)."""
     parts = [f"{k}={_fmt(v)}" for k, v in point.items()] + [f"seed={seed}"]
@@ -150,7 +146,7 @@ def plan(config: str | Path, seeds, grid=(), overrides=()) -> list[dict]:
     trials = []
     for values in itertools.product(*(v for _, v in g)):
         point = {k: v for (k, _), v in zip(g, values)}
-        extra = [f"{k}={_toml(v)}" for k, v in point.items()]
+        extra = [f"{k}={toml_value(v)}" for k, v in point.items()]
         for seed in seeds:
             cfg = load_config(config, [*overrides, *extra, f"train.seed={seed}"])
             trials.append(
