@@ -319,3 +319,19 @@ def test_report_states_the_readout_and_the_runs_overrides(build_fmu, tmp_path):
     sets = [words[i + 1] for i, w in enumerate(words) if w == "--set"]
     assert len(sets) == 3 and load_config("four_mode_linear", sets) == cfg
     assert f"optocool evaluate {run} --trajectories {B} --steps 10 --batch {B} --readout mean" in text
+
+
+def test_nested_progress_bars_leave_no_escape_codes_in_a_log(build_fmu, capsys):
+    """issue 22.12: a rollout's bar inside another bar moved the cursor (ESC [A) in non-terminal logs."""
+    from optocool.controllers.baselines import NoFeedback
+    from optocool.controllers.rollout import rollout
+    from optocool.progress import tqdm
+
+    cfg = load_config("four_mode_linear")
+    fmu = build_fmu("four_mode_linear", B)
+    for _ in tqdm(range(2), desc="outer"):
+        rollout(cfg, NoFeedback(cfg), B, 30, B, seed=0, fmu_path=fmu, progress=True)
+    err = capsys.readouterr().err
+    assert "outer: 100%" in err and "\x1b[A" not in err
+    rollout(cfg, NoFeedback(cfg), B, 30, B, seed=0, fmu_path=fmu, progress=True)  # alone, it draws
+    assert "evaluate no feedback" in capsys.readouterr().err

@@ -13,13 +13,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from optocool_plant.core import total_energy
 
 from optocool.config import ExperimentConfig
 from optocool.env import CoolingEnv, fmu_for
 from optocool.policy import Readout
+from optocool.progress import tqdm
 
 
 class Controller:

@@ -43,7 +43,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from optocool.config import ConfigError, ExperimentConfig, load_config
 from optocool.controllers.baselines import (
@@ -64,6 +63,7 @@ from optocool.controllers.baselines import (
 from optocool.controllers.limits import above, bound_lines, limits_or_reason, reference_bound
 from optocool.controllers.rollout import rollout
 from optocool.env import CoolingEnv, fmu_for
+from optocool.progress import tqdm
 from optocool.studies.evaluate import REPORT_TIMES, compute_metrics, resolve_settings
 from optocool.studies.report import pm
 from optocool.training.checkpoint import CheckpointError

@@ -613,7 +613,7 @@ def sweep(
     _write_json(out / SWEEP_JSON, result)
     launched = 0
     if todo:
-        from tqdm.auto import tqdm
+        from optocool.progress import tqdm
 
         ray, started = start_ray(address, num_cpus)
         try:

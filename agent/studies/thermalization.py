@@ -29,13 +29,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from optocool_plant.core import energy, exact_coefficients, thermal_state
 
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.env import fmu_for
 from optocool.fmi import FMUError, FMUPlant
+from optocool.progress import tqdm
 
 
 def analytic_mean_energy(t, gamma: float, nbar: float, e0: float = 0.0) -> np.ndarray:

@@ -48,11 +48,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.env import CoolingEnv, fmu_for
 from optocool.policy import Readout, make_policy
+from optocool.progress import tqdm
 from optocool.training.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, obs_dim, save_checkpoint
 from optocool.training.guard import check_finite
 from optocool.training.runfolder import RunLock
