@@ -112,11 +112,21 @@ def fmu_path(
     return Path(out or fmu_dir()) / f"MembraneCavity_{preset}_b{batch}{suffix}.fmu"
 
 
+def _umask() -> int:
+    """The process's umask (read by setting it and setting it back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def _atomic_copy(src: Path, dest: Path):
+    """Copy ``src`` to ``dest`` through a temporary file renamed into place, with the mode an
+    ordinary new file gets (0666 less the umask; mkstemp's own is 0600)."""
     fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
     os.close(fd)
     try:
         shutil.copyfile(src, tmp)
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, dest)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -179,6 +189,7 @@ def compile_native(cache: Path | str | None = None) -> Path:
         if r.returncode != 0:
             first = (r.stderr.strip().splitlines() or ["(no output)"])[0]
             raise BuildError(f"compiling the native FMI library failed: {first} (command: {shlex.join(cmd)})")
+        os.chmod(tmp, 0o777 & ~_umask())  # a shared library, as the compiler's own output would be
         os.replace(tmp, lib)
     finally:
         Path(tmp).unlink(missing_ok=True)

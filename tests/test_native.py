@@ -451,3 +451,18 @@ def test_cli_build_fmu_prints_the_folder_and_rejects_a_bad_batch(tmp_path, capsy
     assert main(["build-fmu", "--preset", "thermalization", "--binary", "stock", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "MembraneCavity_thermalization_b1_stock.fmu" in out and "stock binary" in out
+
+
+def test_built_files_respect_the_umask(tmp_path):
+    """issue 22.12: FMUs were written with mkstemp's mode 0600 whatever the umask."""
+    import os
+    import stat
+
+    old = os.umask(0o027)
+    try:
+        path = build.build_fmu("thermalization", 1, out=tmp_path, quiet=True)
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o640
+    (lib,) = (tmp_path / ".native").glob("*.so")
+    assert stat.S_IMODE(lib.stat().st_mode) == 0o750
