@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -225,3 +226,16 @@ def test_tune_linear_feedback_reports_grid_and_edges(fmu_b64):
     assert rho == 0.1 and t_rho[1]["final"] < t_rho[0]["final"] - 3 * (t_rho[0]["final_se"] + t_rho[1]["final_se"])
     assert u0 == min(t_off, key=lambda r: r["final"])["offset"]
     assert ("rho" in info["edge"]) and (("offset" in info["edge"]) == (u0 in (0.2, 5.0)))
+
+
+def test_limits_table_has_a_header_over_every_column():
+    """issue 22.12: `optocool limits` printed the total column without a header."""
+    from optocool.config import load_config
+    from optocool.controllers.limits import format_limits, limits
+
+    lines = format_limits(limits(load_config("four_mode_linear"))).splitlines()
+    head = next(line for line in lines if "mode 1" in line)
+    row = next(line for line in lines if line.strip().startswith("full state (LQR"))
+    # every number ends where its column's header ends
+    ends = [m.end() for m in re.finditer(r"total|mode \d", head)]
+    assert len(ends) == 5 and ends == [m.end() for m in re.finditer(r"\d(?=\s|$)", row)][-5:]

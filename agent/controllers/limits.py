@@ -377,7 +377,7 @@ def format_limits(lim: dict) -> str:
         "mean steady-state energy at the control steps [quanta]",
         f"  thermal (no feedback): {lim['thermal']:.6g}",
     ]
-    head = "  " + " " * 44 + "".join(f"{'mode ' + str(j + 1):>11}" for j in range(n))
+    head = "  " + " " * 32 + f"{'total':>12}" + "".join(f"{'mode ' + str(j + 1):>11}" for j in range(n))
     if "full_state" in lim:
         L.append(head)
 
