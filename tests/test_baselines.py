@@ -371,3 +371,20 @@ def test_an_interrupted_compare_keeps_its_results_and_resumes(fmu_b64, tmp_path,
 
     assert strip(resumed) == strip(full)
     assert resumed["tasks"][0]["tuning"] == json.loads(json.dumps(full["tasks"][0]["tuning"]))
+
+
+def test_compare_figure_legend_leaves_the_curves_and_bounds_free():
+    """issue 22.12: the energy figure's legend covered the bound lines' labels near the floor."""
+    from optocool.controllers.limits import limits
+    from optocool.studies.compare import energy_figure
+
+    t = np.linspace(0, 1000, 51)
+    curve = {"times": list(t), "mean_total": list(402 * np.exp(-t / 50) + 0.2), "se_total": [1.0] * 51}
+    task = {"controllers": {f"c{k}": {"curve": curve, "thermal_energy": [100.5] * 4} for k in range(6)}}
+    fig = energy_figure(task, "title", limits(load_config("four_mode_linear")))
+    fig.canvas.draw()
+    ax = fig.axes[0]
+    leg = ax.get_legend().get_window_extent()
+    assert len(ax.get_legend().get_texts()) == 6 + 1 + 2  # controllers, thermal line, two bounds
+    assert leg.y1 <= ax.get_window_extent().y0  # below the axes: it covers no line
+    assert leg.y0 >= 0  # and inside the figure

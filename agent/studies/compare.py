@@ -493,19 +493,19 @@ def _lq_tuning_markdown(t: dict, title: str) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- figures
-def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: dict | None = None) -> list[Path]:
-    """The two PNGs of one task from its metrics dicts (so they can be redrawn from the JSON)."""
+def energy_figure(task: dict, title: str, lim: dict | None = None):
+    """Mean total energy vs time of every controller of one task (a matplotlib Figure), with the
+    thermal energy and the physical bounds as horizontal lines. The legend sits below the axes, so
+    it covers neither the curves nor the bound lines near the floor."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from optocool.studies.plots import DPI, E_LABEL, T_LABEL
+    from optocool.studies.plots import E_LABEL, T_LABEL
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tag, ctrls = task["tag"], task["controllers"]
-    paths = []
-    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    ctrls = task["controllers"]
+    fig, ax = plt.subplots(figsize=(7.5, 6.0))
     thermal = None
     for name, m in ctrls.items():
         t = np.asarray(m["curve"]["times"])
@@ -523,8 +523,24 @@ def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: di
     ax.set_ylabel("mean total " + E_LABEL)
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, frameon=False)
     fig.tight_layout()
+    return fig
+
+
+def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: dict | None = None) -> list[Path]:
+    """The two PNGs of one task from its metrics dicts (so they can be redrawn from the JSON)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from optocool.studies.plots import DPI
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tag, ctrls = task["tag"], task["controllers"]
+    paths = []
+    fig = energy_figure(task, title, lim)
     paths.append(out_dir / f"energy_vs_time_{tag}.png")
     fig.savefig(paths[-1], dpi=DPI)
     plt.close(fig)
