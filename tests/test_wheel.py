@@ -157,6 +157,9 @@ def test_installed_wheel_builds_trains_evaluates_and_makes_gym_envs_from_an_empt
     assert f"FMU folder: {home / 'fmus'} (per-user cache, $OPTOCOOL_HOME)" in out, out
     assert f"built {fmu} " in out and "native binary" in out, out
     assert fmu.is_file() and zipfile.is_zipfile(fmu)
+    # what the docs cite is installed: the FMU folder (--where), the docs' table and plot helper
+    assert _run([exe, "build-fmu", "--where"], cwd, env).strip() == str(home / "fmus")
+    assert "| `q[b,j]` | 16 |" in _run([py, "-m", "optocool.studies.fmu_docs", "table", fmu], cwd, env)
     assert list(cwd.iterdir()) == []
 
     # train a tiny run by config name (package data), into runs/<name> under the cwd

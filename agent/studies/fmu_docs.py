@@ -1,9 +1,10 @@
 """Helpers behind docs/using_the_fmu.md: the variables table from an FMU's model description, and a
-plot of the energies in a CSV written by ``fmpy simulate``.
+plot of the energies in a CSV written by ``fmpy simulate`` (installed with optocool)::
 
-    python docs/fmu_docs.py table build/fmus/MembraneCavity_four_mode_linear_b1.fmu
-    python docs/fmu_docs.py plot default.csv docs/fmu_default_experiment.png \\
-        --fmu build/fmus/MembraneCavity_four_mode_linear_b1.fmu
+    FMUS=$(optocool build-fmu --where)
+    python -m optocool.studies.fmu_docs table $FMUS/MembraneCavity_four_mode_linear_b1.fmu
+    python -m optocool.studies.fmu_docs plot default.csv default.png \\
+        --fmu $FMUS/MembraneCavity_four_mode_linear_b1.fmu
 
 ``table`` prints a Markdown table with one row per variable family (``q[b,j]`` for all b, j),
 ``plot`` draws the mode energies E_j(t) and the total with the no-feedback mean
