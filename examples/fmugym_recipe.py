@@ -6,7 +6,7 @@ FMU's Python needs NumPy, which fmugym's venv has)::
 
     optocool build-fmu --preset four_mode_linear --batch 1          # in optocool's venv
     python -m venv /tmp/fmugym-venv && /tmp/fmugym-venv/bin/pip install fmugym==0.2.0 fmpy==0.3.32
-    /tmp/fmugym-venv/bin/python examples/fmugym_recipe.py build/fmus/MembraneCavity_four_mode_linear_b1.fmu
+    /tmp/fmugym-venv/bin/python examples/fmugym_recipe.py "$(optocool build-fmu --where)/MembraneCavity_four_mode_linear_b1.fmu"
 
 It runs a few short episodes with the paper's bang-bang-like feedback (drive when Qdot > 0) and
 with no drive, checks that ``reset(seed=k)`` reproduces an episode bit for bit and that successive
