@@ -229,7 +229,8 @@ class EvalConfig:
     trajectories: int = 4000
     steps: int = 20000
     batch: int = 1000
-    """Trajectories per FMU instance (trajectories must be a multiple)."""
+    """Trajectories per FMU instance: trajectories must be a multiple, or fewer than batch (then one
+    instance holds them all and batch becomes trajectories, as with ``evaluate --trajectories``)."""
     greedy: bool = True
     """Act deterministically (readout); false samples from the policy."""
     readout: str = "argmax"
@@ -675,6 +676,9 @@ def config_from_dict(data: dict, where: str = "config", name: str | None = None)
         parts[sec] = replace(
             cur, **{k: _coerce(f"{where} [{sec}]", cls, k, v, getattr(cur, k, None)) for k, v in sec_d.items()}
         )
+    e = parts["eval"]
+    if 1 <= e.trajectories < e.batch:  # one FMU instance holds them all (the rule of `evaluate --trajectories`)
+        parts["eval"] = replace(e, batch=e.trajectories)
     cfg = ExperimentConfig(name=data.get("name", name or preset), preset=preset, plant=plant, **parts)
     _check_action(cfg.action)
     if "drive_max" not in plant_d:  # follow the action set unless given explicitly
@@ -687,15 +691,16 @@ def config_from_dict(data: dict, where: str = "config", name: str | None = None)
     return cfg
 
 
-def _from_run_json(data, where: str) -> ExperimentConfig:
-    """A run's config.json (ExperimentConfig.to_dict()) through the same checks as a TOML file."""
+def _from_run_json(data, where: str, overrides=()) -> ExperimentConfig:
+    """A run's config.json (ExperimentConfig.to_dict()) through the same checks as a TOML file, with
+    ``overrides`` (``--set``) merged in like a TOML file's."""
     if not isinstance(data, dict) or not isinstance(data.get("plant"), dict):
         raise ConfigError(
             f"{where}: not a run's config.json (expected the sections name, preset, plant, {', '.join(_SECTIONS)})"
         )
     d = {k: v for k, v in data.items() if k != "preset"}
     d["plant"] = {"preset": data.get("preset", "four_mode_linear"), **data["plant"]}
-    return config_from_dict(d, where=where)
+    return config_from_dict(apply_overrides(d, overrides), where=where)
 
 
 def parse_override(item: str) -> tuple[list[str], object]:
@@ -735,6 +740,50 @@ def apply_overrides(data: dict, overrides=()) -> dict:
     return out
 
 
+def shipped_configs() -> dict[str, str]:
+    """{name: one-line summary} of the shipped experiment files (:data:`CONFIG_DIR`), by name; the
+    summary is the first line of the file's leading comment."""
+    out = {}
+    for f in sorted(CONFIG_DIR.glob("*.toml")):
+        first = f.read_text(encoding="utf-8").splitlines()[:1]
+        line = first[0].lstrip("#").strip() if first and first[0].startswith("#") else ""
+        out[f.stem] = line if len(line) <= 90 else line[:89] + "…"
+    return out
+
+
+def toml_value(v) -> str:
+    """``v`` written as a TOML value (what a TOML file or ``--set`` reads back as ``v``)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
+def format_config(cfg: ExperimentConfig) -> str:
+    """Every key of ``cfg`` and its value, as a TOML file would set them (``optocool configs NAME``)."""
+    d = cfg.to_dict()
+    lines = [f"name = {toml_value(d.pop('name'))}", "", "[plant]", f"preset = {toml_value(d.pop('preset'))}"]
+    lines += [f"{k} = {toml_value(v)}" for k, v in d.pop("plant").items()]
+    for sec in _SECTIONS:
+        lines += ["", f"[{sec}]", *(f"{k} = {toml_value(v)}" for k, v in d[sec].items())]
+    return "\n".join(lines)
+
+
+def overrides_between(base: ExperimentConfig, cfg: ExperimentConfig) -> list[str] | None:
+    """The ``section.key=value`` overrides that turn ``base`` into ``cfg`` (``load_config(base_name,
+    overrides) == cfg``), or None when no overrides can (another plant preset)."""
+    if base.preset != cfg.preset:
+        return None
+    a, b = base.to_dict(), cfg.to_dict()
+    out = [f"name={toml_value(b['name'])}"] if a["name"] != b["name"] else []
+    for sec in ("plant", *_SECTIONS):
+        out += [f"{sec}.{k}={toml_value(v)}" for k, v in b[sec].items() if a[sec].get(k) != v]
+    return out
+
+
 def load_config(path: str | Path, overrides=()) -> ExperimentConfig:
     """Load an experiment TOML file, or a run's ``config.json``; a bare name (``four_mode_linear``)
     is one of the shipped files (package data, :data:`CONFIG_DIR`).
@@ -761,18 +810,18 @@ def load_config(path: str | Path, overrides=()) -> ExperimentConfig:
         raise ConfigError(f"{p}: not a UTF-8 text file (byte {e.start}: {e.reason}); TOML files are UTF-8") from None
     except OSError as e:
         raise ConfigError(f"cannot read config {p}: {e.strerror or e}") from None
+    overrides = list(overrides or ())
+    where = f"{p} with --set" if overrides else str(p)
     if p.suffix == ".json":
         try:
             data = json.loads(text)
         except json.JSONDecodeError as e:
             raise ConfigError(f"{p}: malformed JSON: {e}") from None
-        return _from_run_json(data, str(p))
+        return _from_run_json(data, where, overrides)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: malformed TOML: {e}") from None
-    overrides = list(overrides or ())
-    where = f"{p} with --set" if overrides else str(p)
     return config_from_dict(apply_overrides(data, overrides), where=where, name=p.stem)
 
 

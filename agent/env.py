@@ -35,14 +35,19 @@ from optocool_plant.core import energy, exact_coefficients, stationary_energy, t
 
 from optocool.config import ExperimentConfig
 from optocool.fmi import FMUError, FMUPlant
+from optocool.fmus import ensure_fmu
 
 #: cooled training starts (``train.cooled_starts``): energy factor 10^U(COOLED_LOG10_MIN, 0) on the thermal state
 COOLED_LOG10_MIN = -4.0
 
 
-def fmu_for(cfg: ExperimentConfig, batch: int, fmu_path: str | Path | None = None) -> Path:
-    """The FMU file for this config and batch size, with a one-line error naming the fix."""
-    path = Path(fmu_path) if fmu_path else cfg.fmu_path(batch)
+def fmu_for(cfg: ExperimentConfig, batch: int, fmu_path: str | Path | None = None, quiet: bool = False) -> Path:
+    """The FMU file for this config and batch size: ``fmu_path`` if given (a one-line error if it is
+    missing), else the FMU folder's, built there if missing or stale (:func:`ensure_fmu`): the one
+    rule by which every command finds or builds the FMU it needs."""
+    if fmu_path is None:
+        return ensure_fmu(cfg, batch, quiet=quiet)
+    path = Path(fmu_path)
     if not path.is_file():
         raise FMUError(
             f"FMU not found: {path} (build it with `optocool build-fmu --preset {cfg.preset} --batch {batch}`)"

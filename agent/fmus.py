@@ -32,24 +32,27 @@ def build_fmu(
 
 
 def ensure_fmu(cfg, batch: int, out=None, quiet: bool = False) -> Path:
-    """Build the FMU a config needs unless an up-to-date one exists; returns its path.
-
-    ``out`` is the FMU folder (default :func:`optocool_plant.build.fmu_dir`, ``cfg.fmu_path``). Safe
-    when several processes (sweep trials) need the same FMU at once: an exclusive lock on
-    ``<fmu>.lock`` lets one build it while the others wait and then find it.
-    """
+    """The FMU of this config's preset for ``batch`` trajectories in the FMU folder ``out`` (default
+    :func:`optocool_plant.build.fmu_dir`), built there unless a usable one exists (missing, stale or
+    damaged: rebuilt). Safe when several processes (sweep trials) need FMUs at once: an exclusive
+    lock on the folder itself (no lock file left behind) lets one build while the others wait and
+    then find it."""
     import fcntl
+    import os
 
-    from optocool.fmi import FMUError, FMUInstance
+    from optocool.fmi import FMUInstance
 
     path = cfg.fmu_path(batch) if out is None else Path(out) / cfg.fmu_path(batch).name
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path.with_name(path.name + ".lock"), "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    fd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
         if path.is_file():
             try:
                 FMUInstance(path).close()
                 return path
-            except FMUError:
-                pass  # stale: rebuild
+            except Exception:  # stale core (FMUError), truncated or foreign file (zip/XML errors): rebuild
+                pass
         return build_fmu(cfg.preset, batch, out=path.parent, quiet=quiet, modes=cfg.plant.n_modes)
+    finally:
+        os.close(fd)  # releases the lock

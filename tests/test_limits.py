@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -199,3 +200,16 @@ def test_linear_feedback_acts_around_its_offset(fmu_b64):
         assert u.min() >= 0 and u.max() <= cfg.plant.drive_max and ((u == 0).any() or (u == 10).any())
     finally:
         env.close()
+
+
+def test_limits_table_has_a_header_over_every_column():
+    """issue 22.12: `optocool limits` printed the total column without a header."""
+    from optocool.config import load_config
+    from optocool.controllers.limits import format_limits, limits
+
+    lines = format_limits(limits(load_config("four_mode_linear"))).splitlines()
+    head = next(line for line in lines if "mode 1" in line)
+    row = next(line for line in lines if line.strip().startswith("full state (LQR"))
+    # every number ends where its column's header ends
+    ends = [m.end() for m in re.finditer(r"total|mode \d", head)]
+    assert len(ends) == 5 and ends == [m.end() for m in re.finditer(r"\d(?=\s|$)", row)][-5:]

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from optocool import cli
+from optocool import cli, fmus
 from optocool.config import CONFIG_DIR, ConfigError, load_config
 from optocool.studies import sweep as sweep_mod
 
@@ -117,8 +117,8 @@ def test_set_is_recorded_in_config_json_and_evaluate_takes_eval_keys(tmp_path, c
     # the checkpoint fixes everything else; eval values are validated like the TOML's
     one_line_error(*run(capsys, "evaluate", run_dir, "--set", "train.lr=1e-3"), "only eval.trajectories")
     one_line_error(
-        *run(capsys, "evaluate", run_dir, "--set", "eval.trajectories=12"),
-        "eval.trajectories = 12 must be a positive multiple of eval.batch = 1000",
+        *run(capsys, "evaluate", run_dir, "--set", "eval.trajectories=1500"),
+        "eval.trajectories = 1500 must be a positive multiple of eval.batch = 1000",
     )
 
 
@@ -195,7 +195,7 @@ def test_sweep_command_line_reaches_the_sweep(monkeypatch, tmp_path, capsys):
 
 def _ensure(args):
     cfg_name, batch, out = args
-    p = cli.ensure_fmu(load_config(cfg_name), batch, out=out, quiet=True)
+    p = fmus.ensure_fmu(load_config(cfg_name), batch, out=out, quiet=True)
     return str(p), p.stat().st_ino
 
 
@@ -208,11 +208,9 @@ def test_concurrent_builds_of_one_fmu_build_it_once(tmp_path):
     from optocool.fmi import FMUInstance
 
     FMUInstance(res[0][0]).close()
-    # the FMU, its build lock, and the native library's compile cache (.native)
-    assert sorted(p.name for p in out.iterdir() if p.name != ".native") == [
-        "MembraneCavity_four_mode_linear_b3.fmu",
-        "MembraneCavity_four_mode_linear_b3.fmu.lock",
-    ]
+    # the FMU and the native library's compile cache (.native); no lock file left (issue 22.12: the
+    # builds lock the folder itself)
+    assert sorted(p.name for p in out.iterdir() if p.name != ".native") == ["MembraneCavity_four_mode_linear_b3.fmu"]
 
 
 def test_an_fmu_built_after_loading_another_has_its_binaries(tmp_path, fmu_b1):
@@ -222,9 +220,9 @@ def test_an_fmu_built_after_loading_another_has_its_binaries(tmp_path, fmu_b1):
     import zipfile
 
     code = (
-        "import sys; from optocool import cli; from optocool.config import load_config; "
+        "import sys; from optocool import fmus; from optocool.config import load_config; "
         "from optocool.fmi import FMUInstance; FMUInstance(sys.argv[1]).close(); "
-        "print(cli.ensure_fmu(load_config('four_mode_linear'), 2, out=sys.argv[2], quiet=True))"
+        "print(fmus.ensure_fmu(load_config('four_mode_linear'), 2, out=sys.argv[2], quiet=True))"
     )
     out = (
         subprocess.run(

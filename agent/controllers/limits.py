@@ -471,7 +471,7 @@ def format_limits(lim: dict) -> str:
             f"{d['dark']} of them dark (undriven and unobserved; thermal {d['dark_thermal']:.5g}, "
             f"{100 * d['dark_share']:.3g}% of the thermal energy); every bound below includes them"
         )
-    head = "  " + " " * 44 + "".join(f"{'mode ' + str(j + 1):>11}" for j in range(n))
+    head = "  " + " " * 32 + f"{'total':>12}" + "".join(f"{'mode ' + str(j + 1):>11}" for j in range(n))
     if "full_state" in lim:
         L.append(head)
 

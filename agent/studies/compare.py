@@ -38,6 +38,10 @@ Outputs in ``out_dir`` (default ``runs/compare_<cfg.name>``):
 ``partial.json``      what is finished so far (tuned values, each controller's metrics), written as
                       each finishes: a stopped comparison resumes from it with the same settings.
 
+While it runs, ``comparison.partial.json`` holds each tuning and each controller's result as it
+finishes; the same comparison rerun (same config and settings) resumes from it and reruns only
+what is missing; it is removed when comparison.json is written.
+
 ``python -m optocool.studies.compare OUT_DIR`` (:func:`replot`) redraws the figures and the Markdown from
 ``comparison.json`` alone.
 """
@@ -51,7 +55,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from optocool.config import ConfigError, ExperimentConfig, load_config
 from optocool.controllers.baselines import learned_controller, scaled_config
@@ -60,6 +63,7 @@ from optocool.controllers.registry import CONTROLLERS, specs_for
 from optocool.controllers.rollout import ChunkPool, rollout, rollouts
 from optocool.controllers.tuning import TUNE_SEED, tune, tuning_sizes
 from optocool.env import fmu_for
+from optocool.progress import tqdm
 from optocool.studies.evaluate import REPORT_TIMES, compute_metrics, resolve_settings
 from optocool.studies.report import pm
 from optocool.training.checkpoint import CheckpointError
@@ -641,19 +645,19 @@ def _constraint_markdown(task: dict, lim: dict) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- figures
-def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: dict | None = None) -> list[Path]:
-    """The two PNGs of one task from its metrics dicts (so they can be redrawn from the JSON)."""
+def energy_figure(task: dict, title: str, lim: dict | None = None):
+    """Mean total energy vs time of every controller of one task (a matplotlib Figure), with the
+    thermal energy and the physical bounds as horizontal lines. The legend sits below the axes, so
+    it covers neither the curves nor the bound lines near the floor."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from optocool.studies.plots import E_LABEL, T_LABEL, save_figure
+    from optocool.studies.plots import E_LABEL, T_LABEL
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tag, ctrls = task["tag"], task["controllers"]
-    paths = []
-    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    ctrls = task["controllers"]
+    fig, ax = plt.subplots(figsize=(7.5, 6.0))
     thermal = None
     for name, m in ctrls.items():
         if "curve" not in m:  # a committed seeds row: its median (and range) at t_final only
@@ -677,8 +681,24 @@ def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: di
     ax.set_ylabel("mean total " + E_LABEL)
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, frameon=False)
     fig.tight_layout()
+    return fig
+
+
+def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: dict | None = None) -> list[Path]:
+    """The two PNGs of one task from its metrics dicts (so they can be redrawn from the JSON)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from optocool.studies.plots import save_figure
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tag, ctrls = task["tag"], task["controllers"]
+    paths = []
+    fig = energy_figure(task, title, lim)
     paths.append(out_dir / f"energy_vs_time_{tag}.png")
     save_figure(fig, paths[-1])
 

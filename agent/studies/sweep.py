@@ -25,7 +25,7 @@ existing cluster (``ray start --head`` on one machine, ``ray start --address=HEA
 others). On a cluster DIR must be a shared folder (same absolute path on every node), so that a
 retry on another node finds the checkpoint. Each trial reserves ``train.workers`` CPUs
 (``--cpus-per-trial``). FMUs are built on first need by the trial itself; several trials building
-the same FMU at once serialise on a lock file (:func:`optocool.fmus.ensure_fmu`).
+the same FMU at once serialise on a lock of the FMU folder (:func:`optocool.fmus.ensure_fmu`).
 
 Re-running the same command resumes: trials whose ``trial.json`` says ``done`` for the same
 config are not run again (nothing is recomputed), unfinished ones resume from their checkpoints,
@@ -59,7 +59,14 @@ from pathlib import Path
 
 import numpy as np
 
-from optocool.config import ConfigError, ExperimentConfig, config_from_full_dict, load_config, parse_override
+from optocool.config import (
+    ConfigError,
+    ExperimentConfig,
+    config_from_full_dict,
+    load_config,
+    parse_override,
+    toml_value,
+)
 from optocool.training.runfolder import write_file
 
 TRIAL_FILE = "trial.json"
@@ -116,17 +123,6 @@ def _fmt(v) -> str:
     return str(v)
 
 
-def _toml(v) -> str:
-    """A value as TOML text (for the override string that rebuilds it)."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml(x) for x in v) + "]"
-    return repr(v)
-
-
 def trial_name(point: dict, seed: int) -> str:
     """Run folder name of a trial: ``key1=v1__key2=v2__seed=S`` (filesystem-safe characters)."""
     parts = [f"{k}={_fmt(v)}" for k, v in point.items()] + [f"seed={seed}"]
@@ -148,7 +144,7 @@ def plan(config: str | Path, seeds, grid=(), overrides=()) -> list[dict]:
     trials = []
     for values in itertools.product(*(v for _, v in g)):
         point = {k: v for (k, _), v in zip(g, values)}
-        extra = [f"{k}={_toml(v)}" for k, v in point.items()]
+        extra = [f"{k}={toml_value(v)}" for k, v in point.items()]
         for seed in seeds:
             cfg = load_config(config, [*overrides, *extra, f"train.seed={seed}"])
             trials.append(
@@ -602,7 +598,7 @@ def sweep(
     _write_json(out / SWEEP_JSON, result)
     launched = 0
     if todo:
-        from tqdm.auto import tqdm
+        from optocool.progress import tqdm
 
         ray, started = start_ray(address, num_cpus)
         try:

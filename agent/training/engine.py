@@ -52,11 +52,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.env import CoolingEnv, fmu_for
 from optocool.policy import Readout, make_policy
+from optocool.progress import tqdm
 from optocool.training.algorithms import ALGORITHMS, CHUNK, Algorithm
 from optocool.training.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, save_checkpoint
 from optocool.training.guard import check_finite
