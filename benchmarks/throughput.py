@@ -147,7 +147,7 @@ class PerInstanceEnv:
     def close(self):
         for f in self.fmus:
             f.terminate()
-            f.fmi2FreeInstance(f.component)  # no dlclose: see agent/fmi.py
+            f.fmi2FreeInstance(f.component)  # no dlclose: see agent/optocool/fmi.py
 
 
 def rollout_rate(env, cfg, steps: int, seed: int = 0) -> float:

@@ -1,4 +1,4 @@
-"""optocool's native FMI library (fmu_src/native/optocool_fmi2.c) and the builder around it:
+"""optocool's native FMI library (fmu_src/optocool_plant/native/optocool_fmi2.c) and the builder around it:
 
 * native and stock FMUs give bit-identical outputs for the same inputs;
 * illegal call sequences and bad arguments give the documented status (docs/native_fmi.md) and a

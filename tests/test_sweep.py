@@ -454,12 +454,12 @@ def test_seed_summary_takes_the_chosen_readout_and_reports_the_others(tmp_path):
         (run / "metrics_dither.json").write_text(json.dumps(metrics(e_dither, "dither")))
         (run / "metrics_argmax.json").write_text(json.dumps(metrics(e_argmax, "argmax")))
         runs.append(run)
-    entry = seeds_mod.summarise("x", "configs/x.toml", runs, main="dither")
+    entry = seeds_mod.summarise("x", "agent/optocool/configs/x.toml", runs, main="dither")
     assert entry["readout"] == "dither" and [s["E_final"] for s in entry["seeds"]] == [0.20, 0.205, 0.21]
     assert entry["median_E_final"] == 0.205 and entry["max_E_final"] == 0.21
     assert entry["median_E_final_mean"] == 0.22 and entry["median_E_final_argmax"] == 1.4
     assert "E_final_dither" not in entry["seeds"][0]
-    plain = seeds_mod.summarise("x", "configs/x.toml", runs)  # metrics.json as the result
+    plain = seeds_mod.summarise("x", "agent/optocool/configs/x.toml", runs)  # metrics.json as the result
     assert plain["readout"] == "mean" and plain["median_E_final"] == 0.22 and plain["max_E_final_dither"] == 0.21
     with pytest.raises(FileNotFoundError, match="--readout sample"):
-        seeds_mod.summarise("x", "configs/x.toml", runs, main="sample")
+        seeds_mod.summarise("x", "agent/optocool/configs/x.toml", runs, main="sample")

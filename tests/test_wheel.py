@@ -23,8 +23,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-#: what the build reads (pyproject's readme and package-dir; agent/configs links to ../configs)
-SOURCES = ("pyproject.toml", "README.md", "agent", "fmu_src", "configs")
+#: what the build reads (pyproject's readme and package-dir)
+SOURCES = ("pyproject.toml", "README.md", "agent", "fmu_src")
 TINY = [
     "--set",
     "train.epochs=2",

@@ -1,6 +1,6 @@
 """Configuration in one place: frozen dataclasses with documented fields, loadable from TOML.
 
-An experiment file (``configs/*.toml``) has the sections ``[plant]``, ``[action]``, ``[policy]``,
+An experiment file (``agent/optocool/configs/*.toml``) has the sections ``[plant]``, ``[action]``, ``[policy]``,
 ``[train]``, ``[eval]``; every key is optional and defaults to the values below (the paper's).
 ``[plant] preset = "..."`` picks the plant defaults (``four_mode_linear``,
 ``single_mode_parametric``, ``thermalization``, ``membrane``) that the other ``[plant]`` keys then
@@ -45,7 +45,7 @@ from optocool_plant.params import (
 
 from optocool.training.algorithms import ALGORITHMS
 
-#: the shipped experiment files, as installed package data (agent/configs -> ../configs in a checkout)
+#: the shipped experiment files: package data (agent/optocool/configs/ in a checkout)
 CONFIG_DIR = Path(str(importlib.resources.files("optocool") / "configs"))
 
 #: train.threads may be at most this many times the cpu count (torch crashes with 1e5 threads)

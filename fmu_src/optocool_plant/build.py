@@ -74,7 +74,7 @@ class BuildError(ValueError):
 # ---------------------------------------------------------------------------- where FMUs live
 def _source_checkout() -> Path | None:
     """The source checkout this package runs from (editable install), or None (installed wheel)."""
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     if (root / "pyproject.toml").is_file() and (root / "fmu_src").is_dir() and (root / "agent").is_dir():
         return root
     return None

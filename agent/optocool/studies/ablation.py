@@ -3,7 +3,7 @@
     python -m optocool.studies.ablation [--epochs 25] [--seeds 0 1] [--trajectories 400]
                                         [--runs runs/ablation] [--out docs/results] [--address ADDR]
 
-Each variant is the recipe ``configs/four_mode_linear_ppo.toml`` with one part changed back (or the
+Each variant is the recipe ``agent/optocool/configs/four_mode_linear_ppo.toml`` with one part changed back (or the
 paper's own recipe), trained for ``--epochs`` epochs with each seed, then evaluated greedy on the
 first ``--trajectories`` of the common test set (test seed 12345) for the full 20000 steps (t = 1000).
 Every variant is one ``optocool sweep`` over the seeds (Ray: the seeds run in parallel, an

@@ -1,7 +1,7 @@
 r"""Paper Fig. A1 (a)-(d): one mode thermalising from a cold state, no feedback, through the FMU.
 
 The undriven mode obeys dq = w p dt, dp = (-w q - gamma p) dt + sqrt((2 nbar + 1) gamma) dW
-(gamma = 4e-5, nbar = 100: ``configs/thermalization.toml``). Started from a thermal state of small
+(gamma = 4e-5, nbar = 100: ``agent/optocool/configs/thermalization.toml``). Started from a thermal state of small
 mean energy E_0, its mean energy relaxes as
 
     <E(t)> = (nbar + 1/2) (1 - e^{-gamma t}) + E_0 e^{-gamma t}        [quanta]
@@ -86,7 +86,7 @@ def thermalization(
     if p.n_modes != 1:
         raise ConfigError(
             f"thermalization: needs a one-mode plant, {cfg.name} has {p.n_modes} modes "
-            "(use configs/thermalization.toml)"
+            "(use agent/optocool/configs/thermalization.toml)"
         )
     gamma, nbar, omega = p.gamma[0], p.nbar[0], p.omega[0]
     if gamma <= 0:

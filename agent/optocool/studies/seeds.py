@@ -10,7 +10,7 @@ The seeds are trained and evaluated by ``optocool sweep`` (Ray; resumable, one r
 evaluate``; ``metrics_argmax.json`` too when the run's readout is not argmax), merges the entry
 ``NAME`` into ``OUT/learned_seeds.json``::
 
-    {"<NAME>": {"config": "configs/<file>.toml", "seeds": [{"seed": 0, "E_final": ..., "E_final_se": ...,
+    {"<NAME>": {"config": "agent/optocool/configs/<file>.toml", "seeds": [{"seed": 0, "E_final": ..., "E_final_se": ...,
                 "cooling_factor": ..., "cooling_factor_se": ..., "t_final": ..., "run": ...,
                 "epochs": ..., "train_wall_s": ..., "s_per_epoch": ..., "rollout_share": ...}, ...],
                 "median_E_final": ..., "min_E_final": ..., "max_E_final": ...}}
