@@ -39,6 +39,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "optocool",
         "optocool.config",
         "optocool.files",
+        "optocool.progress",
         # leaf modules (they import nothing from optocool) that the config validates against
         # (train.algorithm) or the environments use (the rewards); their folder is training/
         "optocool.training",
@@ -84,11 +85,12 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "optocool.studies.thermalization",
         "optocool.studies.sweep",
         "optocool.studies.ablation",
+        "optocool.studies.fmu_docs",
     ),
-    "cli": ("optocool.cli",),
+    "cli": ("optocool.cli", "optocool.__main__"),
 }
 #: leaf modules placed below their folder's layer: they may import nothing from the packages
-LEAVES = ("optocool.files", "optocool.training", "optocool.training.algorithms", "optocool.training.returns")
+LEAVES = ("optocool.files", "optocool.progress", "optocool.training", "optocool.training.algorithms", "optocool.training.returns")
 
 RANK = {m: i for i, mods in enumerate(LAYERS.values()) for m in mods}
 LAYER_NAME = {m: name for name, mods in LAYERS.items() for m in mods}
