@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import statistics
 import time
 from pathlib import Path
@@ -209,7 +210,7 @@ def compare(
     ``learned``: entry names of docs/results/learned_seeds.json; ``policy_metrics``: {run: its
     metrics.json dict} for runs just evaluated on this test set (``optocool run``: not rolled out
     again; their settings are checked). ``workers`` (default
-    ``cfg.eval.workers``) processes run tuning candidates and test chunks side by side. ``resume``:
+    ``cfg.eval.workers``, at least 2 on a machine with 2 cores) processes run tuning candidates and test chunks side by side. ``resume``:
     reuse ``out_dir/partial.json`` when its settings are these. Returns the comparison dict. Raises
     CheckpointError if a policy was trained on another task, FMUError if the FMU is missing.
     """
@@ -223,7 +224,9 @@ def compare(
             c.name = f"learned policy ({Path(r).name})"
     seed_rows = learned_rows(learned, cfg, trajectories, steps)
     tasks = _tasks(cfg, scales)
-    workers = cfg.eval.workers if workers is None else int(workers)
+    if workers is None:  # the config's eval.workers, and at least 2 processes where the machine has 2 cores
+        workers = max(cfg.eval.workers, min(2, os.cpu_count() or 1))
+    workers = int(workers)
     tune_n, tune_steps, _ = tuning_sizes(cfg, tune_trajectories, tune_time, batch)
     fixed = dict(fixed or {})
     settings = {
