@@ -19,7 +19,8 @@ each value's standard error suggests. Candidates of one pass run side by side in
 The tuning budget (``TUNE_TRAJECTORIES`` x ``TUNE_TIME``) is chosen by the ranking it preserves:
 the energies of the four-mode task reach their floor by t ~ 150 / omega_1 from a thermal start
 (the cool-down of the 1000 training trajectories is over by then for every tuned law), so the
-window [t - 100, t] of a t = 250 rollout averages the floor the test measures at t = 1000. The
+window [t - 100, t] of a t = 250 rollout averages the floor the test measures at t = 1000; the
+slower parametric cooling is tuned to ``TUNE_TIME_QUADRATIC`` = 500 (floor by t ~ 400). The
 check that tuned and test rankings agree is recorded by ``optocool compare`` (the tuned values'
 neighbours evaluated on the test set are never better within their SE, see
 docs/results/compare_four_mode_linear).
@@ -43,6 +44,9 @@ TUNE_SEED = 2024
 TUNE_TRAJECTORIES = 1000
 TUNE_TIME = 250.0
 TUNE_WINDOW = 100.0
+#: parametric (quadratic) cooling is slower (rate ~ D_max omega / pi ~ 0.03 omega_1 for the one-mode
+#: task, so the floor is reached by t ~ 400): its tuning rollouts run to this time instead
+TUNE_TIME_QUADRATIC = 500.0
 
 
 @dataclass(frozen=True)
@@ -178,7 +182,9 @@ def tuning_sizes(cfg: ExperimentConfig, trajectories=None, time=None, batch=None
     """(trajectories, steps, batch) of a tuning rollout; refuses the test seed."""
     batch = cfg.eval.batch if batch is None else int(batch)
     trajectories = max(batch, TUNE_TRAJECTORIES // batch * batch) if trajectories is None else int(trajectories)
-    time = TUNE_TIME if time is None else float(time)
+    if time is None:
+        time = TUNE_TIME_QUADRATIC if cfg.plant.coupling == "quadratic" else TUNE_TIME
+    time = float(time)
     steps = max(1, int(round(time / cfg.plant.dt)))
     if seed == cfg.eval.seed:
         raise ConfigError(
