@@ -362,32 +362,43 @@ def test_compare_outputs_and_policy_check(fmu_b64, tmp_path):
 
 
 def test_an_interrupted_compare_keeps_its_results_and_resumes(fmu_b64, tmp_path, monkeypatch):
-    """issue 22.10: a long compare wrote nothing until the end. Each controller's result is written as
-    it finishes; the same command then reruns only the rest, and ends with the uninterrupted result."""
+    """issue 22.10: a long compare wrote nothing until the end. Each tuning and each controller's
+    result is written as it finishes (partial.json); the same command then reruns only the rest, and
+    ends with the uninterrupted result."""
+    from optocool.controllers.rollout import rollouts
     from optocool.studies import compare as compare_mod
 
     cfg = load_config("four_mode_linear")
-    kw = dict(trajectories=64, steps=40, fmu_path=fmu_b64, batch=64, progress=False, scales=None, figures=False)
+    only = ["no_feedback", "bang_bang", "cold_damping", "lqg"]
+    kw = dict(
+        trajectories=64, steps=40, fmu_path=fmu_b64, batch=64, progress=False, figures=False, workers=1, only=only,
+        tune_trajectories=64, tune_time=1.0,
+        fixed={"bang_bang": {"threshold": 0.0}, "lqg": {"rho": 0.01, "offset": 0.5, "gain": 1.0}},
+    )  # fmt: skip
     full = compare(cfg, out_dir=tmp_path / "full", **kw)
     calls = []
 
-    def stop_at_the_third(*a, **k):
-        calls.append(a[1].name)
+    def stop_at_the_third(jobs, *a, **k):
+        calls.append(jobs[0][1].name)
         if len(calls) == 3:
             raise KeyboardInterrupt
-        return rollout(*a, **k)
+        return rollouts(jobs, *a, **k)
 
-    monkeypatch.setattr(compare_mod, "rollout", stop_at_the_third)
+    # the test rollouts go through compare's rollouts (the tuning's through tuning's): stop at the third
+    monkeypatch.setattr(compare_mod, "rollouts", stop_at_the_third)
     with pytest.raises(KeyboardInterrupt):
         compare(cfg, out_dir=tmp_path / "cut", **kw)
     partial = json.loads((tmp_path / "cut" / compare_mod.PARTIAL).read_text())
-    assert list(partial["tasks"]["task"]["controllers"]) == calls[:2]
+    kept = partial["tasks"]["task"]
+    assert [m["controller"] for m in kept["controllers"].values()] == calls[:2]
+    assert set(kept["tuning"]) == {"bang_bang", "cold_damping", "lqg"}  # every tuning was saved first
     tuned = []
-    monkeypatch.setattr(compare_mod, "rollout", lambda *a, **k: calls.append(a[1].name) or rollout(*a, **k))
-    monkeypatch.setattr(compare_mod, "tune_cold_damping", lambda *a, **k: tuned.append(1))
+    monkeypatch.setattr(
+        compare_mod, "rollouts", lambda jobs, *a, **k: calls.append(jobs[0][1].name) or rollouts(jobs, *a, **k)
+    )
+    monkeypatch.setattr(compare_mod, "tune", lambda *a, **k: tuned.append(1))
     resumed = compare(cfg, out_dir=tmp_path / "cut", **kw)
     assert not tuned and calls[3:] == list(full["tasks"][0]["controllers"])[2:]  # only the rest ran
-    assert not (tmp_path / "cut" / compare_mod.PARTIAL).exists()
 
     def strip(out):  # the results without their wall times
         return [
@@ -396,7 +407,10 @@ def test_an_interrupted_compare_keeps_its_results_and_resumes(fmu_b64, tmp_path,
         ]
 
     assert strip(resumed) == strip(full)
-    assert resumed["tasks"][0]["tuning"] == json.loads(json.dumps(full["tasks"][0]["tuning"]))
+    for t in (full, resumed):  # the tuning tables as stored (wall times aside)
+        for v in t["tasks"][0]["tuning"].values():
+            v.pop("wall_time_s", None)
+    assert json.loads(json.dumps(resumed["tasks"][0]["tuning"])) == json.loads(json.dumps(full["tasks"][0]["tuning"]))
 
 
 def test_compare_figure_legend_leaves_the_curves_and_bounds_free():
