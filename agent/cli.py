@@ -339,7 +339,9 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument(
         "--only", nargs="+", default=None, metavar="KEY", help="only these controllers (registry keys; default: all)"
     )
-    c.add_argument("--workers", type=int, default=None, help="worker processes (default: eval.workers, at least 2 on 2 cores)")
+    c.add_argument(
+        "--workers", type=int, default=None, help="worker processes (default: eval.workers, at least 2 on 2 cores)"
+    )
     c.add_argument(
         "--tune-trajectories", type=int, default=None, help="tuning trajectories on the training seed (default: 1000)"
     )

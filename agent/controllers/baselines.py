@@ -439,29 +439,20 @@ class SwitchingFeedback(LinearFeedback):
     """
 
     def __init__(
-        self,
-        cfg: ExperimentConfig,
-        rho: float = 0.0,
-        offset: float = 0.0,
-        oracle: bool = False,
-        quantised: bool = True,
-        meas_sd: float = 1e-5,
-        name: str | None = None,
-        gain: float = 1.0,
-        cool_gain: float = 1.0,
-        e_switch: float = 5.0,
+        self, cfg: ExperimentConfig, cool_gain: float = 1.0, e_switch: float = 5.0, name: str | None = None, **law
     ):
-        super().__init__(cfg, rho, offset, oracle, quantised, meas_sd, name="", gain=gain)
+        """``law``: :class:`LinearFeedback`'s parameters (rho, offset, oracle, quantised, meas_sd, gain)."""
+        super().__init__(cfg, name="", **law)
         if not (math.isfinite(e_switch) and e_switch > 0):
             raise ConfigError(f"switching energy = {e_switch!r}: must be finite and > 0 [quanta]")
-        self.cool = ColdDamping(cfg, cool_gain, quantised=quantised)
+        self.cool = ColdDamping(cfg, cool_gain, quantised=self.quantised)
         self.e_switch = float(e_switch)
         self.near = None
-        law = "LQR (full state)" if oracle else "LQG (Kalman + LQR)"
+        kind = "LQR (full state)" if self.oracle else "LQG (Kalman + LQR)"
         self.name = name or (
-            f"cold damping -> {law} below {self.e_switch:.3g} quanta (G = {self.cool.gain:.3g}, "
+            f"cold damping -> {kind} below {self.e_switch:.3g} quanta (G = {self.cool.gain:.3g}, "
             f"rho = {self.rho:.3g}, u0 = {self.offset:.3g}, K x {self.gain:.3g})"
-            + ("" if quantised else ", continuous drive")
+            + ("" if self.quantised else ", continuous drive")
         )
 
     def reset(self, env, obs):
