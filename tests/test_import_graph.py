@@ -90,7 +90,13 @@ LAYERS: dict[str, tuple[str, ...]] = {
     "cli": ("optocool.cli", "optocool.__main__"),
 }
 #: leaf modules placed below their folder's layer: they may import nothing from the packages
-LEAVES = ("optocool.files", "optocool.progress", "optocool.training", "optocool.training.algorithms", "optocool.training.returns")
+LEAVES = (
+    "optocool.files",
+    "optocool.progress",
+    "optocool.training",
+    "optocool.training.algorithms",
+    "optocool.training.returns",
+)
 
 RANK = {m: i for i, mods in enumerate(LAYERS.values()) for m in mods}
 LAYER_NAME = {m: name for name, mods in LAYERS.items() for m in mods}
