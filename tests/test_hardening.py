@@ -165,11 +165,11 @@ def test_a_runs_config_json_loads_as_a_config(tmp_path):
 
 def test_shipped_configs_are_package_data(tmp_path, monkeypatch):
     pkg = importlib.resources.files("optocool") / "configs"
-    shipped = sorted(p.name for p in (ROOT / "configs").glob("*.toml"))
+    folder = ROOT / "agent" / "optocool" / "configs"  # the package's own folder (no symlink, no second copy)
+    shipped = sorted(p.name for p in folder.glob("*.toml"))
     assert shipped and sorted(p.name for p in pkg.iterdir() if p.name.endswith(".toml")) == shipped
-    assert CONFIG_DIR == Path(str(pkg))
-    for name in shipped:  # one copy: the package's file is the top-level file
-        assert (pkg / name).read_bytes() == (ROOT / "configs" / name).read_bytes()
+    assert CONFIG_DIR == Path(str(pkg)) == folder and not folder.is_symlink()
+    assert not (ROOT / "configs").exists()
     monkeypatch.chdir(tmp_path)  # by name from anywhere; a path is the user's own file
     assert load_config("four_mode_linear").train.lr == 6e-4
     (tmp_path / "four_mode_linear").mkdir()  # a folder of that name in the cwd does not shadow it
