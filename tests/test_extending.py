@@ -16,18 +16,19 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "extending.md"
 def test_extending_examples_run(fmu_b64, tmp_path, monkeypatch, capsys):
     blocks = re.findall(r"```python\n(.*?)```", DOC.read_text(), flags=re.S)
     assert len(blocks) >= 4
-    # the examples register things: undo that after the test
-    monkeypatch.setattr(registry, "SPECS", list(registry.SPECS))
-    monkeypatch.setattr(registry, "CONTROLLERS", dict(registry.CONTROLLERS))
-    monkeypatch.setitem(ALGORITHMS, "placeholder", "x:y")
-    monkeypatch.delitem(ALGORITHMS, "placeholder")
+    # the examples register things: the registry and the table are put back after the test
+    specs, controllers, algorithms = list(registry.SPECS), dict(registry.CONTROLLERS), dict(ALGORITHMS)
     monkeypatch.setitem(sys.modules, "my_algorithms", None)
     ns = {"FMU": fmu_b64, "OUT": tmp_path, "__name__": "extending_doc"}
     try:
         for code in blocks:
             exec(compile(code, str(DOC), "exec"), ns)
     finally:
-        ALGORITHMS.pop("reinforce_lr", None)
+        registry.SPECS[:] = specs
+        registry.CONTROLLERS.clear()
+        registry.CONTROLLERS.update(controllers)
+        ALGORITHMS.clear()
+        ALGORITHMS.update(algorithms)
     out = ns["out"]["tasks"][0]
     # the new controller was tuned on the training seed and evaluated on the test set beside no feedback
     assert set(out["tuning"]["dead_band"]["best"]) == {"gain", "width"}

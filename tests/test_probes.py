@@ -37,6 +37,9 @@ class Probe:
     slow: bool = False
     timeout: float = 120.0
     env: dict = field(default_factory=dict)
+    #: pythonfmu's stock binary corrupts the heap at interpreter exit (known, upstream): after the
+    #: one-line error the process may die with SIGABRT and "corrupted double-linked list"
+    stock_exit: bool = False
 
 
 def _noise(folder: Path, fmu: Path, drive=0.0, xi_scale=1.0, steps=20, h=0.05) -> Path:
@@ -65,7 +68,14 @@ PROBES = [
         for b in ("native", "stock")
     ),
     *(
-        Probe(f"xi overflowing the state ({b})", _simulate(b, xi_scale=1e300), 2, "error: ", timeout=60)
+        Probe(
+            f"xi overflowing the state ({b})",
+            _simulate(b, xi_scale=1e300),
+            2,
+            "error: ",
+            timeout=60,
+            stock_exit=b == "stock",
+        )
         for b in ("native", "stock")
     ),
     Probe("a valid noise file", _simulate("native"), 0, "", timeout=60),
@@ -120,9 +130,11 @@ def _env() -> dict:
 def test_probe(probe: Probe, tmp_path, build_fmu):
     rc, err = run_probe(probe, tmp_path, build_fmu)
     assert "Traceback" not in err, err
+    lines = err.strip().splitlines()
+    if probe.stock_exit and rc == -6 and lines[-1:] == ["corrupted double-linked list"]:
+        rc, lines = probe.rc, lines[:-1]  # the known crash after the error line: the error line still checked
     assert rc == probe.rc, err
     if probe.rc:
-        lines = err.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith(probe.start.format(d=tmp_path)), err
 
 
@@ -159,9 +171,11 @@ def test_fmpy_stops_at_a_refused_step(build_fmu, binary, drive, scale, reason):
         [PY, "-c", _SIMULATE, str(fmu), str(drive), str(scale)], capture_output=True, text=True, timeout=60
     )
     assert r.returncode == 0, r.stderr
-    rows, last = r.stdout.splitlines()[0].split()
+    # fmpy warns (on stdout) about the detector's inputs xi_y, xi_F that the noise file leaves at 0
+    out = [line for line in r.stdout.splitlines() if not line.startswith("Warning: missing input")]
+    rows, last = out[0].split()
     assert float(last) == 0.0 and int(rows) <= 2, r.stdout
-    assert r.stdout.splitlines()[1].startswith(reason), r.stdout
+    assert out[1].startswith(reason), r.stdout
 
 
 def test_terminated_is_false_again_after_an_accepted_step(fmu_b1, open_fmu):

@@ -60,7 +60,7 @@ import numpy as np
 from optocool.config import ConfigError, ExperimentConfig, load_config
 from optocool.controllers.baselines import learned_controller, scaled_config
 from optocool.controllers.limits import above, bound_lines, limits_or_reason, reference_bound
-from optocool.controllers.registry import CONTROLLERS, specs_for
+from optocool.controllers.registry import specs_for
 from optocool.controllers.rollout import ChunkPool, rollout, rollouts
 from optocool.controllers.tuning import TUNE_SEED, tune, tuning_sizes
 from optocool.env import fmu_for
@@ -284,7 +284,7 @@ def compare(
                 params = tuned.get(spec.key, tuned.get(spec.copy_from, {}) if spec.copy_from else {})
                 params = {**params, **(spec.fixed(task, tuned) if spec.fixed else {})}
                 ctrl = spec.make(task, **params)
-                jobs.append((spec.key, task, ctrl, params, CONTROLLERS[spec.key].information))
+                jobs.append((spec.key, task, ctrl, params, spec.information))
             if task is cfg:
                 for (ctrl, pcfg), r in zip(learned_policies, runs):
                     jobs.append(
