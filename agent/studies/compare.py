@@ -660,7 +660,8 @@ def energy_figure(task: dict, title: str, lim: dict | None = None):
     from optocool.studies.plots import E_LABEL, T_LABEL
 
     ctrls = task["controllers"]
-    fig, ax = plt.subplots(figsize=(7.5, 6.0))
+    n_entries = len(ctrls) + 3  # + the thermal line and the bounds
+    fig, ax = plt.subplots(figsize=(8.0, 4.5 + 0.17 * n_entries))
     thermal = None
     for name, m in ctrls.items():
         if "curve" not in m:  # a committed seeds row: its median (and range) at t_final only
@@ -684,7 +685,8 @@ def energy_figure(task: dict, title: str, lim: dict | None = None):
     ax.set_ylabel("mean total " + E_LABEL)
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, frameon=False)
+    # one column: the registry's names are long; below the axes, so no curve or bound is covered
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=1, frameon=False)
     fig.tight_layout()
     return fig
 
