@@ -171,7 +171,10 @@ def grid_error(cfg: ExperimentConfig, points: int = DP_POINTS, extent: float = D
 
 
 class DPController(Controller):
-    """The DP policy table applied to the observed (q, qdot) (nearest grid point; one mode)."""
+    """The DP policy table applied to the observed (q, qdot) (nearest grid point; one mode).
+
+    Outside the grid (the cool-down from a thermal start, E up to ~1000 quanta) it stiffens the
+    spring while q p > 0 (the energy balance's rule, which the table itself follows inside)."""
 
     information = "full state"
 
@@ -189,4 +192,6 @@ class DPController(Controller):
         h = g[1] - g[0]
         iq = np.clip(np.rint((q - g[0]) / h), 0, n - 1).astype(np.int64)
         ip = np.clip(np.rint((p - g[0]) / h), 0, n - 1).astype(np.int64)
-        return self.table[iq, ip].astype(np.int64)
+        inside = (np.abs(q) < g[-1] - 2 * h) & (np.abs(p) < g[-1] - 2 * h)
+        top = self.table.max()
+        return np.where(inside, self.table[iq, ip], np.where(q * p > 0, top, 0)).astype(np.int64)
