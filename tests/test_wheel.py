@@ -117,10 +117,11 @@ def _run(cmd, cwd: Path, env: dict) -> str:
 
 def test_the_wheel_holds_every_module_config_and_the_native_source(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
-    want = {f"optocool/{p.relative_to(ROOT / 'agent')}" for p in (ROOT / "agent").rglob("*.py")}
-    want |= {f"optocool_plant/{p.relative_to(ROOT / 'fmu_src')}" for p in (ROOT / "fmu_src").rglob("*.py")}
-    want |= {f"optocool/configs/{p.name}" for p in (ROOT / "configs").glob("*.toml")}
-    want |= {f"optocool_plant/native/{p.name}" for p in (ROOT / "fmu_src" / "native").glob("*.c")}
+    agent, plant = ROOT / "agent" / "optocool", ROOT / "fmu_src" / "optocool_plant"  # the folders are the packages
+    want = {f"optocool/{p.relative_to(agent)}" for p in agent.rglob("*.py")}
+    want |= {f"optocool_plant/{p.relative_to(plant)}" for p in plant.rglob("*.py")}
+    want |= {f"optocool/configs/{p.name}" for p in (agent / "configs").glob("*.toml")}
+    want |= {f"optocool_plant/native/{p.name}" for p in (plant / "native").glob("*.c")}
     assert len(want) > 40 and "optocool/configs/four_mode_linear.toml" in want
     assert not want - names, f"missing from the wheel: {sorted(want - names)}"
     entry = [n for n in names if n.endswith(".dist-info/entry_points.txt")]
