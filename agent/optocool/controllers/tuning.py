@@ -181,9 +181,12 @@ def _key(pt: dict) -> tuple:
 def tuning_sizes(cfg: ExperimentConfig, trajectories=None, time=None, batch=None, seed=TUNE_SEED):
     """(trajectories, steps, batch) of a tuning rollout; refuses the test seed."""
     batch = cfg.eval.batch if batch is None else int(batch)
-    trajectories = max(batch, TUNE_TRAJECTORIES // batch * batch) if trajectories is None else int(trajectories)
+    if trajectories is None:  # the default budget, never more than the test set itself
+        trajectories = max(batch, min(TUNE_TRAJECTORIES, cfg.eval.trajectories) // batch * batch)
+    trajectories = int(trajectories)
     if time is None:
         time = TUNE_TIME_QUADRATIC if cfg.plant.coupling == "quadratic" else TUNE_TIME
+        time = min(time, cfg.eval.steps * cfg.plant.dt)
     time = float(time)
     steps = max(1, int(round(time / cfg.plant.dt)))
     if seed == cfg.eval.seed:
