@@ -99,6 +99,11 @@ def _tasks(cfg: ExperimentConfig, scales) -> list[tuple[str, ExperimentConfig]]:
     return [(f"s{s:g}", out[s]) for s in sorted(out)]
 
 
+def _information(cfg: ExperimentConfig) -> str:
+    """What a policy of this config sees, as the comparison classes it: 'full state' or 'observation'."""
+    return "full state" if cfg.policy.observation == "full" else "observation"
+
+
 def verdict(e: float, se: float, best: float, best_se: float) -> str:
     """'win' / 'tie' / 'loss' of energy e against best: a tie is within 2 combined SE."""
     d = e - best
@@ -293,7 +298,7 @@ def compare(
                             pcfg,
                             ctrl,
                             {},
-                            "full state" if pcfg.policy.observation == "full" else "observation",
+                            _information(pcfg),
                         )
                     )
             for run, m in (policy_metrics or {}).items():  # evaluated already on this test set
@@ -306,7 +311,7 @@ def compare(
                 )
                 if same and task is cfg:
                     pcfg = next(pc for (_, pc), r in zip(learned_policies, runs) if str(r) == str(run))
-                    info = "full state" if pcfg.policy.observation == "full" else "observation"
+                    info = _information(pcfg)
                     done["controllers"][f"policy:{run}"] = {
                         **m,
                         "information": info,
@@ -776,7 +781,7 @@ def add_learned(cfg: ExperimentConfig, policy_run, out_dir=None, progress: bool 
     wall = time.perf_counter() - t1
     m = compute_metrics(r, pcfg, {"wall_time_s": round(wall, 1), "seed": st["test_seed"]})
     m.update(learned=True, key=f"policy:{policy_run}")
-    m["information"] = "full state" if pcfg.policy.observation == "full" else "observation"
+    m["information"] = _information(pcfg)
     entry["controllers"][learned.name] = m
     entry["best"] = {k: {"name": v[0], "E": v[1], "se": v[2]} for k, v in best_baselines(entry["controllers"]).items()}
     entry["verdicts"] = _verdicts(entry)
