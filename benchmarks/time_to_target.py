@@ -18,8 +18,9 @@ of those 20000 steps (t = 500..1000: the policy's steady state, reached by t ~ 1
 over the stationary window has a far smaller standard error than the one-time value at t = 1000).
 
 Printed per seed and as medians: the wall time [s] at which this estimate first falls below cold
-damping (0.2414, tuned, docs/results/compare_four_mode_linear), the tuned LQG with offset
-(``--lqg``, default 0.196) and ``--final-target`` (default 0.200: the four-mode recipe's final
+damping and the best baseline seeing the observation (``--lqg``; both read from the committed
+comparison, docs/results/compare_four_mode_linear/comparison.json: 0.2348 and the switching LQG
+0.1945) and ``--final-target`` (default 0.200: the four-mode recipe's final
 quality, median 0.1998 over 5 seeds on the test set, docs/results/learned_seeds.json), and E_final
 (the last snapshot); plus the shares of training wall time in the simulation (FMU step),
 the policy forward (the rest of the rollout: features, forward, sampling, recording) and the
@@ -62,10 +63,18 @@ from optocool.fmus import ensure_fmu
 from optocool.policy import make_policy
 from optocool.training.engine import RolloutBuffers, collect, train, validate
 
-#: tuned cold damping (G = 2) on the test set, t = 1000 [quanta] (docs/results/compare_four_mode_linear)
-COLD_DAMPING = 0.2414
-#: tuned LQG (Kalman + LQR) with drive offset [quanta] (baselines issue; the earlier Kalman + LQR: 0.2133)
-LQG = 0.196
+#: the committed four-mode comparison (test set, t = 1000): where the baselines' energies are read
+COMPARISON = Path(__file__).resolve().parents[1] / "docs/results/compare_four_mode_linear/comparison.json"
+
+
+def baseline_targets(path: Path = COMPARISON) -> tuple[float, float]:
+    """(tuned cold damping, best baseline seeing the observation) E(t = 1000) [quanta] of ``path``."""
+    task = json.loads(path.read_text())["tasks"][0]
+    cold = next(m for m in task["controllers"].values() if m.get("key") == "cold_damping")
+    return cold["final"]["total"], task["best"]["observation"]["E"]
+
+
+COLD_DAMPING, LQG = baseline_targets()
 #: the four-mode recipe's final quality bound (its median over 5 seeds: 0.1998, learned_seeds.json)
 FINAL = 0.200
 #: SB3 side by side: the PPO settings of examples/sb3_ppo_cooling.py, 80 envs, 16 stacked frames
@@ -278,7 +287,7 @@ def report(cfg_name: str, rows: list[dict], sb3: dict | None, args, load: tuple,
         f"validation: {args.val_trajectories} trajectories x {args.val_steps} steps, seed 99991, readout "
         f"{args.readout}; E = mean energy over t = {args.val_steps * args.dt / 2:g}..{args.val_steps * args.dt:g} "
         "(the steady state: the estimate of E(t = 1000)) [quanta]",
-        f"targets: cold damping {COLD_DAMPING}, LQG with offset {args.lqg}, final {args.final_target}",
+        f"targets: cold damping {COLD_DAMPING:.4f}, best observation baseline {args.lqg:.4f}, final {args.final_target}",
         f"snapshots: {'every epoch' if args.every_epoch else f'every {args.checkpoint_s:g} s of training'}",
         "",
         "| seed | epochs | train wall [s] | t < cold damping [s] | t < LQG [s] | t < final [s] | E_final "

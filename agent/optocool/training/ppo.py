@@ -99,26 +99,27 @@ class PPO:
         tc, pc, policy, critic = self.cfg.train, self.cfg.ppo, self.policy, self.critic
         T, B = buf.act.shape
         r = step_rewards(buf.E, tc.reward, tc.reward_scale)  # (T, B) float64
-        act = buf.act_t.reshape(T * B)
+        n = max(1, int(round(pc.sample_fraction * T * B)))
+        chosen = torch.randperm(T * B, generator=gen)[:n]  # the transitions this update uses
+        act = buf.act_t.reshape(T * B)[chosen]
         with torch.no_grad():
             X = policy.features_sequence(buf.obs_t, buf.act_t)
-            X = X.reshape(T * B, X.shape[-1]).contiguous()
+            X = X.reshape(T * B, X.shape[-1])[chosen]
+            # pi_old only where it is used (row-wise, the same numbers as over the whole rollout)
             old_logp = self._chunked(lambda x: torch.log_softmax(policy(x), dim=-1), X)
             old_logp = old_logp.gather(1, act[:, None]).squeeze(1)
             C = critic_features(torch.from_numpy(buf.state), self.N)  # (T+1, B, 3N+1)
             C = C.reshape((T + 1) * B, C.shape[-1])
             V = self._chunked(lambda x: critic(x).squeeze(-1), C).reshape(T + 1, B).double().numpy()
         adv, target = gae(r, V, tc.gamma, pc.gae_lambda)
-        adv_t = torch.from_numpy(adv.astype(np.float32)).reshape(T * B)
-        tgt_t = torch.from_numpy(target.astype(np.float32)).reshape(T * B)
-        C = C[: T * B]  # states s_0..s_{T-1}
+        adv_t = torch.from_numpy(adv.astype(np.float32)).reshape(T * B)[chosen]
+        tgt_t = torch.from_numpy(target.astype(np.float32)).reshape(T * B)[chosen]
+        C = C[: T * B][chosen]  # states s_0..s_{T-1} of the chosen transitions
 
-        n = max(1, int(round(pc.sample_fraction * T * B)))
-        chosen = torch.randperm(T * B, generator=gen)[:n]
         sums: dict[str, float] = {}
         steps = 0
         for _ in range(pc.update_epochs):
-            order = chosen[torch.randperm(n, generator=gen)]
+            order = torch.randperm(n, generator=gen)
             for c in range(0, n, pc.minibatch):
                 mb = order[c : c + pc.minibatch]
                 a = adv_t[mb]
