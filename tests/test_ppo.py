@@ -186,8 +186,9 @@ def fmu16(build_fmu):
     return build_fmu("four_mode_linear", B)
 
 
-def test_ppo_resume_after_a_kill_is_bit_identical(fmu16, tmp_path, monkeypatch):
-    kw = dict(steps=60, epochs=4, checkpoint_every=2, seed=5)
+@pytest.mark.parametrize("lr_final_factor", [1.0, 0.25])
+def test_ppo_resume_after_a_kill_is_bit_identical(fmu16, tmp_path, monkeypatch, lr_final_factor):
+    kw = dict(steps=60, epochs=4, checkpoint_every=2, seed=5, lr_final_factor=lr_final_factor)
     straight = train(ppo_cfg(**kw), tmp_path / "straight", progress=False, fmu_path=fmu16)
     real, calls = ppo_mod.gae, {"n": 0}
 
@@ -208,6 +209,21 @@ def test_ppo_resume_after_a_kill_is_bit_identical(fmu16, tmp_path, monkeypatch):
         assert all(torch.equal(a[part][k], b[part][k]) for k in a[part])
     assert [h["mean_return"] for h in straight["history"]] == [h["mean_return"] for h in resumed["history"]]
     assert set(a) >= {"format", "config", "epoch", "policy", "critic", "optimizer", "rng", "history"}
+    # the schedule: the last epoch's Adam step used lr_final_factor x train.lr (constant for 1)
+    lr = ppo_cfg(**kw).train.lr
+    assert [g["lr"] for g in a["optimizer"]["param_groups"]] == [pytest.approx(lr * lr_final_factor, rel=1e-12)]
+
+
+def test_learning_rate_schedule_is_linear_from_lr_to_its_final_factor():
+    from optocool.training.engine import learning_rate
+
+    tc = replace(default_config("four_mode_linear").train, lr=1e-3, epochs=5, lr_final_factor=0.2)
+    assert [learning_rate(tc, e) for e in range(1, 6)] == pytest.approx([1e-3, 8e-4, 6e-4, 4e-4, 2e-4], rel=1e-12)
+    one = replace(tc, epochs=1)
+    assert learning_rate(one, 1) == 1e-3
+    for bad in (0.0, -0.5, 1.5, float("nan")):
+        with pytest.raises(ConfigError, match=r"lr_final_factor = .*: must be a finite number"):
+            config_from_dict({"plant": {"preset": "four_mode_linear"}, "train": {"lr_final_factor": bad}})
 
 
 @pytest.mark.parametrize(

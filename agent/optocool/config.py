@@ -140,6 +140,9 @@ class TrainConfig:
     """Control steps per trajectory (dt each)."""
     lr: float = 6e-4
     """Adam learning rate, in (0, 1] (paper: 8e-5 one mode, 6e-4 four modes)."""
+    lr_final_factor: float = 1.0
+    """Learning-rate schedule: the rate falls linearly from train.lr in epoch 1 to
+    lr_final_factor x train.lr in the last epoch (train.epochs); in (0, 1], 1: constant (paper)."""
     seed: int = 0
     """Seed (>= 0) of the agent's generator: initial states, noise normals, action sampling, weights."""
     device: str = "cpu"
@@ -401,6 +404,10 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         (
             _finite_in(t.lr, 0.0, LR_MAX, lo_open=True),
             f"train.lr = {t.lr!r}: must be a finite number in (0, {LR_MAX:g}]",
+        ),
+        (
+            _finite_in(t.lr_final_factor, 0.0, 1.0, lo_open=True),
+            f"train.lr_final_factor = {t.lr_final_factor!r}: must be a finite number in (0, 1]",
         ),
         (
             _finite_in(abs(t.reward_scale), 0.0, REWARD_SCALE_MAX, lo_open=True),

@@ -96,6 +96,12 @@ def config_differences(a: ExperimentConfig, b: ExperimentConfig, ignore=RESUMABL
     return sorted(k for k in fa.keys() | fb.keys() if k not in ignore and fa.get(k) != fb.get(k))
 
 
+def learning_rate(tc, epoch: int) -> float:
+    """train.lr of ``epoch`` (1-based): linear from lr to lr_final_factor x lr at train.epochs."""
+    frac = (epoch - 1) / max(tc.epochs - 1, 1)
+    return tc.lr * (1.0 - (1.0 - tc.lr_final_factor) * frac)
+
+
 def torch_device(name: str) -> torch.device:
     try:
         dev = torch.device(name)
@@ -377,6 +383,9 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
                 )
                 t1 = time.perf_counter()
                 torch.set_num_threads(tc.threads or (max(1, min(4, os.cpu_count() or 1)) if T * B >= CHUNK else 1))
+                if tc.lr_final_factor != 1.0:
+                    for group in algo.optimizer.param_groups:
+                        group["lr"] = learning_rate(tc, epoch)
                 stats = algo.update(buf, gen)
                 # stop at the first non-finite loss, gradient, weight or optimizer state, before
                 # anything of this epoch is recorded or saved (the last checkpoint stays good)
