@@ -311,7 +311,7 @@ def test_displaced_training_starts_sit_at_a_held_kick_equilibrium(fmu16):
     cfg = ppo_cfg()
     # the equilibrium of a held drive is a fixed point of the FMU's own step (no noise: nbar = 0
     # and gamma small, so one step with zero noise input must not move it)
-    q_eq, p_eq = equilibrium_state(cfg, 10.0)
+    q_eq, p_eq = equilibrium_state(cfg.plant, 10.0)
     np.testing.assert_allclose(q_eq, -np.array(cfg.plant.g) * 10.0 / np.array(cfg.plant.omega), rtol=1e-9)
     with CoolingEnv(cfg, B, fmu_path=fmu16) as env:
         env.plant.reset(np.tile(q_eq, (B, 1)), np.tile(p_eq, (B, 1)))
@@ -330,7 +330,7 @@ def test_displaced_training_starts_sit_at_a_held_kick_equilibrium(fmu16):
         levels = rng.integers(1, 11, size=5)
         f = np.sqrt(10.0 ** rng.uniform(-3.0, 0.0, size=(5, 1)))
         for i in range(5):  # thermal fluctuation of 1e-3..1 times the energy around the equilibrium
-            qe, pe = equilibrium_state(cfg, cfg.drive_levels()[levels[i]])
+            qe, pe = equilibrium_state(cfg.plant, cfg.drive_levels()[levels[i]])
             np.testing.assert_allclose(q[i], f[i] * qt[i] + qe, rtol=1e-12)
             np.testing.assert_allclose(p[i], f[i] * pt[i] + pe, rtol=1e-12, atol=1e-12)
             assert np.all(qe < 0) and 1e-3 <= f[i, 0] ** 2 <= 1

@@ -31,7 +31,15 @@ from pathlib import Path
 
 import numpy as np
 
-from optocool_plant.core import energy, exact_coefficients, stationary_energy, thermal_state, total_energy
+from optocool_plant.core import (
+    energy,
+    exact_coefficients,
+    held_fixed_point,
+    stationary_energy,
+    thermal_state,
+    total_energy,
+)
+from optocool_plant.params import PlantConfig
 
 from optocool.config import ExperimentConfig
 from optocool.fmi import FMUError, FMUPlant
@@ -55,22 +63,17 @@ def fmu_for(cfg: ExperimentConfig, batch: int, fmu_path: str | Path | None = Non
     return path
 
 
-def equilibrium_state(cfg: ExperimentConfig, drive: float) -> tuple[np.ndarray, np.ndarray]:
+def equilibrium_state(plant: PlantConfig, drive: float, dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Fixed point (q_j, p_j) of the free-space linear plant under a held drive, (N,) each.
 
-    Solves x = Phi x + u F_j with F_j = -g_j drive from the core's exact one-step coefficients (no
-    damping or noise approximation): q_j = -g_j drive / omega_j, p_j = 0 to O(gamma).
+    Solves x = Phi x + u F_j with F_j = -g_j drive from the core's exact one-step coefficients
+    (:func:`optocool_plant.core.held_fixed_point`; no damping or noise approximation):
+    q_j = -g_j drive / omega_j, p_j = 0 to O(gamma). ``dt``: the step (default plant.dt).
     """
-    pc = cfg.plant
-    if pc.coupling != "linear" or pc.cavity:
+    if plant.coupling != "linear" or plant.cavity:
         raise ValueError("equilibrium_state: needs linear coupling in free space (cavity = false)")
-    c = exact_coefficients(pc.omega, pc.gamma, 0.0, pc.nbar, pc.dt)
-    F = -np.asarray(pc.g, float) * float(drive)
-    a, b = 1.0 - c["phi11"], -c["phi12"]
-    d, e = -c["phi21"], 1.0 - c["phi22"]
-    rq, rp = c["uq"][0] * F, c["up"][0] * F
-    det = a * e - b * d
-    return (e * rq - b * rp) / det, (a * rp - d * rq) / det
+    c = exact_coefficients(plant.omega, plant.gamma, 0.0, plant.nbar, plant.dt if dt is None else float(dt))
+    return held_fixed_point(c, -np.asarray(plant.g, float) * float(drive))
 
 
 class CoolingEnv:
@@ -166,7 +169,7 @@ class CoolingEnv:
         if k:
             lv = self.rng.integers(1, len(self.levels), size=k)
             f = np.sqrt(10.0 ** self.rng.uniform(-3.0, 0.0, size=(k, 1)))
-            eq = np.array([equilibrium_state(self.cfg, self.levels[i]) for i in lv])  # (k, 2, N)
+            eq = np.array([equilibrium_state(self.cfg.plant, self.levels[i]) for i in lv])  # (k, 2, N)
             q[:k] = f * q[:k] + eq[:, 0]
             p[:k] = f * p[:k] + eq[:, 1]
         if cooled:

@@ -225,6 +225,18 @@ def exact_coefficients(w, gamma, D, nbar, h: float, decay_rates=(0.0,)) -> dict[
     return out
 
 
+def held_fixed_point(c: dict[str, np.ndarray], force) -> tuple[np.ndarray, np.ndarray]:
+    """Fixed point (q_j, p_j) of the one-step map of :func:`exact_coefficients` ``c`` under a held
+    force F_j (``force``, broadcast per mode): x = Phi x + (uq, up) F, solved per mode's 2 x 2 block
+    (the continuous equilibrium q_j = F_j / omega_j, p_j = 0 to O(gamma))."""
+    F = np.asarray(force, dtype=float)
+    a, b = 1.0 - c["phi11"], -c["phi12"]
+    d, e = -c["phi21"], 1.0 - c["phi22"]
+    rq, rp = c["uq"][0] * F, c["up"][0] * F
+    det = a * e - b * d
+    return (e * rq - b * rp) / det, (a * rp - d * rq) / det
+
+
 # ---------------------------------------------------------------------------- solvers
 class Solver:
     """Base: advance (q, p, alpha) by one communication step h with the drive held."""

@@ -51,6 +51,7 @@ from optocool_plant.core import backaction_covariance, exact_coefficients
 from optocool_plant.params import PlantConfig
 
 from optocool.config import ConfigError
+from optocool.env import equilibrium_state
 
 
 # ============================================================================ the linear model
@@ -164,9 +165,9 @@ def dark_modes(plant: PlantConfig, observation: str = "collective") -> dict:
 def equilibrium(plant: PlantConfig, u0: float, dt: float | None = None) -> np.ndarray:
     """Fixed point x_eq of the held drive u0: x_eq = Phi x_eq + b u0, (2N,).
 
-    From the core's discretisation; it is the continuous equilibrium q_j = -g_j u0 / w_j, p_j = 0."""
-    Phi, b, _ = state_space(plant, dt)
-    return np.linalg.solve(np.eye(len(b)) - Phi[0], b * float(u0))
+    From the core's discretisation (:func:`optocool.env.equilibrium_state`); it is the continuous
+    equilibrium q_j = -g_j u0 / w_j, p_j = 0."""
+    return np.concatenate(equilibrium_state(plant, u0, dt))
 
 
 def _linear_only(plant: PlantConfig, what: str):
