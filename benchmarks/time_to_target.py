@@ -36,6 +36,10 @@ median training wall time of the seeds, or ``--sb3-budget-s``) and evaluated wit
 deterministic (argmax) readout on the same validation set (the Gymnasium env seeded with 99991
 draws the same initial states and noise as ``validate``).
 
+A seed's training is kept in its run folder (RUNS/<config>/seed<S>/snapshots.pt: the snapshots and
+timings) before the evaluation; a re-run with the same config re-evaluates it instead of retraining
+(``--fresh`` retrains), so an interrupted evaluation loses no training.
+
 Writes OUT.txt (the table, the thresholds, the machine load from ``os.getloadavg``) and OUT.json
 with the keys ``config``, ``idle`` (1-minute load average below 0.5 before the start), ``seeds``
 (per seed ``seed``, ``t_below_cold_damping_s``, ``t_below_lqg_s``, ``t_final_s``, ``E_final``; a
@@ -81,6 +85,8 @@ FINAL = 0.200
 SB3_PPO = dict(n_steps=128, batch_size=1024, n_epochs=5, learning_rate=3e-4, device="cpu", verbose=0)
 SB3_ENVS, SB3_STACK = 80, 16
 SB3_ENV_ID = "optocool/FourModeCooling-v0"
+#: a seed's finished training (snapshots, timings) in its run folder: re-evaluated, not retrained
+SNAPSHOTS = "snapshots.pt"
 #: below this 1-minute load average the machine counts as idle
 IDLE_LOAD = 0.5
 
@@ -171,19 +177,31 @@ def one_seed(cfg, seed: int, args, run_root: Path) -> dict:
 
     cfg = replace(cfg, train=replace(cfg.train, seed=seed))
     run = run_root / f"seed{seed}"
-    shutil.rmtree(run, ignore_errors=True)
+    saved = run / SNAPSHOTS
     fmu = ensure_fmu(cfg, cfg.train.worker_batch, quiet=True)
-    snaps = Snapshots(args.checkpoint_s, cfg.train.epochs, args.every_epoch)
-    print(f"seed {seed}: training {cfg.name} ({cfg.train.epochs} epochs) into {run}", flush=True)
-    out = train(cfg, run, progress=False, fmu_path=fmu, on_epoch=snaps)
-    h = out["history"]
+    done = torch.load(saved, weights_only=True) if saved.is_file() and not args.fresh else None
+    if done is not None and done["config"] == json.dumps(cfg.to_dict(), sort_keys=True):
+        print(f"seed {seed}: re-evaluating the finished training in {run} (--fresh retrains)", flush=True)
+        snaps = Snapshots(args.checkpoint_s, cfg.train.epochs, args.every_epoch)
+        snaps.items = [(w, int(e), weights) for w, e, weights in done["items"]]
+        h, share = done["history"], float(done["rollout_share"])
+    else:
+        shutil.rmtree(run, ignore_errors=True)
+        snaps = Snapshots(args.checkpoint_s, cfg.train.epochs, args.every_epoch)
+        print(f"seed {seed}: training {cfg.name} ({cfg.train.epochs} epochs) into {run}", flush=True)
+        out = train(cfg, run, progress=False, fmu_path=fmu, on_epoch=snaps)
+        h = [{k: x[k] for k in ("wall_time", "rollout_s", "update_s")} for x in out["history"]]
+        policy = make_policy(cfg, cfg.obs_dim)
+        policy.load_state_dict(snaps.items[-1][2])
+        torch.set_num_threads(1)
+        share = rollout_split(cfg, policy, fmu)
+        # the training is kept before the (long) evaluation: a crash there loses nothing
+        keep = {"config": json.dumps(cfg.to_dict(), sort_keys=True), "items": snaps.items, "history": h}
+        torch.save({**keep, "rollout_share": share}, saved.with_suffix(".tmp"))
+        os.replace(saved.with_suffix(".tmp"), saved)
     wall = h[-1]["wall_time"]
     rollout_s = sum(x["rollout_s"] for x in h)
     update_s = sum(x["update_s"] for x in h)
-    policy = make_policy(cfg, cfg.obs_dim)
-    policy.load_state_dict(snaps.items[-1][2])
-    torch.set_num_threads(1)
-    share = rollout_split(cfg, policy, fmu)
     print(f"  trained in {wall:.1f} s; evaluating {len(snaps.items)} snapshots", flush=True)
     curve = evaluate_snapshots(cfg, snaps, args.val_trajectories, args.val_steps)
     pts = [(w, e) for w, _, e in curve]
@@ -355,6 +373,7 @@ def main(argv=None) -> int:
     ap.add_argument("--lqg", type=float, default=LQG)
     ap.add_argument("--final-target", type=float, default=FINAL)
     ap.add_argument("--no-sb3", action="store_true")
+    ap.add_argument("--fresh", action="store_true", help="retrain seeds whose run folder holds a finished training")
     ap.add_argument("--sb3-budget-s", type=float, default=None)
     ap.add_argument(
         "--sb3-only",

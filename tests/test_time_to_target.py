@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -52,3 +53,28 @@ def test_snapshots_are_taken_at_the_first_epoch_past_each_checkpoint_and_at_the_
         snaps(k, net, {"wall_time": w})
     assert [(w, ep) for w, ep, _ in snaps.items] == [(12.0, 3), (35.0, 5), (41.0, 7), (43.0, 8)]
     assert [float(s["weight"][0, 0]) for _, _, s in snaps.items] == [3.0, 5.0, 7.0, 8.0]
+
+
+def test_a_finished_training_is_kept_and_re_evaluated_not_retrained(build_fmu, tmp_path, monkeypatch):
+    import argparse
+
+    from optocool.config import load_config
+
+    ttt = _bench()
+    monkeypatch.setattr(ttt, "ensure_fmu", lambda cfg, B, quiet=True: build_fmu("four_mode_linear", B))
+    over = ["train.epochs=2", "train.batch=16", "train.steps=40", "policy.hidden=[8,8]", "train.validate_every=0"]
+    cfg = load_config("four_mode_linear_fast", overrides=over)
+    args = argparse.Namespace(
+        checkpoint_s=1e9, every_epoch=True, val_trajectories=16, val_steps=40, lqg=0.2, final_target=0.2, fresh=False
+    )
+    first = ttt.one_seed(cfg, 3, args, tmp_path)
+    assert (tmp_path / "seed3" / ttt.SNAPSHOTS).is_file()
+    trained = []
+    monkeypatch.setattr(ttt, "train", lambda *a, **k: trained.append(1) or pytest.fail("retrained"))
+    again = ttt.one_seed(cfg, 3, args, tmp_path)
+    assert not trained and again["_curve"] == first["_curve"] and again["_wall_s"] == first["_wall_s"]
+    # another config (or --fresh) trains anew
+    monkeypatch.setattr(ttt, "train", lambda *a, **k: trained.append(1) or {"history": []})
+    with pytest.raises(IndexError):  # the stub training returns no snapshots
+        ttt.one_seed(load_config("four_mode_linear_fast", overrides=[*over, "train.lr=2e-3"]), 3, args, tmp_path)
+    assert trained == [1]
