@@ -148,10 +148,12 @@ def test_config_modes_and_membrane_table():
         config_from_dict({"plant": {"preset": "membrane", "membrane": {"aspect": -1.0}}})
 
 
-@pytest.mark.parametrize("modes", [1, 16])
-def test_n_mode_fmu_equals_core_bit_for_bit(build_fmu, open_fmu, modes):
-    """A membrane FMU built with --modes N steps exactly like the core (q, p, Q, Qdot)."""
-    cfg = preset_plant("membrane", modes)
+@pytest.mark.parametrize("modes, coupling", [(1, "linear"), (16, "linear"), (4, "quadratic")])
+def test_n_mode_fmu_equals_core_bit_for_bit(build_fmu, open_fmu, modes, coupling):
+    """A membrane FMU built with --modes N steps exactly like the core (q, p, Q, Qdot); quadratic:
+    with the cross terms (coupled modes)."""
+    cfg = membrane_plant(modes, MembraneSpec(coupling=coupling))
+    assert cfg.cross_terms == (coupling == "quadratic")
     plant = open_fmu(build_fmu("membrane", 3, modes=modes), cfg)
     assert plant.n_modes == modes
     B = plant.batch
@@ -161,7 +163,10 @@ def test_n_mode_fmu_equals_core_bit_for_bit(build_fmu, open_fmu, modes):
     ref.set_state(q0, p0)
     plant.reset(q0, p0)
     for k in range(20):
-        d = rng.uniform(0, cfg.drive_max, B)
+        if coupling == "linear":
+            d = rng.uniform(0, cfg.drive_max, B)
+        else:  # the 11 levels: the cross terms' per-level propagators
+            d = rng.integers(0, 11, B) * (cfg.drive_max / 10)
         xi = rng.standard_normal((B, modes, 2))
         Q, Qd = plant.step(d, xi)
         ref.step(d, xi)
@@ -169,6 +174,122 @@ def test_n_mode_fmu_equals_core_bit_for_bit(build_fmu, open_fmu, modes):
         assert np.array_equal(q, ref.q) and np.array_equal(p, ref.p), k
         Qr, Qdr = ref.observe()
         assert np.array_equal(Q, Qr) and np.array_equal(Qd, Qdr), k
+
+
+# ---------------------------------------------------------------------------- quadratic cross terms
+def _membrane_shapes(modes, spec):
+    """phi_j at the drive spot, from the mode labels (not from the plant's g2 or g2_sign)."""
+    from optocool_plant.params import mode_shape
+
+    return np.array([mode_shape(m, n, spec.drive_x, spec.drive_y) for m, n, _ in membrane_modes(modes, spec.aspect)])
+
+
+def _independent_drift_matrix(cfg, phi, g2_0, level):
+    """INDEPENDENT CHECK, not product code: A of dx = A x dt for x = (q, p), written from the
+    membrane-in-the-middle Hamiltonian H = sum_j w_j (q_j^2 + p_j^2)/2 + I g2_0 (sum_j phi_j q_j)^2
+    (docs/theory.md section 7): dq_j = w_j p_j, dp_j = -w_j q_j - 2 I g2_0 phi_j (phi . q) - gamma_j p_j."""
+    w, gm = np.array(cfg.omega), np.array(cfg.gamma)
+    N = len(w)
+    A = np.zeros((2 * N, 2 * N))
+    for j in range(N):
+        A[j, N + j] = w[j]
+        A[N + j, j] = -w[j]
+        A[N + j, N + j] = -gm[j]
+        for k in range(N):
+            A[N + j, k] -= 2 * level * g2_0 * phi[j] * phi[k]
+    return A
+
+
+def test_cross_terms_against_an_independent_fine_step_integrator():
+    """Square membrane, quadratic coupling with cross terms, noise-free, random levels per trajectory:
+    the core's exact step equals a fine-step RK4 of the Hamiltonian's equations (written in the test,
+    400 sub-steps per step) to 1e-9, while the per-mode form is far off; and a single mode is the
+    per-mode form to rounding."""
+    from dataclasses import replace
+
+    spec = MembraneSpec(coupling="quadratic")
+    cfg = membrane_plant(4, spec)
+    phi = _membrane_shapes(4, spec)
+    B, N, steps, sub = 3, 4, 40, 400
+    rng = np.random.default_rng(21)
+    x0 = rng.standard_normal((B, 2 * N)) * 10
+    levels = rng.integers(0, 11, (steps, B)) * (cfg.drive_max / 10)
+    x = x0.copy()
+    for k in range(steps):
+        for b in range(B):
+            A = _independent_drift_matrix(cfg, phi, spec.g2_0, levels[k, b])
+            hs = cfg.dt / sub
+            y = x[b]
+            for _ in range(sub):
+                k1 = A @ y
+                k2 = A @ (y + 0.5 * hs * k1)
+                k3 = A @ (y + 0.5 * hs * k2)
+                k4 = A @ (y + hs * k3)
+                y = y + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            x[b] = y
+    runs = {}
+    for name, c in (("cross", cfg), ("per-mode", replace(cfg, cross_terms=False))):
+        pl = core.Plant(c, B)
+        pl.set_state(x0[:, :N], x0[:, N:])
+        for k in range(steps):
+            pl.step(levels[k])
+        runs[name] = np.concatenate([pl.q, pl.p], 1)
+    scale = np.abs(x).max()
+    assert np.abs(runs["cross"] - x).max() < 1e-9 * scale
+    assert np.abs(runs["per-mode"] - x).max() > 1e-2 * scale  # the cross terms matter: the test can tell
+    one = PRESETS["single_mode_parametric"]
+    a, b = core.Plant(one, B), core.Plant(replace(one, cross_terms=True), B)
+    for pl in (a, b):
+        pl.set_state(x0[:, :1], x0[:, N : N + 1])
+        for k in range(steps):
+            pl.step(levels[k] / cfg.drive_max * one.drive_max, rng.standard_normal((B, 1, 2)) * 0 + 0.5)
+    np.testing.assert_allclose(b.q, a.q, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(b.p, a.p, rtol=1e-12, atol=1e-12)
+
+
+def test_cross_terms_step_noise_against_independent_quadrature():
+    """The coupled step's transition Phi = exp(A h) (scipy) and noise covariance L L^T against
+    int_0^h exp(A s) Q exp(A s)^T ds by 40-point Gauss-Legendre quadrature (scipy's expm): the
+    independent route agrees to 1e-12 relative, and the noise does couple the modes."""
+    from scipy.linalg import expm
+
+    spec = MembraneSpec(coupling="quadratic", aspect=1.1)
+    cfg = membrane_plant(5, spec)
+    phi = _membrane_shapes(5, spec)
+    N, h, level = 5, 0.7, cfg.drive_max
+    Phi, L = core.cross_propagator(cfg, h, level)
+    A = _independent_drift_matrix(cfg, phi, spec.g2_0, level)
+    np.testing.assert_allclose(Phi, expm(A * h), rtol=0, atol=1e-13)
+    Qn = np.zeros((2 * N, 2 * N))
+    Qn[N:, N:] = np.diag((2 * np.array(cfg.nbar) + 1) * np.array(cfg.gamma))
+    xs, ws = np.polynomial.legendre.leggauss(40)
+    S = sum(0.5 * h * wk * expm(A * s) @ Qn @ expm(A * s).T for s, wk in zip(0.5 * h * (xs + 1), ws))
+    C = L @ L.T
+    np.testing.assert_allclose(C, S, rtol=0, atol=1e-12 * np.abs(S).max())
+    assert abs(C[N, N + 1]) > 1e-6 * np.sqrt(C[N, N] * C[N + 1, N + 1])  # p_1, p_2 correlated
+
+
+def test_dark_pair_combination_stays_thermal_with_cross_terms(build_fmu):
+    """Square membrane, quadratic coupling with cross terms: the combination of the degenerate pair
+    (1,2), (2,1) orthogonal to the coupling amplitudes never enters (sum_j phi_j q_j)^2, so under
+    bang-bang it keeps nbar + 1/2 within SE, while the pair's bright combination cools (the test
+    can tell)."""
+    from optocool.controllers.baselines import BangBang
+
+    B = 200
+    cfg = config_from_dict({"plant": {"preset": "membrane", "modes": 3, "membrane": {"coupling": "quadratic"}}})
+    p = cfg.plant
+    u = _membrane_shapes(3, MembraneSpec())
+    dark = np.array([0.0, u[2], -u[1]]) / math.hypot(u[1], u[2])
+    bright = np.array([0.0, u[1], u[2]]) / math.hypot(u[1], u[2])
+    np.testing.assert_allclose(dark @ (np.array(p.g2_sign) * np.sqrt(p.g2)), 0.0, atol=1e-18)
+    _, _, r = _rollout_energy(cfg, BangBang(cfg), build_fmu("membrane", B, modes=3), B, warm=3000, spaced=1, snaps=1)
+    q, pp = r.final[:, :, 0], r.final[:, :, 1]
+    thermal = p.nbar[1] + 0.5
+    e = 0.5 * ((q @ dark) ** 2 + (pp @ dark) ** 2)
+    assert abs(e.mean() - thermal) < 3.5 * e.std() / math.sqrt(B), (e.mean(), thermal)
+    e = 0.5 * ((q @ bright) ** 2 + (pp @ bright) ** 2)
+    assert e.mean() < thermal - 5 * e.std() / math.sqrt(B), (e.mean(), thermal)
 
 
 # ---------------------------------------------------------------------------- the detector

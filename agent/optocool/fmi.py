@@ -252,7 +252,7 @@ class FMUInstance:
                 f"(build one with `optocool build-fmu --preset ...`)"
             )
         reals, vals = [], []
-        for name in ("omega", "gamma", "nbar", "g", "g2", "detect"):
+        for name in ("omega", "gamma", "nbar", "g", "g2", "detect", "g2_sign"):
             reals.append(self.vrs(name))
             vals.append(np.asarray(getattr(cfg, name), float))
         for name in ("kappa", "drive_max", "dt", "imprecision", "backaction"):
@@ -260,7 +260,7 @@ class FMUInstance:
             vals.append(np.array([getattr(cfg, name)], float))
         self.set_real(np.concatenate(reals), np.concatenate(vals))
         strings = {"coupling": cfg.coupling, "integrator": cfg.integrator}
-        bools = {"cavity": cfg.cavity, "two_sided": cfg.two_sided}
+        bools = {"cavity": cfg.cavity, "two_sided": cfg.two_sided, "cross_terms": cfg.cross_terms}
         ints = {"rk4_substeps": cfg.rk4_substeps}
         for k, v in options.items():
             (strings if isinstance(v, str) else bools if isinstance(v, bool) else ints)[k] = v

@@ -11,6 +11,7 @@ Model (dimensionless; time in 1/omega_1, energy in quanta), for mode j::
     dp_j = (-(w_j + D_j) q_j - gamma_j p_j + F_j) dt + sigma_j dW_j,   sigma_j^2 = (2 nbar_j + 1) gamma_j
     linear:    F_j = -g_j I,  D_j = 0          quadratic:  D_j = 2 g2_j I,  F_j = 0
     I = drive (free space / bad-cavity limit)  or  I = alpha^2 with alpha' = -kappa alpha + drive
+    quadratic with cross terms (``cross_terms``): -D_j q_j -> -2 I u_j (u . q), u_j = g2_sign_j sqrt(g2_j)
 
 Solvers (small classes that declare their order):
 
@@ -21,7 +22,11 @@ Solvers (small classes that declare their order):
     u = int_0^h Phi(s) e_p ds (closed form via G = int_0^h e^{z s} ds, z = -gamma/2 + i W), and
     L the Cholesky factor of Sigma = sigma^2 int_0^h Phi(s) e_p e_p^T Phi(s)^T ds (closed form).
     With a finite cavity and linear coupling the intensity alpha(s)^2 is a sum of three exponentials
-    and the forced response is integrated exactly as well.
+    and the forced response is integrated exactly as well. With cross terms the modes are coupled
+    while the drive is on: the step is the exact propagator of the 2N-dimensional linear SDE,
+    x(h) = Phi_I x(0) + L_I xi with Phi_I = exp(A_I h) and L_I L_I^T its noise covariance (Van Loan's
+    block exponential, :func:`cross_propagator`), one pair per distinct drive level, cached: O(N^2)
+    per trajectory-step.
 ``RK4Solver``
     The paper's scheme: classical RK4 on the drift (``rk4_substeps`` sub-steps per ``dt``; a longer
     communication step h takes ceil(h/dt) times as many, so no drift sub-step exceeds dt)
@@ -157,6 +162,66 @@ def _backaction_responses(cfg: PlantConfig, h: float, D=None) -> np.ndarray:
     return F
 
 
+def expm(M: np.ndarray) -> np.ndarray:
+    """exp(M) of a square matrix: scaling and squaring of the Taylor series (norm scaled to <= 1/4,
+    20 terms: truncation below 1e-30 relative). NumPy only (the core runs inside the FMU)."""
+    nrm = float(np.max(np.sum(np.abs(M), axis=0))) if M.size else 0.0
+    s = max(0, math.ceil(math.log2(nrm / 0.25))) if nrm > 0.25 else 0
+    X = M / 2.0**s
+    E = np.eye(len(M))
+    T = np.eye(len(M))
+    for k in range(1, 21):
+        T = T @ X / k
+        E = E + T
+    for _ in range(s):
+        E = E @ E
+    return E
+
+
+def coupling_amplitudes(cfg: PlantConfig) -> np.ndarray:
+    """u_j = g2_sign_j sqrt(g2_j): the quadratic coupling with cross terms is D = 2 I u u^T."""
+    return np.asarray(cfg.g2_sign, dtype=float) * np.sqrt(np.asarray(cfg.g2, dtype=float))
+
+
+def cross_propagator(cfg: PlantConfig, h: float, level: float) -> tuple[np.ndarray, np.ndarray]:
+    """(Phi, L), each (2N, 2N) in the ordering (q_1..q_N, p_1..p_N): one exact step h of the coupled
+    linear SDE dx = A x dt + e_p sigma dW with A = [[0, W], [-(W + 2 I u u^T), -Gamma]] at the held
+    intensity I = ``level`` (quadratic coupling with cross terms, free space).
+
+    Phi = exp(A h); the noise covariance Sigma = int_0^h exp(A s) Q exp(A^T s) ds (Q = diag(0,
+    sigma^2)) is Phi F12 with F = exp([[-A, Q], [0, A^T]] h) (Van Loan). L maps the step's normals
+    xi (N, 2) flattened (xi_j1, xi_j2 per mode) to (q, p): the Cholesky factor of Sigma in the order
+    (p_1, q_1, p_2, q_2, ...), so p_j takes xi_j1 first, as the per-mode solvers do (at I = 0 the
+    blocks are the per-mode factors). A singular Sigma (a mode without noise) is factored by its
+    eigen-decomposition instead."""
+    w = np.asarray(cfg.omega, dtype=float)
+    gm = np.asarray(cfg.gamma, dtype=float)
+    N = len(w)
+    u = coupling_amplitudes(cfg)
+    A = np.zeros((2 * N, 2 * N))
+    A[:N, N:] = np.diag(w)
+    A[N:, :N] = -(np.diag(w) + 2.0 * level * np.outer(u, u))
+    A[N:, N:] = -np.diag(gm)
+    M = np.zeros((4 * N, 4 * N))
+    M[: 2 * N, : 2 * N] = -A
+    M[N : 2 * N, 3 * N :] = np.diag((2 * np.asarray(cfg.nbar, dtype=float) + 1) * gm)
+    M[2 * N :, 2 * N :] = A.T
+    F = expm(M * h)
+    Phi = F[2 * N :, 2 * N :].T
+    S = Phi @ F[: 2 * N, 2 * N :]
+    perm = np.empty(2 * N, dtype=int)
+    perm[0::2], perm[1::2] = np.arange(N, 2 * N), np.arange(N)
+    Sp = 0.5 * (S + S.T)[np.ix_(perm, perm)]
+    try:
+        Lp = np.linalg.cholesky(Sp)
+    except np.linalg.LinAlgError:
+        ev, V = np.linalg.eigh(Sp)
+        Lp = V * np.sqrt(np.maximum(ev, 0.0))
+    L = np.empty_like(Lp)
+    L[perm] = Lp
+    return Phi, L
+
+
 def stationary_energy(cfg: PlantConfig) -> np.ndarray:
     """Mean energy per mode of the undriven plant in steady state: nbar_j + 1/2 [quanta]."""
     return np.asarray(cfg.nbar) + 0.5
@@ -240,6 +305,8 @@ class Solver:
         self.g2 = np.asarray(cfg.g2, dtype=float)
         self.sigma = np.sqrt((2 * self.nbar + 1) * self.gamma)
         self.linear = cfg.coupling == "linear"
+        self.cross = cfg.cross_terms and not self.linear
+        self.u = coupling_amplitudes(cfg)
         self.detect = np.asarray(cfg.detect, dtype=float)
 
     def step(self, q, p, alpha, drive, normals, h: float, backaction=None):
@@ -309,9 +376,38 @@ class ExactSolver(Solver):
             )
         return None
 
+    def _cross(self, h: float, level: float):
+        key = ("cross", h, level)
+        f = self._cache.get(key)
+        if f is None:
+            f = cross_propagator(self.cfg, h, level)
+            if len(self._cache) > 256:
+                self._cache.clear()
+            self._cache[key] = f
+        return f
+
+    def _step_cross(self, q, p, drive, normals, h: float):
+        """Cross terms: per distinct drive level, x' = Phi x + L xi on that level's trajectories."""
+        n = q.shape[-1]
+        x = np.concatenate([q, p], axis=1)
+        z = None if normals is None else normals.reshape(len(x), 2 * n)
+        levels, inv = np.unique(drive, return_inverse=True)
+        out = np.empty_like(x)
+        for k, level in enumerate(levels):
+            Phi, L = self._cross(h, float(level))
+            rows = slice(None) if len(levels) == 1 else np.flatnonzero(inv == k)
+            y = x[rows] @ Phi.T
+            if z is not None:
+                y += z[rows] @ L.T
+            out[rows] = y
+        return out[:, :n], out[:, n:]
+
     def step(self, q, p, alpha, drive, normals, h: float, backaction=None):
         cfg = self.cfg
         drive = np.asarray(drive, dtype=float)
+        if self.cross:
+            qn, pn = self._step_cross(q, p, drive, normals, h)
+            return qn, pn, alpha
         if self.linear:
             c = self._coeffs(h)
             qn = c["phi11"] * q + c["phi12"] * p
@@ -364,6 +460,8 @@ class RK4Solver(Solver):
             da = np.zeros_like(a)
         if self.linear:
             dp = -self.omega * q - self.gamma * p - self.g * inten[:, None]
+        elif self.cross:
+            dp = -self.omega * q - (2 * inten * (q @ self.u))[:, None] * self.u - self.gamma * p
         else:
             dp = -(self.omega + 2 * self.g2 * inten[:, None]) * q - self.gamma * p
         return self.omega * p, dp, da

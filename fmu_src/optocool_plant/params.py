@@ -21,7 +21,7 @@ INTEGRATORS = ("exact", "rk4")
 NOISE_SOURCES = ("input", "internal", "off")
 INITIAL_STATES = ("start", "thermal")
 #: the per-mode parameters (one entry per mode each)
-PER_MODE = ("omega", "gamma", "nbar", "g", "g2", "detect")
+PER_MODE = ("omega", "gamma", "nbar", "g", "g2", "detect", "g2_sign")
 #: the largest number of modes N of a plant (and of an FMU: ``optocool build-fmu --modes``)
 MODES_MAX = 1024
 
@@ -43,6 +43,10 @@ class PlantConfig:
         linear coupling:    F_j = -g_j I,      D_j = 0
         quadratic coupling: D_j = 2 g2_j I,    F_j = 0
         I = drive (free space / bad cavity)   or   I = alpha^2, alpha' = -kappa alpha + drive
+
+    With ``cross_terms`` (quadratic coupling to the local displacement squared) the spring shift is
+    the matrix D_ij = 2 I u_i u_j, u_j = g2_sign_j sqrt(g2_j): dp_j gains -2 I u_j (sum_k u_k q_k)
+    instead of -D_j q_j (the diagonal, D_jj = 2 g2_j I, is the per-mode form).
     """
 
     omega: tuple[float, ...] = (1.0, 0.8, 1.2, 0.6)
@@ -80,13 +84,23 @@ class PlantConfig:
     backaction: float = 0.0
     """Backaction force noise S_F of the detector [omega_1] (>= 0): dp_j gains c_j sqrt(S_F) dW_F, one
     Wiener process per trajectory, common to all modes."""
+    cross_terms: bool = False
+    """Quadratic coupling to the local displacement squared (sum_j u_j q_j)^2, cross terms kept:
+    D_ij = 2 I u_i u_j with u_j = g2_sign_j sqrt(g2_j) (needs coupling = 'quadratic', every g2_j >= 0);
+    false: the per-mode form D_j = 2 g2_j I (docs/theory.md, section 7)."""
+    g2_sign: tuple[float, ...] = ()
+    """Signs (+1 or -1) of the modes' quadratic coupling amplitudes u_j (the sign of the mode shape at
+    the drive spot); used only with cross_terms. Default all +1 (a list of ones of any length is
+    resized to the number of modes)."""
 
     def __post_init__(self):
         for name in PER_MODE:
             object.__setattr__(self, name, _tuple(getattr(self, name)))
         n = len(self.omega)
-        if len(self.detect) != n and all(c == 1.0 for c in self.detect):  # "all 1", any length
-            object.__setattr__(self, "detect", (1.0,) * n)
+        for name in ("detect", "g2_sign"):
+            v = getattr(self, name)
+            if len(v) != n and all(c == 1.0 for c in v):  # "all 1", any length
+                object.__setattr__(self, name, (1.0,) * n)
         problems = self.problems()
         if problems:
             raise ValueError("; ".join(problems))
@@ -120,6 +134,8 @@ class PlantConfig:
             detect=self.detect,
             imprecision=self.imprecision,
             backaction=self.backaction,
+            cross_terms=self.cross_terms,
+            g2_sign=self.g2_sign,
         )
 
     @property
@@ -162,10 +178,12 @@ def check_plant_values(
     detect=None,
     imprecision=0.0,
     backaction=0.0,
+    cross_terms=False,
+    g2_sign=None,
 ) -> list[str]:
     """Validate raw plant values (shared by PlantConfig and the FMU slave).
 
-    Returns a list of messages, empty when everything is in range. ``detect`` None: all 1.
+    Returns a list of messages, empty when everything is in range. ``detect``, ``g2_sign`` None: all 1.
     """
     out: list[str] = []
     n = len(omega)
@@ -174,9 +192,16 @@ def check_plant_values(
     if n > MODES_MAX:
         out.append(f"omega: {n} modes, at most {MODES_MAX}")
     detect = (1.0,) * n if detect is None else detect
-    for name, vals in (("gamma", gamma), ("nbar", nbar), ("g", g), ("g2", g2), ("detect", detect)):
+    g2_sign = (1.0,) * n if g2_sign is None else g2_sign
+    per_mode = (("gamma", gamma), ("nbar", nbar), ("g", g), ("g2", g2), ("detect", detect), ("g2_sign", g2_sign))
+    for name, vals in per_mode:
         if len(vals) != n:
             out.append(f"{name}: has {len(vals)} entries, expected {n} (one per mode, like omega)")
+    for j, sg in enumerate(g2_sign):
+        if sg not in (1.0, -1.0):
+            out.append(f"g2_sign[{j + 1}] = {sg!r}: must be 1 or -1")
+    if cross_terms:
+        out.extend(_cross_term_problems(omega, g2, coupling, two_sided, cavity, kappa, drive_max))
     if coupling not in COUPLINGS:
         out.append(f"coupling = {coupling!r}: must be one of {COUPLINGS}")
     if integrator not in INTEGRATORS:
@@ -233,6 +258,7 @@ def check_plant_values(
         # the softest spring reachable must stay underdamped: w (w + D) > gamma^2 / 4
         if (
             coupling == "quadratic"
+            and not cross_terms
             and j < len(g2)
             and j < len(gamma)
             and _finite(g2[j])
@@ -250,6 +276,27 @@ def check_plant_values(
                     f"g2[{j + 1}] = {g2[j]!r} with drive_max = {drive_max!r}: the spring "
                     f"w(w + 2 g2 I) must stay > gamma^2/4 over the drive range"
                 )
+    return out
+
+
+def _cross_term_problems(omega, g2, coupling, two_sided, cavity, kappa, drive_max) -> list[str]:
+    """What forbids the cross terms D = 2 I u u^T: another coupling, a negative g2_j, or a spring
+    W + D that is not positive definite at the softest drive (by the matrix determinant lemma, for
+    W = diag(w) > 0: 1 + 2 I sum_j u_j^2 / w_j > 0)."""
+    if coupling != "quadratic":
+        return [f"cross_terms = true with coupling = {coupling!r}: cross terms belong to the quadratic coupling"]
+    out = [
+        f"g2[{j + 1}] = {v!r}: must be >= 0 with cross_terms = true" for j, v in enumerate(g2) if _finite(v) and v < 0
+    ]
+    vals = (*omega, *g2, drive_max, kappa)
+    if out or not all(_finite(v) for v in vals) or min(omega, default=1.0) <= 0 or drive_max <= 0:
+        return out
+    i_min = 0.0 if cavity else (-drive_max if two_sided else 0.0)
+    if 1 + 2 * i_min * sum(v / w for v, w in zip(g2, omega)) <= 0:
+        out.append(
+            f"cross_terms with drive_max = {drive_max!r}: the spring W + 2 I u u^T must stay positive "
+            "definite over the drive range (1 + 2 I sum_j g2_j / w_j > 0)"
+        )
     return out
 
 
@@ -313,6 +360,10 @@ class MembraneSpec:
     Splits degenerate pairs (mode shapes kept)."""
     disorder_seed: int = 0
     """Seed of the disorder draws (>= 0)."""
+    cross_terms: bool = True
+    """Quadratic coupling: to the local displacement squared (sum_j phi_j q_j)^2 with its cross terms
+    (true, what a membrane in the middle has) or the per-mode form sum_j phi_j^2 q_j^2 (false).
+    docs/theory.md, section 7, has the measurement that makes the cross terms the default."""
 
     def problems(self) -> list[str]:
         out = []
@@ -398,6 +449,8 @@ def membrane_plant(modes: int = 8, spec: MembraneSpec | None = None, **plant) ->
         g2=tuple(spec.g2_0 * f * f for f in phi) if spec.coupling == "quadratic" else (0.0,) * modes,
         detect=tuple(mode_shape(m, k, xd, yd) for m, k, _ in labels),
     )
+    if spec.coupling == "quadratic" and spec.cross_terms:
+        kw.update(cross_terms=True, g2_sign=tuple(-1.0 if f < 0 else 1.0 for f in phi))
     if spec.coupling == "quadratic":
         kw["drive_max"] = 0.05 / spec.g2_0 if spec.g2_0 else 10.0  # 2 g2_0 I_max = 0.1 at an antinode
     kw.update(plant)

@@ -88,6 +88,7 @@ _ATTR_TYPES = {
     "initial_state": str,
     "cavity": bool,
     "two_sided": bool,
+    "cross_terms": bool,
     "rk4_substeps": int,
     "seed": int,
 }
@@ -217,7 +218,7 @@ class MembraneCavityBase(Fmi2Slave):
         self._settable_step = np.zeros(self._n_real, bool)
         for k in ("omega", "gamma", "nbar", "g", "g2", "kappa", "drive_max", "dt", "q", "p", "alpha", "noise_seed"):
             self._settable_init[s[k]] = True
-        for k in ("detect", "imprecision", "backaction"):
+        for k in ("detect", "imprecision", "backaction", "g2_sign"):
             self._settable_init[s[k]] = True
         for k in ("drive", "xi", "xi_y", "xi_F"):
             self._settable_init[s[k]] = True
@@ -231,6 +232,7 @@ class MembraneCavityBase(Fmi2Slave):
         self.initial_state = "start"
         self.cavity = cfg.cavity
         self.two_sided = cfg.two_sided
+        self.cross_terms = cfg.cross_terms
         self.rk4_substeps = cfg.rk4_substeps
         self.seed = 0
         self.n_modes = N
@@ -261,6 +263,14 @@ class MembraneCavityBase(Fmi2Slave):
         )
         self.register_variable(
             Boolean("two_sided", causality=P, variability=fixed, description="allow negative drive (free space only)")
+        )
+        self.register_variable(
+            Boolean(
+                "cross_terms",
+                causality=P,
+                variability=fixed,
+                description="quadratic coupling to (sum_j u_j q_j)^2 with its cross terms (else per mode)",
+            )
         )
         self.register_variable(
             Integer("rk4_substeps", causality=P, variability=fixed, description="RK4 sub-steps per dt (1..10000)")
@@ -469,6 +479,17 @@ class MembraneCavityBase(Fmi2Slave):
             "1",
             "detector signal y = Q + sqrt(imprecision/dt) xi_y, Q = sum_j c_j q_j",
         )
+        # the quadratic coupling's cross terms (issue 24), last so the older value references stay
+        block(
+            "g2_sign",
+            _names("g2_sign", N),
+            cfg.g2_sign,
+            P,
+            fixed,
+            ex,
+            "1",
+            "sign (+1 or -1) of u_j = g2_sign_j sqrt(g2_j): with cross_terms D_ij = 2 I u_i u_j",
+        )
 
         objs = [
             Real(
@@ -573,6 +594,8 @@ class MembraneCavityBase(Fmi2Slave):
             detect=tuple(r[s["detect"]].tolist()),
             imprecision=float(r[s["imprecision"]][0]),
             backaction=float(r[s["backaction"]][0]),
+            cross_terms=bool(attrs["cross_terms"]),
+            g2_sign=tuple(r[s["g2_sign"]].tolist()),
         )
         out = check_plant_values(**vals)
         seed = attrs["seed"]
