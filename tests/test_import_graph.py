@@ -86,6 +86,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "optocool.studies.sweep",
         "optocool.studies.ablation",
         "optocool.studies.fmu_docs",
+        "optocool.studies.cross_terms",
     ),
     "cli": ("optocool.cli", "optocool.__main__"),
 }
