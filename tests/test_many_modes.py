@@ -561,3 +561,32 @@ def test_dark_mode_of_a_square_membrane_stays_thermal(build_fmu):
         assert abs(e.mean() - thermal) < 3.5 * e.std() / math.sqrt(B), (ctl.name, e.mean(), thermal)
         bright = 0.5 * ((q @ np.array(p.g)) ** 2) / (np.array(p.g) @ np.array(p.g))
         assert bright.mean() < 0.5 * thermal  # the controller does cool what it can reach
+
+
+def test_n16_membrane_thermalises_every_mode():
+    """An N = 16 membrane plant (default preset, no drive) started at rest: every mode's mean energy
+    follows (nbar_j + 1/2)(1 - exp(-gamma_j t)) within SE, at t = 1/gamma_1 (mid-way) and
+    t = 12/gamma_1 (thermal: nbar_j + 1/2), and <q_j^2> = <p_j^2>, <q_j p_j> = 0 there. The exact
+    solver takes long steps, h = 1/(4 gamma_1); the FMU steps as the core bit for bit at N = 16
+    (test_n_mode_fmu_equals_core_bit_for_bit)."""
+    cfg = preset_plant("membrane", 16)
+    B, N = 2000, 16
+    plant = core.Plant(cfg, B)
+    rng = np.random.Generator(np.random.PCG64(16))
+    gamma, want_inf = np.array(cfg.gamma), np.array(cfg.nbar) + 0.5
+    h = 0.25 / gamma[0]
+    t = 0.0
+    for t_check in (1 / gamma[0], 12 / gamma[0]):
+        while t < t_check * (1 - 1e-12):
+            plant.step(0.0, rng.standard_normal((B, N, 2)), h=h)
+            t += h
+        q, p = plant.q, plant.p
+        e = 0.5 * (q * q + p * p)
+        want = want_inf * -np.expm1(-gamma * t)
+        se = e.std(0, ddof=1) / math.sqrt(B)
+        assert np.all(np.abs(e.mean(0) - want) < 4 * se), (t, (e.mean(0) - want) / se)
+        assert np.all(se < 0.05 * want)  # the test can tell a 20% error in any mode
+    se_qq = np.sqrt(((q * q - p * p) ** 2).mean(0) / B)
+    assert np.all(np.abs((q * q - p * p).mean(0)) < 4 * se_qq)
+    se_qp = np.sqrt(((q * p) ** 2).mean(0) / B)
+    assert np.all(np.abs((q * p).mean(0)) < 4 * se_qp)
