@@ -590,3 +590,35 @@ def test_n16_membrane_thermalises_every_mode():
     assert np.all(np.abs((q * q - p * p).mean(0)) < 4 * se_qq)
     se_qp = np.sqrt(((q * p) ** 2).mean(0) / B)
     assert np.all(np.abs((q * p).mean(0)) < 4 * se_qp)
+
+
+def test_variable_index_agrees_with_the_model_description(build_fmu):
+    """The index optocool's agent reads instead of the model description (resources/, written at
+    build) gives every variable's value reference as fmpy's parse of the model description does."""
+    import zipfile
+
+    from fmpy import read_model_description
+
+    from optocool_plant.build import INDEX_NAME
+
+    from optocool.fmi import FMUInstance
+
+    path = build_fmu("membrane", 3, modes=4)
+    with zipfile.ZipFile(path) as z:
+        assert INDEX_NAME in z.namelist()
+    md = read_model_description(str(path))
+    inst = FMUInstance(path)
+    try:
+        fams = {}
+        for v in md.modelVariables:
+            fams.setdefault(v.name.partition("[")[0], []).append(v)
+        assert set(fams) == set(inst._vr)
+        for fam, vs in fams.items():
+            by_name = {v.name: v.valueReference for v in vs}
+            vr = inst.vrs(fam)
+            assert [md.modelVariables[int(r)].name for r in vr] == sorted(
+                by_name, key=lambda n: tuple(int(i) for i in n.partition("[")[2].rstrip("]").split(",") if i)
+            )
+        assert (inst.n_modes, inst.batch) == (4, 3)
+    finally:
+        inst.close()

@@ -15,9 +15,13 @@ core than the installed one, an FMI call that returned a non-OK status with the 
 from __future__ import annotations
 
 import ctypes
+import functools
+import json
+import math
 import re
 import shutil
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -52,38 +56,61 @@ def _group(names: list[str]) -> dict[str, list[tuple[tuple[int, ...], int]]]:
     return out
 
 
+def _read_index(path: Path) -> dict | None:
+    """The FMU's variable index (``optocool_plant.build.INDEX_NAME``), None if it has none."""
+    from optocool_plant.build import INDEX_NAME
+
+    with zipfile.ZipFile(path) as z:
+        if INDEX_NAME not in z.namelist():
+            return None
+        return json.loads(z.read(INDEX_NAME))
+
+
 class FMUInstance:
     """One instance of the optocool plant FMU, with vectorised access by variable name."""
 
     def __init__(
         self, fmu_path: str | Path, instance_name: str = "plant", check_hash: bool = True, log_fmi: bool = True
     ):
-        from fmpy import extract, read_model_description
+        from fmpy import read_model_description
         from fmpy.fmi2 import FMU2Slave
 
         self.path = Path(fmu_path)
         if not self.path.is_file():
             raise FMUError(f"FMU not found: {self.path} (build it with `optocool build-fmu`)")
-        md = read_model_description(str(self.path))
-        self.model_description = md
-        self._vars = {v.name: v for v in md.modelVariables}
-        if "core_hash" not in self._vars or "batch_size" not in self._vars:
-            raise FMUError(f"{self.path} is not an optocool plant FMU (no core_hash/batch_size)")
-        fmu_hash = self._vars["core_hash"].start
+        index = _read_index(self.path)
+        if index is None:  # an FMU without optocool's index: the model description (slow for large B N)
+            md = read_model_description(str(self.path))
+            self.__dict__["model_description"] = md
+            consts = {v.name: v.start for v in md.modelVariables if v.name in ("core_hash", "n_modes", "batch_size")}
+            if len(consts) < 3:
+                raise FMUError(f"{self.path} is not an optocool plant FMU (no core_hash/batch_size)")
+            groups = _group([(v.name, v.valueReference) for v in md.modelVariables])
+            self._vr = {k: np.array([vr for _, vr in sorted(g)], dtype=np.uint32) for k, g in groups.items()}
+            guid, ident = md.guid, md.coSimulation.modelIdentifier
+        else:
+            consts = index
+            self._vr = {
+                k: np.arange(first, first + math.prod(shape), dtype=np.uint32)
+                for k, (first, shape) in index["families"].items()
+            }
+            guid, ident = index["guid"], index["model_identifier"]
+        fmu_hash = consts["core_hash"]
         if check_hash and fmu_hash != core_source_hash():
             raise FMUError(
                 f"stale FMU {self.path}: built from core {fmu_hash}, installed core is "
                 f"{core_source_hash()} (rebuild with `optocool build-fmu`)"
             )
-        self.n_modes = int(self._vars["n_modes"].start)
-        self.batch = int(self._vars["batch_size"].start)
-        self._groups = _group([(v.name, v.valueReference) for v in md.modelVariables])
+        self.n_modes = int(consts["n_modes"])
+        self.batch = int(consts["batch_size"])
         self._tmp = tempfile.mkdtemp(prefix="optocool_fmu_")
-        unzip = extract(str(self.path), unzipdir=self._tmp)
+        # the binaries and resources only: the binary never reads the model description
+        with zipfile.ZipFile(self.path) as z:
+            z.extractall(self._tmp, [n for n in z.namelist() if index is None or n != "modelDescription.xml"])
         self._fmu = FMU2Slave(
-            guid=md.guid,
-            unzipDirectory=unzip,
-            modelIdentifier=md.coSimulation.modelIdentifier,
+            guid=guid,
+            unzipDirectory=self._tmp,
+            modelIdentifier=ident,
             instanceName=instance_name,
         )
         self._messages: list[str] = []
@@ -130,13 +157,19 @@ class FMUInstance:
         # abandoned, not freed.
         self._fatal = False
 
+    @functools.cached_property
+    def model_description(self):
+        """fmpy's model description of the FMU (parsed on first use: slow for large B N)."""
+        from fmpy import read_model_description
+
+        return read_model_description(str(self.path))
+
     # ------------------------------------------------------------------ names -> value refs
     def vrs(self, name: str) -> np.ndarray:
         """Value references of a (structured) variable in C order of its indices."""
-        if name not in self._groups:
+        if name not in self._vr:
             raise FMUError(f"the FMU has no variable {name!r}")
-        items = sorted(self._groups[name])
-        return np.array([vr for _, vr in items], dtype=np.uint32)
+        return self._vr[name].copy()
 
     def _log_since(self, n0: int, default: str = "no log message") -> str:
         """The FMU's messages logged since message count n0, without pythonfmu's generic

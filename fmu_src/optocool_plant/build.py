@@ -31,6 +31,8 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import json
+import math
 import os
 import re
 import shlex
@@ -219,15 +221,67 @@ def _use_native_binary(fmu: Path, lib: Path):
         ident = re.search(r'<CoSimulation[^>]*modelIdentifier="([^"]+)"', md)
         if not (m and ident):
             raise BuildError(f"{fmu}: no guid / CoSimulation modelIdentifier in the model description")
-        arc = f"{PLATFORM_DIR}/{ident.group(1)}.so"
-        items = [(i, z.read(i.filename)) for i in z.infolist() if i.filename != arc]
-    tmp = fmu.with_name(fmu.name + ".native")
+    arc = f"{PLATFORM_DIR}/{ident.group(1)}.so"
+    _rewrite_zip(fmu, {arc: lib, "resources/fmu_guid.txt": m.group(1) + "\n"})
+
+
+def _rewrite_zip(fmu: Path, add: dict):
+    """Rewrite the zip ``fmu`` in place with the members ``add`` (archive name -> a file's Path,
+    bytes or text) replacing or joining its own."""
+    with zipfile.ZipFile(fmu) as z:
+        items = [(i, z.read(i.filename)) for i in z.infolist() if i.filename not in add]
+    tmp = fmu.with_name(fmu.name + ".rewrite")
     with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
         for info, data in items:
             z.writestr(info, data)
-        z.write(lib, arcname=arc)
-        z.writestr("resources/fmu_guid.txt", m.group(1) + "\n")
+        for name, data in add.items():
+            if isinstance(data, Path):
+                z.write(data, arcname=name)
+            else:
+                z.writestr(name, data)
     os.replace(tmp, fmu)
+
+
+#: the FMU's variable index (resources/): what optocool's agent reads instead of parsing the model
+#: description (an FMU of B = 1000, N = 64 describes ~330 000 variables in ~85 MB of XML)
+INDEX_NAME = "resources/optocool_index.json"
+
+
+def variable_index(md: str) -> dict:
+    """The index of a model description (text): guid, modelIdentifier, the constants n_modes,
+    batch_size, core_hash, and per variable family (``q`` for ``q[b,j]``) its first value
+    reference and shape, the references running in C order of the indices (checked: a family that
+    does not is a BuildError)."""
+    guid = re.search(r'guid="([^"]+)"', md)
+    ident = re.search(r'<CoSimulation[^>]*modelIdentifier="([^"]+)"', md)
+    if not (guid and ident):
+        raise BuildError("no guid / CoSimulation modelIdentifier in the model description")
+    fams: dict[str, list] = {}
+    for name, vr in re.findall(r'<ScalarVariable name="([^"]+)" valueReference="(\d+)"', md):
+        fam, _, idx = name.partition("[")
+        fams.setdefault(fam, []).append((tuple(int(i) for i in idx.rstrip("]").split(",")) if idx else (), int(vr)))
+    out = {}
+    for fam, items in fams.items():
+        items.sort()
+        shape = [max(ix[d] for ix, _ in items) for d in range(len(items[0][0]))]
+        first = items[0][1]
+        if len(items) != math.prod(shape) or any(vr != first + k for k, (_, vr) in enumerate(items)):
+            raise BuildError(f"variable family {fam!r}: value references not contiguous in C order")
+        out[fam] = [first, shape]
+    consts = {}
+    for key, typ in (("n_modes", "Integer"), ("batch_size", "Integer"), ("core_hash", "String")):
+        m = re.search(rf'<ScalarVariable name="{key}"[^>]*>\s*<{typ} start="([^"]*)"', md)
+        if not m:
+            raise BuildError(f"no constant {key!r} in the model description")
+        consts[key] = int(m.group(1)) if typ == "Integer" else m.group(1)
+    return dict(guid=guid.group(1), model_identifier=ident.group(1), **consts, families=out)
+
+
+def _add_index(fmu: Path):
+    """Write :data:`INDEX_NAME` into ``fmu`` (in place) from its model description."""
+    with zipfile.ZipFile(fmu) as z:
+        index = variable_index(z.read("modelDescription.xml").decode())
+    _rewrite_zip(fmu, {INDEX_NAME: json.dumps(index, separators=(",", ":"))})
 
 
 # ---------------------------------------------------------------------------- the build
@@ -298,6 +352,7 @@ def build_fmu(
         sys.modules.pop(script.stem, None)
         if lib is not None:
             _use_native_binary(Path(built), lib)
+        _add_index(Path(built))
         _atomic_copy(Path(built), dest)
     if not quiet:
         print(f"built {dest} ({n} mode(s), batch {batch}, preset {preset}, {used} binary)")

@@ -119,11 +119,102 @@ def noise_generator(seed: int, noise_seed: float = 0.0) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed), bits])))
 
 
-def _names(prefix: str, *dims: int) -> list[str]:
-    if len(dims) == 1:
-        return [f"{prefix}[{i + 1}]" for i in range(dims[0])]
-    idx = np.indices(dims).reshape(len(dims), -1).T + 1
-    return [f"{prefix}[{','.join(map(str, row))}]" for row in idx]
+def _names(prefix: str, *dims: int) -> tuple[str, tuple[int, ...]]:
+    """A family of structured names, ``prefix[i,j,...]`` (1-based) over ``dims``: (prefix, dims)."""
+    return prefix, tuple(int(d) for d in dims)
+
+
+def _name(prefix: str, dims: tuple[int, ...], i: int) -> str:
+    """The i-th (C order) name of the family (prefix, dims); a scalar (dims ()) is ``prefix``."""
+    if not dims:
+        return prefix
+    idx = np.unravel_index(i, dims)
+    return f"{prefix}[{','.join(str(int(k) + 1) for k in idx)}]"
+
+
+class _RealTable:
+    """The Real variables of one slave class, by block: their start values, slices, and the
+    pythonfmu Real objects made only when asked for (an error message names one; the model
+    description, written at build time, asks for all). At B = 1000, N = 64 that is ~330 000
+    variables: making them all took seconds at every fmi2Instantiate."""
+
+    def __init__(self, blocks: list[tuple]):
+        # blocks: (key, prefix, dims, start (n,), causality, variability, initial, unit, description)
+        self.blocks = blocks
+        sizes = [len(b[3]) for b in blocks]
+        self.first = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+        self.n = int(self.first[-1])
+        self.starts = np.concatenate([b[3] for b in blocks]) if blocks else np.zeros(0)
+        self.slices = {b[0]: slice(int(a), int(a + n)) for b, a, n in zip(blocks, self.first, sizes)}
+        self._objs: dict[int, Real] = {}
+
+    def _block(self, vr: int) -> int:
+        return int(np.searchsorted(self.first, vr, side="right") - 1)
+
+    def unit(self, vr: int) -> str:
+        return self.blocks[self._block(vr)][7]
+
+    def real(self, vr: int) -> Real:
+        v = self._objs.get(vr)
+        if v is None:
+            k = self._block(vr)
+            _, prefix, dims, start, caus, var, init, _, desc = self.blocks[k]
+            i = vr - int(self.first[k])
+            v = Real(
+                _name(prefix, dims, i),
+                start=float(start[i]) if init != Fmi2Initial.calculated else None,
+                causality=caus,
+                variability=var,
+                initial=init,
+                description=desc,
+                getter=_NOGET,
+                setter=None,
+            )
+            v.value_reference = vr
+            self._objs[vr] = v
+        return v
+
+
+class _Variables(dict):
+    """A slave's ``vars`` (value reference -> variable): the Reals 0..n_real-1 come from the class's
+    :class:`_RealTable` on first use, the other variables are registered by pythonfmu as usual
+    (their value references n_real, n_real + 1, ...: ``len`` counts the Reals)."""
+
+    def __init__(self, table: _RealTable):
+        super().__init__()
+        self.table = table
+
+    def __missing__(self, vr):
+        if isinstance(vr, int) and 0 <= vr < self.table.n:
+            return self.table.real(vr)
+        raise KeyError(vr)
+
+    def get(self, vr, default=None):
+        try:
+            return self[vr]
+        except KeyError:
+            return default
+
+    def __contains__(self, vr):
+        return (isinstance(vr, int) and 0 <= vr < self.table.n) or super().__contains__(vr)
+
+    def __len__(self):
+        return self.table.n + super().__len__()
+
+    def __bool__(self):
+        return len(self) > 0
+
+    def keys(self):
+        return list(range(len(self)))
+
+    def __iter__(self):
+        return iter(range(len(self)))
+
+    def values(self):
+        return [self[vr] for vr in range(len(self))]
+
+    def items(self):
+        return [(vr, self[vr]) for vr in range(len(self))]
 
 
 class MembraneCavityBase(Fmi2Slave):
@@ -171,23 +262,15 @@ class MembraneCavityBase(Fmi2Slave):
         # enter the same objects into their own ``vars``. The objects hold no reference to an
         # instance (getter _NOGET, no setter).
         table = type(self).__dict__.get("_REAL_TABLE")
-        fresh = table is None
-        if fresh:
+        if table is None:
             table = type(self)._REAL_TABLE = self._real_table(cfg, N, B)
-        starts, slices, objs, units = table
-        self._slices = dict(slices)
-        self._meta = units  # vr -> unit (read only)
-        self._r = starts.copy()
-        self._n_real = len(objs)
-        if fresh:
-            for v in objs:
-                self.register_variable(v, nested=False)
-                if v.setter is not None:  # pythonfmu bound it to this instance: not shareable
-                    raise RuntimeError(f"{v.name}: pythonfmu gave this Real a setter")
-        else:  # what register_variable did for the first instance (a value reference is set once)
-            if self.vars:
-                raise RuntimeError("the Reals must be the first variables registered")
-            self.vars.update((v.value_reference, v) for v in objs)
+        if self.vars:
+            raise RuntimeError("the Reals must be the first variables registered")
+        self.vars = _Variables(table)
+        self._slices = dict(table.slices)
+        self._table = table
+        self._r = table.starts.copy()
+        self._n_real = table.n
         # views
         s = self._slices
         self.q = self._r[s["q"]].reshape(B, N)
@@ -320,19 +403,18 @@ class MembraneCavityBase(Fmi2Slave):
         self._solver = None
         self._rng = None
 
-    def _real_table(self, cfg: PlantConfig, N: int, B: int) -> tuple:
-        """(start values, slices by block name, pythonfmu Real objects, vr -> unit) of the Reals."""
+    def _real_table(self, cfg: PlantConfig, N: int, B: int) -> _RealTable:
+        """The Reals, block by block (:class:`_RealTable`)."""
         P, I, O = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
         fixed, cont = Fmi2Variability.fixed, Fmi2Variability.continuous
         ex, calc = Fmi2Initial.exact, Fmi2Initial.calculated
-        slices: dict[str, slice] = {}
-        reals: list[tuple] = []  # (name, start, causality, variability, initial, unit, description)
+        blocks: list[tuple] = []
 
         def block(key, names, start, caus, var, init, unit, desc):
-            a = len(reals)
-            for nm, st in zip(names, np.broadcast_to(np.asarray(start, float), (len(names),))):
-                reals.append((nm, float(st), caus, var, init, unit, desc))
-            slices[key] = slice(a, len(reals))
+            prefix, dims = (names[0], ()) if isinstance(names, list) else names
+            n = math.prod(dims)
+            st = np.array(np.broadcast_to(np.asarray(start, float), (n,)))
+            blocks.append((key, prefix, dims, st, caus, var, init, unit, desc))
 
         block("omega", _names("omega", N), cfg.omega, P, fixed, ex, "omega_1", "mode frequency w_j")
         block(
@@ -491,25 +573,7 @@ class MembraneCavityBase(Fmi2Slave):
             "sign (+1 or -1) of u_j = g2_sign_j sqrt(g2_j): with cross_terms D_ij = 2 I u_i u_j",
         )
 
-        objs = [
-            Real(
-                name,
-                start=start if init != calc else None,
-                causality=caus,
-                variability=var,
-                initial=init,
-                description=desc,
-                getter=_NOGET,
-                setter=None,
-            )
-            for name, start, caus, var, init, unit, desc in reals
-        ]
-        return (
-            np.array([r[1] for r in reals], dtype=float),
-            slices,
-            objs,
-            {i: r[5] for i, r in enumerate(reals)},  # vr -> unit
-        )
+        return _RealTable(blocks)
 
     # ------------------------------------------------------------------ FMI life cycle
     def _refuse(self, msg: str, exc=ValueError):
@@ -1023,8 +1087,8 @@ class MembraneCavityBase(Fmi2Slave):
         for i, sv in enumerate(mv.findall("ScalarVariable")):
             vr = int(sv.get("valueReference"))
             real = sv.find("Real")
-            if real is not None and vr in self._meta:
-                real.set("unit", self._meta[vr])
+            if real is not None and vr < self._n_real:
+                real.set("unit", self._table.unit(vr))
             if sv.get("causality") == "output" and sv.get("initial") == "calculated":
                 calculated.append(i + 1)
         ms = root.find("ModelStructure")
