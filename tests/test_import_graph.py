@@ -39,6 +39,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "optocool",
         "optocool.config",
         "optocool.files",
+        "optocool.observations",
         "optocool.progress",
         # leaf modules (they import nothing from optocool) that the config validates against
         # (train.algorithm) or the environments use (the rewards); their folder is training/
@@ -93,6 +94,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
 #: leaf modules placed below their folder's layer: they may import nothing from the packages
 LEAVES = (
     "optocool.files",
+    "optocool.observations",
     "optocool.progress",
     "optocool.training",
     "optocool.training.algorithms",

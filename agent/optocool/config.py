@@ -43,6 +43,8 @@ from optocool_plant.params import (
     quantum_limited_detector,
 )
 
+from optocool.observations import OBSERVATIONS
+from optocool.observations import names as observation_names
 from optocool.training.algorithms import ALGORITHMS
 
 #: the shipped experiment files: package data (agent/optocool/configs/ in a checkout)
@@ -266,8 +268,8 @@ class ExperimentConfig:
     # ----------------------------------------------------------------- derived
     @property
     def obs_dim(self) -> int:
-        """Entries of one observation: 2N with ``policy.observation = 'full'``, 1 with 'signal' (y), else 2 (Q, Qdot)."""
-        return {"full": 2 * self.plant.n_modes, "signal": 1}.get(self.policy.observation, 2)
+        """Entries of one observation (optocool.observations): 2N for 'full', 1 for 'signal' (y), 2 for (Q, Qdot)."""
+        return OBSERVATIONS[self.policy.observation].entries(self.plant.n_modes)
 
     @property
     def max_drive(self) -> float:
@@ -474,8 +476,8 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         (e.steps >= 1 and e.record_every >= 1, "eval.steps and eval.record_every must be >= 1"),
         (e.workers >= 1, f"eval.workers = {e.workers}: must be >= 1"),
         (
-            p.observation in ("collective", "full", "signal"),
-            f"policy.observation = {p.observation!r}: must be 'collective', 'full' or 'signal'",
+            p.observation in OBSERVATIONS,
+            f"policy.observation = {p.observation!r}: must be {observation_names()}",
         ),
         (
             len(p.hidden) >= 1 and all(isinstance(h, int) and 1 <= h <= 65536 for h in p.hidden),

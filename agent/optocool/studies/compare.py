@@ -64,6 +64,7 @@ from optocool.controllers.registry import specs_for
 from optocool.controllers.rollout import ChunkPool, rollout, rollouts
 from optocool.controllers.tuning import TUNE_SEED, tune, tuning_sizes
 from optocool.env import fmu_for
+from optocool.observations import OBSERVATIONS
 from optocool.progress import tqdm
 from optocool.studies.evaluate import REPORT_TIMES, compute_metrics, resolve_settings
 from optocool.studies.report import pm
@@ -101,7 +102,7 @@ def _tasks(cfg: ExperimentConfig, scales) -> list[tuple[str, ExperimentConfig]]:
 
 def _information(cfg: ExperimentConfig) -> str:
     """What a policy of this config sees, as the comparison classes it: 'full state' or 'observation'."""
-    return "full state" if cfg.policy.observation == "full" else "observation"
+    return OBSERVATIONS[cfg.policy.observation].information
 
 
 def verdict(e: float, se: float, best: float, best_se: float) -> str:
@@ -141,6 +142,17 @@ def _verdicts(task: dict) -> dict:
     return out
 
 
+def _entry_information(key: str, entry: dict, path: Path) -> str:
+    """The information class of a learned_seeds.json entry, from the config it was trained with
+    (``entry['config']``: relative to the checkout that holds ``path``, or a shipped config's name)."""
+    rel = Path(entry.get("config", ""))
+    here = path.resolve().parents[2] / rel
+    try:
+        return _information(load_config(here if here.is_file() else rel.stem))
+    except ConfigError as e:
+        raise ConfigError(f"learned entry {key!r}: its config {str(rel)!r} cannot be read ({e})") from None
+
+
 def learned_rows(entries, cfg: ExperimentConfig, trajectories: int, steps: int, path: Path = LEARNED_SEEDS) -> dict:
     """Rows of committed learned results: {row name: metrics-like dict} from learned_seeds.json.
 
@@ -170,11 +182,10 @@ def learned_rows(entries, cfg: ExperimentConfig, trajectories: int, steps: int, 
         es = sorted(x["E_final"] for x in seeds)
         med = statistics.median(es)
         mid = min(seeds, key=lambda x: abs(x["E_final"] - med))
-        full = "full" in key
         out[f"learned: {key} ({len(seeds)} seeds, {d.get('readout', 'argmax')} readout)"] = {
             "learned": True,
             "entry": key,
-            "information": "full state" if full else "observation",
+            "information": _entry_information(key, d, Path(path)),
             "final": {"total": med, "total_se": mid["E_final_se"], "min": es[0], "max": es[-1]},
             "final_time": seeds[0].get("t_final", 1000.0),
             "seeds": [{k: x[k] for k in ("seed", "E_final", "E_final_se")} for x in seeds],

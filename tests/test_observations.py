@@ -1,0 +1,57 @@
+"""The observation registry (optocool.observations): what each observation's environment returns,
+and the information class a comparison puts a learned policy in, read from its config."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from optocool.config import ConfigError, load_config
+from optocool.env import CoolingEnv
+from optocool.observations import OBSERVATIONS
+from optocool.studies.compare import learned_rows
+
+
+@pytest.mark.parametrize("name", sorted(OBSERVATIONS))
+def test_each_observation_has_the_entries_the_registry_declares(fmu_b1, name):
+    cfg = load_config("four_mode_linear", overrides=[f"policy.observation={name}"])
+    assert cfg.obs_dim == OBSERVATIONS[name].entries(cfg.plant.n_modes)
+    with CoolingEnv(cfg, 1, seed=3, fmu_path=fmu_b1) as env:
+        obs, _ = env.reset()
+        assert obs.shape == (1, cfg.obs_dim)
+        q, p = env.state()
+        want = {
+            "full": np.concatenate([q, np.asarray(cfg.plant.omega) * p], axis=1),
+            "collective": np.stack([q.sum(1), (np.asarray(cfg.plant.omega) * p).sum(1)], axis=1),
+            "signal": q.sum(1, keepdims=True),
+        }[name]
+        np.testing.assert_allclose(obs * cfg.obs_scale(), want, rtol=1e-6)
+
+
+def test_an_unknown_observation_is_refused_naming_the_registry():
+    with pytest.raises(ConfigError, match=r"policy.observation = 'fulll': must be 'collective', 'full' or 'signal'"):
+        load_config("four_mode_linear", overrides=["policy.observation=fulll"])
+
+
+def _entry(config: str) -> dict:
+    seed = {"seed": 0, "E_final": 0.2, "E_final_se": 0.002, "test_seed": 12345, "test_trajectories": 8}
+    return {"config": config, "readout": "argmax", "seeds": [{**seed, "t_final": 1.0}]}
+
+
+def test_a_learned_entry_is_classed_by_its_config_not_by_its_name(tmp_path):
+    results = tmp_path / "docs" / "results" / "learned_seeds.json"
+    results.parent.mkdir(parents=True)
+    entries = {
+        "full_budget_run": _entry("agent/optocool/configs/four_mode_linear_ppo.toml"),  # sees (Q, Qdot)
+        "oracle": _entry("agent/optocool/configs/four_mode_linear_full_ppo.toml"),  # sees the full state
+    }
+    results.write_text(json.dumps(entries))
+    cfg = load_config("four_mode_linear")
+    rows = learned_rows(list(entries), cfg, 8, int(round(1.0 / cfg.plant.dt)), path=results)
+    got = {r["entry"]: r["information"] for r in rows.values()}
+    assert got == {"full_budget_run": "observation", "oracle": "full state"}
+    results.write_text(json.dumps({"lost": _entry("agent/optocool/configs/no_such.toml")}))
+    with pytest.raises(ConfigError, match="learned entry 'lost': its config"):
+        learned_rows(["lost"], cfg, 8, 20, path=results)
