@@ -55,3 +55,25 @@ def test_a_learned_entry_is_classed_by_its_config_not_by_its_name(tmp_path):
     results.write_text(json.dumps({"lost": _entry("agent/optocool/configs/no_such.toml")}))
     with pytest.raises(ConfigError, match="learned entry 'lost': its config"):
         learned_rows(["lost"], cfg, 8, 20, path=results)
+
+
+def test_committed_seed_rows_are_added_to_an_existing_comparison_with_their_verdicts(tmp_path):
+    from pathlib import Path
+
+    from optocool.studies.compare import add_learned_entries
+
+    committed = (
+        Path(__file__).resolve().parents[1] / "docs" / "results" / "compare_four_mode_linear" / "comparison.json"
+    )
+    out = json.loads(committed.read_text())
+    task = out["tasks"][0]
+    want = {k: v for k, v in task["verdicts"].items() if k.startswith("learned: four_mode_linear_ppo ")}
+    task["controllers"] = {k: v for k, v in task["controllers"].items() if not task["controllers"][k].get("learned")}
+    task["verdicts"] = {}
+    (tmp_path / "comparison.json").write_text(json.dumps(out))
+    got = add_learned_entries(load_config("four_mode_linear"), ["four_mode_linear_ppo"], tmp_path, progress=False)
+    verdicts = got["tasks"][0]["verdicts"]
+    assert list(verdicts) == list(want) and verdicts == want  # loss: 2 seeds tie, 3 lose
+    assert "learned: four_mode_linear_ppo" in (tmp_path / "comparison.md").read_text()
+    with pytest.raises(ConfigError, match="not in"):
+        add_learned_entries(load_config("four_mode_linear"), ["no_such_entry"], tmp_path, progress=False)

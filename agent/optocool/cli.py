@@ -99,13 +99,19 @@ def _cmd_evaluate(a):
 
 def _cmd_compare(a):
     from optocool.config import ConfigError, load_config
-    from optocool.studies.compare import add_learned, compare
+    from optocool.studies.compare import add_learned, add_learned_entries, compare
 
     cfg = load_config(a.config, a.set)
     if a.add_policy:
-        if not a.policy or len(a.policy) != 1:
+        if (not a.policy or len(a.policy) != 1) and not a.learned:
+            raise ConfigError("--add-policy needs one --policy RUN or --learned ENTRY ...")
+        if a.policy and len(a.policy) != 1:
             raise ConfigError("--add-policy needs one --policy RUN")
-        add_learned(cfg, Path(a.policy[0]), out_dir=Path(a.out) if a.out else None)
+        out = Path(a.out) if a.out else None
+        if a.policy:
+            add_learned(cfg, Path(a.policy[0]), out_dir=out)
+        if a.learned:
+            add_learned_entries(cfg, a.learned, out_dir=out)
         return
     compare(
         cfg,
@@ -361,7 +367,9 @@ def parser() -> argparse.ArgumentParser:
         help="trajectories per FMU instance (default: eval.batch, or all when fewer)",
     )
     c.add_argument(
-        "--add-policy", action="store_true", help="add --policy to the existing comparison in --out (no baseline rerun)"
+        "--add-policy",
+        action="store_true",
+        help="add --policy RUN and/or --learned ENTRY rows to the existing comparison in --out (no baseline rerun)",
     )
     _add_set(c)
     c.set_defaults(fn=_cmd_compare)

@@ -764,12 +764,8 @@ def add_learned(cfg: ExperimentConfig, policy_run, out_dir=None, progress: bool 
     comparison.json/.md and the figures.
     """
     out_dir = Path(out_dir) if out_dir else runs_root() / f"compare_{cfg.name}"
+    out = _existing(cfg, out_dir)
     path = out_dir / JSON
-    if not path.is_file():
-        raise CheckpointError(f"no comparison in {out_dir} (run `optocool compare {cfg.name}` first)")
-    out = json.loads(path.read_text())
-    if out.get("config") != cfg.name:
-        raise CheckpointError(f"{path} compares {out.get('config')!r}, not {cfg.name!r}")
     st = out["settings"]
     learned, pcfg = learned_controller(policy_run, cfg)
     learned.name = f"learned policy ({Path(policy_run).name})"  # several runs can stand side by side
@@ -793,15 +789,45 @@ def add_learned(cfg: ExperimentConfig, policy_run, out_dir=None, progress: bool 
     m = compute_metrics(r, pcfg, {"wall_time_s": round(wall, 1), "seed": st["test_seed"]})
     m.update(learned=True, key=f"policy:{policy_run}")
     m["information"] = _information(pcfg)
-    entry["controllers"][learned.name] = m
-    entry["best"] = {k: {"name": v[0], "E": v[1], "se": v[2]} for k, v in best_baselines(entry["controllers"]).items()}
-    entry["verdicts"] = _verdicts(entry)
     runs = st.get("policy_run") or []
     st["policy_run"] = (runs if isinstance(runs, list) else [runs]) + [str(policy_run)]
-    write_file(path, json.dumps(out, indent=1))
+    return _add_rows(out, entry, {learned.name: m}, out_dir, progress)
+
+
+def add_learned_entries(cfg: ExperimentConfig, entries, out_dir=None, progress: bool = True) -> dict:
+    """Add rows of committed seed results (``entries`` of docs/results/learned_seeds.json, see
+    :func:`learned_rows`; checked to be on the comparison's test set) to an existing comparison's
+    task at the config's kick scale, without rerunning anything; rewrites the verdicts, JSON,
+    Markdown and figures."""
+    out_dir = Path(out_dir) if out_dir else runs_root() / f"compare_{cfg.name}"
+    out = _existing(cfg, out_dir)
+    st = out["settings"]
+    entry = next((t for t in out["tasks"] if math.isclose(t["scale"], cfg.action.scale)), None)
+    if entry is None:
+        raise CheckpointError(f"{out_dir / JSON} has no task with kick scale {cfg.action.scale}")
+    return _add_rows(out, entry, learned_rows(entries, cfg, st["trajectories"], st["steps"]), out_dir, progress)
+
+
+def _existing(cfg: ExperimentConfig, out_dir: Path) -> dict:
+    path = out_dir / JSON
+    if not path.is_file():
+        raise CheckpointError(f"no comparison in {out_dir} (run `optocool compare {cfg.name}` first)")
+    out = json.loads(path.read_text())
+    if out.get("config") != cfg.name:
+        raise CheckpointError(f"{path} compares {out.get('config')!r}, not {cfg.name!r}")
+    return out
+
+
+def _add_rows(out: dict, entry: dict, rows: dict, out_dir: Path, progress: bool) -> dict:
+    """Put ``rows`` into a task of a loaded comparison, recompute its best baselines and verdicts,
+    rewrite comparison.json, comparison.md and the figures."""
+    entry["controllers"].update(rows)
+    entry["best"] = {k: {"name": v[0], "E": v[1], "se": v[2]} for k, v in best_baselines(entry["controllers"]).items()}
+    entry["verdicts"] = _verdicts(entry)
+    write_file(out_dir / JSON, json.dumps(out, indent=1))
     replot(out_dir)
     if progress:
-        print(f"learned policy added to {out_dir}/{MARKDOWN}")
+        print(f"{', '.join(rows)} added to {out_dir / MARKDOWN}")
     return out
 
 
