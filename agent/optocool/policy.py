@@ -310,25 +310,31 @@ class HistoryPolicy(nn.Module):
 
 
 class HistoryStepper(Stepper):
-    """Rolling window of the last ``span`` rows per trajectory (preallocated, shifted in place)."""
+    """The last ``span`` rows per trajectory in a preallocated ring (one row written per step, the
+    strided window gathered in one index_select: the same features as shifting a window)."""
 
     def __init__(self, policy: HistoryPolicy, batch: int, device: torch.device):
         super().__init__(policy, batch, device)
         self.p = policy
-        self.rows = torch.zeros((batch, policy.span, policy.obs_dim + 1), device=device)
+        S = policy.span
+        self.rows = torch.zeros((batch, S, policy.obs_dim + 1), device=device)
         self.prev = torch.zeros(batch, device=device)
+        # window of the newest row at ring position w: the rows S-1, S-1-stride, .., 0 steps back, oldest first
+        back = torch.arange(S - 1, -1, -policy.stride)
+        self._window = ((torch.arange(S)[:, None] - back[None, :]) % S).to(device)  # (S, k)
+        self.pos = S - 1
 
     def reset(self) -> None:
         self.rows.zero_()
         self.prev.zero_()
+        self.pos = self.p.span - 1
 
     def logits(self, obs: torch.Tensor) -> torch.Tensor:
         D = self.p.obs_dim
-        if self.p.span > 1:
-            self.rows[:, :-1] = self.rows[:, 1:].clone()
-        self.rows[:, -1, :D] = obs
-        self.rows[:, -1, D] = self.prev
-        win = self.rows[:, :: self.p.stride]
+        self.pos = (self.pos + 1) % self.p.span
+        self.rows[:, self.pos, :D] = obs
+        self.rows[:, self.pos, D] = self.prev
+        win = self.rows.index_select(1, self._window[self.pos])
         return self.forward(self.p._features(win))
 
     def push(self, actions: torch.Tensor) -> None:
