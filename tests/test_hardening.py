@@ -21,6 +21,7 @@ import torch
 
 from optocool import cli
 from optocool.config import (
+    BYTES_PER_WEIGHT,
     CONFIG_DIR,
     THREADS_PER_CPU,
     ConfigError,
@@ -31,9 +32,11 @@ from optocool.config import (
     evaluation_buffer_bytes,
     load_config,
     training_buffer_bytes,
+    training_memory_bytes,
 )
 from optocool.policy import make_policy
 from optocool.training import checkpoint as ck_mod
+from optocool.training.algorithms import CHUNK
 from optocool.training.checkpoint import (
     FORMAT,
     CheckpointError,
@@ -73,8 +76,8 @@ def one_line_error(rc, err):
         ("[plant]\ng = [0.3, nan, 0.4, 0.3]", "[plant].g = [0.3, nan, 0.4, 0.3]: every entry must be finite"),
         ("[policy]\nobs_scale = inf", "[policy].obs_scale = inf: must be a finite number"),
         ("[train]\nthreads = 100000", "train.threads = 100000: must be in [0, "),
-        ("[train]\nseed = -1", "train.seed = -1: must be >= 0"),
-        ("[eval]\nseed = -3", "eval.seed = -3: must be >= 0"),
+        ("[train]\nseed = -1", "train.seed = -1: must be an integer in [0, 2**63 - 1]"),
+        ("[eval]\nseed = -3", "eval.seed = -3: must be an integer in [0, 2**63 - 1]"),
         ("[action]\nn_actions = 0", "action.n_actions = 0: must be an integer >= 2"),
         ("[action]\nn_actions = 1", "action.n_actions = 1: must be an integer >= 2"),
         ("[action]\nscale = inf", "[action].scale = inf: must be a finite number"),
@@ -92,7 +95,7 @@ def one_line_error(rc, err):
         ("name = 5", "name = 5: must be a string"),
         ("name = '../../escaped'", "name = '../../escaped': must be one plain folder name"),
         ("[plant]\npreset = 5", "plant.preset = 5: must be a string"),
-        ("[policy]\nhidden = [100, 10000000]", "policy.hidden = [100, 10000000]: must be a non-empty list of widths"),
+        ("[policy]\nhidden = [100, 10000000]", "policy.hidden = [100, 10000000]: must be a list of 1 to 64 widths"),
     ],
 )
 def test_bad_values_give_one_line_errors(tmp_path, capsys, text, expect):
@@ -124,9 +127,14 @@ def test_buffer_memory_estimate_and_limit():
     M, S, N, R = cfg.eval.trajectories, cfg.eval.steps, cfg.plant.n_modes, cfg.eval.steps // cfg.eval.record_every + 2
     assert need_eval == 8 * ((S + 1) * 2 * N * 2 + S * 2 + R * (2 * N + 2) + M * N * 4)
     assert need_eval < need  # the training buffers set the limit here
-    check_machine_limits(cfg, memory=2 * need, cpus=1)
+    total = training_memory_bytes(cfg)  # with the policy network: weights, Adam's moments, activations
+    w = (2 + 1) * 100 + (100 + 1) * 100 + (100 + 1) * A
+    assert total == need + BYTES_PER_WEIGHT * w + 8 * min(CHUNK, T * B) * 200
+    check_machine_limits(cfg, memory=2 * total, cpus=1)
     with pytest.raises(ConfigError, match=r"training buffers: needs .* GiB, more than half"):
-        check_machine_limits(cfg, memory=2 * need - 2, cpus=1)
+        check_machine_limits(cfg, memory=2 * total - 2, cpus=1)
+    ppo = replace(cfg, train=replace(cfg.train, algorithm="ppo"))  # PPO's buffers: states, critic, GAE
+    assert training_buffer_bytes(ppo) - need == T * B * (32 * cfg.plant.n_modes + 4 * A + 72)
     many = replace(cfg, train=replace(cfg.train, threads=THREADS_PER_CPU * 3 + 1))
     check_machine_limits(replace(many, train=replace(many.train, threads=THREADS_PER_CPU * 3)), cpus=3)
     with pytest.raises(ConfigError, match=r"train.threads = 13: must be in \[0, 12\]"):

@@ -138,6 +138,133 @@ def test_probe(probe: Probe, tmp_path, build_fmu):
         assert len(lines) == 1 and lines[0].startswith(probe.start.format(d=tmp_path)), err
 
 
+# ----------------------------------------------------------------------------- in-process probes
+@dataclass(frozen=True)
+class CliProbe:
+    """A probe of ``optocool ARGV`` run in this process (``cli.main``: no interpreter start-up, so a
+    row takes well under a second): ``argv(folder)`` -> the arguments; exit ``rc`` and one line on
+    stderr starting with ``start`` (``{d}``: the folder). ``memory``: this machine's memory as the
+    memory checks see it [bytes] (None: the real one)."""
+
+    name: str
+    argv: Callable
+    rc: int
+    start: str
+    memory: int | None = None
+
+
+def _set(*items: str, cmd: str = "configs", config: str = "four_mode_linear_fast") -> Callable:
+    return lambda d: [cmd, config, *(x for item in items for x in ("--set", item))]
+
+
+def _train(*items: str) -> Callable:
+    return lambda d: [
+        "train",
+        "four_mode_linear_fast",
+        "--run-dir",
+        str(d / "run"),
+        *(x for i in items for x in ("--set", i)),
+    ]
+
+
+GiB = 1 << 30
+CLI_PROBES = [
+    # item 4: seeds beyond what torch and NumPy take are refused when the config is read
+    *(
+        CliProbe(f"{key} = {v}", _set(f"{key}={v}"), 2, f"error: {key} = {v}: must be an integer in [0, 2**63 - 1]")
+        for key in ("train.seed", "eval.seed", "train.validate_seed")
+        for v in (2**64, -1)
+    ),
+    # item 4: devices torch has no use of here
+    *(
+        CliProbe(f"train.device = {dev}", _train(f"train.device='{dev}'"), 2, f"error: train.device = '{dev}': ")
+        for dev in ("meta", "mps", "cuda", "cuda:7", "xla")
+    ),
+    # item 4: network widths: bounded, integers, and their memory counted (PPO's critic and buffers too)
+    CliProbe(
+        "policy.hidden = [65536, 65536]",
+        _set("policy.hidden=[65536, 65536]"),
+        2,
+        "error: policy.hidden = [65536, 65536]: the policy network (4.3e+09 weights",
+        memory=16 * GiB,
+    ),
+    CliProbe(
+        "ppo.critic_hidden = [30000, 30000]",
+        _set("ppo.critic_hidden=[30000, 30000]"),
+        2,
+        "error: ppo.critic_hidden = [30000, 30000]: the critic network (9e+08 weights",
+        memory=16 * GiB,
+    ),
+    CliProbe(
+        "ppo.critic_hidden = [1e6, 1e6]",
+        _set("ppo.critic_hidden=[1e6, 1e6]"),
+        2,
+        "error: {d_config} with --set [ppo].critic_hidden = [1000000.0, 1000000.0]: must be a list of integers",
+    ),
+    CliProbe(
+        "ppo.critic_hidden = [1000000, 1000000]",
+        _set("ppo.critic_hidden=[1000000, 1000000]"),
+        2,
+        "error: ppo.critic_hidden = [1000000, 1000000]: must be a list of 1 to 64 widths in [1, 65536]",
+    ),
+    CliProbe(
+        "policy.hidden = [1] * 65",
+        _set("policy.hidden=[" + ", ".join(["1"] * 65) + "]"),
+        2,
+        "error: policy.hidden = [1, 1, 1",
+    ),
+    CliProbe(
+        "PPO's buffers count (train.steps x batch that fit REINFORCE's)",
+        _set("train.steps=20000", "train.batch=2500", config="four_mode_linear_ppo"),
+        2,
+        "error: train.steps = 20000 x train.batch = 2500: the training buffers (PPO's included): needs",
+        memory=16 * GiB,
+    ),
+    # item 8: silent truncation and missing bounds
+    CliProbe(
+        "policy.hidden = [16.7]",
+        _set("policy.hidden=[16.7]"),
+        2,
+        "error: {d_config} with --set [policy].hidden = [16.7]: must be a list of integers",
+    ),
+    CliProbe(
+        "train.epochs = 10**9", _set(f"train.epochs={10**9}"), 2, f"error: train.epochs = {10**9}: must be in [1, "
+    ),
+    CliProbe(
+        "an integer beyond int64",
+        _set(f"eval.record_every={2**70}"),
+        2,
+        "error: {d_config} with --set [eval].record_every",
+    ),
+    CliProbe(
+        "policy.obs_scale = 1e-320",
+        _set("policy.obs_scale=1e-320"),
+        2,
+        "error: policy.obs_scale = 1e-320: must be 0 (the thermal rms",
+    ),
+]
+
+
+@pytest.mark.parametrize("probe", [pytest.param(p, id=p.name) for p in CLI_PROBES])
+def test_cli_probe(probe: CliProbe, tmp_path, capsys, monkeypatch):
+    import signal
+
+    from optocool import cli, config
+
+    if probe.memory is not None:
+        monkeypatch.setattr(config, "memory_bytes", lambda: probe.memory)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        rc = cli.main(probe.argv(tmp_path))
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    start = probe.start.format(d=tmp_path, d_config=config.CONFIG_DIR / "four_mode_linear_fast.toml")
+    assert rc == probe.rc and len(lines) == 1 and lines[0].startswith(start), err
+
+
 # ----------------------------------------------------------------------------- item 1, FMI level
 _SIMULATE = textwrap.dedent(
     """

@@ -15,8 +15,8 @@ run's ``config.json``.
 
 Machine limits (:func:`check_machine_limits`, applied to files and dicts the user gives, not to the
 config stored in a checkpoint, which another machine may have written): ``train.threads`` at most
-:data:`THREADS_PER_CPU` x cpu count, and the training buffers
-(:func:`training_buffer_bytes`) at most half the machine's memory.
+:data:`THREADS_PER_CPU` x cpu count, and the training's buffers and networks
+(:func:`training_memory_bytes`) at most half the machine's memory.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ from optocool_plant.params import (
     quantum_limited_detector,
 )
 
-from optocool.training.algorithms import ALGORITHMS
+from optocool.training.algorithms import ALGORITHMS, CHUNK
 
 #: the shipped experiment files: package data (agent/optocool/configs/ in a checkout)
 CONFIG_DIR = Path(str(importlib.resources.files("optocool") / "configs"))
@@ -57,6 +57,21 @@ NBAR_MAX = 1e12
 LR_MAX = 1.0
 #: |train.reward_scale| at most this
 REWARD_SCALE_MAX = 1e6
+#: seeds (train.seed, eval.seed, train.validate_seed) at most this: torch's generators take 64-bit
+#: seeds, and the FMU worker w of a training is seeded with train.seed + w
+SEED_MAX = 2**63 - 1
+#: every integer key at most this in magnitude (NumPy's int64, the FMU's and torch's integer range)
+INT_MAX = 2**63 - 1
+#: train.epochs at most this (the learning curve holds a row per epoch)
+EPOCHS_MAX = 10**6
+#: network widths (policy.hidden, ppo.critic_hidden): at most this many layers of at most this width
+LAYERS_MAX, WIDTH_MAX = 64, 65536
+#: policy.obs_scale, when given, within these factors of the thermal rms: observations are float32,
+#: and a far smaller scale overflows them (inf, then NaN in the network), a far larger one zeroes them
+OBS_SCALE_FACTOR = (1e-6, 1e6)
+#: bytes per network weight while training: the weight, its gradient, Adam's two moments (float32)
+#: and its copy in the checkpoint being written
+BYTES_PER_WEIGHT = 4 * 4 + 4 + 8
 #: a run name: one plain folder name (see :func:`run_name_problem`)
 RUN_NAME = re.compile(r"[^/\\\x00-\x1f.][^/\\\x00-\x1f]{0,127}")
 
@@ -283,7 +298,7 @@ class ExperimentConfig:
     def obs_scale(self) -> float:
         if self.policy.obs_scale > 0:
             return float(self.policy.obs_scale)
-        return float(math.sqrt(sum(n + 0.5 for n in self.plant.nbar)))
+        return thermal_rms(self.plant)
 
     def fmu_path(self, batch: int) -> Path:
         """The default (native-binary) FMU of this config's preset for ``batch`` trajectories
@@ -343,6 +358,10 @@ def _coerce(where: str, cls, key: str, value, current):
     if isinstance(current, int):
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{where}.{key} = {value!r}: must be an integer")
+        if key.endswith("seed"):  # the range named in the message of :func:`_check`
+            return value
+        if abs(value) > INT_MAX:
+            raise ConfigError(f"{where}.{key} = {value!r}: must be an integer of at most 2**63 - 1 in magnitude")
         return value
     if isinstance(current, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -356,6 +375,10 @@ def _coerce(where: str, cls, key: str, value, current):
             raise ConfigError(f"{where}.{key} = {value!r}: must be a list of numbers")
         if not all(math.isfinite(v) for v in vals):
             raise ConfigError(f"{where}.{key} = {value!r}: every entry must be finite (no inf or nan)")
+        if current and isinstance(current[0], int):  # widths: an integer each, never truncated
+            if not all(isinstance(v, int) for v in vals):
+                raise ConfigError(f"{where}.{key} = {value!r}: must be a list of integers")
+            return tuple(vals)
         return tuple(type(current[0])(v) if current else v for v in vals)
     if isinstance(current, str):
         if not isinstance(value, str):
@@ -377,6 +400,22 @@ def _finite_in(x, lo: float, hi: float, lo_open: bool = False) -> bool:
     return (x > lo if lo_open else x >= lo) and x <= hi
 
 
+def _int_in(x, lo: int, hi: int) -> bool:
+    """x is an integer (not a bool) in [lo, hi]."""
+    return isinstance(x, int) and not isinstance(x, bool) and lo <= x <= hi
+
+
+def _widths(key: str, widths) -> tuple[bool, str]:
+    """The rule of a list of layer widths (policy.hidden, ppo.critic_hidden)."""
+    ok = 1 <= len(widths) <= LAYERS_MAX and all(_int_in(h, 1, WIDTH_MAX) for h in widths)
+    return ok, f"{key} = {list(widths)!r}: must be a list of 1 to {LAYERS_MAX} widths in [1, {WIDTH_MAX}]"
+
+
+def thermal_rms(plant: PlantConfig) -> float:
+    """sqrt(sum_j (nbar_j + 1/2)): the observations' scale when policy.obs_scale = 0."""
+    return float(math.sqrt(sum(n + 0.5 for n in plant.nbar)))
+
+
 def _check_action(a: ActionConfig) -> None:
     """The action set on its own (checked before plant.drive_max is derived from it)."""
     if isinstance(a.n_actions, bool) or not isinstance(a.n_actions, int) or a.n_actions < 2:
@@ -395,7 +434,7 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         raise ConfigError(problem)
     _check_action(a)
     rules = [
-        (t.epochs >= 1, "train.epochs must be >= 1"),
+        (1 <= t.epochs <= EPOCHS_MAX, f"train.epochs = {t.epochs}: must be in [1, {EPOCHS_MAX}]"),
         (t.batch >= 1, "train.batch must be >= 1"),
         (t.steps >= 1, "train.steps must be >= 1"),
         (
@@ -407,12 +446,14 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
             f"train.reward_scale = {t.reward_scale!r}: must be a finite nonzero number with "
             f"|reward_scale| <= {REWARD_SCALE_MAX:g}",
         ),
-        (t.seed >= 0, f"train.seed = {t.seed}: must be >= 0"),
-        (e.seed >= 0, f"eval.seed = {e.seed}: must be >= 0"),
+        *(
+            (_int_in(seed, 0, SEED_MAX), f"{key} = {seed!r}: must be an integer in [0, 2**63 - 1]")
+            for key, seed in (("train.seed", t.seed), ("eval.seed", e.seed), ("train.validate_seed", t.validate_seed))
+        ),
         (
-            0 <= t.validate_every <= 10**6 and 0 <= t.validate_steps <= 10**7 and t.validate_seed >= 0,
-            f"train.validate_every = {t.validate_every}, validate_steps = {t.validate_steps}, validate_seed = "
-            f"{t.validate_seed}: must be in [0, 1e6], [0, 1e7] and >= 0",
+            0 <= t.validate_every <= 10**6 and 0 <= t.validate_steps <= 10**7,
+            f"train.validate_every = {t.validate_every}, validate_steps = {t.validate_steps}: "
+            "must be in [0, 1e6] and [0, 1e7]",
         ),
         (0 <= t.displaced_starts <= 1, f"train.displaced_starts = {t.displaced_starts}: must be in [0, 1]"),
         (
@@ -446,10 +487,7 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         (0 <= o.value_coef < 1e6, f"ppo.value_coef = {o.value_coef}: must be in [0, 1e6)"),
         (0 <= o.entropy_coef < 1e3, f"ppo.entropy_coef = {o.entropy_coef}: must be in [0, 1e3)"),
         (0 < o.max_grad_norm < 1e6, f"ppo.max_grad_norm = {o.max_grad_norm}: must be in (0, 1e6)"),
-        (
-            len(o.critic_hidden) >= 1 and all(h >= 1 for h in o.critic_hidden),
-            "ppo.critic_hidden must be a list of positive widths",
-        ),
+        _widths("ppo.critic_hidden", o.critic_hidden),
         (
             t.return_baseline in ("paper", "batch", "none"),
             f"train.return_baseline = {t.return_baseline!r}: must be 'paper', 'batch' or 'none'",
@@ -470,15 +508,9 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
             p.observation in ("collective", "full", "signal"),
             f"policy.observation = {p.observation!r}: must be 'collective', 'full' or 'signal'",
         ),
-        (
-            len(p.hidden) >= 1 and all(isinstance(h, int) and 1 <= h <= 65536 for h in p.hidden),
-            f"policy.hidden = {list(p.hidden)!r}: must be a non-empty list of widths in [1, 65536]",
-        ),
-        (
-            _finite_in(p.obs_scale, 0.0, math.inf),
-            f"policy.obs_scale = {p.obs_scale!r}: must be a finite number >= 0 (0 = thermal rms)",
-        ),
+        _widths("policy.hidden", p.hidden),
     ]
+
     rules += [
         (
             _finite_in(n, 0.0, NBAR_MAX),
@@ -489,6 +521,14 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
     for ok, msg in rules:
         if not ok:
             raise ConfigError(msg)
+    rms = thermal_rms(cfg.plant)  # the nbar are checked
+    lo, hi = (f * rms for f in OBS_SCALE_FACTOR)
+    if not (p.obs_scale == 0 or _finite_in(p.obs_scale, lo, hi)):
+        raise ConfigError(
+            f"policy.obs_scale = {p.obs_scale!r}: must be 0 (the thermal rms, {rms:.4g}) or in "
+            f"[{lo:.4g}, {hi:.4g}] ({OBS_SCALE_FACTOR[0]:g} to {OBS_SCALE_FACTOR[1]:g} times it; "
+            "the observations are float32)"
+        )
     top = cfg.max_drive
     if top > cfg.plant.drive_max * (1 + 1e-12):
         raise ConfigError(
@@ -516,19 +556,69 @@ def memory_bytes() -> int | None:
 
 def training_buffer_bytes(cfg: ExperimentConfig) -> int:
     """Memory [bytes] of one epoch's training buffers, allocated up front for T = train.steps steps of
-    B = train.batch trajectories, with D observation entries and A actions::
+    B = train.batch trajectories, with D observation entries, A actions and N modes::
 
-        T*B*(4 D    observations, float32
-             + 8    actions, int64
-             + 4 A  Gumbel noise for the action sampling, float32
-             + 8    energies E_t, float64
-             + 3*8  rewards, returns, advantages, float64
-             + 4)   policy-gradient weights, float32
+        T*B*(4 D        observations, float32
+             + 8        actions, int64
+             + 4 A      Gumbel noise for the action sampling, float32
+             + 8        energies E_t, float64
+             + 3*8      rewards, returns, advantages, float64
+             + 4        policy-gradient weights, float32
+             + 8 F      policy.kind = 'history': every step's window of F features and its parts
+             + PPO's    train.algorithm = 'ppo': 32 N + 4 A + 72, the full states (8 N) and the
+                        critic's features of them (with their parts, 8 (3 N + 1)), the old
+                        log-probabilities (4 A + 4), values (12), GAE advantages and targets
+                        (float64 and float32, 24) and the sample's permutations (24))
 
-    (the chunked log-prob recomputation adds a bounded ~100 MB, not counted).
+    (the networks, their activations and the chunked recomputations: :func:`network_bytes`).
     """
-    per = 4 * cfg.obs_dim + 8 + 4 * cfg.action.n_actions + 8 + 3 * 8 + 4
+    N, A = cfg.plant.n_modes, cfg.action.n_actions
+    per = 4 * cfg.obs_dim + 8 + 4 * A + 8 + 3 * 8 + 4
+    if cfg.policy.kind == "history":
+        per += 8 * policy_input_width(cfg)
+    if cfg.train.algorithm == "ppo":
+        per += 32 * N + 4 * A + 72
     return int(cfg.train.steps) * int(cfg.train.batch) * per
+
+
+def policy_input_width(cfg: ExperimentConfig) -> int:
+    """Inputs of the policy network: the observation, or (policy.kind = 'history') its window of
+    k rows (observation and previous action), with the window's log rms when normalized."""
+    p, D = cfg.policy, cfg.obs_dim
+    if p.kind == "history":
+        return p.history * (D + 1) + (1 if p.normalize == "window" else 0)
+    return D
+
+
+def network_weights(width_in: int, hidden, width_out: int) -> int:
+    """Weights and biases of a dense network (width_in, *hidden, width_out)."""
+    w = [int(width_in), *(int(h) for h in hidden), int(width_out)]
+    return sum((a + 1) * b for a, b in zip(w, w[1:]))
+
+
+def network_bytes(weights: int, hidden, rows: int) -> int:
+    """Memory [bytes] of a network being trained: :data:`BYTES_PER_WEIGHT` per weight, and the
+    activations and their gradients (float32) of ``rows`` inputs at once in its hidden layers."""
+    return BYTES_PER_WEIGHT * weights + 2 * 4 * rows * sum(int(h) for h in hidden)
+
+
+def training_networks(cfg: ExperimentConfig) -> dict[str, tuple[int, int]]:
+    """{config key of the widths: (weights, memory [bytes])} of the networks a training builds: the
+    policy (policy.hidden) and with PPO the critic (ppo.critic_hidden). A batched recomputation
+    runs CHUNK rows at once (REINFORCE's gradient), a PPO gradient step ppo.minibatch rows."""
+    rows = min(CHUNK, cfg.train.steps * cfg.train.batch)
+    out_width = cfg.action.n_actions if cfg.policy.head == "softmax" else 2
+    w = network_weights(policy_input_width(cfg), cfg.policy.hidden, out_width)
+    out = {"policy.hidden": (w, network_bytes(w, cfg.policy.hidden, rows))}
+    if cfg.train.algorithm == "ppo":
+        w = network_weights(3 * cfg.plant.n_modes + 1, cfg.ppo.critic_hidden, 1)
+        out["ppo.critic_hidden"] = (w, network_bytes(w, cfg.ppo.critic_hidden, rows))
+    return out
+
+
+def training_memory_bytes(cfg: ExperimentConfig) -> int:
+    """What a training needs [bytes]: its buffers and its networks."""
+    return training_buffer_bytes(cfg) + sum(b for _, b in training_networks(cfg).values())
 
 
 def evaluation_buffer_bytes(
@@ -578,9 +668,14 @@ def check_machine_limits(cfg: ExperimentConfig, memory: int | None = None, cpus:
             f"eval.workers = {cfg.eval.workers}: must be in [1, {limit}] ({THREADS_PER_CPU} x {cpus} cpus)"
         )
     t, e = cfg.train, cfg.eval
+    for key, (weights, need) in training_networks(cfg).items():
+        widths = list(cfg.policy.hidden if key == "policy.hidden" else cfg.ppo.critic_hidden)
+        what = "the policy network" if key == "policy.hidden" else "the critic network"
+        check_memory(need, f"{key} = {widths}: {what} ({weights:.2g} weights)", "use narrower layers", memory)
     check_memory(
-        training_buffer_bytes(cfg),
-        f"train.steps = {t.steps} x train.batch = {t.batch}: the training buffers",
+        training_memory_bytes(cfg),
+        f"train.steps = {t.steps} x train.batch = {t.batch}: the training buffers"
+        + (" (PPO's included)" if t.algorithm == "ppo" else ""),
         "lower train.steps or train.batch",
         memory,
     )
