@@ -97,12 +97,25 @@ def config_differences(a: ExperimentConfig, b: ExperimentConfig, ignore=RESUMABL
 
 
 def torch_device(name: str) -> torch.device:
+    """The torch device train.device names, tried with a small tensor there and back (ConfigError,
+    one line, for a name torch does not know, a device this machine lacks, or one without data
+    such as 'meta')."""
     try:
         dev = torch.device(name)
     except RuntimeError:
         raise ConfigError(f"train.device = {name!r}: not a torch device (use 'cpu' or 'cuda')") from None
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError(f"train.device = {name!r}: CUDA is not available here (use 'cpu')")
+    if dev.type == "meta":
+        raise ConfigError(
+            f"train.device = {name!r}: the meta device holds no data, a policy cannot train there (use 'cpu')"
+        )
+    try:
+        if not torch.equal(torch.arange(3.0, device=dev).cpu(), torch.arange(3.0)):
+            raise RuntimeError("a tensor came back changed")
+    except (RuntimeError, NotImplementedError, AssertionError) as e:
+        why = " ".join(str(e).split())[:160] or type(e).__name__
+        raise ConfigError(f"train.device = {name!r}: not usable here ({why}); use 'cpu'") from None
     return dev
 
 
