@@ -236,6 +236,28 @@ CLI_PROBES = [
         2,
         "error: {d_config} with --set [eval].record_every",
     ),
+    # item 4: nesting deeper than the parsers' recursion
+    CliProbe(
+        "TOML nested 100000 deep",
+        lambda d: ["configs", str(_deep(d / "deep.toml", "a = ", "[", "]"))],
+        2,
+        "error: {d}/deep.toml: nested too deeply",
+    ),
+    CliProbe(
+        "TOML tables nested 5000 deep",
+        lambda d: ["configs", str(_deep(d / "deep.toml", "x = ", "{a = ", "}", depth=5000))],
+        2,
+        "error: {d}/deep.toml: nested too deeply",
+    ),
+    CliProbe(
+        "JSON nested 100000 deep",
+        lambda d: ["configs", str(_deep(d / "config.json", '{"plant": ', "[", "]", "}"))],
+        2,
+        "error: {d}/config.json: nested too deeply",
+    ),
+    CliProbe(
+        "--set nested 100000 deep", _set("train.x=" + "[" * 100000 + "]" * 100000), 2, "error: --set 'train.x=[[[[[["
+    ),
     CliProbe(
         "policy.obs_scale = 1e-320",
         _set("policy.obs_scale=1e-320"),
@@ -243,6 +265,12 @@ CLI_PROBES = [
         "error: policy.obs_scale = 1e-320: must be 0 (the thermal rms",
     ),
 ]
+
+
+def _deep(path: Path, head: str, open_: str, close: str, tail: str = "", depth: int = 100000) -> Path:
+    """A file nested ``depth`` deep: head + open_ * depth + "1" + close * depth + tail."""
+    path.write_text(head + open_ * depth + "1" + close * depth + tail + "\n")
+    return path
 
 
 @pytest.mark.parametrize("probe", [pytest.param(p, id=p.name) for p in CLI_PROBES])
@@ -454,3 +482,118 @@ def test_a_stop_signal_gives_one_line_and_128_plus_its_number(sig):
     assert p.returncode == 128 + getattr(signal, sig), (p.returncode, err)
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"stopped by {sig} (checkpoints written so far are kept"), err
+
+
+# ----------------------------------------------------------------------------- item 4: forged checkpoints
+def _forge_history(ck):
+    del ck["history"][0]["mean_return"]
+
+
+def _forge_history_value(ck):
+    ck["history"][0]["wall_time"] = "yesterday"
+
+
+def _forge_numpy_rng(state):
+    def forge(ck):
+        ck["rng"]["numpy"] = state
+
+    return forge
+
+
+def _forge_torch_rng(value):
+    def forge(ck):
+        ck["rng"]["torch"] = value
+
+    return forge
+
+
+def _forge_optimizer_shape(ck):
+    state = ck["optimizer"]["state"]
+    k = sorted(state)[0]
+    state[k]["exp_avg"] = torch.zeros(3)
+
+
+def _forge_optimizer_groups(ck):
+    ck["optimizer"]["param_groups"][0]["lr"] = "fast"
+
+
+def _forge_baseline(ck):
+    ck["return_baseline"] = {"sum": "much", "count": 1}
+
+
+def _forge_epoch(ck):
+    ck["epoch"] = 2  # more epochs than the history holds
+
+
+def _forge_deep(ck):
+    x = []
+    for _ in range(5000):
+        x = [x]
+    ck["history"][0]["deep"] = x
+
+
+try:
+    import torch
+except ImportError:  # pragma: no cover
+    torch = None
+
+FORGERIES = {
+    "history without a column": (_forge_history, "key 'history'"),
+    "history with a text value": (_forge_history_value, "key 'history'"),
+    "numpy rng: another generator": (
+        _forge_numpy_rng({"bit_generator": "MT19937", "state": {"key": [0] * 624, "pos": 0}}),
+        "key 'rng'",
+    ),
+    "numpy rng: a state beyond 128 bits": (
+        _forge_numpy_rng(
+            {"bit_generator": "PCG64", "state": {"state": 2**200, "inc": 1}, "has_uint32": 0, "uinteger": 0}
+        ),
+        "key 'rng'",
+    ),
+    "numpy rng: not a dict": (_forge_numpy_rng([1, 2]), "key 'rng'"),
+    "torch rng: three bytes": (_forge_torch_rng(None), "key 'rng'"),
+    "optimizer: a moment of another shape": (_forge_optimizer_shape, "key 'optimizer'"),
+    "optimizer: a text learning rate": (_forge_optimizer_groups, "key 'optimizer'"),
+    "return baseline: a text sum": (_forge_baseline, "'return_baseline'"),
+    "epoch beyond the history": (_forge_epoch, "key 'epoch'"),
+    "history nested 5000 deep": (_forge_deep, ""),
+}
+
+
+@pytest.fixture(scope="module")
+def trained_run(fmu8, tmp_path_factory):
+    from optocool.training.engine import train
+
+    run = tmp_path_factory.mktemp("forged") / "run"
+    train(_tiny(epochs=1), run, progress=False, fmu_path=fmu8)
+    return run
+
+
+@pytest.mark.parametrize("forgery", list(FORGERIES))
+def test_a_forged_checkpoint_with_a_valid_checksum_is_refused_naming_it(forgery, trained_run, fmu8, tmp_path):
+    """Item 4: a checkpoint whose checksum is right (anyone can recompute it) but whose history,
+    generator states, optimizer state or counters do not fit the run gives one CheckpointError
+    naming the file and the key, before anything is trained or written."""
+    import shutil
+    import sys
+
+    from optocool.training.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+    from optocool.training.engine import train
+
+    run = tmp_path / "run"
+    shutil.copytree(trained_run, run)
+    ck = load_checkpoint(run / "checkpoint.pt")
+    forge, key = FORGERIES[forgery]
+    forge(ck)
+    limit = sys.getrecursionlimit()
+    sys.setrecursionlimit(20000)  # a forger may write deeper than optocool reads
+    try:
+        save_checkpoint(run / "checkpoint.pt", ck)
+    finally:
+        sys.setrecursionlimit(limit)
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    with pytest.raises(CheckpointError) as e:
+        train(_tiny(epochs=2), run, resume=True, progress=False, fmu_path=fmu8)
+    msg = str(e.value)
+    assert str(run / "checkpoint.pt") in msg and key in msg and "\n" not in msg, msg
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before

@@ -811,6 +811,8 @@ def parse_override(item: str) -> tuple[list[str], object]:
         raise ConfigError(f"--set {item!r}: must be section.key=value (e.g. train.epochs=2) or name=value")
     try:
         value = tomllib.loads(f"v = {text}")["v"]
+    except RecursionError:
+        raise ConfigError(f"--set {item[:60]!r}...: nested too deeply (lists or tables)") from None
     except tomllib.TOMLDecodeError:
         if not all(c.isalnum() or c in "_-+." for c in text):
             raise ConfigError(
@@ -912,11 +914,15 @@ def load_config(path: str | Path, overrides=()) -> ExperimentConfig:
             data = json.loads(text)
         except json.JSONDecodeError as e:
             raise ConfigError(f"{p}: malformed JSON: {e}") from None
+        except RecursionError:
+            raise ConfigError(f"{p}: nested too deeply (lists or objects) for a run's config.json") from None
         return _from_run_json(data, where, overrides)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: malformed TOML: {e}") from None
+    except RecursionError:
+        raise ConfigError(f"{p}: nested too deeply (arrays or tables) for a config file") from None
     return config_from_dict(apply_overrides(data, overrides), where=where, name=p.stem)
 
 

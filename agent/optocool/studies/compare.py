@@ -151,7 +151,7 @@ def learned_rows(entries, cfg: ExperimentConfig, trajectories: int, steps: int, 
         return {}
     try:
         data = json.loads(Path(path).read_text())
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, RecursionError) as e:
         raise ConfigError(f"learned results {path}: cannot be read ({e})") from None
     out = {}
     for key in entries:
@@ -429,7 +429,7 @@ def _tune_spec(spec, task, tuned, fixed, n, steps, batch, fmu, pool, progress) -
 def _load_partial(out_dir: Path, key: str) -> dict:
     try:
         d = json.loads((out_dir / PARTIAL).read_text())
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return {}
     return d.get("tasks", {}) if d.get("key") == key else {}
 

@@ -171,7 +171,7 @@ def read_trial(run_dir: Path) -> dict | None:
     """The trial.json of a run folder, or None (missing or unreadable)."""
     try:
         return json.loads((Path(run_dir) / TRIAL_FILE).read_text())
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return None
 
 

@@ -175,12 +175,55 @@ def load_checkpoint(path: str | Path, policy_only: bool = False) -> dict:
             ok = isinstance(ck.get("checksum"), str) and payload_checksum(body) == ck["checksum"]
         except TypeError:
             ok = False
+        except RecursionError:
+            raise CheckpointError(
+                f"{path}: nested too deeply for an optocool checkpoint (a damaged or forged file; delete it and retrain)"
+            ) from None
         if not ok:
             raise CheckpointError(
                 f"{path}: checksum mismatch: the file was modified or corrupted after "
                 "it was written (delete it and retrain, or restore a copy)"
             )
     return _renamed(ck)
+
+
+def _number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def check_resume_state(ck: dict, path: Path, columns) -> None:
+    """The parts of a checkpoint a resumed training reads as data, checked before anything is built
+    (a forged file passes the checksum, which anyone can recompute): ``history`` one record per
+    completed epoch with a number in each of ``columns`` (the learning curve's), the generator
+    states in ``rng`` loadable (NumPy's PCG64, torch's CPU generator) and ``best`` empty or a
+    validation record. CheckpointError naming the file and the key."""
+
+    def bad(key: str, why: str):
+        return CheckpointError(f"cannot resume {path}: key {key!r}: {why} (a damaged or forged checkpoint; retrain)")
+
+    hist, epoch = ck["history"], ck["epoch"]
+    if len(hist) != epoch:
+        raise bad("epoch", f"{epoch} epochs but {len(hist)} history records")
+    for i, h in enumerate(hist):
+        missing = [c for c in columns if c not in h]
+        if missing:
+            raise bad("history", f"record {i + 1} lacks {', '.join(missing)}")
+        wrong = [c for c in columns if not _number(h[c])]
+        if wrong:
+            raise bad("history", f"record {i + 1}: {wrong[0]} = {h[wrong[0]]!r} is not a number")
+        if h["epoch"] != i + 1:
+            raise bad("history", f"record {i + 1} is for epoch {h['epoch']!r}")
+    rng = ck["rng"]
+    try:
+        import numpy as np
+
+        np.random.PCG64().state = rng["numpy"]
+        torch.Generator().set_state(rng["torch"])
+    except Exception as e:  # KeyError, TypeError, ValueError, OverflowError, RuntimeError
+        raise bad("rng", f"not a generator state ({type(e).__name__}: {' '.join(str(e).split())[:120]})") from None
+    best = ck.get("best", {})
+    if best and not (_number(best.get("energy")) and isinstance(best.get("epoch"), int)):
+        raise bad("best", f"{best!r:.80} is not a validation record (epoch, energy)")
 
 
 def _renamed(ck: dict) -> dict:

@@ -58,7 +58,13 @@ from optocool.env import CoolingEnv, fmu_for
 from optocool.policy import Readout, make_policy
 from optocool.progress import tqdm
 from optocool.training.algorithms import ALGORITHMS, CHUNK, Algorithm
-from optocool.training.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, save_checkpoint
+from optocool.training.checkpoint import (
+    CheckpointError,
+    check_resume_state,
+    checkpoint_config,
+    load_checkpoint,
+    save_checkpoint,
+)
 from optocool.training.guard import check_finite
 from optocool.training.runfolder import RunLock, write_file
 
@@ -251,7 +257,51 @@ def _open_checkpoint(ck_path: Path, run_dir: Path, cfg: ExperimentConfig, resume
             f"cannot resume {ck_path}: it has {ck['epoch']} epochs, more than "
             f"train.epochs = {cfg.train.epochs} (raise train.epochs)"
         )
+    check_resume_state(ck, ck_path, CURVE_COLUMNS)
     return ck
+
+
+def _restore(ck: dict, ck_path: Path, policy, algo, env: CoolingEnv, gen: torch.Generator) -> None:
+    """Load a resumed run's weights, algorithm state and generators; CheckpointError (one line,
+    naming the file and the keys) for a state that does not fit this run's networks."""
+    keys = ", ".join(repr(k) for k in algo.state_dict())
+    groups = [{k: v for k, v in g.items() if k != "params"} for g in algo.optimizer.param_groups]
+    for what, load in (
+        ("key 'policy'", lambda: policy.load_state_dict(ck["policy"])),
+        (f"keys {keys}", lambda: algo.load_state_dict(ck)),
+        ("key 'optimizer'", lambda: _check_optimizer(algo.optimizer, groups)),
+        ("key 'rng'", lambda: setattr(env.rng.bit_generator, "state", ck["rng"]["numpy"])),
+        ("key 'rng'", lambda: gen.set_state(ck["rng"]["torch"])),
+    ):
+        try:
+            load()
+        except (KeyError, RuntimeError, ValueError, TypeError, OverflowError) as e:
+            why = " ".join(str(e).split())[:200]
+            raise CheckpointError(
+                f"cannot resume {ck_path}: {what}: {type(e).__name__}: {why} (delete the run folder and retrain)"
+            ) from None
+
+
+def _check_optimizer(opt: torch.optim.Optimizer, fresh: list[dict]) -> None:
+    """A loaded optimizer state fits its parameters: each hyperparameter of the type a new
+    optimizer has (``fresh``: its groups), each moment the shape of its parameter (torch checks
+    neither, and a wrong shape fails only at the next step)."""
+    if len(opt.param_groups) != len(fresh):
+        raise ValueError(f"{len(opt.param_groups)} parameter groups, expected {len(fresh)}")
+    for g, f in zip(opt.param_groups, fresh):
+        for k, v in f.items():
+            w = g.get(k)
+            same = isinstance(w, bool) == isinstance(v, bool) and (
+                isinstance(w, type(v)) or (isinstance(w, (int, float)) and isinstance(v, (int, float)))
+            )
+            if not same or (isinstance(v, tuple) and len(w) != len(v)):
+                raise TypeError(f"hyperparameter {k} = {w!r:.60}, expected a {type(v).__name__} like {v!r}")
+        for p in g["params"]:
+            for k, t in opt.state.get(p, {}).items():
+                if not isinstance(t, torch.Tensor):
+                    raise TypeError(f"state {k} is a {type(t).__name__}, expected a tensor")
+                if t.dim() and t.shape != p.shape:
+                    raise ValueError(f"state {k} has shape {tuple(t.shape)}, its parameter {tuple(p.shape)}")
 
 
 def algorithm_class(name: str) -> type[Algorithm]:
@@ -319,15 +369,7 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
     writer = val_env = None
     try:
         if ck is not None:
-            try:
-                policy.load_state_dict(ck["policy"])
-                algo.load_state_dict(ck)
-                env.rng.bit_generator.state = ck["rng"]["numpy"]
-                gen.set_state(ck["rng"]["torch"])
-            except (KeyError, RuntimeError, ValueError, TypeError) as e:
-                raise CheckpointError(
-                    f"cannot resume {ck_path}: {type(e).__name__}: {e} (delete the run folder and retrain)"
-                ) from None
+            _restore(ck, ck_path, policy, algo, env, gen)
             history = list(ck["history"])
             start = int(ck["epoch"])
         run_dir.mkdir(parents=True, exist_ok=True)
