@@ -49,7 +49,11 @@ def _worker(
     shm = shared_memory.SharedMemory(name=shm_name)
     try:
         a, _ = _arrays(shm.buf, B, N)
-        plant = FMUPlant(fmu_path, cfg, noise_source=noise_source, seed=seed, instance_name=f"worker-{lo}")
+        try:
+            plant = FMUPlant(fmu_path, cfg, noise_source=noise_source, seed=seed, instance_name=f"worker-{lo}")
+        except Exception as e:  # the reason goes to the parent (FMUError there), not a traceback here
+            conn.send(("failed", " ".join(str(e).split()) or type(e).__name__))
+            return
         conn.send(("ready", plant.batch))
         sl = slice(lo, hi)
         while True:
@@ -128,7 +132,10 @@ class ParallelFMUPlant:
             self._conns.append(parent)
             self._procs.append(p)
         for c in self._conns:
-            msg, arg = c.recv()
+            try:
+                msg, arg = c.recv()
+            except (EOFError, OSError):
+                msg, arg = "failed", "it exited before it was ready"
             if msg != "ready":
                 self.close()
                 raise FMUError(f"FMU worker failed to start: {arg}")
