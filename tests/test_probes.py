@@ -597,3 +597,71 @@ def test_a_forged_checkpoint_with_a_valid_checksum_is_refused_naming_it(forgery,
     msg = str(e.value)
     assert str(run / "checkpoint.pt") in msg and key in msg and "\n" not in msg, msg
     assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
+
+
+# ----------------------------------------------------------------------------- item 4: the real error surfaces
+_PARALLEL_MISSING = textwrap.dedent(
+    """
+    from optocool.config import default_config
+    from optocool.fmi import FMUError
+    from optocool.parallel import ParallelFMUPlant
+    try:
+        ParallelFMUPlant(%r, default_config("four_mode_linear").plant, 8, 2)
+    except FMUError as e:
+        print("FMUError:", e)
+    """
+)
+
+
+def test_a_worker_that_cannot_open_its_fmu_reports_why(tmp_path):
+    """A worker process whose FMU cannot be opened sends the reason to the parent (FMUError naming
+    it), instead of dying with a traceback that leaves the parent an EOFError."""
+    missing = tmp_path / "missing.fmu"
+    r = subprocess.run([PY, "-c", _PARALLEL_MISSING % str(missing)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    assert r.stdout.startswith(f"FMUError: FMU worker failed to start: FMU not found: {missing}"), r.stdout
+
+
+@pytest.mark.parametrize("damage", ["truncated", "not a zip", "a member's bytes flipped"])
+def test_a_damaged_fmu_is_an_fmu_error_and_the_cache_rebuilds_it_with_a_notice(
+    damage, fmu8, tmp_path, monkeypatch, capsys
+):
+    """Item 4: a damaged .fmu (BadZipFile, a bad CRC) is an FMUError naming it, and the FMU folder's
+    copy is rebuilt with a one-line notice on stderr (the build itself is stubbed: a copy)."""
+    import shutil
+    import zipfile
+
+    import optocool.fmus as fmus_mod
+    from optocool.config import default_config
+    from optocool.fmi import FMUError, FMUInstance
+
+    cfg = default_config("four_mode_linear")
+    path = tmp_path / fmu8.name
+    data = bytearray(fmu8.read_bytes())
+    if damage == "truncated":
+        data = data[: len(data) // 2]
+    elif damage == "not a zip":
+        data = bytearray(b"PK\x03\x04" + bytes(4000))
+    else:
+        with zipfile.ZipFile(fmu8) as z:
+            info = z.getinfo("modelDescription.xml")
+        at = info.header_offset + 30 + len(info.filename) + len(info.extra) + 10
+        data[at] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(FMUError) as e:
+        FMUInstance(path).close()
+    assert str(e.value).startswith(f"{path}: not a readable FMU ("), e.value
+
+    built = []
+
+    def build(preset, batch, out=None, quiet=False, binary="native", modes=None):
+        built.append(batch)
+        shutil.copy(fmu8, Path(out) / fmu8.name)
+        return Path(out) / fmu8.name
+
+    monkeypatch.setattr(fmus_mod, "build_fmu", build)
+    capsys.readouterr()
+    assert fmus_mod.ensure_fmu(cfg, 8, out=tmp_path, quiet=True) == path and built == [8]
+    FMUInstance(path).close()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"note: {path} is damaged (not a readable FMU"), err

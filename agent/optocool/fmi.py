@@ -52,6 +52,12 @@ def _group(names: list[str]) -> dict[str, list[tuple[tuple[int, ...], int]]]:
     return out
 
 
+def _unreadable(e: Exception) -> str:
+    """The reason an FMU file cannot be read, in one line (see :func:`optocool.fmus.ensure_fmu`)."""
+    why = " ".join(str(e).split())[:200]
+    return f"not a readable FMU ({type(e).__name__}: {why}); delete it, or rebuild it with `optocool build-fmu`"
+
+
 class FMUInstance:
     """One instance of the optocool plant FMU, with vectorised access by variable name."""
 
@@ -64,7 +70,10 @@ class FMUInstance:
         self.path = Path(fmu_path)
         if not self.path.is_file():
             raise FMUError(f"FMU not found: {self.path} (build it with `optocool build-fmu`)")
-        md = read_model_description(str(self.path))
+        try:
+            md = read_model_description(str(self.path))
+        except Exception as e:  # BadZipFile (truncated, a bad CRC), no or invalid modelDescription.xml
+            raise FMUError(f"{self.path}: {_unreadable(e)}") from None
         self.model_description = md
         self._vars = {v.name: v for v in md.modelVariables}
         if "core_hash" not in self._vars or "batch_size" not in self._vars:
@@ -79,7 +88,11 @@ class FMUInstance:
         self.batch = int(self._vars["batch_size"].start)
         self._groups = _group([(v.name, v.valueReference) for v in md.modelVariables])
         self._tmp = tempfile.mkdtemp(prefix="optocool_fmu_")
-        unzip = extract(str(self.path), unzipdir=self._tmp)
+        try:
+            unzip = extract(str(self.path), unzipdir=self._tmp)
+        except Exception as e:  # a damaged member (BadZipFile: bad CRC), a full temporary disk
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            raise FMUError(f"{self.path}: {_unreadable(e)}") from None
         self._fmu = FMU2Slave(
             guid=md.guid,
             unzipDirectory=unzip,

@@ -39,8 +39,9 @@ def ensure_fmu(cfg, batch: int, out=None, quiet: bool = False) -> Path:
     then find it."""
     import fcntl
     import os
+    import sys
 
-    from optocool.fmi import FMUInstance
+    from optocool.fmi import FMUError, FMUInstance
 
     path = cfg.fmu_path(batch) if out is None else Path(out) / cfg.fmu_path(batch).name
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -51,8 +52,10 @@ def ensure_fmu(cfg, batch: int, out=None, quiet: bool = False) -> Path:
             try:
                 FMUInstance(path).close()
                 return path
-            except Exception:  # stale core (FMUError), truncated or foreign file (zip/XML errors): rebuild
-                pass
+            except Exception as e:  # a stale core: rebuilt quietly; a damaged or foreign file: with a notice
+                if not (isinstance(e, FMUError) and str(e).startswith("stale FMU")):
+                    why = " ".join(str(e).split()).removeprefix(f"{path}: ").removeprefix(f"{path} ").split(";")[0]
+                    print(f"note: {path} is damaged ({why[:200]}); rebuilding it", file=sys.stderr)
         return build_fmu(cfg.preset, batch, out=path.parent, quiet=quiet, modes=cfg.plant.n_modes)
     finally:
         os.close(fd)  # releases the lock
