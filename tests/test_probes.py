@@ -48,10 +48,28 @@ def _noise(folder: Path, fmu: Path, drive=0.0, xi_scale=1.0, steps=20, h=0.05) -
     return write_input_csv(folder / "noise.csv", input_signals(xi, h, np.full((steps, 1), drive)))
 
 
-def _simulate(binary: str, **noise):
+def _make(out: str, *args: str, mkdir: bool = False):
+    """``noise_file make OUT --fmu FMU --steps 20 --step-size 0.05 ARGS`` (OUT in the folder unless absolute)."""
+
+    def make(folder, fmus):
+        if mkdir:
+            (folder / out).mkdir()
+        opts = {"--steps": "20", "--step-size": "0.05", **dict(zip(args[::2], args[1::2]))}
+        fmu = fmus("four_mode_linear", 1)
+        return ["-m", "optocool.noise_file", "make", str(folder / out), "--fmu", str(fmu)] + [
+            x for kv in opts.items() for x in kv
+        ]
+
+    return make
+
+
+def _simulate(binary: str, rename: tuple[str, str] | None = None, **noise):
     def make(folder, fmus):
         fmu = fmus("four_mode_linear", 1, binary)
         f = _noise(folder, fmu, **noise)
+        if rename:
+            head, _, rest = f.read_text().partition("\n")
+            f.write_text(head.replace(f'"{rename[0]}"', f'"{rename[1]}"') + "\n" + rest)
         return ["-m", "optocool.noise_file", "simulate", str(fmu), str(f), "--output-file", str(folder / "out.csv")] + [
             "--start-values",
             "noise_source",
@@ -79,6 +97,23 @@ PROBES = [
         for b in ("native", "stock")
     ),
     Probe("a valid noise file", _simulate("native"), 0, "", timeout=60),
+    # item 8: a misspelt or unknown column is refused, naming it and the FMU's inputs
+    *(
+        Probe(f"a noise file with column {bad!r}", _simulate("native", rename=("drive[1]", bad)), 2, start, timeout=60)
+        for bad, start in (
+            ("Drive[1]", "error: {d}/noise.csv: column 'Drive[1]' is not an input of "),
+            ("drive[2]", "error: {d}/noise.csv: column 'drive[2]' is not an input of "),
+            ("xi[1,5,1]", "error: {d}/noise.csv: column 'xi[1,5,1]' is not an input of "),
+        )
+    ),
+    # items 4, 8: noise_file make
+    Probe("make into a folder", _make("out", mkdir=True), 2, "error: cannot write {d}/out: it is a directory"),
+    Probe("make onto a read-only location", _make("/sys/noise.csv"), 2, "error: cannot write /sys/noise.csv: "),
+    Probe("make 10**7 steps", _make("n.csv", "--steps", "10000000"), 2, "error: --steps = 10000000: must be in [1, "),
+    *(
+        Probe(f"make --drive {v}", _make("n.csv", "--drive", v), 2, f"error: --drive = {v}: must be a finite number")
+        for v in ("nan", "inf")
+    ),
     # item 7: bounded reads
     Probe(
         "train /dev/zero", lambda d, f: ["-m", "optocool.cli", "train", "/dev/zero"], 2, "error: /dev/zero: larger than"

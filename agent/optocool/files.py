@@ -48,6 +48,8 @@ def write_files(files: dict[str | Path, Content], what: str = "") -> list[Path]:
                     f"{label}{path} is a symbolic link (to {os.readlink(path)}): optocool does not write "
                     "through links; remove it"
                 )
+            if path.is_dir():
+                raise RunFolderError(f"cannot write {label}{path}: it is a directory (name a file)")
             try:
                 fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
             except OSError as e:
@@ -68,7 +70,10 @@ def write_files(files: dict[str | Path, Content], what: str = "") -> list[Path]:
                 kept = f" (the previous {what or 'file'} is kept)" if path.is_file() else ""
                 raise RunFolderError(f"cannot write {label}{path}: {_reason(e)}{kept}") from None
         for tmp, path in staged:
-            os.replace(tmp, path)
+            try:
+                os.replace(tmp, path)
+            except OSError as e:  # a directory made there meanwhile, another file system, ...
+                raise RunFolderError(f"cannot write {label}{path}: {_reason(e)}") from None
     except BaseException:
         for tmp, _ in staged:
             try:

@@ -35,6 +35,10 @@ import numpy as np
 
 from optocool.files import NOISE_MAX_BYTES, FileTooLargeError, RunFolderError, read_bounded, write_file
 
+#: the most characters one value takes in a noise file: a float64's shortest round-trip repr
+#: (at most 24, e.g. -1.2345678901234567e-100) and its comma
+BYTES_PER_VALUE = 25
+
 
 class NoiseFileError(ValueError):
     """A bad noise/input file or argument (one-line message naming the file, row and column)."""
@@ -185,7 +189,7 @@ def simulate(fmu, signals: np.ndarray, start_values: dict | None = None, output=
 
 
 # ---------------------------------------------------------------------------- command line
-def _fmu_shape(fmu) -> tuple[int, int]:
+def _model_variables(fmu) -> dict:
     from fmpy import read_model_description
 
     if not Path(fmu).is_file():
@@ -194,10 +198,40 @@ def _fmu_shape(fmu) -> tuple[int, int]:
         md = read_model_description(str(fmu))
     except Exception as e:  # not a zip, no modelDescription.xml, invalid XML
         raise NoiseFileError(f"{fmu}: not a readable FMU ({e})") from None
-    v = {x.name: x for x in md.modelVariables}
+    return {x.name: x for x in md.modelVariables}
+
+
+def _fmu_shape(fmu) -> tuple[int, int]:
+    v = _model_variables(fmu)
     if "batch_size" not in v or "n_modes" not in v:
         raise NoiseFileError(f"{fmu} is not an optocool plant FMU (no batch_size/n_modes)")
     return int(v["batch_size"].start), int(v["n_modes"].start)
+
+
+def _ranges(names) -> str:
+    """``drive[1..8], xi[1..8,1..4,1..2]``: indexed names summarised by their index ranges."""
+    out: dict[str, list] = {}
+    for n in names:
+        base, sep, idx = n.partition("[")
+        if not sep:
+            out.setdefault(base, [])
+            continue
+        ix = [int(i) for i in idx.rstrip("]").split(",")]
+        cur = out.setdefault(base, [[i, i] for i in ix])
+        for r, i in zip(cur, ix):
+            r[0], r[1] = min(r[0], i), max(r[1], i)
+    return ", ".join(b + ("[" + ",".join(f"{lo}..{hi}" for lo, hi in r) + "]" if r else "") for b, r in out.items())
+
+
+def check_columns(fmu, signals: np.ndarray, where) -> None:
+    """Every column of an input file is ``time`` or an input of ``fmu`` (fmpy drops the others
+    silently, so a misspelt drive[1] would run at drive 0): NoiseFileError naming the column and the
+    FMU's inputs otherwise."""
+    inputs = [n for n, x in _model_variables(fmu).items() if x.causality == "input"]
+    known = {"time", *inputs}
+    for n in signals.dtype.names:
+        if n not in known:
+            raise NoiseFileError(f"{where}: column {n!r} is not an input of {fmu} (allowed: time, {_ranges(inputs)})")
 
 
 def main(argv=None) -> int:
@@ -221,11 +255,18 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     try:
         if a.cmd == "make":
-            if not 1 <= a.steps <= 10**7:
-                raise NoiseFileError(f"--steps = {a.steps}: must be in [1, 10000000]")
             if a.seed < 0:
                 raise NoiseFileError(f"--seed = {a.seed}: must be >= 0")
+            if not math.isfinite(a.drive):
+                raise NoiseFileError(f"--drive = {a.drive}: must be a finite number (the reader refuses others)")
             B, N = _fmu_shape(a.fmu)
+            # two rows a step, each of time, B drives and 2 B N normals, at most BYTES_PER_VALUE each
+            most = max(1, NOISE_MAX_BYTES // (2 * BYTES_PER_VALUE * (1 + B + 2 * B * N)))
+            if not 1 <= a.steps <= most:
+                raise NoiseFileError(
+                    f"--steps = {a.steps}: must be in [1, {most}] for B = {B}, N = {N} (a noise file holds at "
+                    f"most {NOISE_MAX_BYTES >> 20} MiB)"
+                )
             xi = np.random.default_rng(a.seed).standard_normal((a.steps, B, N, 2))
             sig = input_signals(xi, a.step_size, np.full((a.steps, B), a.drive))
             print(f"wrote {write_input_csv(a.output, sig)} ({a.steps} steps of {a.step_size}, B = {B}, N = {N})")
@@ -235,7 +276,9 @@ def main(argv=None) -> int:
             if not Path(a.fmu).is_file():
                 raise NoiseFileError(f"FMU not found: {a.fmu}")
             sv = dict(zip(a.start_values[::2], a.start_values[1::2]))
-            res = simulate(a.fmu, read_input_csv(a.input_file), sv, a.output_variables)
+            signals = read_input_csv(a.input_file)
+            check_columns(a.fmu, signals, a.input_file)
+            res = simulate(a.fmu, signals, sv, a.output_variables)
             from fmpy.util import write_csv
 
             out = a.output_file or f"{Path(a.fmu).stem}_out.csv"
