@@ -114,6 +114,37 @@ PROBES = [
         Probe(f"make --drive {v}", _make("n.csv", "--drive", v), 2, f"error: --drive = {v}: must be a finite number")
         for v in ("nan", "inf")
     ),
+    # item 3: sweeps that cannot run end within ~30 s with one line instead of waiting forever
+    Probe(
+        "sweep --address 127.0.0.1:1 (nothing listens)",
+        lambda d, f: _sweep(d, "--address", "127.0.0.1:1"),
+        2,
+        "error: cannot reach Ray at 127.0.0.1:1: ",
+        timeout=30,
+    ),
+    Probe(
+        "sweep --address to a host that does not answer",
+        lambda d, f: _sweep(d, "--address", "10.255.255.1:6379"),
+        2,
+        "error: cannot reach Ray at 10.255.255.1:6379: ",
+        timeout=30,
+    ),
+    Probe(
+        "sweep --cpus-per-trial 100 on a 1-cpu Ray",
+        lambda d, f: _sweep(d, "--num-cpus", "1", "--cpus-per-trial", "100"),
+        2,
+        "error: --cpus-per-trial = 100: more than the 1 CPUs of the Ray cluster",
+        timeout=90,
+        slow=True,
+    ),
+    Probe(
+        "sweep with train.workers = 4 on a 1-cpu Ray",
+        lambda d, f: _sweep(d, "--num-cpus", "1", "--set", "train.workers=4", "--set", "train.batch=8"),
+        2,
+        "error: train.workers = 4: a trial reserves 4 CPUs, which is more than the 1 CPUs of the Ray cluster",
+        timeout=90,
+        slow=True,
+    ),
     # item 7: bounded reads
     Probe(
         "train /dev/zero", lambda d, f: ["-m", "optocool.cli", "train", "/dev/zero"], 2, "error: /dev/zero: larger than"
@@ -137,6 +168,10 @@ PROBES = [
         "error: {d}/run/checkpoint.pt: 1153433600 bytes, larger than",
     ),
 ]
+
+
+def _sweep(folder: Path, *args: str) -> list[str]:
+    return ["-m", "optocool.cli", "sweep", "four_mode_linear_fast", "--seeds", "0", "--out", str(folder / "sw"), *args]
 
 
 def _big(path: Path, size: int) -> Path:

@@ -57,7 +57,7 @@ def test_set_gives_the_same_config_as_the_toml(tmp_path):
     [
         ("train.epoch=2", "unknown key 'epoch'"),
         ("trian.epochs=2", "unknown section or key 'trian'"),
-        ("train.epochs=0", "train.epochs must be >= 1"),
+        ("train.epochs=0", "train.epochs = 0: must be in [1, 1000000]"),
         ("train.epochs=2.5", "train].epochs = 2.5: must be an integer"),
         ("train.lr=fast", "train].lr = 'fast': must be a number"),
         ("policy.observation=partial", "policy.observation = 'partial'"),
@@ -140,7 +140,7 @@ def test_grid_plan_is_the_product_of_the_values_times_the_seeds():
         ("train.lr=", "must be section.key=v1,v2"),
         ("train.lr=1e-3,,2e-3", "must be section.key"),
         ("train.seed=1,2", "give the seeds with --seeds"),
-        ("train.epochs=2,0", "train.epochs must be"),
+        ("train.epochs=2,0", "train.epochs = 0: must be in"),
     ]:
         with pytest.raises(ConfigError, match=expect):
             sweep_mod.plan("four_mode_linear", [0], [item])

@@ -516,6 +516,49 @@ def _ray_token_available() -> bool:
     return (Path.home() / ".ray" / "auth_token").is_file()
 
 
+#: how long :func:`gcs_problem` waits for a Ray cluster's GCS to answer [s]
+GCS_PROBE_S = 5.0
+
+
+def gcs_problem(address: str, timeout: float = GCS_PROBE_S) -> str | None:
+    """Why no Ray GCS answers at ``address`` (``host:port``) within ``timeout`` seconds, or None.
+
+    One gRPC call of the GCS's GetClusterId: a GCS answers it (or refuses it unauthenticated), a
+    closed port or an unknown host fails at once, a silent host at the deadline, and an HTTP server
+    (a proxy) answers with an HTTP status. ``auto``, ``local`` and ``ray://`` (Ray Client) addresses
+    are left to Ray (None) but for a TCP connection to a ``ray://`` host."""
+    import socket
+
+    if address in ("auto", "local"):
+        return None
+    if address.startswith("ray://"):
+        host, _, port = address[len("ray://") :].rpartition(":")
+        try:
+            socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+        except (OSError, ValueError) as e:
+            return f"no connection to the Ray Client server within {timeout:g} s ({e})"
+        return None
+    import grpc
+
+    channel = grpc.insecure_channel(address)
+    try:
+        call = channel.unary_unary(
+            "/ray.rpc.NodeInfoGcsService/GetClusterId", request_serializer=bytes, response_deserializer=bytes
+        )
+        call(b"", timeout=timeout)
+    except grpc.RpcError as e:
+        code, why = e.code(), " ".join(str(e.details() or "").split())[:160]
+        if code in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED):
+            return f"no Ray GCS answered within {timeout:g} s ({why or code.name}); start one with `ray start --head`"
+        if "http2 header with status" in why:
+            return f"the server there is not a Ray GCS ({why})"
+    except ValueError as e:  # an address grpc cannot parse
+        return f"not a host:port address ({e})"
+    finally:
+        channel.close()
+    return None
+
+
 def start_ray(address: str | None = None, num_cpus: int | None = None, attempts: int = 1, **kw):
     """(ray, started): connect to Ray (the running one, ``address``, or a new local one of ``num_cpus``).
 
@@ -538,6 +581,9 @@ def start_ray(address: str | None = None, num_cpus: int | None = None, attempts:
         return ray, False
     if num_cpus is not None and num_cpus < 1:
         raise ConfigError(f"--num-cpus = {num_cpus}: must be >= 1")
+    problem = gcs_problem(address) if address else None
+    if problem:  # ray.init would retry for minutes, printing only its GCS warnings
+        raise ConfigError(f"cannot reach Ray at {address}: {problem}")
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no reporting to the internet
     opts = dict(include_dashboard=False, log_to_driver=False, logging_level="ERROR", **kw)
     for attempt in range(1, attempts + 1):
@@ -554,6 +600,24 @@ def start_ray(address: str | None = None, num_cpus: int | None = None, attempts:
                 where = f"at {address}" if address else "locally"
                 raise ConfigError(f"cannot start or reach Ray {where}: {msg}") from None
     raise AssertionError("unreachable")
+
+
+def _check_cpus(ray, todo: list[dict], cpus_per_trial: float | None) -> None:
+    """A trial that reserves more CPUs than the Ray cluster has would stay queued forever: ConfigError."""
+    total = float(ray.cluster_resources().get("CPU", 0.0))
+    for t in todo:
+        workers = t["config"]["train"]["workers"]
+        need = cpus_per_trial or float(workers)
+        if need > total:
+            head = (
+                f"--cpus-per-trial = {cpus_per_trial:g}:"
+                if cpus_per_trial
+                else f"train.workers = {workers}: a trial reserves {workers} CPUs, which is"
+            )
+            raise ConfigError(
+                f"{head} more than the {total:g} CPUs of the Ray cluster (a trial would wait forever); "
+                + ("lower it" if cpus_per_trial else "lower train.workers or give --cpus-per-trial")
+            )
 
 
 def sweep(
@@ -602,6 +666,7 @@ def sweep(
 
         ray, started = start_ray(address, num_cpus)
         try:
+            _check_cpus(ray, todo, cpus_per_trial)
             refs = {}
             remote_trial = ray.remote(trial)
             for t in todo:
