@@ -433,43 +433,82 @@ class Stopped(BaseException):
         self.signum = signum
 
 
+#: the signals that arrived during this :func:`main` (a signal inside an FMU call reaches the
+#: caller as the FMU's error, FMUError: the signal, not that error, is then what is reported)
+_SIGNALLED: list[int] = []
+
+
 def _stop(signum, frame):
+    _SIGNALLED.append(signum)
     raise Stopped(signum)
 
 
-def main(argv=None) -> int:
+def _interrupt(signum, frame):
+    _SIGNALLED.append(signum)
+    raise KeyboardInterrupt
+
+
+def _signal_exit(signum: int, hint: str) -> int:
+    """The one line and the exit status of a command stopped by ``signum``."""
     import signal
 
-    a = parser().parse_args(argv)
-    # imported after parsing: `optocool --help` and `--version` do not load torch
-    from optocool.config import ConfigError
-    from optocool.fmi import FMUError
-    from optocool.training.checkpoint import CheckpointError
-    from optocool.training.guard import NonFiniteError
-    from optocool.training.runfolder import RunFolderError
-
-    hint = "re-run the same command" if a.cmd in ("sweep", "run", "compare") else "resume with --resume"
-    try:
-        for sig in (signal.SIGTERM, signal.SIGHUP):
-            signal.signal(sig, _stop)
-    except ValueError:  # not the main thread: leave the signals alone
-        pass
-    try:
-        rc = a.fn(a)
-    except (ConfigError, FMUError, CheckpointError, RunFolderError, NonFiniteError) as e:
-        print("error: " + " ".join(str(e).split()), file=sys.stderr)
-        return 2
-    except OSError as e:  # full disk, read-only or forbidden folder, ...: the reason, not a traceback
-        print(f"error: {os_error_message(e)}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
+    if signum == signal.SIGINT:
         print(f"interrupted (checkpoints written so far are kept; {hint})", file=sys.stderr)
         return 130
+    name = signal.Signals(signum).name
+    print(f"stopped by {name} (checkpoints written so far are kept; {hint})", file=sys.stderr)
+    return 128 + signum
+
+
+def main(argv=None) -> int:
+    """The command line; returns the exit status. Ctrl-C (at any moment, start-up and FMU calls
+    included) gives one line and 130, SIGTERM and SIGHUP one line and 128 + the signal's number;
+    the signal handlers are restored on return."""
+    import signal
+
+    _SIGNALLED.clear()
+    handlers = {}
+    try:
+        for sig, fn in ((signal.SIGTERM, _stop), (signal.SIGHUP, _stop), (signal.SIGINT, _interrupt)):
+            old = signal.getsignal(sig)
+            if sig == signal.SIGINT and old is not signal.default_int_handler:
+                continue  # Ctrl-C ignored or handled by the caller: leave it so
+            signal.signal(sig, fn)
+            handlers[sig] = old
+    except ValueError:  # not the main thread: leave the signals alone
+        pass
+    hint = "resume with --resume"
+    try:
+        a = parser().parse_args(argv)
+        if a.cmd in ("sweep", "run", "compare"):
+            hint = "re-run the same command"
+        # imported after parsing: `optocool --help` and `--version` do not load torch
+        from optocool.config import ConfigError
+        from optocool.fmi import FMUError
+        from optocool.training.checkpoint import CheckpointError
+        from optocool.training.guard import NonFiniteError
+        from optocool.training.runfolder import RunFolderError
+
+        try:
+            rc = a.fn(a)
+        except (ConfigError, FMUError, CheckpointError, RunFolderError, NonFiniteError) as e:
+            if _SIGNALLED:  # the signal arrived inside an FMU call and came back as its error
+                return _signal_exit(_SIGNALLED[-1], hint)
+            print("error: " + " ".join(str(e).split()), file=sys.stderr)
+            return 2
+        except OSError as e:  # full disk, read-only or forbidden folder, ...: the reason, not a traceback
+            if _SIGNALLED:
+                return _signal_exit(_SIGNALLED[-1], hint)
+            print(f"error: {os_error_message(e)}", file=sys.stderr)
+            return 2
+        return int(rc or 0)
+    except KeyboardInterrupt:
+        return _signal_exit(signal.SIGINT, hint)
     except Stopped as e:
-        name = signal.Signals(e.signum).name
-        print(f"stopped by {name} (checkpoints written so far are kept; {hint})", file=sys.stderr)
-        return 128 + e.signum
-    return int(rc or 0)
+        return _signal_exit(e.signum, hint)
+    finally:
+        for sig, old in handlers.items():
+            signal.signal(sig, old)
 
 
 if __name__ == "__main__":

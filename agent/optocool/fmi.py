@@ -52,6 +52,14 @@ def _group(names: list[str]) -> dict[str, list[tuple[tuple[int, ...], int]]]:
     return out
 
 
+def _reraise_interrupt(why: str) -> None:
+    """Ctrl-C while the slave's Python code ran inside an FMU call: the slave turned the
+    KeyboardInterrupt into an error status with the exception's name logged; raise it again here,
+    so the caller sees the interrupt, not an FMU failure."""
+    if re.search(r"\bKeyboardInterrupt\b", why):
+        raise KeyboardInterrupt
+
+
 def _unreadable(e: Exception) -> str:
     """The reason an FMU file cannot be read, in one line (see :func:`optocool.fmus.ensure_fmu`)."""
     why = " ".join(str(e).split())[:200]
@@ -163,7 +171,9 @@ class FMUInstance:
         if status > 1:
             if status == 4:
                 self._fatal = True
-            raise FMUError(f"{fname} returned {_STATUS[status] if status < 6 else status}: {self._log_since(n0)}")
+            why = self._log_since(n0)
+            _reraise_interrupt(why)
+            raise FMUError(f"{fname} returned {_STATUS[status] if status < 6 else status}: {why}")
 
     def _call(self, fname: str, *args):
         if self._fatal:
@@ -179,7 +189,9 @@ class FMUInstance:
             if st == 4:
                 self._fatal = True
             how = f"returned {_STATUS[st]}" if isinstance(st, int) and 0 <= st < 6 else "failed"
-            raise FMUError(f"{fname} {how}: {self._log_since(n0, str(e))}") from None
+            why = self._log_since(n0, str(e))
+            _reraise_interrupt(why)
+            raise FMUError(f"{fname} {how}: {why}") from None
 
     # ------------------------------------------------------------------ fast numeric access
     def set_real(self, vr: np.ndarray, values: np.ndarray):
