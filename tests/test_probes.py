@@ -735,3 +735,105 @@ def test_a_damaged_fmu_is_an_fmu_error_and_the_cache_rebuilds_it_with_a_notice(
     FMUInstance(path).close()
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"note: {path} is damaged (not a readable FMU"), err
+
+
+# ----------------------------------------------------------------------------- item 5: Ctrl-C
+_INTERRUPT_IN_FMU = textwrap.dedent(
+    """
+    import os, signal, sys
+    import numpy as np
+    from optocool import cli
+    from optocool_plant.slave import MembraneCavityBase
+
+    real = MembraneCavityBase.do_step
+
+    def do_step(self, t, h):
+        os.kill(os.getpid(), signal.SIGINT)  # delivered at the next bytecode: inside fmi2DoStep
+        return real(self, t, h)
+
+    def busy(a):
+        from optocool.config import default_config
+        from optocool.env import CoolingEnv
+
+        MembraneCavityBase.do_step = do_step  # before instantiation: the library binds the method then
+        env = CoolingEnv(default_config("four_mode_linear"), 1, fmu_path=sys.argv[1])
+        env.reset()
+        env.step(np.zeros(1, int))
+        print("not interrupted")
+
+    cli._cmd_limits = busy
+    sys.exit(cli.main(["limits", "four_mode_linear"]))
+    """
+)
+
+_INTERRUPT_AT_START = textwrap.dedent(
+    """
+    import os, signal, sys
+    from optocool import cli
+
+    real = cli.parser
+
+    def parser():
+        os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C while the command line is being read
+        return real()
+
+    cli.parser = parser
+    sys.exit(cli.main(["train", "four_mode_linear"]))
+    """
+)
+
+
+@pytest.mark.parametrize(
+    "where, script", [("inside fmi2DoStep", _INTERRUPT_IN_FMU), ("during start-up", _INTERRUPT_AT_START)]
+)
+def test_ctrl_c_anywhere_gives_the_interrupt_line_and_130(where, script, fmu_b1):
+    """Item 5: Ctrl-C while the slave runs inside an FMU call (the slave turns the KeyboardInterrupt
+    into fmi2Error) or while the command starts is the interrupt, not an FMU error or a traceback."""
+    r = subprocess.run([PY, "-c", script, str(fmu_b1)], capture_output=True, text=True, timeout=120)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 130 and "not interrupted" not in r.stdout, (r.returncode, r.stderr)
+    assert len(lines) == 1 and lines[0].startswith("interrupted (checkpoints written so far are kept"), r.stderr
+
+
+@pytest.mark.slow
+def test_ctrl_c_with_fmu_workers_is_one_line_and_the_run_resumes_bit_for_bit(tmp_path):
+    """Item 5: Ctrl-C (SIGINT to the whole process group, as a terminal sends it) of a training with
+    train.workers = 2: the interrupt line and 130, no worker traceback (EOFError,
+    KeyboardInterrupt) and no 'leaked shared_memory' warning; the resumed run ends with the weights
+    of an uninterrupted one, bit for bit."""
+    import signal
+    import time
+
+    from optocool.training.checkpoint import load_checkpoint
+
+    sets = ["train.workers=2", "train.batch=8", "train.steps=1000", "train.epochs=8", "train.checkpoint_every=1"]
+
+    def train(run, *extra):
+        argv = [PY, "-m", "optocool.cli", "train", "four_mode_linear", "--run-dir", str(run), *extra]
+        return argv + [x for s in sets for x in ("--set", s)]
+
+    whole = subprocess.run(train(tmp_path / "whole"), capture_output=True, text=True, timeout=600)
+    assert whole.returncode == 0, whole.stderr[-2000:]
+    p = subprocess.Popen(
+        train(tmp_path / "cut"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    try:
+        t0 = time.time()
+        while not (tmp_path / "cut" / "checkpoint.pt").exists() and time.time() - t0 < 300:
+            time.sleep(0.05)
+        time.sleep(0.3)
+        os.killpg(p.pid, signal.SIGINT)
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    text = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip() and not ln.startswith("train ")]
+    assert p.returncode == 130, err[-3000:]
+    assert text == [text[-1]] and text[-1].startswith("interrupted (checkpoints written so far are kept"), err[-3000:]
+    done = load_checkpoint(tmp_path / "cut" / "checkpoint.pt")["epoch"]
+    assert 1 <= done < 8, done
+    again = subprocess.run(train(tmp_path / "cut", "--resume"), capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-2000:]
+    a, b = (load_checkpoint(tmp_path / r / "checkpoint.pt") for r in ("whole", "cut"))
+    assert all(torch.equal(a["policy"][k], b["policy"][k]) for k in a["policy"])

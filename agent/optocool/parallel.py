@@ -13,6 +13,7 @@ loaded FMU). Start-up costs about a second per worker; use it for long runs.
 from __future__ import annotations
 
 import multiprocessing as mp
+import signal
 from multiprocessing import shared_memory
 from pathlib import Path
 
@@ -46,6 +47,10 @@ def _arrays(buf, B: int, N: int):
 def _worker(
     conn, shm_name: str, B: int, N: int, lo: int, hi: int, fmu_path: str, cfg: PlantConfig, noise_source: str, seed: int
 ):
+    # Ctrl-C and a closed terminal reach the whole process group: the parent unwinds and closes
+    # the workers (or, if it dies, their pipe ends: EOF below), so a worker itself ignores them
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
     shm = shared_memory.SharedMemory(name=shm_name)
     try:
         a, _ = _arrays(shm.buf, B, N)
@@ -57,7 +62,11 @@ def _worker(
         conn.send(("ready", plant.batch))
         sl = slice(lo, hi)
         while True:
-            cmd, arg = conn.recv()
+            try:
+                cmd, arg = conn.recv()
+            except (EOFError, OSError):  # the parent is gone: nothing to report to
+                plant.close()
+                return
             try:
                 if cmd == "step":
                     h, with_energy = arg
@@ -152,9 +161,13 @@ class ParallelFMUPlant:
         return B + 2 * B * N + 2 * B * N + 3 * B + B * N
 
     def _all(self, cmd, arg=None):
-        for c in self._conns:
-            c.send((cmd, arg))
-        errs = [m for m in (c.recv() for c in self._conns) if m[0] != "ok"]
+        try:
+            for c in self._conns:
+                c.send((cmd, arg))
+            replies = [c.recv() for c in self._conns]
+        except (EOFError, OSError) as e:  # a worker died (killed, out of memory)
+            raise FMUError(f"an FMU worker process exited during {cmd!r} ({type(e).__name__})") from None
+        errs = [m for m in replies if m[0] != "ok"]
         if errs:
             raise FMUError(errs[0][1])
 

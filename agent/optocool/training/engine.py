@@ -366,7 +366,7 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
     T, B, A = tc.steps, tc.batch, cfg.action.n_actions
     threads_before = torch.get_num_threads()
     env = CoolingEnv(cfg, B, seed=tc.seed, fmu_path=fmu, instance_name="train", workers=tc.workers)
-    writer = val_env = None
+    writer = val_env = bar = None
     try:
         if ck is not None:
             _restore(ck, ck_path, policy, algo, env, gen)
@@ -484,6 +484,8 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
         if start == tc.epochs:  # nothing left to do: still leave a consistent folder
             save(start)
     finally:
+        if bar is not None:  # ends the progress line: an error or the interrupt line starts a line of its own
+            bar.close()
         torch.set_num_threads(threads_before)
         env.close()
         if val_env is not None:
