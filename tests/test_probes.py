@@ -48,10 +48,28 @@ def _noise(folder: Path, fmu: Path, drive=0.0, xi_scale=1.0, steps=20, h=0.05) -
     return write_input_csv(folder / "noise.csv", input_signals(xi, h, np.full((steps, 1), drive)))
 
 
-def _simulate(binary: str, **noise):
+def _make(out: str, *args: str, mkdir: bool = False):
+    """``noise_file make OUT --fmu FMU --steps 20 --step-size 0.05 ARGS`` (OUT in the folder unless absolute)."""
+
+    def make(folder, fmus):
+        if mkdir:
+            (folder / out).mkdir()
+        opts = {"--steps": "20", "--step-size": "0.05", **dict(zip(args[::2], args[1::2]))}
+        fmu = fmus("four_mode_linear", 1)
+        return ["-m", "optocool.noise_file", "make", str(folder / out), "--fmu", str(fmu)] + [
+            x for kv in opts.items() for x in kv
+        ]
+
+    return make
+
+
+def _simulate(binary: str, rename: tuple[str, str] | None = None, **noise):
     def make(folder, fmus):
         fmu = fmus("four_mode_linear", 1, binary)
         f = _noise(folder, fmu, **noise)
+        if rename:
+            head, _, rest = f.read_text().partition("\n")
+            f.write_text(head.replace(f'"{rename[0]}"', f'"{rename[1]}"') + "\n" + rest)
         return ["-m", "optocool.noise_file", "simulate", str(fmu), str(f), "--output-file", str(folder / "out.csv")] + [
             "--start-values",
             "noise_source",
@@ -79,6 +97,54 @@ PROBES = [
         for b in ("native", "stock")
     ),
     Probe("a valid noise file", _simulate("native"), 0, "", timeout=60),
+    # item 8: a misspelt or unknown column is refused, naming it and the FMU's inputs
+    *(
+        Probe(f"a noise file with column {bad!r}", _simulate("native", rename=("drive[1]", bad)), 2, start, timeout=60)
+        for bad, start in (
+            ("Drive[1]", "error: {d}/noise.csv: column 'Drive[1]' is not an input of "),
+            ("drive[2]", "error: {d}/noise.csv: column 'drive[2]' is not an input of "),
+            ("xi[1,5,1]", "error: {d}/noise.csv: column 'xi[1,5,1]' is not an input of "),
+        )
+    ),
+    # items 4, 8: noise_file make
+    Probe("make into a folder", _make("out", mkdir=True), 2, "error: cannot write {d}/out: it is a directory"),
+    Probe("make onto a read-only location", _make("/sys/noise.csv"), 2, "error: cannot write /sys/noise.csv: "),
+    Probe("make 10**7 steps", _make("n.csv", "--steps", "10000000"), 2, "error: --steps = 10000000: must be in [1, "),
+    *(
+        Probe(f"make --drive {v}", _make("n.csv", "--drive", v), 2, f"error: --drive = {v}: must be a finite number")
+        for v in ("nan", "inf")
+    ),
+    # item 3: sweeps that cannot run end within ~30 s with one line instead of waiting forever
+    Probe(
+        "sweep --address 127.0.0.1:1 (nothing listens)",
+        lambda d, f: _sweep(d, "--address", "127.0.0.1:1"),
+        2,
+        "error: cannot reach Ray at 127.0.0.1:1: ",
+        timeout=30,
+    ),
+    Probe(
+        "sweep --address to a host that does not answer",
+        lambda d, f: _sweep(d, "--address", "10.255.255.1:6379"),
+        2,
+        "error: cannot reach Ray at 10.255.255.1:6379: ",
+        timeout=30,
+    ),
+    Probe(
+        "sweep --cpus-per-trial 100 on a 1-cpu Ray",
+        lambda d, f: _sweep(d, "--num-cpus", "1", "--cpus-per-trial", "100"),
+        2,
+        "error: --cpus-per-trial = 100: more than the 1 CPUs of the Ray cluster",
+        timeout=90,
+        slow=True,
+    ),
+    Probe(
+        "sweep with train.workers = 4 on a 1-cpu Ray",
+        lambda d, f: _sweep(d, "--num-cpus", "1", "--set", "train.workers=4", "--set", "train.batch=8"),
+        2,
+        "error: train.workers = 4: a trial reserves 4 CPUs, which is more than the 1 CPUs of the Ray cluster",
+        timeout=90,
+        slow=True,
+    ),
     # item 7: bounded reads
     Probe(
         "train /dev/zero", lambda d, f: ["-m", "optocool.cli", "train", "/dev/zero"], 2, "error: /dev/zero: larger than"
@@ -102,6 +168,10 @@ PROBES = [
         "error: {d}/run/checkpoint.pt: 1153433600 bytes, larger than",
     ),
 ]
+
+
+def _sweep(folder: Path, *args: str) -> list[str]:
+    return ["-m", "optocool.cli", "sweep", "four_mode_linear_fast", "--seeds", "0", "--out", str(folder / "sw"), *args]
 
 
 def _big(path: Path, size: int) -> Path:
@@ -136,6 +206,161 @@ def test_probe(probe: Probe, tmp_path, build_fmu):
     assert rc == probe.rc, err
     if probe.rc:
         assert len(lines) == 1 and lines[0].startswith(probe.start.format(d=tmp_path)), err
+
+
+# ----------------------------------------------------------------------------- in-process probes
+@dataclass(frozen=True)
+class CliProbe:
+    """A probe of ``optocool ARGV`` run in this process (``cli.main``: no interpreter start-up, so a
+    row takes well under a second): ``argv(folder)`` -> the arguments; exit ``rc`` and one line on
+    stderr starting with ``start`` (``{d}``: the folder). ``memory``: this machine's memory as the
+    memory checks see it [bytes] (None: the real one)."""
+
+    name: str
+    argv: Callable
+    rc: int
+    start: str
+    memory: int | None = None
+
+
+def _set(*items: str, cmd: str = "configs", config: str = "four_mode_linear_fast") -> Callable:
+    return lambda d: [cmd, config, *(x for item in items for x in ("--set", item))]
+
+
+def _train(*items: str) -> Callable:
+    return lambda d: [
+        "train",
+        "four_mode_linear_fast",
+        "--run-dir",
+        str(d / "run"),
+        *(x for i in items for x in ("--set", i)),
+    ]
+
+
+GiB = 1 << 30
+CLI_PROBES = [
+    # item 4: seeds beyond what torch and NumPy take are refused when the config is read
+    *(
+        CliProbe(f"{key} = {v}", _set(f"{key}={v}"), 2, f"error: {key} = {v}: must be an integer in [0, 2**63 - 1]")
+        for key in ("train.seed", "eval.seed", "train.validate_seed")
+        for v in (2**64, -1)
+    ),
+    # item 4: devices torch has no use of here
+    *(
+        CliProbe(f"train.device = {dev}", _train(f"train.device='{dev}'"), 2, f"error: train.device = '{dev}': ")
+        for dev in ("meta", "mps", "cuda", "cuda:7", "xla")
+    ),
+    # item 4: network widths: bounded, integers, and their memory counted (PPO's critic and buffers too)
+    CliProbe(
+        "policy.hidden = [65536, 65536]",
+        _set("policy.hidden=[65536, 65536]"),
+        2,
+        "error: policy.hidden = [65536, 65536]: the policy network (4.3e+09 weights",
+        memory=16 * GiB,
+    ),
+    CliProbe(
+        "ppo.critic_hidden = [30000, 30000]",
+        _set("ppo.critic_hidden=[30000, 30000]"),
+        2,
+        "error: ppo.critic_hidden = [30000, 30000]: the critic network (9e+08 weights",
+        memory=16 * GiB,
+    ),
+    CliProbe(
+        "ppo.critic_hidden = [1e6, 1e6]",
+        _set("ppo.critic_hidden=[1e6, 1e6]"),
+        2,
+        "error: {d_config} with --set [ppo].critic_hidden = [1000000.0, 1000000.0]: must be a list of integers",
+    ),
+    CliProbe(
+        "ppo.critic_hidden = [1000000, 1000000]",
+        _set("ppo.critic_hidden=[1000000, 1000000]"),
+        2,
+        "error: ppo.critic_hidden = [1000000, 1000000]: must be a list of 1 to 64 widths in [1, 65536]",
+    ),
+    CliProbe(
+        "policy.hidden = [1] * 65",
+        _set("policy.hidden=[" + ", ".join(["1"] * 65) + "]"),
+        2,
+        "error: policy.hidden = [1, 1, 1",
+    ),
+    CliProbe(
+        "PPO's buffers count (train.steps x batch that fit REINFORCE's)",
+        _set("train.steps=20000", "train.batch=2500", config="four_mode_linear_ppo"),
+        2,
+        "error: train.steps = 20000 x train.batch = 2500: the training buffers (PPO's included): needs",
+        memory=16 * GiB,
+    ),
+    # item 8: silent truncation and missing bounds
+    CliProbe(
+        "policy.hidden = [16.7]",
+        _set("policy.hidden=[16.7]"),
+        2,
+        "error: {d_config} with --set [policy].hidden = [16.7]: must be a list of integers",
+    ),
+    CliProbe(
+        "train.epochs = 10**9", _set(f"train.epochs={10**9}"), 2, f"error: train.epochs = {10**9}: must be in [1, "
+    ),
+    CliProbe(
+        "an integer beyond int64",
+        _set(f"eval.record_every={2**70}"),
+        2,
+        "error: {d_config} with --set [eval].record_every",
+    ),
+    # item 4: nesting deeper than the parsers' recursion
+    CliProbe(
+        "TOML nested 100000 deep",
+        lambda d: ["configs", str(_deep(d / "deep.toml", "a = ", "[", "]"))],
+        2,
+        "error: {d}/deep.toml: nested too deeply",
+    ),
+    CliProbe(
+        "TOML tables nested 5000 deep",
+        lambda d: ["configs", str(_deep(d / "deep.toml", "x = ", "{a = ", "}", depth=5000))],
+        2,
+        "error: {d}/deep.toml: nested too deeply",
+    ),
+    CliProbe(
+        "JSON nested 100000 deep",
+        lambda d: ["configs", str(_deep(d / "config.json", '{"plant": ', "[", "]", "}"))],
+        2,
+        "error: {d}/config.json: nested too deeply",
+    ),
+    CliProbe(
+        "--set nested 100000 deep", _set("train.x=" + "[" * 100000 + "]" * 100000), 2, "error: --set 'train.x=[[[[[["
+    ),
+    CliProbe(
+        "policy.obs_scale = 1e-320",
+        _set("policy.obs_scale=1e-320"),
+        2,
+        "error: policy.obs_scale = 1e-320: must be 0 (the thermal rms",
+    ),
+]
+
+
+def _deep(path: Path, head: str, open_: str, close: str, tail: str = "", depth: int = 100000) -> Path:
+    """A file nested ``depth`` deep: head + open_ * depth + "1" + close * depth + tail."""
+    path.write_text(head + open_ * depth + "1" + close * depth + tail + "\n")
+    return path
+
+
+@pytest.mark.parametrize("probe", [pytest.param(p, id=p.name) for p in CLI_PROBES])
+def test_cli_probe(probe: CliProbe, tmp_path, capsys, monkeypatch):
+    import signal
+
+    from optocool import cli, config
+
+    if probe.memory is not None:
+        monkeypatch.setattr(config, "memory_bytes", lambda: probe.memory)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        rc = cli.main(probe.argv(tmp_path))
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    start = probe.start.format(d=tmp_path, d_config=config.CONFIG_DIR / "four_mode_linear_fast.toml")
+    assert rc == probe.rc and len(lines) == 1 and lines[0].startswith(start), err
 
 
 # ----------------------------------------------------------------------------- item 1, FMI level
@@ -327,3 +552,288 @@ def test_a_stop_signal_gives_one_line_and_128_plus_its_number(sig):
     assert p.returncode == 128 + getattr(signal, sig), (p.returncode, err)
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"stopped by {sig} (checkpoints written so far are kept"), err
+
+
+# ----------------------------------------------------------------------------- item 4: forged checkpoints
+def _forge_history(ck):
+    del ck["history"][0]["mean_return"]
+
+
+def _forge_history_value(ck):
+    ck["history"][0]["wall_time"] = "yesterday"
+
+
+def _forge_numpy_rng(state):
+    def forge(ck):
+        ck["rng"]["numpy"] = state
+
+    return forge
+
+
+def _forge_torch_rng(value):
+    def forge(ck):
+        ck["rng"]["torch"] = value
+
+    return forge
+
+
+def _forge_optimizer_shape(ck):
+    state = ck["optimizer"]["state"]
+    k = sorted(state)[0]
+    state[k]["exp_avg"] = torch.zeros(3)
+
+
+def _forge_optimizer_groups(ck):
+    ck["optimizer"]["param_groups"][0]["lr"] = "fast"
+
+
+def _forge_baseline(ck):
+    ck["return_baseline"] = {"sum": "much", "count": 1}
+
+
+def _forge_epoch(ck):
+    ck["epoch"] = 2  # more epochs than the history holds
+
+
+def _forge_deep(ck):
+    x = []
+    for _ in range(5000):
+        x = [x]
+    ck["history"][0]["deep"] = x
+
+
+try:
+    import torch
+except ImportError:  # pragma: no cover
+    torch = None
+
+FORGERIES = {
+    "history without a column": (_forge_history, "key 'history'"),
+    "history with a text value": (_forge_history_value, "key 'history'"),
+    "numpy rng: another generator": (
+        _forge_numpy_rng({"bit_generator": "MT19937", "state": {"key": [0] * 624, "pos": 0}}),
+        "key 'rng'",
+    ),
+    "numpy rng: a state beyond 128 bits": (
+        _forge_numpy_rng(
+            {"bit_generator": "PCG64", "state": {"state": 2**200, "inc": 1}, "has_uint32": 0, "uinteger": 0}
+        ),
+        "key 'rng'",
+    ),
+    "numpy rng: not a dict": (_forge_numpy_rng([1, 2]), "key 'rng'"),
+    "torch rng: three bytes": (_forge_torch_rng(None), "key 'rng'"),
+    "optimizer: a moment of another shape": (_forge_optimizer_shape, "key 'optimizer'"),
+    "optimizer: a text learning rate": (_forge_optimizer_groups, "key 'optimizer'"),
+    "return baseline: a text sum": (_forge_baseline, "'return_baseline'"),
+    "epoch beyond the history": (_forge_epoch, "key 'epoch'"),
+    "history nested 5000 deep": (_forge_deep, ""),
+}
+
+
+@pytest.fixture(scope="module")
+def trained_run(fmu8, tmp_path_factory):
+    from optocool.training.engine import train
+
+    run = tmp_path_factory.mktemp("forged") / "run"
+    train(_tiny(epochs=1), run, progress=False, fmu_path=fmu8)
+    return run
+
+
+@pytest.mark.parametrize("forgery", list(FORGERIES))
+def test_a_forged_checkpoint_with_a_valid_checksum_is_refused_naming_it(forgery, trained_run, fmu8, tmp_path):
+    """Item 4: a checkpoint whose checksum is right (anyone can recompute it) but whose history,
+    generator states, optimizer state or counters do not fit the run gives one CheckpointError
+    naming the file and the key, before anything is trained or written."""
+    import shutil
+    import sys
+
+    from optocool.training.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+    from optocool.training.engine import train
+
+    run = tmp_path / "run"
+    shutil.copytree(trained_run, run)
+    ck = load_checkpoint(run / "checkpoint.pt")
+    forge, key = FORGERIES[forgery]
+    forge(ck)
+    limit = sys.getrecursionlimit()
+    sys.setrecursionlimit(20000)  # a forger may write deeper than optocool reads
+    try:
+        save_checkpoint(run / "checkpoint.pt", ck)
+    finally:
+        sys.setrecursionlimit(limit)
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    with pytest.raises(CheckpointError) as e:
+        train(_tiny(epochs=2), run, resume=True, progress=False, fmu_path=fmu8)
+    msg = str(e.value)
+    assert str(run / "checkpoint.pt") in msg and key in msg and "\n" not in msg, msg
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
+
+
+# ----------------------------------------------------------------------------- item 4: the real error surfaces
+_PARALLEL_MISSING = textwrap.dedent(
+    """
+    from optocool.config import default_config
+    from optocool.fmi import FMUError
+    from optocool.parallel import ParallelFMUPlant
+    try:
+        ParallelFMUPlant(%r, default_config("four_mode_linear").plant, 8, 2)
+    except FMUError as e:
+        print("FMUError:", e)
+    """
+)
+
+
+def test_a_worker_that_cannot_open_its_fmu_reports_why(tmp_path):
+    """A worker process whose FMU cannot be opened sends the reason to the parent (FMUError naming
+    it), instead of dying with a traceback that leaves the parent an EOFError."""
+    missing = tmp_path / "missing.fmu"
+    r = subprocess.run([PY, "-c", _PARALLEL_MISSING % str(missing)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    assert r.stdout.startswith(f"FMUError: FMU worker failed to start: FMU not found: {missing}"), r.stdout
+
+
+@pytest.mark.parametrize("damage", ["truncated", "not a zip", "a member's bytes flipped"])
+def test_a_damaged_fmu_is_an_fmu_error_and_the_cache_rebuilds_it_with_a_notice(
+    damage, fmu8, tmp_path, monkeypatch, capsys
+):
+    """Item 4: a damaged .fmu (BadZipFile, a bad CRC) is an FMUError naming it, and the FMU folder's
+    copy is rebuilt with a one-line notice on stderr (the build itself is stubbed: a copy)."""
+    import shutil
+    import zipfile
+
+    import optocool.fmus as fmus_mod
+    from optocool.config import default_config
+    from optocool.fmi import FMUError, FMUInstance
+
+    cfg = default_config("four_mode_linear")
+    path = tmp_path / fmu8.name
+    data = bytearray(fmu8.read_bytes())
+    if damage == "truncated":
+        data = data[: len(data) // 2]
+    elif damage == "not a zip":
+        data = bytearray(b"PK\x03\x04" + bytes(4000))
+    else:
+        with zipfile.ZipFile(fmu8) as z:
+            info = z.getinfo("modelDescription.xml")
+        at = info.header_offset + 30 + len(info.filename) + len(info.extra) + 10
+        data[at] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(FMUError) as e:
+        FMUInstance(path).close()
+    assert str(e.value).startswith(f"{path}: not a readable FMU ("), e.value
+
+    built = []
+
+    def build(preset, batch, out=None, quiet=False, binary="native", modes=None):
+        built.append(batch)
+        shutil.copy(fmu8, Path(out) / fmu8.name)
+        return Path(out) / fmu8.name
+
+    monkeypatch.setattr(fmus_mod, "build_fmu", build)
+    capsys.readouterr()
+    assert fmus_mod.ensure_fmu(cfg, 8, out=tmp_path, quiet=True) == path and built == [8]
+    FMUInstance(path).close()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"note: {path} is damaged (not a readable FMU"), err
+
+
+# ----------------------------------------------------------------------------- item 5: Ctrl-C
+_INTERRUPT_IN_FMU = textwrap.dedent(
+    """
+    import os, signal, sys
+    import numpy as np
+    from optocool import cli
+    from optocool_plant.slave import MembraneCavityBase
+
+    real = MembraneCavityBase.do_step
+
+    def do_step(self, t, h):
+        os.kill(os.getpid(), signal.SIGINT)  # delivered at the next bytecode: inside fmi2DoStep
+        return real(self, t, h)
+
+    def busy(a):
+        from optocool.config import default_config
+        from optocool.env import CoolingEnv
+
+        MembraneCavityBase.do_step = do_step  # before instantiation: the library binds the method then
+        env = CoolingEnv(default_config("four_mode_linear"), 1, fmu_path=sys.argv[1])
+        env.reset()
+        env.step(np.zeros(1, int))
+        print("not interrupted")
+
+    cli._cmd_limits = busy
+    sys.exit(cli.main(["limits", "four_mode_linear"]))
+    """
+)
+
+_INTERRUPT_AT_START = textwrap.dedent(
+    """
+    import os, signal, sys
+    from optocool import cli
+
+    real = cli.parser
+
+    def parser():
+        os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C while the command line is being read
+        return real()
+
+    cli.parser = parser
+    sys.exit(cli.main(["train", "four_mode_linear"]))
+    """
+)
+
+
+@pytest.mark.parametrize(
+    "where, script", [("inside fmi2DoStep", _INTERRUPT_IN_FMU), ("during start-up", _INTERRUPT_AT_START)]
+)
+def test_ctrl_c_anywhere_gives_the_interrupt_line_and_130(where, script, fmu_b1):
+    """Item 5: Ctrl-C while the slave runs inside an FMU call (the slave turns the KeyboardInterrupt
+    into fmi2Error) or while the command starts is the interrupt, not an FMU error or a traceback."""
+    r = subprocess.run([PY, "-c", script, str(fmu_b1)], capture_output=True, text=True, timeout=120)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 130 and "not interrupted" not in r.stdout, (r.returncode, r.stderr)
+    assert len(lines) == 1 and lines[0].startswith("interrupted (checkpoints written so far are kept"), r.stderr
+
+
+@pytest.mark.slow
+def test_ctrl_c_with_fmu_workers_is_one_line_and_the_run_resumes_bit_for_bit(tmp_path):
+    """Item 5: Ctrl-C (SIGINT to the whole process group, as a terminal sends it) of a training with
+    train.workers = 2: the interrupt line and 130, no worker traceback (EOFError,
+    KeyboardInterrupt) and no 'leaked shared_memory' warning; the resumed run ends with the weights
+    of an uninterrupted one, bit for bit."""
+    import signal
+    import time
+
+    from optocool.training.checkpoint import load_checkpoint
+
+    sets = ["train.workers=2", "train.batch=8", "train.steps=1000", "train.epochs=8", "train.checkpoint_every=1"]
+
+    def train(run, *extra):
+        argv = [PY, "-m", "optocool.cli", "train", "four_mode_linear", "--run-dir", str(run), *extra]
+        return argv + [x for s in sets for x in ("--set", s)]
+
+    whole = subprocess.run(train(tmp_path / "whole"), capture_output=True, text=True, timeout=600)
+    assert whole.returncode == 0, whole.stderr[-2000:]
+    p = subprocess.Popen(
+        train(tmp_path / "cut"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    try:
+        t0 = time.time()
+        while not (tmp_path / "cut" / "checkpoint.pt").exists() and time.time() - t0 < 300:
+            time.sleep(0.05)
+        time.sleep(0.3)
+        os.killpg(p.pid, signal.SIGINT)
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    text = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip() and not ln.startswith("train ")]
+    assert p.returncode == 130, err[-3000:]
+    assert text == [text[-1]] and text[-1].startswith("interrupted (checkpoints written so far are kept"), err[-3000:]
+    done = load_checkpoint(tmp_path / "cut" / "checkpoint.pt")["epoch"]
+    assert 1 <= done < 8, done
+    again = subprocess.run(train(tmp_path / "cut", "--resume"), capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-2000:]
+    a, b = (load_checkpoint(tmp_path / r / "checkpoint.pt") for r in ("whole", "cut"))
+    assert all(torch.equal(a["policy"][k], b["policy"][k]) for k in a["policy"])

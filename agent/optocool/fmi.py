@@ -66,6 +66,20 @@ def _read_index(path: Path) -> dict | None:
         return json.loads(z.read(INDEX_NAME))
 
 
+def _reraise_interrupt(why: str) -> None:
+    """Ctrl-C while the slave's Python code ran inside an FMU call: the slave turned the
+    KeyboardInterrupt into an error status with the exception's name logged; raise it again here,
+    so the caller sees the interrupt, not an FMU failure."""
+    if re.search(r"\bKeyboardInterrupt\b", why):
+        raise KeyboardInterrupt
+
+
+def _unreadable(e: Exception) -> str:
+    """The reason an FMU file cannot be read, in one line (see :func:`optocool.fmus.ensure_fmu`)."""
+    why = " ".join(str(e).split())[:200]
+    return f"not a readable FMU ({type(e).__name__}: {why}); delete it, or rebuild it with `optocool build-fmu`"
+
+
 class FMUInstance:
     """One instance of the optocool plant FMU, with vectorised access by variable name."""
 
@@ -78,9 +92,13 @@ class FMUInstance:
         self.path = Path(fmu_path)
         if not self.path.is_file():
             raise FMUError(f"FMU not found: {self.path} (build it with `optocool build-fmu`)")
-        index = _read_index(self.path)
-        if index is None:  # an FMU without optocool's index: the model description (slow for large B N)
-            md = read_model_description(str(self.path))
+        try:
+            index = _read_index(self.path)
+            if index is None:  # an FMU without optocool's index: the model description (slow for large B N)
+                md = read_model_description(str(self.path))
+        except Exception as e:  # BadZipFile (truncated, a bad CRC), no or invalid modelDescription.xml
+            raise FMUError(f"{self.path}: {_unreadable(e)}") from None
+        if index is None:
             self.__dict__["model_description"] = md
             consts = {v.name: v.start for v in md.modelVariables if v.name in ("core_hash", "n_modes", "batch_size")}
             if len(consts) < 3:
@@ -105,8 +123,12 @@ class FMUInstance:
         self.batch = int(consts["batch_size"])
         self._tmp = tempfile.mkdtemp(prefix="optocool_fmu_")
         # the binaries and resources only: the binary never reads the model description
-        with zipfile.ZipFile(self.path) as z:
-            z.extractall(self._tmp, [n for n in z.namelist() if index is None or n != "modelDescription.xml"])
+        try:
+            with zipfile.ZipFile(self.path) as z:
+                z.extractall(self._tmp, [n for n in z.namelist() if index is None or n != "modelDescription.xml"])
+        except Exception as e:  # a damaged member (BadZipFile: bad CRC), a full temporary disk
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            raise FMUError(f"{self.path}: {_unreadable(e)}") from None
         self._fmu = FMU2Slave(
             guid=guid,
             unzipDirectory=self._tmp,
@@ -183,7 +205,9 @@ class FMUInstance:
         if status > 1:
             if status == 4:
                 self._fatal = True
-            raise FMUError(f"{fname} returned {_STATUS[status] if status < 6 else status}: {self._log_since(n0)}")
+            why = self._log_since(n0)
+            _reraise_interrupt(why)
+            raise FMUError(f"{fname} returned {_STATUS[status] if status < 6 else status}: {why}")
 
     def _call(self, fname: str, *args):
         if self._fatal:
@@ -199,7 +223,9 @@ class FMUInstance:
             if st == 4:
                 self._fatal = True
             how = f"returned {_STATUS[st]}" if isinstance(st, int) and 0 <= st < 6 else "failed"
-            raise FMUError(f"{fname} {how}: {self._log_since(n0, str(e))}") from None
+            why = self._log_since(n0, str(e))
+            _reraise_interrupt(why)
+            raise FMUError(f"{fname} {how}: {why}") from None
 
     # ------------------------------------------------------------------ fast numeric access
     def set_real(self, vr: np.ndarray, values: np.ndarray):
