@@ -713,8 +713,10 @@ def test_a_damaged_fmu_is_an_fmu_error_and_the_cache_rebuilds_it_with_a_notice(
     elif damage == "not a zip":
         data = bytearray(b"PK\x03\x04" + bytes(4000))
     else:
-        with zipfile.ZipFile(fmu8) as z:
-            info = z.getinfo("modelDescription.xml")
+        from optocool_plant.build import INDEX_NAME
+
+        with zipfile.ZipFile(fmu8) as z:  # the variable index: read on every open (the XML is not)
+            info = z.getinfo(INDEX_NAME)
         at = info.header_offset + 30 + len(info.filename) + len(info.extra) + 10
         data[at] ^= 0xFF
     path.write_bytes(bytes(data))
