@@ -435,6 +435,34 @@ def test_signal_observation_sees_only_the_noisy_signal(build_fmu):
         assert np.all(np.abs(noise) > 1e-3)  # the imprecision noise is there: sqrt(S/dt) ~ 3
 
 
+def test_detector_noise_with_fmu_workers_is_bit_identical_to_one_process(build_fmu):
+    """train.workers = 2 with imprecision and backaction: each worker steps its half of the batch
+    with the detector normals the caller drew for the whole batch, so observations (the signal y),
+    energies and states equal those of one process bit for bit."""
+    from optocool.env import CoolingEnv
+
+    cfg = config_from_dict(
+        {
+            "plant": {"preset": "membrane", "modes": 4, "imprecision": 0.5, "backaction": 2e-3},
+            "policy": {"observation": "signal"},
+        }
+    )
+    acts = np.random.default_rng(2).integers(0, 11, size=(30, 4))
+    runs = []
+    for workers in (1, 2):
+        fmu = build_fmu("membrane", 4 // workers, modes=4)
+        with CoolingEnv(cfg, 4, seed=5, fmu_path=fmu, workers=workers) as env:
+            obs, e = env.reset()
+            out = [obs.copy(), e.copy()]
+            for a in acts:
+                obs, e = env.step(a)
+                out += [obs.copy(), e]
+            out += list(env.state())
+        runs.append(out)
+    assert all(np.array_equal(x, y) for x, y in zip(*runs))
+    assert not np.array_equal(runs[0][0], runs[0][2])  # the signal moves (and carries the noise)
+
+
 # ---------------------------------------------------------------------------- controllers and bounds
 def _rollout_energy(cfg, controller, fmu, B, warm, spaced, snaps, seed=4):
     """Mean total energy over ``snaps`` recordings ``spaced`` steps apart after ``warm`` steps, and

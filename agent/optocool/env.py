@@ -98,11 +98,6 @@ class CoolingEnv:
         if self.workers > 1:
             from optocool.parallel import ParallelFMUPlant
 
-            if cfg.plant.detector_noise:
-                raise FMUError(
-                    "workers > 1 with detector noise (imprecision or backaction > 0): not supported; use workers = 1"
-                )
-
             if self.batch % self.workers:
                 raise FMUError(f"workers = {workers}: must divide the batch {batch}")
             self.plant = ParallelFMUPlant(
@@ -144,7 +139,6 @@ class CoolingEnv:
         if q0 is None:
             q0, p0 = thermal_state(self.rng.standard_normal((self.batch, self.n_modes, 2)), self._ebar)
         xi_y0 = self.rng.standard_normal(self.batch) if self._det is not None and self._imprecise else None
-        # (the parallel plant has no detector inputs: refused above with detector noise)
         Q, Qd = self.plant.reset(q0, p0, alpha0) if xi_y0 is None else self.plant.reset(q0, p0, alpha0, xi_y0)
         self.t = 0
         e0 = total_energy(energy(q0, p0))

@@ -19,23 +19,34 @@ from pathlib import Path
 
 import numpy as np
 
+from optocool_plant.core import BACKACTION_NORMALS
 from optocool_plant.params import PlantConfig
 
 from optocool.fmi import FMUError, FMUPlant
 
 
-def _arrays(buf, B: int, N: int):
-    """Views into one shared buffer: (drive, normals, q, p, Q, Qd, E_total, energy)."""
-    sizes = [
+def _sizes(B: int, N: int) -> list[tuple[str, tuple[int, ...]]]:
+    """The shared arrays: inputs (drive, noise and detector normals, the first signal's xi_y0),
+    the state, and the outputs (Q, Qdot, the signal y, energies)."""
+    return [
         ("drive", (B,)),
         ("normals", (B, N, 2)),
+        ("xi_y", (B,)),
+        ("xi_F", (B, BACKACTION_NORMALS)),
+        ("xi_y0", (B,)),
         ("q", (B, N)),
         ("p", (B, N)),
         ("Q", (B,)),
         ("Qd", (B,)),
+        ("y", (B,)),
         ("etot", (B,)),
         ("energy", (B, N)),
     ]
+
+
+def _arrays(buf, B: int, N: int):
+    """Views into one shared buffer, by name (:func:`_sizes`), and its length in float64s."""
+    sizes = _sizes(B, N)
     out, off = {}, 0
     for name, shape in sizes:
         n = int(np.prod(shape))
@@ -61,6 +72,7 @@ def _worker(
             return
         conn.send(("ready", plant.batch))
         sl = slice(lo, hi)
+        det = plant.detector_inputs  # (xi_y, xi_F) views of the worker's input buffer, or None
         while True:
             try:
                 cmd, arg = conn.recv()
@@ -70,18 +82,20 @@ def _worker(
             try:
                 if cmd == "step":
                     h, with_energy = arg
+                    if det is not None:
+                        det[0][...], det[1][...] = a["xi_y"][sl], a["xi_F"][sl]
                     r = plant.step(
                         a["drive"][sl],
                         a["normals"][sl] if noise_source == "input" else None,
                         h=h,
                         with_energy=with_energy,
                     )
-                    a["Q"][sl], a["Qd"][sl] = r[0], r[1]
+                    a["Q"][sl], a["Qd"][sl], a["y"][sl] = r[0], r[1], plant.y
                     if with_energy:
                         a["etot"][sl] = r[2]
                 elif cmd == "reset":
-                    Q, Qd = plant.reset(a["q"][sl], a["p"][sl])
-                    a["Q"][sl], a["Qd"][sl] = Q, Qd
+                    Q, Qd = plant.reset(a["q"][sl], a["p"][sl], None, a["xi_y0"][sl] if arg else None)
+                    a["Q"][sl], a["Qd"][sl], a["y"][sl] = Q, Qd, plant.y
                 elif cmd == "energy":
                     a["energy"][sl] = plant.energy()
                 elif cmd == "state":
@@ -158,7 +172,7 @@ class ParallelFMUPlant:
 
     @staticmethod
     def _size(B, N):
-        return B + 2 * B * N + 2 * B * N + 3 * B + B * N
+        return sum(int(np.prod(shape)) for _, shape in _sizes(B, N))
 
     def _all(self, cmd, arg=None):
         try:
@@ -171,13 +185,15 @@ class ParallelFMUPlant:
         if errs:
             raise FMUError(errs[0][1])
 
-    def reset(self, q0=None, p0=None, alpha0=None):
+    def reset(self, q0=None, p0=None, alpha0=None, xi_y0=None):
         if alpha0 is not None:
             raise ValueError("alpha0: not supported with workers")
         B, N = self.batch, self.n_modes
         self._a["q"][...] = np.broadcast_to(0.0 if q0 is None else q0, (B, N))
         self._a["p"][...] = np.broadcast_to(0.0 if p0 is None else p0, (B, N))
-        self._all("reset")
+        if xi_y0 is not None:
+            self._a["xi_y0"][...] = xi_y0
+        self._all("reset", xi_y0 is not None)
         self.time = 0.0
         return self._a["Q"].copy(), self._a["Qd"].copy()
 
@@ -185,6 +201,19 @@ class ParallelFMUPlant:
     def inputs(self) -> tuple[np.ndarray, np.ndarray | None]:
         """Views (drive (B,), normals (B, N, 2) or None) of the shared inputs (as FMUPlant.inputs)."""
         return self._a["drive"], self._a["normals"] if self.noise_source == "input" else None
+
+    @property
+    def detector_inputs(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Views (xi_y (B,), xi_F (B, K)) of the shared detector normals (noise_source 'input' with
+        detector noise, as FMUPlant.detector_inputs), else None."""
+        if not (self.noise_source == "input" and self.cfg.detector_noise):
+            return None
+        return self._a["xi_y"], self._a["xi_F"]
+
+    @property
+    def y(self) -> np.ndarray:
+        """The detector signal of the last step or reset (B,) (Q without detector noise)."""
+        return self._a["y"]
 
     def step(self, drive, normals=None, h: float | None = None, with_energy: bool = False):
         self._a["drive"][...] = drive
