@@ -87,6 +87,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "optocool.studies.ablation",
         "optocool.studies.fmu_docs",
         "optocool.studies.cross_terms",
+        "optocool.studies.scaling",
     ),
     "cli": ("optocool.cli", "optocool.__main__"),
 }

@@ -9,6 +9,7 @@
     optocool thermalization [--out D]                 paper Fig. A1 (a)-(d): no feedback
     optocool limits CONFIG [--json]                   exact lower bounds on the energy (LQR/LQG)
     optocool sweep CONFIG --seeds 0 1 .. --out D      seeds x grid of trainings on Ray (optocool.studies.sweep)
+    optocool study scaling [--out D] [--budget B]     the scaling study: N modes, detector noise (issue 26)
 
 ``--set section.key=value`` (repeatable; train, evaluate, run, compare, sweep) overrides one key of
 the config; it is parsed and validated exactly like the TOML file's keys, and the run's config.json
@@ -202,6 +203,26 @@ def _cmd_sweep(a):
     )
     print(f"results: {a.out}/sweep.md (sweep.json, figures)")
     return 0 if not res["counts"]["failed"] else 1
+
+
+def _cmd_study_scaling(a):
+    from optocool.studies.scaling import point_name, scaling, select_points
+
+    if a.list:
+        for p in select_points(a.points):
+            print(point_name(p))
+        return 0
+    res = scaling(
+        out=Path(a.out) if a.out else None,
+        seeds=a.seeds,
+        points=a.points,
+        budget=a.budget,
+        address=a.address,
+        num_cpus=a.num_cpus,
+    )
+    n = len(res["points"])
+    print(f"scaling: {n} point(s) finished; results: {a.out or 'runs/scaling_' + a.budget}/scaling.md (scaling.json)")
+    return 0
 
 
 def _add_set(p: argparse.ArgumentParser) -> None:
@@ -413,6 +434,32 @@ def parser() -> argparse.ArgumentParser:
         help="skip each run folder's paper figures and report.md (sweep.md is still written)",
     )
     s.set_defaults(fn=_cmd_sweep)
+    st = sub.add_parser("study", help="the studies: scaling (N modes, detector noise; on Ray)")
+    studies = st.add_subparsers(dest="study", required=True, metavar="STUDY", help="the study to run: scaling")
+    sc = studies.add_parser(
+        "scaling",
+        help="how cooling N modes from one signal scales with N and detector noise (optocool.studies.scaling)",
+        description="Every grid point: the bounds, the tuned baselines (registry compare) and the "
+        "learned recipe (one Ray trial per seed); resumable: a finished point is not recomputed. "
+        "Writes OUT/scaling.json, scaling.md, scaling_vs_N.png.",
+    )
+    sc.add_argument("--out", default=None, help="study folder (default: runs/scaling_<budget>); resumed")
+    sc.add_argument(
+        "--address", default=None, help="Ray cluster address (e.g. HEAD_IP:6379 or auto); default: a local Ray"
+    )
+    sc.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
+    sc.add_argument("--seeds", type=int, nargs="+", default=None, help="training seeds (default: full 0 1 2, smoke 0)")
+    sc.add_argument(
+        "--points", nargs="+", default=None, metavar="NAME", help="only these grid points (default: all; see --list)"
+    )
+    sc.add_argument(
+        "--budget",
+        choices=("smoke", "full"),
+        default="full",
+        help="full: the recipe and the 4000 x 20000 test set; smoke: 4 epochs, 200 x 4000, small tuning (default: full)",
+    )
+    sc.add_argument("--list", action="store_true", help="print the grid's point names and exit")
+    sc.set_defaults(fn=_cmd_study_scaling)
     return ap
 
 
@@ -448,7 +495,7 @@ def main(argv=None) -> int:
     from optocool.training.guard import NonFiniteError
     from optocool.training.runfolder import RunFolderError
 
-    hint = "re-run the same command" if a.cmd in ("sweep", "run", "compare") else "resume with --resume"
+    hint = "re-run the same command" if a.cmd in ("sweep", "run", "compare", "study") else "resume with --resume"
     try:
         for sig in (signal.SIGTERM, signal.SIGHUP):
             signal.signal(sig, _stop)

@@ -1,0 +1,232 @@
+"""The scaling study (issue 26, optocool.studies.scaling): the grid as configs, the rows, the
+verdicts, resuming, and (slow) one tiny point end to end."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from optocool.controllers.limits import dark_modes
+from optocool.studies import scaling as sc
+
+ROW_KEYS = {
+    "coupling",
+    "N",
+    "membrane",
+    "observation",
+    "imprecision",
+    "backaction",
+    "controller",
+    "E_final",
+    "E_final_se",
+    "seeds",
+    "per_mode",
+    "bound_full",
+    "bound_observed",
+}
+
+
+def _find(points, **kw):
+    return [p for p in points if all(p[k] == v for k, v in kw.items())]
+
+
+def test_grid_is_the_issues():
+    pts = sc.grid()
+    names = [sc.point_name(p) for p in pts]
+    assert len(set(names)) == len(names)
+    lin = _find(pts, coupling="linear", observation="collective", membrane="rectangular")
+    assert sorted(p["N"] for p in lin) == [1, 2, 4, 8, 16, 32]
+    assert sorted(p["N"] for p in _find(pts, coupling="linear", membrane="square")) == [8, 16]
+    assert sorted(p["N"] for p in _find(pts, coupling="quadratic")) == [1, 2, 4, 8]
+    for n in (4, 16):
+        noisy = _find(pts, observation="signal", N=n)
+        plain = sorted(p["imprecision"] for p in noisy if p["backaction"] == 0)
+        assert len(plain) >= 4 and plain[-1] / plain[0] >= 1e3
+        (ql,) = [p for p in noisy if p["backaction"] > 0]
+        assert math.isclose(ql["imprecision"] * ql["backaction"], 0.25)  # S S_F = 1/4: the quantum limit
+    assert {sc.part(p) for p in pts} == set(sc.PARTS)
+
+
+@pytest.mark.parametrize("budget", ["smoke", "full"])
+def test_points_land_in_the_config(budget):
+    for p in sc.grid():
+        cfg = sc.point_config(p, budget)
+        assert cfg.preset == "membrane"
+        assert cfg.plant.n_modes == p["N"]
+        assert cfg.plant.coupling == p["coupling"]
+        assert cfg.policy.observation == p["observation"]
+        assert cfg.plant.imprecision == p["imprecision"]
+        assert cfg.plant.backaction == p["backaction"]
+        w = cfg.plant.omega
+        degenerate = any(w[i] == w[j] for i in range(len(w)) for j in range(i))
+        assert degenerate == (p["membrane"] == "square" and p["N"] >= 3)
+    smoke, full = sc.point_config(sc.grid()[2], "smoke"), sc.point_config(sc.grid()[2], "full")
+    assert smoke.train.epochs < full.train.epochs and smoke.eval.trajectories < full.eval.trajectories
+
+
+def test_square_points_have_dark_modes_rectangular_none():
+    for p in _find(sc.grid(), coupling="linear", observation="collective"):
+        cfg = sc.point_config(p, "smoke")
+        d = dark_modes(cfg.plant, cfg.policy.observation)["dark"]
+        assert (d > 0) == (p["membrane"] == "square"), sc.point_name(p)
+
+
+def test_unknown_point_and_budget_are_refused():
+    from optocool.config import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown point"):
+        sc.select_points(["linear_N3"])
+    with pytest.raises(ConfigError, match="budget"):
+        sc.point_config(sc.grid()[0], "huge")
+
+
+def _metrics(e, se, n):
+    return {"final": {"total": e, "total_se": se, "per_mode": [e / n] * n}}
+
+
+def _fake_comparison(point, energies):
+    n = point["N"]
+    ctrls = {}
+    for key, (e, se) in energies.items():
+        ctrls[f"name of {key}"] = {"key": key, "information": "full state" if "lqr" in key else "observation"}
+        ctrls[f"name of {key}"].update(_metrics(e, se, n))
+    return {"tasks": [{"controllers": ctrls}]}
+
+
+LIMITS = {"full_state": {"total": 0.1}, "observation": {"total": 0.15}}
+
+
+def test_rows_schema_names_and_mapping():
+    p = _find(sc.grid(), coupling="linear", N=4, observation="collective")[0]
+    comp = _fake_comparison(
+        p,
+        {
+            "no_feedback": (300.0, 5.0),
+            "bang_bang": (1.0, 0.01),
+            "cold_damping": (0.25, 0.002),
+            "kalman_lookahead": (0.22, 0.002),
+            "lqg": (0.20, 0.002),
+            "lqg_continuous": (0.15, 0.002),  # the free drive: not the real actuator, never "LQG"
+            "lqg_switching": (0.19, 0.002),
+            "lqr": (0.16, 0.002),
+            "lqr_switching": (0.17, 0.002),
+        },
+    )
+    learned = [
+        {"seed": s, "E_final": e, "E_final_se": 0.002, "per_mode": [e / 4] * 4} for s, e in enumerate((0.2, 0.21, 0.25))
+    ]
+    rows = sc.point_rows(p, LIMITS, comp, learned)
+    assert [r["controller"] for r in rows] == list(sc.CONTROLLERS)
+    for r in rows:
+        assert set(r) == ROW_KEYS
+        assert r["bound_full"] == 0.1 and r["bound_observed"] == 0.15 and len(r["per_mode"]) == 4
+    by = {r["controller"]: r for r in rows}
+    assert by["LQG"]["E_final"] == 0.19  # the best quantised observation-limited LQ law
+    assert by["LQR oracle"]["E_final"] == 0.16
+    assert by["learned"]["E_final"] == 0.21 and by["learned"]["seeds"] == [0.2, 0.21, 0.25]
+    assert by["cold damping"]["seeds"] == []
+    json.dumps(rows)
+
+
+def test_quadratic_rows_have_no_lq_and_no_bounds():
+    p = _find(sc.grid(), coupling="quadratic", N=2)[0]
+    comp = _fake_comparison(
+        p,
+        {
+            "no_feedback": (300.0, 5.0),
+            "bang_bang": (10.0, 0.1),
+            "cold_damping": (20.0, 0.2),
+            "phase_switch": (9.0, 0.1),
+        },
+    )
+    rows = sc.point_rows(p, {"parametric": {"total": 1.0}}, comp, [])
+    assert [r["controller"] for r in rows] == ["no feedback", "bang-bang", "cold damping"]
+    assert all(r["bound_full"] is None and r["bound_observed"] is None for r in rows)
+
+
+def test_verdict_against_the_best_baseline_of_the_same_information():
+    base = dict(
+        coupling="linear", N=4, membrane="rectangular", observation="collective", imprecision=0.0, backaction=0.0
+    )
+
+    def rows(learned, lqg=(0.20, 0.002), lqr=(0.10, 0.001)):
+        out = [{**base, "controller": "cold damping", "E_final": 0.25, "E_final_se": 0.002, "seeds": []}]
+        out.append({**base, "controller": "LQG", "E_final": lqg[0], "E_final_se": lqg[1], "seeds": []})
+        out.append({**base, "controller": "LQR oracle", "E_final": lqr[0], "E_final_se": lqr[1], "seeds": []})
+        if learned is not None:
+            out.append({**base, "controller": "learned", "E_final": learned, "E_final_se": 0.002, "seeds": [learned]})
+        return out
+
+    # the full-state oracle (0.10) is never the yardstick of an observation-limited policy
+    v = sc.verdict_of(rows(0.19))
+    assert v["against"] == "LQG" and v["verdict"] == "win"
+    assert sc.verdict_of(rows(0.2 + 2 * math.hypot(0.002, 0.002) * 0.99))["verdict"] == "tie"
+    assert sc.verdict_of(rows(0.2 + 2 * math.hypot(0.002, 0.002) * 1.01))["verdict"] == "loss"
+    assert sc.verdict_of(rows(0.24, lqg=(0.30, 0.002)))["against"] == "cold damping"
+    assert sc.verdict_of(rows(None)) is None
+
+
+def test_a_finished_point_is_not_recomputed(tmp_path, monkeypatch):
+    calls = {"bounds": 0, "baselines": 0, "learned": 0}
+    points = ["linear_N1_rectangular", "linear_N2_rectangular"]
+
+    def bounds(cfg):
+        calls["bounds"] += 1
+        return LIMITS
+
+    def baselines(cfg, out_dir, budget, progress):
+        calls["baselines"] += 1
+        p = {"N": cfg.plant.n_modes}
+        return _fake_comparison(p, {"no_feedback": (3.0, 0.1), "cold_damping": (0.3, 0.01), "lqg": (0.2, 0.01)})
+
+    def learned(point, budget, seeds, out_dir, address, num_cpus, progress):
+        calls["learned"] += 1
+        return [{"seed": s, "E_final": 0.2, "E_final_se": 0.01, "per_mode": [0.2]} for s in seeds]
+
+    monkeypatch.setattr(sc, "compute_bounds", bounds)
+    monkeypatch.setattr(sc, "compute_baselines", baselines)
+    monkeypatch.setattr(sc, "compute_learned", learned)
+    res = sc.scaling(tmp_path, seeds=[0, 1], points=points, budget="smoke", progress=False, figures=False)
+    assert calls == {"bounds": 2, "baselines": 2, "learned": 2}
+    rows = json.loads((tmp_path / sc.JSON).read_text())
+    assert rows == res["rows"] and len(rows) == 2 * 4  # no feedback, cold damping, LQG, learned per point
+    assert (tmp_path / sc.MARKDOWN).is_file()
+    sc.scaling(tmp_path, seeds=[0, 1], points=points, budget="smoke", progress=False, figures=False)
+    assert calls == {"bounds": 2, "baselines": 2, "learned": 2}  # nothing recomputed
+    sc.scaling(tmp_path, seeds=[0, 1, 2], points=points[:1], budget="smoke", progress=False, figures=False)
+    assert calls == {"bounds": 3, "baselines": 3, "learned": 3}  # other seeds: that point again
+    # the other point's finished rows are kept in scaling.json
+    assert {r["N"] for r in json.loads((tmp_path / sc.JSON).read_text())} == {1, 2}
+
+
+def test_markdown_and_figure_from_rows(tmp_path):
+    p = _find(sc.grid(), coupling="linear", N=4, observation="collective")[0]
+    comp = _fake_comparison(p, {"no_feedback": (300.0, 5.0), "cold_damping": (0.25, 0.002), "lqg": (0.2, 0.002)})
+    learned = [{"seed": 0, "E_final": 0.18, "E_final_se": 0.002, "per_mode": [0.045] * 4}]
+    rows = sc.point_rows(p, LIMITS, comp, learned)
+    md = sc.markdown(rows, {sc.point_name(p): {"wall_time_s": {"total": 12.0}}}, budget="smoke", seeds=[0])
+    assert "smoke" in md and "| 4 |" in md and "win" in md
+    (path,) = sc.plot(rows, tmp_path)
+    assert path.is_file() and path.stat().st_size > 1000
+
+
+def test_cli_has_the_study_command():
+    from optocool.cli import parser
+
+    a = parser().parse_args(
+        ["study", "scaling", "--out", "x", "--seeds", "0", "--budget", "smoke", "--points", "linear_N1_rectangular"]
+    )
+    assert a.out == "x" and a.seeds == [0] and a.budget == "smoke" and a.points == ["linear_N1_rectangular"]
+
+
+@pytest.mark.slow
+def test_one_tiny_point_end_to_end(tmp_path):
+    """One mode, two epochs, a few trajectories, through the Ray sweep and the registry compare."""
+    res = sc.scaling(tmp_path, seeds=[0], points=["linear_N1_rectangular"], budget="tiny", progress=False)
+    names = [r["controller"] for r in res["rows"]]
+    assert names == list(sc.CONTROLLERS)
+    for r in res["rows"]:
+        assert r["E_final"] > 0 and math.isfinite(r["E_final_se"])
+    assert (tmp_path / "scaling_vs_N.png").is_file()
