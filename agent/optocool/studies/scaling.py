@@ -402,14 +402,16 @@ def run_point(point: dict, out: Path, budget: str, seeds, address=None, num_cpus
     return rec
 
 
-def _finished(out: Path) -> dict[str, dict]:
-    """The point.json records of every point in ``out/points`` (any stamp), by name."""
+def _finished(out: Path, budget: str) -> dict[str, dict]:
+    """The point.json records of this budget in ``out/points`` (any seeds), by name, in grid order."""
     recs = {}
     for p in grid():
         try:
-            recs[point_name(p)] = json.loads((out / "points" / point_name(p) / POINT_FILE).read_text())
+            rec = json.loads((out / "points" / point_name(p) / POINT_FILE).read_text())
         except (OSError, ValueError):
             continue
+        if rec.get("stamp", {}).get("budget") == budget:
+            recs[point_name(p)] = rec
     return recs
 
 
@@ -446,8 +448,9 @@ def scaling(
 
 
 def write_results(out: Path, budget: str, seeds, figures: bool = True) -> dict:
-    """scaling.json, scaling.md (and the figure) from the finished points in ``out``."""
-    recs = _finished(out)
+    """scaling.json, scaling.md (and the figure) from the points in ``out`` finished with ``budget``
+    (another budget's points stay out of the tables)."""
+    recs = _finished(out, budget)
     rows = [r for rec in recs.values() for r in rec["rows"]]
     files = {out / JSON: json.dumps(rows, indent=1) + "\n", out / MARKDOWN: markdown(rows, recs, budget, seeds)}
     from optocool.files import write_files
