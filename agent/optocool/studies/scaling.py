@@ -68,8 +68,10 @@ NOISE_N = (4, 16)
 #: detector imprecision S [quanta / omega_1]: at N = 4 the LQG bound's estimation share goes from
 #: 0.169 of 0.288 (S = 1e-4, as noiseless) to 0.61 of 0.66 (S = 1)
 IMPRECISIONS = (1e-4, 1e-2, 1e-1, 1.0)
-#: measurement strength k of the quantum-limited point: S = 1/(8k) = 0.1, S_F = 2k = 2.5
-QUANTUM_STRENGTH = 1.25
+#: measurement strength k of the quantum-limited point (S = 1/(8k) = 2.5, S_F = 2k = 0.1): near the
+#: strength that minimises the LQG bound, at N = 4 (2.47 quanta) and N = 16 (15.6) alike (k on 13
+#: log-spaced values in [1e-3, 10]: the minimum at k = 0.046 for both; k = 1.25 gives 40 at N = 16)
+QUANTUM_STRENGTH = 0.05
 QUADRATIC_N = (1, 2, 4, 8)
 PARTS = ("linear, noiseless", "detector noise", "quadratic coupling")
 
@@ -183,7 +185,7 @@ def part(point: dict) -> str:
 
 
 def point_name(point: dict) -> str:
-    """``linear_N4_rectangular``, ``linear_N4_rectangular_signal_S0.01``, ``..._SF2.5``."""
+    """``linear_N4_rectangular``, ``linear_N4_rectangular_signal_S0.01``, ``..._SF0.1``."""
     name = f"{point['coupling']}_N{point['N']}_{point['membrane']}"
     if point["observation"] != "collective":
         name += f"_{point['observation']}_S{point['imprecision']:g}"
@@ -250,7 +252,14 @@ def compute_baselines(cfg: ExperimentConfig, out_dir: Path, budget: str, progres
     from optocool.studies.compare import compare
 
     b = _budget(budget)
-    return compare(cfg, out_dir=out_dir, only=list(b["only"]), progress=progress, **b["compare"])
+    only = [k for k in b["only"] if k in row_keys(cfg.plant.coupling)]
+    return compare(cfg, out_dir=out_dir, only=only, progress=progress, **b["compare"])
+
+
+def row_keys(coupling: str) -> set[str]:
+    """The registry keys that become rows for this coupling (no LQG row for quadratic coupling:
+    its Kalman + energy descent is no LQ law)."""
+    return {k for name, keys in REGISTRY.items() if coupling == "linear" or name != "LQG" for k in keys}
 
 
 _RAY: dict = {}
@@ -327,9 +336,7 @@ def point_rows(point: dict, lim: dict, comparison: dict, learned: list[dict]) ->
         )
 
     for name, keys in REGISTRY.items():
-        if name == "LQG" and point["coupling"] != "linear":
-            continue  # Kalman + energy descent of a quadratic task is no LQG law
-        found = [by_key[k] for k in keys if k in by_key]
+        found = [by_key[k] for k in keys if k in by_key and k in row_keys(point["coupling"])]
         if found:
             m = min(found, key=lambda m: m["final"]["total"])
             row(name, m["final"]["total"], m["final"]["total_se"], m["final"]["per_mode"])
