@@ -139,11 +139,13 @@ def test_quadratic_rows_have_no_lq_and_no_bounds():
             "bang_bang": (10.0, 0.1),
             "cold_damping": (20.0, 0.2),
             "phase_switch": (9.0, 0.1),
+            "kalman_lookahead": (8.0, 0.1),  # Kalman + energy descent: no LQ law, no row
         },
     )
     rows = sc.point_rows(p, {"parametric": {"total": 1.0}}, comp, [])
     assert [r["controller"] for r in rows] == ["no feedback", "bang-bang", "cold damping"]
     assert all(r["bound_full"] is None and r["bound_observed"] is None for r in rows)
+    assert "kalman_lookahead" not in sc.row_keys("quadratic") and "kalman_lookahead" in sc.row_keys("linear")
 
 
 def test_verdict_against_the_best_baseline_of_the_same_information():
