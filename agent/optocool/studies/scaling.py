@@ -577,8 +577,13 @@ def plot(rows: list[dict], out: Path) -> list[Path]:
             sel = {r["N"]: r[key] for r in rs if r[key] is not None and r["membrane"] == "rectangular"}
             if sel:
                 ns = sorted(sel)
-                ax.plot(ns, [sel[n] for n in ns], color="k", ls=ls, lw=1, label=label)
+                ax.plot(ns, [sel[n] for n in ns], color="k", ls=ls, lw=1, marker="_", ms=14, mew=1.5, label=label)
         ax.set_xscale("log", base=2)
+        ns = sorted({r["N"] for r in rs})
+        ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
+        ax.set_xticks(ns, [str(n) for n in ns])
+        if len(ns) == 1:
+            ax.set_xlim(ns[0] / 1.5, ns[0] * 1.5)
         ax.set_yscale("log")
         ax.set_xlabel("modes N")
         ax.set_ylabel("E_total(t_final) [quanta]")
