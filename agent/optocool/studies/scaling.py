@@ -570,14 +570,14 @@ def plot(rows: list[dict], out: Path) -> list[Path]:
                 hi = [max(r["seeds"]) - r["E_final"] if r["seeds"] else r["E_final_se"] for r in sel]
                 label = c if memb == "rectangular" else f"{c} (square)"
                 ax.errorbar(n, e, yerr=[lo, hi], color=f"C{k}", capsize=2, lw=1.2, label=label, **style)
-        for key, label, ls in (
-            ("bound_full", "bound, full state", "--"),
-            ("bound_observed", "bound, observation", ":"),
+        for key, label, ls, colour in (
+            ("bound_full", "bound, full state", "--", "k"),
+            ("bound_observed", "bound, observation", ":", "0.5"),
         ):
             sel = {r["N"]: r[key] for r in rs if r[key] is not None and r["membrane"] == "rectangular"}
             if sel:
                 ns = sorted(sel)
-                ax.plot(ns, [sel[n] for n in ns], color="k", ls=ls, lw=1, marker="_", ms=14, mew=1.5, label=label)
+                ax.plot(ns, [sel[n] for n in ns], color=colour, ls=ls, lw=1, marker="_", ms=14, mew=1.5, label=label)
         ax.set_xscale("log", base=2)
         ns = sorted({r["N"] for r in rs})
         ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
