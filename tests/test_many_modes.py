@@ -435,6 +435,31 @@ def test_signal_observation_sees_only_the_noisy_signal(build_fmu):
         assert np.all(np.abs(noise) > 1e-3)  # the imprecision noise is there: sqrt(S/dt) ~ 3
 
 
+def test_bang_bang_and_cold_damping_on_the_signal_use_its_backward_difference():
+    """From the detector signal alone, both laws take Qdot = (y_k - y_{k-1}) / dt (0 at the first
+    step, and again after a reset); bang-bang refused the signal observation before."""
+    from types import SimpleNamespace
+
+    from optocool.controllers.baselines import BangBang, ColdDamping
+
+    cfg = config_from_dict(
+        {"plant": {"preset": "membrane", "modes": 4, "imprecision": 0.5}, "policy": {"observation": "signal"}}
+    )
+    env = SimpleNamespace(signal=True, scale=2.0)
+    ys = [np.array([[0.5], [0.5]]), np.array([[0.6], [0.4]]), np.array([[0.6], [0.3]])]
+    top = cfg.action.n_actions - 1
+    for threshold, want in ((0.0, [[0, 0], [top, 0], [0, 0]]), (1.0, [[0, 0], [top, 0], [0, 0]])):
+        bb = BangBang(cfg, threshold)
+        for _ in range(2):  # the second pass after a reset: the same (no velocity at the first step)
+            bb.reset(env, ys[0])
+            assert [bb.act(y, env).tolist() for y in ys] == want
+    cd = ColdDamping(cfg, gain=0.1)
+    cd.reset(env, ys[0])
+    drives = [cd.drive(y, env) for y in ys]
+    qd = 2.0 * (0.6 - 0.5) / cfg.plant.dt
+    assert np.allclose(drives[0], 0) and np.allclose(drives[1], [min(0.1 * qd, cfg.plant.drive_max), 0])
+
+
 # ---------------------------------------------------------------------------- controllers and bounds
 def _rollout_energy(cfg, controller, fmu, B, warm, spaced, snaps, seed=4):
     """Mean total energy over ``snaps`` recordings ``spaced`` steps apart after ``warm`` steps, and

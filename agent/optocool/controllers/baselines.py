@@ -91,6 +91,20 @@ def measurement(obs: np.ndarray, env: CoolingEnv) -> tuple[np.ndarray, np.ndarra
     return x[:, 0], x[:, 1]
 
 
+def observed_motion(ctrl, obs: np.ndarray, env: CoolingEnv, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(Q, Qdot) as a signal-based controller sees them: :func:`measurement`, or, from the detector
+    signal alone (``policy.observation = 'signal'``), y_k and its backward difference
+    (y_k - y_{k-1}) / dt (0 at the first step; y_{k-1} is kept on ``ctrl``, whose ``reset`` clears
+    ``ctrl._y_prev``). docs/theory.md section 8 gives the floor this leaves for cold damping."""
+    if not getattr(env, "signal", False):
+        return measurement(obs, env)
+    Q = np.asarray(obs[:, 0], dtype=float) * env.scale
+    prev = getattr(ctrl, "_y_prev", None)
+    Qd = np.zeros_like(Q) if prev is None else (Q - prev) / dt
+    ctrl._y_prev = Q
+    return Q, Qd
+
+
 def measured_vector(obs: np.ndarray, env: CoolingEnv) -> np.ndarray:
     """The measurement y_k the Kalman filter sees, (B, m) float64: (Q, Qdot) (collective, full) or
     the detector signal y (signal, (B, 1))."""
@@ -140,7 +154,8 @@ class BangBang(Controller):
     s > ``threshold``, else the smallest (0 one-sided, -max two-sided). Linear: F_j = -g_j I_max
     opposes Qdot > 0. Quadratic: dE/dt = -D q p, so stiffening while q p > 0 takes energy out
     (docs/theory.md). ``threshold`` (>= 0, units of s: Qdot, or Q Qdot) makes a dead band that
-    leaves small signals alone; 0 is the plain rule.
+    leaves small signals alone; 0 is the plain rule. From the detector signal alone
+    (``policy.observation = 'signal'``) Qdot is its backward difference, as for cold damping.
     """
 
     def __init__(self, cfg: ExperimentConfig, threshold: float = 0.0):
@@ -149,10 +164,14 @@ class BangBang(Controller):
         self.quadratic = cfg.plant.coupling == "quadratic"
         self.top = cfg.action.n_actions - 1
         self.threshold = float(threshold)
+        self.dt = cfg.plant.dt
         self.name = "bang-bang" if self.threshold == 0 else f"bang-bang (threshold {self.threshold:.3g})"
 
+    def reset(self, env, obs):
+        self._y_prev = None
+
     def act(self, obs, env):
-        Q, Qd = measurement(obs, env)
+        Q, Qd = observed_motion(self, obs, env, self.dt)  # 'signal': Qdot from the backward difference
         s = Q * Qd if self.quadratic else Qd
         return np.where(s > self.threshold, self.top, 0).astype(np.int64)
 
@@ -215,15 +234,7 @@ class ColdDamping(Controller):
         self._y_prev = None
 
     def drive(self, obs, env) -> np.ndarray:
-        if getattr(env, "signal", False):
-            # only the noisy signal y_k: the velocity is its backward difference (y_k - y_{k-1}) / dt
-            # (0 at the first step); docs/theory.md section 8 gives the floor this leaves
-            Q = np.asarray(obs[:, 0], dtype=float) * env.scale
-            prev = getattr(self, "_y_prev", None)
-            Qd = np.zeros_like(Q) if prev is None else (Q - prev) / self.dt
-            self._y_prev = Q
-        else:
-            Q, Qd = measurement(obs, env)
+        Q, Qd = observed_motion(self, obs, env, self.dt)  # 'signal': Qdot from the backward difference
         return np.clip(self.gain * (Q * Qd if self.quadratic else Qd), self.lo, self.hi)
 
     def act(self, obs, env):
