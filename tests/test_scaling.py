@@ -201,9 +201,15 @@ def test_a_finished_point_is_not_recomputed(tmp_path, monkeypatch):
     assert calls == {"bounds": 3, "baselines": 3, "learned": 3}  # other seeds: that point again
     # the other point's finished rows are kept in scaling.json
     assert {r["N"] for r in json.loads((tmp_path / sc.JSON).read_text())} == {1, 2}
+    # a seed that failed (no record) makes the point unfinished: the next run tries it again
+    monkeypatch.setattr(sc, "compute_learned", lambda point, budget, seeds, *a: learned(point, budget, seeds[:1], *a))
+    sc.scaling(tmp_path, seeds=[5, 6], points=points[:1], budget="smoke", progress=False, figures=False)
+    sc.scaling(tmp_path, seeds=[5, 6], points=points[:1], budget="smoke", progress=False, figures=False)
+    assert calls["learned"] == 5
+    monkeypatch.setattr(sc, "compute_learned", learned)
     # another budget in the same folder: its own points only, never mixed into the tables
     res = sc.scaling(tmp_path, seeds=[0], points=points[1:], budget="tiny", progress=False, figures=False)
-    assert calls["baselines"] == 4 and {r["N"] for r in res["rows"]} == {2}
+    assert calls["baselines"] == 6 and {r["N"] for r in res["rows"]} == {2}
 
 
 def test_markdown_and_figure_from_rows(tmp_path):

@@ -375,15 +375,16 @@ def _stamp(point: dict, budget: str, seeds) -> dict:
 
 def run_point(point: dict, out: Path, budget: str, seeds, address=None, num_cpus=None, progress=True) -> dict:
     """One point: bounds, baselines, learned; its point.json (rows, wall times). Reused when done
-    with the same stamp."""
+    with the same stamp and every seed finished; otherwise run again (the compare and the sweep
+    then resume: only what is missing is computed)."""
     pdir = out / "points" / point_name(point)
     stamp = _stamp(point, budget, seeds)
     try:
         old = json.loads((pdir / POINT_FILE).read_text())
     except (OSError, ValueError):
         old = {}
-    if old.get("stamp") == json.loads(json.dumps(stamp)):
-        return old
+    if old.get("stamp") == json.loads(json.dumps(stamp)) and old.get("learned_done") == len(seeds):
+        return old  # finished: every seed trained and tested (a failed seed is tried again)
     cfg = point_config(point, budget)
     wall = {}
     t0 = time.perf_counter()
