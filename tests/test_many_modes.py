@@ -458,6 +458,13 @@ def test_bang_bang_and_cold_damping_on_the_signal_use_its_backward_difference():
     drives = [cd.drive(y, env) for y in ys]
     qd = 2.0 * (0.6 - 0.5) / cfg.plant.dt
     assert np.allclose(drives[0], 0) and np.allclose(drives[1], [min(0.1 * qd, cfg.plant.drive_max), 0])
+    # the switching law's cold-damping part forgets the last episode's signal at a reset too
+    from optocool.controllers.baselines import SwitchingFeedback
+
+    sw = SwitchingFeedback(cfg)
+    sw.cool.drive(ys[1], env)
+    sw.reset(SimpleNamespace(signal=True, scale=2.0, batch=2), ys[0])
+    assert sw.cool._y_prev is None
 
 
 # ---------------------------------------------------------------------------- controllers and bounds

@@ -468,6 +468,7 @@ class SwitchingFeedback(LinearFeedback):
 
     def reset(self, env, obs):
         super().reset(env, obs)
+        self.cool.reset(env, obs)  # 'signal': no velocity carried over from the previous episode
         self.near = np.zeros(env.batch, dtype=bool)
 
     def act(self, obs, env):
