@@ -747,6 +747,8 @@ _INTERRUPT_IN_FMU = textwrap.dedent(
     from optocool import cli
     from optocool_plant.slave import MembraneCavityBase
 
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C live, as in a terminal (a job started with & inherits it ignored)
+
     real = MembraneCavityBase.do_step
 
     def do_step(self, t, h):
@@ -772,6 +774,8 @@ _INTERRUPT_AT_START = textwrap.dedent(
     """
     import os, signal, sys
     from optocool import cli
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C live, as in a terminal
 
     real = cli.parser
 
