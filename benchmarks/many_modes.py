@@ -13,7 +13,9 @@ Per N:
   later opens;
 * FMU step: ``FMUPlant.step_inputs`` (normals already in the input buffer: fmi2SetReal of drive and
   noise, fmi2DoStep, fmi2GetReal of Q, Qdot), and core step: ``core.Plant.step`` + ``observe`` on
-  the same inputs (the physics the FMU runs, without FMI). Each repeat times ``--steps`` steps of
+  the same inputs (the physics the FMU runs, without FMI); and the same with the total energy read
+  each step (``step_inputs(with_energy=True)`` against the core's step + observe + ``energy_total``:
+  what a training step asks for). Each repeat times ``--steps`` steps of
   each back to back (so machine load hits both alike); medians per step over all repeats, and
   core/FMU as the median of the per-repeat ratios with its quartiles. Target: >= 0.85 at N = 64,
   B = 1000; open <= 2 s;
@@ -67,26 +69,43 @@ def measure(N: int, a) -> dict:
     ref = core.Plant(cfg, a.batch)
     drive = d.copy()
     fmu_t, core_t, ratios = [], [], []
+    fmu_e, core_e, ratios_e = [], [], []
     for rep in range(a.repeats + 1):  # the first repeat warms up
-        ts = []
+        ts, te = [], []
         for _ in range(a.steps):
             rng.standard_normal(out=xi)
             t = time.perf_counter()
             plant.step_inputs()
             ts.append(time.perf_counter() - t)
-        tc = []
+        for _ in range(a.steps):  # what a training step asks for: Q, Qdot and the total energy
+            rng.standard_normal(out=xi)
+            t = time.perf_counter()
+            plant.step_inputs(with_energy=True)
+            te.append(time.perf_counter() - t)
+        tc, tce = [], []
         for _ in range(a.steps):
             x = rng.standard_normal((a.batch, N, 2))
             t = time.perf_counter()
             ref.step(drive, x)
             ref.observe()
             tc.append(time.perf_counter() - t)
+        for _ in range(a.steps):
+            x = rng.standard_normal((a.batch, N, 2))
+            t = time.perf_counter()
+            ref.step(drive, x)
+            ref.observe()
+            ref.energy_total()
+            tce.append(time.perf_counter() - t)
         if rep:
             fmu_t += ts
             core_t += tc
             ratios.append(statistics.median(tc) / statistics.median(ts))
+            fmu_e += te
+            core_e += tce
+            ratios_e.append(statistics.median(tce) / statistics.median(te))
     plant.close()
     q = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else [ratios[0]] * 3
+    qe = statistics.quantiles(ratios_e, n=4) if len(ratios_e) > 1 else [ratios_e[0]] * 3
     row = dict(
         modes=N,
         batch=a.batch,
@@ -96,6 +115,10 @@ def measure(N: int, a) -> dict:
         core_step_ms=1e3 * statistics.median(core_t),
         core_over_fmu=statistics.median(ratios),
         core_over_fmu_iqr=[q[0], q[2]],
+        fmu_step_energy_ms=1e3 * statistics.median(fmu_e),
+        core_step_energy_ms=1e3 * statistics.median(core_e),
+        core_over_fmu_energy=statistics.median(ratios_e),
+        core_over_fmu_energy_iqr=[qe[0], qe[2]],
     )
     if a.epoch:
         row.update(epoch(N, a.epoch_steps))
@@ -160,6 +183,13 @@ def main(argv=None) -> int:
         if a.epoch:
             grow += f", epoch x{r['epoch_s'] / r0['epoch_s']:.2f} (update x{r['epoch_update_s'] / r0['epoch_update_s']:.2f})"
         out.append(grow)
+    out.append("with the total energy read each step (what a training step asks for: step_inputs(with_energy=True) vs")
+    out.append("the core's step + observe + energy_total):")
+    for r in rows:
+        out.append(
+            f"{r['modes']:>4} FMU {r['fmu_step_energy_ms']:.3f} ms, core {r['core_step_energy_ms']:.3f} ms, core/FMU "
+            f"{r['core_over_fmu_energy']:.2f} ({r['core_over_fmu_energy_iqr'][0]:.2f}-{r['core_over_fmu_energy_iqr'][1]:.2f})"
+        )
     top = max(rows, key=lambda r: r["modes"])
     out.append(
         f"targets at N = {top['modes']}, B = {a.batch}: open <= 2 s: {top['open_first_s']:.2f} s "
