@@ -821,7 +821,13 @@ def test_ctrl_c_with_fmu_workers_is_one_line_and_the_run_resumes_bit_for_bit(tmp
     whole = subprocess.run(train(tmp_path / "whole"), capture_output=True, text=True, timeout=600)
     assert whole.returncode == 0, whole.stderr[-2000:]
     p = subprocess.Popen(
-        train(tmp_path / "cut"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+        train(tmp_path / "cut"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        # Ctrl-C live in the child, as from a terminal (a suite started with & passes SIGINT on ignored)
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         t0 = time.time()
