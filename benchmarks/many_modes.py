@@ -68,34 +68,39 @@ def measure(N: int, a) -> dict:
     d[...] = rng.integers(0, 11, a.batch) * (cfg.drive_max / 10)
     ref = core.Plant(cfg, a.batch)
     drive = d.copy()
+
+    def fmu_step(**kw):
+        rng.standard_normal(out=xi)  # outside the timed call: the normals are the caller's
+        return lambda: plant.step_inputs(**kw)
+
+    def core_step(with_energy=False):
+        x = rng.standard_normal((a.batch, N, 2))
+
+        def call():
+            ref.step(drive, x)
+            ref.observe()
+            if with_energy:
+                ref.energy_total()
+
+        return call
+
+    def timed(make) -> list[float]:
+        out = []
+        for _ in range(a.steps):
+            call = make()
+            t = time.perf_counter()
+            call()
+            out.append(time.perf_counter() - t)
+        return out
+
     fmu_t, core_t, ratios = [], [], []
     fmu_e, core_e, ratios_e = [], [], []
     for rep in range(a.repeats + 1):  # the first repeat warms up
-        ts, te = [], []
-        for _ in range(a.steps):
-            rng.standard_normal(out=xi)
-            t = time.perf_counter()
-            plant.step_inputs()
-            ts.append(time.perf_counter() - t)
-        for _ in range(a.steps):  # what a training step asks for: Q, Qdot and the total energy
-            rng.standard_normal(out=xi)
-            t = time.perf_counter()
-            plant.step_inputs(with_energy=True)
-            te.append(time.perf_counter() - t)
-        tc, tce = [], []
-        for _ in range(a.steps):
-            x = rng.standard_normal((a.batch, N, 2))
-            t = time.perf_counter()
-            ref.step(drive, x)
-            ref.observe()
-            tc.append(time.perf_counter() - t)
-        for _ in range(a.steps):
-            x = rng.standard_normal((a.batch, N, 2))
-            t = time.perf_counter()
-            ref.step(drive, x)
-            ref.observe()
-            ref.energy_total()
-            tce.append(time.perf_counter() - t)
+        ts = timed(fmu_step)
+        # what a training step asks for: Q, Qdot and the total energy
+        te = timed(lambda: fmu_step(with_energy=True))
+        tc = timed(core_step)
+        tce = timed(lambda: core_step(with_energy=True))
         if rep:
             fmu_t += ts
             core_t += tc

@@ -104,7 +104,7 @@ def _cmd_compare(a):
 
     cfg = load_config(a.config, a.set)
     if a.add_policy:
-        if (not a.policy or len(a.policy) != 1) and not a.learned:
+        if not a.policy and not a.learned:
             raise ConfigError("--add-policy needs one --policy RUN or --learned ENTRY ...")
         if a.policy and len(a.policy) != 1:
             raise ConfigError("--add-policy needs one --policy RUN")

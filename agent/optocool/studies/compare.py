@@ -765,13 +765,10 @@ def add_learned(cfg: ExperimentConfig, policy_run, out_dir=None, progress: bool 
     """
     out_dir = Path(out_dir) if out_dir else runs_root() / f"compare_{cfg.name}"
     out = _existing(cfg, out_dir)
-    path = out_dir / JSON
     st = out["settings"]
     learned, pcfg = learned_controller(policy_run, cfg)
     learned.name = f"learned policy ({Path(policy_run).name})"  # several runs can stand side by side
-    entry = next((t for t in out["tasks"] if math.isclose(t["scale"], pcfg.action.scale)), None)
-    if entry is None:
-        raise CheckpointError(f"{path} has no task with kick scale {pcfg.action.scale} (the policy's)")
+    entry = _task_at(out, pcfg.action.scale, out_dir, " (the policy's)")
     fmu = fmu_for(cfg, st["batch"], fmu_path)
     t1 = time.perf_counter()
     r = rollout(
@@ -802,9 +799,7 @@ def add_learned_entries(cfg: ExperimentConfig, entries, out_dir=None, progress: 
     out_dir = Path(out_dir) if out_dir else runs_root() / f"compare_{cfg.name}"
     out = _existing(cfg, out_dir)
     st = out["settings"]
-    entry = next((t for t in out["tasks"] if math.isclose(t["scale"], cfg.action.scale)), None)
-    if entry is None:
-        raise CheckpointError(f"{out_dir / JSON} has no task with kick scale {cfg.action.scale}")
+    entry = _task_at(out, cfg.action.scale, out_dir)
     return _add_rows(out, entry, learned_rows(entries, cfg, st["trajectories"], st["steps"]), out_dir, progress)
 
 
@@ -816,6 +811,14 @@ def _existing(cfg: ExperimentConfig, out_dir: Path) -> dict:
     if out.get("config") != cfg.name:
         raise CheckpointError(f"{path} compares {out.get('config')!r}, not {cfg.name!r}")
     return out
+
+
+def _task_at(out: dict, scale: float, out_dir: Path, whose: str = "") -> dict:
+    """The task of a loaded comparison with kick scale ``scale``."""
+    entry = next((t for t in out["tasks"] if math.isclose(t["scale"], scale)), None)
+    if entry is None:
+        raise CheckpointError(f"{out_dir / JSON} has no task with kick scale {scale}{whose}")
+    return entry
 
 
 def _add_rows(out: dict, entry: dict, rows: dict, out_dir: Path, progress: bool) -> dict:
