@@ -33,7 +33,7 @@ import numpy as np
 import pythonfmu.builder  # noqa: F401  (imported for its side effect on sys.modules)
 
 from optocool_plant.core import core_source_hash
-from optocool_plant.params import PlantConfig
+from optocool_plant.params import PARAMETERS, PlantConfig
 
 
 class FMUError(RuntimeError):
@@ -310,17 +310,15 @@ class FMUInstance:
                 f"the FMU has {self.n_modes} mode(s), the config {cfg.n_modes} "
                 f"(build one with `optocool build-fmu --preset ...`)"
             )
-        reals, vals = [], []
-        for name in ("omega", "gamma", "nbar", "g", "g2", "detect", "g2_sign"):
-            reals.append(self.vrs(name))
-            vals.append(np.asarray(getattr(cfg, name), float))
-        for name in ("kappa", "drive_max", "dt", "imprecision", "backaction"):
-            reals.append(self.vrs(name))
-            vals.append(np.array([getattr(cfg, name)], float))
-        self.set_real(np.concatenate(reals), np.concatenate(vals))
-        strings = {"coupling": cfg.coupling, "integrator": cfg.integrator}
-        bools = {"cavity": cfg.cavity, "two_sided": cfg.two_sided, "cross_terms": cfg.cross_terms}
-        ints = {"rk4_substeps": cfg.rk4_substeps}
+        reals = [
+            (self.vrs(k), np.atleast_1d(np.asarray(getattr(cfg, k), float))) for k, p in PARAMETERS.items() if p.real
+        ]
+        self.set_real(np.concatenate([v for v, _ in reals]), np.concatenate([x for _, x in reals]))
+        kinds = {"string": {}, "boolean": {}, "integer": {}}
+        for k, p in PARAMETERS.items():
+            if not p.real:
+                kinds[p.fmu][k] = getattr(cfg, k)
+        strings, bools, ints = kinds["string"], kinds["boolean"], kinds["integer"]
         for k, v in options.items():
             (strings if isinstance(v, str) else bools if isinstance(v, bool) else ints)[k] = v
         for k, v in strings.items():

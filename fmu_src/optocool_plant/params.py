@@ -14,14 +14,12 @@ message names the parameter and its allowed range.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 
 COUPLINGS = ("linear", "quadratic")
 INTEGRATORS = ("exact", "rk4")
 NOISE_SOURCES = ("input", "internal", "off")
 INITIAL_STATES = ("start", "thermal")
-#: the per-mode parameters (one entry per mode each)
-PER_MODE = ("omega", "gamma", "nbar", "g", "g2", "detect", "g2_sign")
 #: the largest number of modes N of a plant (and of an FMU: ``optocool build-fmu --modes``)
 MODES_MAX = 1024
 
@@ -30,6 +28,79 @@ def _tuple(x) -> tuple[float, ...]:
     if isinstance(x, (int, float)):
         return (float(x),)
     return tuple(float(v) for v in x)
+
+
+#: the simple range rules of :class:`Param` and the message each gives (after "name = value: ")
+RULES = {
+    "": "",
+    "finite": "must be finite",
+    ">0": "must be finite and > 0",
+    ">=0": "must be finite and >= 0",
+    "sign": "must be 1 or -1",
+    "choice": "must be one of {choices}",
+    "int": "must be an integer in [{lo}, {hi}]",
+}
+#: the FMU variable types of :class:`Param` (``real`` a scalar Real, ``per_mode`` one Real per mode)
+FMU_TYPES = ("real", "per_mode", "string", "boolean", "integer")
+
+
+@dataclass(frozen=True)
+class Param:
+    """What the plant declares about one of its parameters, once (the ``metadata`` of a
+    :class:`PlantConfig` field): from it the FMU's variable (type, unit, description), the settable
+    masks, the host-side setter (``optocool.fmi``) and the simple range checks are derived.
+
+    A constraint between parameters (gamma_j < 2 omega_j, kappa > 0 with a cavity, ...) is not a
+    rule of one parameter: :func:`check_plant_values` writes those out."""
+
+    fmu: str
+    """how the FMU holds it: one of :data:`FMU_TYPES`"""
+    description: str
+    """the FMU variable's description"""
+    unit: str = "1"
+    """the Real variable's unit (a key of the slave's UNITS); '1' for the other types"""
+    rule: str = ""
+    """the allowed range of each value: a key of :data:`RULES` ('' none)"""
+    choices: tuple = ()
+    """the allowed values of rule 'choice'"""
+    bounds: tuple[int, int] = (0, 0)
+    """[lo, hi] of rule 'int'"""
+
+    def __post_init__(self):
+        if self.fmu not in FMU_TYPES or self.rule not in RULES:
+            raise ValueError(f"Param(fmu={self.fmu!r}, rule={self.rule!r}): unknown type or rule")
+
+    @property
+    def real(self) -> bool:
+        """Held as Real variables (settable before initialisation through the Real buffer)."""
+        return self.fmu in ("real", "per_mode")
+
+    @property
+    def python_type(self) -> type:
+        return {"real": float, "per_mode": tuple, "string": str, "boolean": bool, "integer": int}[self.fmu]
+
+    @property
+    def allowed(self) -> str:
+        """The allowed range in words ('' when the rule is none)."""
+        lo, hi = self.bounds
+        return RULES[self.rule].format(choices=self.choices, lo=lo, hi=hi)
+
+    def problem(self, name: str, v) -> str | None:
+        """The message when value ``v`` of ``name`` breaks the rule, else None."""
+        ok = {
+            "": lambda: True,
+            "finite": lambda: _finite(v),
+            ">0": lambda: _finite(v) and v > 0,
+            ">=0": lambda: _finite(v) and v >= 0,
+            "sign": lambda: v in (1.0, -1.0),
+            "choice": lambda: v in self.choices,
+            "int": lambda: isinstance(v, int) and self.bounds[0] <= v <= self.bounds[1],
+        }[self.rule]()
+        return None if ok else f"{name} = {v!r}: {self.allowed}"
+
+
+def _param(default, **kw):
+    return field(default=default, metadata={"param": Param(**kw)})
 
 
 @dataclass(frozen=True)
@@ -47,63 +118,135 @@ class PlantConfig:
     With ``cross_terms`` (quadratic coupling to the local displacement squared) the spring shift is
     the matrix D_ij = 2 I u_i u_j, u_j = g2_sign_j sqrt(g2_j): dp_j gains -2 I u_j (sum_k u_k q_k)
     instead of -D_j q_j (the diagonal, D_jj = 2 g2_j I, is the per-mode form).
+
+    Each field is declared once, here: its default, its docstring (meaning and unit) and its
+    :class:`Param` (FMU variable, unit, rule); :data:`PARAMETERS` collects them.
     """
 
-    omega: tuple[float, ...] = (1.0, 0.8, 1.2, 0.6)
+    omega: tuple[float, ...] = _param(
+        (1.0, 0.8, 1.2, 0.6), fmu="per_mode", unit="omega_1", rule=">0", description="mode frequency w_j"
+    )
     """Mode frequencies w_j [omega_1]; each > 0."""
-    gamma: tuple[float, ...] = (4e-5, 3e-5, 5e-5, 2e-5)
+    gamma: tuple[float, ...] = _param(
+        (4e-5, 3e-5, 5e-5, 2e-5),
+        fmu="per_mode",
+        unit="omega_1",
+        rule=">=0",
+        description="mechanical damping rate gamma_j (>= 0, < 2 w_j)",
+    )
     """Mechanical energy damping rates gamma_j [omega_1]; each >= 0 and underdamped."""
-    nbar: tuple[float, ...] = (100.0, 100.0, 100.0, 100.0)
+    nbar: tuple[float, ...] = _param(
+        (100.0, 100.0, 100.0, 100.0),
+        fmu="per_mode",
+        unit="quanta",
+        rule=">=0",
+        description="bath occupancy nbar_j (>= 0)",
+    )
     """Thermal bath occupancies nbar_j [quanta]; each >= 0."""
-    coupling: str = "linear"
+    coupling: str = _param("linear", fmu="string", rule="choice", choices=COUPLINGS, description=f"one of {COUPLINGS}")
     """'linear' (radiation-pressure force F_j = -g_j I) or 'quadratic' (spring shift D_j = 2 g2_j I)."""
-    g: tuple[float, ...] = (0.3, 0.2, 0.4, 0.3)
+    g: tuple[float, ...] = _param(
+        (0.3, 0.2, 0.4, 0.3),
+        fmu="per_mode",
+        unit="omega_1",
+        rule="finite",
+        description="linear coupling: force F_j = -g_j I per unit intensity",
+    )
     """Linear coupling g_j: force on mode j per unit intensity [omega_1 per intensity unit]."""
-    g2: tuple[float, ...] = (1e-8, 1e-8, 1e-8, 1e-8)
+    g2: tuple[float, ...] = _param(
+        (1e-8, 1e-8, 1e-8, 1e-8),
+        fmu="per_mode",
+        unit="omega_1",
+        rule="finite",
+        description="quadratic coupling: spring shift D_j = 2 g2_j I",
+    )
     """Quadratic coupling g2_j: half the frequency shift per unit intensity [omega_1 per unit]."""
-    two_sided: bool = False
+    two_sided: bool = _param(False, fmu="boolean", description="allow negative drive (free space only)")
     """Allow negative drives (paper Fig. 1a: kicks from either side). Free space only."""
-    cavity: bool = False
+    cavity: bool = _param(False, fmu="boolean", description="finite cavity alpha' = -kappa alpha + drive")
     """Integrate a finite cavity alpha' = -kappa alpha + drive (I = alpha^2) instead of I = drive."""
-    kappa: float = 10.0
+    kappa: float = _param(10.0, fmu="real", unit="omega_1", description="cavity amplitude decay rate (> 0)")
     """Cavity amplitude decay rate [omega_1]; > 0. Used only when cavity is true."""
-    drive_max: float = 10.0
+    drive_max: float = _param(
+        10.0, fmu="real", unit="intensity", rule=">0", description="largest allowed |drive| (> 0)"
+    )
     """Largest allowed |drive| [intensity units, or amplitude with a cavity]; > 0."""
-    dt: float = 0.05
+    dt: float = _param(
+        0.05,
+        fmu="real",
+        unit="1/omega_1",
+        rule=">0",
+        description="largest RK4 drift step (rk4 integrator only; exact is exact for any step)",
+    )
     """Communication (control) step [1/omega_1]; > 0. The paper's value is 0.05."""
-    integrator: str = "exact"
+    integrator: str = _param(
+        "exact", fmu="string", rule="choice", choices=INTEGRATORS, description=f"one of {INTEGRATORS}"
+    )
     """'exact' (closed-form discretisation, default) or 'rk4' (the paper's RK4 + Wiener increment)."""
-    rk4_substeps: int = 1
+    rk4_substeps: int = _param(
+        1, fmu="integer", rule="int", bounds=(1, 10000), description="RK4 sub-steps per dt (1..10000)"
+    )
     """RK4 drift sub-steps per dt, 1 to 10000 (a step h > dt takes ceil(h/dt) times as many)."""
-    detect: tuple[float, ...] = ()
+    detect: tuple[float, ...] = _param(
+        (), fmu="per_mode", rule="finite", description="detection weight c_j of the signal"
+    )
     """Detection weights c_j [1]: Q = sum_j c_j q_j, Qdot = sum_j c_j w_j p_j; default all 1 (a list
     of ones of any length is resized to the number of modes)."""
-    imprecision: float = 0.0
+    imprecision: float = _param(
+        0.0,
+        fmu="real",
+        unit="1/omega_1",
+        rule=">=0",
+        description="detector imprecision noise S [Q^2 per unit 1/omega_1]: y = Q + sqrt(S/dt) xi_y (>= 0)",
+    )
     """Imprecision noise S of the detector [Q^2 per unit 1/omega_1] (>= 0): the sampled signal is
     y_k = Q(t_k) + sqrt(S/dt) xi_k (docs/theory.md, section 8)."""
-    backaction: float = 0.0
+    backaction: float = _param(
+        0.0,
+        fmu="real",
+        unit="omega_1",
+        rule=">=0",
+        description="detector backaction force noise S_F: dp_j += c_j sqrt(S_F) dW_F (>= 0)",
+    )
     """Backaction force noise S_F of the detector [omega_1] (>= 0): dp_j gains c_j sqrt(S_F) dW_F, one
     Wiener process per trajectory, common to all modes."""
-    cross_terms: bool = False
+    cross_terms: bool = _param(
+        False,
+        fmu="boolean",
+        description="quadratic coupling to (sum_j u_j q_j)^2 with its cross terms (else per mode)",
+    )
     """Quadratic coupling to the local displacement squared (sum_j u_j q_j)^2, cross terms kept:
     D_ij = 2 I u_i u_j with u_j = g2_sign_j sqrt(g2_j) (needs coupling = 'quadratic', every g2_j >= 0);
     false: the per-mode form D_j = 2 g2_j I (docs/theory.md, section 7)."""
-    g2_sign: tuple[float, ...] = ()
+    g2_sign: tuple[float, ...] = _param(
+        (),
+        fmu="per_mode",
+        rule="sign",
+        description="sign (+1 or -1) of u_j = g2_sign_j sqrt(g2_j): with cross_terms D_ij = 2 I u_i u_j",
+    )
     """Signs (+1 or -1) of the modes' quadratic coupling amplitudes u_j (the sign of the mode shape at
     the drive spot); used only with cross_terms. Default all +1 (a list of ones of any length is
     resized to the number of modes)."""
 
     def __post_init__(self):
-        for name in PER_MODE:
-            object.__setattr__(self, name, _tuple(getattr(self, name)))
-        n = len(self.omega)
-        for name in ("detect", "g2_sign"):
-            v = getattr(self, name)
-            if len(v) != n and all(c == 1.0 for c in v):  # "all 1", any length
-                object.__setattr__(self, name, (1.0,) * n)
+        _normalise(self, object.__setattr__)
         problems = self.problems()
         if problems:
             raise ValueError("; ".join(problems))
+
+    @classmethod
+    def from_values(cls, values: dict) -> tuple[PlantConfig | None, list[str]]:
+        """(the configuration, []) from raw values (one per field), or (None, every problem):
+        validated once (the FMU slave's way in; the constructor raises instead)."""
+        vals = dict(values)
+        _normalise(vals, dict.__setitem__)
+        problems = check_plant_values(vals)
+        if problems:
+            return None, problems
+        cfg = object.__new__(cls)
+        for k, v in vals.items():
+            object.__setattr__(cfg, k, v)
+        return cfg, []
 
     # ------------------------------------------------------------------ derived quantities
     @property
@@ -117,26 +260,7 @@ class PlantConfig:
 
     def problems(self) -> list[str]:
         """Every violated constraint, each naming the parameter and its allowed range."""
-        return check_plant_values(
-            omega=self.omega,
-            gamma=self.gamma,
-            nbar=self.nbar,
-            g=self.g,
-            g2=self.g2,
-            coupling=self.coupling,
-            integrator=self.integrator,
-            two_sided=self.two_sided,
-            cavity=self.cavity,
-            kappa=self.kappa,
-            drive_max=self.drive_max,
-            dt=self.dt,
-            rk4_substeps=self.rk4_substeps,
-            detect=self.detect,
-            imprecision=self.imprecision,
-            backaction=self.backaction,
-            cross_terms=self.cross_terms,
-            g2_sign=self.g2_sign,
-        )
+        return check_plant_values({k: getattr(self, k) for k in PARAMETERS})
 
     @property
     def detect_ones(self) -> bool:
@@ -160,62 +284,51 @@ def _finite(x) -> bool:
     return isinstance(x, (int, float)) and math.isfinite(x)
 
 
-def check_plant_values(
-    *,
-    omega,
-    gamma,
-    nbar,
-    g,
-    g2,
-    coupling,
-    integrator,
-    two_sided,
-    cavity,
-    kappa,
-    drive_max,
-    dt,
-    rk4_substeps,
-    detect=None,
-    imprecision=0.0,
-    backaction=0.0,
-    cross_terms=False,
-    g2_sign=None,
-) -> list[str]:
-    """Validate raw plant values (shared by PlantConfig and the FMU slave).
+#: every plant parameter and what it declares (:class:`Param`), in the order of PlantConfig's fields
+PARAMETERS: dict[str, Param] = {f.name: f.metadata["param"] for f in fields(PlantConfig)}
+#: the per-mode parameters (one entry per mode each)
+PER_MODE = tuple(k for k, p in PARAMETERS.items() if p.fmu == "per_mode")
 
-    Returns a list of messages, empty when everything is in range. ``detect``, ``g2_sign`` None: all 1.
-    """
+
+def _normalise(target, put) -> None:
+    """Per-mode values as float tuples; an all-ones detect / g2_sign of any length resized to N."""
+    get = target.get if isinstance(target, dict) else lambda k: getattr(target, k)
+    for name in PER_MODE:
+        put(target, name, _tuple(get(name)))
+    n = len(get("omega"))
+    for name in ("detect", "g2_sign"):
+        v = get(name)
+        if len(v) != n and all(c == 1.0 for c in v):  # "all 1", any length
+            put(target, name, (1.0,) * n)
+
+
+def check_plant_values(values: dict) -> list[str]:
+    """Every problem of raw plant values ``values`` (a value per :data:`PARAMETERS` key; per-mode
+    values normalised), each naming the parameter and its allowed range: first each parameter's own
+    rule (:class:`Param`), then the constraints between parameters. Empty when all are in range."""
     out: list[str] = []
-    n = len(omega)
+    n = len(values["omega"])
     if n < 1:
         out.append("omega: need at least one mode")
     if n > MODES_MAX:
         out.append(f"omega: {n} modes, at most {MODES_MAX}")
-    detect = (1.0,) * n if detect is None else detect
-    g2_sign = (1.0,) * n if g2_sign is None else g2_sign
-    per_mode = (("gamma", gamma), ("nbar", nbar), ("g", g), ("g2", g2), ("detect", detect), ("g2_sign", g2_sign))
-    for name, vals in per_mode:
-        if len(vals) != n:
-            out.append(f"{name}: has {len(vals)} entries, expected {n} (one per mode, like omega)")
-    for j, sg in enumerate(g2_sign):
-        if sg not in (1.0, -1.0):
-            out.append(f"g2_sign[{j + 1}] = {sg!r}: must be 1 or -1")
+    for name, par in PARAMETERS.items():
+        v = values[name]
+        if par.fmu != "per_mode":
+            msg = par.problem(name, v)
+            out.extend([msg] if msg else [])
+            continue
+        if len(v) != n:
+            out.append(f"{name}: has {len(v)} entries, expected {n} (one per mode, like omega)")
+        out.extend(m for j, x in enumerate(v) if (m := par.problem(f"{name}[{j + 1}]", x)))
+    if out:  # the constraints below assume each value in its own range
+        return out
+    omega, gamma, g2 = values["omega"], values["gamma"], values["g2"]
+    coupling, integrator, cavity, two_sided = (values[k] for k in ("coupling", "integrator", "cavity", "two_sided"))
+    kappa, drive_max, backaction, cross_terms = (values[k] for k in ("kappa", "drive_max", "backaction", "cross_terms"))
     if cross_terms:
-        out.extend(_cross_term_problems(omega, g2, coupling, two_sided, cavity, kappa, drive_max))
-    if coupling not in COUPLINGS:
-        out.append(f"coupling = {coupling!r}: must be one of {COUPLINGS}")
-    if integrator not in INTEGRATORS:
-        out.append(f"integrator = {integrator!r}: must be one of {INTEGRATORS}")
-    if not (_finite(drive_max) and drive_max > 0):
-        out.append(f"drive_max = {drive_max!r}: must be finite and > 0")
-    if not (_finite(dt) and dt > 0):
-        out.append(f"dt = {dt!r}: must be finite and > 0")
-    if not (isinstance(rk4_substeps, int) and 1 <= rk4_substeps <= 10000):
-        out.append(f"rk4_substeps = {rk4_substeps!r}: must be an integer in [1, 10000]")
-    for name, v in (("imprecision", imprecision), ("backaction", backaction)):
-        if not (_finite(v) and v >= 0):
-            out.append(f"{name} = {v!r}: must be finite and >= 0")
-    if coupling == "quadratic" and integrator == "exact" and _finite(backaction) and backaction > 0:
+        out.extend(_cross_term_problems(omega, g2, coupling, two_sided, cavity, drive_max))
+    if coupling == "quadratic" and integrator == "exact" and backaction > 0:
         out.append(
             "backaction > 0 with coupling = 'quadratic' and integrator = 'exact': the backaction's "
             "response depends on the held spring; use integrator = 'rk4'"
@@ -223,6 +336,7 @@ def check_plant_values(
     if cavity:
         if not (_finite(kappa) and kappa > 0):
             out.append(f"kappa = {kappa!r}: must be finite and > 0 when cavity is on")
+            return out
         if two_sided:
             out.append(
                 "two_sided = true with cavity = true: a cavity's radiation pressure "
@@ -233,45 +347,21 @@ def check_plant_values(
                 "integrator = 'exact' with cavity = true and coupling = 'quadratic': the "
                 "spring constant varies within a step, no closed form; use integrator = 'rk4'"
             )
-    for j in range(n):
-        w = omega[j]
-        if not (_finite(w) and w > 0):
-            out.append(f"omega[{j + 1}] = {w!r}: must be finite and > 0")
-            continue
-        if j < len(gamma):
-            gm = gamma[j]
-            if not (_finite(gm) and gm >= 0):
-                out.append(f"gamma[{j + 1}] = {gm!r}: must be finite and >= 0")
-            elif gm >= 2 * w:
-                out.append(
-                    f"gamma[{j + 1}] = {gm!r}: must be < 2*omega[{j + 1}] = {2 * w!r} "
-                    "(the exact integrator assumes underdamped modes)"
-                )
-        if j < len(nbar) and not (_finite(nbar[j]) and nbar[j] >= 0):
-            out.append(f"nbar[{j + 1}] = {nbar[j]!r}: must be finite and >= 0")
-        if j < len(g) and not _finite(g[j]):
-            out.append(f"g[{j + 1}] = {g[j]!r}: must be finite")
-        if j < len(g2) and not _finite(g2[j]):
-            out.append(f"g2[{j + 1}] = {g2[j]!r}: must be finite")
-        if j < len(detect) and not _finite(detect[j]):
-            out.append(f"detect[{j + 1}] = {detect[j]!r}: must be finite")
+    # the drive's extremes: the intensity I acting on the membrane ranges over i_ext
+    if cavity:
+        i_ext = (0.0, (drive_max / kappa) ** 2)
+    else:
+        i_ext = (-drive_max if two_sided else 0.0, drive_max)
+    for j, (w, gm) in enumerate(zip(omega, gamma)):
+        if gm >= 2 * w:
+            out.append(
+                f"gamma[{j + 1}] = {gm!r}: must be < 2*omega[{j + 1}] = {2 * w!r} "
+                "(the exact integrator assumes underdamped modes)"
+            )
         # the softest spring reachable must stay underdamped: w (w + D) > gamma^2 / 4
-        if (
-            coupling == "quadratic"
-            and not cross_terms
-            and j < len(g2)
-            and j < len(gamma)
-            and _finite(g2[j])
-            and _finite(drive_max)
-            and _finite(gamma[j])
-        ):
-            if cavity:
-                i_ext = ((drive_max / kappa) ** 2,) if _finite(kappa) and kappa > 0 else (0.0,)
-                i_ext = (0.0,) + i_ext
-            else:
-                i_ext = (-drive_max if two_sided else 0.0, drive_max)
+        if coupling == "quadratic" and not cross_terms:
             d_min = min(2 * g2[j] * i for i in i_ext)
-            if w * (w + d_min) <= gamma[j] ** 2 / 4:
+            if w * (w + d_min) <= gm**2 / 4:
                 out.append(
                     f"g2[{j + 1}] = {g2[j]!r} with drive_max = {drive_max!r}: the spring "
                     f"w(w + 2 g2 I) must stay > gamma^2/4 over the drive range"
@@ -279,17 +369,14 @@ def check_plant_values(
     return out
 
 
-def _cross_term_problems(omega, g2, coupling, two_sided, cavity, kappa, drive_max) -> list[str]:
+def _cross_term_problems(omega, g2, coupling, two_sided, cavity, drive_max) -> list[str]:
     """What forbids the cross terms D = 2 I u u^T: another coupling, a negative g2_j, or a spring
     W + D that is not positive definite at the softest drive (by the matrix determinant lemma, for
-    W = diag(w) > 0: 1 + 2 I sum_j u_j^2 / w_j > 0)."""
+    W = diag(w) > 0: 1 + 2 I sum_j u_j^2 / w_j > 0). Each value is in its own range."""
     if coupling != "quadratic":
         return [f"cross_terms = true with coupling = {coupling!r}: cross terms belong to the quadratic coupling"]
-    out = [
-        f"g2[{j + 1}] = {v!r}: must be >= 0 with cross_terms = true" for j, v in enumerate(g2) if _finite(v) and v < 0
-    ]
-    vals = (*omega, *g2, drive_max, kappa)
-    if out or not all(_finite(v) for v in vals) or min(omega, default=1.0) <= 0 or drive_max <= 0:
+    out = [f"g2[{j + 1}] = {v!r}: must be >= 0 with cross_terms = true" for j, v in enumerate(g2) if v < 0]
+    if out:
         return out
     i_min = 0.0 if cavity else (-drive_max if two_sided else 0.0)
     if 1 + 2 * i_min * sum(v / w for v, w in zip(g2, omega)) <= 0:

@@ -70,7 +70,7 @@ from pythonfmu.enums import Fmi2Causality, Fmi2Initial, Fmi2Status, Fmi2Variabil
 from pythonfmu.variables import Boolean, Integer, Real, String
 
 from . import core
-from .params import COUPLINGS, INITIAL_STATES, INTEGRATORS, NOISE_SOURCES, PlantConfig, check_plant_values, preset_plant
+from .params import INITIAL_STATES, NOISE_SOURCES, PARAMETERS, Param, PlantConfig, preset_plant
 
 #: the hash of the optocool_plant sources this process runs (read once, when the slave is imported)
 RUNNING_CORE_HASH = core.core_source_hash()
@@ -80,17 +80,55 @@ STATE_VERSION = 2
 _STATE_HEAD = struct.Struct("<II")
 #: bytes of the BLAKE2b digest that ends a serialised state (of every byte before it)
 _STATE_DIGEST = 32
-#: string / integer / boolean parameters held as attributes, with their Python types
+#: the slave's own parameters (the plant's are :data:`optocool_plant.params.PARAMETERS`)
+OWN_PARAMETERS = {
+    "noise_source": Param(
+        fmu="string",
+        rule="choice",
+        choices=NOISE_SOURCES,
+        description=f"one of {NOISE_SOURCES}: inputs xi, internal PCG64(seed), or no noise",
+    ),
+    "initial_state": Param(
+        fmu="string",
+        rule="choice",
+        choices=INITIAL_STATES,
+        description=f"one of {INITIAL_STATES}: start values of q, p, alpha or thermal draw from the internal source",
+    ),
+    "seed": Param(fmu="integer", description="seed of the internal PCG64 noise source"),
+    "noise_seed": Param(
+        fmu="real",
+        rule="finite",
+        description="Real-valued seed of the internal source for hosts that set only Reals: 0 = PCG64(seed); "
+        "any other finite value x: PCG64(SeedSequence([seed, float64 bits of x]))",
+    ),
+}
+#: the string / integer / boolean variables after the Reals, in value-reference order: parameters
+#: (the plant's and the slave's own) and three build-time constants
+OTHER_LAYOUT = (
+    "coupling",
+    "integrator",
+    "noise_source",
+    "initial_state",
+    "cavity",
+    "two_sided",
+    "cross_terms",
+    "rk4_substeps",
+    "seed",
+    "n_modes",
+    "batch_size",
+    "core_hash",
+)
+#: the build-time constants (after the parameters in OTHER_LAYOUT): type, description
+_CONSTANTS = {
+    "n_modes": (Integer, "number of modes N (build-time)"),
+    "batch_size": (Integer, "trajectories per instance B (build-time)"),
+    "core_hash": (String, "hash of the physics sources this FMU was built from"),
+}
+#: the non-Real parameters, held as attributes (pythonfmu's mechanism), with their Python types
 _ATTR_TYPES = {
-    "coupling": str,
-    "integrator": str,
-    "noise_source": str,
-    "initial_state": str,
-    "cavity": bool,
-    "two_sided": bool,
-    "cross_terms": bool,
-    "rk4_substeps": int,
-    "seed": int,
+    k: p.python_type
+    for k in OTHER_LAYOUT
+    if (p := PARAMETERS.get(k) or OWN_PARAMETERS.get(k)) is not None and not p.real
 }
 _MODES = ("instantiated", "init", "step", "terminated")
 _META_KEYS = {"core_hash", "n_modes", "batch_size", "n_real", "mode", "time", "attrs", "rng"}
@@ -130,6 +168,109 @@ def _name(prefix: str, dims: tuple[int, ...], i: int) -> str:
         return prefix
     idx = np.unravel_index(i, dims)
     return f"{prefix}[{','.join(str(int(k) + 1) for k in idx)}]"
+
+
+#: the Real variables, block by block in value-reference order (a block added later goes last, so the
+#: older value references stay): parameters (:data:`optocool_plant.params.PARAMETERS`,
+#: :data:`OWN_PARAMETERS`) and the slave's inputs and outputs (:func:`_own_reals`)
+REAL_LAYOUT = (
+    "omega",
+    "gamma",
+    "nbar",
+    "g",
+    "g2",
+    "kappa",
+    "drive_max",
+    "dt",
+    "drive",
+    "xi",
+    "q",
+    "p",
+    "alpha",
+    "Q",
+    "Qdot",
+    "energy",
+    "energy_total",
+    "intensity",
+    "noise_seed",
+    "detect",  # the detector (issue 24)
+    "imprecision",
+    "backaction",
+    "xi_y",
+    "xi_F",
+    "y",
+    "g2_sign",  # the quadratic coupling's cross terms (issue 24)
+)
+
+
+def _own_reals(N: int, B: int) -> dict[str, tuple]:
+    """The inputs and outputs: key -> ((prefix, dims), start, causality, variability, initial, unit,
+    description). State outputs (initial exact) are settable start values; the others calculated."""
+    I, O, cont = Fmi2Causality.input, Fmi2Causality.output, Fmi2Variability.continuous
+    ex, calc = Fmi2Initial.exact, Fmi2Initial.calculated
+    return {
+        "drive": (
+            _names("drive", B),
+            0.0,
+            I,
+            cont,
+            None,
+            "intensity",
+            "drive held over the step: intensity (free space) or cavity input amplitude",
+        ),
+        "xi": (
+            _names("xi", B, N, 2),
+            0.0,
+            I,
+            cont,
+            None,
+            "1",
+            "standard-normal noise input for the step (used when noise_source = 'input')",
+        ),
+        "q": (_names("q", B, N), 0.0, O, cont, ex, "1", "mode position quadrature q_j (settable start)"),
+        "p": (_names("p", B, N), 0.0, O, cont, ex, "1", "mode momentum quadrature p_j (settable start)"),
+        "alpha": (_names("alpha", B), 0.0, O, cont, ex, "1", "cavity amplitude alpha (settable start)"),
+        "Q": (_names("Q", B), 0.0, O, cont, calc, "1", "collective position Q = sum_j q_j"),
+        "Qdot": (_names("Qdot", B), 0.0, O, cont, calc, "omega_1", "collective velocity Qdot = sum_j w_j p_j"),
+        "energy": (_names("energy", B, N), 0.0, O, cont, calc, "quanta", "mode energy E_j = (q_j^2 + p_j^2)/2"),
+        "energy_total": (_names("energy_total", B), 0.0, O, cont, calc, "quanta", "sum_j E_j"),
+        "intensity": (
+            _names("intensity", B),
+            0.0,
+            O,
+            cont,
+            calc,
+            "intensity",
+            "intensity I acting on the membrane at the end of the step",
+        ),
+        "xi_y": (
+            _names("xi_y", B),
+            0.0,
+            I,
+            cont,
+            None,
+            "1",
+            "standard normal of the detector's imprecision noise in the signal y after the step (noise_source = 'input')",
+        ),
+        "xi_F": (
+            _names("xi_F", B, core.BACKACTION_NORMALS),
+            0.0,
+            I,
+            cont,
+            None,
+            "1",
+            "standard normals of the detector's backaction noise over the step (noise_source = 'input')",
+        ),
+        "y": (
+            _names("y", B),
+            0.0,
+            O,
+            cont,
+            calc,
+            "1",
+            "detector signal y = Q + sqrt(imprecision/dt) xi_y, Q = sum_j c_j q_j",
+        ),
+    }
 
 
 class _RealTable:
@@ -227,6 +368,11 @@ class MembraneCavityBase(Fmi2Slave):
     #: hash of the sources bundled into the FMU (set by the generated build script; None: not built)
     BUILD_CORE_HASH: str | None = None
 
+    #: start values of the slave's own non-Real parameters (the plant's come from the preset)
+    _noise_source_start = "internal"
+    _initial_state_start = "start"
+    _seed_start = 0
+
     author = "optocool developers"
     license = "MIT"
     version = "0.1.0"
@@ -296,95 +442,34 @@ class MembraneCavityBase(Fmi2Slave):
         # value ranges of the inputs for the native library's direct path (real_buffers): rows
         # [first vr, stop vr, lo, hi]; the drive's range is known from exit_initialization_mode on
         self._input_ranges = np.array([[s["drive"].start, s["drive"].stop, -math.inf, math.inf]])
-        # settable masks: before initialisation / during stepping
+        # settable masks, from the table (FMI 2.0, 4.2.2): before initialisation every parameter,
+        # input and start value (initial exact); during stepping the inputs
         self._settable_init = np.zeros(self._n_real, bool)
         self._settable_step = np.zeros(self._n_real, bool)
-        for k in ("omega", "gamma", "nbar", "g", "g2", "kappa", "drive_max", "dt", "q", "p", "alpha", "noise_seed"):
-            self._settable_init[s[k]] = True
-        for k in ("detect", "imprecision", "backaction", "g2_sign"):
-            self._settable_init[s[k]] = True
-        for k in ("drive", "xi", "xi_y", "xi_F"):
-            self._settable_init[s[k]] = True
-            self._settable_step[s[k]] = True
+        for key, _, _, _, caus, _, init, _, _ in table.blocks:
+            self._settable_init[s[key]] = caus == Fmi2Causality.input or init == Fmi2Initial.exact
+            self._settable_step[s[key]] = caus == Fmi2Causality.input
 
-        # non-Real variables (pythonfmu's attribute mechanism)
-        P, fixed = Fmi2Causality.parameter, Fmi2Variability.fixed
-        self.coupling = cfg.coupling
-        self.integrator = cfg.integrator
-        self.noise_source = "internal"
-        self.initial_state = "start"
-        self.cavity = cfg.cavity
-        self.two_sided = cfg.two_sided
-        self.cross_terms = cfg.cross_terms
-        self.rk4_substeps = cfg.rk4_substeps
-        self.seed = 0
+        # non-Real variables (pythonfmu's attribute mechanism), in OTHER_LAYOUT order
+        for key in _ATTR_TYPES:
+            setattr(self, key, getattr(cfg, key) if key in PARAMETERS else getattr(self, f"_{key}_start"))
         self.n_modes = N
         self.batch_size = B
         self.core_hash = built or RUNNING_CORE_HASH
-        self.register_variable(String("coupling", causality=P, variability=fixed, description=f"one of {COUPLINGS}"))
-        self.register_variable(
-            String("integrator", causality=P, variability=fixed, description=f"one of {INTEGRATORS}")
-        )
-        self.register_variable(
-            String(
-                "noise_source",
-                causality=P,
-                variability=fixed,
-                description=f"one of {NOISE_SOURCES}: inputs xi, internal PCG64(seed), or no noise",
-            )
-        )
-        self.register_variable(
-            String(
-                "initial_state",
-                causality=P,
-                variability=fixed,
-                description=f"one of {INITIAL_STATES}: start values of q, p, alpha or thermal draw from the internal source",
-            )
-        )
-        self.register_variable(
-            Boolean("cavity", causality=P, variability=fixed, description="finite cavity alpha' = -kappa alpha + drive")
-        )
-        self.register_variable(
-            Boolean("two_sided", causality=P, variability=fixed, description="allow negative drive (free space only)")
-        )
-        self.register_variable(
-            Boolean(
-                "cross_terms",
-                causality=P,
-                variability=fixed,
-                description="quadratic coupling to (sum_j u_j q_j)^2 with its cross terms (else per mode)",
-            )
-        )
-        self.register_variable(
-            Integer("rk4_substeps", causality=P, variability=fixed, description="RK4 sub-steps per dt (1..10000)")
-        )
-        self.register_variable(
-            Integer("seed", causality=P, variability=fixed, description="seed of the internal PCG64 noise source")
-        )
-        self.register_variable(
-            Integer(
-                "n_modes",
-                causality=Fmi2Causality.local,
-                variability=Fmi2Variability.constant,
-                description="number of modes N (build-time)",
-            )
-        )
-        self.register_variable(
-            Integer(
-                "batch_size",
-                causality=Fmi2Causality.local,
-                variability=Fmi2Variability.constant,
-                description="trajectories per instance B (build-time)",
-            )
-        )
-        self.register_variable(
-            String(
-                "core_hash",
-                causality=Fmi2Causality.local,
-                variability=Fmi2Variability.constant,
-                description="hash of the physics sources this FMU was built from",
-            )
-        )
+        kinds = {"string": String, "boolean": Boolean, "integer": Integer}
+        for key in OTHER_LAYOUT:
+            par = PARAMETERS.get(key) or OWN_PARAMETERS.get(key)
+            if par is not None:
+                var = kinds[par.fmu](
+                    key,
+                    causality=Fmi2Causality.parameter,
+                    variability=Fmi2Variability.fixed,
+                    description=par.description,
+                )
+            else:
+                typ, desc = _CONSTANTS[key]
+                var = typ(key, causality=Fmi2Causality.local, variability=Fmi2Variability.constant, description=desc)
+            self.register_variable(var)
 
         self._mode = "instantiated"
         self._time = 0.0
@@ -404,175 +489,23 @@ class MembraneCavityBase(Fmi2Slave):
         self._rng = None
 
     def _real_table(self, cfg: PlantConfig, N: int, B: int) -> _RealTable:
-        """The Reals, block by block (:class:`_RealTable`)."""
-        P, I, O = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
-        fixed, cont = Fmi2Variability.fixed, Fmi2Variability.continuous
-        ex, calc = Fmi2Initial.exact, Fmi2Initial.calculated
+        """The Reals, block by block in :data:`REAL_LAYOUT` order (:class:`_RealTable`): a parameter
+        from its :class:`Param` (a fixed parameter, start value from ``cfg``), the slave's own
+        inputs and outputs from :func:`_own_reals`."""
+        P, fixed, ex = Fmi2Causality.parameter, Fmi2Variability.fixed, Fmi2Initial.exact
+        own = _own_reals(N, B)
         blocks: list[tuple] = []
-
-        def block(key, names, start, caus, var, init, unit, desc):
-            prefix, dims = (names[0], ()) if isinstance(names, list) else names
-            n = math.prod(dims)
-            st = np.array(np.broadcast_to(np.asarray(start, float), (n,)))
+        for key in REAL_LAYOUT:
+            par = PARAMETERS.get(key) or OWN_PARAMETERS.get(key)
+            if par is not None:
+                names = _names(key, N) if par.fmu == "per_mode" else _names(key)
+                start = getattr(cfg, key) if key in PARAMETERS else 0.0
+                row = (names, start, P, fixed, ex, par.unit, par.description)
+            else:
+                row = own[key]
+            (prefix, dims), start, caus, var, init, unit, desc = row
+            st = np.array(np.broadcast_to(np.asarray(start, float), (math.prod(dims),)))
             blocks.append((key, prefix, dims, st, caus, var, init, unit, desc))
-
-        block("omega", _names("omega", N), cfg.omega, P, fixed, ex, "omega_1", "mode frequency w_j")
-        block(
-            "gamma",
-            _names("gamma", N),
-            cfg.gamma,
-            P,
-            fixed,
-            ex,
-            "omega_1",
-            "mechanical damping rate gamma_j (>= 0, < 2 w_j)",
-        )
-        block("nbar", _names("nbar", N), cfg.nbar, P, fixed, ex, "quanta", "bath occupancy nbar_j (>= 0)")
-        block(
-            "g",
-            _names("g", N),
-            cfg.g,
-            P,
-            fixed,
-            ex,
-            "omega_1",
-            "linear coupling: force F_j = -g_j I per unit intensity",
-        )
-        block(
-            "g2",
-            _names("g2", N),
-            cfg.g2,
-            P,
-            fixed,
-            ex,
-            "omega_1",
-            "quadratic coupling: spring shift D_j = 2 g2_j I",
-        )
-        block("kappa", ["kappa"], cfg.kappa, P, fixed, ex, "omega_1", "cavity amplitude decay rate (> 0)")
-        block("drive_max", ["drive_max"], cfg.drive_max, P, fixed, ex, "intensity", "largest allowed |drive| (> 0)")
-        block(
-            "dt",
-            ["dt"],
-            cfg.dt,
-            P,
-            fixed,
-            ex,
-            "1/omega_1",
-            "largest RK4 drift step (rk4 integrator only; exact is exact for any step)",
-        )
-        block(
-            "drive",
-            _names("drive", B),
-            0.0,
-            I,
-            cont,
-            None,
-            "intensity",
-            "drive held over the step: intensity (free space) or cavity input amplitude",
-        )
-        block(
-            "xi",
-            _names("xi", B, N, 2),
-            0.0,
-            I,
-            cont,
-            None,
-            "1",
-            "standard-normal noise input for the step (used when noise_source = 'input')",
-        )
-        block("q", _names("q", B, N), 0.0, O, cont, ex, "1", "mode position quadrature q_j (settable start)")
-        block("p", _names("p", B, N), 0.0, O, cont, ex, "1", "mode momentum quadrature p_j (settable start)")
-        block("alpha", _names("alpha", B), 0.0, O, cont, ex, "1", "cavity amplitude alpha (settable start)")
-        block("Q", _names("Q", B), 0.0, O, cont, calc, "1", "collective position Q = sum_j q_j")
-        block("Qdot", _names("Qdot", B), 0.0, O, cont, calc, "omega_1", "collective velocity Qdot = sum_j w_j p_j")
-        block("energy", _names("energy", B, N), 0.0, O, cont, calc, "quanta", "mode energy E_j = (q_j^2 + p_j^2)/2")
-        block("energy_total", _names("energy_total", B), 0.0, O, cont, calc, "quanta", "sum_j E_j")
-        block(
-            "intensity",
-            _names("intensity", B),
-            0.0,
-            O,
-            cont,
-            calc,
-            "intensity",
-            "intensity I acting on the membrane at the end of the step",
-        )
-        # last, so that the value references above stay as they were before it existed
-        block(
-            "noise_seed",
-            ["noise_seed"],
-            0.0,
-            P,
-            fixed,
-            ex,
-            "1",
-            "Real-valued seed of the internal source for hosts that set only Reals: 0 = PCG64(seed); "
-            "any other finite value x: PCG64(SeedSequence([seed, float64 bits of x]))",
-        )
-        # the detector (issue 24), after everything above so the older value references stay
-        block("detect", _names("detect", N), cfg.detect, P, fixed, ex, "1", "detection weight c_j of the signal")
-        block(
-            "imprecision",
-            ["imprecision"],
-            cfg.imprecision,
-            P,
-            fixed,
-            ex,
-            "1/omega_1",
-            "detector imprecision noise S [Q^2 per unit 1/omega_1]: y = Q + sqrt(S/dt) xi_y (>= 0)",
-        )
-        block(
-            "backaction",
-            ["backaction"],
-            cfg.backaction,
-            P,
-            fixed,
-            ex,
-            "omega_1",
-            "detector backaction force noise S_F: dp_j += c_j sqrt(S_F) dW_F (>= 0)",
-        )
-        block(
-            "xi_y",
-            _names("xi_y", B),
-            0.0,
-            I,
-            cont,
-            None,
-            "1",
-            "standard normal of the detector's imprecision noise in the signal y after the step (noise_source = 'input')",
-        )
-        block(
-            "xi_F",
-            _names("xi_F", B, core.BACKACTION_NORMALS),
-            0.0,
-            I,
-            cont,
-            None,
-            "1",
-            "standard normals of the detector's backaction noise over the step (noise_source = 'input')",
-        )
-        block(
-            "y",
-            _names("y", B),
-            0.0,
-            O,
-            cont,
-            calc,
-            "1",
-            "detector signal y = Q + sqrt(imprecision/dt) xi_y, Q = sum_j c_j q_j",
-        )
-        # the quadratic coupling's cross terms (issue 24), last so the older value references stay
-        block(
-            "g2_sign",
-            _names("g2_sign", N),
-            cfg.g2_sign,
-            P,
-            fixed,
-            ex,
-            "1",
-            "sign (+1 or -1) of u_j = g2_sign_j sqrt(g2_j): with cross_terms D_ij = 2 I u_i u_j",
-        )
-
         return _RealTable(blocks)
 
     # ------------------------------------------------------------------ FMI life cycle
@@ -629,44 +562,23 @@ class MembraneCavityBase(Fmi2Slave):
         """Every problem of the parameters and start state in buffer ``r`` with the string/integer/
         boolean parameters ``attrs``, and the plant configuration when there is none."""
         s = self._slices
-        out = []
-        for k, opts in (
-            ("coupling", COUPLINGS),
-            ("integrator", INTEGRATORS),
-            ("noise_source", NOISE_SOURCES),
-            ("initial_state", INITIAL_STATES),
-        ):
-            if attrs[k] not in opts:
-                out.append(f"{k} = {attrs[k]!r}: must be one of {opts}")
-        if out:
-            return out, None
+        out = [m for k in ("noise_source", "initial_state") if (m := OWN_PARAMETERS[k].problem(k, attrs[k]))]
         # .tolist(): Python floats, so messages read "gamma[1] = -1.0", not "np.float64(-1.0)"
-        vals = dict(
-            omega=tuple(r[s["omega"]].tolist()),
-            gamma=tuple(r[s["gamma"]].tolist()),
-            nbar=tuple(r[s["nbar"]].tolist()),
-            g=tuple(r[s["g"]].tolist()),
-            g2=tuple(r[s["g2"]].tolist()),
-            coupling=attrs["coupling"],
-            integrator=attrs["integrator"],
-            two_sided=bool(attrs["two_sided"]),
-            cavity=bool(attrs["cavity"]),
-            kappa=float(r[s["kappa"]][0]),
-            drive_max=float(r[s["drive_max"]][0]),
-            dt=float(r[s["dt"]][0]),
-            rk4_substeps=int(attrs["rk4_substeps"]),
-            detect=tuple(r[s["detect"]].tolist()),
-            imprecision=float(r[s["imprecision"]][0]),
-            backaction=float(r[s["backaction"]][0]),
-            cross_terms=bool(attrs["cross_terms"]),
-            g2_sign=tuple(r[s["g2_sign"]].tolist()),
-        )
-        out = check_plant_values(**vals)
+        vals = {
+            k: tuple(r[s[k]].tolist())
+            if par.fmu == "per_mode"
+            else float(r[s[k]][0])
+            if par.real
+            else par.python_type(attrs[k])
+            for k, par in PARAMETERS.items()
+        }
+        cfg, problems = PlantConfig.from_values(vals)
+        out += problems
         seed = attrs["seed"]
         if not (isinstance(seed, int) and seed >= 0):
             out.append(f"seed = {seed!r}: must be an integer >= 0")
-        if not np.isfinite(r[s["noise_seed"]][0]):
-            out.append(f"noise_seed = {float(r[s['noise_seed']][0])!r}: must be finite")
+        if msg := OWN_PARAMETERS["noise_seed"].problem("noise_seed", float(r[s["noise_seed"]][0])):
+            out.append(msg)
         for k in ("q", "p", "alpha"):
             bad = ~np.isfinite(r[s[k]])
             if bad.any():
@@ -674,7 +586,7 @@ class MembraneCavityBase(Fmi2Slave):
                     f"{self.vars[s[k].start + int(np.flatnonzero(bad)[0])].name} = "
                     f"{float(r[s[k]][bad][0])!r}: start state must be finite"
                 )
-        return out, (None if out else PlantConfig(**vals))
+        return out, (None if out else cfg)
 
     def do_step(self, current_time, step_size):
         # one chained comparison per condition on the hot path; the reasons are written out below
