@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 from fmpy import read_model_description
 
-from optocool_plant.slave import RUNNING_CORE_HASH, STATE_MAGIC, parse_state_bytes
+from optocool_plant.slave import RUNNING_CORE_HASH
+from optocool_plant.state import STATE_MAGIC, parse_state_bytes
 
 from conftest import ROOT, four_mode, get, put
 from optocool import noise_file

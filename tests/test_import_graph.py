@@ -32,6 +32,8 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "optocool_plant",
         "optocool_plant.params",
         "optocool_plant.core",
+        "optocool_plant.variables",
+        "optocool_plant.state",
         "optocool_plant.slave",
         "optocool_plant.build",
     ),

@@ -18,7 +18,9 @@ import numpy as np
 import pytest
 
 from optocool_plant.params import FOUR_MODE_LINEAR, PARAMETERS, PER_MODE, Param, PlantConfig
-from optocool_plant.slave import OWN_PARAMETERS, RUNNING_CORE_HASH, MembraneCavityBase, parse_state_bytes
+from optocool_plant.slave import RUNNING_CORE_HASH, MembraneCavityBase
+from optocool_plant.state import parse_state_bytes
+from optocool_plant.variables import OWN_PARAMETERS
 
 GOLDEN = Path(__file__).parent / "data" / "fmu_variables_N2_B3.txt"
 TYPES = ("Real", "Integer", "Boolean", "String")

@@ -560,7 +560,7 @@ def core_source_hash(folder: str | Path | None = None) -> str:
     """
     here = Path(__file__).parent if folder is None else Path(folder)
     h = hashlib.sha256()
-    for name in ("params.py", "core.py", "slave.py"):
+    for name in ("params.py", "core.py", "variables.py", "state.py", "slave.py"):
         f = here / name
         if f.exists():
             h.update(name.encode())

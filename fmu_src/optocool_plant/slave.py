@@ -2,9 +2,9 @@
 
 The physics lives in :mod:`optocool_plant.core`; this module only exposes it through FMI.
 
-Layout. Every Real variable lives in one flat float64 buffer indexed by its value reference, so
-``fmi2GetReal``/``fmi2SetReal`` on thousands of variables are one NumPy gather/scatter each (no
-per-variable Python getters). The number of modes N and the batch size B are fixed when the FMU is
+Layout (:mod:`optocool_plant.variables`). Every Real variable lives in one flat float64 buffer
+indexed by its value reference, so ``fmi2GetReal``/``fmi2SetReal`` on thousands of variables are
+one NumPy gather/scatter each (no per-variable Python getters). The number of modes N and the batch size B are fixed when the FMU is
 built (``optocool build-fmu``); variables are named with FMI structured names, 1-based:
 ``q[b,j]``, ``xi[b,j,k]``.
 
@@ -45,102 +45,28 @@ this build's code not the code that runs (another     fmi2Instantiate returns NU
 build's optocool_plant already imported in the process)
 =====================================================  =============================================
 
-FMU state format (``fmi2SerializeFMUstate``): data only, never pickle. ``STATE_MAGIC``, then two
-little-endian uint32 (format version ``STATE_VERSION``, length L of the header), an L-byte UTF-8
-JSON header (core hash, N, B, number of Reals, life-cycle mode, time, the string/integer/boolean
-parameters, the PCG64 state as integers), the flat float64 buffer of every Real variable
-('<f8', by value reference) and a 32-byte BLAKE2b digest of all the bytes before it (a changed
-bit anywhere is refused, as checkpoints' checksums do). Deserialising checks the digest, then
-parses and checks every field; restoring a stepping
-state re-validates its parameters and state like fmi2ExitInitializationMode does.
+FMU states (``fmi2SerializeFMUstate``): :mod:`optocool_plant.state`; the variables and their value
+references: :mod:`optocool_plant.variables`.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
-import struct
 from pathlib import Path
 
 import numpy as np
 from pythonfmu import Fmi2Slave
 from pythonfmu.default_experiment import DefaultExperiment
 from pythonfmu.enums import Fmi2Causality, Fmi2Initial, Fmi2Status, Fmi2Variability
-from pythonfmu.variables import Boolean, Integer, Real, String
+from pythonfmu.variables import Boolean, Integer, String
 
 from . import core
-from .params import INITIAL_STATES, NOISE_SOURCES, PARAMETERS, Param, PlantConfig, preset_plant
+from .params import PARAMETERS, PlantConfig, preset_plant
+from .state import check_state_meta, parse_state_bytes, rng_from_meta, rng_meta, state_bytes
+from .variables import ATTR_TYPES, CONSTANTS, OTHER_LAYOUT, OWN_PARAMETERS, UNITS, Variables, real_table
 
 #: the hash of the optocool_plant sources this process runs (read once, when the slave is imported)
 RUNNING_CORE_HASH = core.core_source_hash()
-
-STATE_MAGIC = b"optocool-fmu-state\n"
-STATE_VERSION = 2
-_STATE_HEAD = struct.Struct("<II")
-#: bytes of the BLAKE2b digest that ends a serialised state (of every byte before it)
-_STATE_DIGEST = 32
-#: the slave's own parameters (the plant's are :data:`optocool_plant.params.PARAMETERS`)
-OWN_PARAMETERS = {
-    "noise_source": Param(
-        fmu="string",
-        rule="choice",
-        choices=NOISE_SOURCES,
-        description=f"one of {NOISE_SOURCES}: inputs xi, internal PCG64(seed), or no noise",
-    ),
-    "initial_state": Param(
-        fmu="string",
-        rule="choice",
-        choices=INITIAL_STATES,
-        description=f"one of {INITIAL_STATES}: start values of q, p, alpha or thermal draw from the internal source",
-    ),
-    "seed": Param(fmu="integer", description="seed of the internal PCG64 noise source"),
-    "noise_seed": Param(
-        fmu="real",
-        rule="finite",
-        description="Real-valued seed of the internal source for hosts that set only Reals: 0 = PCG64(seed); "
-        "any other finite value x: PCG64(SeedSequence([seed, float64 bits of x]))",
-    ),
-}
-#: the string / integer / boolean variables after the Reals, in value-reference order: parameters
-#: (the plant's and the slave's own) and three build-time constants
-OTHER_LAYOUT = (
-    "coupling",
-    "integrator",
-    "noise_source",
-    "initial_state",
-    "cavity",
-    "two_sided",
-    "cross_terms",
-    "rk4_substeps",
-    "seed",
-    "n_modes",
-    "batch_size",
-    "core_hash",
-)
-#: the build-time constants (after the parameters in OTHER_LAYOUT): type, description
-_CONSTANTS = {
-    "n_modes": (Integer, "number of modes N (build-time)"),
-    "batch_size": (Integer, "trajectories per instance B (build-time)"),
-    "core_hash": (String, "hash of the physics sources this FMU was built from"),
-}
-#: the non-Real parameters, held as attributes (pythonfmu's mechanism), with their Python types
-_ATTR_TYPES = {
-    k: p.python_type
-    for k in OTHER_LAYOUT
-    if (p := PARAMETERS.get(k) or OWN_PARAMETERS.get(k)) is not None and not p.real
-}
-_MODES = ("instantiated", "init", "step", "terminated")
-_META_KEYS = {"core_hash", "n_modes", "batch_size", "n_real", "mode", "time", "attrs", "rng"}
-_RNG_KEYS = {"bit_generator", "state", "has_uint32", "uinteger"}
-
-UNITS = {
-    "omega_1": "frequency or rate in units of the first mode's frequency omega_1",
-    "1/omega_1": "time in units of 1/omega_1",
-    "quanta": "energy in quanta (hbar omega_j)",
-    "1": "dimensionless",
-    "intensity": "drive / intensity units (free space: I = drive; cavity: drive = input amplitude)",
-}
 
 
 def noise_generator(seed: int, noise_seed: float = 0.0) -> np.random.Generator:
@@ -155,207 +81,6 @@ def noise_generator(seed: int, noise_seed: float = 0.0) -> np.random.Generator:
         return np.random.Generator(np.random.PCG64(int(seed)))
     bits = int(np.array(float(noise_seed), dtype=np.float64).view(np.uint64))
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed), bits])))
-
-
-def _names(prefix: str, *dims: int) -> tuple[str, tuple[int, ...]]:
-    """A family of structured names, ``prefix[i,j,...]`` (1-based) over ``dims``: (prefix, dims)."""
-    return prefix, tuple(int(d) for d in dims)
-
-
-def _name(prefix: str, dims: tuple[int, ...], i: int) -> str:
-    """The i-th (C order) name of the family (prefix, dims); a scalar (dims ()) is ``prefix``."""
-    if not dims:
-        return prefix
-    idx = np.unravel_index(i, dims)
-    return f"{prefix}[{','.join(str(int(k) + 1) for k in idx)}]"
-
-
-#: the Real variables, block by block in value-reference order (a block added later goes last, so the
-#: older value references stay): parameters (:data:`optocool_plant.params.PARAMETERS`,
-#: :data:`OWN_PARAMETERS`) and the slave's inputs and outputs (:func:`_own_reals`)
-REAL_LAYOUT = (
-    "omega",
-    "gamma",
-    "nbar",
-    "g",
-    "g2",
-    "kappa",
-    "drive_max",
-    "dt",
-    "drive",
-    "xi",
-    "q",
-    "p",
-    "alpha",
-    "Q",
-    "Qdot",
-    "energy",
-    "energy_total",
-    "intensity",
-    "noise_seed",
-    "detect",  # the detector (issue 24)
-    "imprecision",
-    "backaction",
-    "xi_y",
-    "xi_F",
-    "y",
-    "g2_sign",  # the quadratic coupling's cross terms (issue 24)
-)
-
-
-def _own_reals(N: int, B: int) -> dict[str, tuple]:
-    """The inputs and outputs: key -> ((prefix, dims), start, causality, variability, initial, unit,
-    description). State outputs (initial exact) are settable start values; the others calculated."""
-    I, O, cont = Fmi2Causality.input, Fmi2Causality.output, Fmi2Variability.continuous
-    ex, calc = Fmi2Initial.exact, Fmi2Initial.calculated
-    return {
-        "drive": (
-            _names("drive", B),
-            0.0,
-            I,
-            cont,
-            None,
-            "intensity",
-            "drive held over the step: intensity (free space) or cavity input amplitude",
-        ),
-        "xi": (
-            _names("xi", B, N, 2),
-            0.0,
-            I,
-            cont,
-            None,
-            "1",
-            "standard-normal noise input for the step (used when noise_source = 'input')",
-        ),
-        "q": (_names("q", B, N), 0.0, O, cont, ex, "1", "mode position quadrature q_j (settable start)"),
-        "p": (_names("p", B, N), 0.0, O, cont, ex, "1", "mode momentum quadrature p_j (settable start)"),
-        "alpha": (_names("alpha", B), 0.0, O, cont, ex, "1", "cavity amplitude alpha (settable start)"),
-        "Q": (_names("Q", B), 0.0, O, cont, calc, "1", "collective position Q = sum_j q_j"),
-        "Qdot": (_names("Qdot", B), 0.0, O, cont, calc, "omega_1", "collective velocity Qdot = sum_j w_j p_j"),
-        "energy": (_names("energy", B, N), 0.0, O, cont, calc, "quanta", "mode energy E_j = (q_j^2 + p_j^2)/2"),
-        "energy_total": (_names("energy_total", B), 0.0, O, cont, calc, "quanta", "sum_j E_j"),
-        "intensity": (
-            _names("intensity", B),
-            0.0,
-            O,
-            cont,
-            calc,
-            "intensity",
-            "intensity I acting on the membrane at the end of the step",
-        ),
-        "xi_y": (
-            _names("xi_y", B),
-            0.0,
-            I,
-            cont,
-            None,
-            "1",
-            "standard normal of the detector's imprecision noise in the signal y after the step (noise_source = 'input')",
-        ),
-        "xi_F": (
-            _names("xi_F", B, core.BACKACTION_NORMALS),
-            0.0,
-            I,
-            cont,
-            None,
-            "1",
-            "standard normals of the detector's backaction noise over the step (noise_source = 'input')",
-        ),
-        "y": (
-            _names("y", B),
-            0.0,
-            O,
-            cont,
-            calc,
-            "1",
-            "detector signal y = Q + sqrt(imprecision/dt) xi_y, Q = sum_j c_j q_j",
-        ),
-    }
-
-
-class _RealTable:
-    """The Real variables of one slave class, by block: their start values, slices, and the
-    pythonfmu Real objects made only when asked for (an error message names one; the model
-    description, written at build time, asks for all). At B = 1000, N = 64 that is ~330 000
-    variables: making them all took seconds at every fmi2Instantiate."""
-
-    def __init__(self, blocks: list[tuple]):
-        # blocks: (key, prefix, dims, start (n,), causality, variability, initial, unit, description)
-        self.blocks = blocks
-        sizes = [len(b[3]) for b in blocks]
-        self.first = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
-        self.n = int(self.first[-1])
-        self.starts = np.concatenate([b[3] for b in blocks]) if blocks else np.zeros(0)
-        self.slices = {b[0]: slice(int(a), int(a + n)) for b, a, n in zip(blocks, self.first, sizes)}
-        self._objs: dict[int, Real] = {}
-
-    def _block(self, vr: int) -> int:
-        return int(np.searchsorted(self.first, vr, side="right") - 1)
-
-    def unit(self, vr: int) -> str:
-        return self.blocks[self._block(vr)][7]
-
-    def real(self, vr: int) -> Real:
-        v = self._objs.get(vr)
-        if v is None:
-            k = self._block(vr)
-            _, prefix, dims, start, caus, var, init, _, desc = self.blocks[k]
-            i = vr - int(self.first[k])
-            v = Real(
-                _name(prefix, dims, i),
-                start=float(start[i]) if init != Fmi2Initial.calculated else None,
-                causality=caus,
-                variability=var,
-                initial=init,
-                description=desc,
-                getter=_NOGET,
-                setter=None,
-            )
-            v.value_reference = vr
-            self._objs[vr] = v
-        return v
-
-
-class _Variables(dict):
-    """A slave's ``vars`` (value reference -> variable): the Reals 0..n_real-1 come from the class's
-    :class:`_RealTable` on first use, the other variables are registered by pythonfmu as usual
-    (their value references n_real, n_real + 1, ...: ``len`` counts the Reals)."""
-
-    def __init__(self, table: _RealTable):
-        super().__init__()
-        self.table = table
-
-    def __missing__(self, vr):
-        if isinstance(vr, int) and 0 <= vr < self.table.n:
-            return self.table.real(vr)
-        raise KeyError(vr)
-
-    def get(self, vr, default=None):
-        try:
-            return self[vr]
-        except KeyError:
-            return default
-
-    def __contains__(self, vr):
-        return (isinstance(vr, int) and 0 <= vr < self.table.n) or super().__contains__(vr)
-
-    def __len__(self):
-        return self.table.n + super().__len__()
-
-    def __bool__(self):
-        return len(self) > 0
-
-    def keys(self):
-        return list(range(len(self)))
-
-    def __iter__(self):
-        return iter(range(len(self)))
-
-    def values(self):
-        return [self[vr] for vr in range(len(self))]
-
-    def items(self):
-        return [(vr, self[vr]) for vr in range(len(self))]
 
 
 class MembraneCavityBase(Fmi2Slave):
@@ -409,10 +134,10 @@ class MembraneCavityBase(Fmi2Slave):
         # instance (getter _NOGET, no setter).
         table = type(self).__dict__.get("_REAL_TABLE")
         if table is None:
-            table = type(self)._REAL_TABLE = self._real_table(cfg, N, B)
+            table = type(self)._REAL_TABLE = real_table(cfg, N, B)
         if self.vars:
             raise RuntimeError("the Reals must be the first variables registered")
-        self.vars = _Variables(table)
+        self.vars = Variables(table)
         self._slices = dict(table.slices)
         self._table = table
         self._r = table.starts.copy()
@@ -451,7 +176,7 @@ class MembraneCavityBase(Fmi2Slave):
             self._settable_step[s[key]] = caus == Fmi2Causality.input
 
         # non-Real variables (pythonfmu's attribute mechanism), in OTHER_LAYOUT order
-        for key in _ATTR_TYPES:
+        for key in ATTR_TYPES:
             setattr(self, key, getattr(cfg, key) if key in PARAMETERS else getattr(self, f"_{key}_start"))
         self.n_modes = N
         self.batch_size = B
@@ -467,7 +192,7 @@ class MembraneCavityBase(Fmi2Slave):
                     description=par.description,
                 )
             else:
-                typ, desc = _CONSTANTS[key]
+                typ, desc = CONSTANTS[key]
                 var = typ(key, causality=Fmi2Causality.local, variability=Fmi2Variability.constant, description=desc)
             self.register_variable(var)
 
@@ -487,26 +212,6 @@ class MembraneCavityBase(Fmi2Slave):
         self._plant_cfg: PlantConfig | None = None
         self._solver = None
         self._rng = None
-
-    def _real_table(self, cfg: PlantConfig, N: int, B: int) -> _RealTable:
-        """The Reals, block by block in :data:`REAL_LAYOUT` order (:class:`_RealTable`): a parameter
-        from its :class:`Param` (a fixed parameter, start value from ``cfg``), the slave's own
-        inputs and outputs from :func:`_own_reals`."""
-        P, fixed, ex = Fmi2Causality.parameter, Fmi2Variability.fixed, Fmi2Initial.exact
-        own = _own_reals(N, B)
-        blocks: list[tuple] = []
-        for key in REAL_LAYOUT:
-            par = PARAMETERS.get(key) or OWN_PARAMETERS.get(key)
-            if par is not None:
-                names = _names(key, N) if par.fmu == "per_mode" else _names(key)
-                start = getattr(cfg, key) if key in PARAMETERS else 0.0
-                row = (names, start, P, fixed, ex, par.unit, par.description)
-            else:
-                row = own[key]
-            (prefix, dims), start, caus, var, init, unit, desc = row
-            st = np.array(np.broadcast_to(np.asarray(start, float), (math.prod(dims),)))
-            blocks.append((key, prefix, dims, st, caus, var, init, unit, desc))
-        return _RealTable(blocks)
 
     # ------------------------------------------------------------------ FMI life cycle
     def _refuse(self, msg: str, exc=ValueError):
@@ -533,7 +238,7 @@ class MembraneCavityBase(Fmi2Slave):
                 f"fmi2ExitInitializationMode called in mode {self._mode!r} (allowed only "
                 "after fmi2EnterInitializationMode)"
             )
-        attrs = {k: getattr(self, k) for k in _ATTR_TYPES}
+        attrs = {k: getattr(self, k) for k in ATTR_TYPES}
         problems, cfg = self._parameter_problems(self._r, attrs)
         if problems:
             for msg in problems:
@@ -897,7 +602,6 @@ class MembraneCavityBase(Fmi2Slave):
 
     # ------------------------------------------------------------------ FMU state (RNG included)
     def _get_fmu_state(self):
-        rng = None if self._rng is None else self._rng.bit_generator.state
         meta = {
             "core_hash": self.core_hash,
             "n_modes": self.n,
@@ -905,15 +609,8 @@ class MembraneCavityBase(Fmi2Slave):
             "n_real": self._n_real,
             "mode": self._mode,
             "time": self._time,
-            "attrs": {k: getattr(self, k) for k in _ATTR_TYPES},
-            "rng": None
-            if rng is None
-            else {
-                "bit_generator": rng["bit_generator"],
-                "state": dict(rng["state"]),
-                "has_uint32": int(rng["has_uint32"]),
-                "uinteger": int(rng["uinteger"]),
-            },
+            "attrs": {k: getattr(self, k) for k in ATTR_TYPES},
+            "rng": rng_meta(self._rng),
         }
         return {"meta": meta, "r": self._r.copy()}
 
@@ -956,28 +653,12 @@ class MembraneCavityBase(Fmi2Slave):
         self._set_input_ranges(cfg)
         self.step_refused = None
         self._solver = None if cfg is None else core.make_solver(cfg)
-        if meta["rng"] is None:
-            self._rng = None
-        else:
-            self._rng = np.random.Generator(np.random.PCG64())
-            self._rng.bit_generator.state = {
-                "bit_generator": "PCG64",
-                "state": dict(meta["rng"]["state"]),
-                "has_uint32": meta["rng"]["has_uint32"],
-                "uinteger": meta["rng"]["uinteger"],
-            }
+        self._rng = rng_from_meta(meta["rng"])
         self.outputs_stale = True
 
     @classmethod
     def _fmu_state_to_bytes(cls, state) -> bytes:
-        head = json.dumps(state["meta"], allow_nan=False, sort_keys=True).encode("utf-8")
-        data = (
-            STATE_MAGIC
-            + _STATE_HEAD.pack(STATE_VERSION, len(head))
-            + head
-            + np.ascontiguousarray(state["r"], dtype="<f8").tobytes()
-        )
-        return data + hashlib.blake2b(data, digest_size=_STATE_DIGEST).digest()
+        return state_bytes(state["meta"], state["r"])
 
     @classmethod
     def _fmu_state_from_bytes(cls, data: bytes):
@@ -1008,99 +689,3 @@ class MembraneCavityBase(Fmi2Slave):
         for i in calculated:
             SubElement(ini, "Unknown", {"index": str(i)})
         return root
-
-
-def _is_int(x) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool)
-
-
-def check_state_meta(meta, n_modes: int, batch: int, core_hash: str) -> None:
-    """Check the header of an FMU state (types, ranges, and that it belongs to this build).
-
-    Raises ValueError (or KeyError/TypeError for a wrong structure) naming the first problem."""
-    if not isinstance(meta, dict) or set(meta) != _META_KEYS:
-        raise ValueError(
-            f"header keys {sorted(meta) if isinstance(meta, dict) else type(meta).__name__}, "
-            f"expected {sorted(_META_KEYS)}"
-        )
-    if meta["core_hash"] != core_hash:
-        raise ValueError(
-            f"it was saved by an FMU built from optocool_plant {meta['core_hash']!r}, "
-            f"this FMU is built from {core_hash!r}"
-        )
-    for k, want in (("n_modes", n_modes), ("batch_size", batch)):
-        if meta[k] != want or not _is_int(meta[k]):
-            raise ValueError(f"{k} = {meta[k]!r}, this FMU has {want}")
-    if not _is_int(meta["n_real"]) or meta["n_real"] < 0:
-        raise ValueError(f"n_real = {meta['n_real']!r}: must be an integer >= 0")
-    if meta["mode"] not in _MODES:
-        raise ValueError(f"mode = {meta['mode']!r}: must be one of {_MODES}")
-    t = meta["time"]
-    if not (isinstance(t, (int, float)) and not isinstance(t, bool) and np.isfinite(t)):
-        raise ValueError(f"time = {t!r}: must be a finite number")
-    attrs = meta["attrs"]
-    if not isinstance(attrs, dict) or set(attrs) != set(_ATTR_TYPES):
-        raise ValueError(f"attrs must have exactly the keys {sorted(_ATTR_TYPES)}")
-    for k, typ in _ATTR_TYPES.items():
-        v = attrs[k]
-        if type(v) is not typ:
-            raise ValueError(f"attrs.{k} = {v!r}: must be of type {typ.__name__}")
-    rng = meta["rng"]
-    if rng is not None:
-        if not isinstance(rng, dict) or set(rng) != _RNG_KEYS or rng["bit_generator"] != "PCG64":
-            raise ValueError("rng: must be a PCG64 state {bit_generator, state, has_uint32, uinteger}")
-        st = rng["state"]
-        if not isinstance(st, dict) or set(st) != {"state", "inc"}:
-            raise ValueError("rng.state: must have exactly the keys 'state' and 'inc'")
-        for k, v, top in (
-            ("state.state", st["state"], 2**128),
-            ("state.inc", st["inc"], 2**128),
-            ("has_uint32", rng["has_uint32"], 2),
-            ("uinteger", rng["uinteger"], 2**32),
-        ):
-            if not (_is_int(v) and 0 <= v < top):
-                raise ValueError(f"rng.{k} = {v!r}: must be an integer in [0, {top})")
-
-
-def parse_state_bytes(data: bytes, n_modes: int, batch: int, core_hash: str) -> dict:
-    """Decode serialised FMU state bytes (see the module docstring) into the in-memory state.
-
-    Data only: JSON and float64, nothing is executed. Raises ValueError naming the first problem."""
-
-    def bad(why):
-        return ValueError(f"FMU state rejected: {why}")
-
-    if not isinstance(data, (bytes, bytearray)):
-        raise bad(f"expected bytes, got {type(data).__name__}")
-    data = bytes(data)
-    n0 = len(STATE_MAGIC) + _STATE_HEAD.size
-    if len(data) < n0 or not data.startswith(STATE_MAGIC):
-        raise bad(f"not an optocool FMU state ({len(data)} bytes, no {STATE_MAGIC!r} header)")
-    version, n_head = _STATE_HEAD.unpack_from(data, len(STATE_MAGIC))
-    if version != STATE_VERSION:
-        raise bad(f"format version {version}, this FMU reads version {STATE_VERSION}")
-    body_end = len(data) - _STATE_DIGEST
-    if n0 + n_head > body_end:
-        raise bad(f"header length {n_head} exceeds the {len(data)} bytes given (truncated?)")
-    if hashlib.blake2b(data[:body_end], digest_size=_STATE_DIGEST).digest() != data[body_end:]:
-        raise bad("checksum mismatch: the bytes were changed or truncated after fmi2SerializeFMUstate")
-
-    def no_constants(c):
-        raise ValueError(f"non-finite number {c} in the header")
-
-    try:
-        meta = json.loads(data[n0 : n0 + n_head].decode("utf-8"), parse_constant=no_constants)
-        check_state_meta(meta, n_modes, batch, core_hash)
-    except (UnicodeDecodeError, ValueError, KeyError, TypeError, RecursionError) as e:
-        raise bad(f"bad header: {e}") from None
-    body = data[n0 + n_head : body_end]
-    if len(body) != 8 * meta["n_real"]:
-        raise bad(
-            f"{len(body)} bytes of Real values, the header announces {8 * meta['n_real']} "
-            f"({meta['n_real']} Reals x 8 bytes; truncated?)"
-        )
-    return {"meta": meta, "r": np.frombuffer(body, dtype="<f8").astype(np.float64)}
-
-
-def _NOGET():  # Real getters are never called: get_real reads the flat buffer
-    raise RuntimeError("Real variables are read through get_real")
