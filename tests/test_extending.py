@@ -5,9 +5,14 @@ from __future__ import annotations
 
 import re
 import sys
+import zipfile
 from pathlib import Path
 
+from optocool_plant import params
+
+from optocool.config import PRESET_DEFAULTS
 from optocool.controllers import registry
+from optocool.observations import OBSERVATIONS
 from optocool.training.algorithms import ALGORITHMS
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "extending.md"
@@ -18,6 +23,8 @@ def test_extending_examples_run(fmu_b64, tmp_path, monkeypatch, capsys):
     assert len(blocks) >= 4
     # the examples register things: the registry and the table are put back after the test
     specs, controllers, algorithms = list(registry.SPECS), dict(registry.CONTROLLERS), dict(ALGORITHMS)
+    observations = dict(OBSERVATIONS)
+    presets = (dict(params.PRESETS), dict(params.PRESET_MODES), dict(PRESET_DEFAULTS))
     monkeypatch.setitem(sys.modules, "my_algorithms", None)
     ns = {"FMU": fmu_b64, "OUT": tmp_path, "__name__": "extending_doc"}
     try:
@@ -29,6 +36,11 @@ def test_extending_examples_run(fmu_b64, tmp_path, monkeypatch, capsys):
         registry.CONTROLLERS.update(controllers)
         ALGORITHMS.clear()
         ALGORITHMS.update(algorithms)
+        OBSERVATIONS.clear()
+        OBSERVATIONS.update(observations)
+        for table, saved in zip((params.PRESETS, params.PRESET_MODES, PRESET_DEFAULTS), presets):
+            table.clear()
+            table.update(saved)
     out = ns["out"]["tasks"][0]
     # the new controller was tuned on the training seed and evaluated on the test set beside no feedback
     assert set(out["tuning"]["dead_band"]["best"]) == {"gain", "width"}
@@ -37,3 +49,14 @@ def test_extending_examples_run(fmu_b64, tmp_path, monkeypatch, capsys):
     # the new algorithm trained through the engine and logged its extra statistic
     curve = (tmp_path / "run" / "learning_curve.csv").read_text()
     assert "lr" in curve.splitlines()[0].split(",") or (tmp_path / "run" / "checkpoint.pt").is_file()
+    # the new observation: its bound lies above the one seeing more (Q and Qdot), and a policy trained on it
+    assert ns["both"] <= ns["q_only"] * (1 + 1e-9) and ns["q_only"] < 1.0  # it cools (thermal: 402 quanta)
+    run = tmp_path / "run_position"
+    assert (run / "checkpoint.pt").is_file()
+    assert '"observation": "position"' in (run / "config.json").read_text()
+    # the new preset: its FMU starts from its values, the config from its defaults, and cold damping cools it
+    with zipfile.ZipFile(ns["pair_fmu"]) as z:
+        md = z.read("modelDescription.xml").decode()
+    assert re.search(r'name="omega\[2\]".*?start="1.02"', md, flags=re.S)
+    assert ns["default_config"]("four_mode_linear").train.lr != 1e-3  # the row is the preset's own
+    assert ns["pair"]["tasks"][0]["best"]["observation"]["name"].startswith("cold damping")

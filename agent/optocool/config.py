@@ -39,6 +39,7 @@ from optocool_plant.params import (
     PRESETS,
     MembraneSpec,
     PlantConfig,
+    preset_max_modes,
     preset_plant,
     quantum_limited_detector,
 )
@@ -764,7 +765,7 @@ def config_from_dict(data: dict, where: str = "config", name: str | None = None)
         plant = replace(base.plant, **plant_kw)
     except ValueError as e:
         raise ConfigError(f"{where} [plant]: {e}") from None
-    if preset != "membrane" and plant.n_modes > PRESET_MODES[preset]:
+    if plant.n_modes > preset_max_modes(preset):
         raise ConfigError(
             f"{where} [plant]: {plant.n_modes} modes with preset {preset!r} ({PRESET_MODES[preset]} modes); "
             f"for more modes use preset = 'membrane' with modes = {plant.n_modes} (its FMU serves any "

@@ -44,6 +44,7 @@ from optocool_plant.params import PlantConfig
 from optocool.config import ExperimentConfig
 from optocool.fmi import FMUError, FMUPlant
 from optocool.fmus import ensure_fmu
+from optocool.observations import OBSERVATIONS
 
 #: cooled training starts (``train.cooled_starts``): energy factor 10^U(COOLED_LOG10_MIN, 0) on the thermal state
 COOLED_LOG10_MIN = -4.0
@@ -112,9 +113,11 @@ class CoolingEnv:
         self._inputs = self.plant.inputs  # (drive, normals) views, filled in place each step
         self.levels = cfg.drive_levels()
         self.scale = cfg.obs_scale()
+        self._read = OBSERVATIONS[cfg.policy.observation].read
+        # what the model-based baselines decode (Q, Qdot) from (optocool.controllers.baselines)
         self.full = cfg.policy.observation == "full"
-        self.obs_dim = cfg.obs_dim
         self.signal = cfg.policy.observation == "signal"
+        self.obs_dim = cfg.obs_dim
         self._det = self.plant.detector_inputs if hasattr(self.plant, "detector_inputs") else None
         self._imprecise = cfg.plant.imprecision > 0
         self.omega = np.asarray(cfg.plant.omega)
@@ -126,12 +129,7 @@ class CoolingEnv:
         self.rng = np.random.Generator(np.random.PCG64(seed))
 
     def _obs(self, Q, Qd) -> np.ndarray:
-        if self.signal:
-            return (self.plant.y[:, None] / self.scale).astype(np.float32)
-        if self.full:
-            q, p = self.plant.state()
-            return (np.concatenate([q, p * self.omega], axis=1) / self.scale).astype(np.float32)
-        return (np.stack([Q, Qd], axis=1) / self.scale).astype(np.float32)
+        return (self._read(Q, Qd, self.plant, self.omega) / self.scale).astype(np.float32)
 
     def reset(self, q0=None, p0=None, alpha0=None) -> tuple[np.ndarray, np.ndarray]:
         """New thermal batch (or the given state (q0, p0) (B, N), and cavity field ``alpha0`` (B,)

@@ -60,6 +60,7 @@ class MembraneCavity(Fmi2Slave):
     N_MODES = {n}
     BATCH_SIZE = {b}
     PRESET = "{preset}"
+    START = {start}  # the preset's plant: the start values (a preset registered at run time is known here too)
     BUILD_CORE_HASH = "{core_hash}"  # the bundled sources' hash: the slave refuses to run other code
 
     def __init__(self, **kwargs):
@@ -340,7 +341,8 @@ def build_fmu(
         script.parent.mkdir()
         from optocool_plant.core import core_source_hash
 
-        script.write_text(SCRIPT.format(preset=preset, n=n, b=batch, core_hash=core_source_hash(pkg)))
+        start = repr(preset_plant(preset, n).to_dict())
+        script.write_text(SCRIPT.format(preset=preset, n=n, b=batch, start=start, core_hash=core_source_hash(pkg)))
         built = FmuBuilder.build_FMU(
             script,
             dest=tmp / "out",

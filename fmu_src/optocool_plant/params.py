@@ -14,6 +14,7 @@ message names the parameter and its allowed range.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 
 COUPLINGS = ("linear", "quadratic")
@@ -546,15 +547,44 @@ def membrane_plant(modes: int = 8, spec: MembraneSpec | None = None, **plant) ->
 
 #: number of modes of each preset's default (the FMU built without --modes)
 PRESET_MODES = {name: cfg.n_modes for name, cfg in PRESETS.items()}
-PRESET_MODES["membrane"] = 8
-PRESETS["membrane"] = membrane_plant(PRESET_MODES["membrane"])
+#: the presets whose plant is a function of the number of modes (any N in [1, MODES_MAX])
+PRESET_FUNCTIONS: dict[str, Callable[[int], PlantConfig]] = {}
+
+
+def register_preset(name: str, plant: PlantConfig | Callable[[int], PlantConfig], modes: int | None = None) -> None:
+    """Add a plant preset (docs/extending.md): a :class:`PlantConfig` (a smaller N takes its first
+    modes) or a function N -> PlantConfig (any N in [1, MODES_MAX]; ``modes``: its default N).
+    ``optocool build-fmu --preset NAME`` and ``plant.preset = NAME`` then find it; its agent
+    defaults, if any, are a row of ``optocool.config.PRESET_DEFAULTS``. ValueError when the name is
+    taken or the plant is not one."""
+    if not (isinstance(name, str) and name.isidentifier()):
+        raise ValueError(f"preset name {name!r}: must be an identifier (it names FMU files)")
+    if name in PRESETS:
+        raise ValueError(f"preset {name!r} is already registered")
+    if callable(plant) and not isinstance(plant, PlantConfig):
+        n = check_modes(modes, "modes")
+        PRESET_FUNCTIONS[name] = plant
+        plant = plant(n)
+    if not isinstance(plant, PlantConfig):
+        raise ValueError(f"preset {name!r}: the plant must be a PlantConfig or a function of N giving one")
+    PRESETS[name] = plant
+    PRESET_MODES[name] = plant.n_modes
+
+
+register_preset("membrane", lambda n: membrane_plant(n), modes=8)
+
+
+def preset_max_modes(name: str) -> int:
+    """The most modes preset ``name`` has: its own for a fixed plant, MODES_MAX for a function of N."""
+    return MODES_MAX if name in PRESET_FUNCTIONS else PRESET_MODES[name]
 
 
 def preset_plant(name: str, modes: int | None = None, membrane: MembraneSpec | None = None) -> PlantConfig:
     """The plant of preset ``name`` with ``modes`` modes (None: the preset's own count).
 
-    The membrane has any number of modes (1..MODES_MAX); the paper's presets have their own (fewer
-    give their first modes). ValueError naming the limit otherwise."""
+    A preset that is a function of N (the membrane) has any number of modes (1..MODES_MAX); the
+    others have their own (fewer give their first modes). ``membrane``: the membrane's parameters
+    (preset 'membrane' only). ValueError naming the limit otherwise."""
     if name not in PRESETS:
         raise ValueError(f"preset = {name!r}: must be one of {sorted(PRESETS)}")
     if modes is None:
@@ -564,6 +594,8 @@ def preset_plant(name: str, modes: int | None = None, membrane: MembraneSpec | N
         return membrane_plant(modes, membrane)
     if membrane is not None:
         raise ValueError(f"membrane parameters given with preset = {name!r}: use preset = 'membrane'")
+    if name in PRESET_FUNCTIONS:
+        return PRESET_FUNCTIONS[name](modes)
     top = PRESET_MODES[name]
     if modes > top:
         raise ValueError(

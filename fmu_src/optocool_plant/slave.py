@@ -90,6 +90,9 @@ class MembraneCavityBase(Fmi2Slave):
     N_MODES = 4
     BATCH_SIZE = 1
     PRESET = "four_mode_linear"
+    #: the plant whose values are the start values (PlantConfig.to_dict(); set by the build script;
+    #: None: preset PRESET's plant with N_MODES modes)
+    START: dict | None = None
     #: hash of the sources bundled into the FMU (set by the generated build script; None: not built)
     BUILD_CORE_HASH: str | None = None
 
@@ -116,7 +119,7 @@ class MembraneCavityBase(Fmi2Slave):
             )
         N, B = int(self.N_MODES), int(self.BATCH_SIZE)
         self.n, self.b = N, B
-        cfg = preset_plant(self.PRESET, N)
+        cfg = preset_plant(self.PRESET, N) if self.START is None else PlantConfig(**self.START)
         self.description = (
             f"optocool membrane-plus-cavity plant: {N} mode(s), batch {B} "
             f"(start values: preset {self.PRESET}). Dimensionless units: time "

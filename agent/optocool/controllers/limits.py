@@ -52,6 +52,8 @@ from optocool_plant.params import PlantConfig
 
 from optocool.config import ConfigError
 from optocool.env import equilibrium_state
+from optocool.observations import OBSERVATIONS
+from optocool.observations import names as observation_names
 
 
 # ============================================================================ the linear model
@@ -92,18 +94,9 @@ def observation_matrix(plant: PlantConfig, observation: str = "collective") -> n
     """H with y = H x: 'collective' (Q, Qdot) = (sum_j c_j q_j, sum_j c_j w_j p_j), (2, 2N); 'full'
     every (q_j, w_j p_j), (2N, 2N) (the state itself, up to scaling); 'signal' Q only, (1, 2N)
     (its imprecision noise: :func:`measurement_noise`). c_j = ``plant.detect``."""
-    N = plant.n_modes
-    w = np.asarray(plant.omega)
-    c = np.asarray(plant.detect, dtype=float)
-    if observation in ("collective", "signal"):
-        H = np.zeros((2 if observation == "collective" else 1, 2 * N))
-        H[0, :N] = c
-        if observation == "collective":
-            H[1, N:] = c * w
-        return H
-    if observation == "full":
-        return np.diag(np.concatenate([np.ones(N), w]))
-    raise ConfigError(f"observation = {observation!r}: must be 'collective', 'full' or 'signal'")
+    if observation not in OBSERVATIONS:
+        raise ConfigError(f"observation = {observation!r}: must be {observation_names()}")
+    return OBSERVATIONS[observation].matrix(np.asarray(plant.omega, float), np.asarray(plant.detect, dtype=float))
 
 
 def measurement_noise(plant: PlantConfig, observation: str, meas_sd: float = 0.0) -> np.ndarray:
@@ -111,7 +104,7 @@ def measurement_noise(plant: PlantConfig, observation: str, meas_sd: float = 0.0
     detector's imprecision S / dt (y_k = Q(t_k) + sqrt(S/dt) xi_k)."""
     m = observation_matrix(plant, observation).shape[0]
     R = float(meas_sd) ** 2 * np.eye(m)
-    if observation == "signal":
+    if OBSERVATIONS[observation].imprecise:
         R += plant.imprecision / plant.dt
     return R
 
@@ -139,7 +132,11 @@ def dark_modes(plant: PlantConfig, observation: str = "collective") -> dict:
         k = len(idx)
         gv = g[idx][:, None]
         r_g = int(np.linalg.matrix_rank(gv, tol=1e-12 * max(1.0, float(np.abs(g).max()))))
-        both = np.concatenate([gv, c[idx][:, None]], axis=1) if observation != "full" else np.eye(k)
+        both = (
+            np.concatenate([gv, c[idx][:, None]], axis=1)
+            if OBSERVATIONS[observation].information != "full state"
+            else np.eye(k)
+        )
         r_b = int(np.linalg.matrix_rank(both, tol=1e-12 * max(1.0, float(np.abs(both).max()))))
         und += k - r_g
         e_und += (k - r_g) * (n + 0.5)
