@@ -50,23 +50,35 @@ class PolicyController(Controller):
     """
 
     def __init__(
-        self, policy, greedy: bool = True, seed: int = 0, name: str = "learned policy", readout: str | None = None
+        self,
+        policy,
+        greedy: bool = True,
+        seed: int = 0,
+        name: str = "learned policy",
+        readout: str | None = None,
+        stepper=None,
+        device: torch.device | None = None,
     ):
-        self.policy = policy.eval()
+        # ``stepper``: a ready Stepper (training's validation: the engine's, on ``device``; policy
+        # None), used for every batch; else one is made from ``policy`` per batch size
+        self.policy = None if policy is None else policy.eval()
         self.readout = readout or ("argmax" if greedy else "sample")
         self.greedy = self.readout != "sample"
         self.gen = torch.Generator().manual_seed(seed)
         self.readout_fn = Readout(self.readout, self.gen)
         self.name = name
-        self.stepper, self.batch = None, None
+        self.stepper, self.batch = stepper, None
+        self.fixed_stepper = stepper is not None
+        self.device = device or torch.device("cpu")
 
-    def __setstate__(self, state):  # a controller pickled by an older optocool has no readout_fn
+    def __setstate__(self, state):  # a controller pickled by an older optocool has no readout_fn, device
+        state = {"fixed_stepper": False, "device": torch.device("cpu"), **state}
         self.__dict__.update(state)
         if "readout_fn" not in state:
             self.readout_fn = Readout(self.readout, self.gen)
 
     def reset(self, env, obs):
-        if self.batch != len(obs):
+        if self.batch != len(obs) and not self.fixed_stepper:
             self.stepper, self.batch = self.policy.stepper(len(obs)), len(obs)
         self.stepper.reset()
         self.readout_fn.reset(len(obs))
@@ -75,10 +87,10 @@ class PolicyController(Controller):
         if self.stepper is None:
             self.reset(env, obs)
         with torch.no_grad():
-            logits = self.stepper.logits(torch.from_numpy(obs))
+            logits = self.stepper.logits(torch.from_numpy(obs).to(self.device))
             a = self.readout_fn(logits)
             self.stepper.push(a)
-            return a.numpy()
+            return a.cpu().numpy()
 
 
 @dataclass
@@ -175,6 +187,24 @@ def _run_chunk(
     q, p = env.state()
     out["final"][:, :, 0], out["final"][:, :, 1] = q, p
     return out
+
+
+def steady_energy(env: CoolingEnv, controller: Controller, seed: int, steps: int) -> float:
+    """Mean total energy over the second half of ``steps`` steps of one batch of ``env`` [quanta],
+    initial states and noise from PCG64(``seed``): the score of training's validation (a fixed
+    validation set, one batch; the test set of :func:`rollout` is chunked by SeedSequence instead)."""
+    env.rng = np.random.Generator(np.random.PCG64(seed))
+    obs, _ = env.reset()
+    controller.reset(env, obs)
+    acc, n = 0.0, 0
+    for t in range(steps):
+        a = controller.act(obs, env)
+        obs, e = env.step(a) if controller.quantised else env.step_drive(a)
+        controller.observe(obs, a, env)
+        if 2 * (t + 1) > steps:
+            acc += float(e.mean())
+            n += 1
+    return acc / max(n, 1)
 
 
 # ============================================================================ worker processes

@@ -54,8 +54,9 @@ import numpy as np
 import torch
 
 from optocool.config import ConfigError, ExperimentConfig
+from optocool.controllers.rollout import PolicyController, steady_energy
 from optocool.env import CoolingEnv, fmu_for
-from optocool.policy import Readout, make_policy
+from optocool.policy import make_policy
 from optocool.progress import tqdm
 from optocool.training.algorithms import ALGORITHMS, CHUNK, Algorithm
 from optocool.training.checkpoint import (
@@ -208,23 +209,11 @@ def collect(
 
 
 def validate(env: CoolingEnv, stepper, seed: int, steps: int, device: torch.device, readout: str = "argmax") -> float:
-    """Deterministic rollout (``readout``) on the fixed validation set: mean total energy over the
-    second half [quanta]."""
-    env.rng = np.random.Generator(np.random.PCG64(seed))
-    obs, _ = env.reset()
-    stepper.reset()
-    read = Readout(readout)
-    read.reset(len(obs))
-    acc, n = 0.0, 0
-    with torch.no_grad():
-        for t in range(steps):
-            a = read(stepper.logits(torch.from_numpy(obs).to(device)))
-            stepper.push(a)
-            obs, e = env.step(a.cpu().numpy())
-            if 2 * (t + 1) > steps:
-                acc += float(e.mean())
-                n += 1
-    return acc / max(n, 1)
+    """Deterministic rollout (``readout``) of the policy behind ``stepper`` on the fixed validation set
+    (PCG64(seed)): mean total energy over the second half [quanta]
+    (:func:`optocool.controllers.rollout.steady_energy`, the one rollout engine)."""
+    ctrl = PolicyController(None, readout=readout, stepper=stepper, device=device, name="validation")
+    return steady_energy(env, ctrl, seed, steps)
 
 
 # ---------------------------------------------------------------------------------- run folder
