@@ -378,6 +378,9 @@ _SIMULATE = textwrap.dedent(
                        logger=lambda c, n, st, cat, msg: log.append((st, msg.decode())))
     print(len(res), res["time"][-1])
     print([m for st, m in log if st >= 3][-1] if any(st >= 3 for st, m in log) else "")
+    sys.stdout.flush()
+    import os
+    os._exit(0)  # pythonfmu's stock binary can corrupt the heap at interpreter exit (after the run)
     """
 )
 
