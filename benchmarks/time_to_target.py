@@ -119,7 +119,7 @@ class Snapshots:
 
     def __call__(self, epoch: int, policy, rec: dict) -> None:
         wall = float(rec["wall_time"])
-        if self.every_epoch or wall >= self.next or epoch == self.total:
+        if self.every_epoch or wall >= self.next or epoch in (0, self.total):  # 0: after a warm start
             self.items.append((wall, epoch, {k: v.detach().clone() for k, v in policy.state_dict().items()}))
             while self.next <= wall:
                 self.next += self.every_s

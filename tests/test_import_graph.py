@@ -75,6 +75,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "optocool.training.engine",
         "optocool.training.reinforce",
         "optocool.training.ppo",
+        "optocool.training.warmstart",
     ),
     "studies": (
         "optocool.studies",

@@ -204,6 +204,24 @@ class TrainConfig:
     validate_steps: int = 0
     """Steps of each validation episode (0: train.steps); the score is the mean energy over its
     second half, so a slow task (parametric cooling) validates on the long-time floor."""
+    teacher: str = ""
+    """Behaviour-cloning warm start (optocool.training.warmstart): '' (off, the default) or the key
+    of a quantised baseline controller of optocool.controllers.registry (e.g. 'lqg_switching').
+    Before epoch 1 the teacher runs train.teacher_rollouts rollouts of train.batch x train.steps
+    through the training env (same start mix, the run's env rng), and the actor is fitted to its
+    actions (cross-entropy on the features the policy sees), the PPO critic to its discounted
+    returns; then the algorithm trains as usual. A resumed run does not repeat it."""
+    teacher_params: str = ""
+    """Where the teacher's parameters come from: '' (the registry's make() defaults, untuned) or
+    the path of an ``optocool compare`` comparison.json (relative to the working directory): the
+    parameters tuned there for train.teacher on the task of this action.scale."""
+    teacher_rollouts: int = 1
+    """Teacher rollouts of train.batch x train.steps (one tenth of the trajectories is held out to
+    measure the agreement); in [1, 100]."""
+    teacher_updates: int = 300
+    """Minibatch steps (ppo.minibatch transitions each, Adam at train.teacher_lr) of the warm start; in [1, 1e6]."""
+    teacher_lr: float = 1e-3
+    """Adam learning rate of the warm start, in (0, 1]."""
     workers: int = 1
     """FMU worker processes stepping the batch (results do not depend on it)."""
     threads: int = 0
@@ -468,6 +486,19 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         (
             0 <= t.cooled_starts <= 1 and t.displaced_starts + t.cooled_starts <= 1,
             f"train.cooled_starts = {t.cooled_starts}: must be in [0, 1 - train.displaced_starts]",
+        ),
+        (
+            _int_in(t.teacher_rollouts, 1, 100) and _int_in(t.teacher_updates, 1, 10**6),
+            f"train.teacher_rollouts = {t.teacher_rollouts}, teacher_updates = {t.teacher_updates}: "
+            "must be in [1, 100] and [1, 1e6]",
+        ),
+        (
+            _finite_in(t.teacher_lr, 0.0, LR_MAX, lo_open=True),
+            f"train.teacher_lr = {t.teacher_lr!r}: must be a finite number in (0, {LR_MAX:g}]",
+        ),
+        (
+            t.teacher or not t.teacher_params,
+            f"train.teacher_params = {t.teacher_params!r}: needs a train.teacher (or set it to '')",
         ),
         (
             t.displaced_starts == 0 or (cfg.plant.coupling == "linear" and not cfg.plant.cavity),

@@ -67,6 +67,7 @@ from optocool.training.checkpoint import (
 )
 from optocool.training.guard import check_finite
 from optocool.training.runfolder import RunLock, write_file
+from optocool.training.warmstart import make_teacher, warm_start
 
 CURVE_COLUMNS = (
     "epoch",
@@ -83,6 +84,8 @@ CURVE_COLUMNS = (
 RESUMABLE_CHANGES = ("train.epochs", "train.checkpoint_every", "train.threads", "train.workers", "eval.workers")
 #: The greedy-validation checkpoint (RUN/best.pt): format, config, epoch, policy, validation.
 BEST = "best.pt"
+#: The behaviour-cloning warm start's stats (train.teacher; optocool.training.warmstart.warm_start)
+WARM_START = "warm_start.json"
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
@@ -175,32 +178,44 @@ def collect(
     gumbel: torch.Tensor,
     displaced: int = 0,
     cooled: int = 0,
+    teacher=None,
 ) -> None:
     """Fill ``buf`` with one batched rollout of the policy behind ``stepper`` (sampled actions).
 
     Thermal initial states; with ``displaced`` > 0 that many start in a displaced state, with
-    ``cooled`` > 0 that many in an already-cooled one (:meth:`CoolingEnv.displaced_states`)."""
+    ``cooled`` > 0 that many in an already-cooled one (:meth:`CoolingEnv.displaced_states`).
+    With ``teacher`` (a quantised :class:`~optocool.controllers.rollout.Controller`) the teacher
+    acts instead and its actions are recorded (``stepper``, ``gen`` and ``gumbel`` are then unused:
+    no random numbers are drawn from ``gen``); the warm start of optocool.training.warmstart."""
     T = buf.act.shape[0]
     special = displaced or cooled
     obs, buf.E[0] = env.reset(*env.displaced_states(displaced, cooled)) if special else env.reset()
     if buf.state is not None:
         q, p = env.state()
         buf.state[0] = np.concatenate([q, p], axis=1)
-    stepper.reset()
-    torch.rand(gumbel.shape, generator=gen, out=gumbel)
-    gumbel.log_().neg_().log_().neg_()  # G = -log(-log U) ~ Gumbel(0, 1)
-    g_dev = gumbel.to(device)
+    if teacher is not None:
+        teacher.reset(env, obs)
+    else:
+        stepper.reset()
+        torch.rand(gumbel.shape, generator=gen, out=gumbel)
+        gumbel.log_().neg_().log_().neg_()  # G = -log(-log U) ~ Gumbel(0, 1)
+        g_dev = gumbel.to(device)
     obs_t, act_t = buf.obs_t, buf.act_t
     with torch.no_grad():
         for t in range(T):
             buf.obs[t] = obs
-            logits = stepper.logits(obs_t[t].to(device))
-            if device.type == "cpu":
-                torch.argmax(logits.add_(g_dev[t]), dim=1, out=act_t[t])
+            if teacher is not None:
+                buf.act[t] = teacher.act(obs, env)
             else:
-                act_t[t] = torch.argmax(logits.add_(g_dev[t]), dim=1).cpu()
-            stepper.push(act_t[t].to(device))
+                logits = stepper.logits(obs_t[t].to(device))
+                if device.type == "cpu":
+                    torch.argmax(logits.add_(g_dev[t]), dim=1, out=act_t[t])
+                else:
+                    act_t[t] = torch.argmax(logits.add_(g_dev[t]), dim=1).cpu()
+                stepper.push(act_t[t].to(device))
             obs, buf.E[t + 1] = env.step(buf.act[t])
+            if teacher is not None:
+                teacher.observe(obs, buf.act[t], env)
             if buf.state is not None:
                 q, p = env.state()
                 buf.state[t + 1, :, : q.shape[1]] = q
@@ -334,7 +349,8 @@ def train(
     it ``run_dir`` must not hold a checkpoint. ``fmu_path`` defaults to
     ``cfg.fmu_path(train.worker_batch)`` (the FMU each worker process steps).
     ``on_epoch(epoch, policy, record)``, if given, is called after every epoch's record is written
-    (e.g. to snapshot the weights for a learning-curve benchmark); it must not change the policy.
+    (e.g. to snapshot the weights for a learning-curve benchmark), and with epoch 0 after the
+    warm start (train.teacher; the record: its stats and ``wall_time``); it must not change the policy.
     """
     if epochs is not None:
         cfg = replace(cfg, train=replace(cfg.train, epochs=int(epochs)))
@@ -368,6 +384,8 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
     gen = torch.Generator().manual_seed(tc.seed)
     history: list[dict] = []
     start = 0
+    # the warm start runs in a new run only (a resumed one continues from its checkpoint)
+    teacher = make_teacher(cfg) if tc.teacher and ck is None else None
 
     T, B, A = tc.steps, tc.batch, cfg.action.n_actions
     threads_before = torch.get_num_threads()
@@ -421,6 +439,15 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
             unit="epoch",
             disable=not progress,
         )
+        warm = None
+        if teacher is not None:
+            torch.set_num_threads(tc.threads or 1)
+            warm = warm_start(cfg, *teacher, policy, algo, env, gen, device, collect, buf)
+            check_finite(warm["cross_entropy"], policy, algo.optimizer, epoch=0, last_good=0)
+            warm["wall_time"] = wall0 + (time.perf_counter() - t_start)
+            write_file(run_dir / WARM_START, json.dumps(warm, indent=2) + "\n")
+            if on_epoch is not None:
+                on_epoch(0, policy, {"epoch": 0, **warm})
         with open(curve_path, "a", newline="") as curve_f:
             curve = csv.writer(curve_f)
             for epoch in range(start + 1, tc.epochs + 1):
@@ -510,6 +537,7 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
         "history": history,
         "final": history[-1] if history else None,
         "best": best,
+        "warm_start": warm,
         "seconds_per_epoch": (
             float(np.mean([h["rollout_s"] + h["update_s"] + h.get("validate_s", 0.0) for h in done])) if done else None
         ),
