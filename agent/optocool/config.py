@@ -207,19 +207,26 @@ class TrainConfig:
     teacher: str = ""
     """Behaviour-cloning warm start (optocool.training.warmstart): '' (off, the default) or the key
     of a quantised baseline controller of optocool.controllers.registry (e.g. 'lqg_switching').
-    Before epoch 1 the teacher runs train.teacher_rollouts rollouts of train.batch x train.steps
-    through the training env (same start mix, the run's env rng), and the actor is fitted to its
-    actions (cross-entropy on the features the policy sees), the PPO critic to its discounted
-    returns; then the algorithm trains as usual. A resumed run does not repeat it."""
+    Before epoch 1 the teacher runs a rollout of train.batch x train.steps through the training
+    env (same start mix, the run's env rng), and the actor is fitted to its actions (cross-entropy
+    on the features the policy sees), the PPO critic to the discounted returns (train.teacher_rollouts:
+    further DAgger rounds); then the algorithm trains as usual. A resumed run does not repeat it."""
     teacher_params: str = ""
     """Where the teacher's parameters come from: '' (the registry's make() defaults, untuned) or
     the path of an ``optocool compare`` comparison.json (relative to the working directory): the
     parameters tuned there for train.teacher on the task of this action.scale."""
     teacher_rollouts: int = 1
-    """Teacher rollouts of train.batch x train.steps (one tenth of the trajectories is held out to
-    measure the agreement); in [1, 100]."""
+    """Rounds of the warm start, one rollout of train.batch x train.steps each: the first with the
+    teacher acting, every later one with the warm-started policy acting and the teacher labelling
+    the states it visits (DAgger); one tenth of the trajectories is held out to measure the
+    agreement. In [1, 100]."""
+    teacher_dagger: bool = True
+    """The rounds after the first (train.teacher_rollouts > 1): true: DAgger, the actor is refitted
+    to the teacher's labels of the policy's states (and the critic on all rounds' returns); false:
+    a value warm-up, only the critic is refitted, to the returns of the policy's own rollouts."""
     teacher_updates: int = 300
-    """Minibatch steps (ppo.minibatch transitions each, Adam at train.teacher_lr) of the warm start; in [1, 1e6]."""
+    """Minibatch steps per round (ppo.minibatch transitions each, Adam at train.teacher_lr, on all
+    rounds' data so far); in [1, 1e6]."""
     teacher_lr: float = 1e-3
     """Adam learning rate of the warm start, in (0, 1]."""
     workers: int = 1

@@ -179,23 +179,27 @@ def collect(
     displaced: int = 0,
     cooled: int = 0,
     teacher=None,
+    labels: np.ndarray | None = None,
 ) -> None:
     """Fill ``buf`` with one batched rollout of the policy behind ``stepper`` (sampled actions).
 
     Thermal initial states; with ``displaced`` > 0 that many start in a displaced state, with
     ``cooled`` > 0 that many in an already-cooled one (:meth:`CoolingEnv.displaced_states`).
-    With ``teacher`` (a quantised :class:`~optocool.controllers.rollout.Controller`) the teacher
-    acts instead and its actions are recorded (``stepper``, ``gen`` and ``gumbel`` are then unused:
-    no random numbers are drawn from ``gen``); the warm start of optocool.training.warmstart."""
+    With ``teacher`` (a quantised :class:`~optocool.controllers.rollout.Controller`, told the
+    applied actions) and no ``labels`` the teacher acts instead and its actions are recorded
+    (``stepper``, ``gen`` and ``gumbel`` are then unused: no random numbers are drawn from ``gen``);
+    with ``labels`` (T, B) the policy acts and the teacher's choice in each visited state is written
+    there (DAgger). The warm start of optocool.training.warmstart."""
     T = buf.act.shape[0]
     special = displaced or cooled
     obs, buf.E[0] = env.reset(*env.displaced_states(displaced, cooled)) if special else env.reset()
     if buf.state is not None:
         q, p = env.state()
         buf.state[0] = np.concatenate([q, p], axis=1)
+    policy_acts = teacher is None or labels is not None
     if teacher is not None:
         teacher.reset(env, obs)
-    else:
+    if policy_acts:
         stepper.reset()
         torch.rand(gumbel.shape, generator=gen, out=gumbel)
         gumbel.log_().neg_().log_().neg_()  # G = -log(-log U) ~ Gumbel(0, 1)
@@ -205,8 +209,8 @@ def collect(
         for t in range(T):
             buf.obs[t] = obs
             if teacher is not None:
-                buf.act[t] = teacher.act(obs, env)
-            else:
+                (buf.act if labels is None else labels)[t] = teacher.act(obs, env)
+            if policy_acts:
                 logits = stepper.logits(obs_t[t].to(device))
                 if device.type == "cpu":
                     torch.argmax(logits.add_(g_dev[t]), dim=1, out=act_t[t])
@@ -442,7 +446,7 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
         warm = None
         if teacher is not None:
             torch.set_num_threads(tc.threads or 1)
-            warm = warm_start(cfg, *teacher, policy, algo, env, gen, device, collect, buf)
+            warm = warm_start(cfg, *teacher, policy, algo, env, gen, device, collect, buf, stepper, gumbel)
             check_finite(warm["cross_entropy"], policy, algo.optimizer, epoch=0, last_good=0)
             warm["wall_time"] = wall0 + (time.perf_counter() - t_start)
             write_file(run_dir / WARM_START, json.dumps(warm, indent=2) + "\n")

@@ -3,20 +3,28 @@
 ::
 
     teacher = registry spec train.teacher, make(cfg, **params)      params: train.teacher_params
-    for r in 1..train.teacher_rollouts:                              (engine.collect, teacher acting)
+    for round r = 1..train.teacher_rollouts:                         (engine.collect, one rollout each)
         B trajectories x T steps through the training env, the training's start mix
-        (train.cooled_starts, displaced_starts), initial states and noise from the env rng
-    X = policy.features_sequence(obs, teacher actions)              what the policy sees in training
-    train.teacher_updates Adam steps (lr train.teacher_lr) on minibatches of ppo.minibatch:
-        L = CE(policy(X), a_teacher)  [+ 1/2 (V(phi(s)) - G)^2 for an algorithm with a critic]
-    G_t = sum_k gamma^k R_{t+k}: the teacher's discounted returns of train.reward (truncated at T)
+        (train.cooled_starts, displaced_starts), initial states and noise from the env rng;
+        round 1: the teacher acts; later rounds (DAgger): the warm-started policy acts (sampled,
+        as in training) and the teacher, its filter fed the applied actions, labels every state
+        X = policy.features_sequence(obs, applied actions)           what the policy sees in training
+        train.teacher_updates Adam steps (lr train.teacher_lr) on minibatches of ppo.minibatch
+        drawn from all rounds so far:
+            L = CE(policy(X), teacher's action)  [+ 1/2 (V(phi(s)) - G)^2 for an algorithm with a critic]
+    G_t = sum_k gamma^k R_{t+k}: the discounted returns of train.reward of that rollout (truncated
+    at T: V_T = 0), so the critic starts from the value of the teacher and of the warm-started policy
 
 The teacher's action is its quantised drive level, an index into the same levels the policy
 chooses from (cfg.action). The actor's features come from the batched ``features_sequence`` that
 PPO's update also uses (equal to the rollout stepper's, tested in test_policy), with the teacher's
 previous actions in the history rows: exactly the window the policy would see had it acted as the
-teacher. One tenth of the trajectories (at least one) is held out of the fit; the agreement of the
-actor's argmax with the teacher there is reported (``held_out_agreement``).
+teacher. One tenth of every rollout's trajectories (at least one) is held out of the fit; the
+agreement of the actor's argmax with the teacher there is reported (``held_out_agreement``; per
+round in ``rounds``). With ``train.teacher_dagger = false`` the later rounds are a value warm-up
+instead: the policy acts and only the critic is refitted, to the returns of the policy's own
+rollout (the policy PPO starts from, not the teacher's). A DAgger round corrects the compounding errors of pure cloning: the policy
+is taught what the teacher would do in the states the policy itself drives the plant into.
 
 Random numbers: the rollouts draw from the env rng, the minibatches from the run's torch generator,
 so a run with a teacher is reproducible from train.seed; the generator states after the warm start
@@ -104,84 +112,119 @@ def warm_start(
     device,
     collect,
     buf,
+    stepper,
+    gumbel: torch.Tensor,
 ) -> dict:
     """Fit ``policy`` (and ``algo.critic``, if it has one) to ``teacher`` (:func:`make_teacher`);
     returns the stats (written to RUN/warm_start.json by the engine).
 
-    ``collect`` is :func:`optocool.training.engine.collect` and ``buf`` the run's rollout buffers
-    (B x T, with the state when the algorithm has a critic), passed in by the engine."""
+    ``collect`` is :func:`optocool.training.engine.collect`; ``buf``, ``stepper`` and ``gumbel``
+    the run's rollout buffers (B x T, with the state when the algorithm has a critic), rollout
+    stepper and Gumbel buffer, passed in by the engine."""
     tc = cfg.train
-    t0 = time.perf_counter()
-    B, T = buf.act.shape[1], buf.act.shape[0]
-    displaced, cooled = int(round(tc.displaced_starts * B)), int(round(tc.cooled_starts * B))
-    critic = getattr(algo, "critic", None)
-    X, A, C, G, final = [], [], [], [], []
-    with torch.no_grad():
-        for _ in range(tc.teacher_rollouts):
-            collect(env, None, buf, gen, device, None, displaced, cooled, teacher=teacher)
-            X.append(policy.features_sequence(buf.obs_t, buf.act_t))  # (T, B, F)
-            A.append(buf.act_t.clone())
-            final.append(float(buf.E[T].mean()))
-            if critic is not None:
-                C.append(critic_features(torch.from_numpy(buf.state[:T].copy()), cfg.plant.n_modes))
-                r = step_rewards(buf.E, tc.reward, tc.reward_scale)
-                _, ret = gae(r, np.zeros((T + 1, B)), tc.gamma, 1.0)  # discounted returns, V_T = 0
-                G.append(torch.from_numpy(ret.astype(np.float32)))
-    t1 = time.perf_counter()
+    T, B = buf.act.shape
     held = max(1, int(round(HELD_OUT * B)))
     if held >= B:
         raise ConfigError(f"train.teacher: train.batch = {B} leaves no trajectory to fit (needs >= 2)")
-
-    def split(parts, rows):  # (T, B, ...) per rollout -> fitted rows or held-out rows, flat
-        sel = [p[:, : B - held] if rows == "fit" else p[:, B - held :] for p in parts]
-        return torch.cat([s.reshape(-1, *s.shape[2:]) for s in sel])
-
-    Xf, Af = split(X, "fit"), split(A, "fit")
-    Xh, Ah = split(X, "held"), split(A, "held")
-    Cf, Gf = (split(C, "fit"), split(G, "fit")) if critic is not None else (None, None)
-    params_fit = list(policy.parameters()) + (list(critic.parameters()) if critic is not None else [])
-    opt = torch.optim.Adam(params_fit, lr=tc.teacher_lr, eps=1e-5)
-    n, mb = Xf.shape[0], min(cfg.ppo.minibatch, Xf.shape[0])
-    ce_sum = v_sum = 0.0
-    tail = max(1, tc.teacher_updates // 10)  # the losses reported: mean over the last tenth of the steps
-    for i in range(tc.teacher_updates):
-        idx = torch.randint(n, (mb,), generator=gen)
-        ce = nn.functional.cross_entropy(policy(Xf[idx].to(device)), Af[idx].to(device))
-        loss = ce
-        if critic is not None:
-            v = critic(Cf[idx].to(device)).squeeze(-1)
-            vloss = 0.5 * (v - Gf[idx].to(device)).square().mean()
-            loss = loss + vloss
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if i >= tc.teacher_updates - tail:
-            ce_sum += float(ce.detach())
-            v_sum += float(vloss.detach()) if critic is not None else 0.0
-    with torch.no_grad():
-
-        def agreement(Xs, As):
-            hits = sum(
-                int((policy(Xs[c : c + CHUNK].to(device)).argmax(-1).cpu() == As[c : c + CHUNK]).sum())
-                for c in range(0, Xs.shape[0], CHUNK)
+    displaced, cooled = int(round(tc.displaced_starts * B)), int(round(tc.cooled_starts * B))
+    critic = getattr(algo, "critic", None)
+    fitted = list(policy.parameters()) + (list(critic.parameters()) if critic is not None else [])
+    opt = torch.optim.Adam(fitted, lr=tc.teacher_lr, eps=1e-5)
+    labels = np.empty((T, B), np.int64)
+    parts: dict[str, list] = {"X": [], "A": [], "C": [], "G": []}  # per rollout, (T, B, ...)
+    rounds = []
+    for r in range(tc.teacher_rollouts):
+        t0 = time.perf_counter()
+        dagger = r > 0  # the warm-started policy acts, the teacher labels the states it visits
+        collect(env, stepper, buf, gen, device, gumbel, displaced, cooled, teacher, labels if dagger else None)
+        with torch.no_grad():
+            parts["X"].append(policy.features_sequence(buf.obs_t, buf.act_t))  # what the policy saw
+            parts["A"].append(torch.from_numpy(labels.copy()) if dagger else buf.act_t.clone())
+            if critic is not None:
+                parts["C"].append(critic_features(torch.from_numpy(buf.state[:T].copy()), cfg.plant.n_modes))
+                rew = step_rewards(buf.E, tc.reward, tc.reward_scale)
+                _, ret = gae(rew, np.zeros((T + 1, B)), tc.gamma, 1.0)  # discounted returns, V_T = 0
+                parts["G"].append(torch.from_numpy(ret.astype(np.float32)))
+        t1 = time.perf_counter()
+        value_only = dagger and not tc.teacher_dagger
+        if value_only:  # the policy's own returns only; no labels for the actor
+            fit = {"C": _rows(parts["C"][-1:], 0, B), "G": _rows(parts["G"][-1:], 0, B)} if critic is not None else {}
+            fit.update({k: _rows(parts[k][:1], 0, B - held) for k in ("X", "A")})  # for the agreement only
+        else:
+            fit = {k: _rows(v, 0, B - held) for k, v in parts.items() if v}
+        ce, vloss = _fit(
+            None if value_only else policy, critic, opt, fit, tc.teacher_updates, cfg.ppo.minibatch, gen, device
+        )
+        with torch.no_grad():
+            out = {k: _rows(parts[k], B - held, B) for k in ("X", "A")}
+            rounds.append(
+                {
+                    "acting": ("policy (value warm-up)" if value_only else "policy (DAgger)") if dagger else "teacher",
+                    "mean_final_energy": float(buf.E[T].mean()),
+                    "cross_entropy": ce,
+                    "value_loss": vloss,
+                    "fit_agreement": _agreement(policy, fit["X"], fit["A"], device),
+                    "held_out_agreement": _agreement(policy, out["X"], out["A"], device),
+                    "rollout_s": t1 - t0,
+                    "fit_s": time.perf_counter() - t1,
+                }
             )
-            return hits / max(1, Xs.shape[0])
-
-        fit_agree, held_agree = agreement(Xf, Af), agreement(Xh, Ah)
-    stats = {
+    last = dict(rounds[-1])
+    last["cross_entropy"] = [x["cross_entropy"] for x in rounds if x["cross_entropy"] is not None][-1]
+    return {
         "teacher": tc.teacher,
         "name": getattr(teacher, "name", tc.teacher),
         "params": params,
         "rollouts": tc.teacher_rollouts,
-        "transitions": int(Xf.shape[0]),
-        "held_out_transitions": int(Xh.shape[0]),
-        "updates": tc.teacher_updates,
-        "teacher_mean_final_energy": float(np.mean(final)),
-        "cross_entropy": ce_sum / tail,
-        "value_loss": v_sum / tail if critic is not None else None,
-        "fit_agreement": fit_agree,
-        "held_out_agreement": held_agree,
-        "rollout_s": t1 - t0,
-        "fit_s": time.perf_counter() - t1,
+        "transitions": int(fit["X"].shape[0]),
+        "held_out_transitions": int(out["X"].shape[0]),
+        "updates": tc.teacher_updates * tc.teacher_rollouts,
+        "teacher_mean_final_energy": rounds[0]["mean_final_energy"],
+        **{k: last[k] for k in ("cross_entropy", "value_loss", "fit_agreement", "held_out_agreement")},
+        "rollout_s": sum(x["rollout_s"] for x in rounds),
+        "fit_s": sum(x["fit_s"] for x in rounds),
+        "rounds": rounds,
     }
-    return stats
+
+
+def _rows(parts: list[torch.Tensor], lo: int, hi: int) -> torch.Tensor:
+    """Trajectories lo..hi-1 of every rollout's (T, B, ...) tensor, as one flat (n, ...) tensor."""
+    return torch.cat([p[:, lo:hi].reshape(-1, *p.shape[2:]) for p in parts])
+
+
+def _fit(policy, critic, opt, data: dict, updates: int, minibatch: int, gen, device) -> tuple[float, float | None]:
+    """``updates`` Adam steps on minibatches drawn from ``gen``: cross-entropy of the actor on the
+    labels (``policy`` None: the critic alone), plus 1/2 the squared error of the critic on the
+    returns; the losses' means over the last tenth of the steps."""
+    n = data["X"].shape[0] if policy is not None else data["C"].shape[0]
+    mb = min(minibatch, n)
+    tail = max(1, updates // 10)
+    ce_sum = v_sum = 0.0
+    if policy is None and critic is None:
+        return None, None
+    for i in range(updates):
+        idx = torch.randint(n, (mb,), generator=gen)
+        ce = loss = torch.zeros(())
+        if policy is not None:
+            ce = nn.functional.cross_entropy(policy(data["X"][idx].to(device)), data["A"][idx].to(device))
+            loss = ce
+        if critic is not None:
+            vloss = 0.5 * (critic(data["C"][idx].to(device)).squeeze(-1) - data["G"][idx].to(device)).square().mean()
+            loss = loss + vloss
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if i >= updates - tail:
+            ce_sum += float(ce.detach())
+            v_sum += float(vloss.detach()) if critic is not None else 0.0
+    return (ce_sum / tail if policy is not None else None), (v_sum / tail if critic is not None else None)
+
+
+@torch.no_grad()
+def _agreement(policy, X: torch.Tensor, A: torch.Tensor, device) -> float:
+    """Share of the rows on which the actor's argmax is the label."""
+    hits = sum(
+        int((policy(X[c : c + CHUNK].to(device)).argmax(-1).cpu() == A[c : c + CHUNK]).sum())
+        for c in range(0, X.shape[0], CHUNK)
+    )
+    return hits / max(1, X.shape[0])
