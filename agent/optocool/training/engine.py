@@ -37,6 +37,8 @@ Run folder ``run_dir``::
                          return_baseline (REINFORCE: b subtracted from the returns; PPO: the critic's
                          mean V(s_0)), wall_time [s since the start of training], entropy [nats]
     tb/                  TensorBoard event files (the same scalars, plus loss and timings)
+    warm_start.json      with train.teacher: the behaviour-cloning warm start's stats (a new run
+                         fits the policy to the teacher before epoch 1: optocool.training.warmstart)
 """
 
 from __future__ import annotations
