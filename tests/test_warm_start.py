@@ -65,7 +65,7 @@ def test_the_warm_started_actor_agrees_with_the_teacher_on_held_out_trajectories
     # measured (run seeds 3, 4, 5; held-out teacher batch of seed 12345): 0.76 after 150 updates
     # (reported on the run's own held-out tenth: 0.75-0.78); the untrained actor 0.02-0.07; the
     # teacher's most common level (the one-sided drive's lowest: cold damping clipped at 0) 0.57
-    cfg = bc_cfg()
+    cfg = bc_cfg(validate_every=1, validate_steps=100)
     snaps = {}
 
     def keep(epoch, policy, rec):
@@ -85,6 +85,10 @@ def test_the_warm_started_actor_agrees_with_the_teacher_on_held_out_trajectories
     assert abs(ws["held_out_agreement"] - after) < 0.05, (ws["held_out_agreement"], after)
     assert ws["transitions"] + ws["held_out_transitions"] == cfg.train.steps * cfg.train.batch
     assert (tmp_path / "run" / engine_mod.WARM_START).is_file()
+    # validated after the warm start too: epoch 0 may stay the best policy (RUN/best.pt)
+    e0 = ws["validation_energy"]
+    assert 0 < e0 < float("inf") and out["best"]["energy"] <= e0
+    assert out["best"]["epoch"] in (0, 1) and load_policy(tmp_path / "run")[2]["epoch"] == out["best"]["epoch"]
 
 
 def test_no_teacher_never_runs_the_warm_start(fmu_b64, tmp_path, monkeypatch):

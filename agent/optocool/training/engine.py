@@ -435,6 +435,24 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
                 },
             )
 
+        def validate_and_keep(epoch: int) -> float:
+            """The greedy validation score; the policy goes to RUN/best.pt if it is the best so far."""
+            nonlocal best
+            torch.set_num_threads(1)
+            score = validate(val_env, val_stepper, tc.validate_seed, tc.validate_steps or T, device, cfg.eval.readout)
+            if not best or score < best["energy"]:
+                best = {"epoch": epoch, "energy": score}
+                save_checkpoint(
+                    run_dir / BEST,
+                    {
+                        "config": cfg.to_dict(),
+                        "epoch": epoch,
+                        "validation": dict(best),
+                        "policy": {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()},
+                    },
+                )
+            return score
+
         wall0 = history[-1]["wall_time"] if history else 0.0
         last_saved = start
         t_start = time.perf_counter()
@@ -450,6 +468,8 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
             torch.set_num_threads(tc.threads or 1)
             warm = warm_start(cfg, *teacher, policy, algo, env, gen, device, collect, buf, stepper, gumbel)
             check_finite(warm["cross_entropy"], policy, algo.optimizer, epoch=0, last_good=0)
+            if val_env is not None:  # the warm-started policy may stay the best (epoch 0 in RUN/best.pt)
+                warm["validation_energy"] = validate_and_keep(0)
             warm["wall_time"] = wall0 + (time.perf_counter() - t_start)
             write_file(run_dir / WARM_START, json.dumps(warm, indent=2) + "\n")
             if on_epoch is not None:
@@ -481,22 +501,7 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
                 t2 = time.perf_counter()
 
                 if val_env is not None and epoch % tc.validate_every == 0:
-                    torch.set_num_threads(1)
-                    score = validate(
-                        val_env, val_stepper, tc.validate_seed, tc.validate_steps or T, device, cfg.eval.readout
-                    )
-                    stats["validation_energy"] = score
-                    if not best or score < best["energy"]:
-                        best = {"epoch": epoch, "energy": score}
-                        save_checkpoint(
-                            run_dir / BEST,
-                            {
-                                "config": cfg.to_dict(),
-                                "epoch": epoch,
-                                "validation": dict(best),
-                                "policy": {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()},
-                            },
-                        )
+                    stats["validation_energy"] = validate_and_keep(epoch)
                 t3 = time.perf_counter()
                 E = buf.E
                 rec = {
