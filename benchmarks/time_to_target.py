@@ -8,7 +8,8 @@
 For each seed: trains CONFIG from scratch with :func:`optocool.training.engine.train` (the one
 training loop; its ``on_epoch`` hook snapshots the policy's weights at the end of the first epoch
 past every ``--checkpoint-s`` seconds of training wall time, or of every epoch with
-``--every-epoch``, and of the last epoch). The training's clock (``wall_time`` of
+``--every-epoch``, and of the last epoch; with ``train.teacher`` also the warm-started policy, as
+epoch 0). The training's clock (``wall_time`` of
 learning_curve.csv) is the time axis; snapshotting costs ~1 ms and the evaluation runs after the
 training, so neither is on it. Each snapshot is then evaluated with the config's deterministic
 readout (``eval.readout``) by :func:`optocool.training.engine.validate` on a fixed validation set:
