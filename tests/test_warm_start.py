@@ -141,6 +141,8 @@ def test_resume_after_a_kill_is_bit_identical_and_does_not_repeat_the_warm_start
         (dict(teacher="lqg_continuous", teacher_params=""), "train.teacher = 'lqg_continuous': sends a continuous"),
         (dict(teacher="dp_optimal", teacher_params=""), "train.teacher = 'dp_optimal': does not apply"),
         (dict(teacher_params="no/such.json"), "train.teacher_params = 'no/such.json': cannot read it"),
+        (dict(teacher_params='{"gain": 1'), "train.teacher_params = '{\"gain\": 1': not a JSON object"),
+        (dict(teacher_params='{"gain": "x"}'), 'train.teacher_params = \'{"gain": "x"}\': must map parameter'),
     ],
 )
 def test_a_bad_teacher_is_named_in_one_line(kw, words):
@@ -188,3 +190,13 @@ def test_a_dagger_rollout_is_the_policys_own_with_the_teachers_labels(fmu_b64):
     assert torch.equal(ga, gb)
     assert labels.min() >= 0 and labels.max() < cfg.action.n_actions
     assert 0.0 < (labels == b.act).mean() < 0.9  # the untrained policy acts, not the teacher
+
+
+def test_the_shipped_config_carries_the_committed_comparisons_tuned_teacher():
+    """four_mode_linear_bc gives the teacher's parameters inline (it runs from any folder): they are the
+    ones tuned in the committed comparison, to the last digit."""
+    from optocool.training.warmstart import teacher_params
+
+    shipped = load_config("four_mode_linear_bc")
+    from_file = replace(shipped, train=replace(shipped.train, teacher_params=str(COMPARISON)))
+    assert teacher_params(shipped) == teacher_params(from_file) != {}

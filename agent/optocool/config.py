@@ -213,9 +213,10 @@ class TrainConfig:
     on the features the policy sees), the PPO critic to the discounted returns (train.teacher_rollouts:
     further DAgger rounds); then the algorithm trains as usual. A resumed run does not repeat it."""
     teacher_params: str = ""
-    """Where the teacher's parameters come from: '' (the registry's make() defaults, untuned) or
-    the path of an ``optocool compare`` comparison.json (relative to the working directory): the
-    parameters tuned there for train.teacher on the task of this action.scale."""
+    """Where the teacher's parameters come from: '' (the registry's make() defaults, untuned), the
+    parameters themselves as a JSON object ('{"gain": 1.7}'), or the path of an ``optocool compare``
+    comparison.json (relative to the working directory): the parameters tuned there for
+    train.teacher on the task of this action.scale."""
     teacher_rollouts: int = 1
     """Rounds of the warm start, one rollout of train.batch x train.steps each: the first with the
     teacher acting, every later one with the warm-started policy acting and the teacher labelling

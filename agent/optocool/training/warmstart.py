@@ -60,11 +60,20 @@ HELD_OUT = 0.1
 
 
 def teacher_params(cfg: ExperimentConfig) -> dict:
-    """The parameters of train.teacher: {} or the ones tuned in the comparison.json train.teacher_params."""
+    """The parameters of train.teacher: {}, the JSON object train.teacher_params, or the ones tuned in
+    the comparison.json at that path."""
     tc = cfg.train
     if not tc.teacher_params:
         return {}
     where = f"train.teacher_params = {tc.teacher_params!r}"
+    if tc.teacher_params.lstrip().startswith("{"):  # the parameters themselves, a JSON object
+        try:
+            out = json.loads(tc.teacher_params)
+        except ValueError as e:
+            raise ConfigError(f"{where}: not a JSON object of parameters ({e})") from None
+        if not (isinstance(out, dict) and all(isinstance(v, (int, float)) for v in out.values())):
+            raise ConfigError(f"{where}: must map parameter names to numbers")
+        return out
     path = Path(tc.teacher_params)
     try:
         out = json.loads(path.read_text())
