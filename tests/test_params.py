@@ -20,7 +20,7 @@ import pytest
 from optocool_plant.params import FOUR_MODE_LINEAR, PARAMETERS, PER_MODE, Param, PlantConfig
 from optocool_plant.slave import RUNNING_CORE_HASH, MembraneCavityBase
 from optocool_plant.state import parse_state_bytes
-from optocool_plant.variables import OWN_PARAMETERS
+from optocool_plant.variables import FMU_PARAMETERS
 
 GOLDEN = Path(__file__).parent / "data" / "fmu_variables_N2_B3.txt"
 TYPES = ("Real", "Integer", "Boolean", "String")
@@ -68,7 +68,7 @@ def test_each_parameter_is_one_fmu_variable_family_as_declared(n, b):
     inst = _slave(n, b, "membrane")
     by_name = {v["name"]: v for v in _variables(inst.to_xml())}
     fmi_type = {"real": "Real", "per_mode": "Real", "string": "String", "boolean": "Boolean", "integer": "Integer"}
-    for key, par in {**PARAMETERS, **OWN_PARAMETERS}.items():
+    for key, par in FMU_PARAMETERS.items():
         names = [f"{key}[{j + 1}]" for j in range(n)] if par.fmu == "per_mode" else [key]
         for name in names:
             v = by_name[name]
@@ -79,11 +79,11 @@ def test_each_parameter_is_one_fmu_variable_family_as_declared(n, b):
     # every parameter is settable before initialisation and during stepping not (FMI 2.0, 4.2.2)
     r, settable_init, settable_step, _ = inst.real_buffers()
     s = inst._slices
-    for key, par in {**PARAMETERS, **OWN_PARAMETERS}.items():
+    for key, par in FMU_PARAMETERS.items():
         if par.real:
             assert settable_init[s[key]].all() and not settable_step[s[key]].any(), key
     params = sum(1 for v in by_name.values() if v["causality"] == "parameter")
-    assert params == sum(n if p.fmu == "per_mode" else 1 for p in {**PARAMETERS, **OWN_PARAMETERS}.values())
+    assert params == sum(n if p.fmu == "per_mode" else 1 for p in FMU_PARAMETERS.values())
 
 
 def _bad_values(par: Param) -> list:

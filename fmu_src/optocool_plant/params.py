@@ -88,15 +88,21 @@ class Param:
 
     def problem(self, name: str, v) -> str | None:
         """The message when value ``v`` of ``name`` breaks the rule, else None."""
-        ok = {
-            "": lambda: True,
-            "finite": lambda: _finite(v),
-            ">0": lambda: _finite(v) and v > 0,
-            ">=0": lambda: _finite(v) and v >= 0,
-            "sign": lambda: v in (1.0, -1.0),
-            "choice": lambda: v in self.choices,
-            "int": lambda: isinstance(v, int) and self.bounds[0] <= v <= self.bounds[1],
-        }[self.rule]()
+        r = self.rule
+        if r == "finite":
+            ok = _finite(v)
+        elif r == ">0":
+            ok = _finite(v) and v > 0
+        elif r == ">=0":
+            ok = _finite(v) and v >= 0
+        elif r == "sign":
+            ok = v in (1.0, -1.0)
+        elif r == "choice":
+            ok = v in self.choices
+        elif r == "int":
+            ok = isinstance(v, int) and self.bounds[0] <= v <= self.bounds[1]
+        else:
+            ok = True
         return None if ok else f"{name} = {v!r}: {self.allowed}"
 
 
@@ -230,7 +236,8 @@ class PlantConfig:
     resized to the number of modes)."""
 
     def __post_init__(self):
-        _normalise(self, object.__setattr__)
+        for k, v in _normalised({k: getattr(self, k) for k in PER_MODE}).items():
+            object.__setattr__(self, k, v)
         problems = self.problems()
         if problems:
             raise ValueError("; ".join(problems))
@@ -239,8 +246,7 @@ class PlantConfig:
     def from_values(cls, values: dict) -> tuple[PlantConfig | None, list[str]]:
         """(the configuration, []) from raw values (one per field), or (None, every problem):
         validated once (the FMU slave's way in; the constructor raises instead)."""
-        vals = dict(values)
-        _normalise(vals, dict.__setitem__)
+        vals = {**values, **_normalised(values)}
         problems = check_plant_values(vals)
         if problems:
             return None, problems
@@ -291,16 +297,15 @@ PARAMETERS: dict[str, Param] = {f.name: f.metadata["param"] for f in fields(Plan
 PER_MODE = tuple(k for k, p in PARAMETERS.items() if p.fmu == "per_mode")
 
 
-def _normalise(target, put) -> None:
-    """Per-mode values as float tuples; an all-ones detect / g2_sign of any length resized to N."""
-    get = target.get if isinstance(target, dict) else lambda k: getattr(target, k)
-    for name in PER_MODE:
-        put(target, name, _tuple(get(name)))
-    n = len(get("omega"))
+def _normalised(values: dict) -> dict:
+    """The per-mode values of ``values`` as float tuples, an all-ones detect / g2_sign of any length
+    resized to the number of modes."""
+    out = {name: _tuple(values[name]) for name in PER_MODE}
+    n = len(out["omega"])
     for name in ("detect", "g2_sign"):
-        v = get(name)
-        if len(v) != n and all(c == 1.0 for c in v):  # "all 1", any length
-            put(target, name, (1.0,) * n)
+        if len(out[name]) != n and all(c == 1.0 for c in out[name]):  # "all 1", any length
+            out[name] = (1.0,) * n
+    return out
 
 
 def check_plant_values(values: dict) -> list[str]:
@@ -571,7 +576,7 @@ def register_preset(name: str, plant: PlantConfig | Callable[[int], PlantConfig]
     PRESET_MODES[name] = plant.n_modes
 
 
-register_preset("membrane", lambda n: membrane_plant(n), modes=8)
+register_preset("membrane", membrane_plant, modes=8)
 
 
 def preset_max_modes(name: str) -> int:

@@ -4,8 +4,8 @@ The physics lives in :mod:`optocool_plant.core`; this module only exposes it thr
 
 Layout (:mod:`optocool_plant.variables`). Every Real variable lives in one flat float64 buffer
 indexed by its value reference, so ``fmi2GetReal``/``fmi2SetReal`` on thousands of variables are
-one NumPy gather/scatter each (no per-variable Python getters). The number of modes N and the batch size B are fixed when the FMU is
-built (``optocool build-fmu``); variables are named with FMI structured names, 1-based:
+one NumPy gather/scatter each (no per-variable Python getters). The number of modes N and the
+batch size B are fixed when the FMU is built (``optocool build-fmu``); variables are named with FMI structured names, 1-based:
 ``q[b,j]``, ``xi[b,j,k]``.
 
 Status of bad input. ``do_step`` returning False is fmi2Discard under both binaries; a Python
@@ -63,7 +63,17 @@ from pythonfmu.variables import Boolean, Integer, String
 from . import core
 from .params import PARAMETERS, PlantConfig, preset_plant
 from .state import check_state_meta, parse_state_bytes, rng_from_meta, rng_meta, state_bytes
-from .variables import ATTR_TYPES, CONSTANTS, OTHER_LAYOUT, OWN_PARAMETERS, UNITS, Variables, real_table
+from .variables import (
+    ATTR_TYPES,
+    CONSTANTS,
+    FMU_PARAMETERS,
+    OTHER_LAYOUT,
+    OWN_PARAMETERS,
+    OWN_STARTS,
+    UNITS,
+    Variables,
+    real_table,
+)
 
 #: the hash of the optocool_plant sources this process runs (read once, when the slave is imported)
 RUNNING_CORE_HASH = core.core_source_hash()
@@ -95,11 +105,6 @@ class MembraneCavityBase(Fmi2Slave):
     START: dict | None = None
     #: hash of the sources bundled into the FMU (set by the generated build script; None: not built)
     BUILD_CORE_HASH: str | None = None
-
-    #: start values of the slave's own non-Real parameters (the plant's come from the preset)
-    _noise_source_start = "internal"
-    _initial_state_start = "start"
-    _seed_start = 0
 
     author = "optocool developers"
     license = "MIT"
@@ -180,13 +185,13 @@ class MembraneCavityBase(Fmi2Slave):
 
         # non-Real variables (pythonfmu's attribute mechanism), in OTHER_LAYOUT order
         for key in ATTR_TYPES:
-            setattr(self, key, getattr(cfg, key) if key in PARAMETERS else getattr(self, f"_{key}_start"))
+            setattr(self, key, getattr(cfg, key) if key in PARAMETERS else OWN_STARTS[key])
         self.n_modes = N
         self.batch_size = B
         self.core_hash = built or RUNNING_CORE_HASH
         kinds = {"string": String, "boolean": Boolean, "integer": Integer}
         for key in OTHER_LAYOUT:
-            par = PARAMETERS.get(key) or OWN_PARAMETERS.get(key)
+            par = FMU_PARAMETERS.get(key)
             if par is not None:
                 var = kinds[par.fmu](
                     key,

@@ -50,6 +50,10 @@ OWN_PARAMETERS = {
         "any other finite value x: PCG64(SeedSequence([seed, float64 bits of x]))",
     ),
 }
+#: the start values of the slave's own parameters (the plant's are its preset's)
+OWN_STARTS = {"noise_source": "internal", "initial_state": "start", "seed": 0, "noise_seed": 0.0}
+#: every parameter of the FMU: the plant's, then the slave's own
+FMU_PARAMETERS: dict[str, Param] = {**PARAMETERS, **OWN_PARAMETERS}
 #: the string / integer / boolean variables after the Reals, in value-reference order: parameters
 #: (the plant's and the slave's own) and three build-time constants
 OTHER_LAYOUT = (
@@ -73,11 +77,7 @@ CONSTANTS = {
     "core_hash": (String, "hash of the physics sources this FMU was built from"),
 }
 #: the non-Real parameters, held as attributes (pythonfmu's mechanism), with their Python types
-ATTR_TYPES = {
-    k: p.python_type
-    for k in OTHER_LAYOUT
-    if (p := PARAMETERS.get(k) or OWN_PARAMETERS.get(k)) is not None and not p.real
-}
+ATTR_TYPES = {k: p.python_type for k in OTHER_LAYOUT if (p := FMU_PARAMETERS.get(k)) is not None and not p.real}
 
 
 def family(prefix: str, *dims: int) -> tuple[str, tuple[int, ...]]:
@@ -204,10 +204,10 @@ def real_table(cfg: PlantConfig, N: int, B: int) -> RealTable:
     own = own_reals(N, B)
     blocks: list[tuple] = []
     for key in REAL_LAYOUT:
-        par = PARAMETERS.get(key) or OWN_PARAMETERS.get(key)
+        par = FMU_PARAMETERS.get(key)
         if par is not None:
             fam = family(key, N) if par.fmu == "per_mode" else family(key)
-            start = getattr(cfg, key) if key in PARAMETERS else 0.0
+            start = getattr(cfg, key) if key in PARAMETERS else OWN_STARTS[key]
             row = (fam, start, P, fixed, ex, par.unit, par.description)
         else:
             row = own[key]
