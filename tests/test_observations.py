@@ -77,3 +77,11 @@ def test_committed_seed_rows_are_added_to_an_existing_comparison_with_their_verd
     assert "learned: four_mode_linear_ppo" in (tmp_path / "comparison.md").read_text()
     with pytest.raises(ConfigError, match="not in"):
         add_learned_entries(load_config("four_mode_linear"), ["no_such_entry"], tmp_path, progress=False)
+
+
+def test_registering_a_taken_observation_name_is_refused():
+    from optocool.observations import register
+
+    with pytest.raises(ValueError, match="^observation 'collective' is already registered$"):
+        register(OBSERVATIONS["collective"])
+    assert list(OBSERVATIONS) == ["collective", "full", "signal"]

@@ -198,3 +198,22 @@ def test_the_host_setter_sets_every_parameter(fmu_b1, open_fmu, case):
 
 if __name__ == "__main__" and sys.argv[1:] == ["--write"]:
     GOLDEN.write_text(_table())
+
+
+@pytest.mark.parametrize(
+    "name, plant, words",
+    [
+        ("membrane", FOUR_MODE_LINEAR, "preset 'membrane' is already registered"),
+        ("two words", FOUR_MODE_LINEAR, "preset name 'two words': must be an identifier"),
+        ("not_a_plant", {"omega": (1.0,)}, "preset 'not_a_plant': the plant must be a PlantConfig"),
+        ("bad_modes", lambda n: FOUR_MODE_LINEAR, "modes = None: must be an integer in [1, 1024]"),
+    ],
+)
+def test_register_preset_refuses_what_is_not_a_new_plant(name, plant, words):
+    from optocool_plant import params
+
+    before = (dict(params.PRESETS), dict(params.PRESET_MODES), dict(params.PRESET_FUNCTIONS))
+    with pytest.raises(ValueError) as e:
+        params.register_preset(name, plant)
+    assert str(e.value).startswith(words)
+    assert (params.PRESETS, params.PRESET_MODES, params.PRESET_FUNCTIONS) == before  # nothing half-registered
