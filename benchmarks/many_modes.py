@@ -131,8 +131,8 @@ def measure(N: int, a) -> dict:
 
 
 def epoch(N: int, steps: int) -> dict:
-    from optocool.config import config_from_dict
     from optocool.env import fmu_for
+    from optocool.loading import config_from_dict
     from optocool.training.engine import train
 
     cfg = config_from_dict({"plant": {"preset": "membrane", "modes": N}})

@@ -29,9 +29,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from optocool.config import load_config
 from optocool.envs.sb3 import make_vec_env
 from optocool.fmus import ensure_fmu
+from optocool.loading import load_config
 
 ENV_ID = "optocool/FourModeCooling-v0"
 PPO_KW = dict(n_steps=128, batch_size=1024, n_epochs=5, learning_rate=3e-4, device="cpu", verbose=0)

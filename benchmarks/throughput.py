@@ -40,8 +40,8 @@ import torch
 from optocool_plant.build import build_fmu
 from optocool_plant.core import Plant, stationary_energy, thermal_state
 
-from optocool.config import load_config
 from optocool.env import CoolingEnv
+from optocool.loading import load_config
 from optocool.policy import DenseForward, make_policy
 
 PRESET = "four_mode_linear"

@@ -62,9 +62,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from optocool.config import ConfigError, load_config
+from optocool.config import ConfigError
 from optocool.env import CoolingEnv
 from optocool.fmus import ensure_fmu
+from optocool.loading import load_config
 from optocool.policy import make_policy
 from optocool.training.engine import RolloutBuffers, collect, train, validate
 

@@ -28,11 +28,11 @@ import time
 import numpy as np
 import torch
 
-from optocool.config import load_config
 from optocool.controllers.baselines import BangBang, ColdDamping, NoFeedback
 from optocool.controllers.rollout import Controller, rollout
 from optocool.envs.sb3 import make_vec_env
 from optocool.fmus import ensure_fmu
+from optocool.loading import load_config
 
 CONFIG = "four_mode_linear_obs2"
 REWARD = dict(reward="energy_drop", reward_scale=1 / 402.0)

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from optocool.config import ConfigError, config_from_dict, load_config
+from optocool.config import ConfigError
 from optocool.controllers.baselines import (
     BangBang,
     ColdDamping,
@@ -35,6 +35,7 @@ from optocool.controllers.theory import (
 )
 from optocool.controllers.tuning import Param, tune
 from optocool.env import CoolingEnv
+from optocool.loading import config_from_dict, load_config
 from optocool.policy import make_policy
 from optocool.studies.compare import compare
 from optocool.studies.evaluate import mean_se, ratio_with_error

@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 
 from optocool import cli
-from optocool.config import ConfigError, config_from_dict, load_config
+from optocool.config import ConfigError
+from optocool.loading import config_from_dict, load_config
 
 
 def run(capsys, *argv):
@@ -164,7 +165,7 @@ def test_cli_conventions_version_module_help_and_configs(capsys):
     import tomllib
 
     from optocool import __version__
-    from optocool.config import CONFIG_DIR, format_config
+    from optocool.loading import CONFIG_DIR, format_config
 
     r = subprocess.run([sys.executable, "-m", "optocool", "--version"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.strip() == f"optocool {__version__}", r.stderr

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 import torch
 
-from optocool.config import load_config
 from optocool.fmi import FMUError
+from optocool.loading import load_config
 from optocool.policy import make_policy
 from optocool.studies.evaluate import evaluate
 from optocool.studies.thermalization import analytic_mean_energy, thermalization

@@ -15,9 +15,10 @@ from gymnasium.vector import AutoresetMode
 from optocool_plant.params import PRESETS
 
 from conftest import B_ENV, THERMAL4  # noqa: E402
-from optocool.config import ConfigError, config_from_dict
+from optocool.config import ConfigError
 from optocool.envs import gym_env
 from optocool.envs.gym_env import CoolingGymEnv, CoolingVectorEnv
+from optocool.loading import config_from_dict
 
 FOUR = "optocool/FourModeCooling-v0"
 NE = 64  # evaluation trajectories of the PPO test

@@ -20,17 +20,14 @@ import pytest
 import torch
 
 from optocool import cli
-from optocool.config import (
+from optocool.config import ConfigError, default_config
+from optocool.loading import CONFIG_DIR, config_from_dict, load_config
+from optocool.machine import (
     BYTES_PER_WEIGHT,
-    CONFIG_DIR,
     THREADS_PER_CPU,
-    ConfigError,
     check_machine_limits,
-    config_from_dict,
     cpu_count,
-    default_config,
     evaluation_buffer_bytes,
-    load_config,
     training_buffer_bytes,
     training_memory_bytes,
 )

@@ -40,6 +40,8 @@ LAYERS: dict[str, tuple[str, ...]] = {
     "config": (
         "optocool",
         "optocool.config",
+        "optocool.machine",
+        "optocool.loading",
         "optocool.files",
         "optocool.observations",
         "optocool.progress",

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from optocool import cli
-from optocool.config import ConfigError, config_from_dict, load_config
+from optocool.config import ConfigError
 from optocool.controllers.baselines import LinearFeedback
 from optocool.controllers.limits import (
     equilibrium,
@@ -29,6 +29,7 @@ from optocool.controllers.limits import (
 )
 from optocool.controllers.rollout import rollout
 from optocool.controllers.theory import parametric_floor, parametric_rate_sampled
+from optocool.loading import config_from_dict, load_config
 from optocool.studies.evaluate import mean_se
 from test_baselines import TimeAveraged
 
@@ -204,8 +205,8 @@ def test_linear_feedback_acts_around_its_offset(fmu_b64):
 
 def test_limits_table_has_a_header_over_every_column():
     """issue 22.12: `optocool limits` printed the total column without a header."""
-    from optocool.config import load_config
     from optocool.controllers.limits import format_limits, limits
+    from optocool.loading import load_config
 
     lines = format_limits(limits(load_config("four_mode_linear"))).splitlines()
     head = next(line for line in lines if "mode 1" in line)

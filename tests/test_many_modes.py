@@ -16,7 +16,8 @@ from optocool_plant.build import BuildError, fmu_path
 from optocool_plant.build import build_fmu as plant_build
 from optocool_plant.params import MODES_MAX, PRESETS, MembraneSpec, membrane_modes, membrane_plant, preset_plant
 
-from optocool.config import ConfigError, config_from_dict
+from optocool.config import ConfigError
+from optocool.loading import config_from_dict
 
 
 def _trajectory_hash(cfg, steps=300, B=3) -> str:

@@ -8,8 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from optocool.config import ConfigError, load_config
+from optocool.config import ConfigError
 from optocool.env import CoolingEnv
+from optocool.loading import load_config
 from optocool.observations import OBSERVATIONS
 from optocool.studies.compare import learned_rows
 

@@ -11,8 +11,9 @@ import pytest
 import torch
 
 import optocool.training.ppo as ppo_mod
-from optocool.config import ConfigError, config_from_dict, default_config
+from optocool.config import ConfigError, default_config
 from optocool.controllers.rollout import PolicyController, rollout
+from optocool.loading import config_from_dict
 from optocool.policy import HistoryPolicy, Policy, make_policy
 from optocool.training.checkpoint import load_policy
 from optocool.training.engine import train

@@ -347,10 +347,10 @@ def _deep(path: Path, head: str, open_: str, close: str, tail: str = "", depth: 
 def test_cli_probe(probe: CliProbe, tmp_path, capsys, monkeypatch):
     import signal
 
-    from optocool import cli, config
+    from optocool import cli, loading, machine
 
     if probe.memory is not None:
-        monkeypatch.setattr(config, "memory_bytes", lambda: probe.memory)
+        monkeypatch.setattr(machine, "memory_bytes", lambda: probe.memory)
     handlers = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGHUP)}
     try:
         rc = cli.main(probe.argv(tmp_path))
@@ -359,7 +359,7 @@ def test_cli_probe(probe: CliProbe, tmp_path, capsys, monkeypatch):
             signal.signal(s, h)
     err = capsys.readouterr().err
     lines = err.strip().splitlines()
-    start = probe.start.format(d=tmp_path, d_config=config.CONFIG_DIR / "four_mode_linear_fast.toml")
+    start = probe.start.format(d=tmp_path, d_config=loading.CONFIG_DIR / "four_mode_linear_fast.toml")
     assert rc == probe.rc and len(lines) == 1 and lines[0].startswith(start), err
 
 

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from optocool import cli, fmus
-from optocool.config import CONFIG_DIR, ConfigError, load_config
+from optocool.config import ConfigError
+from optocool.loading import CONFIG_DIR, load_config
 from optocool.studies import sweep as sweep_mod
 
 #: the tiny trial of the issue: 2 epochs of 8 x 50 steps, greedy test on 16 x 100 steps

@@ -58,7 +58,7 @@ def test_snapshots_are_taken_at_the_first_epoch_past_each_checkpoint_and_at_the_
 def test_a_finished_training_is_kept_and_re_evaluated_not_retrained(build_fmu, tmp_path, monkeypatch):
     import argparse
 
-    from optocool.config import load_config
+    from optocool.loading import load_config
 
     ttt = _bench()
     monkeypatch.setattr(ttt, "ensure_fmu", lambda cfg, B, quiet=True: build_fmu("four_mode_linear", B))

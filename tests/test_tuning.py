@@ -8,10 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from optocool.config import ConfigError, load_config
+from optocool.config import ConfigError
 from optocool.controllers import dp
 from optocool.controllers.registry import CONTROLLERS, specs_for
 from optocool.controllers.tuning import Param, coordinate_search
+from optocool.loading import load_config
 
 
 def _bowl(x0, y0, noise=0.0, seed=0):

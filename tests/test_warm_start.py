@@ -14,8 +14,9 @@ import torch
 import optocool.training.engine as engine_mod
 import optocool.training.ppo as ppo_mod
 from conftest import B_BATCH, ROOT
-from optocool.config import ConfigError, load_config
+from optocool.config import ConfigError
 from optocool.env import CoolingEnv
+from optocool.loading import load_config
 from optocool.policy import make_policy
 from optocool.training.checkpoint import load_policy
 from optocool.training.engine import RolloutBuffers, collect, train

@@ -140,7 +140,7 @@ def test_installed_wheel_builds_trains_evaluates_and_makes_gym_envs_from_an_empt
             [
                 py,
                 "-c",
-                "import json, optocool, optocool_plant, optocool.config as c; "
+                "import json, optocool, optocool_plant, optocool.loading as c; "
                 "print(json.dumps([optocool.__file__, optocool_plant.__file__, "
                 "str(c.CONFIG_DIR)]))",
             ],

@@ -43,7 +43,7 @@ def _cmd_build(a):
 
 
 def _cmd_train(a):
-    from optocool.config import load_config
+    from optocool.loading import load_config
     from optocool.training.engine import train
     from optocool.training.runfolder import run_dir_for
 
@@ -69,7 +69,8 @@ EVAL_OVERRIDES = ("eval.trajectories", "eval.steps", "eval.batch", "eval.greedy"
 
 
 def _cmd_evaluate(a):
-    from optocool.config import ConfigError, override_config
+    from optocool.config import ConfigError
+    from optocool.loading import override_config
     from optocool.studies.evaluate import evaluate
     from optocool.training.checkpoint import load_policy
 
@@ -99,7 +100,8 @@ def _cmd_evaluate(a):
 
 
 def _cmd_compare(a):
-    from optocool.config import ConfigError, load_config
+    from optocool.config import ConfigError
+    from optocool.loading import load_config
     from optocool.studies.compare import add_learned, add_learned_entries, compare
 
     cfg = load_config(a.config, a.set)
@@ -132,7 +134,7 @@ def _cmd_compare(a):
 
 
 def _cmd_thermalization(a):
-    from optocool.config import load_config
+    from optocool.loading import load_config
     from optocool.studies.thermalization import thermalization
     from optocool.training.runfolder import runs_root
 
@@ -145,8 +147,8 @@ def _cmd_thermalization(a):
 def _cmd_limits(a):
     import json
 
-    from optocool.config import load_config
     from optocool.controllers.limits import format_limits, limits
+    from optocool.loading import load_config
 
     lim = limits(load_config(a.config), dp=True, dp_check=a.dp_check)
     print(json.dumps(lim, indent=1) if a.json else format_limits(lim))
@@ -156,7 +158,7 @@ def _cmd_run(a):
     """The main job: train, evaluate at t = 1000, and compare with the baseline controllers (no
     feedback, tuned cold damping, the tuned switching LQG: the strongest observation-limited law) on
     the same test set; the compare reuses the evaluation (each policy is evaluated once)."""
-    from optocool.config import load_config
+    from optocool.loading import load_config
     from optocool.studies.compare import compare
     from optocool.studies.evaluate import evaluate
     from optocool.training.engine import train
@@ -178,7 +180,7 @@ def _cmd_run(a):
 
 
 def _cmd_configs(a):
-    from optocool.config import format_config, load_config, shipped_configs
+    from optocool.loading import format_config, load_config, shipped_configs
 
     if a.config is None:
         if a.set:
@@ -249,7 +251,7 @@ def _epilog() -> str:
     """The shipped config names (a help epilog; ``optocool configs`` lists their keys)."""
     from optocool_plant.params import PRESETS
 
-    from optocool.config import shipped_configs
+    from optocool.loading import shipped_configs
 
     names = "\n".join(f"  {n:32s} {summary}" for n, summary in shipped_configs().items())
     return (

@@ -1,58 +1,41 @@
-"""Configuration in one place: frozen dataclasses with documented fields, loadable from TOML.
+"""The experiment's schema: frozen dataclasses, each field documented with its rule beside it.
 
-An experiment file (``agent/optocool/configs/*.toml``) has the sections ``[plant]``, ``[action]``, ``[policy]``,
-``[train]``, ``[eval]``; every key is optional and defaults to the values below (the paper's).
+An experiment has the sections ``[plant]``, ``[action]``, ``[policy]``, ``[train]``, ``[ppo]``,
+``[eval]``; every key is optional and defaults to the values below (the paper's).
 ``[plant] preset = "..."`` picks the plant defaults (``four_mode_linear``,
 ``single_mode_parametric``, ``thermalization``, ``membrane``) that the other ``[plant]`` keys then
 override; ``modes = N`` its number of modes, ``[plant.membrane]`` the membrane's parameters
 (:class:`optocool_plant.params.MembraneSpec`) and ``measurement_strength = k`` a quantum-limited
 detector (imprecision 1/(8k), backaction 2k).
-Unknown sections or keys, and values of the wrong type or range, raise :class:`ConfigError` with a
-one-line message naming the key. Every float must be finite (TOML's ``inf``/``nan`` are refused) and
-within the range its field documents. The shipped files are package data (``optocool/configs``, a
-symlink to the top-level ``configs/``) and load by name; a path loads the user's own TOML file, or a
-run's ``config.json``.
+Values of the wrong range raise :class:`ConfigError` with a one-line message naming the key. Every
+float must be finite and within the range its field documents.
 
-Machine limits (:func:`check_machine_limits`, applied to files and dicts the user gives, not to the
-config stored in a checkpoint, which another machine may have written): ``train.threads`` at most
-:data:`THREADS_PER_CPU` x cpu count, and the training's buffers and networks
-(:func:`training_memory_bytes`) at most half the machine's memory.
+Reading files and ``--set`` overrides, and writing configs back as TOML: :mod:`optocool.loading`.
+What the machine allows (threads, memory): :mod:`optocool.machine`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib.resources
-import json
 import math
-import os
 import re
-import tomllib
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 
 from optocool_plant.build import fmu_path as plant_fmu_path
 from optocool_plant.params import (
-    PRESET_MODES,
     PRESETS,
     MembraneSpec,
     PlantConfig,
-    preset_max_modes,
     preset_plant,
-    quantum_limited_detector,
 )
 
 from optocool.observations import OBSERVATIONS
 from optocool.observations import names as observation_names
-from optocool.training.algorithms import ALGORITHMS, CHUNK
+from optocool.training.algorithms import ALGORITHMS
 
-#: the shipped experiment files: package data (agent/optocool/configs/ in a checkout)
-CONFIG_DIR = Path(str(importlib.resources.files("optocool") / "configs"))
-
-#: train.threads may be at most this many times the cpu count (torch crashes with 1e5 threads)
-THREADS_PER_CPU = 4
 #: largest plant.nbar_j [quanta]: the returns and advantages are float32 (max ~3e38) sums over
 #: up to ~1e7 steps of energy drops ~nbar, and the squared energies of the statistics are float64
 NBAR_MAX = 1e12
@@ -72,9 +55,6 @@ LAYERS_MAX, WIDTH_MAX = 64, 65536
 #: policy.obs_scale, when given, within these factors of the thermal rms: observations are float32,
 #: and a far smaller scale overflows them (inf, then NaN in the network), a far larger one zeroes them
 OBS_SCALE_FACTOR = (1e-6, 1e6)
-#: bytes per network weight while training: the weight, its gradient, Adam's two moments (float32)
-#: and its copy in the checkpoint being written
-BYTES_PER_WEIGHT = 4 * 4 + 4 + 8
 #: a run name: one plain folder name (see :func:`run_name_problem`)
 RUN_NAME = re.compile(r"[^/\\\x00-\x1f.][^/\\\x00-\x1f]{0,127}")
 
@@ -348,7 +328,7 @@ class ExperimentConfig:
         return conv(self)
 
 
-_SECTIONS = {"action": ActionConfig, "policy": PolicyConfig, "train": TrainConfig, "ppo": PPOConfig, "eval": EvalConfig}
+SECTIONS = {"action": ActionConfig, "policy": PolicyConfig, "train": TrainConfig, "ppo": PPOConfig, "eval": EvalConfig}
 
 #: the paper's agent settings per plant preset where they differ from the fields' defaults (which
 #: are the four-mode task's), section -> key -> value (paper Table A1: one mode (60, 60) and 8e-5)
@@ -366,7 +346,7 @@ PRESET_DEFAULTS: dict[str, dict[str, dict]] = {
 RENAMED_KEYS = {"train": {"baseline": "return_baseline"}}
 
 
-def _renamed(sec: str, d: dict, where: str) -> dict:
+def renamed_keys(sec: str, d: dict, where: str) -> dict:
     """``d`` (a section's table) with the old names of :data:`RENAMED_KEYS` replaced by the new ones."""
     for old, new in RENAMED_KEYS.get(sec, {}).items():
         if old in d:
@@ -377,46 +357,6 @@ def _renamed(sec: str, d: dict, where: str) -> dict:
                 )
             d = {new if k == old else k: v for k, v in d.items()}
     return d
-
-
-def _coerce(where: str, cls, key: str, value, current):
-    known = {f.name: f for f in fields(cls)}
-    if key not in known:
-        raise ConfigError(f"{where}: unknown key {key!r} (known: {', '.join(sorted(known))})")
-    if isinstance(current, bool):
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where}.{key} = {value!r}: must be true or false")
-        return value
-    if isinstance(current, int):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}.{key} = {value!r}: must be an integer")
-        if key.endswith("seed"):  # the range named in the message of :func:`_check`
-            return value
-        if abs(value) > INT_MAX:
-            raise ConfigError(f"{where}.{key} = {value!r}: must be an integer of at most 2**63 - 1 in magnitude")
-        return value
-    if isinstance(current, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}.{key} = {value!r}: must be a number")
-        if not math.isfinite(value):
-            raise ConfigError(f"{where}.{key} = {value!r}: must be a finite number")
-        return float(value)
-    if isinstance(current, tuple):
-        vals = value if isinstance(value, list) else [value]
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
-            raise ConfigError(f"{where}.{key} = {value!r}: must be a list of numbers")
-        if not all(math.isfinite(v) for v in vals):
-            raise ConfigError(f"{where}.{key} = {value!r}: every entry must be finite (no inf or nan)")
-        if current and isinstance(current[0], int):  # widths: an integer each, never truncated
-            if not all(isinstance(v, int) for v in vals):
-                raise ConfigError(f"{where}.{key} = {value!r}: must be a list of integers")
-            return tuple(vals)
-        return tuple(type(current[0])(v) if current else v for v in vals)
-    if isinstance(current, str):
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}.{key} = {value!r}: must be a string")
-        return value
-    return value
 
 
 def _one_of(names) -> str:
@@ -448,7 +388,7 @@ def thermal_rms(plant: PlantConfig) -> float:
     return float(math.sqrt(sum(n + 0.5 for n in plant.nbar)))
 
 
-def _check_action(a: ActionConfig) -> None:
+def check_action(a: ActionConfig) -> None:
     """The action set on its own (checked before plant.drive_max is derived from it)."""
     if isinstance(a.n_actions, bool) or not isinstance(a.n_actions, int) or a.n_actions < 2:
         raise ConfigError(
@@ -459,12 +399,12 @@ def _check_action(a: ActionConfig) -> None:
         raise ConfigError(f"action.scale = {a.scale!r}: must be a finite number > 0")
 
 
-def _check(cfg: ExperimentConfig) -> ExperimentConfig:
+def check_config(cfg: ExperimentConfig) -> ExperimentConfig:
     t, e, a, p, o = cfg.train, cfg.eval, cfg.action, cfg.policy, cfg.ppo
     problem = run_name_problem(cfg.name)
     if problem:
         raise ConfigError(problem)
-    _check_action(a)
+    check_action(a)
     rules = [
         (1 <= t.epochs <= EPOCHS_MAX, f"train.epochs = {t.epochs}: must be in [1, {EPOCHS_MAX}]"),
         (t.batch >= 1, "train.batch must be >= 1"),
@@ -587,155 +527,6 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
     return cfg
 
 
-def cpu_count() -> int:
-    """CPUs this process may use (the affinity mask where the OS has one)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
-
-
-def memory_bytes() -> int | None:
-    """Physical memory of the machine [bytes], or None where the OS does not say."""
-    try:
-        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
-    except (ValueError, OSError, AttributeError):
-        return None
-
-
-def training_buffer_bytes(cfg: ExperimentConfig) -> int:
-    """Memory [bytes] of one epoch's training buffers, allocated up front for T = train.steps steps of
-    B = train.batch trajectories, with D observation entries, A actions and N modes::
-
-        T*B*(4 D        observations, float32
-             + 8        actions, int64
-             + 4 A      Gumbel noise for the action sampling, float32
-             + 8        energies E_t, float64
-             + 3*8      rewards, returns, advantages, float64
-             + 4        policy-gradient weights, float32
-             + 8 F      policy.kind = 'history': every step's window of F features and its parts
-             + PPO's    train.algorithm = 'ppo': 32 N + 4 A + 72, the full states (8 N) and the
-                        critic's features of them (with their parts, 8 (3 N + 1)), the old
-                        log-probabilities (4 A + 4), values (12), GAE advantages and targets
-                        (float64 and float32, 24) and the sample's permutations (24))
-
-    (the networks, their activations and the chunked recomputations: :func:`network_bytes`).
-    """
-    N, A = cfg.plant.n_modes, cfg.action.n_actions
-    per = 4 * cfg.obs_dim + 8 + 4 * A + 8 + 3 * 8 + 4
-    if cfg.policy.kind == "history":
-        per += 8 * policy_input_width(cfg)
-    if cfg.train.algorithm == "ppo":
-        per += 32 * N + 4 * A + 72
-    return int(cfg.train.steps) * int(cfg.train.batch) * per
-
-
-def policy_input_width(cfg: ExperimentConfig) -> int:
-    """Inputs of the policy network: the observation, or (policy.kind = 'history') its window of
-    k rows (observation and previous action), with the window's log rms when normalized."""
-    p, D = cfg.policy, cfg.obs_dim
-    if p.kind == "history":
-        return p.history * (D + 1) + (1 if p.normalize == "window" else 0)
-    return D
-
-
-def network_weights(width_in: int, hidden, width_out: int) -> int:
-    """Weights and biases of a dense network (width_in, *hidden, width_out)."""
-    w = [int(width_in), *(int(h) for h in hidden), int(width_out)]
-    return sum((a + 1) * b for a, b in zip(w, w[1:]))
-
-
-def network_bytes(weights: int, hidden, rows: int) -> int:
-    """Memory [bytes] of a network being trained: :data:`BYTES_PER_WEIGHT` per weight, and the
-    activations and their gradients (float32) of ``rows`` inputs at once in its hidden layers."""
-    return BYTES_PER_WEIGHT * weights + 2 * 4 * rows * sum(int(h) for h in hidden)
-
-
-def training_networks(cfg: ExperimentConfig) -> dict[str, tuple[int, int]]:
-    """{config key of the widths: (weights, memory [bytes])} of the networks a training builds: the
-    policy (policy.hidden) and with PPO the critic (ppo.critic_hidden). A batched recomputation
-    runs CHUNK rows at once (REINFORCE's gradient), a PPO gradient step ppo.minibatch rows."""
-    rows = min(CHUNK, cfg.train.steps * cfg.train.batch)
-    out_width = cfg.action.n_actions if cfg.policy.head == "softmax" else 2
-    w = network_weights(policy_input_width(cfg), cfg.policy.hidden, out_width)
-    out = {"policy.hidden": (w, network_bytes(w, cfg.policy.hidden, rows))}
-    if cfg.train.algorithm == "ppo":
-        w = network_weights(3 * cfg.plant.n_modes + 1, cfg.ppo.critic_hidden, 1)
-        out["ppo.critic_hidden"] = (w, network_bytes(w, cfg.ppo.critic_hidden, rows))
-    return out
-
-
-def training_memory_bytes(cfg: ExperimentConfig) -> int:
-    """What a training needs [bytes]: its buffers and its networks."""
-    return training_buffer_bytes(cfg) + sum(b for _, b in training_networks(cfg).values())
-
-
-def evaluation_buffer_bytes(
-    cfg: ExperimentConfig,
-    trajectories: int | None = None,
-    steps: int | None = None,
-    batch: int | None = None,
-    examples: int = 2,
-) -> int:
-    """Memory [bytes] of an evaluation's recording arrays (float64; M trajectories, S steps, N modes,
-    K = min(examples, batch) example trajectories, R = S/eval.record_every + 2 recording times)::
-
-        8*((S+1)*K*N*2 + S*K      every step of the example trajectories and their actions
-           + R*(2 N + 2)          running sums of the recorded energies
-           + M*N*4)               initial and final (q, p) of every trajectory
-    """
-    e = cfg.eval
-    M = e.trajectories if trajectories is None else int(trajectories)
-    S = e.steps if steps is None else int(steps)
-    K = min(examples, e.batch if batch is None else int(batch))
-    N = cfg.plant.n_modes
-    R = S // e.record_every + 2
-    return 8 * ((S + 1) * K * N * 2 + S * K + R * (2 * N + 2) + M * N * 4)
-
-
-def check_memory(need: int, what: str, fix: str, memory: int | None = None) -> None:
-    """Refuse (ConfigError) ``need`` bytes above half of ``memory`` (default: this machine's)."""
-    memory = memory_bytes() if memory is None else memory
-    if memory and need > memory // 2:
-        raise ConfigError(
-            f"{what}: needs {need / 2**30:.3g} GiB, more than half of this machine's {memory / 2**30:.3g} GiB; {fix}"
-        )
-
-
-def check_machine_limits(cfg: ExperimentConfig, memory: int | None = None, cpus: int | None = None) -> None:
-    """Refuse (ConfigError) a thread count above THREADS_PER_CPU x cpus, or training buffers or
-    evaluation arrays above half of ``memory`` (defaults: this machine's cpu count and memory)."""
-    cpus = cpu_count() if cpus is None else cpus
-    limit = THREADS_PER_CPU * cpus
-    if cfg.train.threads > limit:
-        raise ConfigError(
-            f"train.threads = {cfg.train.threads}: must be in [0, {limit}] ({THREADS_PER_CPU} x "
-            f"{cpus} cpus; 0 = automatic)"
-        )
-    if not 1 <= cfg.eval.workers <= limit:
-        raise ConfigError(
-            f"eval.workers = {cfg.eval.workers}: must be in [1, {limit}] ({THREADS_PER_CPU} x {cpus} cpus)"
-        )
-    t, e = cfg.train, cfg.eval
-    for key, (weights, need) in training_networks(cfg).items():
-        widths = list(cfg.policy.hidden if key == "policy.hidden" else cfg.ppo.critic_hidden)
-        what = "the policy network" if key == "policy.hidden" else "the critic network"
-        check_memory(need, f"{key} = {widths}: {what} ({weights:.2g} weights)", "use narrower layers", memory)
-    check_memory(
-        training_memory_bytes(cfg),
-        f"train.steps = {t.steps} x train.batch = {t.batch}: the training buffers"
-        + (" (PPO's included)" if t.algorithm == "ppo" else ""),
-        "lower train.steps or train.batch",
-        memory,
-    )
-    check_memory(
-        evaluation_buffer_bytes(cfg),
-        f"eval.steps = {e.steps}, eval.trajectories = {e.trajectories}: the evaluation's arrays",
-        "lower eval.steps or eval.trajectories",
-        memory,
-    )
-
-
 def default_config(
     preset: str = "four_mode_linear", modes: int | None = None, membrane: MembraneSpec | None = None
 ) -> ExperimentConfig:
@@ -751,235 +542,8 @@ def default_config(
     own = PRESET_DEFAULTS.get(preset, {})
     if preset == "membrane" and plant.coupling == "quadratic":
         own = {**own, "action": {"scale": plant.drive_max / 10}}
-    parts = {sec: cls(**own.get(sec, {})) for sec, cls in _SECTIONS.items()}
-    return _check(ExperimentConfig(name=preset, preset=preset, plant=plant, **parts))
-
-
-def config_from_dict(data: dict, where: str = "config", name: str | None = None) -> ExperimentConfig:
-    """An ExperimentConfig from a TOML-shaped dict (every key optional), validated, machine limits
-    included (:func:`check_machine_limits`)."""
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where}: must be a table of sections, not a {type(data).__name__}")
-    data = dict(data)
-    known = {"name", "plant", *_SECTIONS}
-    for k in data:
-        if k not in known:
-            raise ConfigError(f"{where}: unknown section or key {k!r} (known: {', '.join(sorted(known))})")
-    if "name" in data and not isinstance(data["name"], str):
-        raise ConfigError(f"{where}: name = {data['name']!r}: must be a string (the run folder's name)")
-    for sec in ("plant", *_SECTIONS):
-        if not isinstance(data.get(sec, {}), dict):
-            raise ConfigError(f"{where}: {sec} = {data[sec]!r}: must be a table ([{sec}] section)")
-    plant_d = dict(data.get("plant", {}))
-    preset = plant_d.pop("preset", "four_mode_linear")
-    if not isinstance(preset, str):
-        raise ConfigError(f"{where}: plant.preset = {preset!r}: must be a string, one of {sorted(PRESETS)}")
-    modes = plant_d.pop("modes", None)
-    membrane = plant_d.pop("membrane", None)
-    if "measurement_strength" in plant_d:  # a quantum-limited detector: sets imprecision and backaction
-        k = plant_d.pop("measurement_strength")
-        both = [x for x in ("imprecision", "backaction") if x in plant_d]
-        if both:
-            raise ConfigError(f"{where} [plant]: measurement_strength sets imprecision and backaction; drop {both[0]}")
-        try:
-            plant_d["imprecision"], plant_d["backaction"] = quantum_limited_detector(k)
-        except ValueError as e:
-            raise ConfigError(f"{where} [plant]: {e}") from None
-    if membrane is not None:
-        if not isinstance(membrane, dict):
-            raise ConfigError(f"{where}: plant.membrane = {membrane!r}: must be a table ([plant.membrane])")
-        cur = MembraneSpec()
-        membrane = replace(
-            cur,
-            **{
-                k: _coerce(f"{where} [plant.membrane]", MembraneSpec, k, v, getattr(cur, k, None))
-                for k, v in membrane.items()
-            },
-        )
-    base = default_config(preset, modes, membrane)
-    plant_kw = {
-        k: _coerce(f"{where} [plant]", PlantConfig, k, v, getattr(base.plant, k, None)) for k, v in plant_d.items()
-    }
-    try:
-        plant = replace(base.plant, **plant_kw)
-    except ValueError as e:
-        raise ConfigError(f"{where} [plant]: {e}") from None
-    if plant.n_modes > preset_max_modes(preset):
-        raise ConfigError(
-            f"{where} [plant]: {plant.n_modes} modes with preset {preset!r} ({PRESET_MODES[preset]} modes); "
-            f"for more modes use preset = 'membrane' with modes = {plant.n_modes} (its FMU serves any "
-            f"{plant.n_modes}-mode plant: every per-mode list you give overrides the membrane's)"
-        )
-    parts = {}
-    for sec, cls in _SECTIONS.items():
-        cur = getattr(base, sec)
-        sec_d = data.get(sec, {})
-        if not isinstance(sec_d, dict):
-            raise ConfigError(f"{where}: [{sec}] must be a table")
-        sec_d = _renamed(sec, sec_d, where)
-        parts[sec] = replace(
-            cur, **{k: _coerce(f"{where} [{sec}]", cls, k, v, getattr(cur, k, None)) for k, v in sec_d.items()}
-        )
-    e = parts["eval"]
-    if 1 <= e.trajectories < e.batch:  # one FMU instance holds them all (the rule of `evaluate --trajectories`)
-        parts["eval"] = replace(e, batch=e.trajectories)
-    cfg = ExperimentConfig(name=data.get("name", name or preset), preset=preset, plant=plant, **parts)
-    _check_action(cfg.action)
-    if "drive_max" not in plant_d:  # follow the action set unless given explicitly
-        try:
-            cfg = replace(cfg, plant=replace(plant, drive_max=cfg.max_drive))
-        except ValueError as e:
-            raise ConfigError(f"{where} [plant]: {e}") from None
-    cfg = _check(cfg)
-    check_machine_limits(cfg)
-    return cfg
-
-
-def _from_run_json(data, where: str, overrides=()) -> ExperimentConfig:
-    """A run's config.json (ExperimentConfig.to_dict()) through the same checks as a TOML file, with
-    ``overrides`` (``--set``) merged in like a TOML file's."""
-    if not isinstance(data, dict) or not isinstance(data.get("plant"), dict):
-        raise ConfigError(
-            f"{where}: not a run's config.json (expected the sections name, preset, plant, {', '.join(_SECTIONS)})"
-        )
-    d = {k: v for k, v in data.items() if k != "preset"}
-    d["plant"] = {"preset": data.get("preset", "four_mode_linear"), **data["plant"]}
-    return config_from_dict(apply_overrides(d, overrides), where=where)
-
-
-def parse_override(item: str) -> tuple[list[str], object]:
-    """``"section.key=value"`` -> (["section", "key"], value), the value read as a TOML value.
-
-    ``value`` is anything TOML accepts on the right of ``=`` (``2``, ``6e-4``, ``true``,
-    ``[60, 60]``, ``"paper"``); a bare word that is not TOML (``paper``) is taken as a string.
-    """
-    key, sep, text = str(item).partition("=")
-    key, text = key.strip(), text.strip()
-    parts = key.split(".")
-    if not sep or not key or not all(parts) or len(parts) > 2 or not text:
-        raise ConfigError(f"--set {item!r}: must be section.key=value (e.g. train.epochs=2) or name=value")
-    try:
-        value = tomllib.loads(f"v = {text}")["v"]
-    except RecursionError:
-        raise ConfigError(f"--set {item[:60]!r}...: nested too deeply (lists or tables)") from None
-    except tomllib.TOMLDecodeError:
-        if not all(c.isalnum() or c in "_-+." for c in text):
-            raise ConfigError(
-                f"--set {item!r}: {text!r} is not a TOML value (quote strings, write lists as [a, b])"
-            ) from None
-        value = text
-    return parts, value
-
-
-def apply_overrides(data: dict, overrides=()) -> dict:
-    """A copy of a TOML dict with ``section.key=value`` overrides merged in (validated later)."""
-    out = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
-    for item in overrides:
-        parts, value = parse_override(item)
-        if len(parts) == 1:
-            out[parts[0]] = value
-            continue
-        sec = out.setdefault(parts[0], {})
-        if not isinstance(sec, dict):
-            raise ConfigError(f"--set {item!r}: {parts[0]!r} is not a section")
-        sec[parts[1]] = value
-    return out
-
-
-def shipped_configs() -> dict[str, str]:
-    """{name: one-line summary} of the shipped experiment files (:data:`CONFIG_DIR`), by name; the
-    summary is the first line of the file's leading comment."""
-    out = {}
-    for f in sorted(CONFIG_DIR.glob("*.toml")):
-        first = f.read_text(encoding="utf-8").splitlines()[:1]
-        line = first[0].lstrip("#").strip() if first and first[0].startswith("#") else ""
-        out[f.stem] = line if len(line) <= 90 else line[:89] + "…"
-    return out
-
-
-def toml_value(v) -> str:
-    """``v`` written as a TOML value (what a TOML file or ``--set`` reads back as ``v``)."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(toml_value(x) for x in v) + "]"
-    return repr(v)
-
-
-def format_config(cfg: ExperimentConfig) -> str:
-    """Every key of ``cfg`` and its value, as a TOML file would set them (``optocool configs NAME``)."""
-    d = cfg.to_dict()
-    lines = [f"name = {toml_value(d.pop('name'))}", "", "[plant]", f"preset = {toml_value(d.pop('preset'))}"]
-    lines += [f"{k} = {toml_value(v)}" for k, v in d.pop("plant").items()]
-    for sec in _SECTIONS:
-        lines += ["", f"[{sec}]", *(f"{k} = {toml_value(v)}" for k, v in d[sec].items())]
-    return "\n".join(lines)
-
-
-def overrides_between(base: ExperimentConfig, cfg: ExperimentConfig) -> list[str] | None:
-    """The ``section.key=value`` overrides that turn ``base`` into ``cfg`` (``load_config(base_name,
-    overrides) == cfg``), or None when no overrides can (another plant preset)."""
-    if base.preset != cfg.preset:
-        return None
-    a, b = base.to_dict(), cfg.to_dict()
-    out = [f"name={toml_value(b['name'])}"] if a["name"] != b["name"] else []
-    for sec in ("plant", *_SECTIONS):
-        out += [f"{sec}.{k}={toml_value(v)}" for k, v in b[sec].items() if a[sec].get(k) != v]
-    return out
-
-
-def load_config(path: str | Path, overrides=()) -> ExperimentConfig:
-    """Load an experiment TOML file, or a run's ``config.json``; a bare name (``four_mode_linear``)
-    is one of the shipped files (package data, :data:`CONFIG_DIR`).
-
-    ``overrides`` ("section.key=value" strings, the CLI's ``--set``) are merged into the file's
-    tables before the config is built, so they are parsed and validated exactly like the file's keys.
-    """
-    p = Path(path)
-    shipped = CONFIG_DIR / f"{path}.toml"
-    if not p.exists() and str(path) and "/" not in str(path) and shipped.is_file():
-        p = shipped
-    if not p.exists():
-        avail = ", ".join(sorted(f.stem for f in CONFIG_DIR.glob("*.toml")))
-        raise ConfigError(f"config file not found: {path} (shipped configs: {avail})")
-    if p.is_dir():
-        raise ConfigError(f"config {p} is a directory: give a TOML file (or a run's config.json)")
-    from optocool.files import CONFIG_MAX_BYTES, FileTooLargeError, read_bounded
-
-    try:
-        text = read_bounded(p, CONFIG_MAX_BYTES, "config file").decode("utf-8")
-    except FileTooLargeError as e:
-        raise ConfigError(str(e)) from None
-    except UnicodeDecodeError as e:
-        raise ConfigError(f"{p}: not a UTF-8 text file (byte {e.start}: {e.reason}); TOML files are UTF-8") from None
-    except OSError as e:
-        raise ConfigError(f"cannot read config {p}: {e.strerror or e}") from None
-    overrides = list(overrides or ())
-    where = f"{p} with --set" if overrides else str(p)
-    if p.suffix == ".json":
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise ConfigError(f"{p}: malformed JSON: {e}") from None
-        except RecursionError:
-            raise ConfigError(f"{p}: nested too deeply (lists or objects) for a run's config.json") from None
-        return _from_run_json(data, where, overrides)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{p}: malformed TOML: {e}") from None
-    except RecursionError:
-        raise ConfigError(f"{p}: nested too deeply (arrays or tables) for a config file") from None
-    return config_from_dict(apply_overrides(data, overrides), where=where, name=p.stem)
-
-
-def override_config(cfg: ExperimentConfig, overrides=(), where: str = "--set") -> ExperimentConfig:
-    """``cfg`` with ``section.key=value`` overrides, validated like a TOML file (see :func:`load_config`)."""
-    data = cfg.to_dict()
-    data["plant"] = {"preset": data.pop("preset"), **data["plant"]}
-    return config_from_dict(apply_overrides(data, overrides), where=where, name=cfg.name)
+    parts = {sec: cls(**own.get(sec, {})) for sec, cls in SECTIONS.items()}
+    return check_config(ExperimentConfig(name=preset, preset=preset, plant=plant, **parts))
 
 
 def config_from_full_dict(d: dict) -> ExperimentConfig:
@@ -991,11 +555,11 @@ def config_from_full_dict(d: dict) -> ExperimentConfig:
             sec: cls(
                 **{
                     k: tuple(v) if isinstance(v, list) else v
-                    for k, v in _renamed(sec, d.get(sec, {}), "stored configuration").items()
+                    for k, v in renamed_keys(sec, d.get(sec, {}), "stored configuration").items()
                 }
             )
-            for sec, cls in _SECTIONS.items()
+            for sec, cls in SECTIONS.items()
         }
-        return _check(ExperimentConfig(name=d["name"], preset=d["preset"], plant=plant, **parts))
+        return check_config(ExperimentConfig(name=d["name"], preset=d["preset"], plant=plant, **parts))
     except (KeyError, TypeError, ValueError) as e:
         raise ConfigError(f"stored configuration does not match this optocool version: {e}") from None

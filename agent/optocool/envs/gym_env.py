@@ -38,7 +38,8 @@ from gymnasium.vector.utils import batch_space
 from optocool_plant.core import energy as core_energy
 from optocool_plant.core import stationary_energy, thermal_state, total_energy
 
-from optocool.config import ConfigError, ExperimentConfig, config_from_full_dict, load_config
+from optocool.config import ConfigError, ExperimentConfig, config_from_full_dict
+from optocool.loading import load_config
 from optocool.training.returns import REWARDS, step_rewards
 
 #: the paper's episode length (training: 80 trajectories x 4000 steps of dt = 0.05)

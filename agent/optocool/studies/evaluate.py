@@ -36,10 +36,11 @@ import torch
 from optocool_plant.core import energy as mode_energy
 from optocool_plant.core import total_energy
 
-from optocool.config import ConfigError, ExperimentConfig, check_memory, evaluation_buffer_bytes
+from optocool.config import ConfigError, ExperimentConfig
 from optocool.controllers.limits import limits_or_reason
 from optocool.controllers.rollout import PolicyController, RolloutResult, rollout
 from optocool.env import fmu_for
+from optocool.machine import check_memory, evaluation_buffer_bytes
 from optocool.training.checkpoint import CheckpointError, load_policy
 from optocool.training.runfolder import METRICS, TRAJECTORIES, RunFolderError, write_files
 

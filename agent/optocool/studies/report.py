@@ -98,7 +98,8 @@ def train_command(run_dir: Path, config: str) -> str:
     config ``config`` with the ``--set`` overrides that make it the run's, or the config.json itself."""
     import shlex
 
-    from optocool.config import ConfigError, config_from_full_dict, load_config, overrides_between
+    from optocool.config import ConfigError, config_from_full_dict
+    from optocool.loading import load_config, overrides_between
 
     try:
         cfg = config_from_full_dict(json.loads((run_dir / "config.json").read_text()))

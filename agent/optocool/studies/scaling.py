@@ -49,7 +49,8 @@ import statistics
 import time
 from pathlib import Path
 
-from optocool.config import ConfigError, ExperimentConfig, load_config, toml_value
+from optocool.config import ConfigError, ExperimentConfig
+from optocool.loading import load_config, toml_value
 from optocool.training.runfolder import write_file
 
 JSON = "scaling.json"

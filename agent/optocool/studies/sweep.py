@@ -6,7 +6,7 @@
 Trials. The grid is the product of every ``--grid`` key's values (none: one point); each grid point
 runs once per seed with ``train.seed = seed`` (the evaluation's test set, ``eval.seed``, is the same
 for every trial). A trial's config is CONFIG with the ``--set`` overrides, then the grid values,
-then the seed, all parsed and validated like the TOML (:func:`optocool.config.load_config`) before
+then the seed, all parsed and validated like the TOML (:func:`optocool.loading.load_config`) before
 anything runs. Trial ``key1=v1__key2=v2__seed=S`` lives in the run folder ``DIR/<that name>``
 (the usual run folder: checkpoint.pt, config.json, learning_curve.csv, metrics.json, report.md,
 figures/) plus ``trial.json`` (status, attempts, the record below).
@@ -59,14 +59,8 @@ from pathlib import Path
 
 import numpy as np
 
-from optocool.config import (
-    ConfigError,
-    ExperimentConfig,
-    config_from_full_dict,
-    load_config,
-    parse_override,
-    toml_value,
-)
+from optocool.config import ConfigError, ExperimentConfig, config_from_full_dict
+from optocool.loading import load_config, parse_override, toml_value
 from optocool.training.runfolder import write_file
 
 TRIAL_FILE = "trial.json"
