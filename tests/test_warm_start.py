@@ -155,8 +155,8 @@ def test_a_bad_teacher_is_named_in_one_line(kw, words):
 @pytest.mark.parametrize(
     "override, words",
     [
-        ("train.teacher_rollouts=0", "train.teacher_rollouts = 0, teacher_updates = 300: must be in"),
-        ("train.teacher_updates=0", "train.teacher_rollouts = 1, teacher_updates = 0: must be in"),
+        ("train.teacher_rollouts=0", "train.teacher_rollouts = 0: must be in [1, 100]"),
+        ("train.teacher_updates=0", "train.teacher_updates = 0: must be in [1, 1e6]"),
         ("train.teacher_lr=0.0", "train.teacher_lr = 0.0: must be a finite number in (0, 1]"),
         ("train.teacher_params='x.json'", "train.teacher_params = 'x.json': needs a train.teacher"),
     ],

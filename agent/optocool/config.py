@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -76,6 +77,67 @@ def run_name_problem(name) -> str | None:
     return None
 
 
+# ------------------------------------------------------------------------------------ rules
+@dataclass(frozen=True)
+class Rule:
+    """A field's rule: ``ok(value)``; else the one-line message ``<section>.<key> = <value>: <text>``
+    (``text`` may be a function of nothing, for a choice list that grows, e.g. the observations)."""
+
+    ok: Callable[[object], bool]
+    text: str | Callable[[], str]
+
+    def message(self, key: str, value) -> str:
+        text = self.text() if callable(self.text) else self.text
+        return f"{key} = {list(value) if isinstance(value, tuple) else value!r}: {text}"
+
+
+def setting(default, ok: Callable[[object], bool], text: str | Callable[[], str]):
+    """A config field with its default and its :class:`Rule` (checked by :func:`check_config`)."""
+    return field(default=default, metadata={"rule": Rule(ok, text)})
+
+
+def _one_of(names) -> str:
+    """``'a', 'b' or 'c'``"""
+    names = [repr(n) for n in names]
+    return ", ".join(names[:-1]) + " or " + names[-1] if len(names) > 1 else names[0]
+
+
+def _finite_in(x, lo: float, hi: float, lo_open: bool = False) -> bool:
+    """x is a finite number in [lo, hi] (or (lo, hi] with lo_open)."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+        return False
+    return (x > lo if lo_open else x >= lo) and x <= hi
+
+
+def _int_in(x, lo: int, hi: int) -> bool:
+    """x is an integer (not a bool) in [lo, hi]."""
+    return isinstance(x, int) and not isinstance(x, bool) and lo <= x <= hi
+
+
+def choice(default: str, names):
+    """A field that is one of ``names`` (the owner's declaration: a tuple or a registry dict)."""
+    return setting(default, lambda v: v in names, lambda: f"must be {_one_of(names)}")
+
+
+def widths(default: tuple[int, ...]):
+    """A list of layer widths (policy.hidden, ppo.critic_hidden)."""
+    return setting(
+        default,
+        lambda w: 1 <= len(w) <= LAYERS_MAX and all(_int_in(h, 1, WIDTH_MAX) for h in w),
+        f"must be a list of 1 to {LAYERS_MAX} widths in [1, {WIDTH_MAX}]",
+    )
+
+
+def integer(default: int, lo: int, hi: int, text: str | None = None):
+    """An integer in [lo, hi]."""
+    return setting(default, lambda v: lo <= v <= hi, text or f"must be in [{lo:g}, {hi:g}]")
+
+
+def seed_field(default: int):
+    """A seed: an integer in [0, SEED_MAX]."""
+    return setting(default, lambda v: _int_in(v, 0, SEED_MAX), "must be an integer in [0, 2**63 - 1]")
+
+
 @dataclass(frozen=True)
 class ActionConfig:
     """How the agent's discrete actions map onto the FMU's real ``drive`` input.
@@ -87,9 +149,13 @@ class ActionConfig:
     Linear task: ``scale`` is the kick scale s, F_j = -g_j s a. Parametric task: ``scale = I_max/10``.
     """
 
-    n_actions: int = 11
+    n_actions: int = setting(
+        11,
+        lambda v: _int_in(v, 2, INT_MAX),
+        "must be an integer >= 2 (a policy needs at least two actions to choose from)",
+    )
     """Number of discrete actions (the paper: 11, a in {0..10})."""
-    scale: float = 1.0
+    scale: float = setting(1.0, lambda v: _finite_in(v, 0.0, math.inf, lo_open=True), "must be a finite number > 0")
     """Drive level per action unit: kick scale s (linear) or I_max/(n_actions-1) (quadratic)."""
 
 
@@ -97,24 +163,26 @@ class ActionConfig:
 class PolicyConfig:
     """Dense policy network: ReLU hidden layers, softmax over the actions (paper Table A1)."""
 
-    hidden: tuple[int, ...] = (100, 100)
+    hidden: tuple[int, ...] = widths((100, 100))
     """Hidden layer widths: (60, 60) for one mode, (100, 100) for four in the paper."""
-    observation: str = "collective"
+    observation: str = setting("collective", lambda v: v in OBSERVATIONS, lambda: f"must be {observation_names()}")
     """'collective': (Q, Qdot) (paper); 'full': every (q_j, w_j p_j), for comparison; 'signal': the
     detector's noisy y_k = Q + sqrt(S/dt) xi_k only (plant.imprecision S; Qdot not measured)."""
     obs_scale: float = 0.0
-    """Divide observations by this fixed scale; 0 means the thermal rms sqrt(sum_j (nbar_j+1/2))."""
-    kind: str = "mlp"
+    """Divide observations by this fixed scale; 0 means the thermal rms sqrt(sum_j (nbar_j+1/2)).
+    Rule (:func:`check_config`, it needs the plant): 0, or within :data:`OBS_SCALE_FACTOR` of the
+    thermal rms."""
+    kind: str = choice("mlp", ("mlp", "history"))
     """'mlp': the current observation only (paper); 'history': a window of past observations and
     actions (memory for the partial observation; optocool.policy)."""
-    history: int = 16
+    history: int = integer(16, 1, 1024)
     """kind = 'history': number k of (observation, previous action) rows in the window."""
-    stride: int = 4
+    stride: int = integer(4, 1, 1000)
     """kind = 'history': steps between the window's rows (the window spans (k-1)*stride+1 steps)."""
-    normalize: str = "window"
+    normalize: str = choice("window", ("fixed", "window"))
     """kind = 'history': 'window' divides the window's observations by their rms and appends its
     log (scale-free input); 'fixed' feeds them as they are."""
-    head: str = "softmax"
+    head: str = choice("softmax", ("softmax", "gaussian"))
     """'softmax': free logits over the levels (paper); 'gaussian': a discretised Gaussian over the
     ordered levels (unimodal, so the greedy argmax is the policy's centre; optocool.policy)."""
 
@@ -128,61 +196,69 @@ class TrainConfig:
         """Trajectories each FMU worker process steps: batch / workers (the size of its FMU)."""
         return self.batch // self.workers
 
-    algorithm: str = "reinforce"
+    algorithm: str = choice("reinforce", ALGORITHMS)
     """'reinforce': the paper's policy gradient; 'ppo': PPO with GAE and a critic ([ppo])."""
-    epochs: int = 400
+    epochs: int = integer(400, 1, EPOCHS_MAX, f"must be in [1, {EPOCHS_MAX}]")
     """Number of policy updates (one per batch)."""
-    batch: int = 80
+    batch: int = integer(80, 1, INT_MAX, "must be >= 1")
     """Trajectories per epoch (one batched FMU instance)."""
-    steps: int = 4000
+    steps: int = integer(4000, 1, INT_MAX, "must be >= 1")
     """Control steps per trajectory (dt each)."""
-    lr: float = 6e-4
+    lr: float = setting(
+        6e-4, lambda v: _finite_in(v, 0.0, LR_MAX, lo_open=True), f"must be a finite number in (0, {LR_MAX:g}]"
+    )
     """Adam learning rate, in (0, 1] (paper: 8e-5 one mode, 6e-4 four modes)."""
-    lr_final_factor: float = 1.0
+    lr_final_factor: float = setting(
+        1.0, lambda v: _finite_in(v, 0.0, 1.0, lo_open=True), "must be a finite number in (0, 1]"
+    )
     """Learning-rate schedule: the rate falls linearly from train.lr in epoch 1 to
     lr_final_factor x train.lr in the last epoch (train.epochs); in (0, 1], 1: constant (paper)."""
-    seed: int = 0
+    seed: int = seed_field(0)
     """Seed (>= 0) of the agent's generator: initial states, noise normals, action sampling, weights."""
     device: str = "cpu"
     """Torch device for the policy ('cpu' or e.g. 'cuda')."""
-    reward: str = "paper"
+    reward: str = choice("paper", ("paper", "energy_drop", "log_energy"))
     """'paper': R_t = (E_0 - E_{t+dt}) theta(E_t - E_{t+dt}); 'energy_drop': R_t = E_t - E_{t+dt};
     'log_energy': R_t = ln E_t - ln E_{t+dt} (scale-free: sums to ln of the cooling factor)."""
-    gamma: float = 1.0
+    gamma: float = setting(1.0, lambda v: 0 < v <= 1, "must be in (0, 1]")
     """Discount per step (REINFORCE: paper 1; PPO: horizon 1/(1-gamma) steps)."""
     reward_to_go: bool = False
     """Weight log pi(a_t|s_t) by the return from t on instead of the whole trajectory's return."""
-    return_baseline: str = "paper"
+    return_baseline: str = choice("paper", ("paper", "batch", "none"))
     """REINFORCE's return baseline b, subtracted from the returns: 'paper': mean of earlier epochs'
     average returns; 'batch': this batch's mean; 'none'. (Formerly ``baseline``, still read: see
     :data:`RENAMED_KEYS`. Not the baseline *controllers* of optocool.controllers.baselines.)"""
     normalize_advantages: bool = False
     """Divide advantages by their batch standard deviation (after subtracting the return baseline)."""
-    reward_scale: float = 1.0
+    reward_scale: float = setting(
+        1.0,
+        lambda v: _finite_in(abs(v), 0.0, REWARD_SCALE_MAX, lo_open=True),
+        f"must be a finite nonzero number with |reward_scale| <= {REWARD_SCALE_MAX:g}",
+    )
     """Multiply rewards by this; nonzero, |reward_scale| <= 1e6 (paper: 1.0)."""
-    checkpoint_every: int = 10
+    checkpoint_every: int = integer(10, 1, INT_MAX, "must be >= 1")
     """Write a checkpoint every this many epochs (and at the end)."""
-    displaced_starts: float = 0.0
+    displaced_starts: float = setting(0.0, lambda v: 0 <= v <= 1, "must be in [0, 1]")
     """Share of each epoch's training trajectories that start in a displaced state (linear free-space
     plants): at the equilibrium of a random held kick level, with thermal fluctuations scaled by
     10^U(-3, 0) in energy (CoolingEnv.displaced_states). Teaches the policy to leave the states a
     greedy policy gets stuck in (a held maximal kick); 0: all thermal (paper). Evaluation always
     starts thermal."""
-    cooled_starts: float = 0.0
+    cooled_starts: float = setting(0.0, lambda v: 0 <= v <= 1, "must be in [0, 1 - train.displaced_starts]")
     """Share of each epoch's training trajectories that start already cooled: the thermal state with
     every mode's energy scaled by one factor 10^U(-4, 0) per trajectory (CoolingEnv.displaced_states),
     so short episodes train the floor and every stage of the cool-down. 0: all thermal (paper).
     With displaced_starts, the two shares together are at most 1. Evaluation always starts thermal."""
-    validate_every: int = 0
+    validate_every: int = integer(0, 0, 10**6, "must be in [0, 1e6]")
     """Every this many epochs (0: never), run the *greedy* policy on a fixed validation set of
     train.batch thermal trajectories x train.steps steps (seed train.validate_seed, distinct from
     the training and test seeds) and keep the policy with the lowest mean energy over the second
     half of those episodes in RUN/best.pt, which ``optocool evaluate`` then tests. Model
     selection on held-out data: it catches greedy failure modes (e.g. a stuck maximal kick) that
     the sampled training rollouts do not show. Does not change the training itself."""
-    validate_seed: int = 99991
+    validate_seed: int = seed_field(99991)
     """Seed of the validation set (initial states and noise)."""
-    validate_steps: int = 0
+    validate_steps: int = integer(0, 0, 10**7, "must be in [0, 1e7]")
     """Steps of each validation episode (0: train.steps); the score is the mean energy over its
     second half, so a slow task (parametric cooling) validates on the long-time floor."""
     teacher: str = ""
@@ -196,8 +272,8 @@ class TrainConfig:
     """Where the teacher's parameters come from: '' (the registry's make() defaults, untuned), the
     parameters themselves as a JSON object ('{"gain": 1.7}'), or the path of an ``optocool compare``
     comparison.json (relative to the working directory): the parameters tuned there for
-    train.teacher on the task of this action.scale."""
-    teacher_rollouts: int = 1
+    train.teacher on the task of this action.scale. Rule (:data:`CROSS_RULES`): needs a train.teacher."""
+    teacher_rollouts: int = setting(1, lambda v: _int_in(v, 1, 100), "must be in [1, 100]")
     """Rounds of the warm start, one rollout of train.batch x train.steps each: the first with the
     teacher acting, every later one with the warm-started policy acting and the teacher labelling
     the states it visits (DAgger); one tenth of the trajectories is held out to measure the
@@ -206,14 +282,17 @@ class TrainConfig:
     """The rounds after the first (train.teacher_rollouts > 1): true: DAgger, the actor is refitted
     to the teacher's labels of the policy's states (and the critic on all rounds' returns); false:
     a value warm-up, only the critic is refitted, to the returns of the policy's own rollouts."""
-    teacher_updates: int = 300
+    teacher_updates: int = setting(300, lambda v: _int_in(v, 1, 10**6), "must be in [1, 1e6]")
     """Minibatch steps per round (ppo.minibatch transitions each, Adam at train.teacher_lr, on all
     rounds' data so far); in [1, 1e6]."""
-    teacher_lr: float = 1e-3
+    teacher_lr: float = setting(
+        1e-3, lambda v: _finite_in(v, 0.0, LR_MAX, lo_open=True), f"must be a finite number in (0, {LR_MAX:g}]"
+    )
     """Adam learning rate of the warm start, in (0, 1]."""
     workers: int = 1
-    """FMU worker processes stepping the batch (results do not depend on it)."""
-    threads: int = 0
+    """FMU worker processes stepping the batch (results do not depend on it). Rule
+    (:data:`CROSS_RULES`): >= 1 and a divisor of train.batch; at most 4 x cpu count (:mod:`optocool.machine`)."""
+    threads: int = integer(0, 0, INT_MAX, "must be >= 0 (0 = min(cpu count, 4))")
     """Torch threads for the batched policy update (0: min(cpu count, 4) when steps*batch >= 65536,
     else 1). The per-step rollout always runs on one thread: its ops are tiny and thread
     synchronisation would cost more. On a busy shared machine 1 can be faster. Results agree to
@@ -228,24 +307,24 @@ class PPOConfig:
     actor sees only the task's observation (policy.observation, policy.kind).
     """
 
-    gae_lambda: float = 0.95
+    gae_lambda: float = setting(0.95, lambda v: 0 <= v <= 1, "must be in [0, 1]")
     """GAE lambda (0: one-step TD advantages, 1: Monte-Carlo returns)."""
-    clip: float = 0.2
+    clip: float = setting(0.2, lambda v: 0 < v < 1, "must be in (0, 1)")
     """Clip range epsilon of the probability ratio."""
-    update_epochs: int = 4
+    update_epochs: int = integer(4, 1, 100)
     """Passes over the sampled transitions per rollout."""
-    minibatch: int = 4096
+    minibatch: int = integer(4096, 1, INT_MAX, "must be >= 1")
     """Transitions per gradient step."""
-    sample_fraction: float = 0.25
+    sample_fraction: float = setting(0.25, lambda v: 0 < v <= 1, "must be in (0, 1]")
     """Share of the rollout's T*B transitions used for the update (drawn afresh each rollout;
     consecutive steps are strongly correlated, so a subsample loses little)."""
-    value_coef: float = 0.5
+    value_coef: float = setting(0.5, lambda v: 0 <= v < 1e6, "must be in [0, 1e6)")
     """Weight of the value loss."""
-    entropy_coef: float = 0.001
+    entropy_coef: float = setting(0.001, lambda v: 0 <= v < 1e3, "must be in [0, 1e3)")
     """Weight of the entropy bonus."""
-    max_grad_norm: float = 0.5
+    max_grad_norm: float = setting(0.5, lambda v: 0 < v < 1e6, "must be in (0, 1e6)")
     """Clip the global gradient norm to this."""
-    critic_hidden: tuple[int, ...] = (128, 128)
+    critic_hidden: tuple[int, ...] = widths((128, 128))
     """Hidden widths of the critic."""
 
 
@@ -254,22 +333,23 @@ class EvalConfig:
     """Evaluation of a trained policy (paper: 4000 fresh thermal trajectories, 20000 steps)."""
 
     trajectories: int = 4000
-    steps: int = 20000
+    """Test trajectories. Rule (:data:`CROSS_RULES`): a positive multiple of eval.batch."""
+    steps: int = integer(20000, 1, INT_MAX, "must be >= 1")
     batch: int = 1000
     """Trajectories per FMU instance: trajectories must be a multiple, or fewer than batch (then one
     instance holds them all and batch becomes trajectories, as with ``evaluate --trajectories``)."""
     greedy: bool = True
     """Act deterministically (readout); false samples from the policy."""
-    readout: str = "argmax"
+    readout: str = choice("argmax", ("argmax", "mean", "dither"))
     """Deterministic readout of the softmax policy: 'argmax' (the paper's greedy test), 'mean'
     (the action nearest the policy's mean action) or 'dither' (error-diffusion quantisation of the
     mean action: the levels follow it on average; optocool.policy.Readout). Training
     validation (train.validate_every) uses the same readout."""
-    seed: int = 12345
+    seed: int = seed_field(12345)
     """Seed (>= 0) for the test set's initial states and noise (distinct from training)."""
-    record_every: int = 20
+    record_every: int = integer(20, 1, INT_MAX, "must be >= 1")
     """Record mean energies every this many steps."""
-    workers: int = 1
+    workers: int = integer(1, 1, INT_MAX, "must be >= 1")
     """Processes for the evaluation rollout: the chunks of ``batch`` trajectories run in parallel,
     each with its own FMU instance (bit-identical to 1; deterministic readouts only)."""
 
@@ -359,157 +439,68 @@ def renamed_keys(sec: str, d: dict, where: str) -> dict:
     return d
 
 
-def _one_of(names) -> str:
-    """``'a', 'b' or 'c'``"""
-    names = [repr(n) for n in names]
-    return ", ".join(names[:-1]) + " or " + names[-1] if len(names) > 1 else names[0]
-
-
-def _finite_in(x, lo: float, hi: float, lo_open: bool = False) -> bool:
-    """x is a finite number in [lo, hi] (or (lo, hi] with lo_open)."""
-    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-        return False
-    return (x > lo if lo_open else x >= lo) and x <= hi
-
-
-def _int_in(x, lo: int, hi: int) -> bool:
-    """x is an integer (not a bool) in [lo, hi]."""
-    return isinstance(x, int) and not isinstance(x, bool) and lo <= x <= hi
-
-
-def _widths(key: str, widths) -> tuple[bool, str]:
-    """The rule of a list of layer widths (policy.hidden, ppo.critic_hidden)."""
-    ok = 1 <= len(widths) <= LAYERS_MAX and all(_int_in(h, 1, WIDTH_MAX) for h in widths)
-    return ok, f"{key} = {list(widths)!r}: must be a list of 1 to {LAYERS_MAX} widths in [1, {WIDTH_MAX}]"
-
-
 def thermal_rms(plant: PlantConfig) -> float:
     """sqrt(sum_j (nbar_j + 1/2)): the observations' scale when policy.obs_scale = 0."""
     return float(math.sqrt(sum(n + 0.5 for n in plant.nbar)))
 
 
+def check_section(sec: str, part) -> None:
+    """Refuse (ConfigError) the first field of the section ``part`` that breaks its :class:`Rule`."""
+    for f in fields(part):
+        rule = f.metadata.get("rule")
+        if rule is not None and not rule.ok(getattr(part, f.name)):
+            raise ConfigError(rule.message(f"{sec}.{f.name}", getattr(part, f.name)))
+
+
 def check_action(a: ActionConfig) -> None:
     """The action set on its own (checked before plant.drive_max is derived from it)."""
-    if isinstance(a.n_actions, bool) or not isinstance(a.n_actions, int) or a.n_actions < 2:
-        raise ConfigError(
-            f"action.n_actions = {a.n_actions!r}: must be an integer >= 2 (a policy needs "
-            "at least two actions to choose from)"
-        )
-    if not _finite_in(a.scale, 0.0, math.inf, lo_open=True):
-        raise ConfigError(f"action.scale = {a.scale!r}: must be a finite number > 0")
+    check_section("action", a)
+
+
+#: the rules that tie keys of several sections together: (ok(cfg), message(cfg)), in this order
+CROSS_RULES: tuple[tuple[Callable[[ExperimentConfig], bool], Callable[[ExperimentConfig], str]], ...] = (
+    (
+        lambda c: c.train.displaced_starts + c.train.cooled_starts <= 1,
+        lambda c: f"train.cooled_starts = {c.train.cooled_starts}: must be in [0, 1 - train.displaced_starts]",
+    ),
+    (
+        lambda c: bool(c.train.teacher or not c.train.teacher_params),
+        lambda c: f"train.teacher_params = {c.train.teacher_params!r}: needs a train.teacher (or set it to '')",
+    ),
+    (
+        lambda c: c.train.displaced_starts == 0 or (c.plant.coupling == "linear" and not c.plant.cavity),
+        lambda c: "train.displaced_starts needs plant.coupling = 'linear' and cavity = false (set it to 0)",
+    ),
+    (
+        lambda c: c.train.workers >= 1 and c.train.batch % c.train.workers == 0,
+        lambda c: f"train.workers = {c.train.workers}: must be >= 1 and divide train.batch",
+    ),
+    (
+        lambda c: c.eval.trajectories >= 1 and c.eval.batch >= 1 and c.eval.trajectories % c.eval.batch == 0,
+        lambda c: (
+            f"eval.trajectories = {c.eval.trajectories} must be a positive multiple of eval.batch = {c.eval.batch}"
+        ),
+    ),
+)
 
 
 def check_config(cfg: ExperimentConfig) -> ExperimentConfig:
-    t, e, a, p, o = cfg.train, cfg.eval, cfg.action, cfg.policy, cfg.ppo
+    """``cfg`` if every field keeps its :class:`Rule` and the :data:`CROSS_RULES` hold, else
+    ConfigError (one line) for the first that does not."""
     problem = run_name_problem(cfg.name)
     if problem:
         raise ConfigError(problem)
-    check_action(a)
-    rules = [
-        (1 <= t.epochs <= EPOCHS_MAX, f"train.epochs = {t.epochs}: must be in [1, {EPOCHS_MAX}]"),
-        (t.batch >= 1, "train.batch must be >= 1"),
-        (t.steps >= 1, "train.steps must be >= 1"),
-        (
-            _finite_in(t.lr, 0.0, LR_MAX, lo_open=True),
-            f"train.lr = {t.lr!r}: must be a finite number in (0, {LR_MAX:g}]",
-        ),
-        (
-            _finite_in(t.lr_final_factor, 0.0, 1.0, lo_open=True),
-            f"train.lr_final_factor = {t.lr_final_factor!r}: must be a finite number in (0, 1]",
-        ),
-        (
-            _finite_in(abs(t.reward_scale), 0.0, REWARD_SCALE_MAX, lo_open=True),
-            f"train.reward_scale = {t.reward_scale!r}: must be a finite nonzero number with "
-            f"|reward_scale| <= {REWARD_SCALE_MAX:g}",
-        ),
-        *(
-            (_int_in(seed, 0, SEED_MAX), f"{key} = {seed!r}: must be an integer in [0, 2**63 - 1]")
-            for key, seed in (("train.seed", t.seed), ("eval.seed", e.seed), ("train.validate_seed", t.validate_seed))
-        ),
-        (
-            0 <= t.validate_every <= 10**6 and 0 <= t.validate_steps <= 10**7,
-            f"train.validate_every = {t.validate_every}, validate_steps = {t.validate_steps}: "
-            "must be in [0, 1e6] and [0, 1e7]",
-        ),
-        (0 <= t.displaced_starts <= 1, f"train.displaced_starts = {t.displaced_starts}: must be in [0, 1]"),
-        (
-            0 <= t.cooled_starts <= 1 and t.displaced_starts + t.cooled_starts <= 1,
-            f"train.cooled_starts = {t.cooled_starts}: must be in [0, 1 - train.displaced_starts]",
-        ),
-        (
-            _int_in(t.teacher_rollouts, 1, 100) and _int_in(t.teacher_updates, 1, 10**6),
-            f"train.teacher_rollouts = {t.teacher_rollouts}, teacher_updates = {t.teacher_updates}: "
-            "must be in [1, 100] and [1, 1e6]",
-        ),
-        (
-            _finite_in(t.teacher_lr, 0.0, LR_MAX, lo_open=True),
-            f"train.teacher_lr = {t.teacher_lr!r}: must be a finite number in (0, {LR_MAX:g}]",
-        ),
-        (
-            t.teacher or not t.teacher_params,
-            f"train.teacher_params = {t.teacher_params!r}: needs a train.teacher (or set it to '')",
-        ),
-        (
-            t.displaced_starts == 0 or (cfg.plant.coupling == "linear" and not cfg.plant.cavity),
-            "train.displaced_starts needs plant.coupling = 'linear' and cavity = false (set it to 0)",
-        ),
-        (
-            e.readout in ("argmax", "mean", "dither"),
-            f"eval.readout = {e.readout!r}: must be 'argmax', 'mean' or 'dither'",
-        ),
-        (t.algorithm in ALGORITHMS, f"train.algorithm = {t.algorithm!r}: must be {_one_of(ALGORITHMS)}"),
-        (
-            t.reward in ("paper", "energy_drop", "log_energy"),
-            f"train.reward = {t.reward!r}: must be 'paper', 'energy_drop' or 'log_energy'",
-        ),
-        (0 < t.gamma <= 1, f"train.gamma = {t.gamma}: must be in (0, 1]"),
-        (p.kind in ("mlp", "history"), f"policy.kind = {p.kind!r}: must be 'mlp' or 'history'"),
-        (1 <= p.history <= 1024, f"policy.history = {p.history}: must be in [1, 1024]"),
-        (1 <= p.stride <= 1000, f"policy.stride = {p.stride}: must be in [1, 1000]"),
-        (p.normalize in ("fixed", "window"), f"policy.normalize = {p.normalize!r}: must be 'fixed' or 'window'"),
-        (p.head in ("softmax", "gaussian"), f"policy.head = {p.head!r}: must be 'softmax' or 'gaussian'"),
-        (0 <= o.gae_lambda <= 1, f"ppo.gae_lambda = {o.gae_lambda}: must be in [0, 1]"),
-        (0 < o.clip < 1, f"ppo.clip = {o.clip}: must be in (0, 1)"),
-        (1 <= o.update_epochs <= 100, f"ppo.update_epochs = {o.update_epochs}: must be in [1, 100]"),
-        (o.minibatch >= 1, f"ppo.minibatch = {o.minibatch}: must be >= 1"),
-        (0 < o.sample_fraction <= 1, f"ppo.sample_fraction = {o.sample_fraction}: must be in (0, 1]"),
-        (0 <= o.value_coef < 1e6, f"ppo.value_coef = {o.value_coef}: must be in [0, 1e6)"),
-        (0 <= o.entropy_coef < 1e3, f"ppo.entropy_coef = {o.entropy_coef}: must be in [0, 1e3)"),
-        (0 < o.max_grad_norm < 1e6, f"ppo.max_grad_norm = {o.max_grad_norm}: must be in (0, 1e6)"),
-        _widths("ppo.critic_hidden", o.critic_hidden),
-        (
-            t.return_baseline in ("paper", "batch", "none"),
-            f"train.return_baseline = {t.return_baseline!r}: must be 'paper', 'batch' or 'none'",
-        ),
-        (t.checkpoint_every >= 1, "train.checkpoint_every must be >= 1"),
-        (t.threads >= 0, "train.threads must be >= 0 (0 = min(cpu count, 4))"),
-        (
-            t.workers >= 1 and t.batch % t.workers == 0,
-            f"train.workers = {t.workers}: must be >= 1 and divide train.batch",
-        ),
-        (
-            e.trajectories >= 1 and e.batch >= 1 and e.trajectories % e.batch == 0,
-            f"eval.trajectories = {e.trajectories} must be a positive multiple of eval.batch = {e.batch}",
-        ),
-        (e.steps >= 1 and e.record_every >= 1, "eval.steps and eval.record_every must be >= 1"),
-        (e.workers >= 1, f"eval.workers = {e.workers}: must be >= 1"),
-        (
-            p.observation in OBSERVATIONS,
-            f"policy.observation = {p.observation!r}: must be {observation_names()}",
-        ),
-        _widths("policy.hidden", p.hidden),
-    ]
-
-    rules += [
-        (
-            _finite_in(n, 0.0, NBAR_MAX),
-            f"plant.nbar[{j + 1}] = {n!r}: must be in [0, {NBAR_MAX:g}] (the agent's float32 returns overflow beyond)",
-        )
-        for j, n in enumerate(cfg.plant.nbar)
-    ]
-    for ok, msg in rules:
-        if not ok:
-            raise ConfigError(msg)
+    for sec in SECTIONS:
+        check_section(sec, getattr(cfg, sec))
+    for j, n in enumerate(cfg.plant.nbar):
+        if not _finite_in(n, 0.0, NBAR_MAX):
+            raise ConfigError(
+                f"plant.nbar[{j + 1}] = {n!r}: must be in [0, {NBAR_MAX:g}] (the agent's float32 returns overflow beyond)"
+            )
+    for ok, message in CROSS_RULES:
+        if not ok(cfg):
+            raise ConfigError(message(cfg))
+    p, a = cfg.policy, cfg.action
     rms = thermal_rms(cfg.plant)  # the nbar are checked
     lo, hi = (f * rms for f in OBS_SCALE_FACTOR)
     if not (p.obs_scale == 0 or _finite_in(p.obs_scale, lo, hi)):
