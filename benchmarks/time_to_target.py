@@ -67,7 +67,8 @@ from optocool.env import CoolingEnv
 from optocool.fmus import ensure_fmu
 from optocool.loading import load_config
 from optocool.policy import make_policy
-from optocool.training.engine import RolloutBuffers, collect, train, validate
+from optocool.training.buffers import RolloutBuffers
+from optocool.training.engine import collect, train, validate
 
 #: the committed four-mode comparison (test set, t = 1000): where the baselines' energies are read
 COMPARISON = Path(__file__).resolve().parents[1] / "docs/results/compare_four_mode_linear/comparison.json"

@@ -45,6 +45,8 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "optocool.files",
         "optocool.observations",
         "optocool.progress",
+        "optocool.policy_spec",
+        "optocool.training.buffers",
         # leaf modules (they import nothing from optocool) that the config validates against
         # (train.algorithm) or the environments use (the rewards); their folder is training/
         "optocool.training",
@@ -100,6 +102,8 @@ LAYERS: dict[str, tuple[str, ...]] = {
 #: leaf modules placed below their folder's layer: they may import nothing from the packages
 LEAVES = (
     "optocool.files",
+    "optocool.policy_spec",
+    "optocool.training.buffers",
     "optocool.observations",
     "optocool.progress",
     "optocool.training",

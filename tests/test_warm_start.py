@@ -18,8 +18,9 @@ from optocool.config import ConfigError
 from optocool.env import CoolingEnv
 from optocool.loading import load_config
 from optocool.policy import make_policy
+from optocool.training.buffers import RolloutBuffers
 from optocool.training.checkpoint import load_policy
-from optocool.training.engine import RolloutBuffers, collect, train
+from optocool.training.engine import collect, train
 from optocool.training.warmstart import make_teacher
 
 COMPARISON = ROOT / "docs/results/compare_four_mode_linear/comparison.json"

@@ -12,7 +12,9 @@ from __future__ import annotations
 import os
 
 from optocool.config import ConfigError, ExperimentConfig
+from optocool.policy_spec import dense_weights, policy_weights, sequence_bytes_per_step
 from optocool.training.algorithms import CHUNK
+from optocool.training.buffers import RolloutBuffers
 
 #: train.threads may be at most this many times the cpu count (torch crashes with 1e5 threads)
 THREADS_PER_CPU = 4
@@ -39,44 +41,28 @@ def memory_bytes() -> int | None:
 
 def training_buffer_bytes(cfg: ExperimentConfig) -> int:
     """Memory [bytes] of one epoch's training buffers, allocated up front for T = train.steps steps of
-    B = train.batch trajectories, with D observation entries, A actions and N modes::
+    B = train.batch trajectories, with D observation entries, A actions and N modes, as their owners
+    count them::
 
-        T*B*(4 D        observations, float32
-             + 8        actions, int64
-             + 4 A      Gumbel noise for the action sampling, float32
-             + 8        energies E_t, float64
-             + 3*8      rewards, returns, advantages, float64
-             + 4        policy-gradient weights, float32
-             + 8 F      policy.kind = 'history': every step's window of F features and its parts
-             + PPO's    train.algorithm = 'ppo': 32 N + 4 A + 72, the full states (8 N) and the
-                        critic's features of them (with their parts, 8 (3 N + 1)), the old
-                        log-probabilities (4 A + 4), values (12), GAE advantages and targets
-                        (float64 and float32, 24) and the sample's permutations (24))
+        T*B*(RolloutBuffers.bytes_per_step   the rollout (observations, actions, energies, noise)
+             + 3*8 + 4  the update's rewards, returns, advantages (float64) and policy-gradient
+                        weights (float32)
+             + policy   the batched recomputation's inputs (optocool.policy_spec.sequence_bytes_per_step)
+             + PPO's    train.algorithm = 'ppo': the full states (8 N, in the rollout buffers) and
+                        24 N + 4 A + 72: the critic's features of them (with their parts,
+                        8 (3 N + 1)), the old log-probabilities (4 A + 4), values (12), GAE
+                        advantages and targets (float64 and float32, 24) and the sample's
+                        permutations (24))
 
     (the networks, their activations and the chunked recomputations: :func:`network_bytes`).
     """
-    N, A = cfg.plant.n_modes, cfg.action.n_actions
-    per = 4 * cfg.obs_dim + 8 + 4 * A + 8 + 3 * 8 + 4
-    if cfg.policy.kind == "history":
-        per += 8 * policy_input_width(cfg)
-    if cfg.train.algorithm == "ppo":
-        per += 32 * N + 4 * A + 72
+    N, A, D = cfg.plant.n_modes, cfg.action.n_actions, cfg.obs_dim
+    ppo = cfg.train.algorithm == "ppo"
+    per = RolloutBuffers.bytes_per_step(D, A, N, with_state=ppo) + 3 * 8 + 4
+    per += sequence_bytes_per_step(cfg.policy, D)
+    if ppo:
+        per += 24 * N + 4 * A + 72
     return int(cfg.train.steps) * int(cfg.train.batch) * per
-
-
-def policy_input_width(cfg: ExperimentConfig) -> int:
-    """Inputs of the policy network: the observation, or (policy.kind = 'history') its window of
-    k rows (observation and previous action), with the window's log rms when normalized."""
-    p, D = cfg.policy, cfg.obs_dim
-    if p.kind == "history":
-        return p.history * (D + 1) + (1 if p.normalize == "window" else 0)
-    return D
-
-
-def network_weights(width_in: int, hidden, width_out: int) -> int:
-    """Weights and biases of a dense network (width_in, *hidden, width_out)."""
-    w = [int(width_in), *(int(h) for h in hidden), int(width_out)]
-    return sum((a + 1) * b for a, b in zip(w, w[1:]))
 
 
 def network_bytes(weights: int, hidden, rows: int) -> int:
@@ -90,11 +76,10 @@ def training_networks(cfg: ExperimentConfig) -> dict[str, tuple[int, int]]:
     policy (policy.hidden) and with PPO the critic (ppo.critic_hidden). A batched recomputation
     runs CHUNK rows at once (REINFORCE's gradient), a PPO gradient step ppo.minibatch rows."""
     rows = min(CHUNK, cfg.train.steps * cfg.train.batch)
-    out_width = cfg.action.n_actions if cfg.policy.head == "softmax" else 2
-    w = network_weights(policy_input_width(cfg), cfg.policy.hidden, out_width)
+    w = policy_weights(cfg.policy, cfg.obs_dim, cfg.action.n_actions)
     out = {"policy.hidden": (w, network_bytes(w, cfg.policy.hidden, rows))}
     if cfg.train.algorithm == "ppo":
-        w = network_weights(3 * cfg.plant.n_modes + 1, cfg.ppo.critic_hidden, 1)
+        w = dense_weights(3 * cfg.plant.n_modes + 1, cfg.ppo.critic_hidden, 1)
         out["ppo.critic_hidden"] = (w, network_bytes(w, cfg.ppo.critic_hidden, rows))
     return out
 

@@ -43,8 +43,8 @@ import math
 import torch
 from torch import nn
 
-NORMALIZE = ("fixed", "window")
-HEADS = ("softmax", "gaussian")
+from optocool.policy_spec import HEADS, NORMALIZE, READOUTS, head_outputs, input_width
+
 #: range of the gaussian head's log sigma (in level units): 0.05 .. 7.4 levels
 LOG_SIGMA_RANGE = (-3.0, 2.0)
 
@@ -88,8 +88,8 @@ def head_net(width_in: int, hidden, n_actions: int, head: str = "softmax") -> nn
     if head not in HEADS:
         raise ValueError(f"head = {head!r}: must be one of {HEADS}")
     if head == "softmax":
-        return mlp(width_in, hidden, n_actions)
-    net = mlp(width_in, hidden, 1)
+        return mlp(width_in, hidden, head_outputs(head, n_actions))
+    net = mlp(width_in, hidden, head_outputs(head, n_actions))
     net.append(GaussianLevels(n_actions))
     return net
 
@@ -164,7 +164,7 @@ class Policy(nn.Module):
         super().__init__()
         self.net = head_net(obs_dim, hidden, n_actions, head)
         self.obs_dim, self.hidden, self.n_actions, self.head = obs_dim, tuple(hidden), n_actions, head
-        self.feature_dim = obs_dim
+        self.feature_dim = input_width(self.kind, obs_dim)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.net(obs)
@@ -175,9 +175,6 @@ class Policy(nn.Module):
 
     def stepper(self, batch: int, device: torch.device | str = "cpu") -> Stepper:
         return Stepper(self, batch, torch.device(device))
-
-
-READOUTS = ("argmax", "mean", "dither", "sample")
 
 
 def readout_actions(
@@ -274,7 +271,7 @@ class HistoryPolicy(nn.Module):
         self.obs_dim, self.hidden, self.n_actions, self.head = obs_dim, tuple(hidden), n_actions, head
         self.history, self.stride, self.normalize = int(history), int(stride), normalize
         self.span = (self.history - 1) * self.stride + 1  # steps covered by the window
-        self.feature_dim = self.history * (obs_dim + 1) + (1 if normalize == "window" else 0)
+        self.feature_dim = input_width(self.kind, obs_dim, self.history, normalize)
         self.net = head_net(self.feature_dim, hidden, n_actions, head)
 
     # -------------------------------------------------------------- features

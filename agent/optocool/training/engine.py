@@ -49,7 +49,7 @@ import io
 import json
 import os
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +61,7 @@ from optocool.env import CoolingEnv, fmu_for
 from optocool.policy import make_policy
 from optocool.progress import tqdm
 from optocool.training.algorithms import ALGORITHMS, CHUNK, Algorithm
+from optocool.training.buffers import RolloutBuffers
 from optocool.training.checkpoint import (
     CheckpointError,
     check_resume_state,
@@ -138,40 +139,6 @@ def torch_device(name: str) -> torch.device:
 
 
 # ---------------------------------------------------------------------------------- rollouts
-@dataclass
-class RolloutBuffers:
-    """One epoch's rollout, preallocated once: T steps of B trajectories.
-
-    obs (T, B, D) float32   the observation each action was chosen on
-    act (T, B) int64        the actions
-    E (T+1, B) float64      total energy before step 0 and after every step [quanta]
-    state (T+1, B, 2N)      full plant state (q_j, p_j) at the same times, or None (critic input)
-    The torch views ``obs_t``/``act_t`` share memory with the NumPy arrays.
-    """
-
-    obs: np.ndarray
-    act: np.ndarray
-    E: np.ndarray
-    state: np.ndarray | None
-
-    @classmethod
-    def allocate(cls, T: int, B: int, D: int, n_modes: int, with_state: bool) -> RolloutBuffers:
-        return cls(
-            np.empty((T, B, D), np.float32),
-            np.empty((T, B), np.int64),
-            np.empty((T + 1, B), np.float64),
-            np.empty((T + 1, B, 2 * n_modes), np.float32) if with_state else None,
-        )
-
-    @property
-    def obs_t(self) -> torch.Tensor:
-        return torch.from_numpy(self.obs)
-
-    @property
-    def act_t(self) -> torch.Tensor:
-        return torch.from_numpy(self.act)
-
-
 def collect(
     env: CoolingEnv,
     stepper,
