@@ -1,12 +1,14 @@
 """Many modes (issue 24): N as a build and config option, the membrane preset, and the defaults'
-trajectories unchanged bit for bit."""
+trajectories unchanged (stored values, at a tolerance that holds on any CPU)."""
 
 from __future__ import annotations
 
-import hashlib
+import dataclasses
+import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,34 +20,80 @@ from optocool_plant.params import MODES_MAX, PRESETS, MembraneSpec, membrane_mod
 
 from optocool.config import ConfigError, config_from_dict
 
+GOLDEN_FILE = Path(__file__).parent / "data" / "golden_trajectories.json"
+GOLDEN_EVERY, GOLDEN_STEPS = 50, 300
+#: |got - stored| <= GOLDEN_RTOL * (the row's largest |value|): see the golden test's docstring
+GOLDEN_RTOL = 1e-11
 
-def _trajectory_hash(cfg, steps=300, B=3) -> str:
-    """SHA-256 of q, p, Q, Qdot after every step of a seeded core run (thermal start, random levels)."""
+
+def _trajectory(cfg, steps=GOLDEN_STEPS, B=3, every=GOLDEN_EVERY) -> dict[str, np.ndarray]:
+    """q, p, Q, Qdot (one flat row) after every ``every``-th step of a seeded core run (thermal start,
+    random drive levels); keys: the step number as a string."""
     rng = np.random.Generator(np.random.PCG64(7))
     pl = core.Plant(cfg, B)
     q, p = core.thermal_state(rng.standard_normal((B, cfg.n_modes, 2)), core.stationary_energy(cfg))
     pl.set_state(q, p)
-    h = hashlib.sha256()
-    for _ in range(steps):
+    rows = {}
+    for t in range(1, steps + 1):
         d = rng.integers(0, 11, B) * cfg.drive_max / 10
         pl.step(d, rng.standard_normal((B, cfg.n_modes, 2)))
-        Q, Qd = pl.observe()
-        for a in (pl.q, pl.p, Q, Qd):
-            h.update(np.ascontiguousarray(a).tobytes())
-    return h.hexdigest()[:32]
+        if t % every == 0:
+            Q, Qd = pl.observe()
+            rows[str(t)] = np.concatenate([np.ravel(a) for a in (pl.q, pl.p, Q, Qd)])
+    return rows
 
 
-#: the hashes of _trajectory_hash written by the code before issue 24 (commit e5a5862): the default
-#: four-mode and one-mode plants must keep these trajectories bit for bit
-GOLDEN = {
-    "four_mode_linear": "3fe4d2436334b144a343640e16ad008a",
-    "single_mode_parametric": "cd8e3d7636b5491b451c5edb8301a586",
-}
+def _golden_mismatch(cfg, stored: dict) -> str | None:
+    """The first stored row the core run misses by more than GOLDEN_RTOL of the row's scale (None: all hold)."""
+    got = _trajectory(cfg)
+    for t, want in stored.items():
+        want = np.concatenate([np.ravel(want[k]) for k in ("q", "p", "Q", "Qdot")])
+        scale = np.abs(want).max()
+        err = np.abs(got[t] - want).max() / scale
+        if not err <= GOLDEN_RTOL:
+            return f"step {t}: max |got - stored| = {err:.3g} x the row's scale {scale:.4g} (> {GOLDEN_RTOL:g})"
+    return None
 
 
-@pytest.mark.parametrize("preset", list(GOLDEN))
-def test_default_plants_keep_their_trajectories_bit_for_bit(preset):
-    assert _trajectory_hash(PRESETS[preset]) == GOLDEN[preset]
+@pytest.fixture(scope="module")
+def golden() -> dict:
+    return json.loads(GOLDEN_FILE.read_text())
+
+
+@pytest.mark.parametrize("preset", ["four_mode_linear", "single_mode_parametric"])
+def test_default_plants_keep_their_trajectories(preset, golden):
+    """The default four-mode and one-mode core trajectories are those of the code before issue 24
+    (commit e5a5862; tests/data/golden_trajectories.json: q, p, Q, Qdot every 50 of 300 steps).
+
+    Stored values at a tolerance, not a hash: the last bits of exp/sin/cos/expm1 (libm) and of NumPy's
+    SIMD kernels differ between CPUs (a SHA-256 of these trajectories held on one machine only, issue 31).
+    How far such a difference grows here: perturbing every coefficient, the initial state and every
+    noise normal by a random -1/0/+1 ulp (20 draws) moves the rows by at most 9e-14 (four modes) and
+    2.4e-14 (one mode) of the row's largest |value| after 300 steps, growing linearly (a phase error),
+    not exponentially (the plants are damped). GOLDEN_RTOL = 1e-11 leaves a factor 100 for honest
+    CPUs, while a real change misses it many times over (test_golden_check_sees_a_real_change): omega_1
+    moved by a relative 1e-9 is off by 7e-10 of the scale at step 50 already, nbar_1 by 1e-9 by 1.4e-10,
+    gamma_1 by 1e-6 by 2e-9."""
+    assert _golden_mismatch(PRESETS[preset], golden[preset]) is None
+
+
+@pytest.mark.parametrize(
+    "preset, key, factor",
+    [
+        ("four_mode_linear", "omega", 1 + 1e-9),
+        ("four_mode_linear", "gamma", 1 + 1e-6),
+        ("four_mode_linear", "nbar", 1 + 1e-9),
+        ("single_mode_parametric", "omega", 1 + 1e-9),
+    ],
+)
+def test_golden_check_sees_a_real_change(preset, key, factor, golden):
+    """The golden comparison can fail: a parameter of the first mode moved by a relative 1e-9 (omega,
+    nbar) or 1e-6 (gamma: its effect over 300 steps is of order the change x gamma t) misses the rows."""
+    cfg = PRESETS[preset]
+    values = list(getattr(cfg, key))
+    values[0] *= factor
+    moved = dataclasses.replace(cfg, **{key: tuple(values)})
+    assert _golden_mismatch(moved, golden[preset]) is not None
 
 
 # ---------------------------------------------------------------------------- the membrane
