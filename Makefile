@@ -1,16 +1,19 @@
 # Two commands do all set-up on a fresh machine:
 #   make run    - create .venv, install optocool, run the main job (best four-mode recipe vs baselines)
 #   make test   - create .venv, install optocool + test and sweep (Ray) extras, ruff (lint + format check), the test suite
+# Both install the exact versions of requirements.lock (hashes checked; regenerate: pip-compile pyproject.toml,
+# options in pyproject's [tool.pip-tools]), then the project itself without dependencies.
+# Without a local CPU torch wheel: PIP_EXTRA_INDEX_URL=https://download.pytorch.org/whl/cpu make run
 PY ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
 
 .PHONY: run test bench clean-venv
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml requirements.lock
 	test -x $(VENV)/bin/python || $(PY) -m venv $(VENV)
-	$(VENV)/bin/pip install --quiet --upgrade pip
-	$(VENV)/bin/pip install --quiet -e '.[dev,sweep]'
+	$(VENV)/bin/pip install --quiet --require-hashes -r requirements.lock
+	$(VENV)/bin/pip install --quiet --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
 run: $(STAMP)
