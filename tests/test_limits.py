@@ -213,3 +213,82 @@ def test_limits_table_has_a_header_over_every_column():
     # every number ends where its column's header ends
     ends = [m.end() for m in re.finditer(r"total|mode \d", head)]
     assert len(ends) == 5 and ends == [m.end() for m in re.finditer(r"\d(?=\s|$)", row)][-5:]
+
+
+# ----------------------------------------------------------------------------- issue 31
+def _membrane(n: int, *more: str):
+    return load_config("four_mode_linear", ["plant.preset='membrane'", f"plant.modes={n}", *more])
+
+
+def test_many_modes_print_as_a_table_of_a_row_per_mode():
+    """issue 31.5: at N = 128 every bound was one 1454-character line; from LIMITS_WIDE_MODES modes
+    the table is transposed (a row per mode, a column per bound), its lines as short at any N."""
+    from optocool.controllers.limits import LIMITS_WIDE_MODES, format_limits
+
+    cfg = _membrane(3 * LIMITS_WIDE_MODES)
+    lim = limits(cfg)
+    lines = format_limits(lim).splitlines()
+    assert max(map(len, lines)) <= 200
+    rows = {int(m[1]): m[2].split() for line in lines if (m := re.match(r"\s+(\d+)\s+(\S.*)$", line))}
+    assert sorted(rows) == list(range(1, cfg.plant.n_modes + 1))
+    col = [float(rows[j][0]) for j in sorted(rows)]  # column 1: the full-state bound per mode
+    np.testing.assert_allclose(col, lim["full_state"]["per_mode"], rtol=1e-3)
+    assert any("mode 4" in line for line in format_limits(limits(_membrane(4))).splitlines())  # few: as before
+
+
+def test_limits_refuses_more_modes_than_it_can_solve_and_dp_check_where_there_is_no_dp():
+    from optocool.controllers.limits import LIMITS_MODES_MAX
+
+    with pytest.raises(ConfigError, match=rf"limits: {LIMITS_MODES_MAX + 1} modes, at most {LIMITS_MODES_MAX}: "):
+        limits(_membrane(LIMITS_MODES_MAX + 1))
+    with pytest.raises(ConfigError, match="--dp-check: the DP optimum is solved for one parametric mode"):
+        limits(load_config("four_mode_linear"), dp=True, dp_check=True)
+
+
+def test_the_dp_is_not_reported_below_its_own_bound():
+    """issue 31 hostile 6: with g2 = [0] the drive does nothing (every policy: the thermal 100.5), yet
+    the DP 'optimum' read 0.5172, below the energy-balance bound 50.25: its grid holds the floor's
+    energies only. Such a task gets the reason instead of a number."""
+    lim = limits(load_config("single_mode_parametric", ["plant.g2=[0.0]"]), dp=True)
+    assert "dp_optimum" not in lim and lim["parametric"]["total"] == pytest.approx(100.5 / 2)
+    assert "energy-balance bound" in lim["dp_not_applicable"]
+
+
+def test_limits_set_and_nested_membrane_keys(capsys, tmp_path):
+    """issue 31.4: `optocool limits` takes --set, and --set reaches a sub-table's key
+    (plant.membrane.aspect) like the TOML file's [plant.membrane] table."""
+    f = tmp_path / "m.toml"
+    f.write_text("[plant]\npreset = 'membrane'\nmodes = 6\n[plant.membrane]\naspect = 1.3\n")
+    want = load_config(f).plant
+    got = _membrane(6, "plant.membrane.aspect=1.3").plant
+    assert got == want and got.omega != _membrane(6).plant.omega
+    assert cli.main(["limits", "four_mode_linear", "--set", "plant.g=[0.5, 0.5, 0.5, 0.5]"]) == 0
+    out = capsys.readouterr().out
+    assert (
+        f"{limits(load_config('four_mode_linear', ['plant.g=[0.5, 0.5, 0.5, 0.5]']))['full_state']['total']:.5g}" in out
+    )
+
+
+def test_long_limits_report_progress_and_stop_at_once_on_ctrl_c():
+    """issue 31 hostile 6: N = 256 ran 196 s silently and ignored SIGINT and SIGTERM (a long LAPACK
+    call). From LIMITS_PROGRESS_MODES modes each stage is reported; Ctrl-C ends it within seconds."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    argv = [sys.executable, "-m", "optocool.cli", "limits", "four_mode_linear"]
+    argv += ["--set", "plant.preset='membrane'", "--set", "plant.modes=128"]
+    proc = subprocess.Popen(argv, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        first = proc.stderr.readline()
+        assert first.startswith("limits: 128 modes (256 states), 1/2: full-state bound (LQR) ..."), first
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        t0 = time.monotonic()
+        rest = proc.communicate(timeout=30)[1]
+        waited = time.monotonic() - t0
+    finally:
+        proc.kill()
+    assert proc.returncode == 130 and rest.strip().startswith("interrupted"), rest
+    assert waited < 5 and "quanta" not in rest  # before the first stage (~10 s or more) had finished

@@ -167,6 +167,29 @@ PROBES = [
         2,
         "error: {d}/run/checkpoint.pt: 1153433600 bytes, larger than",
     ),
+    # issue 31, hostile 6: limits with values beyond double precision: one line, no RuntimeWarnings first
+    *(
+        Probe(
+            f"limits {' '.join(kv)}",
+            lambda d, f, kv=kv: [
+                "-m",
+                "optocool.cli",
+                "limits",
+                "four_mode_linear",
+                *(x for i in kv for x in ("--set", i)),
+            ],
+            2,
+            start,
+        )
+        for kv, start in (
+            (["plant.g=[1e300, 1e300, 1e300, 1e300]"], "error: lqr: the Riccati equation has no stabilising solution"),
+            (["plant.dt=1e-300"], "error: lqr: the Riccati equation has no stabilising solution"),
+            (
+                ["plant.imprecision=1e308", "policy.observation='signal'"],
+                "error: limits: the measurement noise of this plant is not finite",
+            ),
+        )
+    ),
 ]
 
 

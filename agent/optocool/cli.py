@@ -11,8 +11,8 @@
     optocool sweep CONFIG --seeds 0 1 .. --out D      seeds x grid of trainings on Ray (optocool.studies.sweep)
     optocool study scaling [--out D] [--budget B]     the scaling study: N modes, detector noise (issue 26)
 
-``--set section.key=value`` (repeatable; train, evaluate, run, compare, sweep) overrides one key of
-the config; it is parsed and validated exactly like the TOML file's keys, and the run's config.json
+``--set section.key=value`` (repeatable; train, evaluate, run, compare, sweep, limits, configs) overrides one
+key of the config (``section.table.key=value`` one of a sub-table: ``plant.membrane.aspect=1.1``); it is parsed and validated exactly like the TOML file's keys, and the run's config.json
 records the result. ``evaluate`` takes only ``eval.*`` keys (the rest is fixed by the checkpoint).
 
 Every expected failure (bad config, missing or stale FMU, mismatched or damaged checkpoint, a run
@@ -148,8 +148,36 @@ def _cmd_limits(a):
     from optocool.config import load_config
     from optocool.controllers.limits import format_limits, limits
 
-    lim = limits(load_config(a.config), dp=True, dp_check=a.dp_check)
+    cfg = load_config(a.config, a.set)
+    lim = _interruptible(lambda: limits(cfg, dp=True, dp_check=a.dp_check, progress=_progress))
     print(json.dumps(lim, indent=1) if a.json else format_limits(lim))
+
+
+def _progress(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def _interruptible(work):
+    """``work()`` in a helper thread while this one waits, so that Ctrl-C and SIGTERM are heard
+    within ~0.1 s even while NumPy/SciPy run a long LAPACK call (a signal handler runs only in the
+    main thread, between Python bytecodes); its result or exception is passed on."""
+    import threading
+
+    box = {}
+
+    def run():
+        try:
+            box["out"] = work()
+        except BaseException as e:  # re-raised in the caller's thread
+            box["err"] = e
+
+    t = threading.Thread(target=run, name="optocool-work", daemon=True)
+    t.start()
+    while t.is_alive():
+        t.join(0.1)
+    if "err" in box:
+        raise box["err"]
+    return box["out"]
 
 
 def _cmd_run(a):
@@ -406,6 +434,7 @@ def parser() -> argparse.ArgumentParser:
         action="store_true",
         help="one parametric mode: also solve the DP optimum on the grid of half the spacing (its grid error; minutes)",
     )
+    _add_set(li)
     li.set_defaults(fn=_cmd_limits)
     cf = sub.add_parser("configs", help="list the shipped configs, or one config's keys and values")
     cf.add_argument(
@@ -535,7 +564,7 @@ def main(argv=None) -> int:
     hint = "resume with --resume"
     try:
         a = parser().parse_args(argv)
-        if a.cmd in ("sweep", "run", "compare", "study"):
+        if a.cmd in ("sweep", "run", "compare", "study", "limits", "configs", "build-fmu"):
             hint = "re-run the same command"
         # imported after parsing: `optocool --help` and `--version` do not load torch
         from optocool.config import ConfigError

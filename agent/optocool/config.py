@@ -848,7 +848,8 @@ def _from_run_json(data, where: str, overrides=()) -> ExperimentConfig:
 
 
 def parse_override(item: str) -> tuple[list[str], object]:
-    """``"section.key=value"`` -> (["section", "key"], value), the value read as a TOML value.
+    """``"section.key=value"`` -> (["section", "key"], value), the value read as a TOML value; a
+    sub-table's key is ``section.table.key=value`` (``plant.membrane.aspect=1.1``).
 
     ``value`` is anything TOML accepts on the right of ``=`` (``2``, ``6e-4``, ``true``,
     ``[60, 60]``, ``"paper"``); a bare word that is not TOML (``paper``) is taken as a string.
@@ -856,8 +857,11 @@ def parse_override(item: str) -> tuple[list[str], object]:
     key, sep, text = str(item).partition("=")
     key, text = key.strip(), text.strip()
     parts = key.split(".")
-    if not sep or not key or not all(parts) or len(parts) > 2 or not text:
-        raise ConfigError(f"--set {item!r}: must be section.key=value (e.g. train.epochs=2) or name=value")
+    if not sep or not key or not all(parts) or len(parts) > 3 or not text:
+        raise ConfigError(
+            f"--set {item!r}: must be section.key=value (e.g. train.epochs=2), "
+            "section.table.key=value (e.g. plant.membrane.aspect=1.1) or name=value"
+        )
     try:
         value = tomllib.loads(f"v = {text}")["v"]
     except RecursionError:
@@ -879,10 +883,14 @@ def apply_overrides(data: dict, overrides=()) -> dict:
         if len(parts) == 1:
             out[parts[0]] = value
             continue
-        sec = out.setdefault(parts[0], {})
-        if not isinstance(sec, dict):
-            raise ConfigError(f"--set {item!r}: {parts[0]!r} is not a section")
-        sec[parts[1]] = value
+        table = out
+        for depth, name in enumerate(parts[:-1]):
+            sub = table.get(name, {})
+            if not isinstance(sub, dict):
+                raise ConfigError(f"--set {item!r}: {'.'.join(parts[: depth + 1])!r} is not a table")
+            sub = table[name] = dict(sub)  # copied: the caller's tables stay as they were
+            table = sub
+        table[parts[-1]] = value
     return out
 
 

@@ -42,6 +42,8 @@ per step.
 from __future__ import annotations
 
 import math
+import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -209,8 +211,9 @@ def lqr(plant: PlantConfig, rho: float = 0.0, dt: float | None = None) -> tuple[
             Sc = solve_discrete_are(Pc, bc[:, None], 0.5 * np.eye(int(c.sum())), np.array([[float(rho)]]))
         except (ValueError, np.linalg.LinAlgError) as e:
             raise ConfigError(
-                f"lqr: the Riccati equation has no stabilising solution for this plant "
-                f"(are two coupled modes degenerate?): {e}"
+                f"lqr: the Riccati equation has no stabilising solution for this plant (two coupled modes "
+                f"degenerate, or scales beyond double precision: dt = {plant.dt:g}, max g = "
+                f"{max(map(abs, plant.g)):g}): {e}"
             ) from None
         Sc = 0.5 * (Sc + Sc.T)
         S[np.ix_(c, c)] = Sc
@@ -373,7 +376,36 @@ def parametric_bound(plant: PlantConfig) -> dict:
     }
 
 
-def limits(cfg, dp: bool = False, dp_check: bool = False) -> dict:
+#: the most modes :func:`limits` takes: the Riccati and Lyapunov solutions cost O(N^3) time (2N states;
+#: ~30 s at N = 128 on one core, ~3 min at 256, hours at 1024) and O(N^2) memory
+LIMITS_MODES_MAX = 256
+#: from this many modes :func:`limits` reports each stage (``progress``)
+LIMITS_PROGRESS_MODES = 32
+
+
+def _finite_model(p: PlantConfig, observation: str) -> None:
+    """ConfigError unless the plant's one-step model (Phi, b, Sigma, R) is finite in double precision."""
+    Phi, b, Sig = state_space(p)
+    R = measurement_noise(p, observation)
+    bad = [
+        n
+        for n, a in (
+            ("the transition matrix", Phi),
+            ("the drive's response", b),
+            ("the step noise", Sig),
+            ("the measurement noise", R),
+        )
+        if not np.isfinite(a).all()
+    ]
+    if bad or not np.isfinite(Phi @ b).all():
+        raise ConfigError(
+            f"limits: {(bad or ['the model'])[0]} of this plant is not finite in double precision (dt = {p.dt:g}, "
+            f"max g = {max(map(abs, p.g)):g}, imprecision = {p.imprecision:g}): no bound; give values "
+            "of physical size"
+        )
+
+
+def limits(cfg, dp: bool = False, dp_check: bool = False, progress=None) -> dict:
     """All bounds that apply to an experiment config (JSON-ready dict).
 
     Linear coupling, free space: ``full_state`` and ``observation`` (the task's own observation,
@@ -381,10 +413,44 @@ def limits(cfg, dp: bool = False, dp_check: bool = False) -> dict:
     task observes the full state, so both are always listed. Quadratic coupling: ``parametric`` and,
     with ``dp`` for one mode, ``dp_optimum``: the optimal policy's steady-state energy of the
     discretised problem (:mod:`optocool.controllers.dp`; tens of seconds), with ``dp_check`` also on
-    the grid of half the spacing (its grid error; minutes). A finite cavity: ConfigError (no bound
-    implemented).
+    the grid of half the spacing (its grid error; minutes). A finite cavity, more than
+    :data:`LIMITS_MODES_MAX` modes or a model that is not finite in double precision: ConfigError
+    (no bound). ``progress(line)`` (from :data:`LIMITS_PROGRESS_MODES` modes) hears of each stage.
+    NumPy's and SciPy's RuntimeWarnings are silenced: what they warn of ends as a ConfigError.
     """
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return _limits(cfg, dp, dp_check, progress)
+
+
+def _dp_refused(lower: float) -> str | None:
+    """Why the DP optimum is not solved for a task no policy cools below ``lower`` quanta (None: it is):
+    its grid (:data:`optocool.controllers.dp.DP_EXTENT`) holds the floor's energies, ~0.1 quanta."""
+    from optocool.controllers.dp import DP_EXTENT
+
+    if lower > DP_EXTENT**2 / 16:
+        return (
+            f"no policy gets below {lower:.4g} quanta (the energy-balance bound), and the DP grid "
+            f"[-{DP_EXTENT:g}, {DP_EXTENT:g}]^2 holds energies up to ~{DP_EXTENT**2 / 16:.3g} only "
+            "(is plant.g2 near 0?)"
+        )
+    return None
+
+
+def _limits(cfg, dp: bool, dp_check: bool, progress) -> dict:
     p = cfg.plant
+    if dp_check and not (p.coupling == "quadratic" and p.n_modes == 1 and not p.cavity):
+        raise ConfigError(
+            f"--dp-check: the DP optimum is solved for one parametric mode (quadratic coupling, no cavity); "
+            f"{cfg.name} has {p.n_modes} mode(s) with {p.coupling} coupling" + (" and a cavity" if p.cavity else "")
+        )
+    if p.n_modes > LIMITS_MODES_MAX:
+        raise ConfigError(
+            f"limits: {p.n_modes} modes, at most {LIMITS_MODES_MAX}: the Riccati solutions cost O(N^3) "
+            "(~3 min at 256 modes, hours at 1024)"
+        )
+    if p.n_modes < LIMITS_PROGRESS_MODES:
+        progress = None
     out = {
         "config": cfg.name,
         "coupling": p.coupling,
@@ -394,10 +460,18 @@ def limits(cfg, dp: bool = False, dp_check: bool = False) -> dict:
     }
     if p.coupling == "quadratic":
         out["parametric"] = parametric_bound(p)
-        if dp and p.n_modes == 1 and not p.cavity:
+        reason = _dp_refused(out["parametric"]["total"]) if dp and p.n_modes == 1 and not p.cavity else None
+        if reason:
+            out["dp_not_applicable"] = reason
+        elif dp and p.n_modes == 1 and not p.cavity:
             from optocool.controllers import dp as dp_mod
 
             sol = dp_mod.solve(cfg)
+            if sol["lambda"] < out["parametric"]["total"]:
+                raise ConfigError(
+                    f"limits: the DP optimum {sol['lambda']:.4g} lies below the energy-balance bound "
+                    f"{out['parametric']['total']:.4g}: its grid does not hold this problem's states"
+                )
             d = {"total": sol["lambda"], "points": sol["points"], "extent": sol["extent"]}
             d["spacing"] = 2 * sol["extent"] / (sol["points"] - 1)
             if dp_check:
@@ -406,11 +480,33 @@ def limits(cfg, dp: bool = False, dp_check: bool = False) -> dict:
             out["dp_optimum"] = d
         return out
     _linear_only(p, "limits")
-    out["dark_modes"] = dark_modes(p, cfg.policy.observation)
-    out["full_state"] = full_state_bound(p).to_dict()
-    out["observation"] = observation_bound(p, observation=cfg.policy.observation).to_dict()
+    _finite_model(p, cfg.policy.observation)
+    stages = [("full_state", "full-state bound (LQR)", lambda: full_state_bound(p))]
+    stages.append(
+        (
+            "observation",
+            f"{cfg.policy.observation} observation (LQG)",
+            lambda: observation_bound(p, observation=cfg.policy.observation),
+        )
+    )
     if cfg.policy.observation != "collective":
-        out["collective"] = observation_bound(p, observation="collective").to_dict()
+        stages.append(
+            ("collective", "collective observation (LQG)", lambda: observation_bound(p, observation="collective"))
+        )
+    out["dark_modes"] = dark_modes(p, cfg.policy.observation)
+    for i, (key, label, solve) in enumerate(stages):
+        t0 = time.perf_counter()
+        if progress:
+            progress(f"limits: {p.n_modes} modes ({2 * p.n_modes} states), {i + 1}/{len(stages)}: {label} ...")
+        bound = solve()
+        if not all(math.isfinite(x) for x in (bound.total, *bound.per_mode)):
+            raise ConfigError(
+                f"limits: the {label} is not finite for this plant (dt = {p.dt:g}, max g = "
+                f"{max(map(abs, p.g)):g}): its scales are beyond double precision; give values of physical size"
+            )
+        out[key] = bound.to_dict()
+        if progress:
+            progress(f"limits: {label}: {bound.total:.5g} quanta ({time.perf_counter() - t0:.0f} s)")
     return out
 
 
@@ -454,6 +550,27 @@ def bound_lines(lim: dict) -> list[tuple[str, float]]:
     return out
 
 
+#: from this many modes ``optocool limits`` prints one row per mode (a bound per column)
+LIMITS_WIDE_MODES = 8
+
+
+def _bound_table(rows: list[tuple[str, float, list]], n: int) -> list[str]:
+    """The bounds' lines: (label, total, per-mode values) one row each with a column per mode, or,
+    from :data:`LIMITS_WIDE_MODES` modes, transposed (a row per mode, a column per bound; its
+    totals row first) so that lines stay ~100 characters at any N."""
+    if n < LIMITS_WIDE_MODES:
+        head = "  " + " " * 32 + f"{'total':>12}" + "".join(f"{'mode ' + str(j + 1):>11}" for j in range(n))
+        return [head] + [f"  {lab:<32}{tot:>12.5g}" + "".join(f"{x:>11.4g}" for x in pm) for lab, tot, pm in rows]
+    cols, parent = [], ""
+    for j, (lab, _, _) in enumerate(rows):
+        parent = parent if lab.startswith(" ") else lab.split(" (")[0]
+        cols.append(f"  {j + 1}. {parent + ': ' if lab.startswith(' ') else ''}{lab.strip()}")
+    out = ["  per mode (columns):", *cols, "  " + f"{'mode':>6}" + "".join(f"{j + 1:>11}" for j in range(len(rows)))]
+    out.append("  " + f"{'total':>6}" + "".join(f"{tot:>11.5g}" for _, tot, _ in rows))
+    out += ["  " + f"{m + 1:>6}" + "".join(f"{pm[m]:>11.4g}" for _, _, pm in rows) for m in range(n)]
+    return out
+
+
 def format_limits(lim: dict) -> str:
     """Human-readable report of a :func:`limits` dict (what ``optocool limits`` prints)."""
     n = len(lim["thermal_per_mode"])
@@ -469,25 +586,23 @@ def format_limits(lim: dict) -> str:
             f"{d['dark']} of them dark (undriven and unobserved; thermal {d['dark_thermal']:.5g}, "
             f"{100 * d['dark_share']:.3g}% of the thermal energy); every bound below includes them"
         )
-    head = "  " + " " * 32 + f"{'total':>12}" + "".join(f"{'mode ' + str(j + 1):>11}" for j in range(n))
     if "full_state" in lim:
-        L.append(head)
-
-        def row(label, total, pm):
-            return f"  {label:<32}{total:>12.5g}" + "".join(f"{x:>11.4g}" for x in pm)
-
         f = lim["full_state"]
-        L.append(row("full state (LQR, rho -> 0)", f["total"], f["per_mode"]))
+        rows = [("full state (LQR, rho -> 0)", f["total"], f["per_mode"])]
+        info = []
         for key in ("observation", "collective"):
             if key not in lim:
                 continue
             o = lim[key]
-            L += [
-                row(f"{o['observation']} obs. (LQG)", o["total"], o["per_mode"]),
-                row("  estimation (filter error)", o["estimation"], o["per_mode_estimation"]),
-                row("  control (of the estimate)", o["control"], o["per_mode_control"]),
-                f"  {'  information cost':<32}{o['information']:>12.5g}   (LQG - full state)",
+            rows += [
+                (f"{o['observation']} obs. (LQG)", o["total"], o["per_mode"]),
+                ("  estimation (filter error)", o["estimation"], o["per_mode_estimation"]),
+                ("  control (of the estimate)", o["control"], o["per_mode_control"]),
             ]
+            info.append(
+                f"  {'  information cost':<32}{o['information']:>12.5g}   (LQG - full state, {o['observation']})"
+            )
+        L += _bound_table(rows, n) + info
         L.append(
             f"  drive rms of the limit laws [intensity units]: full state {f['drive_rms']:.4g}, "
             f"observation-limited {lim['observation']['drive_rms']:.4g} (two-sided, unbounded, "
@@ -499,6 +614,10 @@ def format_limits(lim: dict) -> str:
             f"  energy-balance bound (quadratic coupling, any policy): {pb['total']:.5g} "
             f"(per mode {', '.join(f'{x:.4g}' for x in pb['per_mode'])}; "
             f"D_max = {', '.join(f'{x:.4g}' for x in pb['D_max'])}); LQ bounds do not apply"
+        )
+    if "dp_not_applicable" in lim:
+        L.append(
+            f"  optimal policy of the discretised problem (dynamic programming): not solved: {lim['dp_not_applicable']}"
         )
     if "dp_optimum" in lim:
         d = lim["dp_optimum"]
