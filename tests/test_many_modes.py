@@ -7,6 +7,7 @@ import hashlib
 import math
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -72,24 +73,32 @@ def test_membrane_spectrum_against_hand_values():
 
 
 def test_membrane_couplings_against_hand_values():
-    """g_j = g0 sin(m pi x0) sin(n pi y0) (linear), g2_j = g2_0 (...)^2 (quadratic), detect at the
-    detection spot, gamma_j = omega_j / Q, nbar_j = nbar1 / omega_j."""
+    """g_j = g0 phi_j z_j (linear), g2_j = g2_0 (phi_j z_j)^2 (quadratic), detect c_j = phi_j(detection
+    spot) z_j, with phi_j = sin(m pi x) sin(n pi y) and the zero-point factor z_j = (omega_1/omega_j)^(1/2)
+    (omega_mn = sqrt((m^2 + n^2)/2) on the square); zero_point = false: z_j = 1; gamma_j = omega_j / Q,
+    nbar_j = nbar1 / omega_j."""
     s = MembraneSpec(drive_x=0.3, drive_y=0.2, detect_x=0.6, detect_y=0.7, quality=1000.0, nbar1=50.0, g0=2.0)
     p = membrane_plant(3, s)
     phi = [math.sin(math.pi * 0.3) * math.sin(math.pi * 0.2), math.sin(math.pi * 0.3) * math.sin(2 * math.pi * 0.2)]
     phi.append(math.sin(2 * math.pi * 0.3) * math.sin(math.pi * 0.2))
-    np.testing.assert_allclose(p.g, 2.0 * np.array(phi), rtol=1e-14)
+    z = np.array([1.0, (2 / 5) ** 0.25, (2 / 5) ** 0.25])  # (omega_1 / omega_j)^(1/2), omega_12 = sqrt(5/2)
+    np.testing.assert_allclose(p.omega, [1.0, 2.5**0.5, 2.5**0.5], rtol=1e-14)
+    np.testing.assert_allclose(p.g, 2.0 * np.array(phi) * z, rtol=1e-14)
     det = [
         math.sin(math.pi * 0.6) * math.sin(math.pi * 0.7),
         math.sin(math.pi * 0.6) * math.sin(2 * math.pi * 0.7),
         math.sin(2 * math.pi * 0.6) * math.sin(math.pi * 0.7),
     ]
-    np.testing.assert_allclose(p.detect, det, rtol=1e-14)
+    np.testing.assert_allclose(p.detect, np.array(det) * z, rtol=1e-14)
     np.testing.assert_allclose(p.gamma, np.array(p.omega) / 1000.0)
     np.testing.assert_allclose(p.nbar, 50.0 / np.array(p.omega))
     q = membrane_plant(3, MembraneSpec(drive_x=0.3, drive_y=0.2, coupling="quadratic", g2_0=1e-6))
-    np.testing.assert_allclose(q.g2, 1e-6 * np.array(phi) ** 2, rtol=1e-14)
+    np.testing.assert_allclose(q.g2, 1e-6 * (np.array(phi) * z) ** 2, rtol=1e-14)
     assert q.g == (0.0, 0.0, 0.0) and q.coupling == "quadratic"
+    # the mode shape alone (the weights before the zero-point factor)
+    bare = membrane_plant(3, replace(s, zero_point=False))
+    np.testing.assert_allclose(bare.g, 2.0 * np.array(phi), rtol=1e-14)
+    np.testing.assert_allclose(bare.detect, det, rtol=1e-14)
     # a disorder splits the degenerate pair, reproducibly, and keeps omega_1 = 1
     d = membrane_plant(3, MembraneSpec(disorder=0.01))
     assert d.omega[0] == 1.0 and d.omega[1] != d.omega[2]
@@ -97,6 +106,24 @@ def test_membrane_couplings_against_hand_values():
     assert (
         membrane_plant(3, MembraneSpec(aspect=1.01)).omega[1] != membrane_plant(3, MembraneSpec(aspect=1.01)).omega[2]
     )
+
+
+def test_membrane_zero_point_weights_at_four_modes_by_hand():
+    """N = 4 at aspect a = 1.1, drive and detection at (0.37, 0.23): modes (1,1), (2,1), (1,2), (2,2)
+    (omega_mn = sqrt(m^2 + (1.1 n)^2) / sqrt(1 + 1.21): 1, 1.5166, 1.6271, 2), g_j = 0.5 phi_j
+    (omega_1 / omega_j)^(1/2), c_j = phi_j (omega_1 / omega_j)^(1/2): numbers worked out by hand."""
+    p = membrane_plant(4, MembraneSpec(aspect=1.1))
+    s37, s74 = math.sin(0.37 * math.pi), math.sin(0.74 * math.pi)
+    s23, s46 = math.sin(0.23 * math.pi), math.sin(0.46 * math.pi)
+    norm = math.sqrt(1 + 1.21)
+    w = [1.0, math.sqrt(4 + 1.21) / norm, math.sqrt(1 + 4.84) / norm, math.sqrt(4 + 4.84) / norm]
+    assert w[3] == pytest.approx(2.0, rel=1e-14)
+    phi = [s37 * s23, s74 * s23, s37 * s46, s74 * s46]
+    np.testing.assert_allclose(p.omega, w, rtol=1e-14)
+    np.testing.assert_allclose(p.g, [0.5 * f / math.sqrt(om) for f, om in zip(phi, w)], rtol=1e-14)
+    np.testing.assert_allclose(p.detect, [f / math.sqrt(om) for f, om in zip(phi, w)], rtol=1e-14)
+    # (2, 2) at omega = 2: its weight is phi / sqrt(2)
+    assert p.g[3] == pytest.approx(0.5 * s74 * s46 / math.sqrt(2), rel=1e-14)
 
 
 # ---------------------------------------------------------------------------- N as an option
@@ -178,10 +205,14 @@ def test_n_mode_fmu_equals_core_bit_for_bit(build_fmu, open_fmu, modes, coupling
 
 # ---------------------------------------------------------------------------- quadratic cross terms
 def _membrane_shapes(modes, spec):
-    """phi_j at the drive spot, from the mode labels (not from the plant's g2 or g2_sign)."""
+    """phi_j z_j at the drive spot, from the mode labels (not from the plant's g2 or g2_sign): the mode
+    shape times the zero-point amplitude z_j = (omega_1 / omega_j)^(1/2), since the membrane couples
+    to the local displacement sum_j phi_j x_zpf,j q_j."""
     from optocool_plant.params import mode_shape
 
-    return np.array([mode_shape(m, n, spec.drive_x, spec.drive_y) for m, n, _ in membrane_modes(modes, spec.aspect)])
+    return np.array(
+        [mode_shape(m, n, spec.drive_x, spec.drive_y) * w**-0.5 for m, n, w in membrane_modes(modes, spec.aspect)]
+    )
 
 
 def _independent_drift_matrix(cfg, phi, g2_0, level):

@@ -434,7 +434,8 @@ class MembraneSpec:
     nbar1: float = 100.0
     """Thermal occupancy of the fundamental [quanta] (>= 0); one bath temperature: nbar_j = nbar1 / omega_j."""
     coupling: str = "linear"
-    """'linear' (g_j = g0 phi_j(drive spot)) or 'quadratic' (g2_j = g2_0 phi_j(drive spot)^2)."""
+    """'linear' (g_j = g0 phi_j(drive spot) z_j) or 'quadratic' (g2_j = g2_0 phi_j(drive spot)^2 z_j^2),
+    z_j = (omega_1 / omega_j)^(1/2) with :attr:`zero_point` (else 1)."""
     g0: float = 0.5
     """Linear coupling at an antinode [omega_1 per intensity unit]."""
     g2_0: float = 1e-8
@@ -453,6 +454,12 @@ class MembraneSpec:
     Splits degenerate pairs (mode shapes kept)."""
     disorder_seed: int = 0
     """Seed of the disorder draws (>= 0)."""
+    zero_point: bool = True
+    """Weigh mode j's coupling and detection by its zero-point amplitude relative to the fundamental's,
+    z_j = x_zpf,j / x_zpf,1 = (omega_1 / omega_j)^(1/2) (equal modal masses: a uniform membrane's sine
+    modes; in quanta units a force F couples to q_j through F x_zpf,j and the detector reads
+    sum_j phi_j x_zpf,j q_j): g_j = g0 phi_j z_j, c_j = phi_j(detection spot) z_j, g2_j = g2_0 phi_j^2
+    z_j^2. False: the mode shape at the spot alone (the weights before issue 35). docs/theory.md, section 7."""
     cross_terms: bool = True
     """Quadratic coupling: to the local displacement squared (sum_j phi_j q_j)^2 with its cross terms
     (true, what a membrane in the middle has) or the per-mode form sum_j phi_j^2 q_j^2 (false).
@@ -483,6 +490,9 @@ class MembraneSpec:
             out.append(f"membrane.disorder = {self.disorder!r}: must be in [0, 0.1]")
         if not (isinstance(self.disorder_seed, int) and self.disorder_seed >= 0):
             out.append(f"membrane.disorder_seed = {self.disorder_seed!r}: must be an integer >= 0")
+        for k in ("zero_point", "cross_terms"):
+            if not isinstance(getattr(self, k), bool):
+                out.append(f"membrane.{k} = {getattr(self, k)!r}: must be true or false")
         return out
 
 
@@ -532,7 +542,8 @@ def membrane_plant(modes: int = 8, spec: MembraneSpec | None = None, **plant) ->
     x0, y0 = spec.drive_x, spec.drive_y
     xd = x0 if spec.detect_x == -1 else spec.detect_x
     yd = y0 if spec.detect_y == -1 else spec.detect_y
-    phi = [mode_shape(m, k, x0, y0) for m, k, _ in labels]
+    z = [math.sqrt(w[0] / om) if spec.zero_point else 1.0 for om in w]  # x_zpf,j / x_zpf,1
+    phi = [mode_shape(m, k, x0, y0) * zj for (m, k, _), zj in zip(labels, z)]  # phi_j z_j
     kw = dict(
         omega=tuple(w),
         gamma=tuple(om / spec.quality for om in w),
@@ -540,7 +551,7 @@ def membrane_plant(modes: int = 8, spec: MembraneSpec | None = None, **plant) ->
         coupling=spec.coupling,
         g=tuple(spec.g0 * f for f in phi) if spec.coupling == "linear" else (0.0,) * modes,
         g2=tuple(spec.g2_0 * f * f for f in phi) if spec.coupling == "quadratic" else (0.0,) * modes,
-        detect=tuple(mode_shape(m, k, xd, yd) for m, k, _ in labels),
+        detect=tuple(mode_shape(m, k, xd, yd) * zj for (m, k, _), zj in zip(labels, z)),
     )
     if spec.coupling == "quadratic" and spec.cross_terms:
         kw.update(cross_terms=True, g2_sign=tuple(-1.0 if f < 0 else 1.0 for f in phi))
