@@ -21,6 +21,14 @@ ROW_KEYS = {
     "controller",
     "E_final",
     "E_final_se",
+    "t_final",
+    "E_200",
+    "E_200_se",
+    "E_500",
+    "E_500_se",
+    "t_cool_10x",
+    "t_cool_100x",
+    "settled",
     "seeds",
     "per_mode",
     "bound_full",
@@ -49,7 +57,7 @@ def test_grid_is_the_issues():
     assert {sc.part(p) for p in pts} == set(sc.PARTS)
 
 
-@pytest.mark.parametrize("budget", ["smoke", "full"])
+@pytest.mark.parametrize("budget", ["standard", "smoke", "full"])
 def test_points_land_in_the_config(budget):
     for p in sc.grid():
         cfg = sc.point_config(p, budget)
@@ -64,6 +72,69 @@ def test_points_land_in_the_config(budget):
         assert degenerate == (p["membrane"] == "square" and p["N"] >= 3)
     smoke, full = sc.point_config(sc.grid()[2], "smoke"), sc.point_config(sc.grid()[2], "full")
     assert smoke.train.epochs < full.train.epochs and smoke.eval.trajectories < full.eval.trajectories
+
+
+def test_standard_budget_is_the_default_and_what_a_point_records(tmp_path, monkeypatch):
+    """The standard budget's settings are the point's config (and so its stamp): the test set of
+    600 x 20000 steps (t = 1000), the recipe's 64 epochs, 3 seeds; tuning 300 trajectories to t = 250
+    (N <= 8) or t = 500 (N >= 16, quadratic); every registry controller of the point."""
+    import inspect
+
+    assert inspect.signature(sc.scaling).parameters["budget"].default == sc.DEFAULT_BUDGET == "standard"
+    from optocool.cli import parser
+
+    assert parser().parse_args(["study", "scaling"]).budget == "standard"
+    p4 = _find(sc.grid(), coupling="linear", N=4, observation="collective")[0]
+    p16 = _find(sc.grid(), coupling="linear", N=16, observation="collective", membrane="rectangular")[0]
+    q2 = _find(sc.grid(), coupling="quadratic", N=2)[0]
+    cfg = sc.point_config(p4, "standard")
+    assert (cfg.eval.trajectories, cfg.eval.steps, cfg.eval.seed) == (600, 20000, 12345)
+    assert cfg.eval.steps * cfg.plant.dt == 1000.0 and cfg.train.epochs == 64
+    assert sc.BUDGETS["standard"]["seeds"] == (0, 1, 2)
+    assert sc.compare_settings(cfg, "standard") == {"tune_trajectories": 300, "tune_time": 250.0}
+    assert sc.compare_settings(sc.point_config(p16, "standard"), "standard")["tune_time"] == 500.0
+    assert sc.compare_settings(sc.point_config(q2, "standard"), "standard")["tune_time"] == 500.0
+    # the controllers: every registry key that applies, by coupling
+    from optocool.controllers.registry import specs_for
+
+    for p in (p4, q2):
+        c = sc.point_config(p, "standard")
+        applies = {s.key for s in specs_for(c)} - {"lqr_continuous", "lqg_continuous"}
+        assert applies <= set(sc.BUDGETS["standard"]["only"]), sc.point_name(p)
+    # the stamp a point.json is reused by: the resolved config (settings) and the seeds, not the code
+    st = sc._stamp(p4, "standard", [0, 1, 2])
+    assert st["config"]["eval"]["trajectories"] == 600 and st["seeds"] == [0, 1, 2] and st["budget"] == "standard"
+
+
+def test_rect_aspect_splits_its_lowest_32_modes_as_stated():
+    from optocool_plant.params import membrane_modes
+
+    w = [om for _, _, om in membrane_modes(32, sc.RECT_ASPECT)]
+    gaps = [b - a for a, b in zip(w, w[1:])]
+    assert min(gaps) == pytest.approx(sc.RECT_MIN_SPLITTING, abs=5e-5)
+    w11 = [om for _, _, om in membrane_modes(32, 1.1)]
+    assert min(b - a for a, b in zip(w11, w11[1:])) < 0.5 * min(gaps)  # the old aspect's near-degenerate pair
+
+
+def test_settled_on_a_decaying_and_a_flat_series():
+    import numpy as np
+
+    from optocool.studies.evaluate import mean_se
+
+    rng = np.random.default_rng(3)
+    t = np.linspace(0, 1000, 101)
+    flat = 2.0 + 0.0 * t
+    decay = 2.0 + 50 * np.exp(-t / 400)  # still cooling at t = 500
+    for series, want in ((flat, True), (decay, False)):
+        samples = series[None, :] * rng.exponential(1.0, (600, t.size))  # 600 trajectories
+        m, se = mean_se(samples)
+        curve = {"times": t.tolist(), "mean_total": m.tolist(), "se_total": se.tolist()}
+        metrics = {"final_time": 1000.0, "curve": curve, "final": {"total": m[-1], "total_se": se[-1]}}
+        metrics["time_to_cool"] = {"10x": None, "100x": None}
+        c = sc.cooldown(metrics)
+        assert c["settled"] is want
+        assert c["E_500"] == pytest.approx(m[50]) and c["E_200_se"] == pytest.approx(se[20])
+    assert sc.settled(None, None, 1.0, 0.1) is None
 
 
 def test_square_points_have_dark_modes_rectangular_none():
@@ -118,7 +189,14 @@ def test_rows_schema_names_and_mapping():
         {"seed": s, "E_final": e, "E_final_se": 0.002, "per_mode": [e / 4] * 4} for s, e in enumerate((0.2, 0.21, 0.25))
     ]
     rows = sc.point_rows(p, LIMITS, comp, learned)
-    assert [r["controller"] for r in rows] == list(sc.CONTROLLERS)
+    assert [r["controller"] for r in rows] == [
+        "no feedback",
+        "bang-bang",
+        "cold damping",
+        "LQG",
+        "LQR oracle",
+        "learned",
+    ]
     for r in rows:
         assert set(r) == ROW_KEYS
         assert r["bound_full"] == 0.1 and r["bound_observed"] == 0.15 and len(r["per_mode"]) == 4
@@ -139,13 +217,17 @@ def test_quadratic_rows_have_no_lq_and_no_bounds():
             "bang_bang": (10.0, 0.1),
             "cold_damping": (20.0, 0.2),
             "phase_switch": (9.0, 0.1),
-            "kalman_lookahead": (8.0, 0.1),  # Kalman + energy descent: no LQ law, no row
+            "kalman_lookahead": (8.0, 0.1),  # Kalman + energy descent: no LQ law, its own row
+            "lqg": (7.0, 0.1),  # (a linear law: never a row of a quadratic point)
         },
     )
     rows = sc.point_rows(p, {"parametric": {"total": 1.0}}, comp, [])
-    assert [r["controller"] for r in rows] == ["no feedback", "bang-bang", "cold damping"]
+    names = ["no feedback", "bang-bang", "cold damping", "phase switching", "Kalman descent"]
+    assert [r["controller"] for r in rows] == names
     assert all(r["bound_full"] is None and r["bound_observed"] is None for r in rows)
-    assert "kalman_lookahead" not in sc.row_keys("quadratic") and "kalman_lookahead" in sc.row_keys("linear")
+    assert "lqg" not in sc.row_keys("quadratic") and "phase_switch" not in sc.row_keys("linear")
+    by = {r["controller"]: r for r in rows}
+    assert by["Kalman descent"]["E_final"] == 8.0 and by["phase switching"]["E_final"] == 9.0
 
 
 def test_verdict_against_the_best_baseline_of_the_same_information():
@@ -237,7 +319,10 @@ def test_one_tiny_point_end_to_end(tmp_path):
     """One mode, two epochs, a few trajectories, through the Ray sweep and the registry compare."""
     res = sc.scaling(tmp_path, seeds=[0], points=["linear_N1_rectangular"], budget="tiny", progress=False)
     names = [r["controller"] for r in res["rows"]]
-    assert names == list(sc.CONTROLLERS)
+    assert names == ["no feedback", "bang-bang", "cold damping", "LQG", "LQR oracle", "learned"]
     for r in res["rows"]:
         assert r["E_final"] > 0 and math.isfinite(r["E_final_se"])
+        assert r["E_200"] is None and r["t_final"] == 20.0 and r["E_500"] is None and r["settled"] is None
+    rec = json.loads((tmp_path / "points" / "linear_N1_rectangular" / sc.POINT_FILE).read_text())
+    assert rec["cpu_s"]["baselines"] > 0 and rec["cpu_s"]["learned"] > 0 and rec["wall_time_s"]["total"] > 0
     assert (tmp_path / "scaling_vs_N.png").is_file()

@@ -262,6 +262,7 @@ def _epilog() -> str:
 
 def parser() -> argparse.ArgumentParser:
     from optocool import __version__
+    from optocool.studies.scaling import BUDGETS, DEFAULT_BUDGET
 
     ap = argparse.ArgumentParser(
         prog="optocool", description=__doc__.split("\n")[0], epilog=_epilog(), formatter_class=_Formatter
@@ -456,15 +457,19 @@ def parser() -> argparse.ArgumentParser:
         "--address", default=None, help="Ray cluster address (e.g. HEAD_IP:6379 or auto); default: a local Ray"
     )
     sc.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
-    sc.add_argument("--seeds", type=int, nargs="+", default=None, help="training seeds (default: full 0 1 2, smoke 0)")
+    sc.add_argument(
+        "--seeds", type=int, nargs="+", default=None, help="training seeds (default: standard and full 0 1 2, smoke 0)"
+    )
     sc.add_argument(
         "--points", nargs="+", default=None, metavar="NAME", help="only these grid points (default: all; see --list)"
     )
     sc.add_argument(
         "--budget",
-        choices=("smoke", "full"),
-        default="full",
-        help="full: the recipe and the 4000 x 20000 test set; smoke: 4 epochs, 200 x 4000, small tuning (default: full)",
+        choices=tuple(BUDGETS),
+        default=DEFAULT_BUDGET,
+        help="standard (default): the whole grid in <= 5 h on 2 cores (600 x 20000 test, 300-trajectory tuning, "
+        "3 seeds of the fast recipe); full: the 4000 x 20000 test set and the full tuning, for a Ray cluster "
+        "(--address); smoke: 4 epochs, 200 x 4000; tiny: the tests' (default: %(default)s)",
     )
     sc.add_argument("--list", action="store_true", help="print the grid's point names and exit")
     sc.set_defaults(fn=_cmd_study_scaling)

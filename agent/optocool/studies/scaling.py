@@ -45,6 +45,8 @@ The points run one after the other (a point's seeds run side by side on Ray).
 from __future__ import annotations
 
 import json
+import math
+import os
 import statistics
 import time
 from pathlib import Path
@@ -59,9 +61,13 @@ POINT_FILE = "point.json"
 
 #: the training recipe every point starts from (issue 25's fast four-mode recipe)
 BASE_CONFIG = "four_mode_linear_fast"
-#: aspect ratio Lx/Ly of the "rectangular" membrane: no exact or near degeneracy among its 32
-#: lowest modes (sqrt(2) has near-coincidences m^2 + 2 n^2 from N = 16 on)
-RECT_ASPECT = 1.1
+#: aspect ratio Lx/Ly of the "rectangular" membrane: its 32 lowest modes are split by at least
+#: :data:`RECT_MIN_SPLITTING` (the closest pair (5, 4), (1, 6), near omega = 4.49); the best aspect in
+#: [1, 2.5] on a 0.001 grid gives 0.0218, 1.1 gave 0.0101 (and carried 3.1 of the 8.6 quanta of the
+#: N = 32 full-state bound in that pair); sqrt(2) has near-coincidences m^2 + 2 n^2 from N = 16 on
+RECT_ASPECT = 1.105
+#: the smallest frequency difference among the lowest 32 modes at RECT_ASPECT [omega_1] (tested)
+RECT_MIN_SPLITTING = 0.0211
 LINEAR_N = (1, 2, 4, 8, 16, 32)
 SQUARE_N = (8, 16)
 NOISE_N = (4, 16)
@@ -75,17 +81,39 @@ QUANTUM_STRENGTH = 0.05
 QUADRATIC_N = (1, 2, 4, 8)
 PARTS = ("linear, noiseless", "detector noise", "quadratic coupling")
 
-CONTROLLERS = ("no feedback", "bang-bang", "cold damping", "LQG", "LQR oracle", "learned")
-#: study name -> the registry keys it takes the best of (optocool.controllers.registry)
-REGISTRY = {
-    "no feedback": ("no_feedback",),
-    "bang-bang": ("bang_bang",),
-    "cold damping": ("cold_damping",),
-    "LQG": ("lqg", "lqg_switching", "kalman_lookahead"),
-    "LQR oracle": ("lqr", "lqr_switching"),
+CONTROLLERS = (
+    "no feedback",
+    "bang-bang",
+    "cold damping",
+    "phase switching",
+    "LQG",
+    "Kalman descent",
+    "LQR oracle",
+    "oracle descent",
+    "DP optimum",
+    "learned",
+)
+#: study name -> (the coupling it is a row of, None: both; the registry keys it takes the best of:
+#: optocool.controllers.registry). Linear: LQG = the best of the quantised observation-limited LQ laws
+#: (around an offset, switching from cold damping, the Kalman + LQR lookahead), LQR oracle the same on
+#: the true state; quadratic: the Kalman filter + energy descent, the same on the true state, phase
+#: switching, and at N = 1 the optimum of the discretised problem (dynamic programming, full state).
+REGISTRY: dict[str, tuple[str | None, tuple[str, ...]]] = {
+    "no feedback": (None, ("no_feedback",)),
+    "bang-bang": (None, ("bang_bang",)),
+    "cold damping": (None, ("cold_damping",)),
+    "phase switching": ("quadratic", ("phase_switch",)),
+    "LQG": ("linear", ("lqg", "lqg_switching", "kalman_lookahead")),
+    "Kalman descent": ("quadratic", ("kalman_lookahead",)),
+    "LQR oracle": ("linear", ("lqr", "lqr_switching", "oracle_lookahead")),
+    "oracle descent": ("quadratic", ("oracle_lookahead",)),
+    "DP optimum": ("quadratic", ("dp_optimal",)),
 }
 #: the controllers that see the full state (the others see the observation)
-FULL_STATE = ("LQR oracle",)
+FULL_STATE = ("LQR oracle", "oracle descent", "DP optimum")
+#: the cool-down times a row reports [1/omega_1]: E at these times, and the times to E(0) / 10, / 100
+REPORT_TIMES = (200.0, 500.0)
+COOL_FACTORS = (10, 100)
 ROW_KEYS = (
     "coupling",
     "N",
@@ -96,6 +124,14 @@ ROW_KEYS = (
     "controller",
     "E_final",
     "E_final_se",
+    "t_final",
+    "E_200",
+    "E_200_se",
+    "E_500",
+    "E_500_se",
+    "t_cool_10x",
+    "t_cool_100x",
+    "settled",
     "seeds",
     "per_mode",
     "bound_full",
@@ -103,22 +139,49 @@ ROW_KEYS = (
 )
 POINT_KEYS = ROW_KEYS[:6]
 
-#: per budget: config overrides of every point, the compare's sizes and registry keys, default seeds
+#: every registry controller of a point (the continuous-drive variants come along as the specs
+#: they copy; they are not the real actuator and are not rows)
+ALL_CONTROLLERS = (
+    "no_feedback",
+    "bang_bang",
+    "cold_damping",
+    "kalman_lookahead",
+    "oracle_lookahead",
+    "phase_switch",
+    "dp_optimal",
+    "lqg",
+    "lqg_switching",
+    "lqr",
+    "lqr_switching",
+)
+
+#: per budget: config overrides of every point, the compare's sizes and registry keys, default seeds,
+#: and ``cost``: the estimated CPU hours of a point (N, coupling) -> h, printed at start
 BUDGETS: dict[str, dict] = {
-    "full": {
+    "standard": {
+        # the default: the whole grid on this 2-core machine in <= 5 h wall (docs/results/scaling/README.md).
+        # Test: 600 thermal trajectories to t = 1000 (SE <= 5 % of E for a single exponential
+        # energy, 1/sqrt(600) = 4.1 %; less for several modes), the same for every controller.
+        # Tuning: 300 trajectories on the training seed (common random numbers), to t = 250
+        # (N <= 8) or t = 500 (N >= 16 and quadratic: their cool-down is slower), the score the
+        # mean energy over the last 100 / omega_1. Learned: the fast recipe, 3 seeds side by side.
+        "overrides": (
+            "eval.trajectories=600",
+            "eval.steps=20000",
+            "eval.batch=300",
+        ),
+        "compare": {"tune_trajectories": 300},
+        "tune_time": lambda n, coupling: 500.0 if coupling == "quadratic" or n >= 16 else 250.0,
+        "only": ALL_CONTROLLERS,
+        "seeds": (0, 1, 2),
+        "cost": lambda n, coupling: 0.35 + 0.02 * n,
+    },
+    "full": {  # the paper's sizes (4000 x 20000 test, 1000 x 250 tuning): for a Ray cluster (--address)
         "overrides": (),
         "compare": {},
-        "only": (
-            "no_feedback",
-            "bang_bang",
-            "cold_damping",
-            "kalman_lookahead",
-            "lqg",
-            "lqg_switching",
-            "lqr",
-            "lqr_switching",
-        ),
+        "only": ALL_CONTROLLERS,
         "seeds": (0, 1, 2),
+        "cost": lambda n, coupling: 1.6 + 0.15 * n,
     },
     "smoke": {
         "overrides": (
@@ -131,6 +194,7 @@ BUDGETS: dict[str, dict] = {
         "compare": {"tune_trajectories": 200, "tune_time": 150.0},
         "only": ("no_feedback", "bang_bang", "cold_damping", "lqg", "lqr"),
         "seeds": (0,),
+        "cost": lambda n, coupling: 0.05 + 0.005 * n,
     },
     "tiny": {  # the test suite's end-to-end point
         "overrides": (
@@ -147,8 +211,11 @@ BUDGETS: dict[str, dict] = {
         "compare": {"tune_trajectories": 20, "tune_time": 20.0, "workers": 1},
         "only": ("no_feedback", "bang_bang", "cold_damping", "lqg", "lqr"),
         "seeds": (0,),
+        "cost": lambda n, coupling: 0.01,
     },
 }
+#: the budget `optocool study scaling` runs without --budget
+DEFAULT_BUDGET = "standard"
 
 
 # ----------------------------------------------------------------------------- the grid
@@ -247,19 +314,27 @@ def compute_bounds(cfg: ExperimentConfig) -> dict:
     return limits_or_reason(cfg)
 
 
+def compare_settings(cfg: ExperimentConfig, budget: str) -> dict:
+    """The compare's keyword arguments at a point (the budget's sizes; its tuning time for the point's N)."""
+    b = _budget(budget)
+    kw = dict(b["compare"])
+    if "tune_time" in b:
+        kw["tune_time"] = b["tune_time"](cfg.plant.n_modes, cfg.plant.coupling)
+    return kw
+
+
 def compute_baselines(cfg: ExperimentConfig, out_dir: Path, budget: str, progress: bool) -> dict:
     """The registry compare of the point (tuning + the budget's controllers on the test set)."""
     from optocool.studies.compare import compare
 
-    b = _budget(budget)
-    only = [k for k in b["only"] if k in row_keys(cfg.plant.coupling)]
-    return compare(cfg, out_dir=out_dir, only=only, progress=progress, **b["compare"])
+    only = [k for k in _budget(budget)["only"] if k in row_keys(cfg.plant.coupling)]
+    return compare(cfg, out_dir=out_dir, only=only, progress=progress, **compare_settings(cfg, budget))
 
 
 def row_keys(coupling: str) -> set[str]:
-    """The registry keys that become rows for this coupling (no LQG row for quadratic coupling:
-    its Kalman + energy descent is no LQ law)."""
-    return {k for name, keys in REGISTRY.items() if coupling == "linear" or name != "LQG" for k in keys}
+    """The registry keys that become rows for this coupling (e.g. no LQG row for quadratic coupling:
+    its Kalman + energy descent is no LQ law, it is the row 'Kalman descent')."""
+    return {k for c, keys in REGISTRY.values() if c in (None, coupling) for k in keys}
 
 
 _RAY: dict = {}
@@ -292,6 +367,8 @@ def compute_learned(point: dict, budget: str, seeds, out_dir: Path, address, num
                 "E_final": t["E_final"],
                 "E_final_se": t["E_final_se"],
                 "per_mode": m["final"]["per_mode"],
+                "cooldown": cooldown(m),
+                "cpu_s": t.get("cpu_s"),
             }
         )
     return out
@@ -310,6 +387,36 @@ def _bounds(lim: dict) -> tuple[float | None, float | None]:
     return full, obs
 
 
+def _at(curve: dict, t: float) -> tuple[float | None, float | None]:
+    """(E, SE) of a metrics curve at the recorded time nearest t (None past its end)."""
+    times = curve["times"]
+    if not times or t > times[-1] + 1e-9:
+        return None, None
+    k = min(range(len(times)), key=lambda i: abs(times[i] - t))
+    return float(curve["mean_total"][k]), float(curve["se_total"][k])
+
+
+def settled(e_mid, se_mid, e_end, se_end) -> bool | None:
+    """Has the energy stopped falling: E(500) and E(t_final) within 2 combined SE (None without E(500))."""
+    if e_mid is None:
+        return None
+    return bool(abs(e_mid - e_end) <= 2 * math.hypot(se_mid, se_end))
+
+
+def cooldown(m: dict) -> dict:
+    """The cool-down fields of a row from a metrics dict (optocool.studies.evaluate.compute_metrics):
+    E and SE at :data:`REPORT_TIMES`, the times to E(0)/10 and E(0)/100, ``settled``."""
+    out = {"t_final": float(m["final_time"])}
+    for t in REPORT_TIMES:
+        e, se = _at(m["curve"], t)
+        out[f"E_{t:g}"], out[f"E_{t:g}_se"] = e, se
+    ttc = m.get("time_to_cool") or {}
+    for k in COOL_FACTORS:
+        out[f"t_cool_{k}x"] = ttc.get(f"{k}x")
+    out["settled"] = settled(out["E_500"], out["E_500_se"], m["final"]["total"], m["final"]["total_se"])
+    return out
+
+
 def point_rows(point: dict, lim: dict, comparison: dict, learned: list[dict]) -> list[dict]:
     """The rows of one point (:data:`ROW_KEYS`, :data:`CONTROLLERS` order) from its bounds, its
     comparison dict and its learned trials; a controller the point does not have is no row."""
@@ -321,13 +428,14 @@ def point_rows(point: dict, lim: dict, comparison: dict, learned: list[dict]) ->
     base = {k: point[k] for k in POINT_KEYS}
     rows = []
 
-    def row(name, e, se, per_mode, seeds=()):
+    def row(name, e, se, per_mode, cool, seeds=()):
         rows.append(
             {
                 **base,
                 "controller": name,
                 "E_final": float(e),
                 "E_final_se": float(se),
+                **{k: cool.get(k) for k in ROW_KEYS if k.startswith(("t_", "E_2", "E_5")) or k == "settled"},
                 "seeds": [float(x) for x in seeds],
                 "per_mode": [float(x) for x in per_mode],
                 "bound_full": full,
@@ -335,16 +443,19 @@ def point_rows(point: dict, lim: dict, comparison: dict, learned: list[dict]) ->
             }
         )
 
-    for name, keys in REGISTRY.items():
-        found = [by_key[k] for k in keys if k in by_key and k in row_keys(point["coupling"])]
+    for name, (coupling, reg) in REGISTRY.items():
+        if coupling not in (None, point["coupling"]):
+            continue
+        found = [by_key[k] for k in reg if k in by_key]
         if found:
             m = min(found, key=lambda m: m["final"]["total"])
-            row(name, m["final"]["total"], m["final"]["total_se"], m["final"]["per_mode"])
+            cool = cooldown(m) if "curve" in m else {}
+            row(name, m["final"]["total"], m["final"]["total_se"], m["final"]["per_mode"], cool)
     if learned:
         es = [x["E_final"] for x in learned]
         med = statistics.median(es)
         mid = min(learned, key=lambda x: abs(x["E_final"] - med))
-        row("learned", med, mid["E_final_se"], mid["per_mode"], seeds=es)
+        row("learned", med, mid["E_final_se"], mid["per_mode"], mid.get("cooldown") or {}, seeds=es)
     return rows
 
 
@@ -373,30 +484,54 @@ def _stamp(point: dict, budget: str, seeds) -> dict:
     return {"point": point, "config": point_config(point, budget).to_dict(), "budget": budget, "seeds": list(seeds)}
 
 
+def _read_point(path: Path) -> dict:
+    """A point.json as a dict ({} when missing or unreadable: the point is then computed again)."""
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, ValueError, RecursionError):
+        return {}
+    return rec if isinstance(rec, dict) else {}
+
+
+def _point_ok(rec: dict) -> bool:
+    """A point.json whose rows can be tabulated (a hand-edited or foreign one is not, and is ignored)."""
+    rows = rec.get("rows")
+    need = set(ROW_KEYS)
+    return (
+        isinstance(rec.get("stamp"), dict)
+        and isinstance(rows, list)
+        and all(isinstance(r, dict) and need <= set(r) for r in rows)
+        and all(isinstance(r["E_final"], (int, float)) and isinstance(r["seeds"], list) for r in rows)
+    )
+
+
 def run_point(point: dict, out: Path, budget: str, seeds, address=None, num_cpus=None, progress=True) -> dict:
-    """One point: bounds, baselines, learned; its point.json (rows, wall times). Reused when done
-    with the same stamp and every seed finished; otherwise run again (the compare and the sweep
-    then resume: only what is missing is computed)."""
+    """One point: bounds, baselines, learned; its point.json (rows, wall times, CPU seconds). Reused
+    when done with the same stamp (the point's resolved settings and seeds, not the code) and every
+    seed finished; otherwise run again (the compare and the sweep then resume: only what is missing
+    is computed)."""
     pdir = out / "points" / point_name(point)
     stamp = _stamp(point, budget, seeds)
-    try:
-        old = json.loads((pdir / POINT_FILE).read_text())
-    except (OSError, ValueError):
-        old = {}
-    if old.get("stamp") == json.loads(json.dumps(stamp)) and old.get("learned_done") == len(seeds):
+    old = _read_point(pdir / POINT_FILE)
+    if old.get("stamp") == json.loads(json.dumps(stamp)) and old.get("learned_done") == len(seeds) and _point_ok(old):
         return old  # finished: every seed trained and tested (a failed seed is tried again)
+    from optocool.studies.sweep import cpu_seconds
+
     cfg = point_config(point, budget)
-    wall = {}
-    t0 = time.perf_counter()
+    wall, cpu = {}, {}
+    t0, c0 = time.perf_counter(), cpu_seconds()
     lim = compute_bounds(cfg)
-    wall["bounds"] = round(time.perf_counter() - t0, 2)
-    t1 = time.perf_counter()
+    wall["bounds"], cpu["bounds"] = round(time.perf_counter() - t0, 2), round(cpu_seconds() - c0, 2)
+    t1, c1 = time.perf_counter(), cpu_seconds()
     comparison = compute_baselines(cfg, pdir / "compare", budget, progress)
-    wall["baselines"] = round(time.perf_counter() - t1, 1)
+    wall["baselines"], cpu["baselines"] = round(time.perf_counter() - t1, 1), round(cpu_seconds() - c1, 1)
     t2 = time.perf_counter()
     learned = compute_learned(point, budget, list(seeds), pdir / "learned", address, num_cpus, progress)
     wall["learned"] = round(time.perf_counter() - t2, 1)
+    trial_cpu = [x.get("cpu_s") for x in learned]
+    cpu["learned"] = round(sum(trial_cpu), 1) if trial_cpu and None not in trial_cpu else None  # the trials' own
     wall["total"] = round(time.perf_counter() - t0, 1)
+    cpu["total"] = None if cpu["learned"] is None else round(cpu["bounds"] + cpu["baselines"] + cpu["learned"], 1)
     rec = {
         "stamp": stamp,
         "name": point_name(point),
@@ -404,6 +539,9 @@ def run_point(point: dict, out: Path, budget: str, seeds, address=None, num_cpus
         "learned_done": len(learned),
         "dark_modes": (lim.get("dark_modes") or {}).get("dark"),
         "wall_time_s": wall,
+        "cpu_s": cpu,
+        "load_average": [round(x, 2) for x in os.getloadavg()],
+        "finished": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
     pdir.mkdir(parents=True, exist_ok=True)
     write_file(pdir / POINT_FILE, json.dumps(rec, indent=1) + "\n")
@@ -414,35 +552,89 @@ def _finished(out: Path, budget: str) -> dict[str, dict]:
     """The point.json records of this budget in ``out/points`` (any seeds), by name, in grid order."""
     recs = {}
     for p in grid():
-        try:
-            rec = json.loads((out / "points" / point_name(p) / POINT_FILE).read_text())
-        except (OSError, ValueError):
-            continue
-        if rec.get("stamp", {}).get("budget") == budget:
+        rec = _read_point(out / "points" / point_name(p) / POINT_FILE)
+        if rec.get("stamp", {}).get("budget") == budget and _point_ok(rec):
             recs[point_name(p)] = rec
     return recs
+
+
+def check_preconditions(budget: str, seeds, address, num_cpus) -> None:
+    """Everything that can be checked before any work: the budget, the seeds, --num-cpus, Ray
+    installed and --address reachable (ConfigError, one line)."""
+    _budget(budget)
+    if not seeds:
+        raise ConfigError("--seeds: give at least one training seed")
+    for x in seeds:
+        if isinstance(x, bool) or not isinstance(x, int) or not 0 <= x <= 2**63 - 1:
+            raise ConfigError(f"--seeds {x!r}: must be integers in [0, 2**63 - 1]")
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"--seeds {' '.join(map(str, seeds))}: a seed is given twice")
+    if num_cpus is not None and not 1 <= num_cpus <= 4096:
+        raise ConfigError(f"--num-cpus = {num_cpus}: must be in [1, 4096]")
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        raise ConfigError(
+            "optocool study scaling trains on Ray: pip install 'optocool[sweep]' (in a checkout: "
+            "pip install -e '.[sweep]'); nothing was computed"
+        ) from None
+    if address:
+        from optocool.studies.sweep import gcs_problem
+
+        problem = gcs_problem(address)
+        if problem:
+            raise ConfigError(f"--address {address}: cannot reach Ray there: {problem}")
+
+
+def estimate_cpu_hours(points, budget: str) -> float:
+    """The budget's estimated CPU hours for these points (BUDGETS[budget]['cost'], measured per point
+    in docs/results/scaling/README.md)."""
+    cost = _budget(budget)["cost"]
+    return sum(cost(p["N"], p["coupling"]) for p in points)
 
 
 def scaling(
     out=None,
     seeds=None,
     points=None,
-    budget: str = "full",
+    budget: str = DEFAULT_BUDGET,
     address: str | None = None,
     num_cpus: int | None = None,
     progress: bool = True,
     figures: bool = True,
 ) -> dict:
     """Run (or resume) the study on the named points (default all); rewrite scaling.json/.md and
-    the figure from every finished point in ``out``. Returns {rows, points}."""
-    from optocool.training.runfolder import runs_root
+    the figure from every finished point in ``out``. Returns {rows, points}. One study at a time
+    per ``out`` (a lock); ConfigError before any work for a bad argument."""
+    from optocool.training.runfolder import RunFolderError, RunLock, runs_root
 
     b = _budget(budget)
+    seeds = list(b["seeds"] if seeds is None else seeds)
+    check_preconditions(budget, seeds, address, num_cpus)
     out = Path(out) if out else runs_root() / f"scaling_{budget}"
-    seeds = [int(s) for s in (b["seeds"] if seeds is None else seeds)]
     todo = select_points(points)
-    out.mkdir(parents=True, exist_ok=True)
+    lock = RunLock(out)
     try:
+        lock.acquire()
+    except RunFolderError as e:
+        busy = "in use" in str(e)
+        raise ConfigError(
+            f"--out {out}: another optocool study is running in this folder (lock {lock.path}); wait for it "
+            "or give another --out"
+            if busy
+            else f"--out {out}: {e}"
+        ) from None
+    try:
+        done = _finished(out, budget)
+        left = [p for p in todo if point_name(p) not in done]
+        if progress:
+            print(
+                f"scaling: {budget} budget, {len(todo)} point(s) ({len(todo) - len(left)} already finished in {out}), "
+                f"training seeds {' '.join(map(str, seeds))}; estimated ~{estimate_cpu_hours(left, budget):.1f} CPU h "
+                f"for the rest (~{estimate_cpu_hours(left, budget) / max(1, num_cpus or os.cpu_count() or 1):.1f} h "
+                f"wall on {num_cpus or os.cpu_count()} CPUs)",
+                flush=True,
+            )
         for k, p in enumerate(todo, 1):
             if progress:
                 print(f"scaling: point {k}/{len(todo)} {point_name(p)} ({budget} budget)", flush=True)
@@ -450,9 +642,10 @@ def scaling(
             write_results(out, budget, seeds, figures=figures)
             if progress:
                 print(f"scaling: {rec['name']} done in {rec['wall_time_s']['total']:.0f} s", flush=True)
+        return write_results(out, budget, seeds, figures=figures)
     finally:
         _disconnect()
-    return write_results(out, budget, seeds, figures=figures)
+        lock.release()
 
 
 def write_results(out: Path, budget: str, seeds, figures: bool = True) -> dict:
@@ -491,19 +684,30 @@ def _num(x) -> str:
     return "-" if x is None else f"{x:.4g}"
 
 
+def _present(rows: list[dict]) -> list[str]:
+    """The controllers (CONTROLLERS order) that have a row among ``rows``."""
+    have = {r["controller"] for r in rows}
+    return [c for c in CONTROLLERS if c in have]
+
+
+def _t(x) -> str:
+    return "-" if x is None else f"{x:.0f}"
+
+
 def markdown(rows: list[dict], recs: dict, budget: str, seeds) -> str:
-    """The tables of scaling.md: one per study part, one line per point."""
+    """The tables of scaling.md: one per study part, one line per point; then the cool-down table
+    (E at t = 200, 500 and t_final, the times to E(0)/10 and /100, settled) per point and controller."""
     lines = [
         "# Scaling study: N membrane modes, one drive, one detected signal",
         "",
         f"Budget: **{budget}**"
         + (" (a smoke test of the machinery: trainings of a few epochs, a small test set; it says "
-           "nothing about the trends)" if budget != "full" else "")
+           "nothing about the trends)" if budget in ("smoke", "tiny") else "")
         + f"; training seeds {', '.join(map(str, seeds))}. E = mean total energy [quanta] at the test's "
         "final time ± SE (learned: median [min, max] over seeds); bounds from `optocool limits` "
         "(free drive; linear only). Verdict: learned (median seed) against the best baseline seeing the "
-        "same information (the observation; the LQR oracle sees the full state and is not the "
-        "yardstick): tie = within 2 combined SE (per seed in brackets).",
+        "same information (the observation; the full-state oracles are not the yardstick): tie = within "
+        "2 combined SE (per seed in brackets).",
         "",
     ]  # fmt: skip
     pts = _group(rows)
@@ -511,7 +715,8 @@ def markdown(rows: list[dict], recs: dict, budget: str, seeds) -> str:
         group = {n: rs for n, rs in pts.items() if part(rs[0]) == part_name}
         if not group:
             continue
-        cols = ["N", "membrane", "S", "S_F", *CONTROLLERS, "bound full", "bound observed", "verdict", "wall [s]"]
+        ctrls = _present([r for rs in group.values() for r in rs])
+        cols = ["N", "membrane", "S", "S_F", *ctrls, "bound full", "bound observed", "verdict", "wall [s]"]
         lines += [f"## {part_name}", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
         for name, rs in group.items():
             by = {r["controller"]: r for r in rs}
@@ -527,7 +732,7 @@ def markdown(rows: list[dict], recs: dict, budget: str, seeds) -> str:
                 r0["membrane"],
                 f"{r0['imprecision']:g}",
                 f"{r0['backaction']:g}",
-                *(_cell(by.get(c)) for c in CONTROLLERS),
+                *(_cell(by.get(c)) for c in ctrls),
                 _num(r0["bound_full"]),
                 _num(r0["bound_observed"]),
                 vtxt,
@@ -536,7 +741,28 @@ def markdown(rows: list[dict], recs: dict, budget: str, seeds) -> str:
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
     if rows:
-        lines += [f"![E_total vs N]({FIGURE})", ""]
+        lines += [
+            "## Cool-down",
+            "",
+            "E(t) ± SE [quanta] from thermal starts at t = 200, 500 and the test's final time [1/omega_1]; "
+            "t_10x, t_100x: first time the mean energy is below E(0)/10, E(0)/100 (- never); settled: "
+            "E(500) and E(t_final) within 2 combined SE (learned: the median seed).",
+            "",
+            "| point | controller | E(200) | E(500) | E(t_final) | t_10x | t_100x | settled |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        from optocool.studies.report import pm
+
+        for name, rs in pts.items():
+            for r in rs:
+                e2 = "-" if r.get("E_200") is None else pm(r["E_200"], r["E_200_se"])
+                e5 = "-" if r.get("E_500") is None else pm(r["E_500"], r["E_500_se"])
+                st = {True: "yes", False: "no", None: "-"}[r.get("settled")]
+                lines.append(
+                    f"| {name} | {r['controller']} | {e2} | {e5} | {pm(r['E_final'], r['E_final_se'])} | "
+                    f"{_t(r.get('t_cool_10x'))} | {_t(r.get('t_cool_100x'))} | {st} |"
+                )
+        lines += ["", f"![E_total vs N]({FIGURE})", ""]
     return "\n".join(lines)
 
 

@@ -225,6 +225,14 @@ def _ray_address() -> str | None:
         return None
 
 
+def cpu_seconds() -> float:
+    """CPU seconds of this process and its finished (waited-for) children."""
+    import resource
+
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def run_trial(spec: dict, out: str, fmu_dir: str | None = None, run_figures: bool = True) -> dict:
     """Train (resuming from the trial's checkpoint if there is one), evaluate greedy, return the record.
 
@@ -253,6 +261,7 @@ def run_trial(spec: dict, out: str, fmu_dir: str | None = None, run_figures: boo
         "started": time.time(),
     }
     _write_json(run_dir / TRIAL_FILE, state)
+    cpu0 = cpu_seconds()
     try:
         cfg: ExperimentConfig = config_from_full_dict(spec["config"])
         fmus = {}
@@ -274,6 +283,7 @@ def run_trial(spec: dict, out: str, fmu_dir: str | None = None, run_figures: boo
                 out_name="argmax",
             )
         rec = trial_record(spec, run_dir, attempts)
+        rec["cpu_s"] = round(cpu_seconds() - cpu0, 1)  # this attempt's: training, tests and their worker processes
         state.update(status="done", finished=time.time(), record=rec)
     except (ConfigError, FMUError, CheckpointError) as e:
         rec = _base_record(spec, "failed", attempts, error=str(e))
