@@ -326,3 +326,62 @@ def test_one_tiny_point_end_to_end(tmp_path):
     rec = json.loads((tmp_path / "points" / "linear_N1_rectangular" / sc.POINT_FILE).read_text())
     assert rec["cpu_s"]["baselines"] > 0 and rec["cpu_s"]["learned"] > 0 and rec["wall_time_s"]["total"] > 0
     assert (tmp_path / "scaling_vs_N.png").is_file()
+
+
+def test_a_stamp_survives_code_changes_that_keep_the_results():
+    """The stamp is the point's resolved settings and seeds: a key added since (at its default), the
+    config's name and the worker counts do not invalidate a finished point; a changed setting, seed
+    list or budget does."""
+    p = _find(sc.grid(), coupling="linear", N=4, observation="collective")[0]
+    cfg = sc.point_config(p, "standard")
+    st = json.loads(json.dumps(sc._stamp(p, "standard", [0, 1, 2])))
+    assert sc.same_stamp(st, st, cfg)
+    older = json.loads(json.dumps(st))
+    del older["config"]["train"]["lr_final_factor"]  # a key the code added later, at its default
+    older["config"]["name"] = "another name"
+    older["config"]["eval"]["workers"] = 7
+    assert sc.same_stamp(older, st, cfg)
+    changed = json.loads(json.dumps(st))
+    changed["config"]["eval"]["trajectories"] = 601
+    assert not sc.same_stamp(changed, st, cfg)
+    assert not sc.same_stamp({**st, "seeds": [0, 1]}, st, cfg)
+    assert not sc.same_stamp({**st, "budget": "full"}, st, cfg)
+    assert not sc.same_stamp({**st, "config": [1, 2]}, st, cfg) and not sc.same_stamp("abc", st, cfg)
+
+
+def test_hand_edited_point_files_are_ignored_not_a_traceback(tmp_path):
+    """A point.json that is not the study's (a list, rows that are not rows, a row without a key)
+    is not tabulated and the point counts as unfinished."""
+    pdir = tmp_path / "points" / "linear_N1_rectangular"
+    pdir.mkdir(parents=True)
+    for text in (
+        "[1, 2]",
+        '{"rows": "abc", "stamp": {}}',
+        '{"rows": [{"coupling": "linear"}], "stamp": {"budget": "smoke"}}',
+    ):
+        (pdir / sc.POINT_FILE).write_text(text)
+        assert sc._finished(tmp_path, "smoke") == {}
+        res = sc.write_results(tmp_path, "smoke", [0], figures=False)
+        assert res["rows"] == []
+
+
+def test_preconditions_before_any_work(tmp_path, monkeypatch):
+    """Bad seeds, --num-cpus or a missing Ray stop the study before a bound or a baseline is computed;
+    a second study on the same --out is refused while the first holds it."""
+    from optocool.config import ConfigError
+    from optocool.training.runfolder import RunLock
+
+    def boom(*a, **k):
+        raise AssertionError("work started")
+
+    monkeypatch.setattr(sc, "compute_bounds", boom)
+    for kw, msg in (({"seeds": [-1]}, "--seeds"), ({"seeds": [1, 1]}, "twice"), ({"num_cpus": 0}, "--num-cpus")):
+        with pytest.raises(ConfigError, match=msg):
+            sc.scaling(tmp_path / "a", budget="tiny", progress=False, figures=False, **kw)
+    monkeypatch.setitem(__import__("sys").modules, "ray", None)  # Ray not installed
+    with pytest.raises(ConfigError, match="Ray"):
+        sc.scaling(tmp_path / "b", budget="tiny", progress=False, figures=False)
+    monkeypatch.delitem(__import__("sys").modules, "ray")
+    with RunLock(tmp_path / "c"):
+        with pytest.raises(ConfigError, match="another optocool study"):
+            sc.scaling(tmp_path / "c", budget="tiny", seeds=[0], progress=False, figures=False)

@@ -480,6 +480,29 @@ def verdict_of(rows: list[dict]) -> dict | None:
 
 
 # ----------------------------------------------------------------------------- the study
+#: config keys that do not change a point's results (a stamp ignores them)
+STAMP_IGNORES = ("name", "eval.workers", "train.workers", "train.threads")
+
+
+def same_stamp(old, new: dict, cfg: ExperimentConfig) -> bool:
+    """Whether a point.json's stamp is this point's: the same point, budget and seeds, and a config
+    with the same settings (keys added to the code since, at their defaults, and :data:`STAMP_IGNORES`
+    do not count). So a code change that leaves the results unchanged keeps finished points."""
+    from optocool.config import config_from_full_dict
+    from optocool.training.engine import config_differences
+
+    if not isinstance(old, dict):
+        return False
+    keys = ("point", "budget", "seeds")
+    if json.loads(json.dumps([old.get(k) for k in keys])) != json.loads(json.dumps([new[k] for k in keys])):
+        return False
+    try:
+        stored = config_from_full_dict(old["config"])
+    except (ConfigError, KeyError, TypeError, ValueError, AttributeError):
+        return False
+    return not config_differences(stored, cfg, ignore=STAMP_IGNORES)
+
+
 def _stamp(point: dict, budget: str, seeds) -> dict:
     return {"point": point, "config": point_config(point, budget).to_dict(), "budget": budget, "seeds": list(seeds)}
 
@@ -513,11 +536,11 @@ def run_point(point: dict, out: Path, budget: str, seeds, address=None, num_cpus
     pdir = out / "points" / point_name(point)
     stamp = _stamp(point, budget, seeds)
     old = _read_point(pdir / POINT_FILE)
-    if old.get("stamp") == json.loads(json.dumps(stamp)) and old.get("learned_done") == len(seeds) and _point_ok(old):
+    cfg = point_config(point, budget)
+    if same_stamp(old.get("stamp"), stamp, cfg) and old.get("learned_done") == len(seeds) and _point_ok(old):
         return old  # finished: every seed trained and tested (a failed seed is tried again)
     from optocool.studies.sweep import cpu_seconds
 
-    cfg = point_config(point, budget)
     wall, cpu = {}, {}
     t0, c0 = time.perf_counter(), cpu_seconds()
     lim = compute_bounds(cfg)
