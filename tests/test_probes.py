@@ -875,3 +875,27 @@ def test_ctrl_c_with_fmu_workers_is_one_line_and_the_run_resumes_bit_for_bit(tmp
     assert again.returncode == 0, again.stderr[-2000:]
     a, b = (load_checkpoint(tmp_path / r / "checkpoint.pt") for r in ("whole", "cut"))
     assert all(torch.equal(a["policy"][k], b["policy"][k]) for k in a["policy"])
+
+
+# ----------------------------------------------------------------------------- issue 31
+def _closed_pipe(argv: list[str]) -> tuple[int, str]:
+    """Run ``python ARGV`` into a pipe closed before it writes (``| head -0``): (status, stderr)."""
+    proc = subprocess.Popen([PY, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env())
+    try:
+        proc.stdout.close()
+        err = proc.stderr.read().decode()
+        return proc.wait(timeout=60), err
+    finally:
+        proc.kill()
+
+
+@pytest.mark.parametrize("what", ["optocool configs", "fmu_docs table"])
+def test_a_closed_pipe_is_a_quiet_exit(what, fmu_b1):
+    """issue 31.8: `optocool configs X | head` ended with `error: Broken pipe` and status 2, `fmu_docs
+    ... | head` with a traceback: a closed pipe ends quietly, status 141 (128 + SIGPIPE)."""
+    argv = {
+        "optocool configs": ["-m", "optocool.cli", "configs", "four_mode_linear"],
+        "fmu_docs table": ["-m", "optocool.studies.fmu_docs", "table", str(fmu_b1)],
+    }[what]
+    rc, err = _closed_pipe(argv)
+    assert rc in (0, 141) and err == "", err

@@ -580,6 +580,11 @@ def main(argv=None) -> int:
 
         try:
             rc = a.fn(a)
+            sys.stdout.flush()  # a closed pipe's error comes here, not at the interpreter's exit
+        except BrokenPipeError:  # `optocool configs X | head`: a quiet exit
+            from optocool.files import closed_pipe
+
+            return closed_pipe()
         except (ConfigError, FMUError, CheckpointError, RunFolderError, NonFiniteError) as e:
             if _SIGNALLED:  # the signal arrived inside an FMU call and came back as its error
                 return _signal_exit(_SIGNALLED[-1], hint)

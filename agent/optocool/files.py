@@ -10,9 +10,37 @@ from __future__ import annotations
 
 import errno
 import os
+import sys
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+
+#: the exit status of a command whose output pipe was closed (``optocool configs X | head``): 128 + SIGPIPE
+CLOSED_PIPE_STATUS = 141
+
+
+def run_main(main, argv=None) -> int:
+    """``main(argv)``'s status, a closed output pipe (``| head``) a quiet exit with
+    :data:`CLOSED_PIPE_STATUS` (no ``error: Broken pipe``, no traceback at the interpreter's exit)."""
+    try:
+        rc = main(argv)
+        sys.stdout.flush()  # a pipe's buffered output fails here, not at exit
+        return int(rc or 0)
+    except BrokenPipeError:
+        return closed_pipe()
+
+
+def closed_pipe() -> int:
+    """Point stdout at /dev/null (the interpreter's last flush must not fail again) and return
+    :data:`CLOSED_PIPE_STATUS`."""
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, sys.stdout.fileno())
+    except (OSError, ValueError):  # stdout is not a file (a test's capture): nothing to redirect
+        pass
+    finally:
+        os.close(null)
+    return CLOSED_PIPE_STATUS
 
 
 class RunFolderError(RuntimeError):

@@ -291,4 +291,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from optocool.files import run_main
+
+    sys.exit(run_main(main))

@@ -137,4 +137,8 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+
+    from optocool.files import run_main
+
+    sys.exit(run_main(main))
