@@ -200,3 +200,71 @@ def test_the_shipped_config_carries_the_committed_comparisons_tuned_teacher():
     shipped = load_config("four_mode_linear_bc")
     from_file = replace(shipped, train=replace(shipped.train, teacher_params=str(COMPARISON)))
     assert teacher_params(shipped) == teacher_params(from_file) != {}
+
+
+# ----------------------------------------------------------------------------- issue 31
+def _all_tasks(edit):
+    def apply(d):
+        for t in d["tasks"]:
+            edit(t)
+
+    return apply
+
+
+def _teacher_rows(edit):
+    return _all_tasks(lambda t: [edit(m) for m in t["controllers"].values() if m.get("key") == "lqg_switching"])
+
+
+#: hand edits of a comparison.json given as train.teacher_params -> the start of the one-line error
+EDITED = {
+    "tasks 'abc'": (lambda d: d.update(tasks="abc"), "its 'tasks' must be a list of tables"),
+    "tasks [1]": (lambda d: d.update(tasks=[1]), "its 'tasks' must be a list of tables"),
+    "scale 'abc'": (_all_tasks(lambda t: t.update(scale="abc")), "no task with action.scale"),
+    "controllers [1]": (_all_tasks(lambda t: t.update(controllers=[1])), "its task's 'controllers' must map"),
+    "controllers {'x': 5}": (_all_tasks(lambda t: t.update(controllers={"x": 5})), "its task's 'controllers' must"),
+    "params [1, 2]": (_teacher_rows(lambda m: m.update(params=[1, 2])), "the params of 'lqg_switching' must be"),
+    "rho 'abc'": (_teacher_rows(lambda m: m["params"].update(rho="abc")), "must map parameter names to finite"),
+    "a 400-digit parameter": (
+        _teacher_rows(lambda m: m["params"].update(rho=10**400)),
+        "must map parameter names to finite numbers",
+    ),
+}
+
+
+@pytest.mark.parametrize("edit", list(EDITED))
+def test_a_hand_edited_comparison_as_teacher_params_is_one_line(edit, tmp_path):
+    """issue 31 hostile 2: AttributeError / ValueError / TypeError / OverflowError tracebacks before."""
+    import json
+
+    change, words = EDITED[edit]
+    d = json.loads(COMPARISON.read_text())
+    change(d)
+    f = tmp_path / "comparison.json"
+    f.write_text(json.dumps(d))
+    with pytest.raises(ConfigError) as e:
+        make_teacher(bc_cfg(teacher_params=str(f)))
+    msg = str(e.value)
+    assert msg.startswith(f"train.teacher_params = {str(f)!r}: {words}") and "\n" not in msg, msg
+
+
+@pytest.mark.parametrize("kind", ["/dev/zero", "a FIFO"])
+def test_teacher_params_are_read_bounded_and_never_from_a_pipe(kind, tmp_path):
+    """issue 31 hostile 1: '/dev/zero' was read whole (MemoryError) and a FIFO hung the start."""
+    import os
+
+    path = "/dev/zero"
+    if kind == "a FIFO":
+        path = str(tmp_path / "fifo")
+        os.mkfifo(path)
+    with pytest.raises(ConfigError, match="^train.teacher_params = .*: (larger than|a named pipe or socket)"):
+        make_teacher(bc_cfg(teacher_params=path))
+
+
+def test_a_value_warm_up_of_an_algorithm_without_a_critic_is_no_error(fmu_b64, tmp_path):
+    """issue 31 hostile 3: REINFORCE with teacher_rollouts = 2, teacher_dagger = false raised KeyError 'C'
+    (the value warm-up round has nothing to fit without a critic): it runs, the actor as cloned."""
+    cfg = bc_cfg(algorithm="reinforce", teacher_rollouts=2, teacher_dagger=False, teacher_updates=20, steps=100)
+    out = train(cfg, tmp_path / "run", progress=False, fmu_path=fmu_b64)
+    ws = out["warm_start"]
+    assert [r["acting"] for r in ws["rounds"]] == ["teacher", "policy (value warm-up)"]
+    assert ws["rounds"][1]["fit_agreement"] == ws["rounds"][0]["fit_agreement"]  # round 2 fitted nothing

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import errno
 import os
+import stat
 import sys
 import tempfile
 from collections.abc import Callable
@@ -137,7 +138,11 @@ class FileTooLargeError(RunFolderError):
 
 def read_bounded(path: str | Path, limit: int, what: str) -> bytes:
     """The bytes of ``path``, at most ``limit`` of them: a longer file (or an endless one such as
-    ``/dev/zero``) raises :class:`FileTooLargeError` naming the file and the limit. OSError passes."""
+    ``/dev/zero``) raises :class:`FileTooLargeError` naming the file and the limit, and so does a
+    named pipe or socket (opening a FIFO would wait for a writer forever). OSError passes."""
+    mode = os.stat(path).st_mode
+    if stat.S_ISFIFO(mode) or stat.S_ISSOCK(mode):
+        raise FileTooLargeError(f"{path}: a named pipe or socket, not a file: give a {what}")
     with open(path, "rb") as f:
         data = f.read(limit + 1)
     if len(data) > limit:

@@ -69,26 +69,63 @@ def teacher_params(cfg: ExperimentConfig) -> dict:
     if tc.teacher_params.lstrip().startswith("{"):  # the parameters themselves, a JSON object
         try:
             out = json.loads(tc.teacher_params)
-        except ValueError as e:
+        except (ValueError, RecursionError) as e:
             raise ConfigError(f"{where}: not a JSON object of parameters ({e})") from None
-        if not (isinstance(out, dict) and all(isinstance(v, (int, float)) for v in out.values())):
-            raise ConfigError(f"{where}: must map parameter names to numbers")
-        return out
+        return _numbers(out, where)
+    from optocool.files import FileTooLargeError, read_bounded
+
     path = Path(tc.teacher_params)
     try:
-        out = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
+        out = json.loads(read_bounded(path, COMPARISON_MAX_BYTES, "comparison.json").decode("utf-8"))
+    except FileTooLargeError as e:
+        raise ConfigError(f"{where}: {e}") from None
+    except (OSError, ValueError, RecursionError) as e:
         raise ConfigError(f"{where}: cannot read it ({type(e).__name__}: {e})") from None
     if not isinstance(out, dict) or out.get("preset") != cfg.preset:
         raise ConfigError(f"{where}: not a comparison of preset {cfg.preset!r}")
     scale = cfg.action.scale
-    tasks = [t for t in out.get("tasks", []) if math.isclose(float(t.get("scale", -1)), scale, rel_tol=1e-9)]
+    tasks = out.get("tasks", [])
+    if not isinstance(tasks, list) or not all(isinstance(t, dict) for t in tasks):
+        raise ConfigError(
+            f"{where}: its 'tasks' must be a list of tables (a comparison.json written by optocool compare)"
+        )
+    tasks = [t for t in tasks if _number(t.get("scale")) and math.isclose(float(t["scale"]), scale, rel_tol=1e-9)]
     if not tasks:
         raise ConfigError(f"{where}: no task with action.scale = {scale:g}")
-    rows = [m for m in tasks[0].get("controllers", {}).values() if m.get("key") == tc.teacher]
+    ctrl = tasks[0].get("controllers", {})
+    if not isinstance(ctrl, dict) or not all(isinstance(m, dict) for m in ctrl.values()):
+        raise ConfigError(f"{where}: its task's 'controllers' must map names to tables")
+    rows = [m for m in ctrl.values() if m.get("key") == tc.teacher]
     if not rows:
         raise ConfigError(f"{where}: no controller {tc.teacher!r} in its task of scale {scale:g}")
-    return dict(rows[0].get("params", {}))
+    got = rows[0].get("params", {})
+    if not isinstance(got, dict):
+        raise ConfigError(f"{where}: the params of {tc.teacher!r} must be a table of numbers, not {got!r:.60}")
+    return _numbers(got, where)
+
+
+#: the largest comparison.json read as train.teacher_params
+COMPARISON_MAX_BYTES = 16 << 20
+
+
+def _number(v) -> bool:
+    """A finite JSON number (not a bool, not an integer beyond float's range)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:
+        return False
+
+
+def _numbers(params, where: str) -> dict:
+    """``params`` if it maps names to finite numbers, else a one-line ConfigError."""
+    if not isinstance(params, dict):
+        raise ConfigError(f"{where}: must map parameter names to numbers")
+    for k, v in params.items():
+        if not _number(v):
+            raise ConfigError(f"{where}: must map parameter names to finite numbers ({k!r}: {str(v)[:40]!r})")
+    return dict(params)
 
 
 def make_teacher(cfg: ExperimentConfig) -> tuple[object, dict]:
@@ -205,12 +242,12 @@ def _fit(policy, critic, opt, data: dict, updates: int, minibatch: int, gen, dev
     """``updates`` Adam steps on minibatches drawn from ``gen``: cross-entropy of the actor on the
     labels (``policy`` None: the critic alone), plus 1/2 the squared error of the critic on the
     returns; the losses' means over the last tenth of the steps."""
+    if policy is None and critic is None:  # a value warm-up round of an algorithm without a critic
+        return None, None
     n = data["X"].shape[0] if policy is not None else data["C"].shape[0]
     mb = min(minibatch, n)
     tail = max(1, updates // 10)
     ce_sum = v_sum = 0.0
-    if policy is None and critic is None:
-        return None, None
     for i in range(updates):
         idx = torch.randint(n, (mb,), generator=gen)
         ce = loss = torch.zeros(())
