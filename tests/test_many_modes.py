@@ -19,7 +19,8 @@ from optocool_plant.build import BuildError, fmu_path
 from optocool_plant.build import build_fmu as plant_build
 from optocool_plant.params import MODES_MAX, PRESETS, MembraneSpec, membrane_modes, membrane_plant, preset_plant
 
-from optocool.config import ConfigError, config_from_dict
+from optocool.config import ConfigError
+from optocool.loading import config_from_dict
 
 GOLDEN_FILE = Path(__file__).parent / "data" / "golden_trajectories.json"
 GOLDEN_EVERY, GOLDEN_STEPS = 50, 300
