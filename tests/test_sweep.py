@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from optocool import cli, fmus
-from optocool.config import CONFIG_DIR, ConfigError, load_config
+from optocool.config import ConfigError
+from optocool.loading import CONFIG_DIR, load_config
 from optocool.studies import sweep as sweep_mod
 
 #: the tiny trial of the issue: 2 epochs of 8 x 50 steps, greedy test on 16 x 100 steps
@@ -220,7 +221,7 @@ def test_an_fmu_built_after_loading_another_has_its_binaries(tmp_path, fmu_b1):
     import zipfile
 
     code = (
-        "import sys; from optocool import fmus; from optocool.config import load_config; "
+        "import sys; from optocool import fmus; from optocool.loading import load_config; "
         "from optocool.fmi import FMUInstance; FMUInstance(sys.argv[1]).close(); "
         "print(fmus.ensure_fmu(load_config('four_mode_linear'), 2, out=sys.argv[2], quiet=True))"
     )

@@ -14,8 +14,9 @@ import torch
 import optocool.training.engine as engine_mod
 import optocool.training.ppo as ppo_mod
 from conftest import B_BATCH, ROOT
-from optocool.config import ConfigError, load_config
+from optocool.config import ConfigError
 from optocool.env import CoolingEnv
+from optocool.loading import load_config
 from optocool.policy import make_policy
 from optocool.training.checkpoint import load_policy
 from optocool.training.engine import RolloutBuffers, collect, train
@@ -154,8 +155,8 @@ def test_a_bad_teacher_is_named_in_one_line(kw, words):
 @pytest.mark.parametrize(
     "override, words",
     [
-        ("train.teacher_rollouts=0", "train.teacher_rollouts = 0, teacher_updates = 300: must be in"),
-        ("train.teacher_updates=0", "train.teacher_rollouts = 1, teacher_updates = 0: must be in"),
+        ("train.teacher_rollouts=0", "train.teacher_rollouts = 0: must be in [1, 100]"),
+        ("train.teacher_updates=0", "train.teacher_updates = 0: must be in [1, 1e6]"),
         ("train.teacher_lr=0.0", "train.teacher_lr = 0.0: must be a finite number in (0, 1]"),
         ("train.teacher_params='x.json'", "train.teacher_params = 'x.json': needs a train.teacher"),
     ],
