@@ -56,6 +56,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "optocool.noise_file",
     ),
     "env": (
+        "optocool.kalman",
         "optocool.env",
         "optocool.policy",
         "optocool.envs",

@@ -121,7 +121,8 @@ class PolicyConfig:
     """Hidden layer widths: (60, 60) for one mode, (100, 100) for four in the paper."""
     observation: str = "collective"
     """'collective': (Q, Qdot) (paper); 'full': every (q_j, w_j p_j), for comparison; 'signal': the
-    detector's noisy y_k = Q + sqrt(S/dt) xi_k only (plant.imprecision S; Qdot not measured)."""
+    detector's noisy y_k = Q + sqrt(S/dt) xi_k only (plant.imprecision S; Qdot not measured);
+    'filter': the Kalman filter's estimate of every (q_j, w_j p_j) from (Q, Qdot) and the drives."""
     obs_scale: float = 0.0
     """Divide observations by this fixed scale; 0 means the thermal rms sqrt(sum_j (nbar_j+1/2))."""
     kind: str = "mlp"
@@ -556,6 +557,12 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         (
             p.observation in OBSERVATIONS,
             f"policy.observation = {p.observation!r}: must be {observation_names()}",
+        ),
+        (
+            not (p.observation in OBSERVATIONS and OBSERVATIONS[p.observation].filtered)
+            or (cfg.plant.coupling == "linear" and not cfg.plant.cavity),
+            f"policy.observation = {p.observation!r}: the Kalman filter's model needs "
+            "plant.coupling = 'linear' and plant.cavity = false",
         ),
         _widths("policy.hidden", p.hidden),
     ]

@@ -10,7 +10,10 @@ Spaces
     (paper, ``policy.observation = 'collective'``; for one mode this is (q, qdot)), or (B, 2N) =
     (q_1..q_N, w_1 p_1..w_N p_N) / scale with ``'full'``, or (B, 1) = y / scale with ``'signal'``:
     the detector's signal y_k = Q(t_k) + sqrt(S/dt) xi_k only (Qdot is not measured; the plant's
-    ``detect``, ``imprecision`` and ``backaction``, docs/theory.md section 8). ``scale`` is fixed (``obs_scale()``:
+    ``detect``, ``imprecision`` and ``backaction``, docs/theory.md section 8), or with ``'filter'``
+    (B, 2N) laid out as ``'full'``: the posterior mean of :class:`optocool.kalman.KalmanFilter` fed
+    the collective measurement ``measured`` (as a controller sees it: float32, / scale, times scale)
+    and the applied drives since the reset. ``scale`` is fixed (``obs_scale()``:
     the thermal rms sqrt(sum_j (nbar_j + 1/2)) unless configured).
     action: integers in [0, n_actions), mapped to drive levels by ``ExperimentConfig.drive_levels``.
 Start state
@@ -44,6 +47,7 @@ from optocool_plant.params import PlantConfig
 from optocool.config import ExperimentConfig
 from optocool.fmi import FMUError, FMUPlant
 from optocool.fmus import ensure_fmu
+from optocool.kalman import KalmanFilter
 from optocool.observations import OBSERVATIONS
 
 #: cooled training starts (``train.cooled_starts``): energy factor 10^U(COOLED_LOG10_MIN, 0) on the thermal state
@@ -113,7 +117,11 @@ class CoolingEnv:
         self._inputs = self.plant.inputs  # (drive, normals) views, filled in place each step
         self.levels = cfg.drive_levels()
         self.scale = cfg.obs_scale()
-        self._read = OBSERVATIONS[cfg.policy.observation].read
+        spec = OBSERVATIONS[cfg.policy.observation]
+        self._read = OBSERVATIONS[spec.filtered or spec.name].read
+        # 'filter': the Kalman filter of the plant's model, fed what is measured and the applied drive
+        self.filter = KalmanFilter(cfg.plant, spec.filtered) if spec.filtered else None
+        self.measured = None  # the last measurement as a controller sees it, (B, m) float32 scaled
         # what the model-based baselines decode (Q, Qdot) from (optocool.controllers.baselines)
         self.full = cfg.policy.observation == "full"
         self.signal = cfg.policy.observation == "signal"
@@ -128,8 +136,20 @@ class CoolingEnv:
     def seed(self, seed: int):
         self.rng = np.random.Generator(np.random.PCG64(seed))
 
-    def _obs(self, Q, Qd) -> np.ndarray:
-        return (self._read(Q, Qd, self.plant, self.omega) / self.scale).astype(np.float32)
+    def _obs(self, Q, Qd, drive=None) -> np.ndarray:
+        """The observation after a reset (``drive`` None) or a step with ``drive`` (B,) applied."""
+        self.measured = (self._read(Q, Qd, self.plant, self.omega) / self.scale).astype(np.float32)
+        if self.filter is None:
+            return self.measured
+        y = np.asarray(self.measured, dtype=float) * self.scale  # what a model-based controller decodes
+        if drive is None:
+            self.filter.reset(y)
+        else:
+            self.filter.predict(drive)
+            self.filter.update(y)
+        n = self.n_modes
+        m = self.filter.m
+        return (np.concatenate([m[:, :n], m[:, n:] * self.omega], axis=1) / self.scale).astype(np.float32)
 
     def reset(self, q0=None, p0=None, alpha0=None) -> tuple[np.ndarray, np.ndarray]:
         """New thermal batch (or the given state (q0, p0) (B, N), and cavity field ``alpha0`` (B,)
@@ -186,7 +206,7 @@ class CoolingEnv:
         d[...] = drive
         Q, Qd, e = self.plant.step_inputs(with_energy=True)
         self.t += 1
-        return self._obs(Q, Qd), e.copy()
+        return self._obs(Q, Qd, d), e.copy()
 
     def energies(self) -> np.ndarray:
         """Per-mode energies (B, N) [quanta]."""

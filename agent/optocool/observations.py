@@ -8,6 +8,10 @@ name           entries   information   the observation o_t (units: the plant's, 
 collective     2         observation   (Q, Qdot) = (sum_j c_j q_j, sum_j c_j omega_j p_j): the paper's
 full           2N        full state    (q_1 .. q_N, omega_1 p_1 .. omega_N p_N): every mode (an oracle)
 signal         1         observation   y_k = Q(t_k) + sqrt(S / dt) xi_k: the detector's noisy signal only
+filter         2N        observation   (m_q1 .. m_qN, omega_1 m_p1 .. omega_N m_pN): the posterior mean m_t of
+                                       the Kalman filter of the plant's model fed the collective (Q, Qdot)
+                                       up to t and the applied drives (optocool.kalman): laid out as
+                                       'full', it is the physicist's estimate of that state
 =============  ========  ============  ==================================================================
 
 ``c_j``: plant.detect; ``S``: plant.imprecision (docs/theory.md section 8). The information class
@@ -41,6 +45,10 @@ class Observation:
     detection weights plant.detect)"""
     imprecise: bool = False
     """carries the detector's imprecision noise S / dt (y_k = Q(t_k) + sqrt(S/dt) xi_k)"""
+    filtered: str = ""
+    """'' or the measured observation a Kalman filter of the plant reads (``read`` and ``matrix``
+    are that one's): the controller then sees the filter's posterior mean, laid out as 'full'
+    (linear coupling, free space; optocool.env)"""
 
 
 def _collective_matrix(w, c):
@@ -95,7 +103,19 @@ register(
 )
 
 
+register(
+    Observation(
+        "filter",
+        lambda n: 2 * n,
+        "observation",
+        read=OBSERVATIONS["collective"].read,
+        matrix=_collective_matrix,
+        filtered="collective",
+    )
+)
+
+
 def names() -> str:
-    """The allowed names, for error messages: 'collective', 'full' or 'signal'."""
+    """The allowed names, for error messages: 'collective', 'full', 'signal' or 'filter'."""
     q = [repr(k) for k in OBSERVATIONS]
     return ", ".join(q[:-1]) + " or " + q[-1]

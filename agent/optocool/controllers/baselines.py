@@ -33,21 +33,12 @@ Controllers
                             advanced by a phase lead (bang-bang with lead 0, threshold 0).
     :func:`learned_controller`  a trained run's greedy policy (``PolicyController``).
 
-Kalman filter (:class:`ModelBased`). State x = (q_1..q_N, p_1..p_N). Over one step with the level
-I held, x' = Phi(D) x + b I + w with w ~ N(0, Sigma(D)), D = 0 (linear) or D_j = 2 g2_j I (quadratic),
-b_j = -g_j (uq_j, up_j) (linear) or 0 (quadratic); Phi, u, Sigma are the core's closed forms for the
-communication step dt; Sigma includes the detector's backaction noise S_F (``plant.backaction``).
-Measurement y = H x = (sum_j c_j q_j, sum_j c_j w_j p_j) (c_j = ``plant.detect``), or with
-``policy.observation = 'signal'`` the detector signal y = sum_j c_j q_j + noise of variance S/dt
-(``plant.imprecision``), which the filter adds to R. The collective measurement is noiseless;
-the filter uses R = r^2 1 with r = ``meas_sd`` = 1e-5 as a regulariser (it keeps the
-innovation covariance invertible; it is above the float32 rounding of the observation, <= 1.2e-6 at
-thermal amplitudes, and far below the per-step process noise in Qdot, ~0.04). Initial prior: the
-thermal state, mean 0 and covariance (nbar_j + 1/2) 1, which is exactly how the test set is drawn,
-so the filter is the exact Bayes posterior (linear-Gaussian plant, known inputs). The update uses the
-Joseph form. With linear coupling the covariance does not depend on the data or the actions and is
-shared by the batch; with quadratic coupling Phi depends on the chosen level and each trajectory
-carries its own covariance.
+Kalman filter (:class:`ModelBased`): :class:`optocool.kalman.KalmanFilter`, the one filter of the
+plant's model (its equations, prior and regulariser ``meas_sd`` = 1e-5 are documented there), fed
+the measurement (Q, Qdot), or with ``policy.observation = 'signal'`` the detector signal y (its
+imprecision S/dt added to R), and the applied levels. It is the exact Bayes posterior of the
+linear-Gaussian plant with known inputs (the prior is how the test set is drawn). With linear
+coupling its covariance is shared by the batch; with quadratic coupling each trajectory carries its own.
 
 Decision (one-step lookahead). With posterior mean m and covariance P, choose the level minimising
     J(I) = E[x'^T S x' | m, P] + rho I^2
@@ -72,18 +63,22 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from optocool.config import ConfigError, ExperimentConfig
-from optocool.controllers.limits import equilibrium, lqr, measurement_noise, observation_matrix, state_space
+from optocool.controllers.limits import equilibrium, lqr
 from optocool.controllers.rollout import Controller, PolicyController
 from optocool.env import CoolingEnv
+from optocool.kalman import MEAS_SD, KalmanFilter
 from optocool.training.checkpoint import CheckpointError, load_policy
 
 
 # ============================================================================ helpers
 def measurement(obs: np.ndarray, env: CoolingEnv) -> tuple[np.ndarray, np.ndarray]:
     """(Q, Qdot) in physical units (float64, (B,) each) from an observation as the policy sees it
-    (with ``policy.observation = 'signal'`` Qdot is not measured: use :func:`measured_vector`)."""
+    (with ``policy.observation = 'signal'`` Qdot is not measured: use :func:`measured_vector`; with
+    'filter' the policy sees the env's estimate, and this is the measurement ``env.measured``)."""
     if getattr(env, "signal", False):
         raise ConfigError("this controller needs (Q, Qdot); policy.observation = 'signal' gives only y")
+    if getattr(env, "filter", None) is not None:  # 'filter': obs is the env's estimate; decode what it measured
+        obs = env.measured
     x = np.asarray(obs, dtype=float) * env.scale
     if env.full:  # (q_1..q_N, w_1 p_1..w_N p_N)
         n = env.n_modes
@@ -254,7 +249,7 @@ class ModelBased(Controller):
         self,
         cfg: ExperimentConfig,
         rho: float = 0.0,
-        meas_sd: float = 1e-5,
+        meas_sd: float = MEAS_SD,
         oracle: bool = False,
         name: str | None = None,
         rule: str = "energy",
@@ -283,18 +278,15 @@ class ModelBased(Controller):
         N = p.n_modes
         self.N, self.n = N, 2 * N
         self.levels = intensity_levels(cfg)
-        # --- the core's exact one-step model, one (Phi, Sigma) per level (linear: all equal)
-        D = None if self.linear else 2 * np.asarray(p.g2)[None, :] * self.levels[:, None]  # (L, N)
-        Phi, self.b, Sig = state_space(p, p.dt, D)
+        # --- the Kalman filter of the core's exact one-step model (optocool.kalman; linear: one Phi, Sigma)
+        obs_kind = "signal" if cfg.policy.observation == "signal" else "collective"
+        self.kf = KalmanFilter(p, obs_kind, meas_sd, levels=self.levels)  # + the imprecision S/dt for 'signal'
+        self.b = self.kf.b
         n = self.n
         if self.linear:
-            self.Phi, self.Sigma = Phi[0], Sig[0]
+            self.Phi = self.kf.Phi
         else:
-            self.Phi_tab, self.Sigma_tab = Phi, Sig
-        obs_kind = "signal" if cfg.policy.observation == "signal" else "collective"
-        self.H = observation_matrix(p, obs_kind)
-        self.R = measurement_noise(p, obs_kind, meas_sd)  # + the imprecision S/dt for 'signal'
-        self.P0 = np.diag(np.concatenate([np.asarray(p.nbar) + 0.5] * 2))
+            Phi, Sig = self.kf.Phi_tab, self.kf.Sigma_tab
         # --- decision cost
         if rule == "lqr":
             self.S = solve_discrete_are(self.Phi, self.b[:, None], 0.5 * np.eye(n), np.array([[rho]]))
@@ -306,44 +298,30 @@ class ModelBased(Controller):
         else:
             self._M = np.einsum("aji,jk,akl->ail", Phi, self.S, Phi)  # Phi^T S Phi
             self._trS = np.einsum("jk,akj->a", self.S, Sig)  # tr(S Sigma)
-        self.m = None
-        self.P = None
 
     # ------------------------------------------------------------------ filter
-    def reset(self, env, obs):
-        self.m = np.zeros((env.batch, self.n))
-        self.P = self.P0.copy() if self.linear else np.broadcast_to(self.P0, (env.batch, self.n, self.n)).copy()
-        self._update(obs, env)
+    @property
+    def m(self) -> np.ndarray | None:
+        """The filter's posterior mean (B, 2N)."""
+        return self.kf.m
 
-    def _update(self, obs, env):
-        y = measured_vector(obs, env)
-        H, P = self.H, self.P
-        PHt = P @ H.T  # (..., n, 2)
-        Sinn = H @ PHt + self.R  # (..., m, m)
-        K = np.linalg.solve(Sinn, np.swapaxes(PHt, -1, -2))  # S^-1 (P H^T)^T = K^T
-        K = np.swapaxes(K, -1, -2)  # (..., n, 2)
-        innov = y - self.m @ H.T
-        if K.ndim == 2:
-            self.m = self.m + innov @ K.T
-        else:
-            self.m = self.m + np.einsum("bij,bj->bi", K, innov)
-        A = np.eye(self.n) - K @ H
-        P = A @ P @ np.swapaxes(A, -1, -2) + K @ self.R @ np.swapaxes(K, -1, -2)
-        self.P = 0.5 * (P + np.swapaxes(P, -1, -2))
+    @property
+    def P(self) -> np.ndarray | None:
+        """The filter's posterior covariance."""
+        return self.kf.P
+
+    def reset(self, env, obs):
+        self.kf.reset(measured_vector(obs, env))
 
     def observe(self, obs, actions, env):
         if self.oracle:
             return
         if self.linear:  # the applied drive: the action's level, or the drive itself (not quantised)
             u = self.levels[np.asarray(actions, dtype=np.int64)] if self.quantised else np.asarray(actions, float)
-            self.m = self.m @ self.Phi.T + u[:, None] * self.b
-            self.P = self.Phi @ self.P @ self.Phi.T + self.Sigma
+            self.kf.predict(u)
         else:
-            a = np.asarray(actions, dtype=np.int64)
-            Phi = self.Phi_tab[a]
-            self.m = np.einsum("bij,bj->bi", Phi, self.m)
-            self.P = Phi @ self.P @ np.swapaxes(Phi, -1, -2) + self.Sigma_tab[a]
-        self._update(obs, env)
+            self.kf.predict_levels(actions)
+        self.kf.update(measured_vector(obs, env))
 
     # ------------------------------------------------------------------ decision
     def estimate(self, env) -> tuple[np.ndarray, np.ndarray | float]:
@@ -400,7 +378,7 @@ class LinearFeedback(ModelBased):
         offset: float = 0.0,
         oracle: bool = False,
         quantised: bool = True,
-        meas_sd: float = 1e-5,
+        meas_sd: float = MEAS_SD,
         name: str | None = None,
         gain: float = 1.0,
     ):

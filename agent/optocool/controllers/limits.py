@@ -47,68 +47,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 
-from optocool_plant.core import backaction_covariance, exact_coefficients
 from optocool_plant.params import PlantConfig
 
 from optocool.config import ConfigError
 from optocool.env import equilibrium_state
+from optocool.kalman import measurement_noise, observation_matrix, state_space
 from optocool.observations import OBSERVATIONS
-from optocool.observations import names as observation_names
 
 
 # ============================================================================ the linear model
-def state_space(plant: PlantConfig, dt: float | None = None, D=None):
-    """The core's exact one-step model in matrix form: (Phi (L, 2N, 2N), b (2N,), Sigma (L, 2N, 2N)).
-
-    State ordering (q_1..q_N, p_1..p_N). ``D`` (L, N): spring shifts, one row per held level
-    (quadratic coupling); None = no shift (L = 1). Sigma includes the detector's backaction noise
-    (``plant.backaction``; computed without spring shift). b is the response to a unit held drive for linear
-    coupling (F_j = -g_j u), zero for quadratic coupling. Free space only (the drive is the intensity).
-    """
-    dt = plant.dt if dt is None else float(dt)
-    N = plant.n_modes
-    n = 2 * N
-    D = np.zeros((1, N)) if D is None else np.atleast_2d(np.asarray(D, dtype=float))
-    L = D.shape[0]
-    w = np.asarray(plant.omega)
-    c = exact_coefficients(w[None, :], np.asarray(plant.gamma)[None, :], D, np.asarray(plant.nbar)[None, :], dt)
-    Phi = np.zeros((L, n, n))
-    Sig = np.zeros((L, n, n))
-    iq, ip = np.arange(N), N + np.arange(N)
-    for (r, k), key in (((iq, iq), "phi11"), ((iq, ip), "phi12"), ((ip, iq), "phi21"), ((ip, ip), "phi22")):
-        Phi[:, r, k] = np.broadcast_to(c[key], (L, N))
-    Sig[:, iq, iq] = np.broadcast_to(c["Sqq"], (L, N))
-    Sig[:, iq, ip] = Sig[:, ip, iq] = np.broadcast_to(c["Sqp"], (L, N))
-    Sig[:, ip, ip] = np.broadcast_to(c["Spp"], (L, N))
-    if plant.backaction > 0:  # the detector's force noise, common to the modes (linear coupling: D = 0)
-        Sig += backaction_covariance(plant, dt)[None]
-    b = np.zeros(n)
-    if plant.coupling == "linear":
-        g = np.asarray(plant.g)
-        b[iq] = -g * np.broadcast_to(c["uq"][0], (L, N))[0]
-        b[ip] = -g * np.broadcast_to(c["up"][0], (L, N))[0]
-    return Phi, b, Sig
-
-
-def observation_matrix(plant: PlantConfig, observation: str = "collective") -> np.ndarray:
-    """H with y = H x: 'collective' (Q, Qdot) = (sum_j c_j q_j, sum_j c_j w_j p_j), (2, 2N); 'full'
-    every (q_j, w_j p_j), (2N, 2N) (the state itself, up to scaling); 'signal' Q only, (1, 2N)
-    (its imprecision noise: :func:`measurement_noise`). c_j = ``plant.detect``."""
-    if observation not in OBSERVATIONS:
-        raise ConfigError(f"observation = {observation!r}: must be {observation_names()}")
-    return OBSERVATIONS[observation].matrix(np.asarray(plant.omega, float), np.asarray(plant.detect, dtype=float))
-
-
-def measurement_noise(plant: PlantConfig, observation: str, meas_sd: float = 0.0) -> np.ndarray:
-    """R, the covariance of the measurement noise of y_k: meas_sd^2 1 plus, for 'signal', the
-    detector's imprecision S / dt (y_k = Q(t_k) + sqrt(S/dt) xi_k)."""
-    m = observation_matrix(plant, observation).shape[0]
-    R = float(meas_sd) ** 2 * np.eye(m)
-    if OBSERVATIONS[observation].imprecise:
-        R += plant.imprecision / plant.dt
-    return R
-
-
+# (its matrices: optocool.kalman.state_space, observation_matrix, measurement_noise)
 def dark_modes(plant: PlantConfig, observation: str = "collective") -> dict:
     """The mode combinations no controller can cool: ``undriven`` ones (orthogonal to the drive's
     g within a group of exactly degenerate modes, equal (w, gamma, nbar), or a lone mode with

@@ -17,7 +17,7 @@ from scipy.linalg import solve_discrete_lyapunov
 
 from optocool_plant.core import exact_coefficients
 
-from optocool.controllers.limits import state_space
+from optocool.kalman import state_space
 
 
 def cold_damping_energy(nbar: float, gamma: float, G: float) -> float:
