@@ -170,7 +170,7 @@ def test_gaussian_head_against_hand_computed_logits_and_its_greedy_action():
 
 
 # ------------------------------------------------------------------ training through the FMU
-def ppo_cfg(**train_kw):
+def ppo_cfg(anchor: float = 0.0, **train_kw):
     cfg = config_from_dict(
         {
             "policy": {"kind": "history", "history": 4, "stride": 2, "hidden": [32, 32]},
@@ -178,7 +178,7 @@ def ppo_cfg(**train_kw):
             "ppo": {"minibatch": 256, "sample_fraction": 0.5, "update_epochs": 2, "critic_hidden": [32]},
         }
     )
-    return replace(cfg, train=replace(cfg.train, **train_kw))
+    return replace(cfg, train=replace(cfg.train, **train_kw), ppo=replace(cfg.ppo, anchor=anchor, anchor_decay=0.7))
 
 
 @pytest.fixture(scope="module")
@@ -186,9 +186,10 @@ def fmu16(build_fmu):
     return build_fmu("four_mode_linear", B)
 
 
-@pytest.mark.parametrize("lr_final_factor", [1.0, 0.25])
-def test_ppo_resume_after_a_kill_is_bit_identical(fmu16, tmp_path, monkeypatch, lr_final_factor):
-    kw = dict(steps=60, epochs=4, checkpoint_every=2, seed=5, lr_final_factor=lr_final_factor)
+@pytest.mark.parametrize("lr_final_factor, anchor", [(1.0, 0.0), (0.25, 0.0), (1.0, 1.0)])
+def test_ppo_resume_after_a_kill_is_bit_identical(fmu16, tmp_path, monkeypatch, lr_final_factor, anchor):
+    """Also with the anchor (ppo.anchor > 0), whose weights and update count are checkpoint state."""
+    kw = dict(steps=60, epochs=4, checkpoint_every=2, seed=5, lr_final_factor=lr_final_factor, anchor=anchor)
     straight = train(ppo_cfg(**kw), tmp_path / "straight", progress=False, fmu_path=fmu16)
     real, calls = ppo_mod.gae, {"n": 0}
 
@@ -205,8 +206,9 @@ def test_ppo_resume_after_a_kill_is_bit_identical(fmu16, tmp_path, monkeypatch, 
     resumed = train(ppo_cfg(**kw), tmp_path / "killed", resume=True, progress=False, fmu_path=fmu16)
     a = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=True)
     b = torch.load(tmp_path / "killed" / "checkpoint.pt", weights_only=True)
-    for part in ("policy", "critic"):
+    for part in ("policy", "critic") + (("anchor",) if anchor else ()):
         assert all(torch.equal(a[part][k], b[part][k]) for k in a[part])
+    assert a.get("anchor_updates") == b.get("anchor_updates") == (4 if anchor else None)
     assert [h["mean_return"] for h in straight["history"]] == [h["mean_return"] for h in resumed["history"]]
     assert set(a) >= {"format", "config", "epoch", "policy", "critic", "optimizer", "rng", "history"}
     # the schedule: the last epoch's Adam step used lr_final_factor x train.lr (constant for 1)
@@ -424,3 +426,89 @@ def test_cooled_training_starts_draw_from_the_documented_distribution(fmu16):
     assert np.var(np.log10(e)) - np.var(np.log10(et)) > 0.8 * L**2 / 12
     with pytest.raises(ValueError, match="at most the batch"):
         CoolingEnv.displaced_states(env, B, 1)
+
+
+# ------------------------------------------------------------------ the anchor to the warm start
+def _toy_buffers(T=40, Bt=8, D=2, N=4, seed=0):
+    """A synthetic rollout (random observations, actions, energies and states) for PPO.update."""
+    from optocool.training.engine import RolloutBuffers
+
+    rng = np.random.default_rng(seed)
+    buf = RolloutBuffers.allocate(T, Bt, D, N, True)
+    buf.obs[...] = rng.standard_normal(buf.obs.shape)
+    buf.act[...] = rng.integers(0, 11, buf.act.shape)
+    buf.E[...] = rng.exponential(10.0, buf.E.shape) + 0.1
+    buf.state[...] = rng.standard_normal(buf.state.shape)
+    return buf
+
+
+def _toy_ppo(anchor=0.0, decay=1.0, lr=3e-3):
+    cfg = config_from_dict(
+        {
+            "policy": {"hidden": [16]},
+            "train": {"algorithm": "ppo", "lr": lr},
+            "ppo": {"minibatch": 64, "sample_fraction": 1.0, "update_epochs": 2, "critic_hidden": [8]},
+        }
+    )
+    cfg = replace(cfg, ppo=replace(cfg.ppo, anchor=anchor, anchor_decay=decay))
+    torch.manual_seed(0)
+    policy = make_policy(cfg, cfg.obs_dim)
+    return ppo_mod.PPO(cfg, policy, torch.device("cpu")), policy
+
+
+def _kl_to(policy, anchor, obs):
+    with torch.no_grad():
+        return float(ppo_mod.anchor_kl(policy(obs), torch.log_softmax(anchor(obs), dim=-1)))
+
+
+def test_anchor_weight_zero_computes_nothing_and_changes_nothing():
+    """ppo.anchor = 0: no anchor is frozen or checkpointed, and the update does not depend on the
+    (unused) decay: the same weights bit for bit."""
+    buf = _toy_buffers()
+    out = []
+    for decay in (1.0, 0.5):
+        algo, policy = _toy_ppo(0.0, decay)
+        stats = algo.update(buf, torch.Generator().manual_seed(1))
+        assert algo.anchor is None and "anchor_kl" not in stats
+        assert set(algo.state_dict()) == {"optimizer", "critic"}
+        out.append([p.detach().clone() for p in policy.parameters()])
+    assert all(torch.equal(a, b) for a, b in zip(*out))
+
+
+def test_anchor_kl_against_hand_computed_value_and_its_schedule():
+    logp0 = torch.log(torch.tensor([[0.5, 0.5], [0.9, 0.1]]))
+    logits = torch.log(torch.tensor([[0.25, 0.75], [0.5, 0.5]]))
+    kl = lambda p, q: sum(a * math.log(a / b) for a, b in zip(p, q))  # noqa: E731
+    want = (kl([0.5, 0.5], [0.25, 0.75]) + kl([0.9, 0.1], [0.5, 0.5])) / 2
+    assert float(ppo_mod.anchor_kl(logits, logp0)) == pytest.approx(want, rel=1e-6)
+    algo, _ = _toy_ppo(2.0, 0.5)
+    buf = _toy_buffers()
+    ws = [algo.update(buf, torch.Generator().manual_seed(k))["anchor_weight"] for k in range(3)]
+    assert ws == [2.0, 1.0, 0.5]
+    assert algo.state_dict()["anchor_updates"] == 3
+
+
+def test_anchor_pulls_a_perturbed_policy_back_toward_its_warm_start():
+    """The anchor is frozen at the first update (the warm start); the policy is then pushed away
+    (its weights perturbed); further updates on the same rollout with the anchor bring its KL to
+    the warm start down to a small fraction, without the anchor (weight 0, same start) they do not."""
+    buf = _toy_buffers()
+    obs = torch.from_numpy(buf.obs.reshape(-1, buf.obs.shape[-1]))
+    kls = {}
+    for w in (0.0, 5.0):
+        algo, policy = _toy_ppo(anchor=5.0, decay=1.0)
+        algo.update(buf, torch.Generator().manual_seed(0))  # freezes pi_0, one anchored update
+        anchor = algo.anchor
+        with torch.no_grad():
+            for p in policy.parameters():
+                p.add_(0.5 * torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel())))
+        start = _kl_to(policy, anchor, obs)
+        algo.cfg = replace(algo.cfg, ppo=replace(algo.cfg.ppo, anchor=w))
+        algo.anchor = anchor if w else None
+        for k in range(15):
+            algo.update(buf, torch.Generator().manual_seed(10 + k))
+        kls[w] = (start, _kl_to(policy, anchor, obs))
+    (s0, e0), (s1, e1) = kls[0.0], kls[5.0]
+    assert s0 == s1 and s0 > 0.1  # the same perturbed start, well away from the warm start
+    assert e1 < 0.25 * s1, kls
+    assert e0 > 0.6 * s0, kls

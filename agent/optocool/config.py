@@ -268,6 +268,11 @@ class PPOConfig:
     """Clip the global gradient norm to this."""
     critic_hidden: tuple[int, ...] = (128, 128)
     """Hidden widths of the critic."""
+    anchor: float = 0.0
+    """Weight w_0 of the anchor to the policy PPO starts from (the warm start): the loss adds
+    w_k mean_x KL(pi_0(.|x) || pi_theta(.|x)) in update k = 0, 1, ..; 0 = off (bit-identical)."""
+    anchor_decay: float = 0.95
+    """Annealing of the anchor's weight per update: w_k = anchor * anchor_decay^k, in (0, 1]."""
 
 
 @dataclass(frozen=True)
@@ -537,6 +542,8 @@ def _check(cfg: ExperimentConfig) -> ExperimentConfig:
         (0 <= o.value_coef < 1e6, f"ppo.value_coef = {o.value_coef}: must be in [0, 1e6)"),
         (0 <= o.entropy_coef < 1e3, f"ppo.entropy_coef = {o.entropy_coef}: must be in [0, 1e3)"),
         (0 < o.max_grad_norm < 1e6, f"ppo.max_grad_norm = {o.max_grad_norm}: must be in (0, 1e6)"),
+        (0 <= o.anchor < 1e6, f"ppo.anchor = {o.anchor}: must be in [0, 1e6)"),
+        (0 < o.anchor_decay <= 1, f"ppo.anchor_decay = {o.anchor_decay}: must be in (0, 1]"),
         _widths("ppo.critic_hidden", o.critic_hidden),
         (
             t.return_baseline in ("paper", "batch", "none"),

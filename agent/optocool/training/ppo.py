@@ -12,6 +12,17 @@ plant state s_t = (q_j, p_j))::
     with rho = pi_theta(a|x) / pi_old(a|x), A normalised per minibatch, the gradient norm clipped
     to ppo.max_grad_norm.
 
+Anchor (``ppo.anchor`` w_0 > 0; DAPG-style, Rajeswaran et al. 2018, with a KL in place of the
+demonstrations' likelihood): update k = 0, 1, .. adds
+
+        w_k mean_x KL(pi_0(.|x) || pi_theta(.|x)),    w_k = w_0 ppo.anchor_decay^k
+
+over the minibatch, pi_0 the policy the first update starts from (after a warm start
+``train.teacher``, the clone), frozen; so fine-tuning stays near the warm start early and is
+released as w_k decays. ``anchor_kl`` in the epoch's statistics. With w_0 = 0 nothing of it is
+computed (bit-identical to PPO without it). Checkpoint state with it: ``anchor`` (pi_0's weights)
+and ``anchor_updates`` (k).
+
 The actor sees only the task's observation (through its features: ``policy.kind``); the critic sees
 the true state, which is legitimate in simulation and makes the value of the log-energy reward a
 simple function (roughly ln E minus its floor). Checkpoint state: ``optimizer`` (actor and critic
@@ -19,6 +30,8 @@ parameters in one Adam) and ``critic`` (its weights).
 """
 
 from __future__ import annotations
+
+import copy
 
 import numpy as np
 import torch
@@ -60,6 +73,12 @@ def ppo_loss(
     return loss, parts
 
 
+def anchor_kl(logits: torch.Tensor, anchor_logp: torch.Tensor) -> torch.Tensor:
+    """mean over rows of KL(pi_0 || pi_theta) = sum_a pi_0(a) (ln pi_0(a) - ln pi_theta(a)), from the
+    policy's logits and the anchor's log-probabilities (n, A)."""
+    return (anchor_logp.exp() * (anchor_logp - torch.log_softmax(logits, dim=-1))).sum(-1).mean()
+
+
 def critic_features(state: torch.Tensor, n_modes: int) -> torch.Tensor:
     """phi(s) for full states (..., 2N) = (q_1..q_N, p_1..p_N): (q/sqrt(E), p/sqrt(E), ln E_j, ln E)."""
     q, p = state[..., :n_modes], state[..., n_modes:]
@@ -80,16 +99,34 @@ class PPO:
         self.critic = mlp(3 * self.N + 1, cfg.ppo.critic_hidden, 1).to(device)
         self.params = list(policy.parameters()) + list(self.critic.parameters())
         self.optimizer = torch.optim.Adam(self.params, lr=cfg.train.lr, eps=1e-5)
+        self.anchor: nn.Module | None = None  # pi_0, frozen at the first update (ppo.anchor > 0)
+        self.anchor_updates = 0
 
     def state_dict(self) -> dict:
-        return {
+        out = {
             "optimizer": self.optimizer.state_dict(),
             "critic": {k: v.detach().cpu() for k, v in self.critic.state_dict().items()},
         }
+        if self.anchor is not None:
+            out["anchor"] = {k: v.detach().cpu().clone() for k, v in self.anchor.state_dict().items()}
+            out["anchor_updates"] = self.anchor_updates
+        return out
 
     def load_state_dict(self, ck: dict) -> None:
         self.critic.load_state_dict(ck["critic"])
         self.optimizer.load_state_dict(ck["optimizer"])
+        if "anchor" in ck:
+            self._freeze_anchor()
+            self.anchor.load_state_dict(ck["anchor"])
+            self.anchor_updates = int(ck["anchor_updates"])
+
+    def _freeze_anchor(self) -> None:
+        self.anchor = copy.deepcopy(self.policy).requires_grad_(False)
+
+    def anchor_weight(self) -> float:
+        """w_k of this update (0: no anchor)."""
+        pc = self.cfg.ppo
+        return pc.anchor * pc.anchor_decay**self.anchor_updates if pc.anchor > 0 else 0.0
 
     @torch.no_grad()
     def _chunked(self, fn, x: torch.Tensor) -> torch.Tensor:
@@ -108,6 +145,11 @@ class PPO:
             # pi_old only where it is used (row-wise, the same numbers as over the whole rollout)
             old_logp = self._chunked(lambda x: torch.log_softmax(policy(x), dim=-1), X)
             old_logp = old_logp.gather(1, act[:, None]).squeeze(1)
+            w_anchor = self.anchor_weight()
+            if w_anchor > 0:
+                if self.anchor is None:
+                    self._freeze_anchor()
+                anchor_logp = self._chunked(lambda x: torch.log_softmax(self.anchor(x), dim=-1), X)
             C = critic_features(torch.from_numpy(buf.state), self.N)  # (T+1, B, 3N+1)
             C = C.reshape((T + 1) * B, C.shape[-1])
             V = self._chunked(lambda x: critic(x).squeeze(-1), C).reshape(T + 1, B).double().numpy()
@@ -125,8 +167,9 @@ class PPO:
                 a = adv_t[mb]
                 a = (a - a.mean()) / (a.std() + 1e-8) if a.numel() > 1 else a
                 d = self.device
+                logits = policy(X[mb].to(d))
                 loss, parts = ppo_loss(
-                    policy(X[mb].to(d)),
+                    logits,
                     act[mb].to(d),
                     old_logp[mb].to(d),
                     a.to(d),
@@ -136,6 +179,10 @@ class PPO:
                     pc.value_coef,
                     pc.entropy_coef,
                 )
+                if w_anchor > 0:
+                    kl = anchor_kl(logits, anchor_logp[mb].to(d))
+                    loss = loss + w_anchor * kl
+                    parts["anchor_kl"] = float(kl.detach())
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 nn.utils.clip_grad_norm_(self.params, pc.max_grad_norm)
@@ -145,6 +192,9 @@ class PPO:
                     sums[k] = sums.get(k, 0.0) + v
                 steps += 1
         stats = {k: v / steps for k, v in sums.items()}
+        if w_anchor > 0:
+            stats["anchor_weight"] = w_anchor
+            self.anchor_updates += 1
         R = r.sum(axis=0)
         stats.update(
             {
