@@ -291,7 +291,12 @@ def test_greedy_validation_keeps_the_best_policy_and_evaluate_uses_it(fmu16, tmp
     scores = [h["validation_energy"] for h in out["history"]]
     assert len(scores) == 4 and all(np.isfinite(scores))
     k = int(np.argmin(scores))
-    assert out["best"] == {"epoch": k + 1, "energy": scores[k]}
+    ses = [h["validation_se"] for h in out["history"]]
+    assert out["best"] == {"epoch": k + 1, "energy": scores[k], "se": ses[k]}
+    assert all(0 < se < s for se, s in zip(ses, scores))
+    for j in range(1, 4):  # the paired difference to the best so far, on the same trajectories
+        assert out["history"][j]["validation_vs_best"] == pytest.approx(scores[j] - min(scores[:j]), rel=1e-9)
+        assert out["history"][j]["validation_vs_best_se"] > 0
     best = torch.load(tmp_path / "run" / "best.pt", weights_only=True)
     assert best["epoch"] == k + 1
     _, pol, ck = load_policy(tmp_path / "run")  # the run folder's policy is the validated one
@@ -512,3 +517,25 @@ def test_anchor_pulls_a_perturbed_policy_back_toward_its_warm_start():
     assert s0 == s1 and s0 > 0.1  # the same perturbed start, well away from the warm start
     assert e1 < 0.25 * s1, kls
     assert e0 > 0.6 * s0, kls
+
+
+def test_validation_se_matches_the_spread_over_seeds(fmu16):
+    """The validation estimator's SE (per-trajectory std / sqrt(B)) is its actual spread: over K
+    validation seeds of one fixed controller, the variance of the K scores over the mean squared
+    SE is chi^2_{K-1} / (K-1) distributed; it lies within that law's 0.1 % and 99.9 % quantiles."""
+    from scipy.stats import chi2
+
+    from optocool.controllers.baselines import ColdDamping
+    from optocool.controllers.rollout import steady_energies
+    from optocool.env import CoolingEnv
+
+    cfg = ppo_cfg()
+    K = 24
+    with CoolingEnv(cfg, B, fmu_path=fmu16) as env:
+        runs = [steady_energies(env, ColdDamping(cfg, 1.7), seed, 300) for seed in range(K)]
+    scores = np.array([m for m, _ in runs])
+    se2 = np.mean([per.var(ddof=1) / len(per) for _, per in runs])
+    np.testing.assert_allclose(scores, [per.mean() for _, per in runs], rtol=1e-12)
+    ratio = scores.var(ddof=1) / se2
+    lo, hi = chi2.ppf([0.001, 0.999], K - 1) / (K - 1)
+    assert lo < ratio < hi, (ratio, lo, hi)

@@ -200,7 +200,10 @@ class TrainConfig:
     the training and test seeds) and keep the policy with the lowest mean energy over the second
     half of those episodes in RUN/best.pt, which ``optocool evaluate`` then tests. Model
     selection on held-out data: it catches greedy failure modes (e.g. a stuck maximal kick) that
-    the sampled training rollouts do not show. Does not change the training itself."""
+    the sampled training rollouts do not show. Does not change the training itself. Every epoch's
+    score comes with its SE (``validation_se``: the per-trajectory scores' std / sqrt(B)) and,
+    against the best so far on the same trajectories (common random numbers), the difference and
+    its paired SE (``validation_vs_best``, ``validation_vs_best_se``; history and TensorBoard)."""
     validate_seed: int = 99991
     """Seed of the validation set (initial states and noise)."""
     validate_steps: int = 0

@@ -193,18 +193,29 @@ def steady_energy(env: CoolingEnv, controller: Controller, seed: int, steps: int
     """Mean total energy over the second half of ``steps`` steps of one batch of ``env`` [quanta],
     initial states and noise from PCG64(``seed``): the score of training's validation (a fixed
     validation set, one batch; the test set of :func:`rollout` is chunked by SeedSequence instead)."""
+    return steady_energies(env, controller, seed, steps)[0]
+
+
+def steady_energies(env: CoolingEnv, controller: Controller, seed: int, steps: int) -> tuple[float, np.ndarray]:
+    """(:func:`steady_energy`, each trajectory's mean total energy over the second half (B,)).
+
+    The trajectories are independent, so the score's standard error is the per-trajectory means'
+    std / sqrt(B); two policies scored on the same seed see the same initial states and noise
+    (common random numbers), so their difference has the SE of the per-trajectory differences."""
     env.rng = np.random.Generator(np.random.PCG64(seed))
     obs, _ = env.reset()
     controller.reset(env, obs)
     acc, n = 0.0, 0
+    per = np.zeros(env.batch)
     for t in range(steps):
         a = controller.act(obs, env)
         obs, e = env.step(a) if controller.quantised else env.step_drive(a)
         controller.observe(obs, a, env)
         if 2 * (t + 1) > steps:
             acc += float(e.mean())
+            per += e
             n += 1
-    return acc / max(n, 1)
+    return acc / max(n, 1), per / max(n, 1)
 
 
 # ============================================================================ worker processes

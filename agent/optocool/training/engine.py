@@ -56,7 +56,7 @@ import numpy as np
 import torch
 
 from optocool.config import ConfigError, ExperimentConfig
-from optocool.controllers.rollout import PolicyController, steady_energy
+from optocool.controllers.rollout import PolicyController, steady_energies
 from optocool.env import CoolingEnv, fmu_for
 from optocool.policy import make_policy
 from optocool.progress import tqdm
@@ -233,8 +233,22 @@ def validate(env: CoolingEnv, stepper, seed: int, steps: int, device: torch.devi
     """Deterministic rollout (``readout``) of the policy behind ``stepper`` on the fixed validation set
     (PCG64(seed)): mean total energy over the second half [quanta]
     (:func:`optocool.controllers.rollout.steady_energy`, the one rollout engine)."""
+    return validation(env, stepper, seed, steps, device, readout)[0]
+
+
+def validation(
+    env: CoolingEnv, stepper, seed: int, steps: int, device: torch.device, readout: str = "argmax"
+) -> tuple[float, np.ndarray]:
+    """(:func:`validate`'s score, the per-trajectory scores (B,)): their std / sqrt(B) is its SE."""
     ctrl = PolicyController(None, readout=readout, stepper=stepper, device=device, name="validation")
-    return steady_energy(env, ctrl, seed, steps)
+    return steady_energies(env, ctrl, seed, steps)
+
+
+def paired_se(a: np.ndarray, b: np.ndarray | None = None) -> float:
+    """Standard error of the mean of ``a`` (B,), or of the mean difference a - b on the same
+    trajectories (common random numbers)."""
+    d = np.asarray(a, float) - (0.0 if b is None else np.asarray(b, float))
+    return float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
 
 
 # ---------------------------------------------------------------------------------- run folder
@@ -424,13 +438,23 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
                 },
             )
 
-        def validate_and_keep(epoch: int) -> float:
-            """The greedy validation score; the policy goes to RUN/best.pt if it is the best so far."""
-            nonlocal best
+        best_per = None  # the best policy's per-trajectory validation scores (this session)
+
+        def validate_and_keep(epoch: int) -> dict:
+            """The greedy validation score, its SE and (once a best exists in this session) the SE of its
+            difference to the best on the same trajectories; the policy goes to RUN/best.pt if it is
+            the best so far."""
+            nonlocal best, best_per
             torch.set_num_threads(1)
-            score = validate(val_env, val_stepper, tc.validate_seed, tc.validate_steps or T, device, cfg.eval.readout)
+            steps = tc.validate_steps or T
+            score, per = validation(val_env, val_stepper, tc.validate_seed, steps, device, cfg.eval.readout)
+            out = {"validation_energy": score, "validation_se": paired_se(per)}
+            if best_per is not None:
+                out["validation_vs_best"] = score - float(best_per.mean())
+                out["validation_vs_best_se"] = paired_se(per, best_per)
             if not best or score < best["energy"]:
-                best = {"epoch": epoch, "energy": score}
+                best = {"epoch": epoch, "energy": score, "se": out["validation_se"]}
+                best_per = per
                 save_checkpoint(
                     run_dir / BEST,
                     {
@@ -440,7 +464,7 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
                         "policy": {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()},
                     },
                 )
-            return score
+            return out
 
         wall0 = history[-1]["wall_time"] if history else 0.0
         last_saved = start
@@ -458,7 +482,7 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
             warm = warm_start(cfg, *teacher, policy, algo, env, gen, device, collect, buf, stepper, gumbel)
             check_finite(warm["cross_entropy"], policy, algo.optimizer, epoch=0, last_good=0)
             if val_env is not None:  # the warm-started policy may stay the best (epoch 0 in RUN/best.pt)
-                warm["validation_energy"] = validate_and_keep(0)
+                warm.update(validate_and_keep(0))
             warm["wall_time"] = wall0 + (time.perf_counter() - t_start)
             write_file(run_dir / WARM_START, json.dumps(warm, indent=2) + "\n")
             if on_epoch is not None:
@@ -490,7 +514,7 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
                 t2 = time.perf_counter()
 
                 if val_env is not None and epoch % tc.validate_every == 0:
-                    stats["validation_energy"] = validate_and_keep(epoch)
+                    stats.update(validate_and_keep(epoch))
                 t3 = time.perf_counter()
                 E = buf.E
                 rec = {
