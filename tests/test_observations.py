@@ -26,12 +26,19 @@ def test_each_observation_has_the_entries_the_registry_declares(fmu_b1, name):
             "full": np.concatenate([q, np.asarray(cfg.plant.omega) * p], axis=1),
             "collective": np.stack([q.sum(1), (np.asarray(cfg.plant.omega) * p).sum(1)], axis=1),
             "signal": q.sum(1, keepdims=True),
+            "filter": np.stack([q.sum(1), (np.asarray(cfg.plant.omega) * p).sum(1)], axis=1),
         }[name]
-        np.testing.assert_allclose(obs * cfg.obs_scale(), want, rtol=1e-6)
+        got = obs * cfg.obs_scale()
+        if name == "filter":  # the estimate of every mode: its collective sums are the measurement
+            n = cfg.plant.n_modes
+            got = np.stack([got[:, :n].sum(1), got[:, n:].sum(1)], axis=1)
+        np.testing.assert_allclose(got, want, rtol=1e-5 if name == "filter" else 1e-6)
 
 
 def test_an_unknown_observation_is_refused_naming_the_registry():
-    with pytest.raises(ConfigError, match=r"policy.observation = 'fulll': must be 'collective', 'full' or 'signal'"):
+    with pytest.raises(
+        ConfigError, match=r"policy.observation = 'fulll': must be 'collective', 'full', 'signal' or 'filter'"
+    ):
         load_config("four_mode_linear", overrides=["policy.observation=fulll"])
 
 
@@ -84,4 +91,4 @@ def test_registering_a_taken_observation_name_is_refused():
 
     with pytest.raises(ValueError, match="^observation 'collective' is already registered$"):
         register(OBSERVATIONS["collective"])
-    assert list(OBSERVATIONS) == ["collective", "full", "signal"]
+    assert list(OBSERVATIONS) == ["collective", "full", "signal", "filter"]
