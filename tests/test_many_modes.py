@@ -1,12 +1,15 @@
 """Many modes (issue 24): N as a build and config option, the membrane preset, and the defaults'
-trajectories unchanged bit for bit."""
+trajectories unchanged (stored values, at a tolerance that holds on any CPU)."""
 
 from __future__ import annotations
 
-import hashlib
+import dataclasses
+import json
 import math
 import subprocess
 import sys
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,34 +22,80 @@ from optocool_plant.params import MODES_MAX, PRESETS, MembraneSpec, membrane_mod
 from optocool.config import ConfigError
 from optocool.loading import config_from_dict
 
+GOLDEN_FILE = Path(__file__).parent / "data" / "golden_trajectories.json"
+GOLDEN_EVERY, GOLDEN_STEPS = 50, 300
+#: |got - stored| <= GOLDEN_RTOL * (the row's largest |value|): see the golden test's docstring
+GOLDEN_RTOL = 1e-11
 
-def _trajectory_hash(cfg, steps=300, B=3) -> str:
-    """SHA-256 of q, p, Q, Qdot after every step of a seeded core run (thermal start, random levels)."""
+
+def _trajectory(cfg, steps=GOLDEN_STEPS, B=3, every=GOLDEN_EVERY) -> dict[str, np.ndarray]:
+    """q, p, Q, Qdot (one flat row) after every ``every``-th step of a seeded core run (thermal start,
+    random drive levels); keys: the step number as a string."""
     rng = np.random.Generator(np.random.PCG64(7))
     pl = core.Plant(cfg, B)
     q, p = core.thermal_state(rng.standard_normal((B, cfg.n_modes, 2)), core.stationary_energy(cfg))
     pl.set_state(q, p)
-    h = hashlib.sha256()
-    for _ in range(steps):
+    rows = {}
+    for t in range(1, steps + 1):
         d = rng.integers(0, 11, B) * cfg.drive_max / 10
         pl.step(d, rng.standard_normal((B, cfg.n_modes, 2)))
-        Q, Qd = pl.observe()
-        for a in (pl.q, pl.p, Q, Qd):
-            h.update(np.ascontiguousarray(a).tobytes())
-    return h.hexdigest()[:32]
+        if t % every == 0:
+            Q, Qd = pl.observe()
+            rows[str(t)] = np.concatenate([np.ravel(a) for a in (pl.q, pl.p, Q, Qd)])
+    return rows
 
 
-#: the hashes of _trajectory_hash written by the code before issue 24 (commit e5a5862): the default
-#: four-mode and one-mode plants must keep these trajectories bit for bit
-GOLDEN = {
-    "four_mode_linear": "3fe4d2436334b144a343640e16ad008a",
-    "single_mode_parametric": "cd8e3d7636b5491b451c5edb8301a586",
-}
+def _golden_mismatch(cfg, stored: dict) -> str | None:
+    """The first stored row the core run misses by more than GOLDEN_RTOL of the row's scale (None: all hold)."""
+    got = _trajectory(cfg)
+    for t, want in stored.items():
+        want = np.concatenate([np.ravel(want[k]) for k in ("q", "p", "Q", "Qdot")])
+        scale = np.abs(want).max()
+        err = np.abs(got[t] - want).max() / scale
+        if not err <= GOLDEN_RTOL:
+            return f"step {t}: max |got - stored| = {err:.3g} x the row's scale {scale:.4g} (> {GOLDEN_RTOL:g})"
+    return None
 
 
-@pytest.mark.parametrize("preset", list(GOLDEN))
-def test_default_plants_keep_their_trajectories_bit_for_bit(preset):
-    assert _trajectory_hash(PRESETS[preset]) == GOLDEN[preset]
+@pytest.fixture(scope="module")
+def golden() -> dict:
+    return json.loads(GOLDEN_FILE.read_text())
+
+
+@pytest.mark.parametrize("preset", ["four_mode_linear", "single_mode_parametric"])
+def test_default_plants_keep_their_trajectories(preset, golden):
+    """The default four-mode and one-mode core trajectories are those of the code before issue 24
+    (commit e5a5862; tests/data/golden_trajectories.json: q, p, Q, Qdot every 50 of 300 steps).
+
+    Stored values at a tolerance, not a hash: the last bits of exp/sin/cos/expm1 (libm) and of NumPy's
+    SIMD kernels differ between CPUs (a SHA-256 of these trajectories held on one machine only, issue 31).
+    How far such a difference grows here: perturbing every coefficient, the initial state and every
+    noise normal by a random -1/0/+1 ulp (20 draws) moves the rows by at most 9e-14 (four modes) and
+    2.4e-14 (one mode) of the row's largest |value| after 300 steps, growing linearly (a phase error),
+    not exponentially (the plants are damped). GOLDEN_RTOL = 1e-11 leaves a factor 100 for honest
+    CPUs, while a real change misses it many times over (test_golden_check_sees_a_real_change): omega_1
+    moved by a relative 1e-9 is off by 7e-10 of the scale at step 50 already, nbar_1 by 1e-9 by 1.4e-10,
+    gamma_1 by 1e-6 by 2e-9."""
+    assert _golden_mismatch(PRESETS[preset], golden[preset]) is None
+
+
+@pytest.mark.parametrize(
+    "preset, key, factor",
+    [
+        ("four_mode_linear", "omega", 1 + 1e-9),
+        ("four_mode_linear", "gamma", 1 + 1e-6),
+        ("four_mode_linear", "nbar", 1 + 1e-9),
+        ("single_mode_parametric", "omega", 1 + 1e-9),
+    ],
+)
+def test_golden_check_sees_a_real_change(preset, key, factor, golden):
+    """The golden comparison can fail: a parameter of the first mode moved by a relative 1e-9 (omega,
+    nbar) or 1e-6 (gamma: its effect over 300 steps is of order the change x gamma t) misses the rows."""
+    cfg = PRESETS[preset]
+    values = list(getattr(cfg, key))
+    values[0] *= factor
+    moved = dataclasses.replace(cfg, **{key: tuple(values)})
+    assert _golden_mismatch(moved, golden[preset]) is not None
 
 
 # ---------------------------------------------------------------------------- the membrane
@@ -73,24 +122,32 @@ def test_membrane_spectrum_against_hand_values():
 
 
 def test_membrane_couplings_against_hand_values():
-    """g_j = g0 sin(m pi x0) sin(n pi y0) (linear), g2_j = g2_0 (...)^2 (quadratic), detect at the
-    detection spot, gamma_j = omega_j / Q, nbar_j = nbar1 / omega_j."""
+    """g_j = g0 phi_j z_j (linear), g2_j = g2_0 (phi_j z_j)^2 (quadratic), detect c_j = phi_j(detection
+    spot) z_j, with phi_j = sin(m pi x) sin(n pi y) and the zero-point factor z_j = (omega_1/omega_j)^(1/2)
+    (omega_mn = sqrt((m^2 + n^2)/2) on the square); zero_point = false: z_j = 1; gamma_j = omega_j / Q,
+    nbar_j = nbar1 / omega_j."""
     s = MembraneSpec(drive_x=0.3, drive_y=0.2, detect_x=0.6, detect_y=0.7, quality=1000.0, nbar1=50.0, g0=2.0)
     p = membrane_plant(3, s)
     phi = [math.sin(math.pi * 0.3) * math.sin(math.pi * 0.2), math.sin(math.pi * 0.3) * math.sin(2 * math.pi * 0.2)]
     phi.append(math.sin(2 * math.pi * 0.3) * math.sin(math.pi * 0.2))
-    np.testing.assert_allclose(p.g, 2.0 * np.array(phi), rtol=1e-14)
+    z = np.array([1.0, (2 / 5) ** 0.25, (2 / 5) ** 0.25])  # (omega_1 / omega_j)^(1/2), omega_12 = sqrt(5/2)
+    np.testing.assert_allclose(p.omega, [1.0, 2.5**0.5, 2.5**0.5], rtol=1e-14)
+    np.testing.assert_allclose(p.g, 2.0 * np.array(phi) * z, rtol=1e-14)
     det = [
         math.sin(math.pi * 0.6) * math.sin(math.pi * 0.7),
         math.sin(math.pi * 0.6) * math.sin(2 * math.pi * 0.7),
         math.sin(2 * math.pi * 0.6) * math.sin(math.pi * 0.7),
     ]
-    np.testing.assert_allclose(p.detect, det, rtol=1e-14)
+    np.testing.assert_allclose(p.detect, np.array(det) * z, rtol=1e-14)
     np.testing.assert_allclose(p.gamma, np.array(p.omega) / 1000.0)
     np.testing.assert_allclose(p.nbar, 50.0 / np.array(p.omega))
     q = membrane_plant(3, MembraneSpec(drive_x=0.3, drive_y=0.2, coupling="quadratic", g2_0=1e-6))
-    np.testing.assert_allclose(q.g2, 1e-6 * np.array(phi) ** 2, rtol=1e-14)
+    np.testing.assert_allclose(q.g2, 1e-6 * (np.array(phi) * z) ** 2, rtol=1e-14)
     assert q.g == (0.0, 0.0, 0.0) and q.coupling == "quadratic"
+    # the mode shape alone (the weights before the zero-point factor)
+    bare = membrane_plant(3, replace(s, zero_point=False))
+    np.testing.assert_allclose(bare.g, 2.0 * np.array(phi), rtol=1e-14)
+    np.testing.assert_allclose(bare.detect, det, rtol=1e-14)
     # a disorder splits the degenerate pair, reproducibly, and keeps omega_1 = 1
     d = membrane_plant(3, MembraneSpec(disorder=0.01))
     assert d.omega[0] == 1.0 and d.omega[1] != d.omega[2]
@@ -98,6 +155,24 @@ def test_membrane_couplings_against_hand_values():
     assert (
         membrane_plant(3, MembraneSpec(aspect=1.01)).omega[1] != membrane_plant(3, MembraneSpec(aspect=1.01)).omega[2]
     )
+
+
+def test_membrane_zero_point_weights_at_four_modes_by_hand():
+    """N = 4 at aspect a = 1.1, drive and detection at (0.37, 0.23): modes (1,1), (2,1), (1,2), (2,2)
+    (omega_mn = sqrt(m^2 + (1.1 n)^2) / sqrt(1 + 1.21): 1, 1.5166, 1.6271, 2), g_j = 0.5 phi_j
+    (omega_1 / omega_j)^(1/2), c_j = phi_j (omega_1 / omega_j)^(1/2): numbers worked out by hand."""
+    p = membrane_plant(4, MembraneSpec(aspect=1.1))
+    s37, s74 = math.sin(0.37 * math.pi), math.sin(0.74 * math.pi)
+    s23, s46 = math.sin(0.23 * math.pi), math.sin(0.46 * math.pi)
+    norm = math.sqrt(1 + 1.21)
+    w = [1.0, math.sqrt(4 + 1.21) / norm, math.sqrt(1 + 4.84) / norm, math.sqrt(4 + 4.84) / norm]
+    assert w[3] == pytest.approx(2.0, rel=1e-14)
+    phi = [s37 * s23, s74 * s23, s37 * s46, s74 * s46]
+    np.testing.assert_allclose(p.omega, w, rtol=1e-14)
+    np.testing.assert_allclose(p.g, [0.5 * f / math.sqrt(om) for f, om in zip(phi, w)], rtol=1e-14)
+    np.testing.assert_allclose(p.detect, [f / math.sqrt(om) for f, om in zip(phi, w)], rtol=1e-14)
+    # (2, 2) at omega = 2: its weight is phi / sqrt(2)
+    assert p.g[3] == pytest.approx(0.5 * s74 * s46 / math.sqrt(2), rel=1e-14)
 
 
 # ---------------------------------------------------------------------------- N as an option
@@ -179,10 +254,14 @@ def test_n_mode_fmu_equals_core_bit_for_bit(build_fmu, open_fmu, modes, coupling
 
 # ---------------------------------------------------------------------------- quadratic cross terms
 def _membrane_shapes(modes, spec):
-    """phi_j at the drive spot, from the mode labels (not from the plant's g2 or g2_sign)."""
+    """phi_j z_j at the drive spot, from the mode labels (not from the plant's g2 or g2_sign): the mode
+    shape times the zero-point amplitude z_j = (omega_1 / omega_j)^(1/2), since the membrane couples
+    to the local displacement sum_j phi_j x_zpf,j q_j."""
     from optocool_plant.params import mode_shape
 
-    return np.array([mode_shape(m, n, spec.drive_x, spec.drive_y) for m, n, _ in membrane_modes(modes, spec.aspect)])
+    return np.array(
+        [mode_shape(m, n, spec.drive_x, spec.drive_y) * w**-0.5 for m, n, w in membrane_modes(modes, spec.aspect)]
+    )
 
 
 def _independent_drift_matrix(cfg, phi, g2_0, level):

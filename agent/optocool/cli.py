@@ -11,8 +11,8 @@
     optocool sweep CONFIG --seeds 0 1 .. --out D      seeds x grid of trainings on Ray (optocool.studies.sweep)
     optocool study scaling [--out D] [--budget B]     the scaling study: N modes, detector noise (issue 26)
 
-``--set section.key=value`` (repeatable; train, evaluate, run, compare, sweep) overrides one key of
-the config; it is parsed and validated exactly like the TOML file's keys, and the run's config.json
+``--set section.key=value`` (repeatable; train, evaluate, run, compare, sweep, limits, configs) overrides one
+key of the config (``section.table.key=value`` one of a sub-table: ``plant.membrane.aspect=1.1``); it is parsed and validated exactly like the TOML file's keys, and the run's config.json
 records the result. ``evaluate`` takes only ``eval.*`` keys (the rest is fixed by the checkpoint).
 
 Every expected failure (bad config, missing or stale FMU, mismatched or damaged checkpoint, a run
@@ -150,8 +150,36 @@ def _cmd_limits(a):
     from optocool.controllers.limits import format_limits, limits
     from optocool.loading import load_config
 
-    lim = limits(load_config(a.config), dp=True, dp_check=a.dp_check)
+    cfg = load_config(a.config, a.set)
+    lim = _interruptible(lambda: limits(cfg, dp=True, dp_check=a.dp_check, progress=_progress))
     print(json.dumps(lim, indent=1) if a.json else format_limits(lim))
+
+
+def _progress(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def _interruptible(work):
+    """``work()`` in a helper thread while this one waits, so that Ctrl-C and SIGTERM are heard
+    within ~0.1 s even while NumPy/SciPy run a long LAPACK call (a signal handler runs only in the
+    main thread, between Python bytecodes); its result or exception is passed on."""
+    import threading
+
+    box = {}
+
+    def run():
+        try:
+            box["out"] = work()
+        except BaseException as e:  # re-raised in the caller's thread
+            box["err"] = e
+
+    t = threading.Thread(target=run, name="optocool-work", daemon=True)
+    t.start()
+    while t.is_alive():
+        t.join(0.1)
+    if "err" in box:
+        raise box["err"]
+    return box["out"]
 
 
 def _cmd_run(a):
@@ -264,6 +292,7 @@ def _epilog() -> str:
 
 def parser() -> argparse.ArgumentParser:
     from optocool import __version__
+    from optocool.studies.scaling import BUDGETS, DEFAULT_BUDGET
 
     ap = argparse.ArgumentParser(
         prog="optocool", description=__doc__.split("\n")[0], epilog=_epilog(), formatter_class=_Formatter
@@ -408,6 +437,7 @@ def parser() -> argparse.ArgumentParser:
         action="store_true",
         help="one parametric mode: also solve the DP optimum on the grid of half the spacing (its grid error; minutes)",
     )
+    _add_set(li)
     li.set_defaults(fn=_cmd_limits)
     cf = sub.add_parser("configs", help="list the shipped configs, or one config's keys and values")
     cf.add_argument(
@@ -458,15 +488,19 @@ def parser() -> argparse.ArgumentParser:
         "--address", default=None, help="Ray cluster address (e.g. HEAD_IP:6379 or auto); default: a local Ray"
     )
     sc.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
-    sc.add_argument("--seeds", type=int, nargs="+", default=None, help="training seeds (default: full 0 1 2, smoke 0)")
+    sc.add_argument(
+        "--seeds", type=int, nargs="+", default=None, help="training seeds (default: standard and full 0 1 2, smoke 0)"
+    )
     sc.add_argument(
         "--points", nargs="+", default=None, metavar="NAME", help="only these grid points (default: all; see --list)"
     )
     sc.add_argument(
         "--budget",
-        choices=("smoke", "full"),
-        default="full",
-        help="full: the recipe and the 4000 x 20000 test set; smoke: 4 epochs, 200 x 4000, small tuning (default: full)",
+        choices=tuple(BUDGETS),
+        default=DEFAULT_BUDGET,
+        help="standard (default): the whole grid in <= 5 h on 2 cores (600 x 20000 test, 300-trajectory tuning, "
+        "3 seeds of the fast recipe); full: the 4000 x 20000 test set and the full tuning, for a Ray cluster "
+        "(--address); smoke: 4 epochs, 200 x 4000; tiny: the tests' (default: %(default)s)",
     )
     sc.add_argument("--list", action="store_true", help="print the grid's point names and exit")
     sc.set_defaults(fn=_cmd_study_scaling)
@@ -537,7 +571,7 @@ def main(argv=None) -> int:
     hint = "resume with --resume"
     try:
         a = parser().parse_args(argv)
-        if a.cmd in ("sweep", "run", "compare", "study"):
+        if a.cmd in ("sweep", "run", "compare", "study", "limits", "configs", "build-fmu"):
             hint = "re-run the same command"
         # imported after parsing: `optocool --help` and `--version` do not load torch
         from optocool.config import ConfigError
@@ -548,6 +582,11 @@ def main(argv=None) -> int:
 
         try:
             rc = a.fn(a)
+            sys.stdout.flush()  # a closed pipe's error comes here, not at the interpreter's exit
+        except BrokenPipeError:  # `optocool configs X | head`: a quiet exit
+            from optocool.files import closed_pipe
+
+            return closed_pipe()
         except (ConfigError, FMUError, CheckpointError, RunFolderError, NonFiniteError) as e:
             if _SIGNALLED:  # the signal arrived inside an FMU call and came back as its error
                 return _signal_exit(_SIGNALLED[-1], hint)

@@ -167,7 +167,9 @@ class PolicyConfig:
     """Hidden layer widths: (60, 60) for one mode, (100, 100) for four in the paper."""
     observation: str = setting("collective", lambda v: v in OBSERVATIONS, lambda: f"must be {observation_names()}")
     """'collective': (Q, Qdot) (paper); 'full': every (q_j, w_j p_j), for comparison; 'signal': the
-    detector's noisy y_k = Q + sqrt(S/dt) xi_k only (plant.imprecision S; Qdot not measured)."""
+    detector's noisy y_k = Q + sqrt(S/dt) xi_k only (plant.imprecision S; Qdot not measured);
+    'filter': the Kalman filter's estimate of every (q_j, w_j p_j) from (Q, Qdot) and the drives.
+    Rule (:data:`CROSS_RULES`): 'filter' needs plant.coupling = 'linear' and cavity = false."""
     obs_scale: float = 0.0
     """Divide observations by this fixed scale; 0 means the thermal rms sqrt(sum_j (nbar_j+1/2)).
     Rule (:func:`check_config`, it needs the plant): 0, or within :data:`OBS_SCALE_FACTOR` of the
@@ -255,7 +257,10 @@ class TrainConfig:
     the training and test seeds) and keep the policy with the lowest mean energy over the second
     half of those episodes in RUN/best.pt, which ``optocool evaluate`` then tests. Model
     selection on held-out data: it catches greedy failure modes (e.g. a stuck maximal kick) that
-    the sampled training rollouts do not show. Does not change the training itself."""
+    the sampled training rollouts do not show. Does not change the training itself. Every epoch's
+    score comes with its SE (``validation_se``: the per-trajectory scores' std / sqrt(B)) and,
+    against the best so far on the same trajectories (common random numbers), the difference and
+    its paired SE (``validation_vs_best``, ``validation_vs_best_se``; history and TensorBoard)."""
     validate_seed: int = seed_field(99991)
     """Seed of the validation set (initial states and noise)."""
     validate_steps: int = integer(0, 0, 10**7, "must be in [0, 1e7]")
@@ -326,6 +331,11 @@ class PPOConfig:
     """Clip the global gradient norm to this."""
     critic_hidden: tuple[int, ...] = widths((128, 128))
     """Hidden widths of the critic."""
+    anchor: float = setting(0.0, lambda v: 0 <= v < 1e6, "must be in [0, 1e6)")
+    """Weight w_0 of the anchor to the policy PPO starts from (the warm start): the loss adds
+    w_k mean_x KL(pi_0(.|x) || pi_theta(.|x)) in update k = 0, 1, ..; 0 = off (bit-identical)."""
+    anchor_decay: float = setting(0.95, lambda v: 0 < v <= 1, "must be in (0, 1]")
+    """Annealing of the anchor's weight per update: w_k = anchor * anchor_decay^k, in (0, 1]."""
 
 
 @dataclass(frozen=True)
@@ -470,6 +480,15 @@ CROSS_RULES: tuple[tuple[Callable[[ExperimentConfig], bool], Callable[[Experimen
     (
         lambda c: c.train.displaced_starts == 0 or (c.plant.coupling == "linear" and not c.plant.cavity),
         lambda c: "train.displaced_starts needs plant.coupling = 'linear' and cavity = false (set it to 0)",
+    ),
+    (
+        lambda c: (
+            not OBSERVATIONS[c.policy.observation].filtered or (c.plant.coupling == "linear" and not c.plant.cavity)
+        ),
+        lambda c: (
+            f"policy.observation = {c.policy.observation!r}: the Kalman filter's model needs "
+            "plant.coupling = 'linear' and plant.cavity = false"
+        ),
     ),
     (
         lambda c: c.train.workers >= 1 and c.train.batch % c.train.workers == 0,
