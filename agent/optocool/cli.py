@@ -291,7 +291,11 @@ def _epilog() -> str:
 
 
 def parser() -> argparse.ArgumentParser:
+    from optocool_plant.build import BINARIES
+    from optocool_plant.params import PRESETS
+
     from optocool import __version__
+    from optocool.policy_spec import DETERMINISTIC_READOUTS
     from optocool.studies.scaling import BUDGETS, DEFAULT_BUDGET
 
     ap = argparse.ArgumentParser(
@@ -308,8 +312,7 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--preset",
         default="four_mode_linear",
-        help="plant preset: four_mode_linear, single_mode_parametric, thermalization or membrane "
-        "(default: four_mode_linear)",
+        help=f"plant preset: {', '.join(PRESETS)} (default: four_mode_linear)",
     )
     b.add_argument(
         "--modes", type=int, default=None, help="number of modes N (default: the preset's; membrane: 1..1024)"
@@ -320,7 +323,7 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--binary",
         default="native",
-        choices=("native", "stock"),
+        choices=BINARIES,
         help="FMI library: optocool's native one (default; compiled here, falls back to "
         "stock without a C compiler) or pythonfmu's stock one",
     )
@@ -376,7 +379,7 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--sampled", action="store_true", help="sample actions from the policy")
     e.add_argument(
         "--readout",
-        choices=("argmax", "mean", "dither"),
+        choices=DETERMINISTIC_READOUTS,
         default=None,
         help="deterministic readout (default: the run's eval.readout; argmax = the paper's)",
     )

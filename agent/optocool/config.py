@@ -34,8 +34,9 @@ from optocool_plant.params import (
 )
 
 from optocool.observations import OBSERVATIONS
-from optocool.observations import names as observation_names
+from optocool.policy_spec import DETERMINISTIC_READOUTS, HEADS, KINDS, NORMALIZE
 from optocool.training.algorithms import ALGORITHMS
+from optocool.training.returns import RETURN_BASELINES, REWARDS
 
 #: largest plant.nbar_j [quanta]: the returns and advantages are float32 (max ~3e38) sums over
 #: up to ~1e7 steps of energy drops ~nbar, and the squared energies of the statistics are float64
@@ -91,9 +92,9 @@ class Rule:
         return f"{key} = {list(value) if isinstance(value, tuple) else value!r}: {text}"
 
 
-def setting(default, ok: Callable[[object], bool], text: str | Callable[[], str]):
+def setting(default, ok: Callable[[object], bool], text: str | Callable[[], str], **metadata):
     """A config field with its default and its :class:`Rule` (checked by :func:`check_config`)."""
-    return field(default=default, metadata={"rule": Rule(ok, text)})
+    return field(default=default, metadata={"rule": Rule(ok, text), **metadata})
 
 
 def _one_of(names) -> str:
@@ -115,8 +116,9 @@ def _int_in(x, lo: int, hi: int) -> bool:
 
 
 def choice(default: str, names):
-    """A field that is one of ``names`` (the owner's declaration: a tuple or a registry dict)."""
-    return setting(default, lambda v: v in names, lambda: f"must be {_one_of(names)}")
+    """A field that is one of ``names``: the owner's declaration itself (a tuple, or a registry dict
+    that may grow), kept as the field's ``choices`` (tests/test_config.py checks it is the owner's)."""
+    return setting(default, lambda v: v in names, lambda: f"must be {_one_of(names)}", choices=names)
 
 
 def widths(default: tuple[int, ...]):
@@ -165,7 +167,7 @@ class PolicyConfig:
 
     hidden: tuple[int, ...] = widths((100, 100))
     """Hidden layer widths: (60, 60) for one mode, (100, 100) for four in the paper."""
-    observation: str = setting("collective", lambda v: v in OBSERVATIONS, lambda: f"must be {observation_names()}")
+    observation: str = choice("collective", OBSERVATIONS)
     """'collective': (Q, Qdot) (paper); 'full': every (q_j, w_j p_j), for comparison; 'signal': the
     detector's noisy y_k = Q + sqrt(S/dt) xi_k only (plant.imprecision S; Qdot not measured);
     'filter': the Kalman filter's estimate of every (q_j, w_j p_j) from (Q, Qdot) and the drives.
@@ -174,17 +176,17 @@ class PolicyConfig:
     """Divide observations by this fixed scale; 0 means the thermal rms sqrt(sum_j (nbar_j+1/2)).
     Rule (:func:`check_config`, it needs the plant): 0, or within :data:`OBS_SCALE_FACTOR` of the
     thermal rms."""
-    kind: str = choice("mlp", ("mlp", "history"))
+    kind: str = choice("mlp", KINDS)
     """'mlp': the current observation only (paper); 'history': a window of past observations and
     actions (memory for the partial observation; optocool.policy)."""
     history: int = integer(16, 1, 1024)
     """kind = 'history': number k of (observation, previous action) rows in the window."""
     stride: int = integer(4, 1, 1000)
     """kind = 'history': steps between the window's rows (the window spans (k-1)*stride+1 steps)."""
-    normalize: str = choice("window", ("fixed", "window"))
+    normalize: str = choice("window", NORMALIZE)
     """kind = 'history': 'window' divides the window's observations by their rms and appends its
     log (scale-free input); 'fixed' feeds them as they are."""
-    head: str = choice("softmax", ("softmax", "gaussian"))
+    head: str = choice("softmax", HEADS)
     """'softmax': free logits over the levels (paper); 'gaussian': a discretised Gaussian over the
     ordered levels (unimodal, so the greedy argmax is the policy's centre; optocool.policy)."""
 
@@ -219,14 +221,14 @@ class TrainConfig:
     """Seed (>= 0) of the agent's generator: initial states, noise normals, action sampling, weights."""
     device: str = "cpu"
     """Torch device for the policy ('cpu' or e.g. 'cuda')."""
-    reward: str = choice("paper", ("paper", "energy_drop", "log_energy"))
+    reward: str = choice("paper", REWARDS)
     """'paper': R_t = (E_0 - E_{t+dt}) theta(E_t - E_{t+dt}); 'energy_drop': R_t = E_t - E_{t+dt};
     'log_energy': R_t = ln E_t - ln E_{t+dt} (scale-free: sums to ln of the cooling factor)."""
     gamma: float = setting(1.0, lambda v: 0 < v <= 1, "must be in (0, 1]")
     """Discount per step (REINFORCE: paper 1; PPO: horizon 1/(1-gamma) steps)."""
     reward_to_go: bool = False
     """Weight log pi(a_t|s_t) by the return from t on instead of the whole trajectory's return."""
-    return_baseline: str = choice("paper", ("paper", "batch", "none"))
+    return_baseline: str = choice("paper", RETURN_BASELINES)
     """REINFORCE's return baseline b, subtracted from the returns: 'paper': mean of earlier epochs'
     average returns; 'batch': this batch's mean; 'none'. (Formerly ``baseline``, still read: see
     :data:`RENAMED_KEYS`. Not the baseline *controllers* of optocool.controllers.baselines.)"""
@@ -350,7 +352,7 @@ class EvalConfig:
     instance holds them all and batch becomes trajectories, as with ``evaluate --trajectories``)."""
     greedy: bool = True
     """Act deterministically (readout); false samples from the policy."""
-    readout: str = choice("argmax", ("argmax", "mean", "dither"))
+    readout: str = choice("argmax", DETERMINISTIC_READOUTS)
     """Deterministic readout of the softmax policy: 'argmax' (the paper's greedy test), 'mean'
     (the action nearest the policy's mean action) or 'dither' (error-diffusion quantisation of the
     mean action: the levels follow it on average; optocool.policy.Readout). Training

@@ -66,6 +66,11 @@ class Param:
     """the allowed values of rule 'choice'"""
     bounds: tuple[int, int] = (0, 0)
     """[lo, hi] of rule 'int'"""
+    generation: int = 0
+    """the FMU variables' generation that added it: the value references run generation by
+    generation (in each the plant's parameters in declaration order, then the slave's own variables:
+    ``optocool_plant.variables``), so a parameter added later, in a new generation, leaves the older
+    value references where they were"""
 
     def __post_init__(self):
         if self.fmu not in FMU_TYPES or self.rule not in RULES:
@@ -168,9 +173,9 @@ class PlantConfig:
         description="quadratic coupling: spring shift D_j = 2 g2_j I",
     )
     """Quadratic coupling g2_j: half the frequency shift per unit intensity [omega_1 per unit]."""
-    two_sided: bool = _param(False, fmu="boolean", description="allow negative drive (free space only)")
+    two_sided: bool = _param(False, generation=2, fmu="boolean", description="allow negative drive (free space only)")
     """Allow negative drives (paper Fig. 1a: kicks from either side). Free space only."""
-    cavity: bool = _param(False, fmu="boolean", description="finite cavity alpha' = -kappa alpha + drive")
+    cavity: bool = _param(False, generation=1, fmu="boolean", description="finite cavity alpha' = -kappa alpha + drive")
     """Integrate a finite cavity alpha' = -kappa alpha + drive (I = alpha^2) instead of I = drive."""
     kappa: float = _param(10.0, fmu="real", unit="omega_1", description="cavity amplitude decay rate (> 0)")
     """Cavity amplitude decay rate [omega_1]; > 0. Used only when cavity is true."""
@@ -191,16 +196,17 @@ class PlantConfig:
     )
     """'exact' (closed-form discretisation, default) or 'rk4' (the paper's RK4 + Wiener increment)."""
     rk4_substeps: int = _param(
-        1, fmu="integer", rule="int", bounds=(1, 10000), description="RK4 sub-steps per dt (1..10000)"
+        1, generation=5, fmu="integer", rule="int", bounds=(1, 10000), description="RK4 sub-steps per dt (1..10000)"
     )
     """RK4 drift sub-steps per dt, 1 to 10000 (a step h > dt takes ceil(h/dt) times as many)."""
     detect: tuple[float, ...] = _param(
-        (), fmu="per_mode", rule="finite", description="detection weight c_j of the signal"
+        (), generation=3, fmu="per_mode", rule="finite", description="detection weight c_j of the signal"
     )
     """Detection weights c_j [1]: Q = sum_j c_j q_j, Qdot = sum_j c_j w_j p_j; default all 1 (a list
     of ones of any length is resized to the number of modes)."""
     imprecision: float = _param(
         0.0,
+        generation=3,
         fmu="real",
         unit="1/omega_1",
         rule=">=0",
@@ -210,6 +216,7 @@ class PlantConfig:
     y_k = Q(t_k) + sqrt(S/dt) xi_k (docs/theory.md, section 8)."""
     backaction: float = _param(
         0.0,
+        generation=3,
         fmu="real",
         unit="omega_1",
         rule=">=0",
@@ -219,6 +226,7 @@ class PlantConfig:
     Wiener process per trajectory, common to all modes."""
     cross_terms: bool = _param(
         False,
+        generation=4,
         fmu="boolean",
         description="quadratic coupling to (sum_j u_j q_j)^2 with its cross terms (else per mode)",
     )
@@ -227,6 +235,7 @@ class PlantConfig:
     false: the per-mode form D_j = 2 g2_j I (docs/theory.md, section 7)."""
     g2_sign: tuple[float, ...] = _param(
         (),
+        generation=4,
         fmu="per_mode",
         rule="sign",
         description="sign (+1 or -1) of u_j = g2_sign_j sqrt(g2_j): with cross_terms D_ij = 2 I u_i u_j",

@@ -4,8 +4,10 @@ Each Real variable lives in one flat float64 buffer indexed by its value referen
 ``_r``), block by block in :data:`REAL_LAYOUT` order; the string / integer / boolean variables follow
 in :data:`OTHER_LAYOUT` order. A plant parameter's variable comes from its declaration
 (:data:`optocool_plant.params.PARAMETERS`), the slave's own parameters from :data:`OWN_PARAMETERS`,
-its inputs and outputs from :func:`own_reals`. A block added later goes last, so the value
-references of the older ones stay (tests/test_params.py compares the table with a stored one).
+its inputs and outputs from :func:`own_reals`; the order derives from these declarations
+(:func:`layout`). A variable added later takes a new generation (``Param.generation``) and goes
+last, so the value references of the older ones stay (tests/test_params.py compares the table with
+a stored one).
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ OWN_PARAMETERS = {
         choices=INITIAL_STATES,
         description=f"one of {INITIAL_STATES}: start values of q, p, alpha or thermal draw from the internal source",
     ),
-    "seed": Param(fmu="integer", description="seed of the internal PCG64 noise source"),
+    "seed": Param(fmu="integer", generation=5, description="seed of the internal PCG64 noise source"),
     "noise_seed": Param(
         fmu="real",
         rule="finite",
@@ -54,30 +56,15 @@ OWN_PARAMETERS = {
 OWN_STARTS = {"noise_source": "internal", "initial_state": "start", "seed": 0, "noise_seed": 0.0}
 #: every parameter of the FMU: the plant's, then the slave's own
 FMU_PARAMETERS: dict[str, Param] = {**PARAMETERS, **OWN_PARAMETERS}
-#: the string / integer / boolean variables after the Reals, in value-reference order: parameters
-#: (the plant's and the slave's own) and three build-time constants
-OTHER_LAYOUT = (
-    "coupling",
-    "integrator",
-    "noise_source",
-    "initial_state",
-    "cavity",
-    "two_sided",
-    "cross_terms",
-    "rk4_substeps",
-    "seed",
-    "n_modes",
-    "batch_size",
-    "core_hash",
-)
-#: the build-time constants (after the parameters in OTHER_LAYOUT): type, description
+#: the build-time constants, after the parameters (the last of the non-Real variables): type, description
 CONSTANTS = {
     "n_modes": (Integer, "number of modes N (build-time)"),
     "batch_size": (Integer, "trajectories per instance B (build-time)"),
     "core_hash": (String, "hash of the physics sources this FMU was built from"),
 }
-#: the non-Real parameters, held as attributes (pythonfmu's mechanism), with their Python types
-ATTR_TYPES = {k: p.python_type for k in OTHER_LAYOUT if (p := FMU_PARAMETERS.get(k)) is not None and not p.real}
+#: the generation (:attr:`optocool_plant.params.Param.generation`) of the slave's inputs and outputs
+#: added after the first: the detector's
+OWN_REAL_GENERATIONS = {"xi_y": 3, "xi_F": 3, "y": 3}
 
 
 def family(prefix: str, *dims: int) -> tuple[str, tuple[int, ...]]:
@@ -91,39 +78,6 @@ def family_name(prefix: str, dims: tuple[int, ...], i: int) -> str:
         return prefix
     idx = np.unravel_index(i, dims)
     return f"{prefix}[{','.join(str(int(k) + 1) for k in idx)}]"
-
-
-#: the Real variables, block by block in value-reference order (a block added later goes last, so the
-#: older value references stay): parameters (:data:`optocool_plant.params.PARAMETERS`,
-#: :data:`OWN_PARAMETERS`) and the slave's inputs and outputs (:func:`own_reals`)
-REAL_LAYOUT = (
-    "omega",
-    "gamma",
-    "nbar",
-    "g",
-    "g2",
-    "kappa",
-    "drive_max",
-    "dt",
-    "drive",
-    "xi",
-    "q",
-    "p",
-    "alpha",
-    "Q",
-    "Qdot",
-    "energy",
-    "energy_total",
-    "intensity",
-    "noise_seed",
-    "detect",  # the detector (issue 24)
-    "imprecision",
-    "backaction",
-    "xi_y",
-    "xi_F",
-    "y",
-    "g2_sign",  # the quadratic coupling's cross terms (issue 24)
-)
 
 
 def own_reals(N: int, B: int) -> dict[str, tuple]:
@@ -194,6 +148,29 @@ def own_reals(N: int, B: int) -> dict[str, tuple]:
             "detector signal y = Q + sqrt(imprecision/dt) xi_y, Q = sum_j c_j q_j",
         ),
     }
+
+
+def layout(real: bool) -> tuple[str, ...]:
+    """The Real (``real``) or the other variables' keys in value-reference order, derived from the
+    declarations: generation by generation (:attr:`optocool_plant.params.Param.generation`), in each
+    the plant's parameters in :class:`~optocool_plant.params.PlantConfig` order, then the slave's
+    inputs and outputs (:func:`own_reals`, Reals only), then its own parameters (:data:`OWN_PARAMETERS`);
+    the build-time constants (:data:`CONSTANTS`) last."""
+    rows = [(p.generation, k) for k, p in PARAMETERS.items() if p.real == real]
+    if real:
+        rows += [(OWN_REAL_GENERATIONS.get(k, 0), k) for k in own_reals(1, 1)]
+    rows += [(p.generation, k) for k, p in OWN_PARAMETERS.items() if p.real == real]
+    keys = tuple(k for _, k in sorted(rows, key=lambda r: r[0]))  # stable: declaration order kept
+    return keys if real else keys + tuple(CONSTANTS)
+
+
+#: the Real variables, block by block in value-reference order (:func:`layout`)
+REAL_LAYOUT = layout(real=True)
+#: the string / integer / boolean variables after the Reals, in value-reference order: parameters
+#: (the plant's and the slave's own) and the build-time constants (:func:`layout`)
+OTHER_LAYOUT = layout(real=False)
+#: the non-Real parameters, held as attributes (pythonfmu's mechanism), with their Python types
+ATTR_TYPES = {k: p.python_type for k in OTHER_LAYOUT if (p := FMU_PARAMETERS.get(k)) is not None and not p.real}
 
 
 def real_table(cfg: PlantConfig, N: int, B: int) -> RealTable:

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from optocool.policy_spec import DETERMINISTIC_READOUTS
 from optocool.training.runfolder import METRICS, write_file
 
 SEEDS_JSON = "learned_seeds.json"
@@ -42,7 +43,7 @@ def _curve(run: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 #: second evaluations beside a run's main one (``optocool evaluate RUN --readout R`` -> metrics_R.json)
-OTHER_READOUTS = ("argmax", "mean", "dither")
+OTHER_READOUTS = DETERMINISTIC_READOUTS
 
 
 def _metrics_file(run: Path, main: str | None) -> Path:

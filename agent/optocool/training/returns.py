@@ -38,7 +38,10 @@ from __future__ import annotations
 
 import numpy as np
 
+#: train.reward: the per-step rewards of :func:`step_rewards`
 REWARDS = ("paper", "energy_drop", "log_energy")
+#: train.return_baseline: the return baselines b (module docstring; REINFORCE subtracts them)
+RETURN_BASELINES = ("paper", "batch", "none")
 
 
 def _energies(E) -> np.ndarray:
