@@ -21,7 +21,7 @@ median over repeats of the ratio within each repeat (the two modes run back to b
 the machine's speed over seconds hits both), with its quartiles; the ratio 2/1 likewise over the
 repeats that ran per-instance. ``--epoch`` also times one paper training epoch (80 x 4000, rollout + update) with
 ``optocool.training.engine.train``; ``--eval`` times the full evaluation (4000 x 20000, greedy, batch 1000)
-through ``optocool.controllers.rollout``, serially and over ``--eval-workers`` processes (``eval.workers``;
+through ``optocool.rollout``, serially and over ``--eval-workers`` processes (``eval.workers``;
 ``--eval-steps`` to shorten it, printed as such). Peak memory is the
 process's maximum resident set size (plus worker processes', if any).
 """
@@ -262,7 +262,7 @@ def main(argv=None):
             " native binary)"
         )
     if a.eval:
-        from optocool.controllers.rollout import PolicyController, rollout
+        from optocool.rollout import PolicyController, rollout
 
         ensure(cfg.eval.batch)
         torch.manual_seed(0)

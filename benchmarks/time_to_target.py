@@ -62,12 +62,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from optocool.buffers import RolloutBuffers
 from optocool.config import ConfigError
 from optocool.env import CoolingEnv
 from optocool.fmus import ensure_fmu
 from optocool.loading import load_config
 from optocool.policy import make_policy
-from optocool.training.buffers import RolloutBuffers
 from optocool.training.engine import collect, train, validate
 
 #: the committed four-mode comparison (test set, t = 1000): where the baselines' energies are read

@@ -39,7 +39,7 @@ fmugym 0.2.0 issues this recipe works around (all in the subclass below):
    are ``Discrete(11)`` here (``_create_action_space``/``_process_action`` overridden).
 
 The reward is the paper's, R_t = c (E_0 - E_{t+dt}) theta(E_t - E_{t+dt}), c = 1 / sum_j (nbar_j + 1/2)
-(``optocool.training.returns.step_rewards`` with ``reward_scale`` = c; restated here because
+(``optocool.returns.step_rewards`` with ``reward_scale`` = c; restated here because
 optocool cannot be imported beside fmugym's gymnasium; the test checks the two agree).
 """
 

@@ -4,7 +4,7 @@
 
 Trains SB3's PPO on :func:`optocool.envs.sb3.make_vec_env` (all ``n_envs`` trajectories in one
 FMU instance, one ``fmi2DoStep`` per vector step), then evaluates the greedy policy with
-optocool's own evaluation engine (:func:`optocool.controllers.rollout.rollout`: the same thermal
+optocool's own evaluation engine (:func:`optocool.rollout.rollout`: the same thermal
 starts and noise for every controller) next to no feedback, bang-bang on Qdot and cold damping
 (G = 2, the tuned gain of ``optocool compare four_mode_linear``), and prints a Markdown table.
 
@@ -29,10 +29,10 @@ import numpy as np
 import torch
 
 from optocool.controllers.baselines import BangBang, ColdDamping, NoFeedback
-from optocool.controllers.rollout import Controller, rollout
 from optocool.envs.sb3 import make_vec_env
 from optocool.fmus import ensure_fmu
 from optocool.loading import load_config
+from optocool.rollout import Controller, rollout
 
 CONFIG = "four_mode_linear_obs2"
 REWARD = dict(reward="energy_drop", reward_scale=1 / 402.0)

@@ -20,11 +20,9 @@ from optocool.controllers.baselines import (
     ModelBased,
     NoFeedback,
     Oracle,
-    learned_controller,
     scaled_config,
 )
 from optocool.controllers.registry import CONTROLLERS
-from optocool.controllers.rollout import Controller, rollout
 from optocool.controllers.theory import (
     cold_damping_energy,
     cold_damping_energy_discrete,
@@ -37,9 +35,10 @@ from optocool.controllers.tuning import Param, tune
 from optocool.env import CoolingEnv
 from optocool.loading import config_from_dict, load_config
 from optocool.policy import make_policy
+from optocool.rollout import Controller, rollout
 from optocool.studies.compare import compare
 from optocool.studies.evaluate import mean_se, ratio_with_error
-from optocool.training.checkpoint import CheckpointError, save_checkpoint
+from optocool.training.checkpoint import CheckpointError, learned_controller, save_checkpoint
 
 G2 = 1e-8  # single_mode_parametric preset: D = 2 g2 I
 DT = 0.05
@@ -366,7 +365,7 @@ def test_an_interrupted_compare_keeps_its_results_and_resumes(fmu_b64, tmp_path,
     """issue 22.10: a long compare wrote nothing until the end. Each tuning and each controller's
     result is written as it finishes (partial.json); the same command then reruns only the rest, and
     ends with the uninterrupted result."""
-    from optocool.controllers.rollout import rollouts
+    from optocool.rollout import rollouts
     from optocool.studies import compare as compare_mod
 
     cfg = load_config("four_mode_linear")

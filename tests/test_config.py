@@ -7,10 +7,9 @@ from dataclasses import fields
 
 import pytest
 
-from optocool import observations, policy_spec
+from optocool import algorithms, observations, policy_spec, returns
 from optocool.config import SECTIONS, ConfigError
 from optocool.loading import load_config
-from optocool.training import algorithms, returns
 
 #: config key -> the owner's declaration it must validate against
 OWNERS = {

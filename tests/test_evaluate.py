@@ -285,7 +285,7 @@ def test_parallel_evaluation_is_bit_identical_to_the_serial_one(build_fmu):
     """eval.workers = 2: the chunks run in two processes (their own FMU instances); every sum,
     state and count equals the serial rollout's bit for bit."""
     from optocool.controllers.baselines import ColdDamping
-    from optocool.controllers.rollout import PolicyController, rollout
+    from optocool.rollout import PolicyController, rollout
 
     cfg = load_config("four_mode_linear")
     fmu = build_fmu("four_mode_linear", B)
@@ -324,8 +324,8 @@ def test_report_states_the_readout_and_the_runs_overrides(build_fmu, tmp_path):
 def test_nested_progress_bars_leave_no_escape_codes_in_a_log(build_fmu, capsys):
     """issue 22.12: a rollout's bar inside another bar moved the cursor (ESC [A) in non-terminal logs."""
     from optocool.controllers.baselines import NoFeedback
-    from optocool.controllers.rollout import rollout
     from optocool.progress import tqdm
+    from optocool.rollout import rollout
 
     cfg = load_config("four_mode_linear")
     fmu = build_fmu("four_mode_linear", B)

@@ -10,10 +10,10 @@ from pathlib import Path
 
 from optocool_plant import params
 
+from optocool.algorithms import ALGORITHMS
 from optocool.config import PRESET_DEFAULTS
 from optocool.controllers import registry
 from optocool.observations import OBSERVATIONS
-from optocool.training.algorithms import ALGORITHMS
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "extending.md"
 

@@ -20,6 +20,7 @@ import pytest
 import torch
 
 from optocool import cli
+from optocool.algorithms import CHUNK
 from optocool.config import ConfigError, default_config
 from optocool.loading import CONFIG_DIR, config_from_dict, load_config
 from optocool.machine import (
@@ -33,7 +34,6 @@ from optocool.machine import (
 )
 from optocool.policy import make_policy
 from optocool.training import checkpoint as ck_mod
-from optocool.training.algorithms import CHUNK
 from optocool.training.checkpoint import (
     FORMAT,
     CheckpointError,

@@ -1,15 +1,20 @@
 """The import graph of both packages (optocool, optocool_plant), read with ast from the source files:
 no cycles, no import that runs upward across the layers, no ``_private`` name taken from another module.
 
-Layers, lowest first (a module may import its own layer and the ones below)::
+The folders are the layers: a module's layer is the folder it lives in, lowest first (a module may
+import its own layer and the ones below)::
 
-    plant        optocool_plant: the physics core, its parameters, the slave, the FMU build
-    config       optocool.config: the experiment's dataclasses (and the declarations it validates against)
-    fmi          FMI access: optocool.fmi (the one module with raw FMI calls), the worker processes, the FMU files
-    env          the batched cooling episodes, the Gymnasium/SB3 environments, the policies, the rollout engine
-    agents       the controllers (baselines, limits) and the training (engine, algorithms, checkpoints)
-    studies      evaluation, comparisons, reports, plots, sweeps
-    cli          the command line
+    optocool_plant/           plant     the physics core, its parameters, the slave, the FMU build
+    optocool/*.py             core      the schema and its loading, FMI access, the batched episodes, the
+                                        policies, the rollout engine, the algorithm table, the returns
+    optocool/envs/            envs      the Gymnasium/SB3 environments
+    optocool/controllers/     controllers  the baseline controllers, their tuning, the limits
+    optocool/training/        training  the engine, the algorithms, checkpoints (and a learned controller)
+    optocool/studies/         studies   evaluation, comparisons, reports, plots, sweeps
+    optocool/cli/             cli       the command line
+
+A package's ``__main__`` (``python -m optocool``) is its entry point: it runs the command line and
+nothing imports it, so it stands in the top layer wherever its file is.
 
 Every import counts: module level and inside functions, ``import a.b`` and ``from a import b``
 (relative ones resolved). Importing ``a.b.c`` also runs the packages ``a`` and ``a.b``, so it is an
@@ -26,94 +31,28 @@ import pytest
 
 PACKAGES = ("optocool_plant", "optocool")
 
-#: layer of every module, lowest first. A new module must be placed here (the test says so).
-LAYERS: dict[str, tuple[str, ...]] = {
-    "plant": (
-        "optocool_plant",
-        "optocool_plant.params",
-        "optocool_plant.core",
-        "optocool_plant.variables",
-        "optocool_plant.state",
-        "optocool_plant.slave",
-        "optocool_plant.build",
-    ),
-    "config": (
-        "optocool",
-        "optocool.config",
-        "optocool.machine",
-        "optocool.loading",
-        "optocool.files",
-        "optocool.observations",
-        "optocool.progress",
-        "optocool.policy_spec",
-        "optocool.training.buffers",
-        # leaf modules (they import nothing from optocool) that the config validates against
-        # (train.algorithm) or the environments use (the rewards); their folder is training/
-        "optocool.training",
-        "optocool.training.algorithms",
-        "optocool.training.returns",
-    ),
-    "fmi": (
-        "optocool.fmi",
-        "optocool.fmus",
-        "optocool.parallel",
-        "optocool.noise_file",
-    ),
-    "env": (
-        "optocool.kalman",
-        "optocool.env",
-        "optocool.policy",
-        "optocool.envs",
-        "optocool.envs.gym_env",
-        "optocool.envs.sb3",
-        "optocool.controllers",
-        "optocool.controllers.rollout",
-    ),
-    "agents": (
-        "optocool.controllers.limits",
-        "optocool.controllers.theory",
-        "optocool.controllers.baselines",
-        "optocool.controllers.tuning",
-        "optocool.controllers.dp",
-        "optocool.controllers.registry",
-        "optocool.training.guard",
-        "optocool.training.runfolder",
-        "optocool.training.checkpoint",
-        "optocool.training.engine",
-        "optocool.training.reinforce",
-        "optocool.training.ppo",
-        "optocool.training.warmstart",
-    ),
-    "studies": (
-        "optocool.studies",
-        "optocool.studies.evaluate",
-        "optocool.studies.report",
-        "optocool.studies.plots",
-        "optocool.studies.compare",
-        "optocool.studies.seeds",
-        "optocool.studies.thermalization",
-        "optocool.studies.sweep",
-        "optocool.studies.ablation",
-        "optocool.studies.fmu_docs",
-        "optocool.studies.cross_terms",
-        "optocool.studies.scaling",
-    ),
-    "cli": ("optocool.cli", "optocool.__main__"),
+#: the layers, lowest first: layer name -> the package (folder) whose modules it holds. A module
+#: belongs to the deepest of these packages that contains it; a new folder must be placed here.
+LAYERS: dict[str, str] = {
+    "plant": "optocool_plant",
+    "core": "optocool",
+    "envs": "optocool.envs",
+    "controllers": "optocool.controllers",
+    "training": "optocool.training",
+    "studies": "optocool.studies",
+    "cli": "optocool.cli",
 }
-#: leaf modules placed below their folder's layer: they may import nothing from the packages
+#: modules that import nothing from the packages (the config validates against them, or they size
+#: its memory estimate: they stay torch-free leaves)
 LEAVES = (
     "optocool.files",
     "optocool.policy_spec",
-    "optocool.training.buffers",
+    "optocool.buffers",
     "optocool.observations",
     "optocool.progress",
-    "optocool.training",
-    "optocool.training.algorithms",
-    "optocool.training.returns",
+    "optocool.algorithms",
+    "optocool.returns",
 )
-
-RANK = {m: i for i, mods in enumerate(LAYERS.values()) for m in mods}
-LAYER_NAME = {m: name for name, mods in LAYERS.items() for m in mods}
 
 
 def package_modules() -> dict[str, Path]:
@@ -138,6 +77,26 @@ MODULES = package_modules()
 
 def _is_package(mod: str) -> bool:
     return MODULES[mod].name == "__init__.py"
+
+
+def folder_of(mod: str) -> str:
+    """The package (folder) a module's file lives in: itself for a package ``__init__``."""
+    return mod if _is_package(mod) else mod.rpartition(".")[0]
+
+
+def layer_of(mod: str) -> str:
+    """The layer of a module: its folder's, or the top one for a ``__main__`` (an entry point)."""
+    if mod.rpartition(".")[2] == "__main__":
+        return list(LAYERS)[-1]
+    folder = folder_of(mod)
+    by_package = {pkg: name for name, pkg in LAYERS.items()}
+    while folder not in by_package:
+        assert "." in folder, f"{mod}: its folder is not a layer (place it in LAYERS)"
+        folder = folder.rpartition(".")[0]
+    return by_package[folder]
+
+
+RANK = {name: i for i, name in enumerate(LAYERS)}
 
 
 def _ours(name: str) -> bool:
@@ -207,29 +166,29 @@ GRAPH = {m: imports_of(m) for m in MODULES}
 
 def algorithm_modules() -> set[str]:
     """The modules of the ALGORITHMS table's "module:Class" rows (read with ast, not imported)."""
-    tree = ast.parse(MODULES["optocool.training.algorithms"].read_text())
+    tree = ast.parse(MODULES["optocool.algorithms"].read_text())
     for node in tree.body:
         if isinstance(node, ast.Assign) and [t.id for t in node.targets if isinstance(t, ast.Name)] == ["ALGORITHMS"]:
             return {v.split(":")[0] for v in ast.literal_eval(node.value).values()}
-    raise AssertionError("no ALGORITHMS table in optocool.training.algorithms")
+    raise AssertionError("no ALGORITHMS table in optocool.algorithms")
 
 
 # the engine imports the table's classes by name (optocool.training.engine.algorithm_class)
 GRAPH["optocool.training.engine"][0].update(algorithm_modules())
 
 
-def test_every_module_has_a_layer_and_the_layers_name_real_modules():
-    assert sorted(set(MODULES) - set(RANK)) == [], "place these modules in LAYERS"
-    assert sorted(set(RANK) - set(MODULES)) == [], "LAYERS names modules that do not exist"
-    assert len(RANK) == sum(len(v) for v in LAYERS.values()), "a module is placed twice"
+def test_every_folder_is_a_layer_and_the_layers_name_real_packages():
+    folders = {folder_of(m) for m in MODULES}
+    assert sorted(folders - set(LAYERS.values())) == [], "place these folders in LAYERS"
+    assert sorted(set(LAYERS.values()) - folders) == [], "LAYERS names packages that do not exist"
 
 
 def test_no_import_runs_upward_across_the_layers():
     bad = [
-        f"{m} ({LAYER_NAME[m]}) imports {d} ({LAYER_NAME[d]})"
+        f"{m} ({layer_of(m)}) imports {d} ({layer_of(d)})"
         for m, (deps, _) in GRAPH.items()
         for d in sorted(deps)
-        if RANK[d] > RANK[m]
+        if RANK[layer_of(d)] > RANK[layer_of(m)]
     ]
     assert bad == []
 

@@ -27,9 +27,9 @@ from optocool.controllers.limits import (
     parametric_bound,
     state_space,
 )
-from optocool.controllers.rollout import rollout
 from optocool.controllers.theory import parametric_floor, parametric_rate_sampled
 from optocool.loading import config_from_dict, load_config
+from optocool.rollout import rollout
 from optocool.studies.evaluate import mean_se
 from test_baselines import TimeAveraged
 

@@ -7,11 +7,11 @@ import itertools
 
 import pytest
 
+from optocool.buffers import RolloutBuffers
 from optocool.loading import load_config
 from optocool.machine import training_networks
 from optocool.policy import make_policy
 from optocool.policy_spec import HEADS, KINDS, NORMALIZE, policy_weights
-from optocool.training.buffers import RolloutBuffers
 
 
 @pytest.mark.parametrize("kind, head, normalize", list(itertools.product(KINDS, HEADS, NORMALIZE)))

@@ -579,7 +579,7 @@ def test_bang_bang_and_cold_damping_on_the_signal_use_its_backward_difference():
 def _rollout_energy(cfg, controller, fmu, B, warm, spaced, snaps, seed=4):
     """Mean total energy over ``snaps`` recordings ``spaced`` steps apart after ``warm`` steps, and
     its SE (the snapshots are further apart than the correlation time: independent)."""
-    from optocool.controllers.rollout import rollout
+    from optocool.rollout import rollout
 
     r = rollout(
         cfg,

@@ -12,12 +12,12 @@ import torch
 
 import optocool.training.ppo as ppo_mod
 from optocool.config import ConfigError, default_config
-from optocool.controllers.rollout import PolicyController, rollout
 from optocool.loading import config_from_dict
 from optocool.policy import HistoryPolicy, Policy, make_policy
+from optocool.returns import gae, step_rewards
+from optocool.rollout import PolicyController, rollout
 from optocool.training.checkpoint import load_policy
 from optocool.training.engine import train
-from optocool.training.returns import gae, step_rewards
 
 B = 16
 
@@ -527,8 +527,8 @@ def test_validation_se_matches_the_spread_over_seeds(fmu16):
     from scipy.stats import chi2
 
     from optocool.controllers.baselines import ColdDamping
-    from optocool.controllers.rollout import steady_energies
     from optocool.env import CoolingEnv
+    from optocool.rollout import steady_energies
 
     cfg = ppo_cfg()
     K = 24

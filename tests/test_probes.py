@@ -467,7 +467,7 @@ def test_re_evaluating_on_a_full_disk_keeps_the_previous_evaluation(fmu8, tmp_pa
     the error names the file (issue 23 item 2)."""
     import errno
 
-    import optocool.controllers.rollout as rollout_mod
+    import optocool.rollout as rollout_mod
     from optocool.studies.evaluate import METRICS, TRAJECTORIES, evaluate
     from optocool.training.engine import train
     from optocool.training.runfolder import RunFolderError

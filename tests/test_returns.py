@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from optocool.training.returns import (
+from optocool.returns import (
     PaperReturnBaseline,
     advantages,
     batch_return_baseline,

@@ -21,7 +21,7 @@ from optocool_plant.slave import noise_generator
 
 from optocool.envs.gym_env import CoolingGymEnv, CoolingVectorEnv, FrameRenderer
 from optocool.fmi import FMUError, FMUInstance
-from optocool.training.returns import step_rewards
+from optocool.returns import step_rewards
 
 sb3 = pytest.importorskip("stable_baselines3")
 from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, VecNormalize  # noqa: E402

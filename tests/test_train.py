@@ -217,12 +217,12 @@ def test_a_checkpoint_without_the_algorithms_state_cannot_resume(straight_run, f
 
 
 def test_the_algorithm_table_is_what_the_config_accepts_and_the_engine_builds(monkeypatch):
-    """One table (optocool.training.algorithms.ALGORITHMS): a row added there is a valid
+    """One table (optocool.algorithms.ALGORITHMS): a row added there is a valid
     train.algorithm and the engine's class; every row's class implements the Algorithm protocol."""
+    from optocool import algorithms
     from optocool.config import ConfigError
     from optocool.loading import config_from_dict
     from optocool.policy import make_policy
-    from optocool.training import algorithms
     from optocool.training.engine import algorithm_class
     from optocool.training.ppo import PPO
 

@@ -120,8 +120,8 @@ def test_tuned_switching_lqg_cools_to_the_floor_from_a_thermal_start(build_fmu):
     each tuned on the training seed) gives a law that reaches <= 0.197 quanta at t = 1000 on 1000
     training-seed trajectories (within 2 SE) and never heats: the mean energy stays below its
     thermal start at every recorded time and falls through the cool-down."""
-    from optocool.controllers.rollout import ChunkPool, rollout
     from optocool.controllers.tuning import TUNE_SEED, tune
+    from optocool.rollout import ChunkPool, rollout
 
     cfg = load_config("four_mode_linear")
     fmu = build_fmu("four_mode_linear", 1000)

@@ -14,11 +14,11 @@ import torch
 import optocool.training.engine as engine_mod
 import optocool.training.ppo as ppo_mod
 from conftest import B_BATCH, ROOT
+from optocool.buffers import RolloutBuffers
 from optocool.config import ConfigError
 from optocool.env import CoolingEnv
 from optocool.loading import load_config
 from optocool.policy import make_policy
-from optocool.training.buffers import RolloutBuffers
 from optocool.training.checkpoint import load_policy
 from optocool.training.engine import collect, train
 from optocool.training.warmstart import make_teacher

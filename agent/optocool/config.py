@@ -33,10 +33,10 @@ from optocool_plant.params import (
     preset_plant,
 )
 
+from optocool.algorithms import ALGORITHMS
 from optocool.observations import OBSERVATIONS
 from optocool.policy_spec import DETERMINISTIC_READOUTS, HEADS, KINDS, NORMALIZE
-from optocool.training.algorithms import ALGORITHMS
-from optocool.training.returns import RETURN_BASELINES, REWARDS
+from optocool.returns import RETURN_BASELINES, REWARDS
 
 #: largest plant.nbar_j [quanta]: the returns and advantages are float32 (max ~3e38) sums over
 #: up to ~1e7 steps of energy drops ~nbar, and the squared energies of the statistics are float64

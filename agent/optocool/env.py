@@ -25,7 +25,7 @@ Noise
     the backaction normals xi_F (B, K); at reset after the thermal start, xi_y of y(0) (imprecision > 0).
 Energies
     ``step`` returns the total energy E_t = sum_j (q_j^2 + p_j^2)/2 after the step [quanta]; the
-    reward is computed from these by :mod:`optocool.training.returns`.
+    reward is computed from these by :mod:`optocool.returns`.
 """
 
 from __future__ import annotations

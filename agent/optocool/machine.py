@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import os
 
+from optocool.algorithms import CHUNK
+from optocool.buffers import RolloutBuffers
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.policy_spec import dense_weights, policy_weights, sequence_bytes_per_step
-from optocool.training.algorithms import CHUNK
-from optocool.training.buffers import RolloutBuffers
 
 #: train.threads may be at most this many times the cpu count (torch crashes with 1e5 threads)
 THREADS_PER_CPU = 4

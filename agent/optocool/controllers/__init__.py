@@ -1,2 +1,2 @@
-"""Controllers: the evaluation engine (``rollout``), the physicist's baseline controllers and the
-physical limits they are measured against."""
+"""Controllers: the physicist's baseline controllers, their tuning and the physical limits they are
+measured against (all stepped by the one rollout engine, :mod:`optocool.rollout`)."""

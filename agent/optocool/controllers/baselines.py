@@ -1,8 +1,8 @@
 r"""Baseline controllers: the physicist's feedback laws (tuned in optocool.controllers.tuning, listed in
 optocool.controllers.registry; their closed-form theory is optocool.controllers.theory).
 
-Every controller here is a :class:`optocool.controllers.rollout.Controller`: it is stepped through the same FMU
-by the same :func:`optocool.controllers.rollout.rollout` engine as the learned policy, and (unless stated) acts
+Every controller here is a :class:`optocool.rollout.Controller`: it is stepped through the same FMU
+by the same :func:`optocool.rollout.rollout` engine as the learned policy, and (unless stated) acts
 with the same ``action.n_actions`` drive levels ``I_a = s a`` (one-sided; ``s (a - (n-1)/2)`` with
 ``plant.two_sided``). Observations arrive as the policy sees them, ``(Q, Qdot) / scale`` (float32);
 the controllers multiply by ``env.scale`` to get the measurement in physical units. Units: time
@@ -31,7 +31,6 @@ Controllers
                             its saturation during the cool-down.
     :class:`PhaseSwitch`    quadratic: the stiffest spring while q p > threshold E, from the state
                             advanced by a phase lead (bang-bang with lead 0, threshold 0).
-    :func:`learned_controller`  a trained run's greedy policy (``PolicyController``).
 
 Kalman filter (:class:`ModelBased`): :class:`optocool.kalman.KalmanFilter`, the one filter of the
 plant's model (its equations, prior and regulariser ``meas_sd`` = 1e-5 are documented there), fed
@@ -56,18 +55,16 @@ evaluated for each. The comparison uses 'lqr' (linear) and 'energy' with rho = 0
 from __future__ import annotations
 
 import math
-from dataclasses import fields, replace
-from pathlib import Path
+from dataclasses import replace
 
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.controllers.limits import equilibrium, lqr
-from optocool.controllers.rollout import Controller, PolicyController
 from optocool.env import CoolingEnv
 from optocool.kalman import MEAS_SD, KalmanFilter
-from optocool.training.checkpoint import CheckpointError, load_policy
+from optocool.rollout import Controller
 
 
 # ============================================================================ helpers
@@ -457,31 +454,6 @@ class SwitchingFeedback(LinearFeedback):
         self.near = np.where(self.near, e < 2 * self.e_switch, e < self.e_switch)
         u = np.where(self.near, LinearFeedback.drive(self, env), self.cool.drive(obs, env))
         return nearest_level(self.levels, u) if self.quantised else u
-
-
-# ============================================================================ learned policy
-def _differences(a, b, prefix: str) -> list[str]:
-    return [f"{prefix}.{f.name}" for f in fields(a) if getattr(a, f.name) != getattr(b, f.name)]
-
-
-def learned_controller(run: str | Path, cfg: ExperimentConfig) -> tuple[PolicyController, ExperimentConfig]:
-    """(deterministic PolicyController with the run's ``eval.readout``, the run's config) for a
-    trained run folder (or checkpoint file).
-
-    The run's plant and action set must equal ``cfg``'s (same task, same drive levels); otherwise
-    :class:`CheckpointError` names the differing keys. The policy is rolled out with the run's own
-    config so its observation scaling is the one it was trained with.
-    """
-    pcfg, policy, _ = load_policy(run)
-    diff = _differences(pcfg.plant, cfg.plant, "plant") + _differences(pcfg.action, cfg.action, "action")
-    if diff:
-        raise CheckpointError(
-            f"{run}: policy trained for config {pcfg.name!r}, which differs from "
-            f"{cfg.name!r} in {', '.join(diff)}; pass a run trained on this task"
-        )
-    readout = pcfg.eval.readout  # the run's own deterministic readout (argmax: the paper's)
-    name = "learned policy" if readout == "argmax" else f"learned policy ({readout} readout)"
-    return PolicyController(policy, seed=cfg.eval.seed, readout=readout, name=name), pcfg
 
 
 def scaled_config(cfg: ExperimentConfig, scale: float) -> ExperimentConfig:

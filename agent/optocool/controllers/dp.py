@@ -34,7 +34,7 @@ from scipy.sparse.linalg import splu
 from optocool_plant.core import exact_coefficients
 
 from optocool.config import ConfigError, ExperimentConfig
-from optocool.controllers.rollout import Controller
+from optocool.rollout import Controller
 
 #: Default grid: points per side and half-width [sqrt(quanta)] (spacing 0.02).
 DP_POINTS = 141

@@ -9,7 +9,7 @@ the lookahead rule on the true state). Specs are listed in the order they are tu
 start from the values tuned before it (the switching laws start from the tuned LQ laws and the
 tuned cold-damping gain).
 
-To add a controller: write its class (a :class:`~optocool.controllers.rollout.Controller`), add a
+To add a controller: write its class (a :class:`~optocool.rollout.Controller`), add a
 ``Spec`` to :data:`SPECS` or :func:`register` it (docs/extending.md). ``optocool compare`` then tunes it on the training
 seed and evaluates it on the test set beside the others.
 """

@@ -14,7 +14,7 @@ a free end that cannot be improved on) or where the search stopped extending.
 ``window`` of a rollout on the training seed (:data:`TUNE_SEED`), the same trajectories for every
 candidate (common random numbers), so differences between candidates are far better resolved than
 each value's standard error suggests. Candidates of one pass run side by side in a
-:class:`~optocool.controllers.rollout.ChunkPool`.
+:class:`~optocool.rollout.ChunkPool`.
 
 The tuning budget (``TUNE_TRAJECTORIES`` x ``TUNE_TIME``) is chosen by the ranking it preserves:
 the energies of the four-mode task reach their floor by t ~ 150 / omega_1 from a thermal start
@@ -225,9 +225,9 @@ def tune(
 
     Sizes default to :data:`TUNE_TRAJECTORIES` x :data:`TUNE_TIME`, the score to the mean total
     energy over the last :data:`TUNE_WINDOW` (or the whole run if it is shorter). ``pool``: a
-    :class:`~optocool.controllers.rollout.ChunkPool` (candidates side by side), else serial.
+    :class:`~optocool.rollout.ChunkPool` (candidates side by side), else serial.
     """
-    from optocool.controllers.rollout import rollouts
+    from optocool.rollout import rollouts
 
     trajectories, steps, batch = tuning_sizes(cfg, trajectories, time, batch, seed)
     window = min(TUNE_WINDOW if window is None else float(window), steps * cfg.plant.dt)

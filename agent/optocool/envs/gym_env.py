@@ -17,7 +17,7 @@ in one FMU instance), so both of these work::
 (With one mode, (q, qdot) is already the full state, so ParametricCooling has no FullState twin.)
 
 Both classes step the FMU through :class:`optocool.env.CoolingEnv` (no raw FMI calls here) and take
-the reward from :func:`optocool.training.returns.step_rewards`, the one definition of the paper's reward.
+the reward from :func:`optocool.returns.step_rewards`, the one definition of the paper's reward.
 Unless ``fmu_path`` is given, the FMU is ``cfg.fmu_path(B)`` in the FMU folder
 (:func:`optocool_plant.build.fmu_dir`: build/fmus/ of a source checkout, else the per-user cache), built there on first
 use (and rebuilt if it is stale) so that ``gymnasium.make`` just works.
@@ -40,7 +40,7 @@ from optocool_plant.core import stationary_energy, thermal_state, total_energy
 
 from optocool.config import ConfigError, ExperimentConfig, config_from_full_dict
 from optocool.loading import load_config
-from optocool.training.returns import REWARDS, step_rewards
+from optocool.returns import REWARDS, step_rewards
 
 #: the paper's episode length (training: 80 trajectories x 4000 steps of dt = 0.05)
 PAPER_EPISODE_STEPS = 4000

@@ -58,18 +58,18 @@ from pathlib import Path
 import numpy as np
 
 from optocool.config import ConfigError, ExperimentConfig
-from optocool.controllers.baselines import learned_controller, scaled_config
+from optocool.controllers.baselines import scaled_config
 from optocool.controllers.limits import above, bound_lines, limits_or_reason, reference_bound
 from optocool.controllers.registry import specs_for
-from optocool.controllers.rollout import ChunkPool, rollout, rollouts
 from optocool.controllers.tuning import TUNE_SEED, tune, tuning_sizes
 from optocool.env import fmu_for
 from optocool.loading import load_config
 from optocool.observations import OBSERVATIONS
 from optocool.progress import tqdm
+from optocool.rollout import ChunkPool, rollout, rollouts
 from optocool.studies.evaluate import REPORT_TIMES, compute_metrics, resolve_settings
 from optocool.studies.report import pm
-from optocool.training.checkpoint import CheckpointError
+from optocool.training.checkpoint import CheckpointError, learned_controller
 from optocool.training.runfolder import runs_root, write_file, write_files
 
 JSON = "comparison.json"

@@ -21,8 +21,8 @@ import sys
 import numpy as np
 
 from optocool.controllers.baselines import BangBang, ColdDamping, PhaseSwitch
-from optocool.controllers.rollout import rollout
 from optocool.loading import config_from_dict
+from optocool.rollout import rollout
 
 #: the cold-damping gain in units of drive_max / (omega_1 (nbar_1 + 1/2)) (the tuning grid's reference)
 COLD_GAIN = 1.0

@@ -2,14 +2,14 @@
 
 ``evaluate(run_dir)`` loads ``run_dir/checkpoint.pt``, runs the policy (argmax, ``eval.greedy``; or
 sampled) on ``eval.trajectories`` (4000) thermal trajectories for ``eval.steps`` (20000) steps of dt
-through the FMU with :func:`optocool.controllers.rollout.rollout` (test set fixed by ``eval.seed``), and writes
+through the FMU with :func:`optocool.rollout.rollout` (test set fixed by ``eval.seed``), and writes
 
 ``run_dir/metrics.json``
     initial and final mean energy per mode and in total with standard errors, cooling factors
     (total and per mode) with propagated uncertainties, mean energies at t = 200 and t = 1000, the
     mean-energy-vs-time curve and the settings used (see :func:`compute_metrics`);
 ``run_dir/eval_trajectories.npz``
-    the raw arrays of the :class:`~optocool.controllers.rollout.RolloutResult` (initial and final (q, p) of every
+    the raw arrays of the :class:`~optocool.rollout.RolloutResult` (initial and final (q, p) of every
     trajectory, recorded mean energies, example trajectories and actions), so every number in
     metrics.json can be recomputed independently (:func:`load_result` reads it back);
 ``run_dir/figures/*.png`` and ``run_dir/report.md``
@@ -38,9 +38,9 @@ from optocool_plant.core import total_energy
 
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.controllers.limits import limits_or_reason
-from optocool.controllers.rollout import PolicyController, RolloutResult, rollout
 from optocool.env import fmu_for
 from optocool.machine import check_memory, evaluation_buffer_bytes
+from optocool.rollout import PolicyController, RolloutResult, rollout
 from optocool.training.checkpoint import CheckpointError, load_policy
 from optocool.training.runfolder import METRICS, TRAJECTORIES, RunFolderError, write_files
 

@@ -1,4 +1,4 @@
-"""The paper's figures from a :class:`~optocool.controllers.rollout.RolloutResult` (matplotlib, Agg, PNG).
+"""The paper's figures from a :class:`~optocool.rollout.RolloutResult` (matplotlib, Agg, PNG).
 
 ``plot_run(cfg, result, run_dir)`` writes ``run_dir/figures/``:
 
@@ -35,7 +35,7 @@ import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
 from optocool.config import ExperimentConfig  # noqa: E402
-from optocool.controllers.rollout import RolloutResult  # noqa: E402
+from optocool.rollout import RolloutResult  # noqa: E402
 from optocool.training.runfolder import write_file  # noqa: E402
 
 INITIAL = "#ff7f0e"  # orange, as in the paper

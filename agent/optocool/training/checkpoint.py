@@ -30,12 +30,14 @@ from __future__ import annotations
 import hashlib
 import pickle
 import struct
+from dataclasses import fields
 from pathlib import Path
 
 import torch
 
 from optocool.config import ConfigError, ExperimentConfig, config_from_full_dict
 from optocool.policy import Policy, make_policy
+from optocool.rollout import PolicyController
 from optocool.training.guard import NonFiniteError, check_finite_policy
 from optocool.training.runfolder import CHECKPOINT_MAX_BYTES, FileTooLargeError, RunFolderError, check_size, write_file
 
@@ -266,3 +268,28 @@ def load_policy(run: str | Path) -> tuple[ExperimentConfig, Policy, dict]:
     except NonFiniteError as e:
         raise CheckpointError(str(e)) from None
     return cfg, pol, ck
+
+
+# ------------------------------------------------------------------ a learned controller
+def _differences(a, b, prefix: str) -> list[str]:
+    return [f"{prefix}.{f.name}" for f in fields(a) if getattr(a, f.name) != getattr(b, f.name)]
+
+
+def learned_controller(run: str | Path, cfg: ExperimentConfig) -> tuple[PolicyController, ExperimentConfig]:
+    """(deterministic PolicyController with the run's ``eval.readout``, the run's config) for a
+    trained run folder (or checkpoint file).
+
+    The run's plant and action set must equal ``cfg``'s (same task, same drive levels); otherwise
+    :class:`CheckpointError` names the differing keys. The policy is rolled out with the run's own
+    config so its observation scaling is the one it was trained with.
+    """
+    pcfg, policy, _ = load_policy(run)
+    diff = _differences(pcfg.plant, cfg.plant, "plant") + _differences(pcfg.action, cfg.action, "action")
+    if diff:
+        raise CheckpointError(
+            f"{run}: policy trained for config {pcfg.name!r}, which differs from "
+            f"{cfg.name!r} in {', '.join(diff)}; pass a run trained on this task"
+        )
+    readout = pcfg.eval.readout  # the run's own deterministic readout (argmax: the paper's)
+    name = "learned policy" if readout == "argmax" else f"learned policy ({readout} readout)"
+    return PolicyController(policy, seed=cfg.eval.seed, readout=readout, name=name), pcfg

@@ -11,8 +11,8 @@ preallocated buffers (:class:`RolloutBuffers`, :func:`collect`), checkpoints, th
 and TensorBoard, the progress bar. An algorithm is a class with ``update(buffers, gen)``,
 ``state_dict()`` / ``load_state_dict()`` (merged into the checkpoint) and ``needs_state`` (whether
 the rollout also records the full plant state, for a critic): the protocol
-:class:`optocool.training.algorithms.Algorithm`, one row per algorithm in
-:data:`optocool.training.algorithms.ALGORITHMS`.
+:class:`optocool.algorithms.Algorithm`, one row per algorithm in
+:data:`optocool.algorithms.ALGORITHMS`.
 
 Actions are *sampled* from the softmax during training (the policy gradient is a gradient of E[R]
 only for actions drawn from pi_theta; the paper's argmax is the greedy test, ``optocool evaluate``).
@@ -55,13 +55,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from optocool.algorithms import ALGORITHMS, CHUNK, Algorithm
+from optocool.buffers import RolloutBuffers
 from optocool.config import ConfigError, ExperimentConfig
-from optocool.controllers.rollout import PolicyController, steady_energies
 from optocool.env import CoolingEnv, fmu_for
 from optocool.policy import make_policy
 from optocool.progress import tqdm
-from optocool.training.algorithms import ALGORITHMS, CHUNK, Algorithm
-from optocool.training.buffers import RolloutBuffers
+from optocool.rollout import PolicyController, steady_energies
 from optocool.training.checkpoint import (
     CheckpointError,
     check_resume_state,
@@ -155,7 +155,7 @@ def collect(
 
     Thermal initial states; with ``displaced`` > 0 that many start in a displaced state, with
     ``cooled`` > 0 that many in an already-cooled one (:meth:`CoolingEnv.displaced_states`).
-    With ``teacher`` (a quantised :class:`~optocool.controllers.rollout.Controller`, told the
+    With ``teacher`` (a quantised :class:`~optocool.rollout.Controller`, told the
     applied actions) and no ``labels`` the teacher acts instead and its actions are recorded
     (``stepper``, ``gen`` and ``gumbel`` are then unused: no random numbers are drawn from ``gen``);
     with ``labels`` (T, B) the policy acts and the teacher's choice in each visited state is written
@@ -199,7 +199,7 @@ def collect(
 def validate(env: CoolingEnv, stepper, seed: int, steps: int, device: torch.device, readout: str = "argmax") -> float:
     """Deterministic rollout (``readout``) of the policy behind ``stepper`` on the fixed validation set
     (PCG64(seed)): mean total energy over the second half [quanta]
-    (:func:`optocool.controllers.rollout.steady_energy`, the one rollout engine)."""
+    (:func:`optocool.rollout.steady_energy`, the one rollout engine)."""
     return validation(env, stepper, seed, steps, device, readout)[0]
 
 
@@ -302,7 +302,7 @@ def _check_optimizer(opt: torch.optim.Optimizer, fresh: list[dict]) -> None:
 
 
 def algorithm_class(name: str) -> type[Algorithm]:
-    """The class of ``train.algorithm = name`` (:data:`~optocool.training.algorithms.ALGORITHMS`)."""
+    """The class of ``train.algorithm = name`` (:data:`~optocool.algorithms.ALGORITHMS`)."""
     if name not in ALGORITHMS:
         raise ConfigError(f"train.algorithm = {name!r}: must be one of {sorted(ALGORITHMS)}")
     module, _, cls = ALGORITHMS[name].partition(":")

@@ -5,7 +5,7 @@ plant state s_t = (q_j, p_j))::
 
     R_t from the energies (train.reward; e.g. 'log_energy': ln E_t - ln E_{t+1})
     V_t = critic(phi(s_t)), t = 0..T            phi(s) = (q/sqrt(E), p/sqrt(E), ln E_j, ln E)
-    A_t, target_t = GAE(R, V; gamma, lambda)    (optocool.training.returns.gae; truncated at T)
+    A_t, target_t = GAE(R, V; gamma, lambda)    (optocool.returns.gae; truncated at T)
     draw ppo.sample_fraction of the T*B transitions; ppo.update_epochs passes in minibatches of
     ppo.minibatch, each one Adam step on
         L = -mean(min(rho A, clip(rho, 1-eps, 1+eps) A)) + c_v mean((V - target)^2)/2 - c_e mean(H)
@@ -37,10 +37,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from optocool.algorithms import CHUNK
 from optocool.config import ExperimentConfig
 from optocool.policy import mlp
-from optocool.training.algorithms import CHUNK
-from optocool.training.returns import gae, step_rewards
+from optocool.returns import gae, step_rewards
 
 
 def ppo_loss(

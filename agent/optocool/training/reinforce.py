@@ -2,7 +2,7 @@
 
 Per epoch, from the rollout buffers (optocool.training.engine)::
 
-    R_t from the energies (optocool.training.returns), R = sum_t R_t  (or reward-to-go G_t)
+    R_t from the energies (optocool.returns), R = sum_t R_t  (or reward-to-go G_t)
     A = R - b  (return baseline b: paper running mean / batch mean / none; optionally / std(A))
     loss = -(1/B) sum_b sum_t A_{b,t} log pi_theta(a_{b,t}|s_{b,t});  one Adam step
 
@@ -16,9 +16,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from optocool.algorithms import CHUNK
 from optocool.config import ExperimentConfig
-from optocool.training.algorithms import CHUNK
-from optocool.training.returns import PaperReturnBaseline, advantages, batch_return_baseline, reward_to_go, step_rewards
+from optocool.returns import PaperReturnBaseline, advantages, batch_return_baseline, reward_to_go, step_rewards
 
 
 class Reinforce:

@@ -49,11 +49,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from optocool.algorithms import CHUNK
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.controllers.registry import CONTROLLERS
-from optocool.training.algorithms import CHUNK
+from optocool.returns import gae, step_rewards
 from optocool.training.ppo import critic_features
-from optocool.training.returns import gae, step_rewards
 
 #: share of the teacher's trajectories held out of the fit (at least one trajectory)
 HELD_OUT = 0.1

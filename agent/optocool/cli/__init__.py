@@ -608,7 +608,3 @@ def main(argv=None) -> int:
     finally:
         for sig, old in handlers.items():
             signal.signal(sig, old)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -33,7 +33,7 @@ class Algorithm(Protocol):
 
     Built once per training as ``Algo(cfg, policy, device)`` (under the run's forked, seeded torch
     RNG, so its own weights are reproducible); then per epoch ``update(buffers, gen)`` on the
-    rollout buffers (:class:`optocool.training.buffers.RolloutBuffers`; ``gen``: the run's torch
+    rollout buffers (:class:`optocool.buffers.RolloutBuffers`; ``gen``: the run's torch
     generator, for any sampling) returns the epoch's statistics: at least ``mean_return``,
     ``std_return``, ``return_baseline``, ``entropy`` and ``loss`` (the learning curve's columns;
     more keys go to TensorBoard). ``state_dict()`` is merged into the checkpoint and
