@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from optocool.config import ConfigError
-from optocool.loading import load_config
 from optocool.controllers.registry import CONTROLLERS
 from optocool.env import CoolingEnv
+from optocool.loading import load_config
 
 TEACHER = {"rho": 0.0132, "offset": 0.125, "gain": 3.64, "e_switch": 1.32, "cool_gain": 1.73}
 

@@ -10,6 +10,7 @@
     optocool limits CONFIG [--json]                   exact lower bounds on the energy (LQR/LQG)
     optocool sweep CONFIG --seeds 0 1 .. --out D      seeds x grid of trainings on Ray (optocool.studies.sweep)
     optocool study scaling [--out D] [--budget B]     the scaling study: N modes, detector noise (issue 26)
+    optocool study robustness [--out D] [--budget B]  laws built from a wrong model (issue 33)
 
 ``--set section.key=value`` (repeatable; train, evaluate, run, compare, sweep, limits, configs) overrides one
 key of the config (``section.table.key=value`` one of a sub-table: ``plant.membrane.aspect=1.1``); it is parsed and validated exactly like the TOML file's keys, and the run's config.json
@@ -261,6 +262,23 @@ def _cmd_study_scaling(a):
     return 0
 
 
+def _cmd_study_robustness(a):
+    from optocool.studies.robustness import TASKS, errors, robustness, select
+
+    if a.list:
+        table = errors()
+        for task in select(a.tasks, TASKS, "tasks"):
+            for name in select(a.errors, table, "errors"):
+                print(f"{task}/{name}: {table[name].describe()}")
+        return 0
+    out = Path(a.out) if a.out else None
+    res = robustness(out=out, budget=a.budget, tasks=a.tasks, names=a.errors, policies=a.policy)
+    print(
+        f"robustness: {len(res['points'])} point(s) finished; results: {out or 'runs/robustness_' + a.budget}/robustness.md"
+    )
+    return 0
+
+
 def _add_set(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--set",
@@ -474,8 +492,12 @@ def parser() -> argparse.ArgumentParser:
         help="skip each run folder's paper figures and report.md (sweep.md is still written)",
     )
     s.set_defaults(fn=_cmd_sweep)
-    st = sub.add_parser("study", help="the studies: scaling (N modes, detector noise; on Ray)")
-    studies = st.add_subparsers(dest="study", required=True, metavar="STUDY", help="the study to run: scaling")
+    st = sub.add_parser(
+        "study", help="the studies: scaling (N modes, detector noise; on Ray), robustness (a wrong model)"
+    )
+    studies = st.add_subparsers(
+        dest="study", required=True, metavar="STUDY", help="the study to run: scaling, robustness"
+    )
     sc = studies.add_parser(
         "scaling",
         help="how cooling N modes from one signal scales with N and detector noise (optocool.studies.scaling)",
@@ -504,6 +526,23 @@ def parser() -> argparse.ArgumentParser:
     )
     sc.add_argument("--list", action="store_true", help="print the grid's point names and exit")
     sc.set_defaults(fn=_cmd_study_scaling)
+    ro = studies.add_parser(
+        "robustness",
+        help="controllers built from a wrong model, tuned and tested on the true plant (optocool.studies.robustness)",
+        description="Per task and model error (frequencies off by delta with random signs, couplings and "
+        "detection weights off by 20 %%, a missing mode): the model-based laws built on the wrong model and "
+        "tuned on the FMU, beside the model-free laws and learned policies on the same test trajectories; "
+        "resumable. Writes OUT/robustness.json, robustness.md, robustness_vs_delta.png.",
+    )
+    ro.add_argument("--out", default=None, help="study folder (default: runs/robustness_<budget>); resumed")
+    ro.add_argument("--budget", choices=tuple(BUDGETS), default=DEFAULT_BUDGET,
+                    help="the scaling study's budgets (test set and tuning sizes; default: %(default)s)")  # fmt: skip
+    ro.add_argument("--tasks", nargs="+", default=None, metavar="TASK", help="four_mode, membrane_N8 (default: both)")
+    ro.add_argument("--errors", nargs="+", default=None, metavar="NAME", help="only these model errors (see --list)")
+    ro.add_argument("--policy", action="append", default=[], metavar="TASK=RUN",
+                    help="a learned run evaluated beside the laws (repeatable; trained on the true plant)")  # fmt: skip
+    ro.add_argument("--list", action="store_true", help="print the points (task/error: the model error) and exit")
+    ro.set_defaults(fn=_cmd_study_robustness)
     return ap
 
 

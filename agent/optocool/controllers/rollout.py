@@ -109,6 +109,8 @@ class RolloutResult:
     meta: dict = field(default_factory=dict)
     action_counts: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (A,) all steps, all trajectories
     steady_action_counts: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (A,) second half only
+    steady_energy: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (M,) each trajectory's mean
+    # total energy over the second half's steps (k > steps/2) [quanta]: the settled window's time average
 
     def energy_at(self, t: float) -> tuple[float, float, np.ndarray, np.ndarray]:
         """(mean total, its SE, per-mode mean, per-mode SE) at the recording time nearest t."""
@@ -142,6 +144,7 @@ def _run_chunk(
         "steady": np.zeros(A, np.int64),
         "initial": np.zeros((B, N, 2)),
         "final": np.zeros((B, N, 2)),
+        "steady_sum": np.zeros(B),  # each trajectory's total energy summed over the second half's steps
     }
     if K:
         out.update(ex_q=np.zeros((steps + 1, K, N)), ex_p=np.zeros((steps + 1, K, N)), ex_a=np.zeros((steps, K)))
@@ -166,8 +169,10 @@ def _run_chunk(
     r = 1
     for k in range(1, steps + 1):
         a = controller.act(obs, env)
-        obs, _ = env.step(a) if controller.quantised else env.step_drive(a)
+        obs, e_k = env.step(a) if controller.quantised else env.step_drive(a)
         controller.observe(obs, a, env)
+        if 2 * k > steps:
+            out["steady_sum"] += e_k
         if controller.quantised:
             c_k = np.bincount(np.asarray(a), minlength=A)
             counts += c_k
@@ -432,6 +437,7 @@ def _assemble(cfg, controller, parts, rec, steps, batch, seed, record_every) -> 
         counts += part["counts"]
         steady += part["steady"]
     initial = np.concatenate([part["initial"] for part in parts])
+    steady_e = np.concatenate([part["steady_sum"] for part in parts]) / (steps - steps // 2)
     final = np.concatenate([part["final"] for part in parts])
     ex_q = parts[0].get("ex_q", np.zeros((steps + 1, 0, N)))
     ex_p = parts[0].get("ex_p", np.zeros((steps + 1, 0, N)))
@@ -456,4 +462,5 @@ def _assemble(cfg, controller, parts, rec, steps, batch, seed, record_every) -> 
         meta=dict(trajectories=M, steps=steps, batch=batch, seed=seed, record_every=record_every),
         action_counts=counts if controller.quantised else np.zeros(0),
         steady_action_counts=steady if controller.quantised else np.zeros(0),
+        steady_energy=steady_e,
     )

@@ -60,6 +60,7 @@ import numpy as np
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.controllers.baselines import learned_controller, scaled_config
 from optocool.controllers.limits import above, bound_lines, limits_or_reason, reference_bound
+from optocool.controllers.model_error import ModelError, applies, model_task
 from optocool.controllers.registry import specs_for
 from optocool.controllers.rollout import ChunkPool, rollout, rollouts
 from optocool.controllers.tuning import TUNE_SEED, tune, tuning_sizes
@@ -216,6 +217,7 @@ def compare(
     workers: int | None = None,
     resume: bool = True,
     policy_metrics: dict | None = None,
+    model: ModelError | None = None,
 ) -> dict:
     """Tune and run every applicable controller on the same test set; write comparison.json/.md, figures.
 
@@ -223,12 +225,15 @@ def compare(
     ``scales``: further kick scales (linear coupling; default: only the config's own). ``extended =
     False``: the main job's short list (no feedback, tuned cold damping, the tuned switching LQG);
     ``only``: these registry keys. ``fixed``: {key: {param: value}} sets a controller's parameters
-    (no tuning). ``policy_run``: one run folder or several, evaluated here (the config's own scale);
+    (no tuning; a key not run here still hands its values to the laws that start from it). ``policy_run``: one run folder or several, evaluated here (the config's own scale);
     ``learned``: entry names of docs/results/learned_seeds.json; ``policy_metrics``: {run: its
     metrics.json dict} for runs just evaluated on this test set (``optocool run``: not rolled out
     again; their settings are checked). ``workers`` (default
     ``cfg.eval.workers``, at least 2 on a machine with 2 cores) processes run tuning candidates and test chunks side by side. ``resume``:
-    reuse ``out_dir/partial.json`` when its settings are these. Returns the comparison dict. Raises
+    reuse ``out_dir/partial.json`` when its settings are these. ``model``: the
+    :class:`~optocool.controllers.model_error.ModelError` of the model every controller is built on
+    (tuned and tested on the true plant, the FMU; full-state laws are left out when the model lacks
+    modes); None: the exact model. Returns the comparison dict. Raises
     CheckpointError if a policy was trained on another task, FMUError if the FMU is missing.
     """
     trajectories, steps, _, batch = resolve_settings(cfg, trajectories, steps, True, batch)
@@ -263,7 +268,8 @@ def compare(
     }
     key = json.dumps(
         {k: v for k, v in settings.items() if k not in ("fmu", "policy_run", "workers")}
-        | {"config": cfg.to_dict(), "fixed": fixed, "scales": [t for t, _ in tasks]},
+        | {"config": cfg.to_dict(), "fixed": fixed, "scales": [t for t, _ in tasks]}
+        | ({"model": model.to_dict()} if model is not None and not model.exact else {}),
         sort_keys=True,
         default=str,
     )
@@ -275,6 +281,7 @@ def compare(
         "omega": list(cfg.plant.omega),
         "settings": settings,
         "limits": limits_or_reason(cfg),
+        "model": None if model is None else model.to_dict(cfg.plant),
         "tasks": [],
     }
     t_start = time.perf_counter()
@@ -282,14 +289,16 @@ def compare(
     try:
         for tag, task in tasks:
             done = partial.setdefault(tag, {"tuning": {}, "controllers": {}})
-            specs = specs_for(task, short=not extended, only=only)
+            specs = [s for s in specs_for(task, short=not extended, only=only) if applies(s.information, model)]
+            mtask = model_task(task, model)  # what the laws are built from; the FMU runs ``task``
             t0 = time.perf_counter()
-            tuned: dict = {}
+            # fixed values of specs not run here still hand over (the switching laws' cold-damping gain)
+            tuned: dict = {k: dict(v) for k, v in fixed.items() if k not in {s.key for s in specs}}
             for spec in specs:
                 if spec.key in done["tuning"]:
                     tuned[spec.key] = done["tuning"][spec.key]["best"]
                     continue
-                info = _tune_spec(spec, task, tuned, fixed, tune_n, tune_steps, batch, fmu, pool, progress)
+                info = _tune_spec(spec, task, mtask, tuned, fixed, tune_n, tune_steps, batch, fmu, pool, progress)
                 if info is not None:
                     tuned[spec.key] = info["best"]
                     done["tuning"][spec.key] = info
@@ -300,7 +309,7 @@ def compare(
             for spec in specs:
                 params = tuned.get(spec.key, tuned.get(spec.copy_from, {}) if spec.copy_from else {})
                 params = {**params, **(spec.fixed(task, tuned) if spec.fixed else {})}
-                ctrl = spec.make(task, **params)
+                ctrl = spec.make(mtask, **params)
                 jobs.append((spec.key, task, ctrl, params, spec.information))
             if task is cfg:
                 for (ctrl, pcfg), r in zip(learned_policies, runs):
@@ -397,8 +406,9 @@ def compare(
     return out
 
 
-def _tune_spec(spec, task, tuned, fixed, n, steps, batch, fmu, pool, progress) -> dict | None:
-    """Tune one registry entry on the training seed; None when it has nothing to tune."""
+def _tune_spec(spec, task, mtask, tuned, fixed, n, steps, batch, fmu, pool, progress) -> dict | None:
+    """Tune one registry entry on the training seed (rollouts of ``task``, the law built from
+    ``mtask``: the model); None when it has nothing to tune."""
     if spec.key in fixed:
         return {"best": dict(fixed[spec.key]), "fixed": True, "table": [], "edges": {}}
     if spec.params is None or spec.copy_from:
@@ -411,7 +421,7 @@ def _tune_spec(spec, task, tuned, fixed, n, steps, batch, fmu, pool, progress) -
     t0 = time.perf_counter()
     res = tune(
         task,
-        lambda **pt: spec.make(task, **pt, **extra),
+        lambda **pt: spec.make(mtask, **pt, **extra),
         params,
         start=start,
         trajectories=n,

@@ -7,7 +7,11 @@ through the FMU with :func:`optocool.controllers.rollout.rollout` (test set fixe
 ``run_dir/metrics.json``
     initial and final mean energy per mode and in total with standard errors, cooling factors
     (total and per mode) with propagated uncertainties, mean energies at t = 200 and t = 1000, the
-    mean-energy-vs-time curve and the settings used (see :func:`compute_metrics`);
+    mean-energy-vs-time curve, the settled window (``steady``: each trajectory's total energy
+    averaged over the steps after half the horizon, its mean and SE, the share of trajectories
+    above :data:`HOT_QUANTA_PER_MODE` quanta per mode and the mean of the others: a law built on a
+    wrong model heats a minority of trajectories, which a mean alone hides) and the settings used
+    (see :func:`compute_metrics`);
 ``run_dir/eval_trajectories.npz``
     the raw arrays of the :class:`~optocool.controllers.rollout.RolloutResult` (initial and final (q, p) of every
     trajectory, recorded mean energies, example trajectories and actions), so every number in
@@ -79,6 +83,37 @@ def energy_summary(qp: np.ndarray) -> dict:
     return {"per_mode": m.tolist(), "per_mode_se": se.tolist(), "total": float(mt), "total_se": float(set_)}
 
 
+#: a trajectory is "hot" when its mean total energy over the settled window (the second half) exceeds
+#: this many quanta per mode: a law that fails on a few trajectories (they heat while the rest stay
+#: cold) shows as a hot share, not only as a higher mean
+HOT_QUANTA_PER_MODE = 1.0
+
+
+def steady_summary(steady_energy: np.ndarray, n_modes: int, window: tuple[float, float]) -> dict | None:
+    """The settled window's statistics from each trajectory's time-averaged total energy over it
+    (M,): the mean and its SE (the time average's SE is several times smaller than E(T)'s), the
+    share of hot trajectories (> :data:`HOT_QUANTA_PER_MODE` x N quanta) and the mean over the others.
+    None without per-trajectory averages (an old result)."""
+    x = np.asarray(steady_energy, float)
+    if x.size == 0:
+        return None
+    m, se = mean_se(x)
+    threshold = HOT_QUANTA_PER_MODE * n_modes
+    hot = x > threshold
+    # fewer than two settled trajectories: no mean with an SE (None: JSON has no NaN)
+    cold_m, cold_se = (float(v) for v in mean_se(x[~hot])) if (~hot).sum() > 1 else (None, None)
+    return {
+        "window": [float(window[0]), float(window[1])],
+        "mean": float(m),
+        "se": float(se),
+        "hot_threshold": threshold,
+        "hot_share": float(hot.mean()),
+        "hot_share_se": float(math.sqrt(hot.mean() * (1 - hot.mean()) / x.size)),
+        "cold_mean": cold_m,
+        "cold_mean_se": cold_se,
+    }
+
+
 def compute_metrics(result: RolloutResult, cfg: ExperimentConfig, settings: dict) -> dict:
     """Every number of metrics.json from a rollout (see the module docstring for the formulas)."""
     e0 = mode_energy(result.initial[..., 0], result.initial[..., 1])  # (M, N)
@@ -127,6 +162,11 @@ def compute_metrics(result: RolloutResult, cfg: ExperimentConfig, settings: dict
         "cooling_factor_per_mode_se": [s for _, s in per_mode],
         "energy_at": at,
         "time_to_cool": ttc,
+        "steady": steady_summary(
+            result.steady_energy,
+            cfg.plant.n_modes,
+            (cfg.plant.dt * (result.meta.get("steps", 0) // 2 + 1), float(result.times[-1])),
+        ),
         "curve": {
             "times": result.times.tolist(),
             "mean_total": result.mean_total.tolist(),
