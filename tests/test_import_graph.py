@@ -74,6 +74,8 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "optocool.controllers.tuning",
         "optocool.controllers.dp",
         "optocool.controllers.registry",
+        "optocool.controllers.model_error",
+        "optocool.controllers.identify",
         "optocool.training.guard",
         "optocool.training.runfolder",
         "optocool.training.checkpoint",
@@ -95,6 +97,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "optocool.studies.fmu_docs",
         "optocool.studies.cross_terms",
         "optocool.studies.scaling",
+        "optocool.studies.robustness",
     ),
     "cli": ("optocool.cli", "optocool.__main__"),
 }

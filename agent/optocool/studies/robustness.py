@@ -11,7 +11,10 @@ the true plant, as a physicist tunes gains in the lab. The errors (:func:`errors
 - relative frequency errors delta in :data:`DELTAS`, a random sign per mode, :data:`DRAWS` draws per
   delta (seeded; each draw is reported: the sign pattern matters);
 - couplings g_j and detection weights c_j off by :data:`WEIGHT_ERROR` (random signs, the same draws);
-- the most weakly coupled mode missing from the model.
+- the most weakly coupled mode missing from the model;
+- the identified model (:class:`~optocool.controllers.identify.Identification`): fitted to an
+  open-loop record of the FMU of T in :data:`~optocool.controllers.identify.RECORD_TIMES`
+  [1/omega_1] (the physicist's honest strongest baseline: measure the plant, then build the law).
 
 Tasks (:data:`TASKS`): the paper's four modes and the 8-mode rectangular membrane (the scaling
 study's point ``linear_N8_rectangular``), both at a budget of the scaling study (:data:`BUDGETS`:
@@ -44,6 +47,7 @@ import time
 from pathlib import Path
 
 from optocool.config import ConfigError, ExperimentConfig
+from optocool.controllers.identify import RECORD_TIMES, Identification
 from optocool.controllers.model_error import ModelError
 from optocool.loading import load_config
 from optocool.studies.scaling import BASE_CONFIG, BUDGETS, compare_settings, point_config, select_points
@@ -91,7 +95,7 @@ ROW_KEYS = (
 )
 
 
-def errors() -> dict[str, ModelError]:
+def errors() -> dict[str, ModelError | Identification]:
     """Every model error of the study by name, the exact model first."""
     out = {"exact": ModelError()}
     for d in DELTAS[1:]:
@@ -100,10 +104,14 @@ def errors() -> dict[str, ModelError]:
     for k in range(DRAWS):
         out[f"weights{WEIGHT_ERROR:g}_d{k}"] = ModelError(coupling=WEIGHT_ERROR, detect=WEIGHT_ERROR, draw=k)
     out["missing1"] = ModelError(missing=1)
+    for t in RECORD_TIMES:
+        out[f"identified_T{t:g}"] = Identification(time=t)
     return out
 
 
-def kind(e: ModelError) -> str:
+def kind(e: ModelError | Identification) -> str:
+    if isinstance(e, Identification):
+        return "identified"
     return "exact" if e.exact else "missing" if e.missing else "weights" if e.coupling or e.detect else "delta"
 
 
@@ -215,6 +223,7 @@ def run_point(task: str, name: str, err: ModelError, out: Path, budget: str, ref
     if old and _same(old["stamp"], stamp, cfg):
         return old
     t0, c0 = time.perf_counter(), cpu_seconds()
+    model = err.fitted(cfg) if isinstance(err, Identification) else err  # the lab's measurement first
     if err.exact:
         only = [*MODEL_FREE, *MODEL_BASED]
         fixed = {}
@@ -228,7 +237,7 @@ def run_point(task: str, name: str, err: ModelError, out: Path, budget: str, ref
         out_dir=pdir / "compare",
         only=only,
         fixed=fixed,
-        model=err,
+        model=model,
         progress=progress,
         figures=False,
         **compare_settings(cfg, budget),
@@ -411,7 +420,7 @@ def markdown(rows: list[dict], recs: dict) -> str:
 
 def plot(rows: list[dict], out: Path) -> list[Path]:
     """E_steady against delta per model-based law (every draw a marker, the draws' median a line),
-    the model-free and learned rows as horizontal lines; one panel per task (log-log, delta = 0 at
+    the model-free and learned rows and the best law on each identified model as horizontal lines; one panel per task (log-log, delta = 0 at
     the left edge)."""
     import matplotlib
 
@@ -434,6 +443,10 @@ def plot(rows: list[dict], out: Path) -> list[Path]:
             for d in sorted({r["delta"] for r in pts}):
                 med.append((d or x0, statistics.median(r["E_steady"] for r in pts if r["delta"] == d)))
             ax.plot(*zip(*med), "-", color=line.get_color(), label=pts[0]["controller"].split(" rho")[0])
+        for name in dict.fromkeys(r["error"] for r in mine if r["kind"] == "identified"):
+            best = min((r for r in mine if r["error"] == name and r["model_based"]), key=lambda r: r["E_steady"])
+            ax.axhline(best["E_steady"], ls="-.", lw=1.0, color="tab:purple")
+            ax.annotate(f"best law, {name.replace('_', ' ')}", (x0, best["E_steady"]), fontsize=7, va="top")
         for r in mine:
             if r["error"] == "exact" and (r["key"] in MODEL_FREE[1:] or r["learned"]):
                 ax.axhline(
