@@ -26,7 +26,7 @@ quality, median 0.1998 over 5 seeds on the test set, docs/results/learned_seeds.
 (the last snapshot); plus the shares of training wall time in the simulation (FMU step),
 the policy forward (the rest of the rollout: features, forward, sampling, recording) and the
 update. The rollout's split into FMU step and policy is measured once per seed after the training:
-one :func:`~optocool.training.engine.collect` of min(T, 400) steps with the trained policy through
+one :func:`~optocool.rollout.collect` of min(T, 400) steps with the trained policy through
 an env whose ``step`` is timed.
 
 Side by side (unless ``--no-sb3``): SB3 PPO, what a user would pick instead: ``MlpPolicy`` over
@@ -68,7 +68,8 @@ from optocool.env import CoolingEnv
 from optocool.fmus import ensure_fmu
 from optocool.loading import load_config
 from optocool.policy import make_policy
-from optocool.training.engine import collect, train, validate
+from optocool.rollout import collect
+from optocool.training.engine import train, validate
 
 #: the committed four-mode comparison (test set, t = 1000): where the baselines' energies are read
 COMPARISON = Path(__file__).resolve().parents[1] / "docs/results/compare_four_mode_linear/comparison.json"

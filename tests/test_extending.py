@@ -25,7 +25,6 @@ def test_extending_examples_run(fmu_b64, tmp_path, monkeypatch, capsys):
     specs, controllers, algorithms = list(registry.SPECS), dict(registry.CONTROLLERS), dict(ALGORITHMS)
     observations = dict(OBSERVATIONS)
     presets = (dict(params.PRESETS), dict(params.PRESET_MODES), dict(PRESET_DEFAULTS))
-    monkeypatch.setitem(sys.modules, "my_algorithms", None)
     ns = {"FMU": fmu_b64, "OUT": tmp_path, "__name__": "extending_doc"}
     try:
         for code in blocks:
@@ -46,6 +45,7 @@ def test_extending_examples_run(fmu_b64, tmp_path, monkeypatch, capsys):
     assert set(out["tuning"]["dead_band"]["best"]) == {"gain", "width"}
     assert any(name.startswith("dead-band cold damping") for name in out["controllers"])
     assert out["best"]["observation"]["name"].startswith("dead-band")  # it cools; no feedback does not
+    assert "my_algorithms" not in sys.modules  # registered as a class: no module faked
     # the new algorithm trained through the engine and logged its extra statistic
     curve = (tmp_path / "run" / "learning_curve.csv").read_text()
     assert "lr" in curve.splitlines()[0].split(",") or (tmp_path / "run" / "checkpoint.pt").is_file()

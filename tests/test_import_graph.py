@@ -164,19 +164,6 @@ def imports_of(mod: str) -> tuple[set[str], list[str]]:
 GRAPH = {m: imports_of(m) for m in MODULES}
 
 
-def algorithm_modules() -> set[str]:
-    """The modules of the ALGORITHMS table's "module:Class" rows (read with ast, not imported)."""
-    tree = ast.parse(MODULES["optocool.algorithms"].read_text())
-    for node in tree.body:
-        if isinstance(node, ast.Assign) and [t.id for t in node.targets if isinstance(t, ast.Name)] == ["ALGORITHMS"]:
-            return {v.split(":")[0] for v in ast.literal_eval(node.value).values()}
-    raise AssertionError("no ALGORITHMS table in optocool.algorithms")
-
-
-# the engine imports the table's classes by name (optocool.training.engine.algorithm_class)
-GRAPH["optocool.training.engine"][0].update(algorithm_modules())
-
-
 def test_every_folder_is_a_layer_and_the_layers_name_real_packages():
     folders = {folder_of(m) for m in MODULES}
     assert sorted(folders - set(LAYERS.values())) == [], "place these folders in LAYERS"

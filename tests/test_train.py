@@ -217,8 +217,8 @@ def test_a_checkpoint_without_the_algorithms_state_cannot_resume(straight_run, f
 
 
 def test_the_algorithm_table_is_what_the_config_accepts_and_the_engine_builds(monkeypatch):
-    """One table (optocool.algorithms.ALGORITHMS): a row added there is a valid
-    train.algorithm and the engine's class; every row's class implements the Algorithm protocol."""
+    """One table (optocool.algorithms.ALGORITHMS): a class registered there (register_algorithm) is
+    a valid train.algorithm and the engine's class; every row's class implements the Algorithm protocol."""
     from optocool import algorithms
     from optocool.config import ConfigError
     from optocool.loading import config_from_dict
@@ -233,6 +233,11 @@ def test_the_algorithm_table_is_what_the_config_accepts_and_the_engine_builds(mo
         assert isinstance(algo, algorithms.Algorithm) and isinstance(algo.needs_state, bool)
     with pytest.raises(ConfigError, match=r"train.algorithm = 'twin': must be 'reinforce' or 'ppo'"):
         config_from_dict({"train": {"algorithm": "twin"}})
-    monkeypatch.setitem(algorithms.ALGORITHMS, "twin", "optocool.training.reinforce:Reinforce")
+    monkeypatch.setitem(algorithms.ALGORITHMS, "twin", None)  # the row is removed after the test
+    algorithms.register_algorithm("twin", reinforce_mod.Reinforce)
+    with pytest.raises(ValueError, match="already Reinforce"):
+        algorithms.register_algorithm("twin", PPO)
+    with pytest.raises(TypeError, match="must be a class with needs_state"):
+        algorithms.register_algorithm("thing", object)
     assert config_from_dict({"train": {"algorithm": "twin"}}).train.algorithm == "twin"
     assert algorithm_class("twin") is reinforce_mod.Reinforce

@@ -19,8 +19,9 @@ from optocool.config import ConfigError
 from optocool.env import CoolingEnv
 from optocool.loading import load_config
 from optocool.policy import make_policy
+from optocool.rollout import collect
 from optocool.training.checkpoint import load_policy
-from optocool.training.engine import collect, train
+from optocool.training.engine import train
 from optocool.training.warmstart import make_teacher
 
 COMPARISON = ROOT / "docs/results/compare_four_mode_linear/comparison.json"

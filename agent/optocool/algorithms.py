@@ -2,12 +2,14 @@
 the one table of the algorithms (:data:`ALGORITHMS`), which the config's check of ``train.algorithm``
 reads too.
 
-This module imports nothing of optocool (the config imports it): the table names each algorithm's
-class as ``"module:Class"``, and :func:`optocool.training.engine.algorithm_class` imports it.
+This module imports nothing of optocool (the config imports it, and it stays torch-free): the
+built-in algorithms' names are declared here, their classes are registered by their own modules
+(:mod:`optocool.training.reinforce`, :mod:`optocool.training.ppo`), which the engine
+(:mod:`optocool.training.engine`) imports.
 
-Adding an algorithm: a class with the members of :class:`Algorithm` in a module of
-``optocool.training`` (see :mod:`optocool.training.reinforce`, :mod:`optocool.training.ppo`), and
-one row here.
+Adding an algorithm: a class with the members of :class:`Algorithm` (e.g. a subclass of
+:class:`optocool.training.reinforce.Reinforce`), then ``register_algorithm(name, cls)``
+(docs/extending.md).
 """
 
 from __future__ import annotations
@@ -17,11 +19,9 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 if TYPE_CHECKING:
     import torch
 
-#: train.algorithm -> its class, "module:Class" (imported when a training starts)
-ALGORITHMS = {
-    "reinforce": "optocool.training.reinforce:Reinforce",
-    "ppo": "optocool.training.ppo:PPO",
-}
+#: train.algorithm -> its class (:func:`register_algorithm`). The built-ins are declared by name (the
+#: config checks train.algorithm without importing torch); their modules register their classes.
+ALGORITHMS: dict[str, type | None] = dict.fromkeys(("reinforce", "ppo"))
 
 #: Rows per chunk of a batched recomputation (bounds memory to ~100 MB).
 CHUNK = 65536
@@ -39,14 +39,36 @@ class Algorithm(Protocol):
     more keys go to TensorBoard). ``state_dict()`` is merged into the checkpoint and
     ``load_state_dict(checkpoint)`` restores it on resume (bit-exact). ``needs_state``: the rollout
     also records the full plant state (a critic's input). ``optimizer``: checked for non-finite
-    state after every update.
+    state after every update. ``critic``: a value network the warm start
+    (:mod:`optocool.training.warmstart`) fits to the teacher's returns, with
+    ``critic_features(state)`` its input from the full plant state; None (no critic) for an
+    algorithm without one.
     """
 
     needs_state: bool
     optimizer: torch.optim.Optimizer
+    critic: torch.nn.Module | None
+
+    def critic_features(self, state: torch.Tensor) -> torch.Tensor: ...
 
     def update(self, buf, gen: torch.Generator) -> dict[str, float]: ...
 
     def state_dict(self) -> dict: ...
 
     def load_state_dict(self, ck: dict) -> None: ...
+
+
+#: what a class needs to be an algorithm (the members of :class:`Algorithm` a class itself defines)
+MEMBERS = ("needs_state", "update", "state_dict", "load_state_dict", "critic_features")
+
+
+def register_algorithm(name: str, cls: type) -> None:
+    """Make ``cls`` the algorithm ``train.algorithm = name``: the config accepts the name, the engine
+    builds ``cls(cfg, policy, device)``. A name already registered to another class is refused."""
+    if not (isinstance(name, str) and name.isidentifier()):
+        raise ValueError(f"register_algorithm: name {name!r} must be an identifier")
+    if not isinstance(cls, type) or any(not hasattr(cls, m) for m in MEMBERS):
+        raise TypeError(f"register_algorithm({name!r}): {cls!r} must be a class with {', '.join(MEMBERS)}")
+    if ALGORITHMS.get(name) not in (None, cls):
+        raise ValueError(f"register_algorithm: {name!r} is already {ALGORITHMS[name].__qualname__}")
+    ALGORITHMS[name] = cls

@@ -5,6 +5,9 @@ through the FMU (``CoolingEnv``) and records what the figures and tables need. T
 function of the seed only: chunk k of ``batch`` trajectories uses the k-th child of
 ``SeedSequence(seed)`` for its initial states and noise, so every controller evaluated with the
 same seed and batch sees the same initial states and the same noise (common random numbers).
+
+:func:`collect` is the trainer's rollout: one batch of the policy (sampled), or of a teacher, into the
+rollout buffers (:class:`optocool.buffers.RolloutBuffers`), used by the engine and the warm start.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import torch
 
 from optocool_plant.core import total_energy
 
+from optocool.buffers import RolloutBuffers
 from optocool.config import ExperimentConfig
 from optocool.env import CoolingEnv, fmu_for
 from optocool.policy import Readout
@@ -192,6 +196,65 @@ def _run_chunk(
     q, p = env.state()
     out["final"][:, :, 0], out["final"][:, :, 1] = q, p
     return out
+
+
+# ---------------------------------------------------------------------------- the trainer's rollouts
+def collect(
+    env: CoolingEnv,
+    stepper,
+    buf: RolloutBuffers,
+    gen: torch.Generator,
+    device: torch.device,
+    gumbel: torch.Tensor,
+    displaced: int = 0,
+    cooled: int = 0,
+    teacher=None,
+    labels: np.ndarray | None = None,
+) -> None:
+    """Fill ``buf`` with one batched rollout of the policy behind ``stepper`` (sampled actions).
+
+    Thermal initial states; with ``displaced`` > 0 that many start in a displaced state, with
+    ``cooled`` > 0 that many in an already-cooled one (:meth:`CoolingEnv.displaced_states`).
+    With ``teacher`` (a quantised :class:`~optocool.rollout.Controller`, told the
+    applied actions) and no ``labels`` the teacher acts instead and its actions are recorded
+    (``stepper``, ``gen`` and ``gumbel`` are then unused: no random numbers are drawn from ``gen``);
+    with ``labels`` (T, B) the policy acts and the teacher's choice in each visited state is written
+    there (DAgger): the warm start of :mod:`optocool.training.warmstart`. The trainer's rollout
+    (:mod:`optocool.training.engine`), one per epoch."""
+    T = buf.act.shape[0]
+    special = displaced or cooled
+    obs, buf.E[0] = env.reset(*env.displaced_states(displaced, cooled)) if special else env.reset()
+    if buf.state is not None:
+        q, p = env.state()
+        buf.state[0] = np.concatenate([q, p], axis=1)
+    policy_acts = teacher is None or labels is not None
+    if teacher is not None:
+        teacher.reset(env, obs)
+    if policy_acts:
+        stepper.reset()
+        torch.rand(gumbel.shape, generator=gen, out=gumbel)
+        gumbel.log_().neg_().log_().neg_()  # G = -log(-log U) ~ Gumbel(0, 1)
+        g_dev = gumbel.to(device)
+    obs_t, act_t = buf.obs_t, buf.act_t
+    with torch.no_grad():
+        for t in range(T):
+            buf.obs[t] = obs
+            if teacher is not None:
+                (buf.act if labels is None else labels)[t] = teacher.act(obs, env)
+            if policy_acts:
+                logits = stepper.logits(obs_t[t].to(device))
+                if device.type == "cpu":
+                    torch.argmax(logits.add_(g_dev[t]), dim=1, out=act_t[t])
+                else:
+                    act_t[t] = torch.argmax(logits.add_(g_dev[t]), dim=1).cpu()
+                stepper.push(act_t[t].to(device))
+            obs, buf.E[t + 1] = env.step(buf.act[t])
+            if teacher is not None:
+                teacher.observe(obs, buf.act[t], env)
+            if buf.state is not None:
+                q, p = env.state()
+                buf.state[t + 1, :, : q.shape[1]] = q
+                buf.state[t + 1, :, q.shape[1] :] = p
 
 
 def steady_energy(env: CoolingEnv, controller: Controller, seed: int, steps: int) -> float:

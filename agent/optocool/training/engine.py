@@ -44,7 +44,6 @@ Run folder ``run_dir``::
 from __future__ import annotations
 
 import csv
-import importlib
 import io
 import json
 import os
@@ -61,7 +60,8 @@ from optocool.config import ConfigError, ExperimentConfig
 from optocool.env import CoolingEnv, fmu_for
 from optocool.policy import make_policy
 from optocool.progress import tqdm
-from optocool.rollout import PolicyController, steady_energies
+from optocool.rollout import PolicyController, collect, steady_energies
+from optocool.training import ppo, reinforce  # noqa: F401  (they register the built-in algorithms)
 from optocool.training.checkpoint import (
     CheckpointError,
     check_resume_state,
@@ -136,64 +136,6 @@ def torch_device(name: str) -> torch.device:
         why = " ".join(str(e).split())[:160] or type(e).__name__
         raise ConfigError(f"train.device = {name!r}: not usable here ({why}); use 'cpu'") from None
     return dev
-
-
-# ---------------------------------------------------------------------------------- rollouts
-def collect(
-    env: CoolingEnv,
-    stepper,
-    buf: RolloutBuffers,
-    gen: torch.Generator,
-    device: torch.device,
-    gumbel: torch.Tensor,
-    displaced: int = 0,
-    cooled: int = 0,
-    teacher=None,
-    labels: np.ndarray | None = None,
-) -> None:
-    """Fill ``buf`` with one batched rollout of the policy behind ``stepper`` (sampled actions).
-
-    Thermal initial states; with ``displaced`` > 0 that many start in a displaced state, with
-    ``cooled`` > 0 that many in an already-cooled one (:meth:`CoolingEnv.displaced_states`).
-    With ``teacher`` (a quantised :class:`~optocool.rollout.Controller`, told the
-    applied actions) and no ``labels`` the teacher acts instead and its actions are recorded
-    (``stepper``, ``gen`` and ``gumbel`` are then unused: no random numbers are drawn from ``gen``);
-    with ``labels`` (T, B) the policy acts and the teacher's choice in each visited state is written
-    there (DAgger). The warm start of optocool.training.warmstart."""
-    T = buf.act.shape[0]
-    special = displaced or cooled
-    obs, buf.E[0] = env.reset(*env.displaced_states(displaced, cooled)) if special else env.reset()
-    if buf.state is not None:
-        q, p = env.state()
-        buf.state[0] = np.concatenate([q, p], axis=1)
-    policy_acts = teacher is None or labels is not None
-    if teacher is not None:
-        teacher.reset(env, obs)
-    if policy_acts:
-        stepper.reset()
-        torch.rand(gumbel.shape, generator=gen, out=gumbel)
-        gumbel.log_().neg_().log_().neg_()  # G = -log(-log U) ~ Gumbel(0, 1)
-        g_dev = gumbel.to(device)
-    obs_t, act_t = buf.obs_t, buf.act_t
-    with torch.no_grad():
-        for t in range(T):
-            buf.obs[t] = obs
-            if teacher is not None:
-                (buf.act if labels is None else labels)[t] = teacher.act(obs, env)
-            if policy_acts:
-                logits = stepper.logits(obs_t[t].to(device))
-                if device.type == "cpu":
-                    torch.argmax(logits.add_(g_dev[t]), dim=1, out=act_t[t])
-                else:
-                    act_t[t] = torch.argmax(logits.add_(g_dev[t]), dim=1).cpu()
-                stepper.push(act_t[t].to(device))
-            obs, buf.E[t + 1] = env.step(buf.act[t])
-            if teacher is not None:
-                teacher.observe(obs, buf.act[t], env)
-            if buf.state is not None:
-                q, p = env.state()
-                buf.state[t + 1, :, : q.shape[1]] = q
-                buf.state[t + 1, :, q.shape[1] :] = p
 
 
 def validate(env: CoolingEnv, stepper, seed: int, steps: int, device: torch.device, readout: str = "argmax") -> float:
@@ -303,10 +245,9 @@ def _check_optimizer(opt: torch.optim.Optimizer, fresh: list[dict]) -> None:
 
 def algorithm_class(name: str) -> type[Algorithm]:
     """The class of ``train.algorithm = name`` (:data:`~optocool.algorithms.ALGORITHMS`)."""
-    if name not in ALGORITHMS:
+    if ALGORITHMS.get(name) is None:  # the built-ins are registered by their modules, imported above
         raise ConfigError(f"train.algorithm = {name!r}: must be one of {sorted(ALGORITHMS)}")
-    module, _, cls = ALGORITHMS[name].partition(":")
-    return getattr(importlib.import_module(module), cls)
+    return ALGORITHMS[name]
 
 
 def train(
@@ -446,7 +387,7 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
         warm = None
         if teacher is not None:
             torch.set_num_threads(tc.threads or 1)
-            warm = warm_start(cfg, *teacher, policy, algo, env, gen, device, collect, buf, stepper, gumbel)
+            warm = warm_start(cfg, *teacher, policy, algo, env, gen, device, buf, stepper, gumbel)
             check_finite(warm["cross_entropy"], policy, algo.optimizer, epoch=0, last_good=0)
             if val_env is not None:  # the warm-started policy may stay the best (epoch 0 in RUN/best.pt)
                 warm.update(validate_and_keep(0))

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from optocool.algorithms import CHUNK
+from optocool.algorithms import CHUNK, register_algorithm
 from optocool.config import ExperimentConfig
 from optocool.policy import mlp
 from optocool.returns import gae, step_rewards
@@ -101,6 +101,10 @@ class PPO:
         self.optimizer = torch.optim.Adam(self.params, lr=cfg.train.lr, eps=1e-5)
         self.anchor: nn.Module | None = None  # pi_0, frozen at the first update (ppo.anchor > 0)
         self.anchor_updates = 0
+
+    def critic_features(self, state: torch.Tensor) -> torch.Tensor:
+        """The critic's input phi(s) from full states (..., 2N) (:func:`critic_features`)."""
+        return critic_features(state, self.N)
 
     def state_dict(self) -> dict:
         out = {
@@ -205,3 +209,6 @@ class PPO:
             }
         )
         return stats
+
+
+register_algorithm("ppo", PPO)

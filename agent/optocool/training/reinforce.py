@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from optocool.algorithms import CHUNK
+from optocool.algorithms import CHUNK, register_algorithm
 from optocool.config import ExperimentConfig
 from optocool.returns import PaperReturnBaseline, advantages, batch_return_baseline, reward_to_go, step_rewards
 
@@ -25,11 +25,15 @@ class Reinforce:
     """The paper's policy gradient with its running-mean return baseline (or a batch / no baseline)."""
 
     needs_state = False
+    critic = None  # no value network (the warm start fits the actor only)
 
     def __init__(self, cfg: ExperimentConfig, policy: torch.nn.Module, device: torch.device):
         self.cfg, self.policy, self.device = cfg, policy, device
         self.optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.train.lr)
         self.paper_b = PaperReturnBaseline()
+
+    def critic_features(self, state: torch.Tensor) -> torch.Tensor:
+        raise TypeError("REINFORCE has no critic")
 
     def state_dict(self) -> dict:
         return {"optimizer": self.optimizer.state_dict(), "return_baseline": self.paper_b.state_dict()}
@@ -80,3 +84,6 @@ class Reinforce:
             "entropy": ent_sum / (T * B),
             "loss": loss_sum,
         }
+
+
+register_algorithm("reinforce", Reinforce)

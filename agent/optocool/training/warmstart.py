@@ -3,7 +3,7 @@
 ::
 
     teacher = registry spec train.teacher, make(cfg, **params)      params: train.teacher_params
-    for round r = 1..train.teacher_rollouts:                         (engine.collect, one rollout each)
+    for round r = 1..train.teacher_rollouts:                         (optocool.rollout.collect, one rollout each)
         B trajectories x T steps through the training env, the training's start mix
         (train.cooled_starts, displaced_starts), initial states and noise from the env rng;
         round 1: the teacher acts; later rounds (DAgger): the warm-started policy acts (sampled,
@@ -53,7 +53,7 @@ from optocool.algorithms import CHUNK
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.controllers.registry import CONTROLLERS
 from optocool.returns import gae, step_rewards
-from optocool.training.ppo import critic_features
+from optocool.rollout import collect
 
 #: share of the teacher's trajectories held out of the fit (at least one trajectory)
 HELD_OUT = 0.1
@@ -156,7 +156,6 @@ def warm_start(
     env,
     gen: torch.Generator,
     device,
-    collect,
     buf,
     stepper,
     gumbel: torch.Tensor,
@@ -164,7 +163,7 @@ def warm_start(
     """Fit ``policy`` (and ``algo.critic``, if it has one) to ``teacher`` (:func:`make_teacher`);
     returns the stats (written to RUN/warm_start.json by the engine).
 
-    ``collect`` is :func:`optocool.training.engine.collect`; ``buf``, ``stepper`` and ``gumbel``
+    Each round is one :func:`optocool.rollout.collect`; ``buf``, ``stepper`` and ``gumbel``
     the run's rollout buffers (B x T, with the state when the algorithm has a critic), rollout
     stepper and Gumbel buffer, passed in by the engine."""
     tc = cfg.train
@@ -173,7 +172,7 @@ def warm_start(
     if held >= B:
         raise ConfigError(f"train.teacher: train.batch = {B} leaves no trajectory to fit (needs >= 2)")
     displaced, cooled = int(round(tc.displaced_starts * B)), int(round(tc.cooled_starts * B))
-    critic = getattr(algo, "critic", None)
+    critic = algo.critic  # the algorithm's value network (Algorithm protocol), or None
     fitted = list(policy.parameters()) + (list(critic.parameters()) if critic is not None else [])
     opt = torch.optim.Adam(fitted, lr=tc.teacher_lr, eps=1e-5)
     labels = np.empty((T, B), np.int64)
@@ -187,7 +186,7 @@ def warm_start(
             parts["X"].append(policy.features_sequence(buf.obs_t, buf.act_t))  # what the policy saw
             parts["A"].append(torch.from_numpy(labels.copy()) if dagger else buf.act_t.clone())
             if critic is not None:
-                parts["C"].append(critic_features(torch.from_numpy(buf.state[:T].copy()), cfg.plant.n_modes))
+                parts["C"].append(algo.critic_features(torch.from_numpy(buf.state[:T].copy())))
                 rew = step_rewards(buf.E, tc.reward, tc.reward_scale)
                 _, ret = gae(rew, np.zeros((T + 1, B)), tc.gamma, 1.0)  # discounted returns, V_T = 0
                 parts["G"].append(torch.from_numpy(ret.astype(np.float32)))
