@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml requirements.lock
 run: $(STAMP)
 	$(VENV)/bin/optocool run
 
-LINTED := agent fmu_src tests benchmarks examples build docs
+LINTED := agent fmu_src tests benchmarks examples build docs scripts
 
 test: $(STAMP)
 	bash .ci/install_system_deps.sh

@@ -192,3 +192,37 @@ def test_cli_conventions_version_module_help_and_configs(capsys):
     text = capsys.readouterr().out
     cfg = load_config("four_mode_linear_ppo", ["train.epochs=3"])
     assert text.strip() == format_config(cfg) and config_from_dict(tomllib.loads(text)) == cfg
+
+
+def test_the_file_tools_are_optocool_subcommands(fmu_b1, tmp_path, capsys):
+    """issue 34.5: noise files, an FMU's variable table and the seeds summary are `optocool` subcommands
+    (the same commands as their modules' `python -m` lines)."""
+    from optocool import noise_file
+    from optocool.studies.fmu_docs import variables_table
+
+    assert cli.main(["fmu-docs", "table", str(fmu_b1)]) == 0
+    assert capsys.readouterr().out.strip() == variables_table(str(fmu_b1)).strip()
+    out = tmp_path / "noise.csv"
+    assert cli.main(["noise-file", "make", str(out), "--fmu", str(fmu_b1), "--steps", "3", "--step-size", "0.05"]) == 0
+    assert len(noise_file.read_input_csv(out)) == 6  # two rows a step
+    assert (
+        cli.main(
+            [
+                "noise-file",
+                "make",
+                str(out),
+                "--fmu",
+                str(fmu_b1),
+                "--steps",
+                "3",
+                "--step-size",
+                "0.05",
+                "--seed",
+                "-1",
+            ]
+        )
+        == 2
+    )
+    assert "error: --seed = -1: must be >= 0" in capsys.readouterr().err
+    sub = next(a for a in cli.parser()._actions if a.dest == "cmd")
+    assert {"noise-file", "fmu-docs", "seeds", "report", "replot"} <= set(sub.choices)

@@ -413,7 +413,13 @@ def test_sweep_on_an_existing_cluster_given_by_address(tmp_path):
 
 
 def test_ablation_variants_each_change_only_their_own_keys_of_the_recipe():
-    from optocool.studies.ablation import RECIPE, VARIANTS, variant_overrides
+    import importlib.util
+
+    # a research one-off of the repository (scripts/), not a module of the package
+    spec = importlib.util.spec_from_file_location("ablation", Path(__file__).parents[1] / "scripts" / "ablation.py")
+    ablation = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ablation)
+    RECIPE, VARIANTS, variant_overrides = ablation.RECIPE, ablation.VARIANTS, ablation.variant_overrides
 
     def flat(d, pre=""):
         out = {}

@@ -13,8 +13,8 @@ docs/upstream/fmpy_read_csv_commas.md). This module is the working path around i
   (the format fmpy itself writes; values as shortest round-trip decimals, so reading is exact);
 * :func:`simulate` and the command line run fmpy on such a file::
 
-      python -m optocool.noise_file make NOISE.csv --fmu FMU --steps 1000 --step-size 0.05 --seed 1
-      python -m optocool.noise_file simulate FMU NOISE.csv --output-file out.csv \\
+      optocool noise-file make NOISE.csv --fmu FMU --steps 1000 --step-size 0.05 --seed 1
+      optocool noise-file simulate FMU NOISE.csv --output-file out.csv \\
           --start-values noise_source input 'q[1,1]' 10
 
 The FMU must have ``noise_source = 'input'`` (a start value) for ``xi`` to act; the communication
@@ -234,27 +234,32 @@ def check_columns(fmu, signals: np.ndarray, where) -> None:
             raise NoiseFileError(f"{where}: column {n!r} is not an input of {fmu} (allowed: time, {_ranges(inputs)})")
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m optocool.noise_file", description="Feed recorded noise from CSV files to the plant FMU (fmpy)."
-    )
-    sub = ap.add_subparsers(dest="cmd", required=True)
+#: the command's one-line description (``optocool noise-file``)
+DESCRIPTION = "Feed recorded noise from CSV files to the plant FMU (fmpy)."
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    """The arguments of ``optocool noise-file`` (make, simulate) on ``ap``."""
+    sub = ap.add_subparsers(dest="noise_cmd", required=True, metavar="ACTION", help="make or simulate")
     mk = sub.add_parser("make", help="write a noise file of seeded standard normals for an FMU")
-    mk.add_argument("output")
+    mk.add_argument("output", help="the noise file to write (CSV)")
     mk.add_argument("--fmu", required=True, help="the FMU (its batch size B and modes N)")
-    mk.add_argument("--steps", type=int, required=True)
+    mk.add_argument("--steps", type=int, required=True, help="communication steps (rows: two a step)")
     mk.add_argument("--step-size", type=float, required=True, help="communication step h [1/omega_1]")
     mk.add_argument("--seed", type=int, default=0, help="numpy.random.default_rng seed (>= 0)")
     mk.add_argument("--drive", type=float, default=0.0, help="constant drive for every step")
     sm = sub.add_parser("simulate", help="simulate an FMU with a noise file as input (fmpy)")
-    sm.add_argument("fmu")
-    sm.add_argument("input_file")
+    sm.add_argument("fmu", help="the FMU to simulate")
+    sm.add_argument("input_file", help="the noise file (optocool noise-file make)")
     sm.add_argument("--output-file", default=None, help="CSV result (default: <fmu stem>_out.csv)")
     sm.add_argument("--start-values", nargs="+", default=[], help="name-value pairs, as for fmpy")
-    sm.add_argument("--output-variables", nargs="+", default=None)
-    a = ap.parse_args(argv)
+    sm.add_argument("--output-variables", nargs="+", default=None, help="variables to record (default: fmpy's)")
+
+
+def run(a: argparse.Namespace) -> int:
+    """``optocool noise-file make|simulate``: 0, or 2 with one line ``error: ...``."""
     try:
-        if a.cmd == "make":
+        if a.noise_cmd == "make":
             if a.seed < 0:
                 raise NoiseFileError(f"--seed = {a.seed}: must be >= 0")
             if not math.isfinite(a.drive):
@@ -288,6 +293,13 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0
+
+
+def main(argv=None) -> int:
+    """``python -m optocool.noise_file``: the same command as ``optocool noise-file``."""
+    ap = argparse.ArgumentParser(prog="python -m optocool.noise_file", description=DESCRIPTION)
+    add_arguments(ap)
+    return run(ap.parse_args(argv))
 
 
 if __name__ == "__main__":

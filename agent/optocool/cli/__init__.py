@@ -11,6 +11,10 @@
     optocool sweep CONFIG --seeds 0 1 .. --out D      seeds x grid of trainings on Ray (optocool.studies.sweep)
     optocool study scaling [--out D] [--budget B]     the scaling study: N modes, detector noise (issue 26)
     optocool study robustness [--out D] [--budget B]  laws built from a wrong model (issue 33)
+    optocool noise-file make|simulate ...             noise files for the FMU's input noise source (fmpy)
+    optocool fmu-docs table FMU | plot CSV PNG        an FMU's variable table; energies of an fmpy CSV
+    optocool seeds summarise NAME CONFIG RUN..        learned_seeds.json and the seeds figure
+    optocool report RUN | replot OUT                  rewrite a run's report.md; redraw a comparison
 
 ``--set section.key=value`` (repeatable; train, evaluate, run, compare, sweep, limits, configs) overrides one
 key of the config (``section.table.key=value`` one of a sub-table: ``plant.membrane.aspect=1.1``); it is parsed and validated exactly like the TOML file's keys, and the run's config.json
@@ -546,7 +550,55 @@ def parser() -> argparse.ArgumentParser:
                     help="a learned run evaluated beside the laws (repeatable; trained on the true plant)")  # fmt: skip
     ro.add_argument("--list", action="store_true", help="print the points (task/error: the model error) and exit")
     ro.set_defaults(fn=_cmd_study_robustness)
+    _add_tools(sub)
     return ap
+
+
+def _add_tools(sub) -> None:
+    """The commands over files the others wrote: noise files, an FMU's variables, seeds, reports."""
+    from optocool import noise_file
+    from optocool.studies import fmu_docs, seeds
+
+    nf = sub.add_parser(
+        "noise-file",
+        help="noise files for the FMU's input noise source: make one, simulate an FMU with one (fmpy)",
+        description=noise_file.DESCRIPTION,
+    )
+    noise_file.add_arguments(nf)
+    nf.set_defaults(fn=noise_file.run)
+    fd = sub.add_parser(
+        "fmu-docs",
+        help="an FMU's variables as a Markdown table; a plot of the energies in an fmpy simulate CSV",
+        description=fmu_docs.__doc__.split("\n")[0],
+    )
+    fmu_docs.add_arguments(fd)
+    fd.set_defaults(fn=fmu_docs.run)
+    se = sub.add_parser(
+        "seeds", help="summarise trained seeds into learned_seeds.json and its figure", description=seeds.DESCRIPTION
+    )
+    seeds.add_arguments(se)
+    se.set_defaults(fn=seeds.run)
+    rp = sub.add_parser("report", help="rewrite a run's report.md from its metrics.json (optocool evaluate)")
+    rp.add_argument("run", help="the run folder")
+    rp.set_defaults(fn=_cmd_report)
+    re_ = sub.add_parser("replot", help="redraw a comparison's figures and comparison.md from its comparison.json")
+    re_.add_argument("out", help="the comparison folder (optocool compare --out)")
+    re_.set_defaults(fn=_cmd_replot)
+
+
+def _cmd_report(a):
+    from optocool.studies.report import write_report
+
+    print(write_report(a.run))
+    return 0
+
+
+def _cmd_replot(a):
+    from optocool.studies.compare import replot
+
+    for path in replot(a.out):
+        print(path)
+    return 0
 
 
 def os_error_message(e: OSError) -> str:

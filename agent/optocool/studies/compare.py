@@ -42,7 +42,7 @@ While it runs, ``comparison.partial.json`` holds each tuning and each controller
 finishes; the same comparison rerun (same config and settings) resumes from it and reruns only
 what is missing; it is removed when comparison.json is written.
 
-``python -m optocool.studies.compare OUT_DIR`` (:func:`replot`) redraws the figures and the Markdown from
+``optocool replot OUT_DIR`` (:func:`replot`) redraws the figures and the Markdown from
 ``comparison.json`` alone.
 """
 
@@ -865,12 +865,3 @@ def replot(out_dir) -> list[Path]:
         paths += [out_dir / f for f in task["figures"]]
     write_file(out_dir / MARKDOWN, markdown(out))
     return paths
-
-
-if __name__ == "__main__":
-    import sys
-
-    if len(sys.argv) != 2:
-        sys.exit("usage: python -m optocool.studies.compare OUT_DIR   (redraw figures and comparison.md)")
-    for path in replot(sys.argv[1]):
-        print(path)

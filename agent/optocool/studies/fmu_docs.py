@@ -2,8 +2,8 @@
 plot of the energies in a CSV written by ``fmpy simulate`` (installed with optocool)::
 
     FMUS=$(optocool build-fmu --where)
-    python -m optocool.studies.fmu_docs table $FMUS/MembraneCavity_four_mode_linear_b1.fmu
-    python -m optocool.studies.fmu_docs plot default.csv default.png \\
+    optocool fmu-docs table $FMUS/MembraneCavity_four_mode_linear_b1.fmu
+    optocool fmu-docs plot default.csv default.png \\
         --fmu $FMUS/MembraneCavity_four_mode_linear_b1.fmu
 
 ``table`` prints a Markdown table with one row per variable family (``q[b,j]`` for all b, j),
@@ -120,20 +120,31 @@ def plot_energies(csv_path: str | Path, png: str | Path, fmu: str | Path | None 
     return png
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    sub = ap.add_subparsers(dest="cmd", required=True)
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    """The arguments of ``optocool fmu-docs`` (table, plot) on ``ap``."""
+    sub = ap.add_subparsers(dest="docs_cmd", required=True, metavar="ACTION", help="table or plot")
     a = sub.add_parser("table", help="Markdown table of the FMU's variables")
-    a.add_argument("fmu")
+    a.add_argument("fmu", help="the FMU")
     b = sub.add_parser("plot", help="plot energies from an fmpy simulate CSV")
-    b.add_argument("csv")
-    b.add_argument("png")
+    b.add_argument("csv", help="the CSV written by fmpy simulate")
+    b.add_argument("png", help="the figure to write")
     b.add_argument("--fmu", help="the simulated FMU (adds the mean thermalisation curves)")
-    args = ap.parse_args(argv)
-    if args.cmd == "table":
+
+
+def run(args: argparse.Namespace) -> int:
+    """``optocool fmu-docs table|plot``."""
+    if args.docs_cmd == "table":
         print(variables_table(args.fmu))
     else:
         print(plot_energies(args.csv, args.png, args.fmu))
+    return 0
+
+
+def main(argv=None):
+    """``python -m optocool.studies.fmu_docs``: the same command as ``optocool fmu-docs``."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    add_arguments(ap)
+    return run(ap.parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 
 ``write_report(run_dir)`` writes ``run_dir/report.md`` from ``run_dir/metrics.json`` and the PNGs in
 ``run_dir/figures`` (both written by :func:`optocool.studies.evaluate.evaluate`); it can be rerun on its own:
-``python -m optocool.studies.report RUN_DIR``. ``write_thermalization_report(out_dir, summary)`` does the same
+``optocool report RUN_DIR``. ``write_thermalization_report(out_dir, summary)`` does the same
 for :mod:`optocool.studies.thermalization`.
 """
 
@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 from pathlib import Path
 
 from optocool.controllers.limits import above, reference_bound
@@ -214,10 +213,3 @@ def write_thermalization_report(out_dir: str | Path, summary: dict) -> Path:
         "",
     ]
     return write_file(out_dir / "report.md", "\n".join(L))
-
-
-if __name__ == "__main__":  # pragma: no cover
-    if len(sys.argv) != 2:
-        print("usage: python -m optocool.studies.report RUN_DIR", file=sys.stderr)
-        sys.exit(2)
-    print(write_report(sys.argv[1]))

@@ -4,7 +4,7 @@ test set (eval.trajectories x eval.steps, eval.seed), summarised by median, min 
 The seeds are trained and evaluated by ``optocool sweep`` (Ray; resumable, one run folder per seed)::
 
     optocool sweep CONFIG --seeds 0 1 2 3 4 --out runs/sweeps/NAME
-    python -m optocool.studies.seeds summarise NAME CONFIG runs/sweeps/NAME/seed=* [--out docs/results]
+    optocool seeds summarise NAME CONFIG runs/sweeps/NAME/seed=* [--out docs/results]
 
 ``summarise`` reads every run folder's ``config.json`` (the seed) and ``metrics.json`` (``optocool
 evaluate``; ``metrics_argmax.json`` too when the run's readout is not argmax), merges the entry
@@ -219,9 +219,13 @@ def plot_seeds(
     return save_figure(fig, out_png)
 
 
-def main(argv=None) -> None:
-    top = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
-    sub = top.add_subparsers(dest="cmd", required=True)
+#: the command's description (``optocool seeds``): the docstring's first paragraph
+DESCRIPTION = " ".join(__doc__.split("\n\n")[0].split())
+
+
+def add_arguments(top: argparse.ArgumentParser) -> None:
+    """The arguments of ``optocool seeds`` (summarise) on ``top``."""
+    sub = top.add_subparsers(dest="seeds_cmd", required=True, metavar="ACTION", help="summarise")
     ap = sub.add_parser("summarise", help="write learned_seeds.json and the seeds figure")
     ap.add_argument("name", help="entry name in learned_seeds.json (the config's name)")
     ap.add_argument("config", help="the config file the runs were trained from (recorded as given)")
@@ -242,7 +246,10 @@ def main(argv=None) -> None:
         metavar="LABEL=E",
         help="a baseline's E(t=1000) to draw as a line, e.g. 'cold damping=0.2414'",
     )
-    a = top.parse_args(argv)
+
+
+def run(a: argparse.Namespace) -> int:
+    """``optocool seeds summarise``: learned_seeds.json's entry and the seeds figure."""
     try:
         entry = summarise(a.name, a.config, a.runs, a.metrics)
     except (FileNotFoundError, KeyError, ValueError) as e:
@@ -263,6 +270,14 @@ def main(argv=None) -> None:
         f"{a.name}: E_final median {entry['median_E_final']:.4g}, min {min(E):.4g}, max {max(E):.4g} "
         f"quanta over seeds {[s['seed'] for s in entry['seeds']]}; written to {path}, {png}"
     )
+    return 0
+
+
+def main(argv=None) -> None:
+    """``python -m optocool.studies.seeds``: the same command as ``optocool seeds``."""
+    top = argparse.ArgumentParser(description=DESCRIPTION)
+    add_arguments(top)
+    run(top.parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Ablation of the four-mode recipe: what each change buys alone and together, at a reduced budget.
 
-    python -m optocool.studies.ablation [--epochs 25] [--seeds 0 1] [--trajectories 400]
+    python scripts/ablation.py [--epochs 25] [--seeds 0 1] [--trajectories 400]
                                         [--runs runs/ablation] [--out docs/results] [--address ADDR]
 
 Each variant is the recipe ``agent/optocool/configs/four_mode_linear_ppo.toml`` with one part changed back (or the
@@ -135,7 +135,7 @@ def markdown(res: dict) -> str:
         "common test set (seed 12345) for 20000 steps; E = mean total energy at t = 1000 [quanta], "
         "± its standard error. Variants of the recipe validate every epochs/3 epochs with their own readout. "
         "Reduced budget: the full recipe trains 80 epochs "
-        "(docs/results/learned_seeds.json). Reproduce: `python -m optocool.studies.ablation`.",
+        "(docs/results/learned_seeds.json). Reproduce: `python scripts/ablation.py`.",
         "",
         "| variant | " + " | ".join(f"seed {s}" for s in res["seeds"]) + " | median | train time / seed |",
         "|---|" + "---|" * (len(res["seeds"]) + 2),

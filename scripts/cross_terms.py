@@ -7,7 +7,7 @@ the FMU on a few-mode quadratic membrane, with the cross terms and without, on t
 (same seed: same initial states and noise), and prints the mean total energy at the end with its
 SE and the paired difference with its SE.
 
-    python -m optocool.studies.cross_terms [--modes 4] [--aspects 1 1.1] [--steps 8000]
+    python scripts/cross_terms.py [--modes 4] [--aspects 1 1.1] [--steps 8000]
         [--trajectories 500] [--seed 7] [--out docs/results/cross_terms.txt]
 """
 
@@ -91,7 +91,7 @@ def main(argv=None) -> int:
     rows = [r for asp in a.aspects for r in measure(a.modes, asp, a.steps, a.trajectories, a.seed)]
     dt = config_from_dict({}).plant.dt
     lines = [
-        "# python -m optocool.studies.cross_terms " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "# python scripts/cross_terms.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         f"# quadratic membrane, {a.modes} modes, t = {a.steps * dt:g} (thermal start), {a.trajectories} "
         f"trajectories, seed {a.seed}; the same test set with and without the cross terms",
         f"# load average (1, 5, 15 min) before {tuple(round(x, 2) for x in load0)}, after "
