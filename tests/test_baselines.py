@@ -1,7 +1,7 @@
 """Baselines against closed-form theory, the Kalman filter's consistency, and the comparison tool.
 
 Theory checks run through the FMU with the rollout engine (dt = 0.05 control steps) and compare with
-the closed forms of optocool.controllers.theory (derived in docs/theory.md). Tolerances are k standard
+the closed forms of tests/theory.py (derived in docs/theory.md). Tolerances are k standard
 errors from independent trajectories (fixed seeds) plus a stated bound on the neglected theory terms.
 """
 
@@ -23,14 +23,6 @@ from optocool.controllers.baselines import (
     scaled_config,
 )
 from optocool.controllers.registry import CONTROLLERS
-from optocool.controllers.theory import (
-    cold_damping_energy,
-    cold_damping_energy_discrete,
-    parametric_floor,
-    parametric_rate,
-    parametric_rate_sampled,
-    parametric_rate_switching,
-)
 from optocool.controllers.tuning import Param, tune
 from optocool.env import CoolingEnv
 from optocool.loading import config_from_dict, load_config
@@ -39,6 +31,14 @@ from optocool.rollout import Controller, rollout
 from optocool.studies.compare import compare
 from optocool.studies.evaluate import mean_se, ratio_with_error
 from optocool.training.checkpoint import CheckpointError, learned_controller, save_checkpoint
+from theory import (
+    cold_damping_energy,
+    cold_damping_energy_discrete,
+    parametric_floor,
+    parametric_rate,
+    parametric_rate_sampled,
+    parametric_rate_switching,
+)
 
 G2 = 1e-8  # single_mode_parametric preset: D = 2 g2 I
 DT = 0.05

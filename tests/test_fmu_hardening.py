@@ -23,6 +23,7 @@ from optocool_plant.slave import RUNNING_CORE_HASH
 from optocool_plant.state import STATE_MAGIC, parse_state_bytes
 
 from conftest import ROOT, four_mode, get, put
+from optocool import fmi as fmi_mod
 from optocool import noise_file
 from optocool.fmi import FMUError, FMUInstance
 
@@ -309,11 +310,11 @@ def other_build(tmp_path_factory) -> Path:
     return tmp / "out" / "MembraneCavity_thermalization_b1.fmu"
 
 
-def test_fmu_of_another_build_refuses_to_instantiate(other_build):
+def test_fmu_of_another_build_refuses_to_instantiate(other_build, monkeypatch):
     """This process runs the installed optocool_plant; the other build's script would import it
     (Python shares modules by name) and run it under the other build's model description. The slave
     sees that at fmi2Instantiate and fails with the reason logged, for any host (optocool's
-    own core_hash check is switched off here)."""
+    own core_hash check is passed here: it is told the running core is the FMU's)."""
     md = read_model_description(str(other_build))
     built = next(v.start for v in md.modelVariables if v.name == "core_hash")
     assert built != RUNNING_CORE_HASH
@@ -321,8 +322,9 @@ def test_fmu_of_another_build_refuses_to_instantiate(other_build):
         rf"fmi2Instantiate failed .*this FMU was built from optocool_plant {built}, but the "
         rf"process already runs optocool_plant {RUNNING_CORE_HASH}"
     )
+    monkeypatch.setattr(fmi_mod, "core_source_hash", lambda: built)
     with pytest.raises(FMUError, match=pattern):
-        FMUInstance(other_build, check_hash=False)
+        FMUInstance(other_build)
 
 
 def test_fmu_of_another_build_runs_its_own_code_alone(other_build):

@@ -27,11 +27,11 @@ from optocool.controllers.limits import (
     parametric_bound,
     state_space,
 )
-from optocool.controllers.theory import parametric_floor, parametric_rate_sampled
 from optocool.loading import config_from_dict, load_config
 from optocool.rollout import rollout
 from optocool.studies.evaluate import mean_se
 from test_baselines import TimeAveraged
+from theory import parametric_floor, parametric_rate_sampled
 
 
 def one_mode(gamma=1e-3, g=0.5, nbar=100.0, dt=0.05):

@@ -602,7 +602,7 @@ def test_imprecision_cold_damping_floor_against_its_closed_form(build_fmu):
     closed form's optimal gain: the simulated floor equals the exact discrete value within SE, and
     the high-Q closed form agrees with that to 1%."""
     from optocool.controllers.baselines import ColdDamping
-    from optocool.controllers.theory import (
+    from theory import (
         cold_damping_energy_imprecision,
         cold_damping_energy_signal_discrete,
         cold_damping_optimal_rate,

@@ -83,9 +83,7 @@ def _unreadable(e: Exception) -> str:
 class FMUInstance:
     """One instance of the optocool plant FMU, with vectorised access by variable name."""
 
-    def __init__(
-        self, fmu_path: str | Path, instance_name: str = "plant", check_hash: bool = True, log_fmi: bool = True
-    ):
+    def __init__(self, fmu_path: str | Path, instance_name: str = "plant", log_fmi: bool = True):
         from fmpy import read_model_description
         from fmpy.fmi2 import FMU2Slave
 
@@ -114,7 +112,7 @@ class FMUInstance:
             }
             guid, ident = index["guid"], index["model_identifier"]
         fmu_hash = consts["core_hash"]
-        if check_hash and fmu_hash != core_source_hash():
+        if fmu_hash != core_source_hash():
             raise FMUError(
                 f"stale FMU {self.path}: built from core {fmu_hash}, installed core is "
                 f"{core_source_hash()} (rebuild with `optocool build-fmu`)"
@@ -408,10 +406,9 @@ class FMUPlant:
         noise_source: str = "input",
         seed: int = 0,
         instance_name: str = "plant",
-        check_hash: bool = True,
     ):
         self.cfg = cfg
-        self.fmu = FMUInstance(fmu_path, instance_name=instance_name, check_hash=check_hash)
+        self.fmu = FMUInstance(fmu_path, instance_name=instance_name)
         self.batch, self.n_modes = self.fmu.batch, self.fmu.n_modes
         self.noise_source = noise_source
         self.seed = seed

@@ -279,11 +279,6 @@ class PlantConfig:
         return check_plant_values({k: getattr(self, k) for k in PARAMETERS})
 
     @property
-    def detect_ones(self) -> bool:
-        """All detection weights are 1 (the collective observation of the paper)."""
-        return all(c == 1.0 for c in self.detect)
-
-    @property
     def detector_noise(self) -> bool:
         """The detector adds noise (imprecision or backaction > 0): extra normals per step."""
         return self.imprecision > 0 or self.backaction > 0

@@ -1,5 +1,5 @@
 r"""Baseline controllers: the physicist's feedback laws (tuned in optocool.controllers.tuning, listed in
-optocool.controllers.registry; their closed-form theory is optocool.controllers.theory).
+optocool.controllers.registry; their closed-form theory is docs/theory.md, checked by tests/theory.py).
 
 Every controller here is a :class:`optocool.rollout.Controller`: it is stepped through the same FMU
 by the same :func:`optocool.rollout.rollout` engine as the learned policy, and (unless stated) acts

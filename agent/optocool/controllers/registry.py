@@ -98,10 +98,6 @@ def _switch_params(cfg):
     return _lq_params(cfg) + (Param("e_switch", (1.0, 3.0, 10.0, 30.0), lo=1e-3, hi=1e4),)
 
 
-def _from(key):
-    return lambda cfg, tuned: dict(tuned[key]) if key in tuned else {}
-
-
 def _switch_start(lq_key):
     def start(cfg, tuned):
         pt = dict(tuned.get(lq_key, {}))
