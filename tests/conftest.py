@@ -174,3 +174,76 @@ def host_env(preload: bool = True) -> dict[str, str]:
     site = str(Path(np.__file__).resolve().parents[1])
     env["PYTHONPATH"] = os.pathsep.join([site] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
     return env
+
+
+# ----------------------------------------------------------------------------- command line and checkpoints
+def run_cli(capsys, *argv):
+    """(exit status, stderr) of ``optocool ARGV`` run in this process."""
+    from optocool import cli
+
+    rc = cli.main([str(a) for a in argv])
+    return rc, capsys.readouterr().err
+
+
+def one_line_error(rc, err):
+    """The one ``error: ...`` line of a failed command (status 2, no traceback)."""
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and lines[0].startswith("error: "), err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def policy_and_adam(lr):
+    """(the four-mode default config, a seeded policy for it, Adam at ``lr``)."""
+    import torch
+
+    from optocool.config import default_config
+    from optocool.policy import make_policy
+
+    cfg = default_config("four_mode_linear")
+    torch.manual_seed(0)
+    pol = make_policy(cfg, 2)
+    return cfg, pol, torch.optim.Adam(pol.parameters(), lr=lr)
+
+
+def policy_loss(pol):
+    """A seeded loss of ``pol`` (the log-probability of level 3 on random inputs)."""
+    import torch
+
+    x = torch.randn(32, 2, generator=torch.Generator().manual_seed(1))
+    return -torch.log_softmax(pol(x), 1)[:, 3].sum()
+
+
+def checkpoint_payload(cfg, pol, opt=None, epoch=3):
+    """A complete training checkpoint's payload for ``pol`` (what save_checkpoint writes)."""
+    import torch
+
+    opt = opt or torch.optim.Adam(pol.parameters(), lr=1e-3)
+    return {
+        "config": cfg.to_dict(),
+        "epoch": epoch,
+        "policy": {k: v.detach().clone() for k, v in pol.state_dict().items()},
+        "optimizer": opt.state_dict(),
+        "return_baseline": {"sum": 1.5, "count": 2},
+        "rng": {
+            "numpy": np.random.default_rng(0).bit_generator.state,
+            "torch": torch.Generator().manual_seed(0).get_state(),
+        },
+        "history": [{"epoch": 1, "mean_return": 0.5}],
+    }
+
+
+@pytest.fixture(scope="session")
+def fmu8(build_fmu) -> Path:
+    """four_mode_linear, batch 8: the tiny trainings'."""
+    return build_fmu("four_mode_linear", 8)
+
+
+def tiny_training_config(**train):
+    """The four-mode default config trained on 8 x 40 steps for 4 epochs, a checkpoint each (``train``: more keys)."""
+    from dataclasses import replace
+
+    from optocool.config import default_config
+
+    cfg = default_config("four_mode_linear")
+    return replace(cfg, train=replace(cfg.train, **{**dict(batch=8, steps=40, epochs=4, checkpoint_every=1), **train}))
