@@ -45,6 +45,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "optocool.files",
         "optocool.observations",
         "optocool.progress",
+        "optocool.plugins",
         # leaf modules (they import nothing from optocool) that the config validates against
         # (train.algorithm) or the environments use (the rewards); their folder is training/
         "optocool.training",

@@ -351,6 +351,38 @@ CLI_PROBES = [
     CliProbe(
         "--set nested 100000 deep", _set("train.x=" + "[" * 100000 + "]" * 100000), 2, "error: --set 'train.x=[[[[[["
     ),
+    # issue 31 friction 2: a plugin that cannot be loaded is one line naming it
+    CliProbe(
+        "--plugin of a module that is not there",
+        lambda d: ["--plugin", "no_such_optocool_plugin", "configs"],
+        2,
+        "error: plugin 'no_such_optocool_plugin' (--plugin) failed to load: ModuleNotFoundError: ",
+    ),
+    CliProbe(
+        "--plugin of a file that is not there",
+        lambda d: ["configs", "four_mode_linear", "--plugin", str(d / "nope.py")],
+        2,
+        "error: plugin '{d}/nope.py' (--plugin): no such file",
+    ),
+    *(
+        CliProbe(
+            f"--plugin of a file that {what}",
+            lambda d, code=code: ["configs", "--plugin", str(_text(d / "bad_plugin.py", code))],
+            2,
+            "error: plugin '{d}/bad_plugin.py' (--plugin) failed to load: " + start,
+        )
+        for what, code, start in (
+            ("raises", "raise RuntimeError('boom')", "RuntimeError: boom"),
+            ("does not parse", "def (:", "SyntaxError: "),
+            ("exits", "raise SystemExit(3)", "SystemExit: 3"),
+            (
+                "registers a taken name",
+                "from optocool.controllers.registry import CONTROLLERS, register\nregister(CONTROLLERS['no_feedback'])",
+                "ConfigError: controller 'no_feedback': already registered",
+            ),
+        )
+    ),
+    CliProbe("--plugin without a name", lambda d: ["configs", "--plugin"], 2, "error: --plugin: give a module name"),
     CliProbe(
         "policy.obs_scale = 1e-320",
         _set("policy.obs_scale=1e-320"),
@@ -358,6 +390,11 @@ CLI_PROBES = [
         "error: policy.obs_scale = 1e-320: must be 0 (the thermal rms",
     ),
 ]
+
+
+def _text(path: Path, text: str) -> Path:
+    path.write_text(text + "\n")
+    return path
 
 
 def _deep(path: Path, head: str, open_: str, close: str, tail: str = "", depth: int = 100000) -> Path:

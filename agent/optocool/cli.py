@@ -261,6 +261,18 @@ def _cmd_study_scaling(a):
     return 0
 
 
+def _add_plugin(p: argparse.ArgumentParser) -> None:
+    # read (and imported) by optocool.plugins.plugin_args before parsing; declared for the help
+    p.add_argument(
+        "--plugin",
+        action="append",
+        default=argparse.SUPPRESS,
+        metavar="MODULE",
+        help="import a module or path/to/file.py that registers controllers, presets, observations or "
+        "algorithms (repeatable; also the entry points 'optocool.plugins' and $OPTOCOOL_PLUGINS)",
+    )
+
+
 def _add_set(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--set",
@@ -298,6 +310,7 @@ def parser() -> argparse.ArgumentParser:
         prog="optocool", description=__doc__.split("\n")[0], epilog=_epilog(), formatter_class=_Formatter
     )
     ap.add_argument("--version", action="version", version=f"optocool {__version__}")
+    _add_plugin(ap)
     sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
     b = sub.add_parser(
         "build-fmu",
@@ -504,6 +517,8 @@ def parser() -> argparse.ArgumentParser:
     )
     sc.add_argument("--list", action="store_true", help="print the grid's point names and exit")
     sc.set_defaults(fn=_cmd_study_scaling)
+    for p in (b, r, t, e, c, th, li, cf, s, sc):
+        _add_plugin(p)
     return ap
 
 
@@ -570,6 +585,14 @@ def main(argv=None) -> int:
         pass
     hint = "resume with --resume"
     try:
+        from optocool.plugins import PluginError, load_plugins, plugin_args
+
+        argv = sys.argv[1:] if argv is None else list(argv)
+        try:  # before the parser: its help and every registry then include what they add
+            load_plugins(plugin_args(argv))
+        except PluginError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
         a = parser().parse_args(argv)
         if a.cmd in ("sweep", "run", "compare", "study", "limits", "configs", "build-fmu"):
             hint = "re-run the same command"

@@ -226,7 +226,10 @@ _WORKER: dict = {"envs": {}, "controllers": {}}
 
 
 def _init_worker() -> None:
+    from optocool.plugins import load_inherited
+
     torch.set_num_threads(1)
+    load_inherited()  # the parent's plugins: their controllers unpickle, their names resolve
 
 
 def _worker_chunk(cfg: ExperimentConfig, key: str, blob: bytes, batch: int, fmu_path, child, steps, rec, K, A) -> dict:

@@ -257,6 +257,9 @@ def run_trial(spec: dict, out: str, fmu_dir: str | None = None, run_figures: boo
     _write_json(run_dir / TRIAL_FILE, state)
     cpu0 = cpu_seconds()
     try:
+        from optocool.plugins import load_inherited
+
+        load_inherited()  # a Ray worker: the driver's plugins (their names may be in the config)
         cfg: ExperimentConfig = config_from_full_dict(spec["config"])
         fmus = {}
         for b in (cfg.train.worker_batch, cfg.eval.batch):
