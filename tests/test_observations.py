@@ -93,3 +93,41 @@ def test_registering_a_taken_observation_name_is_refused():
     with pytest.raises(ValueError, match="^observation 'collective' is already registered$"):
         register(OBSERVATIONS["collective"])
     assert list(OBSERVATIONS) == ["collective", "full", "signal", "filter"]
+
+
+def test_learned_entries_are_found_from_any_folder_and_a_missing_file_names_the_fix(tmp_path, monkeypatch):
+    """issue 31 friction 3: `optocool compare --add-policy --learned four_mode_linear_ppo` from a work
+    folder read docs/results/learned_seeds.json relative to that folder ("cannot be read", no fix)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from optocool.studies import compare as cmp
+
+    repo = Path(__file__).resolve().parents[1]
+    out = json.loads((repo / "docs" / "results" / "compare_four_mode_linear" / "comparison.json").read_text())
+    task = out["tasks"][0]
+    task["controllers"] = {k: v for k, v in task["controllers"].items() if not v.get("learned")}
+    task["verdicts"] = {}
+    (tmp_path / "cmp").mkdir()
+    (tmp_path / "cmp" / "comparison.json").write_text(json.dumps(out))
+    argv = ["compare", "four_mode_linear", "--add-policy", "--learned", "four_mode_linear_ppo", "--out", "cmp"]
+    r = subprocess.run(
+        [sys.executable, "-m", "optocool", *argv], cwd=tmp_path, capture_output=True, text=True, timeout=600
+    )
+    assert r.returncode == 0, r.stderr[-2000:]  # the checkout's file, whatever the current folder
+    got = json.loads((tmp_path / "cmp" / "comparison.json").read_text())["tasks"][0]["verdicts"]
+    assert any(k.startswith("learned: four_mode_linear_ppo ") for k in got)
+    # --learned-from: the file or its folder
+    results = tmp_path / "mine" / "learned_seeds.json"
+    results.parent.mkdir()
+    results.write_text(json.dumps({"clone": _entry("agent/optocool/configs/four_mode_linear_ppo.toml")}))
+    assert cmp.learned_seeds_path(results.parent) == results == cmp.learned_seeds_path(results)
+    # an install ships no learned_seeds.json: the message says where it was looked for and what to do
+    monkeypatch.setattr(cmp, "LEARNED_REL", Path("docs") / "results" / "no_such_learned_seeds.json")
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ConfigError) as e:
+        cmp.learned_rows(["four_mode_linear_ppo"], load_config("four_mode_linear"), 8, 20)
+    msg = str(e.value)
+    assert msg.startswith(f"learned results {tmp_path / cmp.LEARNED_REL}: no such file") and "\n" not in msg
+    assert "--learned-from PATH" in msg and "optocool.studies.seeds summarise" in msg

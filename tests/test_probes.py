@@ -383,6 +383,20 @@ CLI_PROBES = [
         )
     ),
     CliProbe("--plugin without a name", lambda d: ["configs", "--plugin"], 2, "error: --plugin: give a module name"),
+    # issue 31 friction 3: a learned_seeds.json that is not there is named before any work, with the fix
+    CliProbe(
+        "--learned-from a file that is not there",
+        lambda d: ["compare", "four_mode_linear", "--learned", "x", "--learned-from", str(d / "nope.json")],
+        2,
+        "error: learned results {d}/nope.json: no such file (--learned-from; an installed package ships none): "
+        "write it with `python -m optocool.studies.seeds summarise",
+    ),
+    CliProbe(
+        "--learned-from without --learned",
+        lambda d: ["compare", "four_mode_linear", "--learned-from", str(d)],
+        2,
+        "error: --learned-from: give the entries to read from it with --learned ENTRY",
+    ),
     CliProbe(
         "policy.obs_scale = 1e-320",
         _set("policy.obs_scale=1e-320"),

@@ -102,9 +102,13 @@ def _cmd_evaluate(a):
 def _cmd_compare(a):
     from optocool.config import ConfigError
     from optocool.loading import load_config
-    from optocool.studies.compare import add_learned, add_learned_entries, compare
+    from optocool.studies.compare import add_learned, add_learned_entries, compare, learned_seeds_path
 
     cfg = load_config(a.config, a.set)
+    if a.learned_from is not None and not a.learned:
+        raise ConfigError("--learned-from: give the entries to read from it with --learned ENTRY ...")
+    if a.learned:
+        learned_seeds_path(a.learned_from)  # a missing file is named before any work
     if a.add_policy:
         if not a.policy and not a.learned:
             raise ConfigError("--add-policy needs one --policy RUN or --learned ENTRY ...")
@@ -114,7 +118,7 @@ def _cmd_compare(a):
         if a.policy:
             add_learned(cfg, Path(a.policy[0]), out_dir=out)
         if a.learned:
-            add_learned_entries(cfg, a.learned, out_dir=out)
+            add_learned_entries(cfg, a.learned, out_dir=out, learned_from=a.learned_from)
         return
     compare(
         cfg,
@@ -126,6 +130,7 @@ def _cmd_compare(a):
         scales=a.scales,
         only=a.only,
         learned=a.learned,
+        learned_from=a.learned_from,
         workers=a.workers,
         tune_trajectories=a.tune_trajectories,
         tune_time=a.tune_time,
@@ -405,6 +410,13 @@ def parser() -> argparse.ArgumentParser:
         metavar="ENTRY",
         help="rows from docs/results/learned_seeds.json (each seed's result on the same test set), "
         "e.g. four_mode_linear_ppo",
+    )
+    c.add_argument(
+        "--learned-from",
+        default=None,
+        metavar="PATH",
+        help="the learned_seeds.json of --learned, or its folder (default: docs/results/ of the checkout "
+        "optocool runs from, else of the current folder; an installed package ships none)",
     )
     c.add_argument("--scales", type=float, nargs="+", default=None, help="further kick scales s (linear coupling)")
     c.add_argument(

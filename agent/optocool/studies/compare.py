@@ -77,17 +77,42 @@ MARKDOWN = "comparison.md"
 PARTIAL = "partial.json"
 
 
+#: where the committed learned results live in a checkout
+LEARNED_REL = Path("docs") / "results" / "learned_seeds.json"
+
+
 def _learned_seeds_file() -> Path:
-    """docs/results/learned_seeds.json of the checkout this module runs from (else of the current folder)."""
-    rel = Path("docs") / "results" / "learned_seeds.json"
+    """docs/results/learned_seeds.json of the checkout this module runs from (whatever the current
+    folder), else the current folder's docs/results/learned_seeds.json (an installed wheel ships none)."""
     for parent in Path(__file__).resolve().parents:
-        if (parent / rel).is_file():
-            return parent / rel
-    return Path.cwd() / rel
+        if (parent / LEARNED_REL).is_file():
+            return parent / LEARNED_REL
+    return Path.cwd() / LEARNED_REL
 
 
 #: The committed learned results (per seed, on the test set) that ``learned=`` entries name.
 LEARNED_SEEDS = _learned_seeds_file()
+
+
+def learned_seeds_path(path=None) -> Path:
+    """The learned_seeds.json that ``learned=`` entries are read from: ``path`` (the file, or a folder
+    holding one: ``optocool compare --learned-from PATH``) or :data:`LEARNED_SEEDS`. Missing: a
+    ConfigError saying which command writes it and how to name another one."""
+    if path is None:
+        p = _learned_seeds_file()
+    else:
+        p = Path(path).expanduser()
+        if p.is_dir():
+            p = p / LEARNED_REL.name
+    if not p.is_file():
+        where = "--learned-from" if path is not None else "looked for in the checkout optocool runs from, then here"
+        raise ConfigError(
+            f"learned results {p}: no such file ({where}; an installed package ships none): write it with "
+            "`python -m optocool.studies.seeds summarise NAME CONFIG RUN ... --out FOLDER` from the seeds' "
+            "run folders (`optocool sweep CONFIG --seeds 0 1 2 3 4 --out ...`), or name one with "
+            "--learned-from PATH (a learned_seeds.json or its folder, e.g. a checkout's docs/results)"
+        )
+    return p
 
 
 def _tasks(cfg: ExperimentConfig, scales) -> list[tuple[str, ExperimentConfig]]:
@@ -147,21 +172,23 @@ def _entry_information(key: str, entry: dict, path: Path) -> str:
     """The information class of a learned_seeds.json entry, from the config it was trained with
     (``entry['config']``: relative to the checkout that holds ``path``, or a shipped config's name)."""
     rel = Path(entry.get("config", ""))
-    here = path.resolve().parents[2] / rel
+    here = next((p / rel for p in path.resolve().parents if (p / rel).is_file()), None) if rel.parts else None
     try:
-        return _information(load_config(here if here.is_file() else rel.stem))
+        return _information(load_config(here if here is not None else rel.stem))
     except ConfigError as e:
         raise ConfigError(f"learned entry {key!r}: its config {str(rel)!r} cannot be read ({e})") from None
 
 
-def learned_rows(entries, cfg: ExperimentConfig, trajectories: int, steps: int, path: Path = LEARNED_SEEDS) -> dict:
-    """Rows of committed learned results: {row name: metrics-like dict} from learned_seeds.json.
+def learned_rows(entries, cfg: ExperimentConfig, trajectories: int, steps: int, path=None) -> dict:
+    """Rows of committed learned results: {row name: metrics-like dict} from learned_seeds.json
+    (``path``: see :func:`learned_seeds_path`).
 
     Each entry's seeds were evaluated by ``optocool evaluate`` on this task's test set (its
     test_seed and trajectories must be the comparison's, checked here); the row's energy is the
     median seed, with min and max and every seed kept."""
     if not entries:
         return {}
+    path = learned_seeds_path(path)
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, ValueError, RecursionError) as e:
@@ -213,6 +240,7 @@ def compare(
     only=None,
     fixed: dict | None = None,
     learned=None,
+    learned_from=None,
     workers: int | None = None,
     resume: bool = True,
     policy_metrics: dict | None = None,
@@ -224,7 +252,8 @@ def compare(
     False``: the main job's short list (no feedback, tuned cold damping, the tuned switching LQG);
     ``only``: these registry keys. ``fixed``: {key: {param: value}} sets a controller's parameters
     (no tuning). ``policy_run``: one run folder or several, evaluated here (the config's own scale);
-    ``learned``: entry names of docs/results/learned_seeds.json; ``policy_metrics``: {run: its
+    ``learned``: entry names of docs/results/learned_seeds.json (``learned_from``: another
+    learned_seeds.json or its folder, :func:`learned_seeds_path`); ``policy_metrics``: {run: its
     metrics.json dict} for runs just evaluated on this test set (``optocool run``: not rolled out
     again; their settings are checked). ``workers`` (default
     ``cfg.eval.workers``, at least 2 on a machine with 2 cores) processes run tuning candidates and test chunks side by side. ``resume``:
@@ -239,7 +268,7 @@ def compare(
     for (c, _), r in zip(learned_policies, runs):
         if len(runs) > 1:
             c.name = f"learned policy ({Path(r).name})"
-    seed_rows = learned_rows(learned, cfg, trajectories, steps)
+    seed_rows = learned_rows(learned, cfg, trajectories, steps, path=learned_from)
     tasks = _tasks(cfg, scales)
     if workers is None:  # the config's eval.workers, and at least 2 processes where the machine has 2 cores
         workers = max(cfg.eval.workers, min(2, os.cpu_count() or 1))
@@ -792,7 +821,7 @@ def add_learned(cfg: ExperimentConfig, policy_run, out_dir=None, progress: bool 
     return _add_rows(out, entry, {learned.name: m}, out_dir, progress)
 
 
-def add_learned_entries(cfg: ExperimentConfig, entries, out_dir=None, progress: bool = True) -> dict:
+def add_learned_entries(cfg: ExperimentConfig, entries, out_dir=None, progress: bool = True, learned_from=None) -> dict:
     """Add rows of committed seed results (``entries`` of docs/results/learned_seeds.json, see
     :func:`learned_rows`; checked to be on the comparison's test set) to an existing comparison's
     task at the config's kick scale, without rerunning anything; rewrites the verdicts, JSON,
@@ -801,7 +830,8 @@ def add_learned_entries(cfg: ExperimentConfig, entries, out_dir=None, progress: 
     out = _existing(cfg, out_dir)
     st = out["settings"]
     entry = _task_at(out, cfg.action.scale, out_dir)
-    return _add_rows(out, entry, learned_rows(entries, cfg, st["trajectories"], st["steps"]), out_dir, progress)
+    rows = learned_rows(entries, cfg, st["trajectories"], st["steps"], path=learned_from)
+    return _add_rows(out, entry, rows, out_dir, progress)
 
 
 def _existing(cfg: ExperimentConfig, out_dir: Path) -> dict:
