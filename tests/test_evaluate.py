@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import struct
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -221,6 +222,32 @@ def test_report_has_numbers_and_figures(four_mode_run):
     ratio = m["final"]["total"] / lim["observation"]["total"]
     assert f"observation-limited bound (collective) {lim['observation']['total']:.4g} quanta" in text
     assert (f"{100 * (ratio - 1):.0f} % above" if ratio < 10 else f"{ratio:.3g}x") in text
+
+
+def test_titles_name_the_preset_and_the_number_of_modes(four_mode_run, single_mode_run):
+    """issue 31 friction 7: a 16-mode membrane run was titled "four_mode_linear_fast, preset membrane"
+    (the config's name first): the report's and the comparison's titles name the plant that ran."""
+    from optocool.config import plant_label
+    from optocool.studies.compare import markdown
+
+    for (_, run, _), want in zip(
+        (four_mode_run, single_mode_run),
+        (
+            "four_mode_linear, 4 modes (config four_mode_linear)",
+            "single_mode_parametric, 1 mode (config single_mode_parametric)",
+        ),
+    ):
+        assert (run / "report.md").read_text().splitlines()[0] == f"# Evaluation of `{run.name}`: {want}"
+    assert plant_label("membrane", 16) == "membrane, 16 modes" and plant_label("membrane", None) == "membrane"
+    committed = (
+        Path(__file__).resolve().parents[1] / "docs" / "results" / "compare_four_mode_linear" / "comparison.json"
+    )
+    out = json.loads(committed.read_text())
+    assert (
+        markdown(out).splitlines()[0] == "# Controller comparison: four_mode_linear, 4 modes (config four_mode_linear)"
+    )
+    out.update(preset="membrane", omega=[1.0] * 16, config="four_mode_linear_fast")
+    assert markdown(out).splitlines()[0] == "# Controller comparison: membrane, 16 modes (config four_mode_linear_fast)"
 
 
 def test_report_without_learning_curve(single_mode_run):

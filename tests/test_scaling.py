@@ -255,13 +255,15 @@ def test_verdict_against_the_best_baseline_of_the_same_information():
 def test_a_finished_point_is_not_recomputed(tmp_path, monkeypatch):
     calls = {"bounds": 0, "baselines": 0, "learned": 0}
     points = ["linear_N1_rectangular", "linear_N2_rectangular"]
+    labels = []  # what the compare's progress bar names: the point (was "four_mode_linear_fast task")
 
     def bounds(cfg):
         calls["bounds"] += 1
         return LIMITS
 
-    def baselines(cfg, out_dir, budget, progress):
+    def baselines(cfg, out_dir, budget, progress, label=None):
         calls["baselines"] += 1
+        labels.append(label)
         p = {"N": cfg.plant.n_modes}
         return _fake_comparison(p, {"no_feedback": (3.0, 0.1), "cold_damping": (0.3, 0.01), "lqg": (0.2, 0.01)})
 
@@ -274,6 +276,10 @@ def test_a_finished_point_is_not_recomputed(tmp_path, monkeypatch):
     monkeypatch.setattr(sc, "compute_learned", learned)
     res = sc.scaling(tmp_path, seeds=[0, 1], points=points, budget="smoke", progress=False, figures=False)
     assert calls == {"bounds": 2, "baselines": 2, "learned": 2}
+    assert labels == [
+        "point linear_N1_rectangular (membrane, 1 mode)",
+        "point linear_N2_rectangular (membrane, 2 modes)",
+    ]
     rows = json.loads((tmp_path / sc.JSON).read_text())
     assert rows == res["rows"] and len(rows) == 2 * 4  # no feedback, cold damping, LQG, learned per point
     assert (tmp_path / sc.MARKDOWN).is_file()

@@ -402,6 +402,11 @@ class ExperimentConfig:
             return float(self.policy.obs_scale)
         return thermal_rms(self.plant)
 
+    @property
+    def plant_label(self) -> str:
+        """What the plant is, for titles and progress lines: "membrane, 16 modes" (:func:`plant_label`)."""
+        return plant_label(self.preset, self.plant.n_modes)
+
     def fmu_path(self, batch: int) -> Path:
         """The default (native-binary) FMU of this config's preset for ``batch`` trajectories
         (:func:`optocool_plant.build.fmu_path`)."""
@@ -416,6 +421,14 @@ class ExperimentConfig:
             return x
 
         return conv(self)
+
+
+def plant_label(preset: str, n_modes) -> str:
+    """The preset and N of a plant, "membrane, 16 modes" (a run's title names what ran, not only
+    its config file); ``n_modes`` None (an old metrics.json): the preset alone."""
+    if n_modes is None:
+        return str(preset)
+    return f"{preset}, {n_modes} mode{'' if n_modes == 1 else 's'}"
 
 
 SECTIONS = {"action": ActionConfig, "policy": PolicyConfig, "train": TrainConfig, "ppo": PPOConfig, "eval": EvalConfig}

@@ -57,7 +57,7 @@ from pathlib import Path
 
 import numpy as np
 
-from optocool.config import ConfigError, ExperimentConfig
+from optocool.config import ConfigError, ExperimentConfig, plant_label
 from optocool.controllers.baselines import learned_controller, scaled_config
 from optocool.controllers.limits import above, bound_lines, limits_or_reason, reference_bound
 from optocool.controllers.registry import specs_for
@@ -244,6 +244,7 @@ def compare(
     workers: int | None = None,
     resume: bool = True,
     policy_metrics: dict | None = None,
+    label: str | None = None,
 ) -> dict:
     """Tune and run every applicable controller on the same test set; write comparison.json/.md, figures.
 
@@ -257,7 +258,8 @@ def compare(
     metrics.json dict} for runs just evaluated on this test set (``optocool run``: not rolled out
     again; their settings are checked). ``workers`` (default
     ``cfg.eval.workers``, at least 2 on a machine with 2 cores) processes run tuning candidates and test chunks side by side. ``resume``:
-    reuse ``out_dir/partial.json`` when its settings are these. Returns the comparison dict. Raises
+    reuse ``out_dir/partial.json`` when its settings are these. ``label``: what the progress bar
+    names (default: the config's name and its plant, "four_mode_linear_fast: membrane, 16 modes"). Returns the comparison dict. Raises
     CheckpointError if a policy was trained on another task, FMUError if the FMU is missing.
     """
     trajectories, steps, _, batch = resolve_settings(cfg, trajectories, steps, True, batch)
@@ -363,7 +365,9 @@ def compare(
             todo = [j for j in jobs if j[0] not in done["controllers"]]
             t1 = time.perf_counter()
             if todo:
-                bar = tqdm(total=len(todo), desc=f"compare {cfg.name} {tag}", unit="controller", disable=not progress)
+                what = label or f"{cfg.name}: {cfg.plant_label}"
+                desc = f"compare {what}" + ("" if tag == "task" else f" {tag}")
+                bar = tqdm(total=len(todo), desc=desc, unit="controller", disable=not progress)
                 # one controller at a time through the pool (its chunks side by side), saved as it finishes
                 for jkey, jcfg, ctrl, params, info in todo:
                     t2 = time.perf_counter()
@@ -506,7 +510,7 @@ def markdown(out: dict) -> str:
     """The comparison tables (Markdown) from the dict :func:`compare` returns."""
     s = out["settings"]
     lines = [
-        f"# Controller comparison: {out['config']}",
+        f"# Controller comparison: {_what(out)}",
         "",
         f"{s['trajectories']} thermal trajectories x {s['steps']} steps of dt = {s['dt']:g} "
         f"(t_final = {s['steps'] * s['dt']:g} / omega_1), test seed {s['test_seed']} (the same "
@@ -779,10 +783,17 @@ def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: di
     return paths
 
 
+def _what(out: dict) -> str:
+    """What a comparison ran: "membrane, 16 modes (config four_mode_linear_fast)"."""
+    omega = out.get("omega")
+    label = plant_label(out.get("preset", "?"), len(omega) if isinstance(omega, list) else None)
+    return f"{label} (config {out['config']})"
+
+
 def _title(out: dict, task: dict) -> str:
     if out["coupling"] == "linear":
-        return f"{out['config']}, kick scale s = {task['scale']:g}"
-    return str(out["config"])
+        return f"{_what(out)}, kick scale s = {task['scale']:g}"
+    return _what(out)
 
 
 def add_learned(cfg: ExperimentConfig, policy_run, out_dir=None, progress: bool = True, fmu_path=None) -> dict:

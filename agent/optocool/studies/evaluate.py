@@ -280,7 +280,7 @@ def evaluate(
     if progress:
         c, s = metrics["cooling_factor"], metrics["cooling_factor_se"]
         print(
-            f"{cfg.name}: mean energy {metrics['initial']['total']:.4g} -> {metrics['final']['total']:.4g}"
+            f"{cfg.name} ({cfg.plant_label}): mean energy {metrics['initial']['total']:.4g} -> {metrics['final']['total']:.4g}"
             f" quanta, cooling factor {c:.4g} +- {s:.2g} ({trajectories} x {steps} steps, {wall:.0f} s);"
             f" written to {run_dir}"
         )

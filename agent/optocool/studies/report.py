@@ -13,6 +13,7 @@ import math
 import sys
 from pathlib import Path
 
+from optocool.config import plant_label
 from optocool.controllers.limits import above, reference_bound
 from optocool.training.runfolder import METRICS, TRAJECTORIES, write_file
 
@@ -125,7 +126,7 @@ def write_report(run_dir: str | Path) -> Path:
     mode = READOUTS.get(readout, f"read out by {readout!r}")
     how = f" --readout {readout}" if s["greedy"] else " --sampled"
     L = [
-        f"# Evaluation of `{run_dir.name}` ({m['config']}, preset `{m['preset']}`)",
+        f"# Evaluation of `{run_dir.name}`: {plant_label(m['preset'], m.get('n_modes'))} (config {m['config']})",
         "",
         f"Policy from `checkpoint.pt` (epoch {s.get('checkpoint_epoch', '?')}), actions {mode}, on "
         f"{s['trajectories']} fresh thermal trajectories for {s['steps']} steps of dt = {s['dt']:g} "

@@ -324,12 +324,15 @@ def compare_settings(cfg: ExperimentConfig, budget: str) -> dict:
     return kw
 
 
-def compute_baselines(cfg: ExperimentConfig, out_dir: Path, budget: str, progress: bool) -> dict:
-    """The registry compare of the point (tuning + the budget's controllers on the test set)."""
+def compute_baselines(
+    cfg: ExperimentConfig, out_dir: Path, budget: str, progress: bool, label: str | None = None
+) -> dict:
+    """The registry compare of the point (tuning + the budget's controllers on the test set);
+    ``label``: what its progress bar names (the point)."""
     from optocool.studies.compare import compare
 
     only = [k for k in _budget(budget)["only"] if k in row_keys(cfg.plant.coupling)]
-    return compare(cfg, out_dir=out_dir, only=only, progress=progress, **compare_settings(cfg, budget))
+    return compare(cfg, out_dir=out_dir, only=only, progress=progress, label=label, **compare_settings(cfg, budget))
 
 
 def row_keys(coupling: str) -> set[str]:
@@ -547,7 +550,9 @@ def run_point(point: dict, out: Path, budget: str, seeds, address=None, num_cpus
     lim = compute_bounds(cfg)
     wall["bounds"], cpu["bounds"] = round(time.perf_counter() - t0, 2), round(cpu_seconds() - c0, 2)
     t1, c1 = time.perf_counter(), cpu_seconds()
-    comparison = compute_baselines(cfg, pdir / "compare", budget, progress)
+    comparison = compute_baselines(
+        cfg, pdir / "compare", budget, progress, label=f"point {point_name(point)} ({cfg.plant_label})"
+    )
     wall["baselines"], cpu["baselines"] = round(time.perf_counter() - t1, 1), round(cpu_seconds() - c1, 1)
     t2 = time.perf_counter()
     learned = compute_learned(point, budget, list(seeds), pdir / "learned", address, num_cpus, progress)

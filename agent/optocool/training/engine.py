@@ -472,7 +472,7 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
         bar = tqdm(
             total=tc.epochs,
             initial=start,
-            desc=f"train {cfg.name} ({tc.algorithm})",
+            desc=f"train {cfg.name} ({cfg.plant_label}, {tc.algorithm})",
             unit="epoch",
             disable=not progress,
         )
