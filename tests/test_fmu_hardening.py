@@ -341,7 +341,7 @@ def test_fmu_of_another_build_runs_its_own_code_alone(other_build):
 
 
 # ---------------------------------------------------------------------------- item 10: noise files
-def test_recorded_noise_from_a_file_reproduces_the_trajectory_bit_for_bit(fmu_b1, open_fmu, tmp_path):
+def test_recorded_noise_from_a_file_reproduces_the_trajectory_bit_for_bit(fmu_b1, open_fmu, tmp_path, capfd):
     """Normals and drives written to CSV, read back, fed to fmpy.simulate_fmu as input: the same
     trajectory, bit for bit, as optocool's host stepping the FMU with the same normals."""
     cfg = four_mode()
@@ -353,6 +353,7 @@ def test_recorded_noise_from_a_file_reproduces_the_trajectory_bit_for_bit(fmu_b1
     sig = noise_file.read_input_csv(path)
     assert sig.dtype.names[:3] == ("time", "drive[1]", "xi[1,1,1]")
     res = noise_file.simulate(fmu_b1, sig, {"noise_source": "input", "q[1,1]": 10.0})
+    assert "missing input" not in capfd.readouterr().out  # the detector's inputs: held, without fmpy's lines
     assert len(res) == K + 1 and res["time"][-1] == pytest.approx(K * h)
     # fmpy steps from t_k = k h to t_{k+1}: step sizes t_{k+1} - t_k, which differ from h in the
     # last bits (and the exact integrator's coefficients with them), so the reference takes the same
@@ -425,11 +426,24 @@ def test_noise_file_command_line(fmu_b1, tmp_path):
         "p[1,1]",
     )
     assert r.returncode == 0, r.stderr
+    # issue 31.8: the documented commands printed 'Warning: missing input for variable "xi_y[1]"' and
+    # four xi_F lines: make writes every input of the FMU (the detector's normals after xi's draws)
+    assert "missing input" not in r.stdout + r.stderr and r.stderr == ""
     out = noise_file.read_input_csv(tmp_path / "out.csv")
     sig = noise_file.read_input_csv(tmp_path / "noise.csv")
-    np.testing.assert_array_equal(
-        sig["xi[1,2,1]"][::2], np.random.default_rng(3).standard_normal((10, 1, 4, 2))[:, 0, 1, 0]
-    )
+    rng = np.random.default_rng(3)
+    np.testing.assert_array_equal(sig["xi[1,2,1]"][::2], rng.standard_normal((10, 1, 4, 2))[:, 0, 1, 0])
+    detector = [n for n in sig.dtype.names if n.startswith("xi_")]
+    assert detector == ["xi_y[1]", "xi_F[1,1]", "xi_F[1,2]", "xi_F[1,3]", "xi_F[1,4]"]
+    np.testing.assert_array_equal(sig["xi_y[1]"][::2], rng.standard_normal((10, 1))[:, 0])
+    # a file without them (written before, or by hand): one note naming them, no line per variable
+    old = sig[[n for n in sig.dtype.names if not n.startswith("xi_")]]
+    noise_file.write_input_csv(tmp_path / "old.csv", old)
+    r = run("simulate", fmu_b1, "old.csv", "--output-file", "old_out.csv", "--start-values", "noise_source", "input")
+    assert r.returncode == 0 and "missing input" not in r.stdout + r.stderr, r.stdout + r.stderr
+    assert r.stderr.splitlines() == [
+        "note: old.csv has no column for xi_y[1], xi_F[1,1..4]: held at their start values"
+    ]
     ref = noise_file.simulate(fmu_b1, sig, {"noise_source": "input"}, ["q[1,1]", "p[1,1]"])
     np.testing.assert_array_equal(out["q[1,1]"], ref["q[1,1]"])
     assert np.all(ref["p[1,1]"][1:] != 0)

@@ -11,7 +11,9 @@ docs/upstream/fmpy_read_csv_commas.md). This module is the working path around i
   event at every t_k and applies exactly v_k (bit for bit) to the step [t_k, t_k + h);
 * :func:`write_input_csv` / :func:`read_input_csv` store it as CSV with RFC 4180 quoted headers
   (the format fmpy itself writes; values as shortest round-trip decimals, so reading is exact);
-* :func:`simulate` and the command line run fmpy on such a file::
+* :func:`simulate` and the command line run fmpy on such a file (an input of the FMU the file has
+  no column for is held at its start value, in one ``note:`` line instead of fmpy's warning per
+  variable; ``make`` writes every input: drives, ``xi`` and the detector's ``xi_y``, ``xi_F``)::
 
       python -m optocool.noise_file make NOISE.csv --fmu FMU --steps 1000 --step-size 0.05 --seed 1
       python -m optocool.noise_file simulate FMU NOISE.csv --output-file out.csv \\
@@ -49,11 +51,20 @@ def xi_names(batch: int, n_modes: int) -> list[str]:
     return [f"xi[{b},{j},{k}]" for b in range(1, batch + 1) for j in range(1, n_modes + 1) for k in (1, 2)]
 
 
-def input_signals(xi, h: float, drive=None, start_time: float = 0.0) -> np.ndarray:
+def detector_names(batch: int, normals: int) -> list[str]:
+    """The FMU's detector noise input names: ``xi_y[b]``, then ``xi_F[b,k]`` (k = 1..normals), 1-based."""
+    return [f"xi_y[{b}]" for b in range(1, batch + 1)] + [
+        f"xi_F[{b},{k}]" for b in range(1, batch + 1) for k in range(1, normals + 1)
+    ]
+
+
+def input_signals(xi, h: float, drive=None, start_time: float = 0.0, xi_y=None, xi_F=None) -> np.ndarray:
     """fmpy input (structured array: ``time``, ``drive[b]``, ``xi[b,j,k]``) holding step k's values
     over [t_k, t_{k+1}], t_k = start_time + k h.
 
-    ``xi``: standard normals shaped (K, B, N, 2); ``drive``: (K, B) (default 0)."""
+    ``xi``: standard normals shaped (K, B, N, 2); ``drive``: (K, B) (default 0); ``xi_y`` (K, B) and
+    ``xi_F`` (K, B, n) (both or neither): the detector's imprecision and backaction normals, as
+    columns ``xi_y[b]``, ``xi_F[b,k]`` after the others (None: no such columns)."""
     xi = np.asarray(xi, dtype=float)
     if xi.ndim != 4 or xi.shape[-1] != 2 or xi.shape[0] < 1:
         raise NoiseFileError(f"xi: shape {xi.shape}, expected (steps >= 1, B, N, 2)")
@@ -64,10 +75,19 @@ def input_signals(xi, h: float, drive=None, start_time: float = 0.0) -> np.ndarr
     if d.shape != (K, B):
         raise NoiseFileError(f"drive: shape {d.shape}, expected (steps, B) = {(K, B)}")
     names = ["time"] + [f"drive[{b}]" for b in range(1, B + 1)] + xi_names(B, N)
+    cols = [d, xi.reshape(K, -1)]
+    if (xi_y is None) != (xi_F is None):
+        raise NoiseFileError("xi_y, xi_F: give both detector normals or neither")
+    if xi_y is not None:
+        y, F = np.asarray(xi_y, dtype=float), np.asarray(xi_F, dtype=float)
+        if y.shape != (K, B) or F.ndim != 3 or F.shape[:2] != (K, B):
+            raise NoiseFileError(f"xi_y, xi_F: shapes {y.shape}, {F.shape}, expected {(K, B)} and (steps, B, n)")
+        names += detector_names(B, F.shape[2])
+        cols += [y, F.reshape(K, -1)]
     sig = np.zeros(2 * K, dtype=[(n, np.float64) for n in names])
     t = start_time + np.arange(K + 1) * float(h)  # the same products fmpy forms for its time grid
     sig["time"][0::2], sig["time"][1::2] = t[:-1], t[1:]
-    vals = np.concatenate([d, xi.reshape(K, -1)], axis=1)
+    vals = np.concatenate(cols, axis=1)
     for i, n in enumerate(names[1:]):
         sig[n][0::2] = sig[n][1::2] = vals[:, i]
     return sig
@@ -161,6 +181,7 @@ def simulate(fmu, signals: np.ndarray, start_values: dict | None = None, output=
         if status >= 3:
             errors.append(log[-1])
 
+    signals = with_every_input(fmu, signals)[0]
     t = signals["time"]
     stop = float(t[-1])
     # the slave refuses (and logs) a step that overflows: NumPy's overflow warnings add nothing
@@ -209,7 +230,8 @@ def _fmu_shape(fmu) -> tuple[int, int]:
 
 
 def _ranges(names) -> str:
-    """``drive[1..8], xi[1..8,1..4,1..2]``: indexed names summarised by their index ranges."""
+    """``drive[1..8], xi[1..8,1..4,1..2]``: indexed names summarised by their index ranges (one
+    index where the range has one: ``xi_y[1]``)."""
     out: dict[str, list] = {}
     for n in names:
         base, sep, idx = n.partition("[")
@@ -220,7 +242,24 @@ def _ranges(names) -> str:
         cur = out.setdefault(base, [[i, i] for i in ix])
         for r, i in zip(cur, ix):
             r[0], r[1] = min(r[0], i), max(r[1], i)
-    return ", ".join(b + ("[" + ",".join(f"{lo}..{hi}" for lo, hi in r) + "]" if r else "") for b, r in out.items())
+    span = lambda lo, hi: f"{lo}" if lo == hi else f"{lo}..{hi}"  # noqa: E731
+    return ", ".join(b + ("[" + ",".join(span(lo, hi) for lo, hi in r) + "]" if r else "") for b, r in out.items())
+
+
+def with_every_input(fmu, signals: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    """(``signals`` with a column for every input of ``fmu`` it lacks, held at the input's start
+    value, as fmpy would hold it, but without fmpy's "missing input" line per variable; the names
+    added)."""
+    inputs = {n: x for n, x in _model_variables(fmu).items() if x.causality == "input"}
+    missing = [n for n in inputs if n not in signals.dtype.names]
+    if not missing:
+        return signals, []
+    out = np.zeros(len(signals), dtype=signals.dtype.descr + [(n, np.float64) for n in missing])
+    for n in signals.dtype.names:
+        out[n] = signals[n]
+    for n in missing:
+        out[n] = float(inputs[n].start or 0.0)
+    return out, missing
 
 
 def check_columns(fmu, signals: np.ndarray, where) -> None:
@@ -260,15 +299,26 @@ def main(argv=None) -> int:
             if not math.isfinite(a.drive):
                 raise NoiseFileError(f"--drive = {a.drive}: must be a finite number (the reader refuses others)")
             B, N = _fmu_shape(a.fmu)
-            # two rows a step, each of time, B drives and 2 B N normals, at most BYTES_PER_VALUE each
-            most = max(1, NOISE_MAX_BYTES // (2 * BYTES_PER_VALUE * (1 + B + 2 * B * N)))
+            # the detector's normals (xi_y[b], xi_F[b,k]) where the FMU has them: every input in the file
+            have = _model_variables(a.fmu)
+            n_F = sum(1 for n in have if n.startswith("xi_F[1,"))
+            detector = "xi_y[1]" in have
+            # two rows a step, each of time, B drives and 2 B N (+ B + B n_F) normals, at most BYTES_PER_VALUE each
+            per_row = 1 + B + 2 * B * N + (B * (1 + n_F) if detector else 0)
+            most = max(1, NOISE_MAX_BYTES // (2 * BYTES_PER_VALUE * per_row))
             if not 1 <= a.steps <= most:
                 raise NoiseFileError(
                     f"--steps = {a.steps}: must be in [1, {most}] for B = {B}, N = {N} (a noise file holds at "
                     f"most {NOISE_MAX_BYTES >> 20} MiB)"
                 )
-            xi = np.random.default_rng(a.seed).standard_normal((a.steps, B, N, 2))
-            sig = input_signals(xi, a.step_size, np.full((a.steps, B), a.drive))
+            rng = np.random.default_rng(a.seed)
+            xi = rng.standard_normal((a.steps, B, N, 2))  # first: xi as before the detector columns
+            y, F = (
+                (rng.standard_normal((a.steps, B)), rng.standard_normal((a.steps, B, n_F)))
+                if detector
+                else (None, None)
+            )
+            sig = input_signals(xi, a.step_size, np.full((a.steps, B), a.drive), xi_y=y, xi_F=F)
             print(f"wrote {write_input_csv(a.output, sig)} ({a.steps} steps of {a.step_size}, B = {B}, N = {N})")
         else:
             if len(a.start_values) % 2:
@@ -278,6 +328,12 @@ def main(argv=None) -> int:
             sv = dict(zip(a.start_values[::2], a.start_values[1::2]))
             signals = read_input_csv(a.input_file)
             check_columns(a.fmu, signals, a.input_file)
+            signals, missing = with_every_input(a.fmu, signals)
+            if missing:  # one line, not fmpy's line per variable
+                print(
+                    f"note: {a.input_file} has no column for {_ranges(missing)}: held at their start values",
+                    file=sys.stderr,
+                )
             res = simulate(a.fmu, signals, sv, a.output_variables)
             from fmpy.util import write_csv
 
