@@ -100,19 +100,20 @@ def main(argv=None) -> int:
         return 2
     controllers = [NoFeedback(cfg), BangBang(cfg), ColdDamping(cfg, 2.0), SB3Controller(model)]
     t_end = args.eval_steps * cfg.plant.dt
+    t_mid = min(50.0, t_end / 2)  # the early column: t = 50, or half way in a shorter evaluation
     print(
         f"SB3 PPO: {args.timesteps} env-steps in {train_s:.0f} s ({args.timesteps / train_s:.0f} steps/s, "
         f"updates included); evaluation {args.eval_trajectories} thermal trajectories x "
         f"{args.eval_steps} steps, seed 12345\n"
     )
-    print(f"| controller | E(0) | E(t=50) | E(t={t_end:g}) | cooling factor E(0)/E(t={t_end:g}) |")
+    print(f"| controller | E(0) | E(t={t_mid:g}) | E(t={t_end:g}) | cooling factor E(0)/E(t={t_end:g}) |")
     print("|---|---|---|---|---|")
     for c in controllers:
         res = rollout(
             cfg, c, args.eval_trajectories, args.eval_steps, batch, seed=12345, fmu_path=fmu(cfg, batch), progress=False
         )
         e0, s0 = res.energy_at(0.0)[:2]
-        e50, s50 = res.energy_at(50.0)[:2]
+        e50, s50 = res.energy_at(t_mid)[:2]
         e1, s1 = res.energy_at(t_end)[:2]
         print(f"| {c.name} | {e0:.1f} ± {s0:.1f} | {e50:.3g} ± {s50:.2g} | {e1:.3g} ± {s1:.2g} | {e0 / e1:.3g} |")
     return 0

@@ -293,3 +293,19 @@ def test_long_limits_report_progress_and_stop_at_once_on_ctrl_c():
         proc.kill()
     assert proc.returncode == 130 and rest.strip().startswith("interrupted"), rest
     assert waited < 5 and "quanta" not in rest  # before the first stage (~10 s or more) had finished
+
+
+def test_the_committed_limits_are_what_optocool_limits_prints():
+    """docs/results/limits.txt (issue 31.9: it lacked the parametric DP line) is the output of
+    `optocool limits four_mode_linear` and `optocool limits single_mode_parametric`, line by line."""
+    from pathlib import Path
+
+    from optocool.controllers.limits import format_limits, limits
+    from optocool.loading import load_config
+
+    got = "".join(
+        format_limits(limits(load_config(c), dp=True)) + "\n" for c in ("four_mode_linear", "single_mode_parametric")
+    )
+    committed = Path(__file__).resolve().parents[1] / "docs" / "results" / "limits.txt"
+    assert committed.read_text() == got
+    assert "optimal policy of the discretised problem (dynamic programming" in got

@@ -35,3 +35,45 @@ def test_readme_states_the_verdicts_of_the_committed_comparison():
     for entry, v in verdicts:
         rows = [line for line in readme.splitlines() if entry in line]
         assert any(f"**{v}**" in line for line in rows), f"README does not say {v} for {entry}"
+
+
+#: copies of a run folder's report.md: their figures/ links are the run folder's
+RUN_REPORTS = ("*_report.md",)
+
+
+def _links(path: Path):
+    """(text, target) of every Markdown link and image outside code blocks."""
+    text = re.sub(r"```.*?```", "", path.read_text(), flags=re.S)
+    for m in re.finditer(r"(!?)\[([^\]]*)\]\(([^)\s]*)[^)]*\)", text):
+        yield m.group(1) + m.group(2), m.group(3)
+
+
+def test_every_link_of_the_docs_has_a_text_and_a_target_that_exists():
+    """issue 31.9: docs/results/README.md had empty links ("see  for", "[]()") and, moved from the
+    top folder, targets relative to it (docs/theory.md from docs/results/)."""
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+    pages = [p for p in pages if not any(p.match(g) for g in RUN_REPORTS)]
+    bad = []
+    for page in pages:
+        if re.search(r"\(see  for|\[\]\(\)", page.read_text()):
+            bad.append(f"{page.relative_to(ROOT)}: an empty link")
+        for text, target in _links(page):
+            if not target or text in ("", "!"):
+                bad.append(f"{page.relative_to(ROOT)}: [{text}]({target})")
+            elif not re.match(r"[a-z][a-z0-9+.-]*:|#", target):
+                if not (page.parent / target.split("#")[0]).exists():
+                    bad.append(f"{page.relative_to(ROOT)}: {target} does not exist")
+    assert not bad, bad
+
+
+def test_the_documented_fmu_file_names_are_the_builds():
+    """issue 31.9: a membrane FMU is MembraneCavity_membrane_n16_b1.fmu, which the documented
+    pattern MembraneCavity_<preset>_b<B>.fmu did not say."""
+    from optocool_plant.build import fmu_path
+
+    assert fmu_path("four_mode_linear", 80).name == "MembraneCavity_four_mode_linear_b80.fmu"
+    assert fmu_path("membrane", 1, modes=16).name == "MembraneCavity_membrane_n16_b1.fmu"
+    for doc in ("native_fmi.md", "using_the_fmu.md"):
+        text = " ".join((ROOT / "docs" / doc).read_text().split())
+        assert "`MembraneCavity_<preset>_b<B>.fmu`" in text and "`_n<N>` before `_b<B>`" in text, doc
+        assert "`MembraneCavity_membrane_n16_b1.fmu`" in text, doc

@@ -426,3 +426,24 @@ def test_fmugym_recipe(fmu_b1):
     for energies, rewards in res["runs"].values():
         E = np.array(energies)[:, None]
         np.testing.assert_allclose(rewards, step_rewards(E, "paper", res["c"])[:, 0], rtol=1e-12, atol=1e-15)
+
+
+def test_the_sb3_example_labels_the_times_it_evaluates(tmp_path):
+    """issue 31.9: examples/sb3_ppo_cooling.py labelled a column E(t=50) for an evaluation that ends
+    at t = 10 (its energy was read at the last step): the early column is t = 50 or half way."""
+    import sys
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "sb3_ppo_cooling.py"
+    tiny = ["--timesteps", "256", "--n-envs", "2", "--episode-steps", "50", "--eval-trajectories", "4"]
+    r = subprocess.run(
+        [sys.executable, str(example), *tiny, "--eval-steps", "200"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = [line for line in r.stdout.splitlines() if line.startswith("| ")]
+    assert rows[0] == "| controller | E(0) | E(t=5) | E(t=10) | cooling factor E(0)/E(t=10) |"
+    cold = next(line for line in rows if line.startswith("| cold damping"))
+    assert cold.split(" | ")[2] != cold.split(" | ")[3]  # E(5) is not E(10)
