@@ -306,6 +306,11 @@ def test_the_committed_limits_are_what_optocool_limits_prints():
     got = "".join(
         format_limits(limits(load_config(c), dp=True)) + "\n" for c in ("four_mode_linear", "single_mode_parametric")
     )
-    committed = Path(__file__).resolve().parents[1] / "docs" / "results" / "limits.txt"
-    assert committed.read_text() == got
+    committed = (Path(__file__).resolve().parents[1] / "docs" / "results" / "limits.txt").read_text()
+    # the words equal, the numbers to their printed digits (another CPU may round a last digit otherwise)
+    number = r"(-?\d+(?:\.\d+)?(?:e[-+]?\d+)?)"
+    assert re.split(number, committed)[::2] == re.split(number, got)[::2]
+    np.testing.assert_allclose(
+        [float(x) for x in re.findall(number, committed)], [float(x) for x in re.findall(number, got)], rtol=2e-4
+    )
     assert "optimal policy of the discretised problem (dynamic programming" in got
