@@ -172,3 +172,22 @@ def test_a_tiny_study_end_to_end_and_resumed(tmp_path, monkeypatch):
     monkeypatch.setattr(cmp, "compare", lambda *a, **k: pytest.fail("a finished point was recomputed"))
     again = rb.robustness(out=tmp_path, budget="tiny", tasks=["four_mode"], names=["delta0.05_d0"], progress=False)
     assert again["rows"] == res["rows"]
+
+
+def test_the_progress_bar_of_a_point_names_the_point(tmp_path, monkeypatch):
+    """issue 31 friction 7 for this study: its compare bar read 'compare four_mode_linear_fast task'."""
+    import optocool.studies.compare as cmp
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def compare(cfg, **kw):
+        seen.update(kw)
+        raise Stop
+
+    monkeypatch.setattr(cmp, "compare", compare)
+    with pytest.raises(Stop):
+        rb.run_point("four_mode", "delta0.05_d0", rb.errors()["delta0.05_d0"], tmp_path, "tiny", None, progress=False)
+    assert seen["label"] == "robustness point four_mode/delta0.05_d0 (four_mode_linear, 4 modes)"

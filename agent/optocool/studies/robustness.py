@@ -239,6 +239,7 @@ def run_point(task: str, name: str, err: ModelError, out: Path, budget: str, ref
         fixed=fixed,
         model=model,
         progress=progress,
+        label=f"robustness point {task}/{name} ({cfg.plant_label})",  # the bar names the point, not the config
         figures=False,
         **compare_settings(cfg, budget),
     )
