@@ -123,6 +123,9 @@ def test_extending_command_lines_through_plugins(tmp_path):
     _optocool(["build-fmu", "--plugin", PLUGIN, "--preset", "close_pair", "--out", "../fmus"], tmp_path / "ext")
     with zipfile.ZipFile(tmp_path / "fmus" / "MembraneCavity_close_pair_b1.fmu") as z:
         assert re.search(r'name="omega\[2\]".*?start="1.02"', z.read("modelDescription.xml").decode(), flags=re.S)
+    lim = ["limits", "four_mode_linear", "--set", "policy.observation=position", "--plugin", f"ext/{PLUGIN}.py"]
+    row = next(line for line in _optocool(lim, tmp_path).splitlines() if "position obs. (LQG)" in line)
+    assert row.split()[3] == "0.18177", row  # the bound seeing Q, as the doc's Python block prints
     train = ["train", "four_mode_linear", "--run-dir", "run"]
     for kv in ("policy.observation=position", "train.algorithm=reinforce_lr", "train.epochs=1", "train.batch=64"):
         train += ["--set", kv]
