@@ -385,3 +385,47 @@ def test_preconditions_before_any_work(tmp_path, monkeypatch):
     with RunLock(tmp_path / "c"):
         with pytest.raises(ConfigError, match="another optocool study"):
             sc.scaling(tmp_path / "c", budget="tiny", seeds=[0], progress=False, figures=False)
+
+
+def test_the_warm_start_row_fine_tunes_from_the_best_observation_limited_baseline(tmp_path, monkeypatch):
+    """--warm-start: the teacher is the point's best baseline seeing the observation (not the
+    full-state LQR, not the free drive), with its tuned parameters; its row and verdict are the
+    'learned, from the best baseline' ones; a finished point is not recomputed."""
+    energies = {"no_feedback": (3.0, 0.1), "cold_damping": (0.3, 0.01), "lqg": (0.2, 0.01), "lqr": (0.1, 0.01)}
+    calls = []
+
+    def baselines(cfg, out_dir, budget, progress):
+        comp = _fake_comparison({"N": cfg.plant.n_modes}, energies)
+        comp["tasks"][0]["tuning"] = {"lqg": {"best": {"rho": 0.02, "offset": 0.2}}, "lqr": {"best": {"rho": 0.5}}}
+        return comp
+
+    def learned(point, budget, seeds, out_dir, address, num_cpus, progress, extra=()):
+        calls.append(list(extra))
+        e = 0.18 if extra else 0.25
+        return [{"seed": s, "E_final": e + 0.001 * s, "E_final_se": 0.01, "per_mode": [e]} for s in seeds]
+
+    monkeypatch.setattr(sc, "compute_bounds", lambda cfg: LIMITS)
+    monkeypatch.setattr(sc, "compute_baselines", baselines)
+    monkeypatch.setattr(sc, "compute_learned", learned)
+    kw = dict(seeds=[0, 1], points=["linear_N1_rectangular"], budget="smoke", progress=False, figures=False)
+    sc.scaling(tmp_path, **kw)
+    assert calls == [[]]  # off by default: the from-scratch recipe only
+    res = sc.scaling(tmp_path, warm_start=True, **kw)
+    import tomllib
+
+    teacher, params = calls[-1]
+    assert teacher == 'train.teacher="lqg"' and params.startswith("train.teacher_params=")
+    assert json.loads(tomllib.loads("x = " + params.split("=", 1)[1])["x"]) == {"rho": 0.02, "offset": 0.2}
+    rows = {r["controller"]: r for r in res["rows"]}
+    assert rows[sc.WARM_ROW]["seeds"] == [0.18, 0.181] and rows["learned"]["E_final"] == pytest.approx(0.2505)
+    rec = next(iter(res["points"].values()))
+    assert rec["teacher"] == {"key": "lqg", "params": {"rho": 0.02, "offset": 0.2}} and rec["warm_done"] == 2
+    assert sc.verdict_of(res["rows"], sc.WARM_ROW)["against"] == "LQG"
+    assert "from the best baseline: " in (tmp_path / sc.MARKDOWN).read_text()
+    n = len(calls)
+    sc.scaling(tmp_path, warm_start=True, **kw)
+    sc.scaling(tmp_path, **kw)  # a point with the warm row is finished for a run without it too
+    assert len(calls) == n
+    from optocool.cli import parser
+
+    assert parser().parse_args(["study", "scaling", "--warm-start"]).warm_start is True

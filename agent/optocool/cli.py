@@ -256,6 +256,7 @@ def _cmd_study_scaling(a):
         budget=a.budget,
         address=a.address,
         num_cpus=a.num_cpus,
+        warm_start=a.warm_start,
     )
     n = len(res["points"])
     print(f"scaling: {n} point(s) finished; results: {a.out or 'runs/scaling_' + a.budget}/scaling.md (scaling.json)")
@@ -520,9 +521,16 @@ def parser() -> argparse.ArgumentParser:
         "--budget",
         choices=tuple(BUDGETS),
         default=DEFAULT_BUDGET,
-        help="standard (default): the whole grid in <= 5 h on 2 cores (600 x 20000 test, 300-trajectory tuning, "
-        "3 seeds of the fast recipe); full: the 4000 x 20000 test set and the full tuning, for a Ray cluster "
+        help="standard (default): the whole grid on 2 cores (600 x 20000 test, 300-trajectory tuning, "
+        "3 seeds of the fast recipe; the estimate is printed at start, the measured cost is in "
+        "docs/results/scaling/README.md); full: the 4000 x 20000 test set and the full tuning, for a Ray cluster "
         "(--address); smoke: 4 epochs, 200 x 4000; tiny: the tests' (default: %(default)s)",
+    )
+    sc.add_argument(
+        "--warm-start",
+        action="store_true",
+        help="also the row 'learned, from the best baseline': the recipe fine-tuned from a clone of the point's "
+        "best observation-limited baseline (train.teacher, its tuned parameters); doubles the learned cost",
     )
     sc.add_argument("--list", action="store_true", help="print the grid's point names and exit")
     sc.set_defaults(fn=_cmd_study_scaling)
@@ -530,7 +538,8 @@ def parser() -> argparse.ArgumentParser:
         "robustness",
         help="controllers built from a wrong model, tuned and tested on the true plant (optocool.studies.robustness)",
         description="Per task and model error (frequencies off by delta with random signs, couplings and "
-        "detection weights off by 20 %%, a missing mode): the model-based laws built on the wrong model and "
+        "detection weights off by 20 %%, a missing mode, the model identified from an open-loop record of "
+        "T = 200, 1000, 5000): the model-based laws built on the wrong model and "
         "tuned on the FMU, beside the model-free laws and learned policies on the same test trajectories; "
         "resumable. Writes OUT/robustness.json, robustness.md, robustness_vs_delta.png.",
     )

@@ -93,7 +93,10 @@ CONTROLLERS = (
     "oracle descent",
     "DP optimum",
     "learned",
+    "learned, from the best baseline",
 )
+#: the row of the fine-tuning from a model-based warm start (``--warm-start``)
+WARM_ROW = "learned, from the best baseline"
 #: study name -> (the coupling it is a row of, None: both; the registry keys it takes the best of:
 #: optocool.controllers.registry). Linear: LQG = the best of the quantised observation-limited LQ laws
 #: (around an offset, switching from cold damping, the Kalman + LQR lookahead), LQR oracle the same on
@@ -341,9 +344,31 @@ def row_keys(coupling: str) -> set[str]:
 _RAY: dict = {}
 
 
-def compute_learned(point: dict, budget: str, seeds, out_dir: Path, address, num_cpus, progress: bool) -> list[dict]:
+def best_teacher(comparison: dict) -> tuple[str, dict] | None:
+    """The warm start's teacher: the registry key and tuned parameters of the point's best
+    baseline seeing the observation (the lowest E_final among the study's observation-limited
+    rows, no feedback aside); None when there is none."""
+    entry = comparison["tasks"][0]
+    keys = {k for name, (_, reg) in REGISTRY.items() if name not in (*FULL_STATE, "no feedback") for k in reg}
+    found = [m for m in entry["controllers"].values() if m.get("key") in keys]
+    if not found:
+        return None
+    m = min(found, key=lambda m: m["final"]["total"])
+    return m["key"], ((entry.get("tuning") or {}).get(m["key"]) or {}).get("best") or {}
+
+
+def warm_overrides(teacher: tuple[str, dict]) -> list[str]:
+    """The overrides that warm-start the recipe from ``teacher`` (:func:`best_teacher`)."""
+    key, params = teacher
+    return [f"train.teacher={toml_value(key)}", f"train.teacher_params={toml_value(json.dumps(params))}"]
+
+
+def compute_learned(
+    point: dict, budget: str, seeds, out_dir: Path, address, num_cpus, progress: bool, extra=()
+) -> list[dict]:
     """Train and test the recipe on the point, one Ray trial per seed (optocool sweep; resumes):
-    [{seed, E_final, E_final_se, per_mode}] of the finished trials."""
+    [{seed, E_final, E_final_se, per_mode}] of the finished trials. ``extra``: further overrides
+    (the warm start's)."""
     from optocool.studies.sweep import start_ray, sweep
 
     if not _RAY:  # one Ray for the whole study (sweep uses the connected one and leaves it running)
@@ -352,7 +377,7 @@ def compute_learned(point: dict, budget: str, seeds, out_dir: Path, address, num
     res = sweep(
         BASE_CONFIG,
         seeds,
-        overrides=budget_overrides(point, budget),
+        overrides=[*budget_overrides(point, budget), *extra],
         out=out_dir,
         progress=progress,
         run_figures=False,
@@ -418,9 +443,10 @@ def cooldown(m: dict) -> dict:
     return out
 
 
-def point_rows(point: dict, lim: dict, comparison: dict, learned: list[dict]) -> list[dict]:
+def point_rows(point: dict, lim: dict, comparison: dict, learned: list[dict], warm=()) -> list[dict]:
     """The rows of one point (:data:`ROW_KEYS`, :data:`CONTROLLERS` order) from its bounds, its
-    comparison dict and its learned trials; a controller the point does not have is no row."""
+    comparison dict and its learned trials (``warm``: those fine-tuned from the best baseline); a
+    controller the point does not have is no row."""
     full, obs = _bounds(lim)
     by_key = {}
     for m in comparison["tasks"][0]["controllers"].values():
@@ -452,21 +478,23 @@ def point_rows(point: dict, lim: dict, comparison: dict, learned: list[dict]) ->
             m = min(found, key=lambda m: m["final"]["total"])
             cool = cooldown(m) if "curve" in m else {}
             row(name, m["final"]["total"], m["final"]["total_se"], m["final"]["per_mode"], cool)
-    if learned:
-        es = [x["E_final"] for x in learned]
-        med = statistics.median(es)
-        mid = min(learned, key=lambda x: abs(x["E_final"] - med))
-        row("learned", med, mid["E_final_se"], mid["per_mode"], mid.get("cooldown") or {}, seeds=es)
+    for name, trials in (("learned", learned), (WARM_ROW, warm)):
+        if trials:
+            es = [x["E_final"] for x in trials]
+            med = statistics.median(es)
+            mid = min(trials, key=lambda x: abs(x["E_final"] - med))
+            row(name, med, mid["E_final_se"], mid["per_mode"], mid.get("cooldown") or {}, seeds=es)
     return rows
 
 
-def verdict_of(rows: list[dict]) -> dict | None:
-    """Learned (median seed) vs the best baseline seeing the same information (the observation):
-    {against, best, best_se, verdict, per_seed} or None without a learned row."""
+def verdict_of(rows: list[dict], name: str = "learned") -> dict | None:
+    """Learned (median seed; ``name``: the row, from scratch or :data:`WARM_ROW`) vs the best
+    baseline seeing the same information (the observation): {against, best, best_se, verdict,
+    per_seed} or None without that row."""
     from optocool.studies.compare import verdict
 
-    learned = next((r for r in rows if r["controller"] == "learned"), None)
-    same = [r for r in rows if r["controller"] not in ("learned", *FULL_STATE)]
+    learned = next((r for r in rows if r["controller"] == name), None)
+    same = [r for r in rows if r["controller"] not in ("learned", WARM_ROW, *FULL_STATE)]
     if learned is None or not same:
         return None
     b = min(same, key=lambda r: r["E_final"])
@@ -505,6 +533,8 @@ def same_stamp(old, new: dict, cfg: ExperimentConfig) -> bool:
 
 
 def _stamp(point: dict, budget: str, seeds) -> dict:
+    """The point's resolved settings and seeds (the warm start's row is recorded beside, so a
+    finished point stays finished when it is asked for later)."""
     return {"point": point, "config": point_config(point, budget).to_dict(), "budget": budget, "seeds": list(seeds)}
 
 
@@ -529,7 +559,9 @@ def _point_ok(rec: dict) -> bool:
     )
 
 
-def run_point(point: dict, out: Path, budget: str, seeds, address=None, num_cpus=None, progress=True) -> dict:
+def run_point(
+    point: dict, out: Path, budget: str, seeds, address=None, num_cpus=None, progress=True, warm_start: bool = False
+) -> dict:
     """One point: bounds, baselines, learned; its point.json (rows, wall times, CPU seconds). Reused
     when done with the same stamp (the point's resolved settings and seeds, not the code) and every
     seed finished; otherwise run again (the compare and the sweep then resume: only what is missing
@@ -538,7 +570,13 @@ def run_point(point: dict, out: Path, budget: str, seeds, address=None, num_cpus
     stamp = _stamp(point, budget, seeds)
     old = _read_point(pdir / POINT_FILE)
     cfg = point_config(point, budget)
-    if same_stamp(old.get("stamp"), stamp, cfg) and old.get("learned_done") == len(seeds) and _point_ok(old):
+    warm_ok = not warm_start or old.get("warm_done") == len(seeds)
+    if (
+        same_stamp(old.get("stamp"), stamp, cfg)
+        and old.get("learned_done") == len(seeds)
+        and warm_ok
+        and _point_ok(old)
+    ):
         return old  # finished: every seed trained and tested (a failed seed is tried again)
     from optocool.studies.sweep import cpu_seconds
 
@@ -552,15 +590,28 @@ def run_point(point: dict, out: Path, budget: str, seeds, address=None, num_cpus
     t2 = time.perf_counter()
     learned = compute_learned(point, budget, list(seeds), pdir / "learned", address, num_cpus, progress)
     wall["learned"] = round(time.perf_counter() - t2, 1)
+    warm, teacher = [], best_teacher(comparison) if warm_start else None
+    if teacher is not None:  # the second row: the same recipe, warm-started from the best baseline
+        t3 = time.perf_counter()
+        warm = compute_learned(
+            point, budget, list(seeds), pdir / "learned_warm", address, num_cpus, progress, warm_overrides(teacher)
+        )
+        wall["learned_warm"] = round(time.perf_counter() - t3, 1)
+        cpu["learned_warm"] = round(sum(x.get("cpu_s") or 0 for x in warm), 1)
     trial_cpu = [x.get("cpu_s") for x in learned]
     cpu["learned"] = round(sum(trial_cpu), 1) if trial_cpu and None not in trial_cpu else None  # the trials' own
     wall["total"] = round(time.perf_counter() - t0, 1)
-    cpu["total"] = None if cpu["learned"] is None else round(cpu["bounds"] + cpu["baselines"] + cpu["learned"], 1)
+    cpu["total"] = (
+        None
+        if cpu["learned"] is None
+        else round(cpu["bounds"] + cpu["baselines"] + cpu["learned"] + cpu.get("learned_warm", 0), 1)
+    )
     rec = {
         "stamp": stamp,
         "name": point_name(point),
-        "rows": point_rows(point, lim, comparison, learned),
+        "rows": point_rows(point, lim, comparison, learned, warm),
         "learned_done": len(learned),
+        **({"warm_done": len(warm), "teacher": {"key": teacher[0], "params": teacher[1]}} if teacher else {}),
         "dark_modes": (lim.get("dark_modes") or {}).get("dark"),
         "wall_time_s": wall,
         "cpu_s": cpu,
@@ -626,8 +677,11 @@ def scaling(
     num_cpus: int | None = None,
     progress: bool = True,
     figures: bool = True,
+    warm_start: bool = False,
 ) -> dict:
-    """Run (or resume) the study on the named points (default all); rewrite scaling.json/.md and
+    """Run (or resume) the study on the named points (default all) (``warm_start``: also the row
+    :data:`WARM_ROW`, the recipe fine-tuned from the point's best observation-limited baseline,
+    cloned by ``train.teacher``; it doubles the learned cost); rewrite scaling.json/.md and
     the figure from every finished point in ``out``. Returns {rows, points}. One study at a time
     per ``out`` (a lock); ConfigError before any work for a bad argument."""
     from optocool.training.runfolder import RunFolderError, RunLock, runs_root
@@ -662,7 +716,7 @@ def scaling(
         for k, p in enumerate(todo, 1):
             if progress:
                 print(f"scaling: point {k}/{len(todo)} {point_name(p)} ({budget} budget)", flush=True)
-            rec = run_point(p, out, budget, seeds, address, num_cpus, progress)
+            rec = run_point(p, out, budget, seeds, address, num_cpus, progress, warm_start)
             write_results(out, budget, seeds, figures=figures)
             if progress:
                 print(f"scaling: {rec['name']} done in {rec['wall_time_s']['total']:.0f} s", flush=True)
@@ -750,6 +804,9 @@ def markdown(rows: list[dict], recs: dict, budget: str, seeds) -> str:
             if v:
                 per = ", ".join(f"{v['per_seed'].count(k)} {k}" for k in ("win", "tie", "loss") if k in v["per_seed"])
                 vtxt = f"{v['verdict']} vs {v['against']} ({per})"
+            w = verdict_of(rs, WARM_ROW)
+            if w:
+                vtxt += f"; from the best baseline: {w['verdict']}"
             wall = (recs.get(name) or {}).get("wall_time_s", {}).get("total")
             cells = [
                 str(r0["N"]),
