@@ -400,7 +400,7 @@ def test_the_warm_start_row_fine_tunes_from_the_best_observation_limited_baselin
     energies = {"no_feedback": (3.0, 0.1), "cold_damping": (0.3, 0.01), "lqg": (0.2, 0.01), "lqr": (0.1, 0.01)}
     calls = []
 
-    def baselines(cfg, out_dir, budget, progress):
+    def baselines(cfg, out_dir, budget, progress, label=None):
         comp = _fake_comparison({"N": cfg.plant.n_modes}, energies)
         comp["tasks"][0]["tuning"] = {"lqg": {"best": {"rho": 0.02, "offset": 0.2}}, "lqr": {"best": {"rho": 0.5}}}
         return comp
