@@ -143,7 +143,7 @@ def test_entry_point_plugins_load_at_start_and_a_broken_one_is_one_line(tmp_path
     (tmp_path / "ep_plugin.py").write_text("CALLS = []\n\ndef setup():\n    CALLS.append(1)\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.delitem(sys.modules, "ep_plugin", raising=False)
-    monkeypatch.delenv(plugins.ENV, raising=False)
+    monkeypatch.setenv(plugins.ENV, "")  # put back after the test (a plugin loaded here records itself)
     monkeypatch.setattr(plugins, "LOADED", {})
     eps = [importlib.metadata.EntryPoint("mine", "ep_plugin:setup", plugins.GROUP)]
     monkeypatch.setattr(importlib.metadata, "entry_points", lambda group=None: eps if group == plugins.GROUP else [])
@@ -157,3 +157,10 @@ def test_entry_point_plugins_load_at_start_and_a_broken_one_is_one_line(tmp_path
         "error: plugin 'broken' (entry point 'optocool.plugins': no_such_optocool_ep) failed to load: "
         "ModuleNotFoundError"
     ), lines
+    # --plugin between 'study' and its command is accepted too (every parser declares it)
+    capsys.readouterr()
+    eps.clear()
+    (tmp_path / "study_plugin.py").write_text("LOADED = True\n")
+    monkeypatch.delitem(sys.modules, "study_plugin", raising=False)
+    assert cli.main(["study", "--plugin", str(tmp_path / "study_plugin.py"), "scaling", "--list"]) == 0
+    assert sys.modules.pop("study_plugin").LOADED and "linear_N1_rectangular" in capsys.readouterr().out

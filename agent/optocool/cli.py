@@ -577,7 +577,7 @@ def parser() -> argparse.ArgumentParser:
                     help="a learned run evaluated beside the laws (repeatable; trained on the true plant)")  # fmt: skip
     ro.add_argument("--list", action="store_true", help="print the points (task/error: the model error) and exit")
     ro.set_defaults(fn=_cmd_study_robustness)
-    for p in (b, r, t, e, c, th, li, cf, s, sc, ro):
+    for p in (b, r, t, e, c, th, li, cf, s, st, sc, ro):
         _add_plugin(p)
     return ap
 
