@@ -254,7 +254,7 @@ def test_step_that_overflows_is_discarded(fmu_b1, open_fmu):
     inst = started(open_fmu(fmu_b1), four_mode(drive_max=1e300), noise_source="off")
     put(inst, "drive", 1e300)
     before = np.concatenate([get(inst, "q"), get(inst, "p")])
-    with pytest.raises(FMUError, match=r"fmi2DoStep returned (?:Discard|Error): .*gave energy_total\[1\] = inf"):
+    with pytest.raises(FMUError, match=r"fmi2DoStep returned (?:Discard|Error)\)?: .*gave energy_total\[1\] = inf"):
         inst.do_step(0.0, 1.0)
     np.testing.assert_array_equal(np.concatenate([get(inst, "q"), get(inst, "p")]), before)
     assert np.isfinite(get(inst, "energy_total")).all()

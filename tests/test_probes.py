@@ -9,6 +9,7 @@ that take more than a few seconds carry ``slow`` and run under ``-m slow``.
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -19,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from optocool.loading import CONFIG_DIR
 from optocool.noise_file import input_signals, write_input_csv
 
 PY = sys.executable
@@ -184,9 +186,10 @@ PROBES = [
         for kv, start in (
             (["plant.g=[1e300, 1e300, 1e300, 1e300]"], "error: lqr: the Riccati equation has no stabilising solution"),
             (["plant.dt=1e-300"], "error: lqr: the Riccati equation has no stabilising solution"),
-            (
+            (  # issue 31, hostile 5: refused with the config, before any work
                 ["plant.imprecision=1e308", "policy.observation='signal'"],
-                "error: limits: the measurement noise of this plant is not finite",
+                f"error: {CONFIG_DIR / 'four_mode_linear.toml'} with --set [plant]: imprecision = 1e+308 with "
+                "dt = 0.05: the signal's noise sqrt(imprecision/dt) xi_y overflows",
             ),
         )
     ),
@@ -351,6 +354,22 @@ CLI_PROBES = [
     CliProbe(
         "--set nested 100000 deep", _set("train.x=" + "[" * 100000 + "]" * 100000), 2, "error: --set 'train.x=[[[[[["
     ),
+    # issue 31, hostile 5: a plant whose output overflows is named as such, not as a too large train.lr
+    CliProbe(
+        "train with plant.imprecision = 1e308",
+        _train("plant.imprecision=1e308", "policy.observation='signal'"),
+        2,
+        "error: {d_config} with --set [plant]: imprecision = 1e+308 with dt = 0.05: the signal's noise "
+        "sqrt(imprecision/dt) xi_y overflows; imprecision must be < dt * 1.798e+308 = 8.988e+306",
+    ),
+    CliProbe(
+        "train with plant.g = [1e300] * 4",
+        _train("plant.g=[1e300, 1e300, 1e300, 1e300]", "train.epochs=1", "train.batch=8", "train.steps=20"),
+        2,
+        "error: the plant's output became non-finite (fmi2DoStep returned Discard): the step from t = 0.0 by "
+        "0.05 gave energy_total[1] = inf (the state overflows: a drive or coupling too large or an unstable rk4 "
+        "step, with g[1] = 1e+300, drive_max = 10.0, dt = 0.05, integrator = 'exact'); state left unchanged",
+    ),
     CliProbe(
         "policy.obs_scale = 1e-320",
         _set("policy.obs_scale=1e-320"),
@@ -381,7 +400,8 @@ def test_cli_probe(probe: CliProbe, tmp_path, capsys, monkeypatch):
         for s, h in handlers.items():
             signal.signal(s, h)
     err = capsys.readouterr().err
-    lines = err.strip().splitlines()
+    # a training's progress bar (it draws at the start and on closing) is not an error line
+    lines = [line for line in err.strip().splitlines() if not line.endswith("epoch/s]")]
     start = probe.start.format(d=tmp_path, d_config=loading.CONFIG_DIR / "four_mode_linear_fast.toml")
     assert rc == probe.rc and len(lines) == 1 and lines[0].startswith(start), err
 
@@ -411,7 +431,10 @@ _SIMULATE = textwrap.dedent(
 @pytest.mark.parametrize("binary", ["native", "stock"])
 @pytest.mark.parametrize(
     "drive, scale, reason",
-    [(1e9, 1.0, "drive[1] = 1000000000.0: must be finite and in"), (0.0, 1e300, "the step from t = 0.0 by 0.05 gave")],
+    [
+        (1e9, 1.0, "drive[1] = 1000000000.0: must be finite and in"),
+        (0.0, 1e300, "the plant's output became non-finite: the step from t = 0.0 by 0.05 gave"),
+    ],
 )
 def test_fmpy_stops_at_a_refused_step(build_fmu, binary, drive, scale, reason):
     """fmpy.simulate_fmu retries a discarded step while fmi2Terminated is false: the FMU reports
@@ -445,6 +468,54 @@ def test_terminated_is_false_again_after_an_accepted_step(fmu_b1, open_fmu):
     assert raw.getBooleanStatus(fmi2Terminated) and raw.getRealStatus(fmi2LastSuccessfulTime) == 0.0
     plant.step(np.array([1.0]), np.zeros((1, 4, 2)))
     assert not raw.getBooleanStatus(fmi2Terminated) and raw.getRealStatus(fmi2LastSuccessfulTime) == plant.cfg.dt
+
+
+def test_a_signal_that_overflows_is_discard_naming_the_plant_values(fmu_b1, open_fmu):
+    """Issue 31, hostile 5: y = Q + sqrt(imprecision/dt) xi_y overflowing with a finite state (a huge
+    xi_y input) is a refused step (fmi2Discard, state and time unchanged) whose error names y and
+    the plant values it depends on as the config spells them; the next valid step goes on."""
+    from optocool.fmi import PlantOutputError
+    from tests.conftest import four_mode
+
+    plant = open_fmu(fmu_b1, four_mode(imprecision=1e10))
+    plant.reset()
+    drive, xi = plant.inputs
+    xi_y, _ = plant.detector_inputs
+    xi[...], xi_y[...] = 0.5, 1e308
+    with pytest.raises(PlantOutputError) as e:
+        plant.step_inputs()
+    assert str(e.value) == (
+        "the plant's output became non-finite (fmi2DoStep returned Discard): the step from t = 0.0 by 0.05 gave "
+        "y[1] = inf (y = Q + sqrt(imprecision/dt) xi_y overflows with imprecision = 10000000000.0, "
+        "dt = 0.05, xi_y[1] = 1e+308); state left unchanged"
+    )
+    assert plant.time == 0.0 and np.all(plant.state()[1] == 0.0)
+    xi_y[...] = 1.0
+    Q, _ = plant.step_inputs()
+    assert np.isfinite(plant.y).all() and plant.time == plant.cfg.dt and np.all(plant.state()[1] != 0.0)
+
+
+def test_a_start_signal_that_overflows_is_refused(fmu_b1, open_fmu):
+    """Issue 31, hostile 5: the start state's signal y(0) = Q + sqrt(imprecision/dt) xi_y(0) is an
+    output too: a non-finite one refuses fmi2ExitInitializationMode, naming it."""
+    from optocool.fmi import FMUError
+    from tests.conftest import four_mode
+
+    plant = open_fmu(fmu_b1, four_mode(imprecision=1e10))
+    with pytest.raises(FMUError, match=re.escape("the start state gives y[1] = inf: the start state's outputs")):
+        plant.reset(xi_y0=1e308)
+
+
+@pytest.mark.parametrize("imprecision, dt", [(1e308, 0.05), (1.0, 1e-310)])
+def test_an_imprecision_whose_noise_scale_overflows_is_refused_at_initialisation(imprecision, dt):
+    """Issue 31, hostile 5: imprecision/dt must be finite (else y = +-inf at every step)."""
+    from optocool_plant.params import PlantConfig
+
+    with pytest.raises(
+        ValueError, match="^" + re.escape(f"imprecision = {imprecision!r} with dt = {dt!r}: the signal")
+    ):
+        PlantConfig(imprecision=imprecision, dt=dt)
+    PlantConfig(imprecision=1e300, dt=0.05)  # 2e301: finite, allowed
 
 
 # ----------------------------------------------------------------------------- items 2 and 6: files

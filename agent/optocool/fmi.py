@@ -40,6 +40,14 @@ class FMUError(RuntimeError):
     """A problem with the FMU itself or with an FMI call (message is one line, with the fix)."""
 
 
+class PlantOutputError(FMUError):
+    """A step refused (fmi2Discard) because the plant's output would be non-finite: the message
+    names the output and the plant values it depends on (an overflowing state or signal)."""
+
+
+#: how the slave begins the reason of a step refused for a non-finite output
+_NONFINITE = "the plant's output became non-finite: "
+
 _STATUS = ["OK", "Warning", "Discard", "Error", "Fatal", "Pending"]
 
 
@@ -207,6 +215,9 @@ class FMUInstance:
                 self._fatal = True
             why = self._log_since(n0)
             _reraise_interrupt(why)
+            if status == 2 and _NONFINITE in why:
+                why = why[why.index(_NONFINITE) + len(_NONFINITE) :]
+                raise PlantOutputError(f"the plant's output became non-finite ({fname} returned Discard): {why}")
             raise FMUError(f"{fname} returned {_STATUS[status] if status < 6 else status}: {why}")
 
     def _call(self, fname: str, *args):

@@ -14,6 +14,7 @@ message names the parameter and its allowed range.
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 
@@ -334,6 +335,12 @@ def check_plant_values(values: dict) -> list[str]:
     kappa, drive_max, backaction, cross_terms = (values[k] for k in ("kappa", "drive_max", "backaction", "cross_terms"))
     if cross_terms:
         out.extend(_cross_term_problems(omega, g2, coupling, two_sided, cavity, drive_max))
+    imprecision, dt = values["imprecision"], values["dt"]
+    if imprecision > 0 and not math.isfinite(imprecision / dt):  # y = Q + sqrt(S/dt) xi_y = +-inf
+        out.append(
+            f"imprecision = {imprecision!r} with dt = {dt!r}: the signal's noise sqrt(imprecision/dt) xi_y "
+            f"overflows; imprecision must be < dt * {sys.float_info.max:.4g} = {dt * sys.float_info.max:.4g}"
+        )
     if coupling == "quadratic" and integrator == "exact" and backaction > 0:
         out.append(
             "backaction > 0 with coupling = 'quadratic' and integrator = 'exact': the backaction's "

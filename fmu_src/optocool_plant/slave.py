@@ -52,6 +52,7 @@ references: :mod:`optocool_plant.variables`.
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -74,6 +75,12 @@ from .variables import (
     Variables,
     real_table,
 )
+
+# A step whose state or signal overflows is refused (fmi2Discard) with the reason logged: NumPy's
+# RuntimeWarnings of that arithmetic are noise printed by the host process before that reason
+# (a per-step np.errstate would cost ~3 us a step); other modules' warnings are untouched.
+for _what in ("overflow encountered", "invalid value encountered"):
+    warnings.filterwarnings("ignore", _what, RuntimeWarning, r"optocool_plant\.(core|slave)$")
 
 #: the hash of the optocool_plant sources this process runs (read once, when the slave is imported)
 RUNNING_CORE_HASH = core.core_source_hash()
@@ -262,7 +269,8 @@ class MembraneCavityBase(Fmi2Slave):
             self.p[...] = pp
         if self.noise_source == "internal" and cfg.imprecision > 0:
             self._xi_y_int[...] = self._rng.standard_normal(self.b)  # the signal's noise at the start
-        bad = self._nonfinite_outputs(self._outputs(self.q, self.p, self.alpha, self._r, cfg.cavity), cfg.cavity)
+        outs = self._outputs(self.q, self.p, self.alpha, self._r, cfg.cavity)
+        bad = self._nonfinite_outputs(outs, cfg.cavity, with_signal=True)
         if bad:
             self._refuse(f"the start state gives {bad}: the start state's outputs must be finite")
         self._mode = "step"
@@ -341,15 +349,15 @@ class MembraneCavityBase(Fmi2Slave):
         self.outputs_stale = True
         self._write_outputs(qn, pn, an, self._r, cavity, self._out)
         b1, b2 = self._out_blocks
-        if not math.isfinite(np.add.reduce(b1) + np.add.reduce(b2)):  # fast path: every output finite
-            bad = self._nonfinite_outputs(self._out, cavity)
+        # fast path: every output finite (y too: Q + sqrt(S/dt) xi_y can overflow with a finite Q)
+        if not math.isfinite(np.add.reduce(b1) + np.add.reduce(b2) + np.add.reduce(self._out["y"])):
+            bad = self._nonfinite_outputs(self._out, cavity, with_signal=True)
             if bad:
                 if self.noise_source == "internal" and cfg.imprecision > 0:
                     self._xi_y_int[...] = xi_y_before  # the refused step draws nothing
                 return self._refuse_step(
-                    f"the step from t = {current_time!r} by {step_size!r} gave {bad} (state or "
-                    "outputs overflow: a drive or parameter too large, or an unstable rk4 step); "
-                    "state left unchanged"
+                    f"the plant's output became non-finite: the step from t = {current_time!r} by {step_size!r} "
+                    f"gave {bad} ({self._overflow_cause(bad)}); state left unchanged"
                 )
         self.q[...] = qn
         self.p[...] = pn
@@ -429,12 +437,13 @@ class MembraneCavityBase(Fmi2Slave):
             self._write_outputs(q, p, alpha, r, cavity, out)
         return out
 
-    def _nonfinite_outputs(self, outs, cavity: bool) -> str | None:
-        """'name = value' of the first non-finite state-derived output, None when all are finite.
+    def _nonfinite_outputs(self, outs, cavity: bool, with_signal: bool = False) -> str | None:
+        """'name = value' of the first non-finite state-derived output (and, ``with_signal``, of the
+        signal y after them), None when all are finite.
 
         energy_total finite implies every q, p and energy finite; intensity = alpha^2 with a
         cavity covers alpha (without a cavity the intensity is the drive, an input checked before)."""
-        keys = ("energy_total", "Q", "Qdot") + (("intensity",) if cavity else ())
+        keys = ("energy_total", "Q", "Qdot") + (("intensity",) if cavity else ()) + (("y",) if with_signal else ())
         if math.isfinite(sum([np.add.reduce(outs[k]) for k in keys])):  # fast path: all finite
             return None
         for k in keys:
@@ -444,6 +453,27 @@ class MembraneCavityBase(Fmi2Slave):
                 i = int(np.flatnonzero(~fin)[0])
                 return f"{self.vars[self._slices[k].start + i].name} = {float(v[i])!r}"
         return None
+
+    def _overflow_cause(self, bad: str) -> str:
+        """What made the output ``bad`` ('name[i] = value', from :meth:`_nonfinite_outputs`) non-finite,
+        naming the plant values it depends on."""
+        s, r, cfg = self._slices, self._r, self._plant_cfg
+        name = bad.split(" = ", 1)[0]
+        if name.startswith("y["):  # the state is finite: the imprecision noise overflows
+            i = int(name[2:-1]) - 1
+            xi_y = r[s["xi_y"]] if self.noise_source == "input" else self._xi_y_int
+            return (
+                f"y = Q + sqrt(imprecision/dt) xi_y overflows with imprecision = {cfg.imprecision!r}, "
+                f"dt = {cfg.dt!r}, xi_y[{i + 1}] = {float(xi_y[i])!r}"
+            )
+        gain = "g2" if cfg.coupling == "quadratic" else "g"
+        g = np.abs(np.asarray(getattr(cfg, gain), float))
+        j = int(np.argmax(g))
+        return (
+            f"the state overflows: a drive or coupling too large or an unstable rk4 step, with "
+            f"{gain}[{j + 1}] = {getattr(cfg, gain)[j]!r}, drive_max = {cfg.drive_max!r}, dt = {cfg.dt!r}, "
+            f"integrator = {cfg.integrator!r}"
+        )
 
     def _update_outputs(self):
         self._write_outputs(self.q, self.p, self.alpha, self._r, bool(self.cavity), self._out)
