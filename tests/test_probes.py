@@ -8,6 +8,8 @@ that take more than a few seconds carry ``slow`` and run under ``-m slow``.
 
 from __future__ import annotations
 
+import errno
+import io
 import os
 import re
 import subprocess
@@ -970,3 +972,105 @@ def test_a_closed_pipe_is_a_quiet_exit(what, fmu_b1):
     }[what]
     rc, err = _closed_pipe(argv)
     assert rc in (0, 141) and err == "", err
+
+
+class _DiskFullAfter(io.FileIO):
+    """A file on a disk that takes ``budget`` more bytes: a write past them writes what fits (a
+    partial write, as a full tmpfs does), the next one fails with ENOSPC."""
+
+    budget = 0
+
+    def write(self, b):
+        if self.budget <= 0:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        n = super().write(bytes(b)[: self.budget])
+        self.budget -= n
+        return n
+
+
+def _full_disk_at_staging(monkeypatch, budget: int) -> list[Path]:
+    """Every temporary file write_files stages lies on a disk that takes ``budget`` bytes more; the
+    staged names are returned (to check they are gone)."""
+    import tempfile
+
+    from optocool import files
+
+    made, real = [], tempfile.mkstemp
+
+    def mkstemp(prefix="", suffix="", dir=None):
+        fd, name = real(prefix=prefix, suffix=suffix, dir=dir)
+        made.append(Path(name))
+        return fd, name
+
+    def fdopen(fd, mode="r", *a, **kw):
+        raw = _DiskFullAfter(fd, "wb")
+        raw.budget = budget
+        return io.BufferedWriter(raw)
+
+    monkeypatch.setattr(files.tempfile, "mkstemp", mkstemp)
+    monkeypatch.setattr(files.os, "fdopen", fdopen)
+    return made
+
+
+@pytest.mark.parametrize("budget", [0, 1000, 40000])
+def test_a_full_disk_during_torch_save_is_one_line_and_keeps_the_checkpoint(tmp_path, monkeypatch, budget):
+    """Issue 31, hostile 4: torch.save into a file on a full disk raised RuntimeError ('unexpected pos
+    40640 vs 40532', a 43-line traceback from train): the checkpoint is rendered in memory, so the
+    full disk is the OSError of the write, one line naming the file; the previous checkpoint stays
+    and no temporary file is left."""
+    import torch
+
+    from optocool.training.checkpoint import CheckpointError, save_checkpoint
+
+    path = tmp_path / "checkpoint.pt"
+    path.write_bytes(b"previous")
+    payload = {"policy": {"w": torch.zeros(20000)}}  # 80 kB: several buffered writes
+    made = _full_disk_at_staging(monkeypatch, budget)
+    with pytest.raises(CheckpointError) as e:
+        save_checkpoint(path, payload)
+    assert str(e.value) == (
+        f"cannot write checkpoint {path}: No space left on device (ENOSPC) (the previous checkpoint is kept)"
+    )
+    assert path.read_bytes() == b"previous" and made and not any(p.exists() for p in made)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
+
+
+def test_rendering_in_memory_writes_the_same_bytes(tmp_path):
+    """write_files renders a writer function into memory first: the file holds what writing into
+    the file directly gives (torch.save, np.savez_compressed)."""
+    import io
+
+    import torch
+
+    from optocool.files import write_file
+
+    obj = {"format": 2, "policy": {"w": torch.arange(3000, dtype=torch.float32)}, "epoch": 4}
+    direct = tmp_path / "direct.pt"
+    with open(direct, "wb") as f:
+        torch.save(obj, f)
+    assert write_file(tmp_path / "staged.pt", lambda f: torch.save(obj, f)).read_bytes() == direct.read_bytes()
+    buf = io.BytesIO()
+    np.savez_compressed(buf, a=np.arange(100.0))
+    assert write_file(tmp_path / "a.npz", lambda f: np.savez_compressed(f, a=np.arange(100.0))).read_bytes() == (
+        buf.getvalue()
+    )
+
+
+def test_a_curve_row_on_a_full_disk_is_cut_off_whole(tmp_path):
+    """Issue 31, hostile 4: a learning-curve row that the disk takes only part of is cut off again
+    (the file ends with the previous whole row) and the error is one line naming the file."""
+
+    from optocool.files import RunFolderError, append_line
+
+    class FullAfter(_DiskFullAfter):
+        budget = 7  # bytes the disk still takes
+
+    path = tmp_path / "learning_curve.csv"
+    path.write_bytes(b"epoch,E\r\n1,0.5\r\n")
+    with FullAfter(path, "ab") as f, pytest.raises(RunFolderError) as e:
+        append_line(f, path, "2,0.25\r\n")  # 8 bytes, 7 of which the disk takes
+    assert str(e.value) == f"cannot write {path}: No space left on device (ENOSPC) (the lines before are kept)"
+    assert path.read_bytes() == b"epoch,E\r\n1,0.5\r\n"
+    with FullAfter(path, "ab") as f:
+        append_line(f, path, "2,0.25\r\n"[:7])  # what fits is written
+    assert path.read_bytes() == b"epoch,E\r\n1,0.5\r\n2,0.25\r"

@@ -9,6 +9,7 @@ symbolic link); :func:`read_bounded` refuses files above a size limit with one l
 from __future__ import annotations
 
 import errno
+import io
 import os
 import stat
 import sys
@@ -54,7 +55,7 @@ class RunFolderError(RuntimeError):
 Content = bytes | str | Callable
 
 
-def _reason(e: OSError) -> str:
+def os_reason(e: OSError) -> str:
     name = errno.errorcode.get(e.errno, "") if e.errno else ""
     return f"{e.strerror or e}" + (f" ({name})" if name else "")
 
@@ -82,7 +83,7 @@ def write_files(files: dict[str | Path, Content], what: str = "") -> list[Path]:
             try:
                 fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
             except OSError as e:
-                raise RunFolderError(f"cannot write {label}{path}: {_reason(e)}") from None
+                raise RunFolderError(f"cannot write {label}{path}: {os_reason(e)}") from None
             staged.append((tmp, path))
             try:
                 with os.fdopen(fd, "wb") as f:
@@ -91,18 +92,20 @@ def write_files(files: dict[str | Path, Content], what: str = "") -> list[Path]:
                     elif isinstance(content, (bytes, bytearray, memoryview)):
                         f.write(content)
                     else:
-                        content(f)
+                        # rendered in memory first: a writer that does not raise OSError on a full
+                        # disk (torch.save: RuntimeError 'unexpected pos ...') fails here as one
+                        f.write(_rendered(content))
                     f.flush()
                     os.fsync(f.fileno())
                 os.chmod(tmp, 0o644 & ~_umask())
             except OSError as e:
                 kept = f" (the previous {what or 'file'} is kept)" if path.is_file() else ""
-                raise RunFolderError(f"cannot write {label}{path}: {_reason(e)}{kept}") from None
+                raise RunFolderError(f"cannot write {label}{path}: {os_reason(e)}{kept}") from None
         for tmp, path in staged:
             try:
                 os.replace(tmp, path)
             except OSError as e:  # a directory made there meanwhile, another file system, ...
-                raise RunFolderError(f"cannot write {label}{path}: {_reason(e)}") from None
+                raise RunFolderError(f"cannot write {label}{path}: {os_reason(e)}") from None
     except BaseException:
         for tmp, _ in staged:
             try:
@@ -113,9 +116,34 @@ def write_files(files: dict[str | Path, Content], what: str = "") -> list[Path]:
     return [path for _, path in staged]
 
 
+def _rendered(content: Callable) -> memoryview:
+    """The bytes a writer function ``content(f)`` writes into a binary file ``f``."""
+    buf = io.BytesIO()
+    content(buf)
+    return buf.getbuffer()
+
+
 def write_file(path: str | Path, content: Content, what: str = "") -> Path:
     """:func:`write_files` for one file."""
     return write_files({path: content}, what)[0]
+
+
+def append_line(f, path: str | Path, text: str) -> None:
+    """Append ``text`` to the unbuffered binary file ``f`` (opened ``"ab", buffering=0`` on ``path``)
+    whole or not at all: on an error (a full disk) the part that was written is cut off again and
+    :class:`RunFolderError` names the file (the lines before are kept)."""
+    data = memoryview(text.encode("utf-8"))
+    pos = f.seek(0, os.SEEK_END)
+    try:
+        while data:
+            n = f.write(data)
+            data = data[n:]
+    except OSError as e:
+        try:
+            f.truncate(pos)
+        except OSError:
+            pass
+        raise RunFolderError(f"cannot write {path}: {os_reason(e)} (the lines before are kept)") from None
 
 
 def _umask() -> int:

@@ -447,7 +447,6 @@ def plot(rows: list[dict], out: Path) -> list[Path]:
         ax.set_title(task)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    path = out / FIGURE
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return [path]
+    from optocool.studies.plots import save_figure
+
+    return [save_figure(fig, out / FIGURE, dpi=120)]  # atomic: a full disk is one line naming it

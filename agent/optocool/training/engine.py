@@ -43,11 +43,13 @@ Run folder ``run_dir``::
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import importlib
 import io
 import json
 import os
+import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -58,6 +60,7 @@ import torch
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.controllers.rollout import PolicyController, steady_energies
 from optocool.env import CoolingEnv, fmu_for
+from optocool.files import RunFolderError, append_line, os_reason
 from optocool.policy import make_policy
 from optocool.progress import tqdm
 from optocool.training.algorithms import ALGORITHMS, CHUNK, Algorithm
@@ -252,6 +255,16 @@ def paired_se(a: np.ndarray, b: np.ndarray | None = None) -> float:
 
 
 # ---------------------------------------------------------------------------------- run folder
+@contextlib.contextmanager
+def _tensorboard_errors(run_dir: Path):
+    """TensorBoard's event writer (a background thread) reports a full disk at a later call as a
+    bare OSError: one line naming RUN/tb instead."""
+    try:
+        yield
+    except OSError as e:
+        raise RunFolderError(f"cannot write {run_dir / 'tb'}: {os_reason(e)}") from None
+
+
 def _write_curve(path: Path, history: list[dict]) -> None:
     buf = io.StringIO(newline="")
     w = csv.writer(buf)
@@ -487,8 +500,10 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
             write_file(run_dir / WARM_START, json.dumps(warm, indent=2) + "\n")
             if on_epoch is not None:
                 on_epoch(0, policy, {"epoch": 0, **warm})
-        with open(curve_path, "a", newline="") as curve_f:
-            curve = csv.writer(curve_f)
+        # unbuffered: a row reaches the file whole or not at all (a full disk is one line naming it)
+        with open(curve_path, "ab", buffering=0) as curve_f:
+            row = io.StringIO(newline="")
+            curve = csv.writer(row)
             for epoch in range(start + 1, tc.epochs + 1):
                 t0 = time.perf_counter()
                 torch.set_num_threads(1)
@@ -528,11 +543,14 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
                     "validate_s": t3 - t2,
                 }
                 history.append(rec)
+                row.seek(0)
+                row.truncate()
                 curve.writerow([rec[c] for c in CURVE_COLUMNS])
-                curve_f.flush()
-                for k, v in rec.items():
-                    if k not in ("epoch", "wall_time"):
-                        writer.add_scalar(f"train/{k}", v, epoch)
+                append_line(curve_f, curve_path, row.getvalue())
+                with _tensorboard_errors(run_dir):
+                    for k, v in rec.items():
+                        if k not in ("epoch", "wall_time"):
+                            writer.add_scalar(f"train/{k}", v, epoch)
                 if on_epoch is not None:
                     on_epoch(epoch, policy, rec)
                 bar.update(1)
@@ -551,7 +569,13 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
         if val_env is not None:
             val_env.close()
         if writer is not None:
-            writer.close()
+            failing = sys.exc_info()[1] is not None
+            try:
+                with _tensorboard_errors(run_dir):
+                    writer.close()
+            except RunFolderError:
+                if not failing:  # else the error that stopped the training is the one to report
+                    raise
 
     done = history[start:]
     return {
