@@ -1074,3 +1074,39 @@ def test_a_curve_row_on_a_full_disk_is_cut_off_whole(tmp_path):
     with FullAfter(path, "ab") as f:
         append_line(f, path, "2,0.25\r\n"[:7])  # what fits is written
     assert path.read_bytes() == b"epoch,E\r\n1,0.5\r\n2,0.25\r"
+
+
+_DONE = {"task": {"tuning": {"lqg": {"best": {"rho": 0.01}}}, "controllers": {"lqg": {"controller": "LQG", "E": 0.2}}}}
+
+
+@pytest.mark.parametrize(
+    "edit, why",
+    [
+        (lambda d: [1, 2], "holds a list, not the object optocool writes"),
+        (lambda d: {**d, "tasks": "abc"}, "'tasks' is not the tasks -> {tuning, controllers} objects"),
+        (lambda d: {**d, "tasks": {"task": {"tuning": {}, "controllers": "abc"}}}, "'tasks' is not the tasks"),
+        (lambda d: {**d, "tasks": {"task": {**d["tasks"]["task"], "controllers": {"lqg": "abc"}}}}, "digest"),
+        (lambda d: {**d, "tasks": {"task": {**d["tasks"]["task"], "controllers": {}}}}, "digest"),  # row dropped
+        (lambda d: {k: v for k, v in d.items() if k != "digest"}, "changed since optocool wrote it"),
+        (lambda d: '{"key": ', "unreadable"),
+    ],
+)
+def test_a_hand_edited_partial_comparison_is_set_aside_in_one_line(tmp_path, capsys, edit, why):
+    """Issue 31, hostile 7: a hand-edited compare/partial.json ([1, 2], rows 'abc', a row without its
+    fields) gave tracebacks deep in the comparison; it is now set aside (partial.json.rejected) with
+    one line naming it, and the comparison starts over; the file as written resumes unchanged."""
+    import json
+
+    from optocool.studies.compare import PARTIAL, _load_partial, _save_partial
+
+    _save_partial(tmp_path, "k", _DONE)
+    assert _load_partial(tmp_path, "k") == _DONE and _load_partial(tmp_path, "other settings") == {}
+    assert capsys.readouterr().err == ""
+    path = tmp_path / PARTIAL
+    edited = edit(json.loads(path.read_text()))
+    path.write_text(edited if isinstance(edited, str) else json.dumps(edited))
+    assert _load_partial(tmp_path, "k") == {}
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith(f"compare: {path}: ") and why in line, line
+    assert line.endswith("; set aside as partial.json.rejected, the comparison runs from the start")
+    assert not path.exists() and (tmp_path / (PARTIAL + ".rejected")).exists()

@@ -48,10 +48,12 @@ what is missing; it is removed when comparison.json is written.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -65,6 +67,7 @@ from optocool.controllers.registry import specs_for
 from optocool.controllers.rollout import ChunkPool, rollout, rollouts
 from optocool.controllers.tuning import TUNE_SEED, tune, tuning_sizes
 from optocool.env import fmu_for
+from optocool.files import RunFolderError, os_reason, read_bounded
 from optocool.loading import load_config
 from optocool.observations import OBSERVATIONS
 from optocool.progress import tqdm
@@ -76,6 +79,8 @@ from optocool.training.runfolder import runs_root, write_file, write_files
 JSON = "comparison.json"
 MARKDOWN = "comparison.md"
 PARTIAL = "partial.json"
+#: the largest partial.json read back (a comparison's finished work is well below)
+PARTIAL_MAX_BYTES = 1 << 28
 
 
 def _learned_seeds_file() -> Path:
@@ -448,17 +453,53 @@ def _tune_spec(spec, task, mtask, tuned, fixed, n, steps, batch, fmu, pool, prog
     }
 
 
+def _digest(tasks) -> str:
+    """SHA-256 of the finished work as JSON reads it back (sorted keys): what partial.json vouches for."""
+    return hashlib.sha256(json.dumps(tasks, sort_keys=True).encode()).hexdigest()
+
+
 def _load_partial(out_dir: Path, key: str) -> dict:
+    """The finished work of a stopped comparison with these settings (``key``), {} when there is none
+    or it is of other settings. A file optocool did not write so (hand-edited, damaged: its digest
+    does not match) is set aside as partial.json.rejected with one line, and the comparison starts
+    over: its values are never used."""
+    path = out_dir / PARTIAL
     try:
-        d = json.loads((out_dir / PARTIAL).read_text())
-    except (OSError, ValueError, RecursionError):
+        d = json.loads(read_bounded(path, PARTIAL_MAX_BYTES, "partial comparison"))
+    except FileNotFoundError:
         return {}
-    return d.get("tasks", {}) if d.get("key") == key else {}
+    except (OSError, ValueError, RecursionError, RunFolderError) as e:
+        return _reject_partial(path, f"unreadable ({' '.join(str(e).split())[:120]})")
+    if not isinstance(d, dict):
+        return _reject_partial(path, f"holds a {type(d).__name__}, not the object optocool writes")
+    if d.get("key") != key:
+        return {}  # another comparison's work (other settings): this one starts over and replaces it
+    tasks = d.get("tasks")
+    if not isinstance(tasks, dict) or not all(
+        isinstance(t, dict) and isinstance(t.get("tuning"), dict) and isinstance(t.get("controllers"), dict)
+        for t in tasks.values()
+    ):
+        return _reject_partial(path, "'tasks' is not the tasks -> {tuning, controllers} objects optocool writes")
+    if d.get("digest") != _digest(tasks):
+        return _reject_partial(path, "changed since optocool wrote it (its digest does not match)")
+    return tasks
+
+
+def _reject_partial(path: Path, why: str) -> dict:
+    aside = path.with_name(PARTIAL + ".rejected")
+    try:
+        os.replace(path, aside)
+        where = f"set aside as {aside.name}"
+    except OSError as e:
+        where = f"left in place ({os_reason(e)}), overwritten as the comparison goes on"
+    print(f"compare: {path}: {why}; {where}, the comparison runs from the start", file=sys.stderr)
+    return {}
 
 
 def _save_partial(out_dir: Path, key: str, tasks: dict) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
-    write_file(out_dir / PARTIAL, json.dumps({"key": key, "tasks": tasks}))
+    digest = _digest(json.loads(json.dumps(tasks)))  # as read back: int keys become strings
+    write_file(out_dir / PARTIAL, json.dumps({"key": key, "digest": digest, "tasks": tasks}))
 
 
 def _write(out_dir: Path, out: dict) -> None:
