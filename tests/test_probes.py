@@ -1110,3 +1110,56 @@ def test_a_hand_edited_partial_comparison_is_set_aside_in_one_line(tmp_path, cap
     assert line.startswith(f"compare: {path}: ") and why in line, line
     assert line.endswith("; set aside as partial.json.rejected, the comparison runs from the start")
     assert not path.exists() and (tmp_path / (PARTIAL + ".rejected")).exists()
+
+
+_ORPHAN_PARENT = textwrap.dedent(
+    """
+    import os, sys, time
+    from optocool.controllers.rollout import ChunkPool
+
+    pool = ChunkPool(2)
+    futures = [pool._ex.submit(time.sleep, 0.2) for _ in range(4)]  # both workers start
+    [f.result() for f in futures]
+    pids = sorted(pool._ex._processes)
+    print(" ".join(map(str, pids)), flush=True)
+    time.sleep(600)
+    """
+)
+
+
+def _alive(pid: int) -> bool:
+    """The process exists and is not a zombie (an exited child PID 1 has not reaped yet)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_workers_exit_when_their_parent_is_killed():
+    """Issue 31, hostile 7: after kill -9 of a command the spawned rollout workers lived on, adopted
+    by PID 1 (~250 MB each). Each worker watches its parent's pid and exits once it is gone."""
+    import signal
+    import time
+
+    proc = subprocess.Popen([PY, "-c", _ORPHAN_PARENT], stdout=subprocess.PIPE, text=True, env=_env())
+    try:
+        pids = [int(x) for x in proc.stdout.readline().split()]
+        assert len(pids) == 2 and all(_alive(p) for p in pids), pids
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 30  # a correctness bound, not a timing: the poll is 0.5 s
+        while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(_alive(p) for p in pids), [p for p in pids if _alive(p)]
+    finally:
+        proc.kill()
+
+
+def test_a_worker_watching_its_parent_exits_at_once_when_the_parent_is_already_gone():
+    """exit_with_parent(pid) in a process whose parent is not ``pid`` (it died before the worker
+    looked) ends the process at once, status 1."""
+    code = "import os, time; from optocool.files import exit_with_parent; exit_with_parent(os.getppid() + 10**7); time.sleep(60)"
+    r = subprocess.run([PY, "-c", code], capture_output=True, timeout=30)
+    assert r.returncode == 1 and r.stderr == b""

@@ -14,6 +14,8 @@ import os
 import stat
 import sys
 import tempfile
+import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -43,6 +45,28 @@ def closed_pipe() -> int:
     finally:
         os.close(null)
     return CLOSED_PIPE_STATUS
+
+
+#: how often a worker process looks whether its parent is still there [s]
+PARENT_POLL_S = 0.5
+
+
+def exit_with_parent(parent: int, poll: float = PARENT_POLL_S) -> threading.Thread:
+    """Make this worker process exit when ``parent`` (the pid of the process that started it, sent
+    by it) dies: after ``kill -9`` of ``optocool`` its spawned workers, adopted by PID 1 or a
+    subreaper, held ~250 MB each and the multiprocessing resource tracker alive for good. A daemon
+    thread polls ``os.getppid()`` and ends the process with ``os._exit(1)`` once it is not ``parent``
+    (also at once: the parent died before the worker looked). Unlike PR_SET_PDEATHSIG it does not
+    fire when only the thread that started the worker ends, and it works on any POSIX system."""
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(poll)
+        os._exit(1)  # the parent is gone: nobody reads our results; no atexit, no FMU teardown
+
+    t = threading.Thread(target=watch, name="exit-with-parent", daemon=True)
+    t.start()
+    return t
 
 
 class RunFolderError(RuntimeError):

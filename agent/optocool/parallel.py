@@ -13,6 +13,7 @@ loaded FMU). Start-up costs about a second per worker; use it for long runs.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import signal
 from multiprocessing import shared_memory
 from pathlib import Path
@@ -22,6 +23,7 @@ import numpy as np
 from optocool_plant.core import BACKACTION_NORMALS
 from optocool_plant.params import PlantConfig
 
+from optocool.files import exit_with_parent
 from optocool.fmi import FMUError, FMUPlant
 
 
@@ -56,12 +58,23 @@ def _arrays(buf, B: int, N: int):
 
 
 def _worker(
-    conn, shm_name: str, B: int, N: int, lo: int, hi: int, fmu_path: str, cfg: PlantConfig, noise_source: str, seed: int
+    conn,
+    shm_name: str,
+    B: int,
+    N: int,
+    lo: int,
+    hi: int,
+    fmu_path: str,
+    cfg: PlantConfig,
+    noise_source: str,
+    seed: int,
+    parent: int,
 ):
     # Ctrl-C and a closed terminal reach the whole process group: the parent unwinds and closes
     # the workers (or, if it dies, their pipe ends: EOF below), so a worker itself ignores them
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    exit_with_parent(parent)  # a parent killed while this worker steps (no EOF read then) leaves none behind
     shm = shared_memory.SharedMemory(name=shm_name)
     try:
         a, _ = _arrays(shm.buf, B, N)
@@ -149,6 +162,7 @@ class ParallelFMUPlant:
                     cfg,
                     noise_source,
                     seed + w,
+                    os.getpid(),
                 ),
             )
             p.start()

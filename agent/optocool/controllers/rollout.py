@@ -18,6 +18,7 @@ from optocool_plant.core import total_energy
 
 from optocool.config import ExperimentConfig
 from optocool.env import CoolingEnv, fmu_for
+from optocool.files import exit_with_parent
 from optocool.policy import Readout
 from optocool.progress import tqdm
 
@@ -230,7 +231,8 @@ def steady_energies(env: CoolingEnv, controller: Controller, seed: int, steps: i
 _WORKER: dict = {"envs": {}, "controllers": {}}
 
 
-def _init_worker() -> None:
+def _init_worker(parent: int) -> None:
+    exit_with_parent(parent)  # a killed comparison leaves no workers behind
     torch.set_num_threads(1)
 
 
@@ -260,11 +262,15 @@ class ChunkPool:
 
     def __init__(self, workers: int):
         import multiprocessing
+        import os
         from concurrent.futures import ProcessPoolExecutor
 
         self.workers = int(workers)
         self._ex = ProcessPoolExecutor(
-            self.workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker
+            self.workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(os.getpid(),),
         )
         self._n = 0
 
