@@ -158,6 +158,29 @@ def test_eval_trajectories_below_the_batch_adapt_it_as_evaluate_does():
         load_config("four_mode_linear", ["eval.trajectories=1500"])
 
 
+@pytest.mark.parametrize(
+    "argv, rc",
+    [
+        (["configs"], 0),
+        (["configs", "four_mode_linear"], 0),
+        (["build-fmu", "--where"], 0),
+        (["configs", "no_such_config"], 2),  # the one-line error without the modules that define the others
+    ],
+)
+def test_light_commands_load_no_torch(argv, rc):
+    """issue 31, friction 6: `optocool build-fmu --where` and `optocool configs` took 4.7-4.9 s, all
+    of it importing torch for the error classes caught around every command; they now import only
+    what they use (timings: benchmarks/cli_startup.py)."""
+    import subprocess
+    import sys
+
+    code = f"import sys\nfrom optocool import cli\nrc = cli.main({argv!r})\nprint(rc, 'torch' in sys.modules)"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.stdout.strip().splitlines()[-1] == f"{rc} False", r.stdout + r.stderr
+    if rc:
+        assert r.stderr.startswith("error: ") and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
 def test_cli_conventions_version_module_help_and_configs(capsys):
     # issue 22.8: --version, python -m optocool, a help text on every option, the config list
     import subprocess

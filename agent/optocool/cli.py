@@ -590,6 +590,23 @@ def _signal_exit(signum: int, hint: str) -> int:
     return 128 + signum
 
 
+#: the errors that are one line "error: ..." and status 2: (module, class); a module is never
+#: imported for it (optocool.training.checkpoint loads torch: `optocool configs` would take 4 s)
+_ONE_LINE_ERRORS = (
+    ("optocool.config", "ConfigError"),
+    ("optocool.fmi", "FMUError"),
+    ("optocool.training.checkpoint", "CheckpointError"),
+    ("optocool.training.guard", "NonFiniteError"),
+    ("optocool.files", "RunFolderError"),
+)
+
+
+def _one_line_errors() -> tuple[type[BaseException], ...]:
+    """The classes of :data:`_ONE_LINE_ERRORS` whose modules the command imported (an error of a
+    module that was never imported cannot have been raised)."""
+    return tuple(getattr(sys.modules[m], c) for m, c in _ONE_LINE_ERRORS if m in sys.modules)
+
+
 def main(argv=None) -> int:
     """The command line; returns the exit status. Ctrl-C (at any moment, start-up and FMU calls
     included) gives one line and 130, SIGTERM and SIGHUP one line and 128 + the signal's number;
@@ -612,13 +629,6 @@ def main(argv=None) -> int:
         a = parser().parse_args(argv)
         if a.cmd in ("sweep", "run", "compare", "study", "limits", "configs", "build-fmu"):
             hint = "re-run the same command"
-        # imported after parsing: `optocool --help` and `--version` do not load torch
-        from optocool.config import ConfigError
-        from optocool.fmi import FMUError
-        from optocool.training.checkpoint import CheckpointError
-        from optocool.training.guard import NonFiniteError
-        from optocool.training.runfolder import RunFolderError
-
         try:
             rc = a.fn(a)
             sys.stdout.flush()  # a closed pipe's error comes here, not at the interpreter's exit
@@ -626,7 +636,7 @@ def main(argv=None) -> int:
             from optocool.files import closed_pipe
 
             return closed_pipe()
-        except (ConfigError, FMUError, CheckpointError, RunFolderError, NonFiniteError) as e:
+        except _one_line_errors() as e:
             if _SIGNALLED:  # the signal arrived inside an FMU call and came back as its error
                 return _signal_exit(_SIGNALLED[-1], hint)
             print("error: " + " ".join(str(e).split()), file=sys.stderr)
