@@ -1163,3 +1163,59 @@ def test_a_worker_watching_its_parent_exits_at_once_when_the_parent_is_already_g
     code = "import os, time; from optocool.files import exit_with_parent; exit_with_parent(os.getppid() + 10**7); time.sleep(60)"
     r = subprocess.run([PY, "-c", code], capture_output=True, timeout=30)
     assert r.returncode == 1 and r.stderr == b""
+
+
+def test_the_warm_start_prints_its_agreement_and_validation():
+    """Issue 31, friction 6: the warm start's cloning printed nothing (its agreement and validation
+    only in warm_start.json): one console line says them."""
+    from optocool.training.engine import warm_start_line
+
+    warm = {
+        "name": "cold damping",
+        "transitions": 1400,
+        "teacher_mean_final_energy": 0.19453,
+        "held_out_agreement": 0.8251,
+    }
+    assert warm_start_line(warm, 6.04) == (
+        "warm start from cold damping: 1400 transitions (teacher E(T) = 0.1945 quanta), held-out agreement 0.825 (6.0 s)"
+    )
+    warm |= {"validation_energy": 0.20871, "validation_se": 0.0031}
+    assert warm_start_line(warm, 6.04).endswith(
+        ", held-out agreement 0.825, validation 0.2087 +- 0.0031 quanta (6.0 s)"
+    )
+
+
+def test_the_training_summary_states_the_bars_seconds_per_epoch(capsys):
+    """Issue 31, friction 6: the summary's s/epoch (rollout + update + validation) disagreed with the
+    bar's (wall time); both are now the session's wall time per epoch, and the minutes are those."""
+    from optocool.cli import _print_training
+
+    history = [{"epoch": e, "rollout_s": 0.3, "update_s": 0.1} for e in range(1, 13)]
+    _print_training({"seconds_per_epoch": 5.0, "epochs_this_session": 10, "history": history, "rollout_share": 0.75})
+    assert capsys.readouterr().out.startswith(
+        "training: 5.00 s/epoch, 0.8 min for 10 epochs this session; rollout (FMU stepping + per-step policy) 75 %"
+    )
+
+
+def test_evaluate_counts_its_figures(monkeypatch, tmp_path, capsys):
+    """Issue 31, friction 6: evaluate wrote its figures (17-33 s) silently: a bar counts them, the
+    task figure, each panel and the learning curve."""
+    from optocool.config import default_config
+    from optocool.studies import plots
+
+    monkeypatch.setattr(plots, "task_figure", lambda cfg, r, path, q=True: path)
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path, dpi=110: plt_close(fig) or path)
+    monkeypatch.setattr(plots, "_panels", lambda cfg, q: [(c, lambda *a, **k: None, {}, (1, 1)) for c in "abc"])
+    monkeypatch.setattr(plots, "plot_learning_curve", lambda csv, path, label="": None)
+    out = plots.plot_run(default_config("four_mode_linear"), None, tmp_path, progress=True)
+    assert [p.name for p in out] == ["fig3.png", "fig3a.png", "fig3b.png", "fig3c.png"]
+    err = capsys.readouterr().err.replace("\r", "\n")
+    assert "figures four_mode_linear: 100%" in err and "| 5/5 [" in err, err
+    plots.plot_run(default_config("four_mode_linear"), None, tmp_path)
+    assert capsys.readouterr().err == ""
+
+
+def plt_close(fig) -> None:
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)

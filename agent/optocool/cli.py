@@ -57,8 +57,8 @@ def _cmd_train(a):
 
 def _print_training(out: dict) -> None:
     if out.get("seconds_per_epoch"):
-        done = [h for h in out["history"] if "rollout_s" in h]
-        total = sum(h["rollout_s"] + h["update_s"] for h in done)
+        done = out["history"][len(out["history"]) - out["epochs_this_session"] :]
+        total = out["seconds_per_epoch"] * len(done)  # the wall time of the session's epochs, as the bar's
         print(
             f"training: {out['seconds_per_epoch']:.2f} s/epoch, {total / 60:.1f} min for {len(done)} epochs "
             f"this session; rollout (FMU stepping + per-step policy) {100 * out['rollout_share']:.0f} %, "

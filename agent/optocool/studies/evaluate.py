@@ -310,7 +310,7 @@ def evaluate(
         from optocool.studies.report import write_report
 
         try:
-            plot_run(cfg, result, run_dir)
+            plot_run(cfg, result, run_dir, progress=progress)
             write_report(run_dir)
         except RunFolderError:
             report = run_dir / "report.md"

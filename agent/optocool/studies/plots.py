@@ -25,6 +25,7 @@ Units: time in 1/omega_1, energies in quanta, q and p dimensionless (E = (q^2 + 
 from __future__ import annotations
 
 import csv
+from collections.abc import Callable
 from pathlib import Path
 
 import matplotlib
@@ -404,14 +405,21 @@ def task_figure(cfg: ExperimentConfig, r: RolloutResult, path: str | Path, quant
 
 
 def panel_figures(
-    cfg: ExperimentConfig, r: RolloutResult, out_dir: str | Path, prefix: str, quantised: bool = True
+    cfg: ExperimentConfig,
+    r: RolloutResult,
+    out_dir: str | Path,
+    prefix: str,
+    quantised: bool = True,
+    on_figure: Callable[[Path], None] | None = None,
 ) -> list[Path]:
-    """Each panel alone: ``<prefix><letter>.png``."""
+    """Each panel alone: ``<prefix><letter>.png``; ``on_figure(path)`` after each is written."""
     out = []
     for letter, fn, kw, size in _panels(cfg, quantised):
         fig = plt.figure(figsize=size, layout="constrained")
         fn(fig, fig.add_gridspec(1, 1)[0], cfg, r, letter=letter, **kw)
         out.append(save_figure(fig, Path(out_dir) / f"{prefix}{letter}.png"))
+        if on_figure is not None:
+            on_figure(out[-1])
     return out
 
 
@@ -475,18 +483,35 @@ def plot_learning_curve(csv_path: str | Path, out_path: str | Path, label: str =
 
 
 def plot_run(
-    cfg: ExperimentConfig, r: RolloutResult, run_dir: str | Path, individual: bool = True, quantised: bool = True
+    cfg: ExperimentConfig,
+    r: RolloutResult,
+    run_dir: str | Path,
+    individual: bool = True,
+    quantised: bool = True,
+    progress: bool = False,
 ) -> list[Path]:
-    """Every figure of an evaluated run into ``run_dir/figures`` (see the module docstring)."""
+    """Every figure of an evaluated run into ``run_dir/figures`` (see the module docstring);
+    ``progress``: a bar counting the figures (they take 17-33 s after a 1 s evaluation)."""
+    from optocool.progress import tqdm
+
     fig_dir = Path(run_dir) / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     prefix = "fig2" if cfg.plant.n_modes == 1 else "fig3"
-    out = [task_figure(cfg, r, fig_dir / f"{prefix}.png", quantised)]
-    if individual:
-        out += panel_figures(cfg, r, fig_dir, prefix, quantised)
-    lc = plot_learning_curve(Path(run_dir) / "learning_curve.csv", fig_dir / "fig_a1e.png", cfg.name)
-    if lc:
-        out.append(lc)
+    n = 2 + (len(_panels(cfg, quantised)) if individual else 0)  # the task figure, the panels, the curve
+    with tqdm(total=n, desc=f"figures {cfg.name}", unit="figure", disable=not progress) as bar:
+
+        def done(path: Path) -> None:
+            bar.set_postfix_str(path.name, refresh=False)
+            bar.update(1)
+
+        out = [task_figure(cfg, r, fig_dir / f"{prefix}.png", quantised)]
+        done(out[0])
+        if individual:
+            out += panel_figures(cfg, r, fig_dir, prefix, quantised, on_figure=done)
+        lc = plot_learning_curve(Path(run_dir) / "learning_curve.csv", fig_dir / "fig_a1e.png", cfg.name)
+        if lc:
+            out.append(lc)
+        done(lc or fig_dir / "fig_a1e.png (no learning curve)")
     return out
 
 

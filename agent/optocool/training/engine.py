@@ -255,6 +255,18 @@ def paired_se(a: np.ndarray, b: np.ndarray | None = None) -> float:
 
 
 # ---------------------------------------------------------------------------------- run folder
+def warm_start_line(warm: dict, wall: float) -> str:
+    """The console line of a finished warm start: the teacher, the fit's agreement and the
+    warm-started policy's validation (what warm_start.json holds)."""
+    line = (
+        f"warm start from {warm['name']}: {warm['transitions']} transitions (teacher E(T) = "
+        f"{warm['teacher_mean_final_energy']:.4g} quanta), held-out agreement {warm['held_out_agreement']:.3f}"
+    )
+    if "validation_energy" in warm:
+        line += f", validation {warm['validation_energy']:.4g} +- {warm['validation_se']:.2g} quanta"
+    return line + f" ({wall:.1f} s)"
+
+
 @contextlib.contextmanager
 def _tensorboard_errors(run_dir: Path):
     """TensorBoard's event writer (a background thread) reports a full disk at a later call as a
@@ -488,6 +500,7 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
             desc=f"train {cfg.name} ({tc.algorithm})",
             unit="epoch",
             disable=not progress,
+            smoothing=0,  # s/epoch: the mean over the session's epochs, as the summary line states it
         )
         warm = None
         if teacher is not None:
@@ -498,8 +511,13 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
                 warm.update(validate_and_keep(0))
             warm["wall_time"] = wall0 + (time.perf_counter() - t_start)
             write_file(run_dir / WARM_START, json.dumps(warm, indent=2) + "\n")
+            if progress:
+                tqdm.write(warm_start_line(warm, time.perf_counter() - t_start))
+                if not bar.disable:
+                    bar.start_t = bar.last_print_t = time.time()  # the epochs' s/epoch leaves the warm start out
             if on_epoch is not None:
                 on_epoch(0, policy, {"epoch": 0, **warm})
+        t_epochs = time.perf_counter()
         # unbuffered: a row reaches the file whole or not at all (a full disk is one line naming it)
         with open(curve_path, "ab", buffering=0) as curve_f:
             row = io.StringIO(newline="")
@@ -558,6 +576,7 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
                 if epoch % tc.checkpoint_every == 0 or epoch == tc.epochs:
                     save(epoch)
                     last_saved = epoch
+        t_end = time.perf_counter()
         bar.close()
         if start == tc.epochs:  # nothing left to do: still leave a consistent folder
             save(start)
@@ -582,13 +601,14 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
         "run_dir": str(run_dir),
         "checkpoint": str(ck_path),
         "epochs": tc.epochs,
+        "epochs_this_session": len(done),
         "history": history,
         "final": history[-1] if history else None,
         "best": best,
         "warm_start": warm,
-        "seconds_per_epoch": (
-            float(np.mean([h["rollout_s"] + h["update_s"] + h.get("validate_s", 0.0) for h in done])) if done else None
-        ),
+        # wall time per epoch of this session, warm start aside (checkpoints and validation included):
+        # the progress bar's s/epoch
+        "seconds_per_epoch": (t_end - t_epochs) / len(done) if done else None,
         "rollout_share": (
             float(sum(h["rollout_s"] for h in done) / max(1e-12, sum(h["rollout_s"] + h["update_s"] for h in done)))
             if done
