@@ -1219,3 +1219,60 @@ def plt_close(fig) -> None:
     import matplotlib.pyplot as plt
 
     plt.close(fig)
+
+
+def _many_mode_result(N: int):
+    """A seeded stand-in evaluation of N modes (the arrays the figures read)."""
+    from optocool.controllers.rollout import RolloutResult
+
+    rng = np.random.default_rng(0)
+    R, M, S, K = 11, 64, 100, 2
+    me = np.abs(rng.normal(1, 0.1, (R, N)))
+    return RolloutResult(
+        "x",
+        np.linspace(0, 10, R),
+        me,
+        me * 0.01,
+        me.sum(1),
+        me.sum(1) * 0.01,
+        rng.normal(size=(M, N, 2)),
+        rng.normal(size=(M, N, 2)) * 0.3,
+        rng.normal(size=(S + 1, K, N)),
+        rng.normal(size=(S + 1, K, N)),
+        rng.integers(0, 3, (S, K)).astype(float),
+        action_counts=np.ones(3),
+        steady_action_counts=np.ones(3),
+        steady_energy=np.ones(M),
+    )
+
+
+def test_many_mode_figure_labels_have_whole_subscripts_and_do_not_overlap(monkeypatch, tmp_path):
+    """Issue 31, friction 5: fig3.png labelled modes 10+ "omega_1 0" (the subscript took one digit)
+    and at N = 16 panel titles ran into each other: subscripts are braced, and no two titles or axis
+    labels of the 16-mode task figure overlap (their drawn extents)."""
+    from dataclasses import replace
+
+    import matplotlib.pyplot as plt
+    from matplotlib.text import Text
+
+    from optocool_plant.params import preset_plant
+
+    from optocool.config import default_config
+    from optocool.studies import plots
+
+    cfg = replace(default_config("four_mode_linear"), plant=preset_plant("membrane", 16))
+    assert plots._mode_label(9, cfg).startswith(r"mode 10 ($\omega_{10}$ = ")
+    kept = {}
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path, dpi=110: kept.setdefault("fig", fig) and path)
+    plots.task_figure(cfg, _many_mode_result(16), tmp_path / "fig3.png")
+    fig = kept["fig"]
+    fig.canvas.draw()
+    texts = []
+    for ax in fig.axes:
+        for t in (ax.title, ax.xaxis.label, ax.yaxis.label):
+            if isinstance(t, Text) and t.get_visible() and t.get_text():
+                texts.append((t.get_text(), t.get_window_extent()))
+    plt.close(fig)
+    assert any("_{10}" in s for s, _ in texts) and not any(re.search(r"_\d\d", s) for s, _ in texts)
+    overlaps = [(a, b) for i, (a, ea) in enumerate(texts) for b, eb in texts[i + 1 :] if ea.overlaps(eb)]
+    assert not overlaps, overlaps

@@ -67,8 +67,39 @@ def _letter(ax, letter: str):
     ax.text(-0.02, 1.02, f"({letter})", transform=ax.transAxes, ha="right", va="bottom", fontsize=12, fontweight="bold")
 
 
+#: above this many modes the per-mode axes of panels (b) and (e) get short titles and small ticks
+#: (at N = 16 the long titles ran into each other)
+MANY_MODES = 4
+OMEGA = r"\omega"
+
+
+def _sub(symbol: str, k: int) -> str:
+    """Mathtext ``symbol`` with subscript k: braced, so that 10 is one subscript (not "q_1 0")."""
+    return f"${symbol}_{{{k}}}$"
+
+
 def _mode_label(j: int, cfg: ExperimentConfig) -> str:
-    return rf"mode {j + 1} ($\omega_{j + 1}$ = {cfg.plant.omega[j]:g})"
+    return f"mode {j + 1} ({_sub(OMEGA, j + 1)} = {cfg.plant.omega[j]:g})"
+
+
+def _mode_title(j: int, cfg: ExperimentConfig, N: int) -> str:
+    """The title of mode j's axis: :func:`_mode_label`, or "omega_j = 3.16" with many modes."""
+    return _mode_label(j, cfg) if N <= MANY_MODES else f"{_sub(OMEGA, j + 1)} = {cfg.plant.omega[j]:.3g}"
+
+
+def _mode_axes(ax, j: int, N: int, ticks: bool) -> None:
+    """Labels q_j, p_j (q, p with one mode); with many modes small ticks (``ticks``), or none and
+    one label "(q_j, p_j)" at the side (a grid of small axes has no room below each)."""
+    if N > MANY_MODES and not ticks:
+        ax.tick_params(labelbottom=False, labelleft=False)
+        ax.set_ylabel(f"({_sub('q', j + 1)}, {_sub('p', j + 1)})", labelpad=1, fontsize=7)
+        return
+    ax.set_xlabel(_sub("q", j + 1) if N > 1 else "$q$", labelpad=1)
+    ax.set_ylabel(_sub("p", j + 1) if N > 1 else "$p$", labelpad=1)
+    if N > MANY_MODES:
+        ax.tick_params(labelsize=6)
+        ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(3))
+        ax.yaxis.set_major_locator(matplotlib.ticker.MaxNLocator(3))
 
 
 def action_signal(cfg: ExperimentConfig, actions: np.ndarray, quantised: bool = True) -> tuple[np.ndarray, str]:
@@ -142,9 +173,8 @@ def panel_phase_paths(fig, spec, cfg, r, letter="b"):
             ax.plot(q, p, lw=0.25 if q.size > 5000 else 0.5, color=TRAJ_COLORS[k % 2], label=f"trajectory {k + 1}")
             ax.plot(q[:1], p[:1], "o", ms=4, color=TRAJ_COLORS[k % 2])
         _square(ax, r.example_q[:, :, j], r.example_p[:, :, j])
-        ax.set_xlabel(f"$q_{j + 1}$" if N > 1 else "$q$", labelpad=1)
-        ax.set_ylabel(f"$p_{j + 1}$" if N > 1 else "$p$", labelpad=1)
-        if N > 1:
+        _mode_axes(ax, j, N, ticks=False)  # the scales are (e)'s
+        if 1 < N <= MANY_MODES:  # with more, the labels q_j, p_j name the mode (titles would overlap)
             ax.set_title(_mode_label(j, cfg), fontsize=8)
         axes.append(ax)
     if N == 1:
@@ -281,10 +311,9 @@ def panel_clouds(fig, spec, cfg, r, letter="f", max_points: int = 4000):
         ax.set_xlim(-lim, lim)
         ax.set_ylim(-lim, lim)
         ax.set_aspect("equal", adjustable="box")
-        ax.set_xlabel(f"$q_{j + 1}$" if N > 1 else "$q$", labelpad=1)
-        ax.set_ylabel(f"$p_{j + 1}$" if N > 1 else "$p$", labelpad=1)
+        _mode_axes(ax, j, N, ticks=True)
         if N > 1:
-            ax.set_title(_mode_label(j, cfg), fontsize=8)
+            ax.set_title(_mode_title(j, cfg, N), fontsize=8 if N <= MANY_MODES else 7)
         axes.append(ax)
     axes[-1].legend(loc="upper right", fontsize=7, markerscale=max(1.0, 4 / np.sqrt(size)))
     _letter(axes[0], letter)
