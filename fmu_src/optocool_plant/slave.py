@@ -225,6 +225,7 @@ class MembraneCavityBase(Fmi2Slave):
         #: the native library reports fmi2Terminated = true while it is set (FMI 2.0, 4.2.3)
         self.step_refused: str | None = None
         self._plant_cfg: PlantConfig | None = None
+        self._signal_input = False  # the signal's imprecision noise xi_y is an input: do_step checks y
         self._solver = None
         self._rng = None
 
@@ -260,6 +261,7 @@ class MembraneCavityBase(Fmi2Slave):
                 self.log(msg, Fmi2Status.error)
             raise ValueError("invalid parameters: " + "; ".join(problems))
         self._plant_cfg = cfg
+        self._signal_input = cfg is not None and self.noise_source == "input" and cfg.imprecision > 0
         self._set_input_ranges(cfg)
         self._solver = core.make_solver(cfg)
         self._rng = noise_generator(int(self.seed), float(self._r[self._slices["noise_seed"]][0]))
@@ -349,8 +351,11 @@ class MembraneCavityBase(Fmi2Slave):
         self.outputs_stale = True
         self._write_outputs(qn, pn, an, self._r, cavity, self._out)
         b1, b2 = self._out_blocks
-        # fast path: every output finite (y too: Q + sqrt(S/dt) xi_y can overflow with a finite Q)
-        if not math.isfinite(np.add.reduce(b1) + np.add.reduce(b2) + np.add.reduce(self._out["y"])):
+        # fast path: every output finite (y too when its noise is an input: Q + sqrt(S/dt) xi_y
+        # overflows with a finite Q for a huge xi_y; an internal normal times the scale that
+        # PlantConfig bounds cannot, and without noise y = Q)
+        ysum = np.add.reduce(self._out["y"]) if self._signal_input else 0.0
+        if not math.isfinite(np.add.reduce(b1) + np.add.reduce(b2) + ysum):
             bad = self._nonfinite_outputs(self._out, cavity, with_signal=True)
             if bad:
                 if self.noise_source == "internal" and cfg.imprecision > 0:
@@ -688,6 +693,7 @@ class MembraneCavityBase(Fmi2Slave):
         self._mode = meta["mode"]
         self._time = float(meta["time"])
         self._plant_cfg = cfg
+        self._signal_input = cfg is not None and self.noise_source == "input" and cfg.imprecision > 0
         self._set_input_ranges(cfg)
         self.step_refused = None
         self._solver = None if cfg is None else core.make_solver(cfg)
