@@ -9,10 +9,13 @@ symbolic link); :func:`read_bounded` refuses files above a size limit with one l
 from __future__ import annotations
 
 import errno
+import io
 import os
 import stat
 import sys
 import tempfile
+import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -44,6 +47,28 @@ def closed_pipe() -> int:
     return CLOSED_PIPE_STATUS
 
 
+#: how often a worker process looks whether its parent is still there [s]
+PARENT_POLL_S = 0.5
+
+
+def exit_with_parent(parent: int, poll: float = PARENT_POLL_S) -> threading.Thread:
+    """Make this worker process exit when ``parent`` (the pid of the process that started it, sent
+    by it) dies: after ``kill -9`` of ``optocool`` its spawned workers, adopted by PID 1 or a
+    subreaper, held ~250 MB each and the multiprocessing resource tracker alive for good. A daemon
+    thread polls ``os.getppid()`` and ends the process with ``os._exit(1)`` once it is not ``parent``
+    (also at once: the parent died before the worker looked). Unlike PR_SET_PDEATHSIG it does not
+    fire when only the thread that started the worker ends, and it works on any POSIX system."""
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(poll)
+        os._exit(1)  # the parent is gone: nobody reads our results; no atexit, no FMU teardown
+
+    t = threading.Thread(target=watch, name="exit-with-parent", daemon=True)
+    t.start()
+    return t
+
+
 class RunFolderError(RuntimeError):
     """A run folder that is in use, not writable, or a run name that is not a plain folder name;
     a file that cannot be written or read safely."""
@@ -54,7 +79,7 @@ class RunFolderError(RuntimeError):
 Content = bytes | str | Callable
 
 
-def _reason(e: OSError) -> str:
+def os_reason(e: OSError) -> str:
     name = errno.errorcode.get(e.errno, "") if e.errno else ""
     return f"{e.strerror or e}" + (f" ({name})" if name else "")
 
@@ -82,7 +107,7 @@ def write_files(files: dict[str | Path, Content], what: str = "") -> list[Path]:
             try:
                 fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
             except OSError as e:
-                raise RunFolderError(f"cannot write {label}{path}: {_reason(e)}") from None
+                raise RunFolderError(f"cannot write {label}{path}: {os_reason(e)}") from None
             staged.append((tmp, path))
             try:
                 with os.fdopen(fd, "wb") as f:
@@ -91,18 +116,20 @@ def write_files(files: dict[str | Path, Content], what: str = "") -> list[Path]:
                     elif isinstance(content, (bytes, bytearray, memoryview)):
                         f.write(content)
                     else:
-                        content(f)
+                        # rendered in memory first: a writer that does not raise OSError on a full
+                        # disk (torch.save: RuntimeError 'unexpected pos ...') fails here as one
+                        f.write(_rendered(content))
                     f.flush()
                     os.fsync(f.fileno())
                 os.chmod(tmp, 0o644 & ~_umask())
             except OSError as e:
                 kept = f" (the previous {what or 'file'} is kept)" if path.is_file() else ""
-                raise RunFolderError(f"cannot write {label}{path}: {_reason(e)}{kept}") from None
+                raise RunFolderError(f"cannot write {label}{path}: {os_reason(e)}{kept}") from None
         for tmp, path in staged:
             try:
                 os.replace(tmp, path)
             except OSError as e:  # a directory made there meanwhile, another file system, ...
-                raise RunFolderError(f"cannot write {label}{path}: {_reason(e)}") from None
+                raise RunFolderError(f"cannot write {label}{path}: {os_reason(e)}") from None
     except BaseException:
         for tmp, _ in staged:
             try:
@@ -113,9 +140,34 @@ def write_files(files: dict[str | Path, Content], what: str = "") -> list[Path]:
     return [path for _, path in staged]
 
 
+def _rendered(content: Callable) -> memoryview:
+    """The bytes a writer function ``content(f)`` writes into a binary file ``f``."""
+    buf = io.BytesIO()
+    content(buf)
+    return buf.getbuffer()
+
+
 def write_file(path: str | Path, content: Content, what: str = "") -> Path:
     """:func:`write_files` for one file."""
     return write_files({path: content}, what)[0]
+
+
+def append_line(f, path: str | Path, text: str) -> None:
+    """Append ``text`` to the unbuffered binary file ``f`` (opened ``"ab", buffering=0`` on ``path``)
+    whole or not at all: on an error (a full disk) the part that was written is cut off again and
+    :class:`RunFolderError` names the file (the lines before are kept)."""
+    data = memoryview(text.encode("utf-8"))
+    pos = f.seek(0, os.SEEK_END)
+    try:
+        while data:
+            n = f.write(data)
+            data = data[n:]
+    except OSError as e:
+        try:
+            f.truncate(pos)
+        except OSError:
+            pass
+        raise RunFolderError(f"cannot write {path}: {os_reason(e)} (the lines before are kept)") from None
 
 
 def _umask() -> int:
