@@ -49,7 +49,9 @@ class Probe:
 def _noise(folder: Path, fmu: Path, drive=0.0, xi_scale=1.0, steps=20, h=0.05) -> Path:
     """A noise file for a B = 1, N = 4 FMU: seeded normals (times xi_scale) and a constant drive."""
     xi = np.random.default_rng(1).standard_normal((steps, 1, 4, 2)) * xi_scale
-    return write_input_csv(folder / "noise.csv", input_signals(xi, h, np.full((steps, 1), drive)))
+    # every input of the FMU a column (the detector's xi_y, xi_F as zeros: no 'held at start' note)
+    det = {"xi_y": np.zeros((steps, 1)), "xi_F": np.zeros((steps, 1, 4))}
+    return write_input_csv(folder / "noise.csv", input_signals(xi, h, np.full((steps, 1), drive), **det))
 
 
 def _make(out: str, *args: str, mkdir: bool = False):
