@@ -8,7 +8,10 @@ that take more than a few seconds carry ``slow`` and run under ``-m slow``.
 
 from __future__ import annotations
 
+import errno
+import io
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -19,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from optocool.loading import CONFIG_DIR
 from optocool.noise_file import input_signals, write_input_csv
 
 PY = sys.executable
@@ -45,7 +49,9 @@ class Probe:
 def _noise(folder: Path, fmu: Path, drive=0.0, xi_scale=1.0, steps=20, h=0.05) -> Path:
     """A noise file for a B = 1, N = 4 FMU: seeded normals (times xi_scale) and a constant drive."""
     xi = np.random.default_rng(1).standard_normal((steps, 1, 4, 2)) * xi_scale
-    return write_input_csv(folder / "noise.csv", input_signals(xi, h, np.full((steps, 1), drive)))
+    # every input of the FMU a column (the detector's xi_y, xi_F as zeros: no 'held at start' note)
+    det = {"xi_y": np.zeros((steps, 1)), "xi_F": np.zeros((steps, 1, 4))}
+    return write_input_csv(folder / "noise.csv", input_signals(xi, h, np.full((steps, 1), drive), **det))
 
 
 def _make(out: str, *args: str, mkdir: bool = False):
@@ -184,9 +190,10 @@ PROBES = [
         for kv, start in (
             (["plant.g=[1e300, 1e300, 1e300, 1e300]"], "error: lqr: the Riccati equation has no stabilising solution"),
             (["plant.dt=1e-300"], "error: lqr: the Riccati equation has no stabilising solution"),
-            (
+            (  # issue 31, hostile 5: refused with the config, before any work
                 ["plant.imprecision=1e308", "policy.observation='signal'"],
-                "error: limits: the measurement noise of this plant is not finite",
+                f"error: {CONFIG_DIR / 'four_mode_linear.toml'} with --set [plant]: imprecision = 1e+308 with "
+                "dt = 0.05: the signal's noise sqrt(imprecision/dt) xi_y overflows",
             ),
         )
     ),
@@ -351,6 +358,68 @@ CLI_PROBES = [
     CliProbe(
         "--set nested 100000 deep", _set("train.x=" + "[" * 100000 + "]" * 100000), 2, "error: --set 'train.x=[[[[[["
     ),
+    # issue 31 friction 2: a plugin that cannot be loaded is one line naming it
+    CliProbe(
+        "--plugin of a module that is not there",
+        lambda d: ["--plugin", "no_such_optocool_plugin", "configs"],
+        2,
+        "error: plugin 'no_such_optocool_plugin' (--plugin) failed to load: ModuleNotFoundError: ",
+    ),
+    CliProbe(
+        "--plugin of a file that is not there",
+        lambda d: ["configs", "four_mode_linear", "--plugin", str(d / "nope.py")],
+        2,
+        "error: plugin '{d}/nope.py' (--plugin): no such file",
+    ),
+    *(
+        CliProbe(
+            f"--plugin of a file that {what}",
+            lambda d, code=code: ["configs", "--plugin", str(_text(d / "bad_plugin.py", code))],
+            2,
+            "error: plugin '{d}/bad_plugin.py' (--plugin) failed to load: " + start,
+        )
+        for what, code, start in (
+            ("raises", "raise RuntimeError('boom')", "RuntimeError: boom"),
+            ("does not parse", "def (:", "SyntaxError: "),
+            ("exits", "raise SystemExit(3)", "SystemExit: 3"),
+            (
+                "registers a taken name",
+                "from optocool.controllers.registry import CONTROLLERS, register\nregister(CONTROLLERS['no_feedback'])",
+                "ConfigError: controller 'no_feedback': already registered",
+            ),
+        )
+    ),
+    CliProbe("--plugin without a name", lambda d: ["configs", "--plugin"], 2, "error: --plugin: give a module name"),
+    # issue 31 friction 3: a learned_seeds.json that is not there is named before any work, with the fix
+    CliProbe(
+        "--learned-from a file that is not there",
+        lambda d: ["compare", "four_mode_linear", "--learned", "x", "--learned-from", str(d / "nope.json")],
+        2,
+        "error: learned results {d}/nope.json: no such file (--learned-from; an installed package ships none): "
+        "write it with `python -m optocool.studies.seeds summarise",
+    ),
+    CliProbe(
+        "--learned-from without --learned",
+        lambda d: ["compare", "four_mode_linear", "--learned-from", str(d)],
+        2,
+        "error: --learned-from: give the entries to read from it with --learned ENTRY",
+    ),
+    # issue 31, hostile 5: a plant whose output overflows is named as such, not as a too large train.lr
+    CliProbe(
+        "train with plant.imprecision = 1e308",
+        _train("plant.imprecision=1e308", "policy.observation='signal'"),
+        2,
+        "error: {d_config} with --set [plant]: imprecision = 1e+308 with dt = 0.05: the signal's noise "
+        "sqrt(imprecision/dt) xi_y overflows; imprecision must be < dt * 1.798e+308 = 8.988e+306",
+    ),
+    CliProbe(
+        "train with plant.g = [1e300] * 4",
+        _train("plant.g=[1e300, 1e300, 1e300, 1e300]", "train.epochs=1", "train.batch=8", "train.steps=20"),
+        2,
+        "error: the plant's output became non-finite (fmi2DoStep returned Discard): the step from t = 0.0 by "
+        "0.05 gave energy_total[1] = inf (the state overflows: a drive or coupling too large or an unstable rk4 "
+        "step, with g[1] = 1e+300, drive_max = 10.0, dt = 0.05, integrator = 'exact'); state left unchanged",
+    ),
     CliProbe(
         "policy.obs_scale = 1e-320",
         _set("policy.obs_scale=1e-320"),
@@ -358,6 +427,11 @@ CLI_PROBES = [
         "error: policy.obs_scale = 1e-320: must be 0 (the thermal rms",
     ),
 ]
+
+
+def _text(path: Path, text: str) -> Path:
+    path.write_text(text + "\n")
+    return path
 
 
 def _deep(path: Path, head: str, open_: str, close: str, tail: str = "", depth: int = 100000) -> Path:
@@ -381,7 +455,8 @@ def test_cli_probe(probe: CliProbe, tmp_path, capsys, monkeypatch):
         for s, h in handlers.items():
             signal.signal(s, h)
     err = capsys.readouterr().err
-    lines = err.strip().splitlines()
+    # a training's progress bar (it draws at the start and on closing) is not an error line
+    lines = [line for line in err.strip().splitlines() if not line.endswith("epoch/s]")]
     start = probe.start.format(d=tmp_path, d_config=loading.CONFIG_DIR / "four_mode_linear_fast.toml")
     assert rc == probe.rc and len(lines) == 1 and lines[0].startswith(start), err
 
@@ -411,7 +486,10 @@ _SIMULATE = textwrap.dedent(
 @pytest.mark.parametrize("binary", ["native", "stock"])
 @pytest.mark.parametrize(
     "drive, scale, reason",
-    [(1e9, 1.0, "drive[1] = 1000000000.0: must be finite and in"), (0.0, 1e300, "the step from t = 0.0 by 0.05 gave")],
+    [
+        (1e9, 1.0, "drive[1] = 1000000000.0: must be finite and in"),
+        (0.0, 1e300, "the plant's output became non-finite: the step from t = 0.0 by 0.05 gave"),
+    ],
 )
 def test_fmpy_stops_at_a_refused_step(build_fmu, binary, drive, scale, reason):
     """fmpy.simulate_fmu retries a discarded step while fmi2Terminated is false: the FMU reports
@@ -445,6 +523,54 @@ def test_terminated_is_false_again_after_an_accepted_step(fmu_b1, open_fmu):
     assert raw.getBooleanStatus(fmi2Terminated) and raw.getRealStatus(fmi2LastSuccessfulTime) == 0.0
     plant.step(np.array([1.0]), np.zeros((1, 4, 2)))
     assert not raw.getBooleanStatus(fmi2Terminated) and raw.getRealStatus(fmi2LastSuccessfulTime) == plant.cfg.dt
+
+
+def test_a_signal_that_overflows_is_discard_naming_the_plant_values(fmu_b1, open_fmu):
+    """Issue 31, hostile 5: y = Q + sqrt(imprecision/dt) xi_y overflowing with a finite state (a huge
+    xi_y input) is a refused step (fmi2Discard, state and time unchanged) whose error names y and
+    the plant values it depends on as the config spells them; the next valid step goes on."""
+    from optocool.fmi import PlantOutputError
+    from tests.conftest import four_mode
+
+    plant = open_fmu(fmu_b1, four_mode(imprecision=1e10))
+    plant.reset()
+    drive, xi = plant.inputs
+    xi_y, _ = plant.detector_inputs
+    xi[...], xi_y[...] = 0.5, 1e308
+    with pytest.raises(PlantOutputError) as e:
+        plant.step_inputs()
+    assert str(e.value) == (
+        "the plant's output became non-finite (fmi2DoStep returned Discard): the step from t = 0.0 by 0.05 gave "
+        "y[1] = inf (y = Q + sqrt(imprecision/dt) xi_y overflows with imprecision = 10000000000.0, "
+        "dt = 0.05, xi_y[1] = 1e+308); state left unchanged"
+    )
+    assert plant.time == 0.0 and np.all(plant.state()[1] == 0.0)
+    xi_y[...] = 1.0
+    Q, _ = plant.step_inputs()
+    assert np.isfinite(plant.y).all() and plant.time == plant.cfg.dt and np.all(plant.state()[1] != 0.0)
+
+
+def test_a_start_signal_that_overflows_is_refused(fmu_b1, open_fmu):
+    """Issue 31, hostile 5: the start state's signal y(0) = Q + sqrt(imprecision/dt) xi_y(0) is an
+    output too: a non-finite one refuses fmi2ExitInitializationMode, naming it."""
+    from optocool.fmi import FMUError
+    from tests.conftest import four_mode
+
+    plant = open_fmu(fmu_b1, four_mode(imprecision=1e10))
+    with pytest.raises(FMUError, match=re.escape("the start state gives y[1] = inf: the start state's outputs")):
+        plant.reset(xi_y0=1e308)
+
+
+@pytest.mark.parametrize("imprecision, dt", [(1e308, 0.05), (1.0, 1e-310)])
+def test_an_imprecision_whose_noise_scale_overflows_is_refused_at_initialisation(imprecision, dt):
+    """Issue 31, hostile 5: imprecision/dt must be finite (else y = +-inf at every step)."""
+    from optocool_plant.params import PlantConfig
+
+    with pytest.raises(
+        ValueError, match="^" + re.escape(f"imprecision = {imprecision!r} with dt = {dt!r}: the signal")
+    ):
+        PlantConfig(imprecision=imprecision, dt=dt)
+    PlantConfig(imprecision=1e300, dt=0.05)  # 2e301: finite, allowed
 
 
 # ----------------------------------------------------------------------------- items 2 and 6: files
@@ -899,3 +1025,307 @@ def test_a_closed_pipe_is_a_quiet_exit(what, fmu_b1):
     }[what]
     rc, err = _closed_pipe(argv)
     assert rc in (0, 141) and err == "", err
+
+
+class _DiskFullAfter(io.FileIO):
+    """A file on a disk that takes ``budget`` more bytes: a write past them writes what fits (a
+    partial write, as a full tmpfs does), the next one fails with ENOSPC."""
+
+    budget = 0
+
+    def write(self, b):
+        if self.budget <= 0:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        n = super().write(bytes(b)[: self.budget])
+        self.budget -= n
+        return n
+
+
+def _full_disk_at_staging(monkeypatch, budget: int) -> list[Path]:
+    """Every temporary file write_files stages lies on a disk that takes ``budget`` bytes more; the
+    staged names are returned (to check they are gone)."""
+    import tempfile
+
+    from optocool import files
+
+    made, real = [], tempfile.mkstemp
+
+    def mkstemp(prefix="", suffix="", dir=None):
+        fd, name = real(prefix=prefix, suffix=suffix, dir=dir)
+        made.append(Path(name))
+        return fd, name
+
+    def fdopen(fd, mode="r", *a, **kw):
+        raw = _DiskFullAfter(fd, "wb")
+        raw.budget = budget
+        return io.BufferedWriter(raw)
+
+    monkeypatch.setattr(files.tempfile, "mkstemp", mkstemp)
+    monkeypatch.setattr(files.os, "fdopen", fdopen)
+    return made
+
+
+@pytest.mark.parametrize("budget", [0, 1000, 40000])
+def test_a_full_disk_during_torch_save_is_one_line_and_keeps_the_checkpoint(tmp_path, monkeypatch, budget):
+    """Issue 31, hostile 4: torch.save into a file on a full disk raised RuntimeError ('unexpected pos
+    40640 vs 40532', a 43-line traceback from train): the checkpoint is rendered in memory, so the
+    full disk is the OSError of the write, one line naming the file; the previous checkpoint stays
+    and no temporary file is left."""
+    import torch
+
+    from optocool.training.checkpoint import CheckpointError, save_checkpoint
+
+    path = tmp_path / "checkpoint.pt"
+    path.write_bytes(b"previous")
+    payload = {"policy": {"w": torch.zeros(20000)}}  # 80 kB: several buffered writes
+    made = _full_disk_at_staging(monkeypatch, budget)
+    with pytest.raises(CheckpointError) as e:
+        save_checkpoint(path, payload)
+    assert str(e.value) == (
+        f"cannot write checkpoint {path}: No space left on device (ENOSPC) (the previous checkpoint is kept)"
+    )
+    assert path.read_bytes() == b"previous" and made and not any(p.exists() for p in made)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
+
+
+def test_rendering_in_memory_writes_the_same_bytes(tmp_path):
+    """write_files renders a writer function into memory first: the file holds what writing into
+    the file directly gives (torch.save, np.savez_compressed)."""
+    import io
+
+    import torch
+
+    from optocool.files import write_file
+
+    obj = {"format": 2, "policy": {"w": torch.arange(3000, dtype=torch.float32)}, "epoch": 4}
+    direct = tmp_path / "direct.pt"
+    with open(direct, "wb") as f:
+        torch.save(obj, f)
+    assert write_file(tmp_path / "staged.pt", lambda f: torch.save(obj, f)).read_bytes() == direct.read_bytes()
+    buf = io.BytesIO()
+    np.savez_compressed(buf, a=np.arange(100.0))
+    assert write_file(tmp_path / "a.npz", lambda f: np.savez_compressed(f, a=np.arange(100.0))).read_bytes() == (
+        buf.getvalue()
+    )
+
+
+def test_a_curve_row_on_a_full_disk_is_cut_off_whole(tmp_path):
+    """Issue 31, hostile 4: a learning-curve row that the disk takes only part of is cut off again
+    (the file ends with the previous whole row) and the error is one line naming the file."""
+
+    from optocool.files import RunFolderError, append_line
+
+    class FullAfter(_DiskFullAfter):
+        budget = 7  # bytes the disk still takes
+
+    path = tmp_path / "learning_curve.csv"
+    path.write_bytes(b"epoch,E\r\n1,0.5\r\n")
+    with FullAfter(path, "ab") as f, pytest.raises(RunFolderError) as e:
+        append_line(f, path, "2,0.25\r\n")  # 8 bytes, 7 of which the disk takes
+    assert str(e.value) == f"cannot write {path}: No space left on device (ENOSPC) (the lines before are kept)"
+    assert path.read_bytes() == b"epoch,E\r\n1,0.5\r\n"
+    with FullAfter(path, "ab") as f:
+        append_line(f, path, "2,0.25\r\n"[:7])  # what fits is written
+    assert path.read_bytes() == b"epoch,E\r\n1,0.5\r\n2,0.25\r"
+
+
+_DONE = {"task": {"tuning": {"lqg": {"best": {"rho": 0.01}}}, "controllers": {"lqg": {"controller": "LQG", "E": 0.2}}}}
+
+
+@pytest.mark.parametrize(
+    "edit, why",
+    [
+        (lambda d: [1, 2], "holds a list, not the object optocool writes"),
+        (lambda d: {**d, "tasks": "abc"}, "'tasks' is not the tasks -> {tuning, controllers} objects"),
+        (lambda d: {**d, "tasks": {"task": {"tuning": {}, "controllers": "abc"}}}, "'tasks' is not the tasks"),
+        (lambda d: {**d, "tasks": {"task": {**d["tasks"]["task"], "controllers": {"lqg": "abc"}}}}, "digest"),
+        (lambda d: {**d, "tasks": {"task": {**d["tasks"]["task"], "controllers": {}}}}, "digest"),  # row dropped
+        (lambda d: {k: v for k, v in d.items() if k != "digest"}, "changed since optocool wrote it"),
+        (lambda d: '{"key": ', "unreadable"),
+    ],
+)
+def test_a_hand_edited_partial_comparison_is_set_aside_in_one_line(tmp_path, capsys, edit, why):
+    """Issue 31, hostile 7: a hand-edited compare/partial.json ([1, 2], rows 'abc', a row without its
+    fields) gave tracebacks deep in the comparison; it is now set aside (partial.json.rejected) with
+    one line naming it, and the comparison starts over; the file as written resumes unchanged."""
+    import json
+
+    from optocool.studies.compare import PARTIAL, _load_partial, _save_partial
+
+    _save_partial(tmp_path, "k", _DONE)
+    assert _load_partial(tmp_path, "k") == _DONE and _load_partial(tmp_path, "other settings") == {}
+    assert capsys.readouterr().err == ""
+    path = tmp_path / PARTIAL
+    edited = edit(json.loads(path.read_text()))
+    path.write_text(edited if isinstance(edited, str) else json.dumps(edited))
+    assert _load_partial(tmp_path, "k") == {}
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith(f"compare: {path}: ") and why in line, line
+    assert line.endswith("; set aside as partial.json.rejected, the comparison runs from the start")
+    assert not path.exists() and (tmp_path / (PARTIAL + ".rejected")).exists()
+
+
+_ORPHAN_PARENT = textwrap.dedent(
+    """
+    import os, sys, time
+    from optocool.rollout import ChunkPool
+
+    pool = ChunkPool(2)
+    futures = [pool._ex.submit(time.sleep, 0.2) for _ in range(4)]  # both workers start
+    [f.result() for f in futures]
+    pids = sorted(pool._ex._processes)
+    print(" ".join(map(str, pids)), flush=True)
+    time.sleep(600)
+    """
+)
+
+
+def _alive(pid: int) -> bool:
+    """The process exists and is not a zombie (an exited child PID 1 has not reaped yet)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_workers_exit_when_their_parent_is_killed():
+    """Issue 31, hostile 7: after kill -9 of a command the spawned rollout workers lived on, adopted
+    by PID 1 (~250 MB each). Each worker watches its parent's pid and exits once it is gone."""
+    import signal
+    import time
+
+    proc = subprocess.Popen([PY, "-c", _ORPHAN_PARENT], stdout=subprocess.PIPE, text=True, env=_env())
+    try:
+        pids = [int(x) for x in proc.stdout.readline().split()]
+        assert len(pids) == 2 and all(_alive(p) for p in pids), pids
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 30  # a correctness bound, not a timing: the poll is 0.5 s
+        while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(_alive(p) for p in pids), [p for p in pids if _alive(p)]
+    finally:
+        proc.kill()
+
+
+def test_a_worker_watching_its_parent_exits_at_once_when_the_parent_is_already_gone():
+    """exit_with_parent(pid) in a process whose parent is not ``pid`` (it died before the worker
+    looked) ends the process at once, status 1."""
+    code = "import os, time; from optocool.files import exit_with_parent; exit_with_parent(os.getppid() + 10**7); time.sleep(60)"
+    r = subprocess.run([PY, "-c", code], capture_output=True, timeout=30)
+    assert r.returncode == 1 and r.stderr == b""
+
+
+def test_the_warm_start_prints_its_agreement_and_validation():
+    """Issue 31, friction 6: the warm start's cloning printed nothing (its agreement and validation
+    only in warm_start.json): one console line says them."""
+    from optocool.training.engine import warm_start_line
+
+    warm = {
+        "name": "cold damping",
+        "transitions": 1400,
+        "teacher_mean_final_energy": 0.19453,
+        "held_out_agreement": 0.8251,
+    }
+    assert warm_start_line(warm, 6.04) == (
+        "warm start from cold damping: 1400 transitions (teacher E(T) = 0.1945 quanta), held-out agreement 0.825 (6.0 s)"
+    )
+    warm |= {"validation_energy": 0.20871, "validation_se": 0.0031}
+    assert warm_start_line(warm, 6.04).endswith(
+        ", held-out agreement 0.825, validation 0.2087 +- 0.0031 quanta (6.0 s)"
+    )
+
+
+def test_the_training_summary_states_the_bars_seconds_per_epoch(capsys):
+    """Issue 31, friction 6: the summary's s/epoch (rollout + update + validation) disagreed with the
+    bar's (wall time); both are now the session's wall time per epoch, and the minutes are those."""
+    from optocool.cli import _print_training
+
+    history = [{"epoch": e, "rollout_s": 0.3, "update_s": 0.1} for e in range(1, 13)]
+    _print_training({"seconds_per_epoch": 5.0, "epochs_this_session": 10, "history": history, "rollout_share": 0.75})
+    assert capsys.readouterr().out.startswith(
+        "training: 5.00 s/epoch, 0.8 min for 10 epochs this session; rollout (FMU stepping + per-step policy) 75 %"
+    )
+
+
+def test_evaluate_counts_its_figures(monkeypatch, tmp_path, capsys):
+    """Issue 31, friction 6: evaluate wrote its figures (17-33 s) silently: a bar counts them, the
+    task figure, each panel and the learning curve."""
+    from optocool.config import default_config
+    from optocool.studies import plots
+
+    monkeypatch.setattr(plots, "task_figure", lambda cfg, r, path, q=True: path)
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path, dpi=110: plt_close(fig) or path)
+    monkeypatch.setattr(plots, "_panels", lambda cfg, q: [(c, lambda *a, **k: None, {}, (1, 1)) for c in "abc"])
+    monkeypatch.setattr(plots, "plot_learning_curve", lambda csv, path, label="": None)
+    out = plots.plot_run(default_config("four_mode_linear"), None, tmp_path, progress=True)
+    assert [p.name for p in out] == ["fig3.png", "fig3a.png", "fig3b.png", "fig3c.png"]
+    err = capsys.readouterr().err.replace("\r", "\n")
+    assert "figures four_mode_linear: 100%" in err and "| 5/5 [" in err, err
+    plots.plot_run(default_config("four_mode_linear"), None, tmp_path)
+    assert capsys.readouterr().err == ""
+
+
+def plt_close(fig) -> None:
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+
+
+def _many_mode_result(N: int):
+    """A seeded stand-in evaluation of N modes (the arrays the figures read)."""
+    from optocool.rollout import RolloutResult
+
+    rng = np.random.default_rng(0)
+    R, M, S, K = 11, 64, 100, 2
+    me = np.abs(rng.normal(1, 0.1, (R, N)))
+    return RolloutResult(
+        "x",
+        np.linspace(0, 10, R),
+        me,
+        me * 0.01,
+        me.sum(1),
+        me.sum(1) * 0.01,
+        rng.normal(size=(M, N, 2)),
+        rng.normal(size=(M, N, 2)) * 0.3,
+        rng.normal(size=(S + 1, K, N)),
+        rng.normal(size=(S + 1, K, N)),
+        rng.integers(0, 3, (S, K)).astype(float),
+        action_counts=np.ones(3),
+        steady_action_counts=np.ones(3),
+        steady_energy=np.ones(M),
+    )
+
+
+def test_many_mode_figure_labels_have_whole_subscripts_and_do_not_overlap(monkeypatch, tmp_path):
+    """Issue 31, friction 5: fig3.png labelled modes 10+ "omega_1 0" (the subscript took one digit)
+    and at N = 16 panel titles ran into each other: subscripts are braced, and no two titles or axis
+    labels of the 16-mode task figure overlap (their drawn extents)."""
+    from dataclasses import replace
+
+    import matplotlib.pyplot as plt
+    from matplotlib.text import Text
+
+    from optocool_plant.params import preset_plant
+
+    from optocool.config import default_config
+    from optocool.studies import plots
+
+    cfg = replace(default_config("four_mode_linear"), plant=preset_plant("membrane", 16))
+    assert plots._mode_label(9, cfg).startswith(r"mode 10 ($\omega_{10}$ = ")
+    kept = {}
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path, dpi=110: kept.setdefault("fig", fig) and path)
+    plots.task_figure(cfg, _many_mode_result(16), tmp_path / "fig3.png")
+    fig = kept["fig"]
+    fig.canvas.draw()
+    texts = []
+    for ax in fig.axes:
+        for t in (ax.title, ax.xaxis.label, ax.yaxis.label):
+            if isinstance(t, Text) and t.get_visible() and t.get_text():
+                texts.append((t.get_text(), t.get_window_extent()))
+    plt.close(fig)
+    assert any("_{10}" in s for s, _ in texts) and not any(re.search(r"_\d\d", s) for s, _ in texts)
+    overlaps = [(a, b) for i, (a, ea) in enumerate(texts) for b, eb in texts[i + 1 :] if ea.overlaps(eb)]
+    assert not overlaps, overlaps

@@ -64,11 +64,13 @@ MEMBERS = ("needs_state", "update", "state_dict", "load_state_dict", "critic_fea
 
 def register_algorithm(name: str, cls: type) -> None:
     """Make ``cls`` the algorithm ``train.algorithm = name``: the config accepts the name, the engine
-    builds ``cls(cfg, policy, device)``. A name already registered to another class is refused."""
+    builds ``cls(cfg, policy, device)``. A name already registered to another class is refused (the
+    same class again, also from a module imported anew, replaces it)."""
     if not (isinstance(name, str) and name.isidentifier()):
         raise ValueError(f"register_algorithm: name {name!r} must be an identifier")
     if not isinstance(cls, type) or any(not hasattr(cls, m) for m in MEMBERS):
         raise TypeError(f"register_algorithm({name!r}): {cls!r} must be a class with {', '.join(MEMBERS)}")
-    if ALGORITHMS.get(name) not in (None, cls):
-        raise ValueError(f"register_algorithm: {name!r} is already {ALGORITHMS[name].__qualname__}")
+    old = ALGORITHMS.get(name)
+    if old is not None and (old.__module__, old.__qualname__) != (cls.__module__, cls.__qualname__):
+        raise ValueError(f"register_algorithm: {name!r} is already {old.__qualname__}")
     ALGORITHMS[name] = cls

@@ -61,8 +61,8 @@ def _cmd_train(a):
 
 def _print_training(out: dict) -> None:
     if out.get("seconds_per_epoch"):
-        done = [h for h in out["history"] if "rollout_s" in h]
-        total = sum(h["rollout_s"] + h["update_s"] for h in done)
+        done = out["history"][len(out["history"]) - out["epochs_this_session"] :]
+        total = out["seconds_per_epoch"] * len(done)  # the wall time of the session's epochs, as the bar's
         print(
             f"training: {out['seconds_per_epoch']:.2f} s/epoch, {total / 60:.1f} min for {len(done)} epochs "
             f"this session; rollout (FMU stepping + per-step policy) {100 * out['rollout_share']:.0f} %, "
@@ -107,9 +107,13 @@ def _cmd_evaluate(a):
 def _cmd_compare(a):
     from optocool.config import ConfigError
     from optocool.loading import load_config
-    from optocool.studies.compare import add_learned, add_learned_entries, compare
+    from optocool.studies.compare import add_learned, add_learned_entries, compare, learned_seeds_path
 
     cfg = load_config(a.config, a.set)
+    if a.learned_from is not None and not a.learned:
+        raise ConfigError("--learned-from: give the entries to read from it with --learned ENTRY ...")
+    if a.learned:
+        learned_seeds_path(a.learned_from)  # a missing file is named before any work
     if a.add_policy:
         if not a.policy and not a.learned:
             raise ConfigError("--add-policy needs one --policy RUN or --learned ENTRY ...")
@@ -119,7 +123,7 @@ def _cmd_compare(a):
         if a.policy:
             add_learned(cfg, Path(a.policy[0]), out_dir=out)
         if a.learned:
-            add_learned_entries(cfg, a.learned, out_dir=out)
+            add_learned_entries(cfg, a.learned, out_dir=out, learned_from=a.learned_from)
         return
     compare(
         cfg,
@@ -131,6 +135,7 @@ def _cmd_compare(a):
         scales=a.scales,
         only=a.only,
         learned=a.learned,
+        learned_from=a.learned_from,
         workers=a.workers,
         tune_trajectories=a.tune_trajectories,
         tune_time=a.tune_time,
@@ -260,6 +265,7 @@ def _cmd_study_scaling(a):
         budget=a.budget,
         address=a.address,
         num_cpus=a.num_cpus,
+        warm_start=a.warm_start,
     )
     n = len(res["points"])
     print(f"scaling: {n} point(s) finished; results: {a.out or 'runs/scaling_' + a.budget}/scaling.md (scaling.json)")
@@ -281,6 +287,18 @@ def _cmd_study_robustness(a):
         f"robustness: {len(res['points'])} point(s) finished; results: {out or 'runs/robustness_' + a.budget}/robustness.md"
     )
     return 0
+
+
+def _add_plugin(p: argparse.ArgumentParser) -> None:
+    # read (and imported) by optocool.plugins.plugin_args before parsing; declared for the help
+    p.add_argument(
+        "--plugin",
+        action="append",
+        default=argparse.SUPPRESS,
+        metavar="MODULE",
+        help="import a module or path/to/file.py that registers controllers, presets, observations or "
+        "algorithms (repeatable; also the entry points 'optocool.plugins' and $OPTOCOOL_PLUGINS)",
+    )
 
 
 def _add_set(p: argparse.ArgumentParser) -> None:
@@ -324,6 +342,7 @@ def parser() -> argparse.ArgumentParser:
         prog="optocool", description=__doc__.split("\n")[0], epilog=_epilog(), formatter_class=_Formatter
     )
     ap.add_argument("--version", action="version", version=f"optocool {__version__}")
+    _add_plugin(ap)
     sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
     b = sub.add_parser(
         "build-fmu",
@@ -417,6 +436,13 @@ def parser() -> argparse.ArgumentParser:
         metavar="ENTRY",
         help="rows from docs/results/learned_seeds.json (each seed's result on the same test set), "
         "e.g. four_mode_linear_ppo",
+    )
+    c.add_argument(
+        "--learned-from",
+        default=None,
+        metavar="PATH",
+        help="the learned_seeds.json of --learned, or its folder (default: docs/results/ of the checkout "
+        "optocool runs from, else of the current folder; an installed package ships none)",
     )
     c.add_argument("--scales", type=float, nargs="+", default=None, help="further kick scales s (linear coupling)")
     c.add_argument(
@@ -527,9 +553,16 @@ def parser() -> argparse.ArgumentParser:
         "--budget",
         choices=tuple(BUDGETS),
         default=DEFAULT_BUDGET,
-        help="standard (default): the whole grid in <= 5 h on 2 cores (600 x 20000 test, 300-trajectory tuning, "
-        "3 seeds of the fast recipe); full: the 4000 x 20000 test set and the full tuning, for a Ray cluster "
+        help="standard (default): the whole grid on 2 cores (600 x 20000 test, 300-trajectory tuning, "
+        "3 seeds of the fast recipe; the estimate is printed at start, the measured cost is in "
+        "docs/results/scaling/README.md); full: the 4000 x 20000 test set and the full tuning, for a Ray cluster "
         "(--address); smoke: 4 epochs, 200 x 4000; tiny: the tests' (default: %(default)s)",
+    )
+    sc.add_argument(
+        "--warm-start",
+        action="store_true",
+        help="also the row 'learned, from the best baseline': the recipe fine-tuned from a clone of the point's "
+        "best observation-limited baseline (train.teacher, its tuned parameters); doubles the learned cost",
     )
     sc.add_argument("--list", action="store_true", help="print the grid's point names and exit")
     sc.set_defaults(fn=_cmd_study_scaling)
@@ -537,7 +570,8 @@ def parser() -> argparse.ArgumentParser:
         "robustness",
         help="controllers built from a wrong model, tuned and tested on the true plant (optocool.studies.robustness)",
         description="Per task and model error (frequencies off by delta with random signs, couplings and "
-        "detection weights off by 20 %%, a missing mode): the model-based laws built on the wrong model and "
+        "detection weights off by 20 %%, a missing mode, the model identified from an open-loop record of "
+        "T = 200, 1000, 5000): the model-based laws built on the wrong model and "
         "tuned on the FMU, beside the model-free laws and learned policies on the same test trajectories; "
         "resumable. Writes OUT/robustness.json, robustness.md, robustness_vs_delta.png.",
     )
@@ -550,6 +584,8 @@ def parser() -> argparse.ArgumentParser:
                     help="a learned run evaluated beside the laws (repeatable; trained on the true plant)")  # fmt: skip
     ro.add_argument("--list", action="store_true", help="print the points (task/error: the model error) and exit")
     ro.set_defaults(fn=_cmd_study_robustness)
+    for p in (b, r, t, e, c, th, li, cf, s, st, sc, ro):
+        _add_plugin(p)
     _add_tools(sub)
     return ap
 
@@ -645,6 +681,23 @@ def _signal_exit(signum: int, hint: str) -> int:
     return 128 + signum
 
 
+#: the errors that are one line "error: ..." and status 2: (module, class); a module is never
+#: imported for it (optocool.training.checkpoint loads torch: `optocool configs` would take 4 s)
+_ONE_LINE_ERRORS = (
+    ("optocool.config", "ConfigError"),
+    ("optocool.fmi", "FMUError"),
+    ("optocool.training.checkpoint", "CheckpointError"),
+    ("optocool.training.guard", "NonFiniteError"),
+    ("optocool.files", "RunFolderError"),
+)
+
+
+def _one_line_errors() -> tuple[type[BaseException], ...]:
+    """The classes of :data:`_ONE_LINE_ERRORS` whose modules the command imported (an error of a
+    module that was never imported cannot have been raised)."""
+    return tuple(getattr(sys.modules[m], c) for m, c in _ONE_LINE_ERRORS if m in sys.modules)
+
+
 def main(argv=None) -> int:
     """The command line; returns the exit status. Ctrl-C (at any moment, start-up and FMU calls
     included) gives one line and 130, SIGTERM and SIGHUP one line and 128 + the signal's number;
@@ -664,16 +717,17 @@ def main(argv=None) -> int:
         pass
     hint = "resume with --resume"
     try:
+        from optocool.plugins import PluginError, load_plugins, plugin_args
+
+        argv = sys.argv[1:] if argv is None else list(argv)
+        try:  # before the parser: its help and every registry then include what they add
+            load_plugins(plugin_args(argv))
+        except PluginError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
         a = parser().parse_args(argv)
         if a.cmd in ("sweep", "run", "compare", "study", "limits", "configs", "build-fmu"):
             hint = "re-run the same command"
-        # imported after parsing: `optocool --help` and `--version` do not load torch
-        from optocool.config import ConfigError
-        from optocool.fmi import FMUError
-        from optocool.training.checkpoint import CheckpointError
-        from optocool.training.guard import NonFiniteError
-        from optocool.training.runfolder import RunFolderError
-
         try:
             rc = a.fn(a)
             sys.stdout.flush()  # a closed pipe's error comes here, not at the interpreter's exit
@@ -681,7 +735,7 @@ def main(argv=None) -> int:
             from optocool.files import closed_pipe
 
             return closed_pipe()
-        except (ConfigError, FMUError, CheckpointError, RunFolderError, NonFiniteError) as e:
+        except _one_line_errors() as e:
             if _SIGNALLED:  # the signal arrived inside an FMU call and came back as its error
                 return _signal_exit(_SIGNALLED[-1], hint)
             print("error: " + " ".join(str(e).split()), file=sys.stderr)

@@ -48,22 +48,25 @@ what is missing; it is removed when comparison.json is written.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
 import statistics
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from optocool.config import ConfigError, ExperimentConfig
+from optocool.config import ConfigError, ExperimentConfig, plant_label
 from optocool.controllers.baselines import scaled_config
 from optocool.controllers.limits import above, bound_lines, limits_or_reason, reference_bound
 from optocool.controllers.model_error import ModelError, applies, model_task
 from optocool.controllers.registry import specs_for
 from optocool.controllers.tuning import TUNE_SEED, tune, tuning_sizes
 from optocool.env import fmu_for
+from optocool.files import RunFolderError, os_reason, read_bounded
 from optocool.loading import load_config
 from optocool.observations import OBSERVATIONS
 from optocool.progress import tqdm
@@ -76,19 +79,46 @@ from optocool.training.runfolder import runs_root, write_file, write_files
 JSON = "comparison.json"
 MARKDOWN = "comparison.md"
 PARTIAL = "partial.json"
+#: the largest partial.json read back (a comparison's finished work is well below)
+PARTIAL_MAX_BYTES = 1 << 28
+
+
+#: where the committed learned results live in a checkout
+LEARNED_REL = Path("docs") / "results" / "learned_seeds.json"
 
 
 def _learned_seeds_file() -> Path:
-    """docs/results/learned_seeds.json of the checkout this module runs from (else of the current folder)."""
-    rel = Path("docs") / "results" / "learned_seeds.json"
+    """docs/results/learned_seeds.json of the checkout this module runs from (whatever the current
+    folder), else the current folder's docs/results/learned_seeds.json (an installed wheel ships none)."""
     for parent in Path(__file__).resolve().parents:
-        if (parent / rel).is_file():
-            return parent / rel
-    return Path.cwd() / rel
+        if (parent / LEARNED_REL).is_file():
+            return parent / LEARNED_REL
+    return Path.cwd() / LEARNED_REL
 
 
 #: The committed learned results (per seed, on the test set) that ``learned=`` entries name.
 LEARNED_SEEDS = _learned_seeds_file()
+
+
+def learned_seeds_path(path=None) -> Path:
+    """The learned_seeds.json that ``learned=`` entries are read from: ``path`` (the file, or a folder
+    holding one: ``optocool compare --learned-from PATH``) or :data:`LEARNED_SEEDS`. Missing: a
+    ConfigError saying which command writes it and how to name another one."""
+    if path is None:
+        p = _learned_seeds_file()
+    else:
+        p = Path(path).expanduser()
+        if p.is_dir():
+            p = p / LEARNED_REL.name
+    if not p.is_file():
+        where = "--learned-from" if path is not None else "looked for in the checkout optocool runs from, then here"
+        raise ConfigError(
+            f"learned results {p}: no such file ({where}; an installed package ships none): write it with "
+            "`python -m optocool.studies.seeds summarise NAME CONFIG RUN ... --out FOLDER` from the seeds' "
+            "run folders (`optocool sweep CONFIG --seeds 0 1 2 3 4 --out ...`), or name one with "
+            "--learned-from PATH (a learned_seeds.json or its folder, e.g. a checkout's docs/results)"
+        )
+    return p
 
 
 def _tasks(cfg: ExperimentConfig, scales) -> list[tuple[str, ExperimentConfig]]:
@@ -148,21 +178,23 @@ def _entry_information(key: str, entry: dict, path: Path) -> str:
     """The information class of a learned_seeds.json entry, from the config it was trained with
     (``entry['config']``: relative to the checkout that holds ``path``, or a shipped config's name)."""
     rel = Path(entry.get("config", ""))
-    here = path.resolve().parents[2] / rel
+    here = next((p / rel for p in path.resolve().parents if (p / rel).is_file()), None) if rel.parts else None
     try:
-        return _information(load_config(here if here.is_file() else rel.stem))
+        return _information(load_config(here if here is not None else rel.stem))
     except ConfigError as e:
         raise ConfigError(f"learned entry {key!r}: its config {str(rel)!r} cannot be read ({e})") from None
 
 
-def learned_rows(entries, cfg: ExperimentConfig, trajectories: int, steps: int, path: Path = LEARNED_SEEDS) -> dict:
-    """Rows of committed learned results: {row name: metrics-like dict} from learned_seeds.json.
+def learned_rows(entries, cfg: ExperimentConfig, trajectories: int, steps: int, path=None) -> dict:
+    """Rows of committed learned results: {row name: metrics-like dict} from learned_seeds.json
+    (``path``: see :func:`learned_seeds_path`).
 
     Each entry's seeds were evaluated by ``optocool evaluate`` on this task's test set (its
     test_seed and trajectories must be the comparison's, checked here); the row's energy is the
     median seed, with min and max and every seed kept."""
     if not entries:
         return {}
+    path = learned_seeds_path(path)
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, ValueError, RecursionError) as e:
@@ -214,9 +246,11 @@ def compare(
     only=None,
     fixed: dict | None = None,
     learned=None,
+    learned_from=None,
     workers: int | None = None,
     resume: bool = True,
     policy_metrics: dict | None = None,
+    label: str | None = None,
     model: ModelError | None = None,
 ) -> dict:
     """Tune and run every applicable controller on the same test set; write comparison.json/.md, figures.
@@ -226,11 +260,13 @@ def compare(
     False``: the main job's short list (no feedback, tuned cold damping, the tuned switching LQG);
     ``only``: these registry keys. ``fixed``: {key: {param: value}} sets a controller's parameters
     (no tuning; a key not run here still hands its values to the laws that start from it). ``policy_run``: one run folder or several, evaluated here (the config's own scale);
-    ``learned``: entry names of docs/results/learned_seeds.json; ``policy_metrics``: {run: its
+    ``learned``: entry names of docs/results/learned_seeds.json (``learned_from``: another
+    learned_seeds.json or its folder, :func:`learned_seeds_path`); ``policy_metrics``: {run: its
     metrics.json dict} for runs just evaluated on this test set (``optocool run``: not rolled out
     again; their settings are checked). ``workers`` (default
     ``cfg.eval.workers``, at least 2 on a machine with 2 cores) processes run tuning candidates and test chunks side by side. ``resume``:
-    reuse ``out_dir/partial.json`` when its settings are these. ``model``: the
+    reuse ``out_dir/partial.json`` when its settings are these. ``label``: what the progress bar
+    names (default: the config's name and its plant, "four_mode_linear_fast: membrane, 16 modes"). ``model``: the
     :class:`~optocool.controllers.model_error.ModelError` of the model every controller is built on
     (tuned and tested on the true plant, the FMU; full-state laws are left out when the model lacks
     modes); None: the exact model. Returns the comparison dict. Raises
@@ -244,7 +280,7 @@ def compare(
     for (c, _), r in zip(learned_policies, runs):
         if len(runs) > 1:
             c.name = f"learned policy ({Path(r).name})"
-    seed_rows = learned_rows(learned, cfg, trajectories, steps)
+    seed_rows = learned_rows(learned, cfg, trajectories, steps, path=learned_from)
     tasks = _tasks(cfg, scales)
     if workers is None:  # the config's eval.workers, and at least 2 processes where the machine has 2 cores
         workers = max(cfg.eval.workers, min(2, os.cpu_count() or 1))
@@ -343,7 +379,9 @@ def compare(
             todo = [j for j in jobs if j[0] not in done["controllers"]]
             t1 = time.perf_counter()
             if todo:
-                bar = tqdm(total=len(todo), desc=f"compare {cfg.name} {tag}", unit="controller", disable=not progress)
+                what = label or f"{cfg.name}: {cfg.plant_label}"
+                desc = f"compare {what}" + ("" if tag == "task" else f" {tag}")
+                bar = tqdm(total=len(todo), desc=desc, unit="controller", disable=not progress)
                 # one controller at a time through the pool (its chunks side by side), saved as it finishes
                 for jkey, jcfg, ctrl, params, info in todo:
                     t2 = time.perf_counter()
@@ -448,17 +486,53 @@ def _tune_spec(spec, task, mtask, tuned, fixed, n, steps, batch, fmu, pool, prog
     }
 
 
+def _digest(tasks) -> str:
+    """SHA-256 of the finished work as JSON reads it back (sorted keys): what partial.json vouches for."""
+    return hashlib.sha256(json.dumps(tasks, sort_keys=True).encode()).hexdigest()
+
+
 def _load_partial(out_dir: Path, key: str) -> dict:
+    """The finished work of a stopped comparison with these settings (``key``), {} when there is none
+    or it is of other settings. A file optocool did not write so (hand-edited, damaged: its digest
+    does not match) is set aside as partial.json.rejected with one line, and the comparison starts
+    over: its values are never used."""
+    path = out_dir / PARTIAL
     try:
-        d = json.loads((out_dir / PARTIAL).read_text())
-    except (OSError, ValueError, RecursionError):
+        d = json.loads(read_bounded(path, PARTIAL_MAX_BYTES, "partial comparison"))
+    except FileNotFoundError:
         return {}
-    return d.get("tasks", {}) if d.get("key") == key else {}
+    except (OSError, ValueError, RecursionError, RunFolderError) as e:
+        return _reject_partial(path, f"unreadable ({' '.join(str(e).split())[:120]})")
+    if not isinstance(d, dict):
+        return _reject_partial(path, f"holds a {type(d).__name__}, not the object optocool writes")
+    if d.get("key") != key:
+        return {}  # another comparison's work (other settings): this one starts over and replaces it
+    tasks = d.get("tasks")
+    if not isinstance(tasks, dict) or not all(
+        isinstance(t, dict) and isinstance(t.get("tuning"), dict) and isinstance(t.get("controllers"), dict)
+        for t in tasks.values()
+    ):
+        return _reject_partial(path, "'tasks' is not the tasks -> {tuning, controllers} objects optocool writes")
+    if d.get("digest") != _digest(tasks):
+        return _reject_partial(path, "changed since optocool wrote it (its digest does not match)")
+    return tasks
+
+
+def _reject_partial(path: Path, why: str) -> dict:
+    aside = path.with_name(PARTIAL + ".rejected")
+    try:
+        os.replace(path, aside)
+        where = f"set aside as {aside.name}"
+    except OSError as e:
+        where = f"left in place ({os_reason(e)}), overwritten as the comparison goes on"
+    print(f"compare: {path}: {why}; {where}, the comparison runs from the start", file=sys.stderr)
+    return {}
 
 
 def _save_partial(out_dir: Path, key: str, tasks: dict) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
-    write_file(out_dir / PARTIAL, json.dumps({"key": key, "tasks": tasks}))
+    digest = _digest(json.loads(json.dumps(tasks)))  # as read back: int keys become strings
+    write_file(out_dir / PARTIAL, json.dumps({"key": key, "digest": digest, "tasks": tasks}))
 
 
 def _write(out_dir: Path, out: dict) -> None:
@@ -487,7 +561,7 @@ def markdown(out: dict) -> str:
     """The comparison tables (Markdown) from the dict :func:`compare` returns."""
     s = out["settings"]
     lines = [
-        f"# Controller comparison: {out['config']}",
+        f"# Controller comparison: {_what(out)}",
         "",
         f"{s['trajectories']} thermal trajectories x {s['steps']} steps of dt = {s['dt']:g} "
         f"(t_final = {s['steps'] * s['dt']:g} / omega_1), test seed {s['test_seed']} (the same "
@@ -760,10 +834,17 @@ def _figures(task: dict, n_modes: int, omega, title: str, out_dir: Path, lim: di
     return paths
 
 
+def _what(out: dict) -> str:
+    """What a comparison ran: "membrane, 16 modes (config four_mode_linear_fast)"."""
+    omega = out.get("omega")
+    label = plant_label(out.get("preset", "?"), len(omega) if isinstance(omega, list) else None)
+    return f"{label} (config {out['config']})"
+
+
 def _title(out: dict, task: dict) -> str:
     if out["coupling"] == "linear":
-        return f"{out['config']}, kick scale s = {task['scale']:g}"
-    return str(out["config"])
+        return f"{_what(out)}, kick scale s = {task['scale']:g}"
+    return _what(out)
 
 
 def add_learned(cfg: ExperimentConfig, policy_run, out_dir=None, progress: bool = True, fmu_path=None) -> dict:
@@ -802,7 +883,7 @@ def add_learned(cfg: ExperimentConfig, policy_run, out_dir=None, progress: bool 
     return _add_rows(out, entry, {learned.name: m}, out_dir, progress)
 
 
-def add_learned_entries(cfg: ExperimentConfig, entries, out_dir=None, progress: bool = True) -> dict:
+def add_learned_entries(cfg: ExperimentConfig, entries, out_dir=None, progress: bool = True, learned_from=None) -> dict:
     """Add rows of committed seed results (``entries`` of docs/results/learned_seeds.json, see
     :func:`learned_rows`; checked to be on the comparison's test set) to an existing comparison's
     task at the config's kick scale, without rerunning anything; rewrites the verdicts, JSON,
@@ -811,7 +892,8 @@ def add_learned_entries(cfg: ExperimentConfig, entries, out_dir=None, progress: 
     out = _existing(cfg, out_dir)
     st = out["settings"]
     entry = _task_at(out, cfg.action.scale, out_dir)
-    return _add_rows(out, entry, learned_rows(entries, cfg, st["trajectories"], st["steps"]), out_dir, progress)
+    rows = learned_rows(entries, cfg, st["trajectories"], st["steps"], path=learned_from)
+    return _add_rows(out, entry, rows, out_dir, progress)
 
 
 def _existing(cfg: ExperimentConfig, out_dir: Path) -> dict:

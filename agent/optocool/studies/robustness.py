@@ -239,6 +239,7 @@ def run_point(task: str, name: str, err: ModelError, out: Path, budget: str, ref
         fixed=fixed,
         model=model,
         progress=progress,
+        label=f"robustness point {task}/{name} ({cfg.plant_label})",  # the bar names the point, not the config
         figures=False,
         **compare_settings(cfg, budget),
     )
@@ -460,7 +461,6 @@ def plot(rows: list[dict], out: Path) -> list[Path]:
         ax.set_title(task)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    path = out / FIGURE
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return [path]
+    from optocool.studies.plots import save_figure
+
+    return [save_figure(fig, out / FIGURE, dpi=120)]  # atomic: a full disk is one line naming it

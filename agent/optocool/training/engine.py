@@ -43,10 +43,12 @@ Run folder ``run_dir``::
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
 import os
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -58,6 +60,7 @@ from optocool.algorithms import ALGORITHMS, CHUNK, Algorithm
 from optocool.buffers import RolloutBuffers
 from optocool.config import ConfigError, ExperimentConfig
 from optocool.env import CoolingEnv, fmu_for
+from optocool.files import RunFolderError, append_line, os_reason
 from optocool.policy import make_policy
 from optocool.progress import tqdm
 from optocool.rollout import PolicyController, collect, steady_energies
@@ -161,6 +164,28 @@ def paired_se(a: np.ndarray, b: np.ndarray | None = None) -> float:
 
 
 # ---------------------------------------------------------------------------------- run folder
+def warm_start_line(warm: dict, wall: float) -> str:
+    """The console line of a finished warm start: the teacher, the fit's agreement and the
+    warm-started policy's validation (what warm_start.json holds)."""
+    line = (
+        f"warm start from {warm['name']}: {warm['transitions']} transitions (teacher E(T) = "
+        f"{warm['teacher_mean_final_energy']:.4g} quanta), held-out agreement {warm['held_out_agreement']:.3f}"
+    )
+    if "validation_energy" in warm:
+        line += f", validation {warm['validation_energy']:.4g} +- {warm['validation_se']:.2g} quanta"
+    return line + f" ({wall:.1f} s)"
+
+
+@contextlib.contextmanager
+def _tensorboard_errors(run_dir: Path):
+    """TensorBoard's event writer (a background thread) reports a full disk at a later call as a
+    bare OSError: one line naming RUN/tb instead."""
+    try:
+        yield
+    except OSError as e:
+        raise RunFolderError(f"cannot write {run_dir / 'tb'}: {os_reason(e)}") from None
+
+
 def _write_curve(path: Path, history: list[dict]) -> None:
     buf = io.StringIO(newline="")
     w = csv.writer(buf)
@@ -380,9 +405,10 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
         bar = tqdm(
             total=tc.epochs,
             initial=start,
-            desc=f"train {cfg.name} ({tc.algorithm})",
+            desc=f"train {cfg.name} ({cfg.plant_label}, {tc.algorithm})",
             unit="epoch",
             disable=not progress,
+            smoothing=0,  # s/epoch: the mean over the session's epochs, as the summary line states it
         )
         warm = None
         if teacher is not None:
@@ -393,10 +419,17 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
                 warm.update(validate_and_keep(0))
             warm["wall_time"] = wall0 + (time.perf_counter() - t_start)
             write_file(run_dir / WARM_START, json.dumps(warm, indent=2) + "\n")
+            if progress:
+                tqdm.write(warm_start_line(warm, time.perf_counter() - t_start))
+                if not bar.disable:
+                    bar.start_t = bar.last_print_t = time.time()  # the epochs' s/epoch leaves the warm start out
             if on_epoch is not None:
                 on_epoch(0, policy, {"epoch": 0, **warm})
-        with open(curve_path, "a", newline="") as curve_f:
-            curve = csv.writer(curve_f)
+        t_epochs = time.perf_counter()
+        # unbuffered: a row reaches the file whole or not at all (a full disk is one line naming it)
+        with open(curve_path, "ab", buffering=0) as curve_f:
+            row = io.StringIO(newline="")
+            curve = csv.writer(row)
             for epoch in range(start + 1, tc.epochs + 1):
                 t0 = time.perf_counter()
                 torch.set_num_threads(1)
@@ -436,11 +469,14 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
                     "validate_s": t3 - t2,
                 }
                 history.append(rec)
+                row.seek(0)
+                row.truncate()
                 curve.writerow([rec[c] for c in CURVE_COLUMNS])
-                curve_f.flush()
-                for k, v in rec.items():
-                    if k not in ("epoch", "wall_time"):
-                        writer.add_scalar(f"train/{k}", v, epoch)
+                append_line(curve_f, curve_path, row.getvalue())
+                with _tensorboard_errors(run_dir):
+                    for k, v in rec.items():
+                        if k not in ("epoch", "wall_time"):
+                            writer.add_scalar(f"train/{k}", v, epoch)
                 if on_epoch is not None:
                     on_epoch(epoch, policy, rec)
                 bar.update(1)
@@ -448,6 +484,7 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
                 if epoch % tc.checkpoint_every == 0 or epoch == tc.epochs:
                     save(epoch)
                     last_saved = epoch
+        t_end = time.perf_counter()
         bar.close()
         if start == tc.epochs:  # nothing left to do: still leave a consistent folder
             save(start)
@@ -459,20 +496,27 @@ def _train_locked(cfg: ExperimentConfig, run_dir: Path, resume: bool, progress: 
         if val_env is not None:
             val_env.close()
         if writer is not None:
-            writer.close()
+            failing = sys.exc_info()[1] is not None
+            try:
+                with _tensorboard_errors(run_dir):
+                    writer.close()
+            except RunFolderError:
+                if not failing:  # else the error that stopped the training is the one to report
+                    raise
 
     done = history[start:]
     return {
         "run_dir": str(run_dir),
         "checkpoint": str(ck_path),
         "epochs": tc.epochs,
+        "epochs_this_session": len(done),
         "history": history,
         "final": history[-1] if history else None,
         "best": best,
         "warm_start": warm,
-        "seconds_per_epoch": (
-            float(np.mean([h["rollout_s"] + h["update_s"] + h.get("validate_s", 0.0) for h in done])) if done else None
-        ),
+        # wall time per epoch of this session, warm start aside (checkpoints and validation included):
+        # the progress bar's s/epoch
+        "seconds_per_epoch": (t_end - t_epochs) / len(done) if done else None,
         "rollout_share": (
             float(sum(h["rollout_s"] for h in done) / max(1e-12, sum(h["rollout_s"] + h["update_s"] for h in done)))
             if done
