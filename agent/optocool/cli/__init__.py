@@ -620,6 +620,8 @@ def _add_tools(sub) -> None:
     re_ = sub.add_parser("replot", help="redraw a comparison's figures and comparison.md from its comparison.json")
     re_.add_argument("out", help="the comparison folder (optocool compare --out)")
     re_.set_defaults(fn=_cmd_replot)
+    for p in (nf, fd, se, rp, re_):
+        _add_plugin(p)
 
 
 def _cmd_report(a):
