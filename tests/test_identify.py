@@ -88,3 +88,13 @@ def test_bad_identification_settings_are_one_line():
         idf.Identification(time=200.0, records=1)
     with pytest.raises(ConfigError, match="only linear coupling"):
         idf.record(load_config("single_mode_parametric"), 10.0, records=2)
+
+
+def test_an_unresolved_damping_is_built_at_the_records_resolution():
+    m = idf.FittedModel(
+        omega=(1.0, 0.8), gamma=(1e-8, 0.02), g=(0.3, 0.2), detect=(1.0, 1.0), record_time=200.0, records=4, seed=0,
+        rms_residual=0.0,
+    )  # fmt: skip
+    plant = preset_plant("four_mode_linear").with_modes(2)
+    assert m.model_gamma == (1 / 200.0, 0.02) and m.apply(plant).gamma == (1 / 200.0, 0.02)
+    assert m.to_dict(plant)["model"]["model_gamma"] == [1 / 200.0, 0.02]

@@ -34,8 +34,10 @@ the plant's.
 Resolution: a record of length T resolves frequencies to ~1 / T (Rayleigh: 2 pi / T) in the
 periodogram; the fit does better with a good signal-to-noise ratio, and a noiseless record gives
 the frequencies to the solver's tolerance (tested: 1e-6). Dampings below ~1 / T are not resolved
-(the quality factor of these plants is 25000: gamma T << 1): their fitted value is reported, and
-the law uses it.
+(the quality factor of these plants is 25000: gamma T << 1): their fitted value is reported, and the
+law is built with max(fit, 1 / T) (:attr:`FittedModel.model_gamma`): built on the fit itself (values
+down to 1e-8 at T = 200), the filter gave up following the modes it thought noiseless, and the LQG
+on a T = 200 model reached 0.455 quanta against 0.194 exact.
 """
 
 from __future__ import annotations
@@ -204,12 +206,20 @@ class FittedModel:
     def exact(self) -> bool:
         return False
 
+    @property
+    def model_gamma(self) -> tuple[float, ...]:
+        """The dampings the law is built with: the fitted ones, an unresolved one (below the record's
+        resolution 1 / T) raised to 1 / T: the record bounds it, no more (a filter told that a mode has
+        less bath noise than it has stops following it: measured, docs/results/robustness)."""
+        floor = 1.0 / self.record_time
+        return tuple(max(float(x), floor) for x in self.gamma)
+
     def apply(self, plant: PlantConfig) -> PlantConfig:
-        """``plant`` with the fitted frequencies, dampings, couplings and weights."""
+        """``plant`` with the fitted frequencies, couplings and weights, and :attr:`model_gamma`."""
         if plant.n_modes != len(self.omega):
             raise ConfigError(f"identified model of {len(self.omega)} modes for a plant of {plant.n_modes}")
         try:
-            return replace(plant, omega=self.omega, gamma=self.gamma, g=self.g, detect=self.detect)
+            return replace(plant, omega=self.omega, gamma=self.model_gamma, g=self.g, detect=self.detect)
         except ValueError as e:
             raise ConfigError(f"identified model (T = {self.record_time:g}): no valid plant: {e}") from None
 
@@ -226,6 +236,7 @@ class FittedModel:
         }
         if plant is not None:
             out["model"] = {k: list(getattr(self, k)) for k in ("omega", "gamma", "g", "detect")}
+            out["model"]["model_gamma"] = list(self.model_gamma)
             out["error"] = {
                 "omega": (np.asarray(self.omega) / np.asarray(plant.omega) - 1).tolist(),
                 "g": (np.asarray(self.g) / np.asarray(plant.g) - 1).tolist(),
@@ -329,4 +340,8 @@ class Identification:
         return f"identified model (T = {self.time:g})"
 
     def to_dict(self, plant: PlantConfig | None = None) -> dict:
-        return {"identify": {"time": float(self.time), "records": self.records, "seed": self.seed}}
+        # "gamma": how the law's dampings follow from the fit (a stamp: a point identified under
+        # another rule is computed again)
+        return {
+            "identify": {"time": float(self.time), "records": self.records, "seed": self.seed, "gamma": "max(fit, 1/T)"}
+        }
