@@ -178,7 +178,9 @@ BUDGETS: dict[str, dict] = {
         "tune_time": lambda n, coupling: 500.0 if coupling == "quadratic" or n >= 16 else 250.0,
         "only": ALL_CONTROLLERS,
         "seeds": (0, 1, 2),
-        "cost": lambda n, coupling: 0.35 + 0.02 * n,
+        # measured (docs/results/scaling/README.md): 0.26 CPU h at N = 1 and 2 (0.08-0.09 baselines,
+        # 0.16-0.18 the three trainings); larger N scaled by the FMU step's cost (x2.3 at N = 16, x4 at 32)
+        "cost": lambda n, coupling: 0.22 + 0.03 * n,
     },
     "full": {  # the paper's sizes (4000 x 20000 test, 1000 x 250 tuning): for a Ray cluster (--address)
         "overrides": (),
