@@ -380,8 +380,9 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument(
         "config",
         nargs="?",
-        default="four_mode_linear_ppo",
-        help="TOML file, run's config.json or shipped config name (default: four_mode_linear_ppo, the best four-mode recipe)",
+        default="four_mode_linear_filter",
+        help="TOML file, run's config.json or shipped config name (default: four_mode_linear_filter, the best "
+        "four-mode recipe: ties the switching LQG on all 5 seeds, docs/results/learned_filter)",
     )
     r.add_argument(
         "--run-dir",
