@@ -233,10 +233,13 @@ class FittedModel:
             "records": self.records,
             "seed": self.seed,
             "rms_residual": self.rms_residual,
+            # the values the law is built from: a compare's resume key (partial.json) changes with them
+            "model": {
+                **{k: list(getattr(self, k)) for k in ("omega", "gamma", "g", "detect")},
+                "model_gamma": list(self.model_gamma),
+            },
         }
         if plant is not None:
-            out["model"] = {k: list(getattr(self, k)) for k in ("omega", "gamma", "g", "detect")}
-            out["model"]["model_gamma"] = list(self.model_gamma)
             out["error"] = {
                 "omega": (np.asarray(self.omega) / np.asarray(plant.omega) - 1).tolist(),
                 "g": (np.asarray(self.g) / np.asarray(plant.g) - 1).tolist(),
