@@ -280,7 +280,15 @@ def test_long_limits_report_progress_and_stop_at_once_on_ctrl_c():
 
     argv = [sys.executable, "-m", "optocool.cli", "limits", "four_mode_linear"]
     argv += ["--set", "plant.preset='membrane'", "--set", "plant.modes=128"]
-    proc = subprocess.Popen(argv, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        argv,
+        stderr=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        # Ctrl-C live in the child, as from a terminal (a suite started with & passes SIGINT on ignored,
+        # and Python then keeps it ignored: the run finished with status 0)
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     try:
         first = proc.stderr.readline()
         assert first.startswith("limits: 128 modes (256 states), 1/2: full-state bound (LQR) ..."), first
