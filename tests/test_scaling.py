@@ -384,13 +384,15 @@ def test_preconditions_before_any_work(tmp_path, monkeypatch):
     for kw, msg in (({"seeds": [-1]}, "--seeds"), ({"seeds": [1, 1]}, "twice"), ({"num_cpus": 0}, "--num-cpus")):
         with pytest.raises(ConfigError, match=msg):
             sc.scaling(tmp_path / "a", budget="tiny", progress=False, figures=False, **kw)
-    monkeypatch.setitem(__import__("sys").modules, "ray", None)  # Ray not installed
-    with pytest.raises(ConfigError, match="Ray"):
-        sc.scaling(tmp_path / "b", budget="tiny", progress=False, figures=False)
-    monkeypatch.delitem(__import__("sys").modules, "ray")
     with RunLock(tmp_path / "c"):
         with pytest.raises(ConfigError, match="another optocool study"):
             sc.scaling(tmp_path / "c", budget="tiny", seeds=[0], progress=False, figures=False)
+    # last, so that the teardown puts back the very module Ray was (deleting it and importing Ray
+    # again left a second 'ray' without its submodules' attributes: Ray's atexit shutdown then
+    # failed at the end of the suite with "module 'ray' has no attribute 'actor'")
+    monkeypatch.setitem(__import__("sys").modules, "ray", None)  # Ray not installed
+    with pytest.raises(ConfigError, match="Ray"):
+        sc.scaling(tmp_path / "b", budget="tiny", progress=False, figures=False)
 
 
 def test_the_warm_start_row_fine_tunes_from_the_best_observation_limited_baseline(tmp_path, monkeypatch):
